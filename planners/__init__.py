@@ -1,0 +1,1 @@
+"""vertiplan.planners: MPPI, trackers and the named planning pipelines."""

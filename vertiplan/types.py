@@ -1,0 +1,250 @@
+"""Core value types shared by every part of vertiplan.
+
+Conventions (DESIGN.md): world ENU frame, metres / radians / seconds; a pose is
+(x, y, z, roll, pitch, yaw) with R = Rz(yaw) Ry(pitch) Rx(roll); an action is (throttle, steering),
+each in [-1, 1], steering > 0 turns left. Control period ``DT`` = 0.1 s; model history ``HISTORY`` = 20.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+DT = 0.1
+"""Control period in seconds (10 Hz)."""
+HISTORY = 20
+"""Number of past control steps the models see (2 s)."""
+
+
+def _finite_positive(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value) or value <= 0.0:
+        raise ValueError(f"{name} must be a finite positive number, got {value!r}")
+    return value
+
+
+def _as_array(name: str, value: Any, shape: tuple[int | None, ...], dtype=np.float64) -> np.ndarray:
+    arr = np.asarray(value, dtype=dtype)
+    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class ElevationMap:
+    """A 2.5D elevation grid.
+
+    ``heights[ix, iy]`` is the terrain height (m) of the cell whose centre is
+    ``origin + (i + 0.5) * resolution``; x and y ascend with the index. NaN marks unknown cells.
+    ``layers`` holds extra float layers of the same shape (e.g. "variance"); ``frame_id`` names the
+    frame the map is expressed in.
+    """
+
+    heights: np.ndarray
+    resolution: float
+    origin: tuple[float, float] = (0.0, 0.0)
+    layers: Mapping[str, np.ndarray] = field(default_factory=dict)
+    frame_id: str = "map"
+
+    def __post_init__(self) -> None:
+        h = np.asarray(self.heights, dtype=np.float32)
+        if h.ndim != 2:
+            raise ValueError(f"heights must be a 2D (nx, ny) array, got shape {h.shape}")
+        if h.shape[0] < 2 or h.shape[1] < 2:
+            raise ValueError(f"heights must be at least 2 x 2 cells, got shape {h.shape}")
+        if np.isinf(h).any():
+            raise ValueError("heights contains +-inf; use NaN for unknown cells")
+        if np.isnan(h).all():
+            raise ValueError("heights is all NaN: the map has no known cell")
+        res = _finite_positive("resolution", self.resolution)
+        origin = tuple(float(o) for o in np.asarray(self.origin, dtype=np.float64).reshape(-1))
+        if len(origin) != 2 or not all(math.isfinite(o) for o in origin):
+            raise ValueError(f"origin must be two finite numbers (x, y), got {self.origin!r}")
+        layers = {}
+        for name, layer in dict(self.layers).items():
+            arr = np.asarray(layer, dtype=np.float32)
+            if arr.shape != h.shape:
+                raise ValueError(f"layer {name!r} has shape {arr.shape}, heights has {h.shape}")
+            layers[str(name)] = arr
+        h.setflags(write=False)
+        object.__setattr__(self, "heights", h)
+        object.__setattr__(self, "resolution", res)
+        object.__setattr__(self, "origin", origin)
+        object.__setattr__(self, "layers", layers)
+        object.__setattr__(self, "frame_id", str(self.frame_id))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(nx, ny) cell counts."""
+        return self.heights.shape  # type: ignore[return-value]
+
+    @property
+    def size(self) -> tuple[float, float]:
+        """(length along x, width along y) in metres."""
+        nx, ny = self.shape
+        return nx * self.resolution, ny * self.resolution
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) of the map's outer cell edges, metres."""
+        lx, ly = self.size
+        return self.origin[0], self.origin[0] + lx, self.origin[1], self.origin[1] + ly
+
+    @property
+    def unknown_fraction(self) -> float:
+        return float(np.isnan(self.heights).mean())
+
+    def height_range(self) -> tuple[float, float]:
+        """(min, max) of the known heights, metres."""
+        return float(np.nanmin(self.heights)), float(np.nanmax(self.heights))
+
+    def replace(self, **changes: Any) -> ElevationMap:
+        return dataclasses.replace(self, **changes)
+
+    def __repr__(self) -> str:
+        nx, ny = self.shape
+        lo, hi = self.height_range()
+        return (
+            f"ElevationMap({nx}x{ny} cells @ {self.resolution:g} m, origin={self.origin}, "
+            f"z in [{lo:.3f}, {hi:.3f}] m, unknown={self.unknown_fraction:.1%})"
+        )
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """Geometry, mass and actuation of a Verti-4-Wheeler-class robot.
+
+    Action mapping (used by the simulator and by every kinematic model):
+    wheel speed = throttle * ``max_speed`` / ``wheel_radius`` (rad/s), front steering angle
+    (bicycle-equivalent, Ackermann split per wheel) = steering * ``max_steer`` (rad).
+    """
+
+    wheelbase: float = 0.32
+    track: float = 0.26
+    wheel_radius: float = 0.06
+    wheel_width: float = 0.045
+    mass: float = 4.3
+    max_steer: float = 0.6
+    max_speed: float = 1.0
+    """Ground speed at full throttle on flat ground, m/s."""
+    wheel_torque: float = 1.2
+    """Stall torque of each wheel motor, N m."""
+    friction: float = 1.0
+    chassis_length: float = 0.42
+    chassis_width: float = 0.20
+    chassis_height: float = 0.08
+    ground_clearance: float = 0.07
+    """Height of the chassis underside above flat ground at rest, metres."""
+    suspension_travel: float = 0.04
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            _finite_positive(f.name, getattr(self, f.name))
+
+    @classmethod
+    def v4w(cls) -> RobotSpec:
+        """Default Verti-4-Wheeler-like robot."""
+        return cls()
+
+    def to_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> RobotSpec:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown RobotSpec fields: {sorted(unknown)}")
+        return cls(**{k: float(v) for k, v in d.items()})
+
+
+@dataclass
+class State:
+    """What a planner knows about the robot at one control step.
+
+    ``pose`` (6,) is the current pose. ``poses`` (HISTORY, 6) and ``actions`` (HISTORY, 2) are the
+    last HISTORY poses and the actions applied at them, oldest first; ``poses[-1] == pose`` and
+    ``actions[-1]`` is the action applied at the previous step (zeros at rest). ``time`` in seconds.
+    ``velocity`` (6,) is the world-frame twist (vx, vy, vz, wx, wy, wz) when known.
+    ``sim_state`` holds the simulator's full physics state (for oracle models); None otherwise.
+    """
+
+    pose: np.ndarray
+    poses: np.ndarray
+    actions: np.ndarray
+    time: float = 0.0
+    velocity: np.ndarray | None = None
+    sim_state: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.pose = _as_array("State.pose", self.pose, (6,))
+        self.poses = _as_array("State.poses", self.poses, (None, 6))
+        self.actions = _as_array("State.actions", self.actions, (None, 2))
+        if self.poses.shape[0] != self.actions.shape[0] or self.poses.shape[0] < 1:
+            raise ValueError(
+                f"State.poses {self.poses.shape} and State.actions {self.actions.shape} must have "
+                "the same, non-zero history length"
+            )
+        if not np.isfinite(self.pose).all() or not np.isfinite(self.poses).all():
+            raise ValueError("State.pose / State.poses contain non-finite values")
+        if not np.isfinite(self.actions).all():
+            raise ValueError("State.actions contain non-finite values")
+        if self.velocity is not None:
+            self.velocity = _as_array("State.velocity", self.velocity, (6,))
+        self.time = float(self.time)
+
+    @classmethod
+    def at_rest(cls, pose: Any, history: int = HISTORY, time: float = 0.0) -> State:
+        """A state whose whole history is the robot standing still at ``pose``."""
+        pose = _as_array("pose", pose, (6,))
+        return cls(
+            pose=pose,
+            poses=np.repeat(pose[None], history, axis=0),
+            actions=np.zeros((history, 2)),
+            time=time,
+            velocity=np.zeros(6),
+        )
+
+
+@dataclass(frozen=True)
+class Goal:
+    """A goal position (x, y) in metres; reached within ``tolerance`` metres."""
+
+    x: float
+    y: float
+    tolerance: float = 0.2
+
+    def __post_init__(self) -> None:
+        for name in ("x", "y"):
+            if not math.isfinite(float(getattr(self, name))):
+                raise ValueError(f"Goal.{name} must be finite, got {getattr(self, name)!r}")
+        _finite_positive("Goal.tolerance", self.tolerance)
+
+    @property
+    def xy(self) -> np.ndarray:
+        return np.array([self.x, self.y], dtype=np.float64)
+
+    def reached(self, pose: np.ndarray) -> bool:
+        return bool(np.hypot(pose[0] - self.x, pose[1] - self.y) <= self.tolerance)
+
+
+@dataclass
+class Plan:
+    """A planner's answer: ``actions`` (H, 2) to apply from now, predicted ``poses`` (H, 6) after each,
+    total ``cost``, and ``info`` (per-term costs, effective sample size, timings, optionally rollouts)."""
+
+    actions: np.ndarray
+    poses: np.ndarray
+    cost: float
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.actions = _as_array("Plan.actions", self.actions, (None, 2))
+        self.poses = _as_array("Plan.poses", self.poses, (None, 6))
+        self.cost = float(self.cost)
