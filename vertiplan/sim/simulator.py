@@ -1,0 +1,394 @@
+"""MuJoCo ground truth: a Verti-4-Wheeler-class robot driving on an ElevationMap.
+
+    sim = Simulator(m, seed=0)
+    state = sim.reset((0.3, 0.65, 0.0))        # settles onto the terrain, at rest
+    state = sim.step(np.array([0.5, 0.0]))     # one 0.1 s control step
+    sim.failure                                # None | "rollover" | "stuck" | "off_map"
+
+Failures (DESIGN.md): rollover = |roll| or |pitch| > 60 deg or the body's up axis below horizontal;
+stuck = every command over the last 3 s had |throttle| >= 0.2 but the chassis never got 5 cm (in xy)
+from where it was 3 s ago; off_map = chassis xy outside the map bounds, or the chassis more than
+``FALL_DEPTH`` below the terrain (fell through). Once a failure is set the episode is over: ``step``
+raises RuntimeError until the next ``reset``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections import deque
+
+import mujoco
+import numpy as np
+
+from vertiplan.sim.mjcf import ACTUATORS, ackermann_controls, build_mjcf, nominal_geometry
+from vertiplan.types import DT, HISTORY, ElevationMap, RobotSpec, State
+
+ROLLOVER_ANGLE = math.radians(60.0)
+STUCK_WINDOW = 3.0
+"""Seconds of commanded motion without progress before ``failure = "stuck"``."""
+STUCK_THROTTLE = 0.2
+STUCK_DISTANCE = 0.05
+FALL_DEPTH = 0.5
+"""Chassis this far (m) below the terrain under it counts as off_map (it fell through or off)."""
+SETTLE_TIME = 0.8
+"""Seconds of zero-command physics after placing the robot in ``reset``."""
+DROP_CLEARANCE = 0.02
+"""Gap (m) between the highest terrain under the footprint and the tyres when the robot is placed."""
+STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+"""What ``get_physics_state`` saves: everything the integrator needs, incl. ctrl and warm-start."""
+
+
+def quat_to_euler(q: np.ndarray) -> np.ndarray:
+    """(..., 4) unit quaternions (w, x, y, z) -> (..., 3) roll, pitch, yaw with R = Rz Ry Rx.
+
+    Same convention as :func:`vertiplan.geometry.matrix_to_euler` (pitch in [-pi/2, pi/2]).
+    """
+    q = np.asarray(q, dtype=np.float64)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    r20 = 2.0 * (x * z - w * y)
+    r21 = 2.0 * (y * z + w * x)
+    r22 = 1.0 - 2.0 * (x * x + y * y)
+    r10 = 2.0 * (x * y + w * z)
+    r00 = 1.0 - 2.0 * (y * y + z * z)
+    pitch = np.arcsin(np.clip(-r20, -1.0, 1.0))
+    roll = np.arctan2(r21, r22)
+    yaw = np.arctan2(r10, r00)
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def _bilinear(filled: np.ndarray, m: ElevationMap, xy: np.ndarray) -> np.ndarray:
+    """Bilinear height of the NaN-filled grid at world xy (..., 2), clamped to the cell-centre box."""
+    fx = (xy[..., 0] - m.origin[0]) / m.resolution - 0.5
+    fy = (xy[..., 1] - m.origin[1]) / m.resolution - 0.5
+    nx, ny = filled.shape
+    fx = np.clip(fx, 0.0, nx - 1.0)
+    fy = np.clip(fy, 0.0, ny - 1.0)
+    ix = np.minimum(np.floor(fx).astype(int), nx - 2)
+    iy = np.minimum(np.floor(fy).astype(int), ny - 2)
+    tx, ty = fx - ix, fy - iy
+    h00, h10 = filled[ix, iy], filled[ix + 1, iy]
+    h01, h11 = filled[ix, iy + 1], filled[ix + 1, iy + 1]
+    return (h00 * (1 - tx) + h10 * tx) * (1 - ty) + (h01 * (1 - tx) + h11 * tx) * ty
+
+
+def validate_action(action: object) -> np.ndarray:
+    """Return ``action`` as a float64 (2,) array, or raise ValueError (never clips)."""
+    try:
+        a = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"action must be a numeric (throttle, steering) pair, got {action!r}") from exc
+    if a.shape != (2,):
+        raise ValueError(f"action must have shape (2,) = (throttle, steering), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"action contains non-finite values: {a}")
+    if np.abs(a).max() > 1.0 + 1e-9:
+        raise ValueError(f"action must lie in [-1, 1] (throttle, steering), got {a}")
+    return a
+
+
+def validate_action_batch(actions: object) -> np.ndarray:
+    """Return ``actions`` as a float64 (K, H, 2) array in [-1, 1], or raise ValueError."""
+    try:
+        a = np.asarray(actions, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError("actions must be a numeric (K, H, 2) array") from exc
+    if a.ndim != 3 or a.shape[-1] != 2 or a.shape[0] < 1 or a.shape[1] < 1:
+        raise ValueError(f"actions must have shape (K, H, 2), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError("actions contain non-finite values")
+    if np.abs(a).max() > 1.0 + 1e-9:
+        raise ValueError(f"actions must lie in [-1, 1], got max |a| = {np.abs(a).max():.3f}")
+    return a
+
+
+class Simulator:
+    """MuJoCo simulation of ``robot`` on the elevation map ``map`` (see module docstring).
+
+    Args:
+        map: the terrain. NaN cells are filled with the nearest known height
+            (:func:`vertiplan.sim.mjcf.fill_unknown`).
+        robot: geometry, mass, actuation and friction.
+        seed: drives the only randomness, the optional per-reset friction jitter; with
+            ``friction_jitter=0`` (default) the simulator is fully deterministic.
+        physics_dt: MuJoCo timestep, seconds; must divide the 0.1 s control period.
+        friction_jitter: relative half-width of a uniform per-episode multiplier on tyre and terrain
+            friction (0 = off).
+        n_threads: threads used by :meth:`rollout` (default: all CPUs, at most the batch size).
+    """
+
+    def __init__(
+        self,
+        map: ElevationMap,
+        robot: RobotSpec | None = None,
+        seed: int = 0,
+        physics_dt: float = 0.002,
+        *,
+        friction_jitter: float = 0.0,
+        n_threads: int | None = None,
+    ) -> None:
+        if not isinstance(map, ElevationMap):
+            raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(map).__name__}")
+        robot = RobotSpec.v4w() if robot is None else robot
+        if not isinstance(robot, RobotSpec):
+            raise ValueError(f"robot must be a RobotSpec, got {type(robot).__name__}")
+        physics_dt = float(physics_dt)
+        if not math.isfinite(physics_dt) or physics_dt <= 0.0:
+            raise ValueError(f"physics_dt must be a positive number of seconds, got {physics_dt}")
+        n_sub = DT / physics_dt
+        if abs(n_sub - round(n_sub)) > 1e-6 or round(n_sub) < 1:
+            raise ValueError(f"physics_dt {physics_dt} s must divide the control period {DT} s")
+        if not (0.0 <= float(friction_jitter) < 1.0):
+            raise ValueError(f"friction_jitter must be in [0, 1), got {friction_jitter}")
+        self.map = map
+        self.robot = robot
+        self.seed = int(seed)
+        self.physics_dt = physics_dt
+        self.substeps = int(round(n_sub))
+        self.friction_jitter = float(friction_jitter)
+        self.n_threads = max(1, int(n_threads if n_threads is not None else (os.cpu_count() or 1)))
+        self._rng = np.random.default_rng(self.seed)
+
+        xml, lay = build_mjcf(map, robot, physics_dt)
+        self.mjcf = xml
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.model.hfield_data[:] = lay.data
+        self._filled = lay.filled
+        self.data = mujoco.MjData(self.model)
+        self._chassis = self.model.body("chassis").id
+        self._base_friction = self.model.geom_friction.copy()
+        self._act_ids = [self.model.actuator(n).id for n in ACTUATORS]
+        if self._act_ids != list(range(len(ACTUATORS))):
+            raise RuntimeError("unexpected actuator order in the compiled model")
+        self._rollout_datas: list[mujoco.MjData] = []
+
+        self.state: State | None = None
+        self.failure: str | None = None
+        self._steps = 0
+        self._window = int(round(STUCK_WINDOW / DT))
+        self._recent_xy: deque[np.ndarray] = deque(maxlen=self._window + 1)
+        self._recent_thr: deque[float] = deque(maxlen=self._window)
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def time(self) -> float:
+        """Simulated seconds since the last ``reset`` (a multiple of DT)."""
+        return self._steps * DT
+
+    def terrain_height(self, xy: np.ndarray) -> np.ndarray:
+        """Bilinear height (m) of the simulated (NaN-filled) terrain at world xy (..., 2)."""
+        return _bilinear(self._filled, self.map, np.asarray(xy, dtype=np.float64))
+
+    def chassis_pose(self, data: mujoco.MjData | None = None) -> np.ndarray:
+        """(6,) pose (x, y, z, roll, pitch, yaw) of the chassis frame."""
+        d = self.data if data is None else data
+        xyz = d.xpos[self._chassis].copy()
+        rpy = quat_to_euler(d.xquat[self._chassis])
+        return np.concatenate([xyz, rpy])
+
+    def chassis_velocity(self) -> np.ndarray:
+        """(6,) world-frame twist (vx, vy, vz, wx, wy, wz) of the chassis."""
+        qvel = self.data.qvel[:6]
+        R = self.data.xmat[self._chassis].reshape(3, 3)
+        # free joint: linear velocity is world-frame, angular velocity is body-frame.
+        return np.concatenate([qvel[:3], R @ qvel[3:6]])
+
+    def on_map(self, xy: np.ndarray, margin: float = 0.0) -> bool:
+        x0, x1, y0, y1 = self.map.bounds
+        return bool(x0 + margin <= xy[0] <= x1 - margin and y0 + margin <= xy[1] <= y1 - margin)
+
+    # ------------------------------------------------------------------ physics state
+    def get_physics_state(self) -> np.ndarray:
+        """Full integration state (mjSTATE_INTEGRATION: time, qpos, qvel, ctrl, warm-start, ...)."""
+        n = mujoco.mj_stateSize(self.model, STATE_SPEC)
+        s = np.empty(n, dtype=np.float64)
+        mujoco.mj_getState(self.model, self.data, s, STATE_SPEC)
+        return s
+
+    def set_physics_state(self, s: np.ndarray) -> None:
+        """Restore a state from :meth:`get_physics_state` (the step history is not changed)."""
+        s = np.asarray(s, dtype=np.float64)
+        n = mujoco.mj_stateSize(self.model, STATE_SPEC)
+        if s.shape != (n,):
+            raise ValueError(f"physics state must have shape ({n},), got {s.shape}")
+        if not np.isfinite(s).all():
+            raise ValueError("physics state contains non-finite values")
+        mujoco.mj_setState(self.model, self.data, s, STATE_SPEC)
+        mujoco.mj_forward(self.model, self.data)
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, pose: object) -> State:
+        """Place the robot at (x, y, yaw), let it settle with zero commands, return the at-rest State.
+
+        The robot is dropped from ``DROP_CLEARANCE`` above the highest terrain under its footprint
+        and simulated for ``SETTLE_TIME`` s with braked wheels; time is then reset to 0. Raises
+        ValueError if (x, y) is not on the map (with a margin of half the robot's length).
+        """
+        try:
+            p = np.asarray(pose, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"reset pose must be (x, y, yaw), got {pose!r}") from exc
+        if p.shape != (3,) or not np.isfinite(p).all():
+            raise ValueError(f"reset pose must be three finite numbers (x, y, yaw), got {pose!r}")
+        x, y, yaw = p
+        r = self.robot
+        half_len = 0.5 * max(r.chassis_length, r.wheelbase + 2 * r.wheel_radius)
+        half_wid = 0.5 * max(r.chassis_width, r.track + r.wheel_width)
+        if not self.on_map(p[:2], margin=0.0):
+            raise ValueError(f"reset pose ({x:.3f}, {y:.3f}) is outside the map bounds {self.map.bounds}")
+        if not self.on_map(p[:2], margin=min(half_len, 0.25 * min(self.map.size))):
+            raise ValueError(
+                f"reset pose ({x:.3f}, {y:.3f}) is too close to the map edge {self.map.bounds} "
+                f"for the robot (needs {half_len:.2f} m)"
+            )
+        # Highest terrain under the footprint rectangle (sampled every half cell).
+        c, s = math.cos(yaw), math.sin(yaw)
+        step = 0.5 * self.map.resolution
+        u = np.arange(-half_len, half_len + 1e-9, step)
+        v = np.arange(-half_wid, half_wid + 1e-9, step)
+        uu, vv = np.meshgrid(u, v, indexing="ij")
+        pts = np.stack([x + c * uu - s * vv, y + s * uu + c * vv], -1)
+        h_max = float(self.terrain_height(pts).max())
+        g = nominal_geometry(r)
+
+        if self.friction_jitter > 0.0:
+            f = self._rng.uniform(1.0 - self.friction_jitter, 1.0 + self.friction_jitter)
+            self.model.geom_friction[:] = self._base_friction
+            self.model.geom_friction[:, 0] *= f
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:3] = (x, y, h_max + g["chassis_z"] + DROP_CLEARANCE)
+        self.data.qpos[3:7] = (math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw))
+        self.data.ctrl[:] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+        mujoco.mj_step(self.model, self.data, nstep=int(round(SETTLE_TIME / self.physics_dt)))
+        self.data.time = 0.0
+
+        self.failure = None
+        self._steps = 0
+        pose6 = self.chassis_pose()
+        self._recent_xy.clear()
+        self._recent_thr.clear()
+        self._recent_xy.append(pose6[:2].copy())
+        st = State.at_rest(pose6, history=HISTORY, time=0.0)
+        st.velocity = self.chassis_velocity()
+        st.sim_state = self.get_physics_state()
+        self.state = st
+        self._check_failure(pose6)  # e.g. placed on a slope too steep to stand on
+        return st
+
+    def step(self, action: object) -> State:
+        """Apply ``action`` = (throttle, steering) for one control step (0.1 s) and return the State.
+
+        Raises ValueError for a bad action, RuntimeError before ``reset`` or after a failure.
+        """
+        a = validate_action(action)
+        if self.state is None:
+            raise RuntimeError("Simulator.step called before reset()")
+        if self.failure is not None:
+            raise RuntimeError(f"episode is over (failure = {self.failure!r}); call reset()")
+        self.data.ctrl[:] = ackermann_controls(a, self.robot)
+        mujoco.mj_step(self.model, self.data, nstep=self.substeps)
+        self._steps += 1
+        pose6 = self.chassis_pose()
+        prev = self.state
+        st = State(
+            pose=pose6,
+            poses=np.concatenate([prev.poses[1:], pose6[None]], 0),
+            actions=np.concatenate([prev.actions[1:], a[None]], 0),
+            time=self.time,
+            velocity=self.chassis_velocity(),
+            sim_state=self.get_physics_state(),
+        )
+        self.state = st
+        self._recent_xy.append(pose6[:2].copy())
+        self._recent_thr.append(abs(float(a[0])))
+        self._check_failure(pose6)
+        return st
+
+    def _check_failure(self, pose6: np.ndarray) -> None:
+        if not np.isfinite(pose6).all():
+            self.failure = "off_map"  # numerical blow-up: treat as leaving the valid world
+            return
+        R = self.data.xmat[self._chassis].reshape(3, 3)
+        roll, pitch = pose6[3], pose6[4]
+        if abs(roll) > ROLLOVER_ANGLE or abs(pitch) > ROLLOVER_ANGLE or R[2, 2] < 0.0:
+            self.failure = "rollover"
+            return
+        if not self.on_map(pose6[:2]):
+            self.failure = "off_map"
+            return
+        if pose6[2] < float(self.terrain_height(pose6[:2])) - FALL_DEPTH:
+            self.failure = "off_map"
+            return
+        if len(self._recent_thr) == self._window and min(self._recent_thr) >= STUCK_THROTTLE:
+            pts = np.asarray(self._recent_xy)
+            moved = np.hypot(*(pts - pts[0]).T).max()
+            if moved < STUCK_DISTANCE:
+                self.failure = "stuck"
+
+    # ------------------------------------------------------------------ oracle
+    def rollout(self, actions: np.ndarray, physics_state: np.ndarray | None = None) -> np.ndarray:
+        """Oracle dynamics: simulate K action sequences from one physics state.
+
+        ``actions`` (K, H, 2) in [-1, 1]; each control step holds its controls for 0.1 s.
+        ``physics_state``: from :meth:`get_physics_state` / ``State.sim_state`` (default: now).
+        Returns the chassis poses (K, H, 6) at the end of each control step. Uses
+        ``mujoco.rollout`` on ``n_threads`` threads; the simulator's own state is not changed.
+        """
+        a = validate_action_batch(actions)
+        K, H, _ = a.shape
+        s = self.get_physics_state() if physics_state is None else np.asarray(physics_state, np.float64)
+        n = mujoco.mj_stateSize(self.model, STATE_SPEC)
+        if s.shape != (n,):
+            raise ValueError(f"physics_state must have shape ({n},), got {s.shape}")
+        from mujoco import rollout as mj_rollout
+
+        scratch = mujoco.MjData(self.model)
+        mujoco.mj_setState(self.model, scratch, s, STATE_SPEC)
+        full_spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        init = np.empty(mujoco.mj_stateSize(self.model, full_spec))
+        mujoco.mj_getState(self.model, scratch, init, full_spec)
+        warm = scratch.qacc_warmstart.copy()
+        ctrl = ackermann_controls(a, self.robot)  # (K, H, nu)
+        ctrl = np.repeat(ctrl, self.substeps, axis=1)  # (K, H * substeps, nu)
+        nthread = min(self.n_threads, K)
+        while len(self._rollout_datas) < nthread:
+            self._rollout_datas.append(mujoco.MjData(self.model))
+        _, sens = mj_rollout.rollout(
+            self.model,
+            self._rollout_datas[:nthread],
+            np.tile(init, (K, 1)),
+            np.ascontiguousarray(ctrl),
+            initial_warmstart=np.tile(warm, (K, 1)),
+        )
+        sens = sens[:, self.substeps - 1 :: self.substeps]  # (K, H, 7): pos, quat at step ends
+        return np.concatenate([sens[..., :3], quat_to_euler(sens[..., 3:7])], -1)
+
+
+class OracleDynamics:
+    """The simulator itself as a :class:`vertiplan.dynamics.Dynamics` (the best possible model).
+
+    ``rollout(state, actions, map)`` rolls out from ``state.sim_state`` (which must come from this
+    simulator); ``map`` must be the simulator's map (the oracle cannot change terrain).
+    """
+
+    name = "oracle"
+
+    def __init__(self, sim: Simulator, device: str = "cpu") -> None:
+        import torch
+
+        self.sim = sim
+        self.device = torch.device(device)
+
+    def rollout(self, state: State, actions, map: ElevationMap):  # noqa: A002 - protocol name
+        import torch
+
+        from vertiplan.dynamics import check_actions
+
+        check_actions(actions)
+        if map is not self.sim.map:
+            raise ValueError("OracleDynamics can only roll out on its simulator's own map")
+        if state.sim_state is None:
+            raise ValueError("OracleDynamics needs State.sim_state (a State produced by the Simulator)")
+        poses = self.sim.rollout(actions.detach().cpu().double().numpy(), state.sim_state)
+        return torch.as_tensor(poses, dtype=torch.float32, device=self.device)
