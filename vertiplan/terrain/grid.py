@@ -1,0 +1,306 @@
+"""Torch-side elevation grid and batched map queries (height, normal, slope, inside, known).
+
+:class:`MapGrid` is an :class:`~vertiplan.types.ElevationMap` moved to a torch device once, with its
+unknown (NaN) cells filled, so every batched query (patch extraction, height look-ups in costs and
+kinematic models) runs without touching numpy.
+
+Conventions (DESIGN.md): ``heights[ix, iy]`` is the height of the cell whose centre is
+``origin + (i + 0.5) * resolution``. Heights between cell centres are bilinear; outside the square of
+cell centres the value of the nearest edge cell is used (clamped, i.e. constant extension), also off
+the map.
+
+NaN fill rule: each unknown cell takes the height of the nearest known cell (Euclidean distance between
+cell centres, ties broken by ``scipy.ndimage.distance_transform_edt``). The ``known`` mask records which
+cells were measured. A query point is *known* when it is inside the map and every cell of its bilinear
+stencil (the 2 x 2 cells around it, clamped at the edges) is known, so a known value never mixes in a
+filled cell.
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from scipy import ndimage
+from torch import Tensor
+
+from vertiplan.types import ElevationMap
+
+__all__ = [
+    "MapGrid",
+    "as_grid",
+    "height_at",
+    "surface_normal",
+    "slope_at",
+    "inside",
+    "known_at",
+]
+
+
+def _canonical_device(device: Any) -> torch.device:
+    dev = torch.device(device)
+    if dev.type == "cuda" and dev.index is None:
+        dev = torch.device("cuda", torch.cuda.current_device())
+    return dev
+
+
+def fill_unknown(heights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(nx, ny) heights with NaN -> (filled float32 heights, known bool mask).
+
+    Each NaN cell gets the value of its nearest known cell (Euclidean, in cells)."""
+    h = np.asarray(heights, dtype=np.float32)
+    known = np.isfinite(h)
+    if known.all():
+        return h.copy(), known
+    if not known.any():
+        raise ValueError("heights has no known cell to fill the unknown ones from")
+    # distance_transform_edt measures the distance to the nearest zero; indices point at that zero,
+    # i.e. at the nearest known cell.
+    _, (ix, iy) = ndimage.distance_transform_edt(~known, return_indices=True)
+    return h[ix, iy].astype(np.float32), known
+
+
+# One MapGrid per (map object, device). Keyed weakly on the map so that a dropped map frees its grid;
+# ElevationMap is frozen with a read-only heights array, so a cached grid cannot go stale.
+_CACHE: weakref.WeakKeyDictionary[ElevationMap, dict[torch.device, MapGrid]] = weakref.WeakKeyDictionary()
+
+
+@dataclass(frozen=True, eq=False)
+class MapGrid:
+    """An elevation map on a torch device, NaN-free, ready for batched queries.
+
+    Attributes:
+        heights: (nx, ny) float32 tensor, metres, unknown cells filled (module docstring rule).
+        known: (nx, ny) bool tensor, True where the source map had a measured (non-NaN) height.
+        resolution: cell size, metres.
+        origin: (x, y) of the map's lower outer corner, metres.
+        all_known: True when the source map had no NaN (lets queries skip the known-mask work).
+        quad_known: (nx - 1, ny - 1) float32 tensor; 1 where all four cells of the bilinear stencil
+            with lower corner (i, j) are known. Used by the batched validity checks.
+
+    Build with :meth:`from_map`; repeated calls with the same map object and device return the same
+    cached instance.
+    """
+
+    heights: Tensor
+    known: Tensor
+    resolution: float
+    origin: tuple[float, float]
+    all_known: bool
+    quad_known: Tensor
+
+    @classmethod
+    def from_map(cls, m: ElevationMap | MapGrid, device: Any = "cpu") -> MapGrid:
+        """Grid of ``m`` on ``device`` (cached per map object and device)."""
+        dev = _canonical_device(device)
+        if isinstance(m, MapGrid):
+            return m.to(dev)
+        if not isinstance(m, ElevationMap):
+            raise ValueError(f"expected an ElevationMap or MapGrid, got {type(m).__name__}")
+        per_map = _CACHE.get(m)
+        if per_map is None:
+            per_map = {}
+            _CACHE[m] = per_map
+        grid = per_map.get(dev)
+        if grid is None:
+            cpu = per_map.get(torch.device("cpu"))
+            grid = cpu.to(dev) if cpu is not None else cls._build(m, dev)
+            per_map[dev] = grid
+        return grid
+
+    @classmethod
+    def _build(cls, m: ElevationMap, dev: torch.device) -> MapGrid:
+        filled, known = fill_unknown(m.heights)
+        quad = known[:-1, :-1] & known[1:, :-1] & known[:-1, 1:] & known[1:, 1:]
+        return cls(
+            heights=torch.from_numpy(filled).to(dev),
+            known=torch.from_numpy(known).to(dev),
+            resolution=float(m.resolution),
+            origin=(float(m.origin[0]), float(m.origin[1])),
+            all_known=bool(known.all()),
+            quad_known=torch.from_numpy(quad.astype(np.float32)).to(dev),
+        )
+
+    def to(self, device: Any) -> MapGrid:
+        """This grid on another device (self if already there)."""
+        dev = _canonical_device(device)
+        if self.device == dev:
+            return self
+        return MapGrid(
+            heights=self.heights.to(dev),
+            known=self.known.to(dev),
+            resolution=self.resolution,
+            origin=self.origin,
+            all_known=self.all_known,
+            quad_known=self.quad_known.to(dev),
+        )
+
+    @property
+    def device(self) -> torch.device:
+        return self.heights.device
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(nx, ny) cell counts."""
+        return int(self.heights.shape[0]), int(self.heights.shape[1])
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) of the outer cell edges, metres."""
+        nx, ny = self.shape
+        ox, oy = self.origin
+        return ox, ox + nx * self.resolution, oy, oy + ny * self.resolution
+
+    def __repr__(self) -> str:
+        nx, ny = self.shape
+        return (
+            f"MapGrid({nx}x{ny} cells @ {self.resolution:g} m, origin={self.origin}, "
+            f"device={self.device}, all_known={self.all_known})"
+        )
+
+
+def as_grid(m: ElevationMap | MapGrid, device: Any = None) -> MapGrid:
+    """``m`` as a MapGrid; an ElevationMap goes to ``device`` (default CPU), a MapGrid stays put
+    unless ``device`` is given."""
+    if isinstance(m, MapGrid):
+        return m if device is None else m.to(device)
+    return MapGrid.from_map(m, "cpu" if device is None else device)
+
+
+def _points(m: ElevationMap | MapGrid, xy: Any, name: str = "xy") -> tuple[MapGrid, Tensor, bool]:
+    """Resolve (grid, xy tensor on the grid's device, whether the caller passed a non-tensor).
+
+    A tensor with an ElevationMap uses the grid on the tensor's device; with a MapGrid the points are
+    moved to the grid's device."""
+    is_tensor = isinstance(xy, Tensor)
+    if is_tensor:
+        grid = MapGrid.from_map(m, xy.device) if isinstance(m, ElevationMap) else as_grid(m)
+        pts = xy.to(grid.device)
+        if not pts.is_floating_point():
+            pts = pts.to(torch.float64)
+    else:
+        grid = as_grid(m)
+        pts = torch.as_tensor(np.asarray(xy, dtype=np.float64), device=grid.device)
+    if pts.ndim < 1 or pts.shape[-1] != 2:
+        raise ValueError(f"{name} must have shape (..., 2), got {tuple(pts.shape)}")
+    if not bool(torch.isfinite(pts).all()):
+        raise ValueError(f"{name} contains non-finite values")
+    return grid, pts, not is_tensor
+
+
+def _out(t: Tensor, as_numpy: bool) -> Tensor | np.ndarray:
+    return t.cpu().numpy() if as_numpy else t
+
+
+def _centre_index(grid: MapGrid, pts: Tensor) -> tuple[Tensor, Tensor]:
+    """Continuous cell-centre indices (u along x, v along y), clamped to [0, n - 1]."""
+    nx, ny = grid.shape
+    res = grid.resolution
+    u = ((pts[..., 0] - grid.origin[0]) / res - 0.5).clamp(0.0, nx - 1)
+    v = ((pts[..., 1] - grid.origin[1]) / res - 0.5).clamp(0.0, ny - 1)
+    return u, v
+
+
+def _bilinear(grid: MapGrid, pts: Tensor) -> Tensor:
+    """Bilinear height over cell centres, edge-clamped; result in ``pts``' dtype."""
+    nx, ny = grid.shape
+    u, v = _centre_index(grid, pts)
+    i0 = u.floor().clamp(max=nx - 2)
+    j0 = v.floor().clamp(max=ny - 2)
+    fu = u - i0
+    fv = v - j0
+    flat = grid.heights.reshape(-1)
+    idx = i0.long() * ny + j0.long()
+    h00, h01 = flat[idx].to(pts.dtype), flat[idx + 1].to(pts.dtype)
+    h10, h11 = flat[idx + ny].to(pts.dtype), flat[idx + ny + 1].to(pts.dtype)
+    return torch.lerp(torch.lerp(h00, h01, fv), torch.lerp(h10, h11, fv), fu)
+
+
+def height_at(m: ElevationMap | MapGrid, xy: Any) -> Tensor | np.ndarray:
+    """Terrain height (m) at world points ``xy`` (..., 2) -> (...).
+
+    Bilinear between cell centres, exact at cell centres, clamped to the edge cells off the map;
+    unknown cells contribute their filled value (see :func:`known_at`). Tensor in -> tensor (in xy's
+    float dtype) out; array in -> numpy float64 out."""
+    grid, pts, np_out = _points(m, xy)
+    return _out(_bilinear(grid, pts), np_out)
+
+
+def _gradient(grid: MapGrid, pts: Tensor) -> tuple[Tensor, Tensor]:
+    """Central-difference gradient (dh/dx, dh/dy) of the bilinear surface, step one cell.
+
+    Points are first clamped to the square of cell centres, then the +-1-cell stencil is clamped
+    to it too and divided by its true width, so the difference is one-sided at the edges and the
+    gradient of a plane is exact everywhere."""
+    nx, ny = grid.shape
+    res = grid.resolution
+    lo_x, lo_y = grid.origin[0] + 0.5 * res, grid.origin[1] + 0.5 * res
+    hi_x, hi_y = lo_x + (nx - 1) * res, lo_y + (ny - 1) * res
+    x = pts[..., 0].clamp(lo_x, hi_x)
+    y = pts[..., 1].clamp(lo_y, hi_y)
+    xp, xm = (x + res).clamp(max=hi_x), (x - res).clamp(min=lo_x)
+    yp, ym = (y + res).clamp(max=hi_y), (y - res).clamp(min=lo_y)
+    stencil = torch.stack(
+        [
+            torch.stack([xp, y], -1),
+            torch.stack([xm, y], -1),
+            torch.stack([x, yp], -1),
+            torch.stack([x, ym], -1),
+        ],
+        -2,
+    )
+    h = _bilinear(grid, stencil)
+    gx = (h[..., 0] - h[..., 1]) / (xp - xm)
+    gy = (h[..., 2] - h[..., 3]) / (yp - ym)
+    return gx, gy
+
+
+def surface_normal(m: ElevationMap | MapGrid, xy: Any) -> Tensor | np.ndarray:
+    """Upward unit surface normals (..., 3) at ``xy`` (..., 2), from central differences of the
+    bilinear height (one cell either side; one-sided at the map edges). Off the map the normal of
+    the nearest edge point is returned."""
+    grid, pts, np_out = _points(m, xy)
+    gx, gy = _gradient(grid, pts)
+    n = torch.stack([-gx, -gy, torch.ones_like(gx)], -1)
+    return _out(n / torch.linalg.vector_norm(n, dim=-1, keepdim=True), np_out)
+
+
+def slope_at(m: ElevationMap | MapGrid, xy: Any) -> Tensor | np.ndarray:
+    """Terrain slope angle (rad, in [0, pi/2)) at ``xy`` (..., 2) -> (...): atan(|grad h|)."""
+    grid, pts, np_out = _points(m, xy)
+    gx, gy = _gradient(grid, pts)
+    return _out(torch.atan(torch.hypot(gx, gy)), np_out)
+
+
+def inside(m: ElevationMap | MapGrid, xy: Any, margin: float = 0.0) -> Tensor | np.ndarray:
+    """Bool (...): ``xy`` (..., 2) lies within the map's outer cell edges shrunk by ``margin`` metres
+    (closed interval; a negative margin grows the map)."""
+    margin = float(margin)
+    if not math.isfinite(margin):
+        raise ValueError(f"margin must be finite, got {margin!r}")
+    grid, pts, np_out = _points(m, xy)
+    x0, x1, y0, y1 = grid.bounds
+    x, y = pts[..., 0], pts[..., 1]
+    ok = (x >= x0 + margin) & (x <= x1 - margin) & (y >= y0 + margin) & (y <= y1 - margin)
+    return _out(ok, np_out)
+
+
+def known_at(m: ElevationMap | MapGrid, xy: Any) -> Tensor | np.ndarray:
+    """Bool (...): ``xy`` (..., 2) is inside the map and every cell of its bilinear stencil (the 2 x 2
+    cells whose centres surround it, clamped at the edges) was measured, i.e. :func:`height_at` there
+    uses no filled value."""
+    grid, pts, np_out = _points(m, xy)
+    x0, x1, y0, y1 = grid.bounds
+    x, y = pts[..., 0], pts[..., 1]
+    ok = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+    if not grid.all_known:
+        nx, ny = grid.shape
+        u, v = _centre_index(grid, pts)
+        i0 = u.floor().clamp(max=nx - 2).long()
+        j0 = v.floor().clamp(max=ny - 2).long()
+        ok = ok & (grid.quad_known.reshape(-1)[i0 * (ny - 1) + j0] > 0.5)
+    return _out(ok, np_out)

@@ -1,0 +1,190 @@
+"""Batched, heading-aligned terrain patches under robot poses (the hot path of every model rollout).
+
+A patch is the 2.5D map resampled on a body-aligned grid centred on the robot (DESIGN.md):
+``length`` (0.8 m) along the heading x ``width`` (0.32 m) across, ``shape`` (40, 40) samples, heights
+relative to the pose's z, clipped to +-0.5 m and divided by 0.5, so values lie in [-1, 1].
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from vertiplan.terrain.grid import MapGrid
+from vertiplan.types import ElevationMap
+
+__all__ = ["extract_patches", "PATCH_LENGTH", "PATCH_WIDTH", "PATCH_SHAPE", "CLIP"]
+
+PATCH_LENGTH = 0.8
+"""Patch extent along the heading, metres."""
+PATCH_WIDTH = 0.32
+"""Patch extent across the heading, metres."""
+PATCH_SHAPE = (40, 40)
+"""(along heading, across) sample counts."""
+CLIP = 0.5
+"""Relative heights are clipped to +-CLIP metres, then divided by CLIP."""
+
+# Poses per grid_sample call: keeps the (chunk, 40, 40, 2) sampling grid and the output in cache
+# instead of streaming ~400 MB through memory for 1024 x 20 poses at once.
+_CHUNK = 2048
+
+
+@lru_cache(maxsize=32)
+def _body_offsets(
+    length: float, width: float, shape: tuple[int, int], device: torch.device, dtype: torch.dtype
+) -> tuple[Tensor, Tensor]:
+    """Body-frame sample coordinates: a (n_i,) along x (rear -> front), b (n_j,) along y (right ->
+    left), at the centres of the n_i x n_j cells that tile the footprint rectangle."""
+    ni, nj = shape
+    a = (torch.arange(ni, dtype=torch.float64) + 0.5) * (length / ni) - 0.5 * length
+    b = (torch.arange(nj, dtype=torch.float64) + 0.5) * (width / nj) - 0.5 * width
+    return a.to(device=device, dtype=dtype), b.to(device=device, dtype=dtype)
+
+
+def _check_params(length: float, width: float, shape: Any) -> tuple[float, float, tuple[int, int]]:
+    length, width = float(length), float(width)
+    for name, v in (("length", length), ("width", width)):
+        if not math.isfinite(v) or v <= 0.0:
+            raise ValueError(f"{name} must be a finite positive number of metres, got {v!r}")
+    try:
+        ni, nj = (int(s) for s in shape)
+    except (TypeError, ValueError):
+        raise ValueError(f"shape must be two positive ints (along, across), got {shape!r}") from None
+    if ni < 1 or nj < 1 or (ni, nj) != tuple(shape):
+        raise ValueError(f"shape must be two positive ints (along, across), got {shape!r}")
+    return length, width, (ni, nj)
+
+
+def extract_patches(
+    map: ElevationMap | MapGrid,
+    poses: Tensor | np.ndarray,
+    *,
+    length: float = PATCH_LENGTH,
+    width: float = PATCH_WIDTH,
+    shape: tuple[int, int] = PATCH_SHAPE,
+) -> tuple[Tensor, Tensor]:
+    """Heading-aligned height patches under ``poses``, in one batched call.
+
+    Args:
+        map: an ElevationMap (its :class:`MapGrid` is built once per device and cached) or a MapGrid.
+        poses: (..., 6) = (x, y, z, roll, pitch, yaw), metres / radians; tensor or array.
+        length: patch extent along the heading, metres. width: across, metres.
+        shape: (n_i, n_j) samples along / across.
+
+    Returns:
+        patches: (..., n_i, n_j) float32 tensor. ``patches[..., i, j]`` samples body-frame point
+            ``x_b = -length/2 + (i + 0.5) length / n_i`` (rear -> front) and
+            ``y_b = -width/2 + (j + 0.5) width / n_j`` (robot's right -> left), i.e. the centres of
+            the cells tiling the footprint. Value = clip(h - z, -0.5, 0.5) / 0.5 with h the bilinear
+            map height there (:func:`vertiplan.terrain.height_at`).
+        valid: (...) bool tensor, False when any sample is off the map (outside the outer cell
+            edges) or touches an unknown cell (some cell of its bilinear stencil was NaN).
+
+    Policy: only (x, y, z, yaw) are used. The crop is a yaw-aligned window of the 2.5D map seen from
+    above: roll and pitch do not tilt it (same as the public VertiCoder pipeline). Unknown cells carry
+    their nearest-known fill (:class:`MapGrid`); off-map samples take the nearest edge cell's height.
+    Such patches still hold finite numbers, but ``valid`` flags them.
+
+    Device: a tensor ``poses`` with an ElevationMap runs on the tensor's device; with a MapGrid the
+    poses go to the grid's device. Arrays run on the CPU (or the MapGrid's device).
+
+    Raises:
+        ValueError: poses' last dim is not 6, poses contain NaN/inf, or bad length/width/shape.
+    """
+    length, width, shape = _check_params(length, width, shape)
+    if isinstance(poses, Tensor):
+        grid = MapGrid.from_map(map, poses.device) if isinstance(map, ElevationMap) else map
+        if not isinstance(grid, MapGrid):
+            raise ValueError(f"map must be an ElevationMap or MapGrid, got {type(map).__name__}")
+        p = poses.to(grid.device)
+        if not p.is_floating_point():
+            p = p.to(torch.float64)
+    else:
+        grid = MapGrid.from_map(map, "cpu") if isinstance(map, ElevationMap) else map
+        if not isinstance(grid, MapGrid):
+            raise ValueError(f"map must be an ElevationMap or MapGrid, got {type(map).__name__}")
+        p = torch.as_tensor(np.asarray(poses, dtype=np.float64), device=grid.device)
+    if p.ndim < 1 or p.shape[-1] != 6:
+        raise ValueError(f"poses must have shape (..., 6), got {tuple(p.shape)}")
+    if not bool(torch.isfinite(p).all()):
+        raise ValueError("poses contain non-finite values (NaN or inf)")
+
+    batch = p.shape[:-1]
+    p = p.reshape(-1, 6)
+    n = p.shape[0]
+    ni, nj = shape
+    out = torch.empty((n, ni, nj), dtype=torch.float32, device=grid.device)
+    valid = torch.empty((n,), dtype=torch.bool, device=grid.device)
+    for s in range(0, n, _CHUNK):
+        e = min(n, s + _CHUNK)
+        _patch_chunk(grid, p[s:e], length, width, shape, out[s:e], valid[s:e])
+    return out.reshape(*batch, ni, nj), valid.reshape(batch)
+
+
+def _patch_chunk(
+    grid: MapGrid,
+    p: Tensor,
+    length: float,
+    width: float,
+    shape: tuple[int, int],
+    out: Tensor,
+    valid: Tensor,
+) -> None:
+    """Fill ``out`` (n, ni, nj) and ``valid`` (n,) for poses ``p`` (n, 6)."""
+    n = p.shape[0]
+    if n == 0:
+        return
+    ni, nj = shape
+    nx, ny = grid.shape
+    res = grid.resolution
+    dt = p.dtype
+    a, b = _body_offsets(length, width, shape, grid.device, dt)
+    c, s = torch.cos(p[:, 5]), torch.sin(p[:, 5])
+
+    # grid_sample(align_corners=True) puts normalised -1 / +1 on the first / last cell centre, so the
+    # normalised coordinate of world x is kx * (x - x_first_centre) - 1, kx = 2 / (res * (nx - 1)).
+    # Sample (a_i, b_j) of a pose lies at xy + R(yaw) (a_i, b_j); grid_sample wants (W, H) = (iy, ix).
+    kx = 2.0 / (res * (nx - 1))
+    ky = 2.0 / (res * (ny - 1))
+    t = torch.stack(
+        [
+            ky * (p[:, 1] - (grid.origin[1] + 0.5 * res)) - 1.0,
+            kx * (p[:, 0] - (grid.origin[0] + 0.5 * res)) - 1.0,
+        ],
+        -1,
+    )  # (n, 2)
+    col_a = torch.stack([ky * s, kx * c], -1)  # d(normalised)/d a
+    col_b = torch.stack([ky * c, -kx * s], -1)  # d(normalised)/d b
+    along = (t[:, None, :] + col_a[:, None, :] * a[None, :, None]).to(torch.float32)  # (n, ni, 2)
+    across = (col_b[:, None, :] * b[None, :, None]).to(torch.float32)  # (n, nj, 2)
+    g = along[:, :, None, :] + across[:, None, :, :]  # (n, ni, nj, 2)
+
+    # Expanding the single map over the batch costs no copy, and lets the CPU kernel parallelise
+    # over poses (it splits work along the batch dimension).
+    img = grid.heights[None, None].expand(n, 1, nx, ny)
+    h = F.grid_sample(img, g, mode="bilinear", padding_mode="border", align_corners=True)[:, 0]
+    z = p[:, 2].to(torch.float32)[:, None, None]
+    torch.clamp(h.sub_(z), -CLIP, CLIP, out=out).mul_(1.0 / CLIP)
+
+    # Off-map: the samples' convex hull is the rectangle of the 4 corner samples and the map is an
+    # axis-aligned box, so checking those 4 (in the poses' dtype) is exact.
+    ca = a[[0, -1, 0, -1]]
+    cb = b[[0, 0, -1, -1]]
+    cx = p[:, 0:1] + c[:, None] * ca - s[:, None] * cb
+    cy = p[:, 1:2] + s[:, None] * ca + c[:, None] * cb
+    x0, x1, y0, y1 = grid.bounds
+    ok = ((cx >= x0) & (cx <= x1) & (cy >= y0) & (cy <= y1)).all(-1)
+    if not grid.all_known:
+        # quad_known[i, j] covers centre indices u in [i, i+1] x [j, j+1]. With align_corners=False
+        # on its (nx-1, ny-1) grid, the same normalised coordinate lands on pixel u - 0.5, so
+        # nearest sampling returns quad floor(u) (clamped to the edge quads, as the bilinear stencil).
+        q = grid.quad_known[None, None].expand(n, 1, nx - 1, ny - 1)
+        kq = F.grid_sample(q, g, mode="nearest", padding_mode="border", align_corners=False)
+        ok &= kq.reshape(n, -1).amin(-1) > 0.5
+    valid.copy_(ok)
