@@ -136,7 +136,8 @@ class RobotSpec:
     wheel_torque: float = 1.2
     """Stall torque of each wheel motor, N m."""
     friction: float = 1.0
-    chassis_length: float = 0.42
+    chassis_length: float = 0.48
+    """Bumper to bumper; the bumpers stick out ~3 cm beyond the tyres (a tall rock meets them first)."""
     chassis_width: float = 0.20
     chassis_height: float = 0.08
     ground_clearance: float = 0.07

@@ -35,6 +35,10 @@ STEER_TORQUE = 2.0
 """Steering servo torque limit, N m."""
 WHEEL_MASS = 0.15
 """Mass of each wheel (tyre + rim), kg; the chassis gets ``RobotSpec.mass`` minus wheels and carriers."""
+COM_HEIGHT = 0.03
+"""Chassis centre of mass above the chassis frame's centre, metres: the sensor payload (camera mast,
+computer, battery tray) of a Verti-4-Wheeler sits on top of the chassis, which puts the whole
+robot's centre of mass ~0.13 m above flat ground (static side-tip angle ~45 deg)."""
 KNUCKLE_MASS = 0.05
 """Mass of each wheel carrier (the sprung/steered body between chassis and wheel), kg."""
 HFIELD_BASE = 0.1
@@ -206,7 +210,7 @@ def build_mjcf(m: ElevationMap, robot: RobotSpec, physics_dt: float = 0.002) -> 
           pos="{lay.pos[0]:.6f} {lay.pos[1]:.6f} {lay.pos[2]:.6f}" rgba="0.55 0.5 0.45 1"/>
     <body name="chassis" pos="0 0 {g["chassis_z"] + 1.0:.6f}">
       <freejoint name="root"/>
-      <inertial pos="0 0 0" mass="{chassis_mass:.6f}" diaginertia="{ixx:.4e} {iyy:.4e} {izz:.4e}"/>
+      <inertial pos="0 0 {COM_HEIGHT}" mass="{chassis_mass:.6f}" diaginertia="{ixx:.4e} {iyy:.4e} {izz:.4e}"/>
       {caps}
       <site name="chassis" pos="0 0 0"/>
       {wheels}
