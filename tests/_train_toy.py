@@ -1,0 +1,53 @@
+"""A toy trainable module and a synthetic window dataset for the training-loop tests.
+
+The toy has dropout (exercises the RNG state), BatchNorm (exercises buffers) and a frozen layer
+(exercises the trainable-parameter filter), and follows the vertiplan ``loss(batch)`` contract.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.utils.data import Dataset
+
+
+class SyntheticWindows(Dataset):
+    """``n`` deterministic samples: "deltas" (20, 6), "actions" (20, 2) and a target that is a fixed
+    nonlinear function of the last delta and action (so a small MLP can learn it)."""
+
+    def __init__(self, n: int = 256, seed: int = 0) -> None:
+        g = torch.Generator().manual_seed(seed)
+        self.deltas = torch.randn(n, 20, 6, generator=g) * 0.1
+        self.actions = torch.rand(n, 20, 2, generator=g) * 2 - 1
+        last = torch.cat([self.deltas[:, -1], self.actions[:, -1]], dim=-1)
+        w = torch.randn(8, 6, generator=torch.Generator().manual_seed(123))
+        self.target = torch.tanh(last @ w) * 0.5
+
+    def __len__(self) -> int:
+        return self.deltas.shape[0]
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {"deltas": self.deltas[i], "actions": self.actions[i], "target_delta": self.target[i]}
+
+
+class ToyModel(nn.Module):
+    def __init__(self, hidden: int = 32) -> None:
+        super().__init__()
+        self.frozen = nn.Linear(8, 8)
+        self.frozen.requires_grad_(False)
+        self.net = nn.Sequential(
+            nn.Linear(8 + 8, hidden),
+            nn.BatchNorm1d(hidden),
+            nn.GELU(),
+            nn.Dropout(0.2),
+            nn.Linear(hidden, 6),
+        )
+
+    def forward(self, deltas: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([deltas[:, -1], actions[:, -1]], dim=-1)
+        return self.net(torch.cat([x, self.frozen(x)], dim=-1))
+
+    def loss(self, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
+        pred = self(batch["deltas"], batch["actions"])
+        loss = torch.mean((pred.float() - batch["target_delta"]) ** 2)
+        return loss, {"mse": float(loss.detach())}

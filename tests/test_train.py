@@ -1,0 +1,225 @@
+"""The generic training loop: schedule, determinism, exact resume after a stop or a kill -9,
+checkpoint safety, AMP choice, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from _train_toy import SyntheticWindows, ToyModel
+
+from vertiplan.models.train import (
+    TrainConfig,
+    _optimizer_from_flat,
+    _optimizer_to_flat,
+    choose_amp,
+    collate,
+    fit,
+    load_train_state,
+    lr_at,
+    make_optimizer,
+)
+
+torch.set_num_threads(1)
+
+
+def _cfg(**kw) -> TrainConfig:
+    base = dict(epochs=3, batch_size=32, lr=3e-3, seed=0, device="cpu", amp="off", progress=False)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _model(seed: int = 0) -> ToyModel:
+    torch.manual_seed(seed)
+    return ToyModel()
+
+
+def _weights(m: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in m.state_dict().items()}
+
+
+def _assert_same(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), (
+            f"{k} differs (max |diff| {(a[k].float() - b[k].float()).abs().max()})"
+        )
+
+
+def test_lr_schedule_warmup_then_cosine():
+    cfg = _cfg(lr=1.0, warmup_frac=0.1, min_lr_frac=0.0)
+    lrs = [lr_at(s, 100, cfg) for s in range(100)]
+    assert lrs[0] == pytest.approx(0.1)
+    assert lrs[9] == pytest.approx(1.0)
+    assert all(b <= a + 1e-12 for a, b in zip(lrs[10:], lrs[11:]))  # monotone decay after warm-up
+    assert lrs[55] == pytest.approx(0.5, abs=0.02)  # half way through the cosine
+    assert lrs[-1] < 0.01
+
+
+def test_fit_learns_and_writes_checkpoint_and_log(tmp_path):
+    data = SyntheticWindows(256)
+    m = _model()
+    exported = []
+    res = fit(m, data, tmp_path, _cfg(epochs=6), stage="toy", export=lambda mod, stem: exported.append(stem))
+    assert res.steps == 6 * (256 // 32)
+    assert res.epoch_losses[-1] < 0.5 * res.epoch_losses[0], res.epoch_losses
+    # frozen means frozen: the frozen layer was never updated
+    torch.manual_seed(0)
+    assert torch.equal(m.frozen.weight, ToyModel().frozen.weight)
+    lines = (tmp_path / "log.jsonl").read_text().splitlines()
+    assert len(lines) == 6 and json.loads(lines[-1])["epoch"] == 6
+    assert len(exported) == 6  # one export per epoch
+    tensors, meta = load_train_state(tmp_path)
+    assert meta["global_step"] == res.steps and meta["final"] is True
+    assert any(k.startswith("optim.") for k in tensors)
+    # running again on a finished folder is a no-op that reports completion
+    again = fit(_model(1), data, tmp_path, _cfg(epochs=6), stage="toy")
+    assert again.resumed and again.steps == res.steps
+
+
+def test_same_seed_same_weights_other_seed_differs(tmp_path):
+    data = SyntheticWindows(128)
+    a = fit(_model(), data, tmp_path / "a", _cfg(epochs=2), stage="toy").module
+    b = fit(_model(), data, tmp_path / "b", _cfg(epochs=2), stage="toy").module
+    c = fit(_model(), data, tmp_path / "c", _cfg(epochs=2, seed=1), stage="toy").module
+    _assert_same(_weights(a), _weights(b))
+    assert not torch.equal(a.net[0].weight, c.net[0].weight)
+
+
+@pytest.mark.parametrize("stop_at", [5, 8, 13])  # mid-epoch, exactly at an epoch end, mid-epoch later
+def test_stop_and_resume_is_bit_exact(tmp_path, stop_at):
+    data = SyntheticWindows(256)  # 8 steps per epoch
+    cfg = _cfg(epochs=3)
+    straight = fit(_model(), data, tmp_path / "straight", cfg, stage="toy")
+    first = fit(_model(), data, tmp_path / "resumed", cfg, stage="toy", stop_after=stop_at)
+    assert first.steps == stop_at
+    # a different initialisation proves the weights come from the checkpoint, not the constructor
+    second = fit(_model(seed=99), data, tmp_path / "resumed", cfg, stage="toy")
+    assert second.resumed and second.steps == straight.steps == 24
+    _assert_same(_weights(straight.module), _weights(second.module))
+    assert second.epoch_losses == pytest.approx(straight.epoch_losses, rel=0, abs=0)
+
+
+_KILL_SCRIPT = textwrap.dedent(
+    """
+    import sys, time, torch
+    sys.path.insert(0, {tests!r})
+    from _train_toy import SyntheticWindows, ToyModel
+    from vertiplan.models.train import TrainConfig, fit
+    torch.set_num_threads(1)
+
+    class Slow(SyntheticWindows):
+        def __getitem__(self, i):
+            time.sleep(0.004)  # so the parent can kill us mid-run
+            return super().__getitem__(i)
+
+    torch.manual_seed(0)
+    cfg = TrainConfig(epochs=3, batch_size=32, lr=3e-3, seed=0, device="cpu", amp="off",
+                      progress=False, save_every=1)
+    fit(ToyModel(), Slow(256), {out!r}, cfg, stage="toy")
+    """
+)
+
+
+def test_kill_minus_9_then_resume_matches_straight_run(tmp_path):
+    out = tmp_path / "killed"
+    script = _KILL_SCRIPT.format(tests=str(Path(__file__).parent), out=str(out))
+    proc = subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.PIPE)
+    deadline = time.time() + 60
+    state = out / "train_state.json"
+    while time.time() < deadline:  # wait for a mid-run checkpoint, then kill without warning
+        if state.is_file():
+            try:
+                if json.loads(state.read_text())["global_step"] >= 4:
+                    break
+            except (json.JSONDecodeError, KeyError):
+                pass
+        if proc.poll() is not None:
+            pytest.fail(f"trainer exited early: {proc.stderr.read().decode()[-2000:]}")
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = json.loads(state.read_text())["global_step"]
+    assert 4 <= killed_at < 24, killed_at
+    cfg = _cfg(epochs=3, save_every=1)
+    resumed = fit(_model(seed=5), SyntheticWindows(256), out, cfg, stage="toy")
+    assert resumed.resumed
+    straight = fit(_model(), SyntheticWindows(256), tmp_path / "straight", cfg, stage="toy")
+    _assert_same(_weights(straight.module), _weights(resumed.module))
+
+
+def test_resume_refuses_changed_config_and_torn_checkpoint(tmp_path):
+    data = SyntheticWindows(128)
+    fit(_model(), data, tmp_path, _cfg(epochs=2), stage="toy", stop_after=3)
+    with pytest.raises(ValueError, match="lr"):
+        fit(_model(), data, tmp_path, _cfg(epochs=2, lr=1e-2), stage="toy")
+    with pytest.raises(ValueError, match="'toy' training state"):
+        fit(_model(), data, tmp_path, _cfg(epochs=2), stage="other")
+    # simulate a kill between the two writes: JSON from another step than the tensors
+    meta = json.loads((tmp_path / "train_state.json").read_text())
+    meta["global_step"] += 1
+    (tmp_path / "train_state.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="interrupted"):
+        fit(_model(), data, tmp_path, _cfg(epochs=2), stage="toy")
+
+
+def test_optimizer_state_round_trip_without_pickle():
+    m = _model()
+    opt = make_optimizer(m, _cfg())
+    batch = collate([SyntheticWindows(8)[i] for i in range(8)])
+    for _ in range(3):
+        opt.zero_grad()
+        m.loss(batch)[0].backward()
+        opt.step()
+    tensors, meta = _optimizer_to_flat(opt)
+    json.dumps(meta)  # the scalar part is plain JSON
+    opt2 = make_optimizer(m, _cfg())
+    _optimizer_from_flat(opt2, tensors, json.loads(json.dumps(meta)))
+    s1, s2 = opt.state_dict(), opt2.state_dict()
+    assert s1["param_groups"] == s2["param_groups"]
+    for pid in s1["state"]:
+        for k, v in s1["state"][pid].items():
+            assert torch.equal(v, s2["state"][pid][k])
+
+
+def test_amp_auto_leaves_module_and_rng_untouched():
+    m = _model()
+    before = _weights(m)
+    batch = collate([SyntheticWindows(64)[i] for i in range(64)])
+    rng = torch.get_rng_state()
+    choice, timing = choose_amp(m, batch, torch.device("cpu"), "auto", n=2)
+    assert choice in ("bf16", "off")
+    assert set(timing) == {"off", "bf16"} and all(t > 0 for t in timing.values())
+    assert torch.equal(rng, torch.get_rng_state())
+    _assert_same(before, _weights(m))
+    assert choose_amp(m, batch, torch.device("cpu"), "off") == ("off", {})
+
+
+def test_bf16_training_runs_and_learns(tmp_path):
+    res = fit(_model(), SyntheticWindows(256), tmp_path, _cfg(epochs=4, amp="bf16"), stage="toy")
+    assert res.amp == "bf16"
+    assert res.epoch_losses[-1] < 0.7 * res.epoch_losses[0]
+
+
+def test_bad_input_is_rejected(tmp_path):
+    with pytest.raises(ValueError, match="epochs"):
+        TrainConfig(epochs=0)
+    with pytest.raises(ValueError, match="amp"):
+        TrainConfig(amp="fp8")
+    with pytest.raises(ValueError, match="device"):
+        TrainConfig(device="tpu")
+    with pytest.raises(ValueError, match="fewer than one batch"):
+        fit(_model(), SyntheticWindows(16), tmp_path / "a", _cfg(), stage="toy")
+    frozen = _model().requires_grad_(False)
+    with pytest.raises(ValueError, match="no trainable parameters"):
+        fit(frozen, SyntheticWindows(64), tmp_path / "b", _cfg(), stage="toy")
+    with pytest.raises(ValueError, match="loss"):
+        fit(torch.nn.Linear(2, 2), SyntheticWindows(64), tmp_path / "c", _cfg(), stage="toy")
