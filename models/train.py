@@ -160,7 +160,7 @@ def resolve_device(name: str) -> torch.device:
 def seed_everything(seed: int) -> None:
     """Seed python, numpy and torch (CPU and CUDA) RNGs."""
     random.seed(seed)
-    np.random.seed(seed % (2**32))
+    np.random.seed(seed % (2**32))  # noqa: NPY002 (the legacy global RNG is what user code draws from)
     torch.manual_seed(seed)
 
 
@@ -290,7 +290,7 @@ def _autocast(device: torch.device, amp: str):
 
 def _rng_tensors() -> tuple[dict[str, Tensor], dict[str, Any]]:
     tensors = {"rng.torch": torch.get_rng_state().clone()}
-    np_state = np.random.get_state()
+    np_state = np.random.get_state()  # noqa: NPY002
     tensors["rng.numpy.keys"] = torch.from_numpy(np.asarray(np_state[1], dtype=np.uint32).view(np.int32))
     py_state = random.getstate()
     tensors["rng.python"] = torch.tensor(py_state[1], dtype=torch.int64)
@@ -308,7 +308,7 @@ def _set_rng(tensors: Mapping[str, Tensor], scalars: Mapping[str, Any], prefix: 
     torch.set_rng_state(tensors[prefix + "torch"].to(torch.uint8).cpu())
     name, pos, has_gauss, gauss = scalars["numpy"]
     keys = tensors[prefix + "numpy.keys"].numpy().view(np.uint32)
-    np.random.set_state((name, keys, int(pos), int(has_gauss), float(gauss)))
+    np.random.set_state((name, keys, int(pos), int(has_gauss), float(gauss)))  # noqa: NPY002
     version, gauss_next = scalars["python"]
     random.setstate((int(version), tuple(int(v) for v in tensors[prefix + "python"].tolist()), gauss_next))
     cuda = [k for k in tensors if k.startswith(prefix + "cuda.")]

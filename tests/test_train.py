@@ -15,7 +15,6 @@ from pathlib import Path
 import pytest
 import torch
 from _train_toy import SyntheticWindows, ToyModel
-
 from vertiplan.models.train import (
     TrainConfig,
     _optimizer_from_flat,
