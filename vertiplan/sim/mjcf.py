@@ -13,7 +13,6 @@ Robot (all sizes from :class:`vertiplan.types.RobotSpec`):
 - actuators, in this order (``ACTUATORS``): position servos on the two steering hinges, velocity
   servos (kv = ``WHEEL_KV``) on the four wheel hinges whose torque saturates at
   ``RobotSpec.wheel_torque`` (the stall torque) via ``forcerange``.
-- sensors: chassis frame position and quaternion (used by the oracle rollout).
 
 Terrain: the map becomes an hfield whose samples sit at the map's cell centres (``hfield_layout``).
 """
@@ -223,10 +222,6 @@ def build_mjcf(m: ElevationMap, robot: RobotSpec, physics_dt: float = 0.002) -> 
               forcelimited="true" forcerange="-{STEER_TORQUE} {STEER_TORQUE}"/>
     {wheel_acts}
   </actuator>
-  <sensor>
-    <framepos name="chassis_pos" objtype="body" objname="chassis"/>
-    <framequat name="chassis_quat" objtype="body" objname="chassis"/>
-  </sensor>
 </mujoco>
 """
     return xml, lay

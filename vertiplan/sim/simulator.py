@@ -57,6 +57,13 @@ def quat_to_euler(q: np.ndarray) -> np.ndarray:
     return np.stack([roll, pitch, yaw], axis=-1)
 
 
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(4,) unit quaternion (w, x, y, z) -> (3, 3) rotation matrix."""
+    R = np.empty(9)
+    mujoco.mju_quat2Mat(R, np.asarray(q, dtype=np.float64))
+    return R.reshape(3, 3)
+
+
 def _bilinear(filled: np.ndarray, m: ElevationMap, xy: np.ndarray) -> np.ndarray:
     """Bilinear height of the NaN-filled grid at world xy (..., 2), clamped to the cell-centre box."""
     fx = (xy[..., 0] - m.origin[0]) / m.resolution - 0.5
@@ -155,7 +162,11 @@ class Simulator:
         self.model.hfield_data[:] = lay.data
         self._filled = lay.filled
         self.data = mujoco.MjData(self.model)
+        mujoco.mj_forward(self.model, self.data)
         self._chassis = self.model.body("chassis").id
+        jnt = self.model.joint("root")
+        if jnt.qposadr[0] != 0 or jnt.dofadr[0] != 0:
+            raise RuntimeError("the chassis free joint must come first in qpos / qvel")
         self._base_friction = self.model.geom_friction.copy()
         self._act_ids = [self.model.actuator(n).id for n in ACTUATORS]
         if self._act_ids != list(range(len(ACTUATORS))):
@@ -181,15 +192,16 @@ class Simulator:
 
     def chassis_pose(self, data: mujoco.MjData | None = None) -> np.ndarray:
         """(6,) pose (x, y, z, roll, pitch, yaw) of the chassis frame."""
+        # From qpos, not xpos: after mj_step, xpos is one physics step stale (kinematics are
+        # computed before the integration).
         d = self.data if data is None else data
-        xyz = d.xpos[self._chassis].copy()
-        rpy = quat_to_euler(d.xquat[self._chassis])
-        return np.concatenate([xyz, rpy])
+        q = d.qpos[:7]
+        return np.concatenate([q[:3], quat_to_euler(q[3:7])])
 
     def chassis_velocity(self) -> np.ndarray:
         """(6,) world-frame twist (vx, vy, vz, wx, wy, wz) of the chassis."""
         qvel = self.data.qvel[:6]
-        R = self.data.xmat[self._chassis].reshape(3, 3)
+        R = quat_to_matrix(self.data.qpos[3:7])
         # free joint: linear velocity is world-frame, angular velocity is body-frame.
         return np.concatenate([qvel[:3], R @ qvel[3:6]])
 
@@ -309,7 +321,7 @@ class Simulator:
         if not np.isfinite(pose6).all():
             self.failure = "off_map"  # numerical blow-up: treat as leaving the valid world
             return
-        R = self.data.xmat[self._chassis].reshape(3, 3)
+        R = quat_to_matrix(self.data.qpos[3:7])
         roll, pitch = pose6[3], pose6[4]
         if abs(roll) > ROLLOVER_ANGLE or abs(pitch) > ROLLOVER_ANGLE or R[2, 2] < 0.0:
             self.failure = "rollover"
@@ -354,15 +366,16 @@ class Simulator:
         nthread = min(self.n_threads, K)
         while len(self._rollout_datas) < nthread:
             self._rollout_datas.append(mujoco.MjData(self.model))
-        _, sens = mj_rollout.rollout(
+        states, _ = mj_rollout.rollout(
             self.model,
             self._rollout_datas[:nthread],
             np.tile(init, (K, 1)),
             np.ascontiguousarray(ctrl),
             initial_warmstart=np.tile(warm, (K, 1)),
         )
-        sens = sens[:, self.substeps - 1 :: self.substeps]  # (K, H, 7): pos, quat at step ends
-        return np.concatenate([sens[..., :3], quat_to_euler(sens[..., 3:7])], -1)
+        # FULLPHYSICS layout starts with time (1) then qpos; the chassis free joint is qpos[0:7].
+        q = states[:, self.substeps - 1 :: self.substeps, 1:8]  # (K, H, 7) at control-step ends
+        return np.concatenate([q[..., :3], quat_to_euler(q[..., 3:7])], -1)
 
 
 class OracleDynamics:
