@@ -1,4 +1,7 @@
-# Map queries and patches (patches engineer); explicit re-exports so no shared __all__ is needed.
+# Generators (maps engineer), map queries and patches (patches engineer); explicit re-exports.
+from vertiplan.terrain.generators import GENERATORS as GENERATORS
+from vertiplan.terrain.generators import add_sensor_artifacts as add_sensor_artifacts
+from vertiplan.terrain.generators import generate as generate
 from vertiplan.terrain.grid import MapGrid as MapGrid
 from vertiplan.terrain.grid import height_at as height_at
 from vertiplan.terrain.grid import inside as inside

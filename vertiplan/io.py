@@ -1,0 +1,787 @@
+"""Loading and saving elevation maps, and the ``vertiplan map`` command.
+
+Formats (chosen by the file extension):
+
+- ``.npz``: vertiplan's native format. Keys: ``heights`` (nx, ny) float32, ``resolution`` (),
+  ``origin`` (2,), ``frame_id`` (), ``format_version`` (), and one ``layer:<name>`` (nx, ny) per
+  extra layer. Read with ``allow_pickle=False`` (a map file can never run code).
+- ``.npy``: a plain 2D height array indexed ``[ix, iy]`` (x and y ascending); it stores no geometry,
+  so ``load_map(..., resolution=...)`` is required (and ``origin`` optional). Read-only.
+- ``.bag`` (ROS 1), ``.db3`` (ROS 2 sqlite3), ``.mcap`` (ROS 2 mcap) or a ROS 2 bag directory:
+  ``grid_map_msgs/GridMap`` messages, read and written with ``rosbags`` (no ROS install needed).
+
+grid_map storage (see grid_map_core / GridMapRosConverter): every layer is an Eigen matrix
+``M (rows, cols)`` sent column-major (``layout.dim[0].label == "column_index"``, ``dim[0].size ==
+cols``, ``dim[1].size == rows``), so ``data[c * rows + r] == M[r, c]``. Rows run along x, columns
+along y, and the grid index (0, 0) is the (+x, +y) corner: the cell of index (i, j) is centred at
+``pose.position + (length_x / 2 - (i + 0.5) * res, length_y / 2 - (j + 0.5) * res)``. ``M`` is a 2D
+circular buffer: index (i, j) is stored at ``M[(i + outer_start_index) % rows,
+(j + inner_start_index) % cols]``. vertiplan's ``heights[ix, iy]`` ascends in x and y, so
+``heights[ix, iy] = M[(rows - 1 - ix + outer) % rows, (cols - 1 - iy + inner) % cols]``, and
+``origin = pose.position - length / 2``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import collections
+import math
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vertiplan.types import ElevationMap
+
+__all__ = ["MapFormatError", "load_map", "save_map", "add_parser", "run", "NPZ_FORMAT_VERSION"]
+
+NPZ_FORMAT_VERSION = 1
+"""Version of the native .npz layout written by :func:`save_map`."""
+
+BAG_SUFFIXES = (".bag", ".db3", ".mcap")
+DEFAULT_TOPIC = "/elevation_mapping/elevation_map_raw"
+GRIDMAP_TYPE = "grid_map_msgs/msg/GridMap"
+_LAYER_PREFIX = "layer:"
+
+
+class MapFormatError(ValueError):
+    """A map file is malformed, truncated, or does not hold what was asked for."""
+
+
+# --------------------------------------------------------------------------------------------------
+# grid_map_msgs definitions (grid_map 1.6 / ROS 1 noetic and grid_map 2.x / ROS 2). ROS 1 keeps the
+# header inside GridMapInfo; ROS 2 moved it to the top of GridMap.
+
+GRIDMAP_INFO_MSG_ROS1 = """\
+# Header (time and frame)
+Header header
+
+# Resolution of the grid [m/cell].
+float64 resolution
+
+# Length in x-direction [m].
+float64 length_x
+
+# Length in y-direction [m].
+float64 length_y
+
+# Pose of the grid map center in the frame defined in `header` [m].
+geometry_msgs/Pose pose
+"""
+
+GRIDMAP_INFO_MSG_ROS2 = """\
+# Resolution of the grid [m/cell].
+float64 resolution
+
+# Length in x-direction [m].
+float64 length_x
+
+# Length in y-direction [m].
+float64 length_y
+
+# Pose of the grid map center in the frame defined in `header` [m].
+geometry_msgs/Pose pose
+"""
+
+GRIDMAP_MSG_ROS1 = """\
+# Grid map header
+GridMapInfo info
+
+# Grid map layer names.
+string[] layers
+
+# Grid map basic layer names (optional). The basic layers
+# determine which layers from `layers` need to be valid
+# in order for a cell of the grid map to be valid.
+string[] basic_layers
+
+# Grid map data.
+std_msgs/Float32MultiArray[] data
+
+# Row start index (default 0).
+uint16 outer_start_index
+
+# Column start index (default 0).
+uint16 inner_start_index
+"""
+
+GRIDMAP_MSG_ROS2 = """\
+# Header (time and frame)
+std_msgs/Header header
+
+# Grid map header
+GridMapInfo info
+
+# Grid map layer names.
+string[] layers
+
+# Grid map basic layer names (optional). The basic layers
+# determine which layers from `layers` need to be valid
+# in order for a cell of the grid map to be valid.
+string[] basic_layers
+
+# Grid map data.
+std_msgs/Float32MultiArray[] data
+
+# Row start index (default 0).
+uint16 outer_start_index
+
+# Column start index (default 0).
+uint16 inner_start_index
+"""
+
+_TYPESTORES: dict[int, Any] = {}
+
+
+def gridmap_typestore(ros_version: int) -> Any:
+    """A rosbags ``Typestore`` (ROS 1 noetic or ROS 2 humble) with the grid_map_msgs types registered."""
+    if ros_version not in (1, 2):
+        raise ValueError(f"ros_version must be 1 or 2, got {ros_version!r}")
+    if ros_version not in _TYPESTORES:
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+        store = get_typestore(Stores.ROS1_NOETIC if ros_version == 1 else Stores.ROS2_HUMBLE)
+        info, msg = (
+            (GRIDMAP_INFO_MSG_ROS1, GRIDMAP_MSG_ROS1)
+            if ros_version == 1
+            else (GRIDMAP_INFO_MSG_ROS2, GRIDMAP_MSG_ROS2)
+        )
+        types = {}
+        types.update(get_types_from_msg(info, "grid_map_msgs/msg/GridMapInfo"))
+        types.update(get_types_from_msg(msg, GRIDMAP_TYPE))
+        store.register(types)
+        _TYPESTORES[ros_version] = store
+    return _TYPESTORES[ros_version]
+
+
+# --------------------------------------------------------------------------------------------------
+# Public API
+
+
+def load_map(
+    path: str | os.PathLike,
+    topic: str | None = None,
+    layer: str = "elevation",
+    index: int = -1,
+    resolution: float | None = None,
+    origin: tuple[float, float] = (0.0, 0.0),
+) -> ElevationMap:
+    """Load an elevation map from ``.npz``, ``.npy``, or a grid_map bag (``.bag``, ``.db3``, ``.mcap``
+    or a ROS 2 bag directory).
+
+    Args:
+        path: the file (or ROS 2 bag directory).
+        topic: bag topic holding ``grid_map_msgs/GridMap``; None picks the only GridMap topic.
+        layer: the layer that becomes ``heights`` (the other layers go to ``ElevationMap.layers``).
+        index: which GridMap message of the topic to take, in bag order; -1 = the last.
+        resolution: cell size in metres, required for ``.npy`` (ignored otherwise).
+        origin: (x, y) of the map's lower corner in metres, for ``.npy`` only.
+
+    Returns:
+        ElevationMap with ``heights[ix, iy]`` ascending in x and y, NaN for unknown cells.
+
+    Raises:
+        MapFormatError (a ValueError): unknown extension, missing keys/layer/topic, truncated or
+        corrupt file, inconsistent layout. FileNotFoundError if ``path`` does not exist.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"map file {str(p)!r} does not exist")
+    if not isinstance(index, (int, np.integer)) or isinstance(index, bool):
+        raise ValueError(f"index must be an integer, got {index!r}")
+    suffix = p.suffix.lower()
+    if p.is_dir():
+        if not (p / "metadata.yaml").exists():
+            raise MapFormatError(f"{str(p)!r} is a directory but not a ROS 2 bag (no metadata.yaml)")
+        return _load_bag(p, topic, layer, int(index))
+    if suffix == ".npz":
+        return _load_npz(p, layer)
+    if suffix == ".npy":
+        return _load_npy(p, resolution, origin)
+    if suffix in BAG_SUFFIXES:
+        return _load_bag(p, topic, layer, int(index))
+    raise MapFormatError(
+        f"unknown map file extension {p.suffix!r} for {str(p)!r}; supported: .npz, .npy, "
+        + ", ".join(BAG_SUFFIXES)
+        + " or a ROS 2 bag directory"
+    )
+
+
+def save_map(
+    m: ElevationMap,
+    path: str | os.PathLike,
+    *,
+    topic: str = DEFAULT_TOPIC,
+    start_index: tuple[int, int] = (0, 0),
+    timestamp_ns: int = 0,
+    overwrite: bool = True,
+) -> Path:
+    """Save ``m`` as ``.npz`` (native, lossless) or as one ``grid_map_msgs/GridMap`` message in a
+    ROS 1 ``.bag``, ROS 2 ``.db3`` or ROS 2 ``.mcap`` file.
+
+    Bags hold layer "elevation" (= ``m.heights``) followed by ``m.layers``; the map's frame becomes
+    the header frame_id. ``start_index`` = (outer_start_index, inner_start_index) stores the data
+    circularly shifted, as grid_map does after moving a map (the content is the same map).
+    ``.npy`` is not a save target: it cannot hold the resolution (use .npz). The file is written to a
+    temporary name and then renamed, so a failed save never leaves a half-written map behind.
+
+    Returns the path written.
+    """
+    if not isinstance(m, ElevationMap):
+        raise ValueError(f"save_map needs an ElevationMap, got {type(m).__name__}")
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if p.exists() and not overwrite:
+        raise FileExistsError(f"{str(p)!r} exists (pass overwrite=True to replace it)")
+    if p.is_dir():
+        raise MapFormatError(f"{str(p)!r} is a directory; save_map writes a single file")
+    if suffix == ".npy":
+        raise MapFormatError(".npy holds no resolution or origin; save as .npz (native) instead")
+    if suffix not in (".npz",) + BAG_SUFFIXES:
+        raise MapFormatError(
+            f"unknown map file extension {p.suffix!r} for {str(p)!r}; supported: .npz, "
+            + ", ".join(BAG_SUFFIXES)
+        )
+    p.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=".vp_save_", dir=p.parent) as tmp:
+        tmp_file = Path(tmp) / ("map" + suffix)
+        if suffix == ".npz":
+            _save_npz(m, tmp_file)
+        else:
+            _save_bag(m, tmp_file, topic=topic, start_index=start_index, timestamp_ns=timestamp_ns)
+        os.replace(tmp_file, p)
+    return p
+
+
+# --------------------------------------------------------------------------------------------------
+# .npz / .npy
+
+
+def _save_npz(m: ElevationMap, path: Path) -> None:
+    arrays: dict[str, np.ndarray] = {
+        "heights": np.asarray(m.heights, dtype=np.float32),
+        "resolution": np.asarray(m.resolution, dtype=np.float64),
+        "origin": np.asarray(m.origin, dtype=np.float64),
+        "frame_id": np.asarray(m.frame_id, dtype=np.str_),
+        "format_version": np.asarray(NPZ_FORMAT_VERSION, dtype=np.int64),
+    }
+    for name, layer in m.layers.items():
+        arrays[_LAYER_PREFIX + name] = np.asarray(layer, dtype=np.float32)
+    with open(path, "wb") as f:
+        np.savez_compressed(f, **arrays)
+
+
+def _load_npz(path: Path, layer: str) -> ElevationMap:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except ValueError as err:  # object arrays refused without pickle
+        raise MapFormatError(f"{str(path)!r}: cannot read .npz without pickle ({err})") from None
+    except Exception as err:  # zipfile.BadZipFile, EOFError, OSError, zlib.error, ...
+        raise MapFormatError(
+            f"{str(path)!r} is not a readable .npz file ({type(err).__name__}: {err})"
+        ) from None
+    missing = [k for k in ("heights", "resolution", "origin") if k not in data]
+    if missing:
+        raise MapFormatError(
+            f"{str(path)!r} is missing key(s) {missing} (a vertiplan .npz map has heights, resolution, "
+            f"origin, frame_id, format_version; found {sorted(data)})"
+        )
+    version = int(data["format_version"]) if "format_version" in data else NPZ_FORMAT_VERSION
+    if version > NPZ_FORMAT_VERSION:
+        raise MapFormatError(
+            f"{str(path)!r} has format_version {version}; this vertiplan reads up to {NPZ_FORMAT_VERSION}"
+        )
+    heights = data["heights"]
+    if heights.dtype.kind not in "fiu":
+        raise MapFormatError(f"{str(path)!r}: heights has non-numeric dtype {heights.dtype}")
+    try:
+        resolution = float(data["resolution"])
+        origin = tuple(float(v) for v in np.asarray(data["origin"], dtype=np.float64).reshape(-1))
+    except (TypeError, ValueError) as err:
+        raise MapFormatError(f"{str(path)!r}: bad resolution/origin ({err})") from None
+    frame_id = str(data["frame_id"]) if "frame_id" in data else "map"
+    layers = {k[len(_LAYER_PREFIX) :]: v for k, v in data.items() if k.startswith(_LAYER_PREFIX)}
+    if layer != "elevation":
+        if layer not in layers:
+            raise MapFormatError(
+                f"{str(path)!r} has no layer {layer!r}; available: {['elevation'] + sorted(layers)}"
+            )
+        layers["elevation"] = heights
+        heights = layers.pop(layer)
+    try:
+        return ElevationMap(heights, resolution=resolution, origin=origin, layers=layers, frame_id=frame_id)
+    except ValueError as err:
+        raise MapFormatError(f"{str(path)!r}: {err}") from None
+
+
+def _load_npy(path: Path, resolution: float | None, origin: tuple[float, float]) -> ElevationMap:
+    if resolution is None:
+        raise ValueError(
+            f"{str(path)!r} is a plain .npy height array with no geometry: pass resolution= (metres "
+            "per cell), and origin= if the map does not start at (0, 0)"
+        )
+    try:
+        heights = np.load(path, allow_pickle=False)
+    except ValueError as err:
+        raise MapFormatError(f"{str(path)!r}: not a plain numeric .npy array ({err})") from None
+    except Exception as err:
+        raise MapFormatError(
+            f"{str(path)!r} is not a readable .npy file ({type(err).__name__}: {err})"
+        ) from None
+    if heights.ndim != 2 or heights.dtype.kind not in "fiu":
+        raise MapFormatError(
+            f"{str(path)!r}: expected a 2D numeric (nx, ny) height array, got shape {heights.shape} "
+            f"dtype {heights.dtype}"
+        )
+    try:
+        return ElevationMap(heights, resolution=resolution, origin=origin)
+    except ValueError as err:
+        raise MapFormatError(f"{str(path)!r}: {err}") from None
+
+
+# --------------------------------------------------------------------------------------------------
+# grid_map conversion (pure numpy, no rosbags): message fields <-> ElevationMap
+
+
+def gridmap_layer_to_array(
+    data: np.ndarray,
+    dims: list[tuple[str, int, int]],
+    data_offset: int,
+    rows: int,
+    cols: int,
+    outer_start_index: int,
+    inner_start_index: int,
+    name: str = "layer",
+) -> np.ndarray:
+    """Turn one grid_map layer (a Float32MultiArray) into vertiplan's ``[ix, iy]`` layout.
+
+    Args:
+        data: the flat float32 payload.
+        dims: ``layout.dim`` as (label, size, stride) tuples.
+        data_offset: ``layout.data_offset``.
+        rows, cols: map size in cells along x and y (from ``info.length / resolution``).
+        outer_start_index, inner_start_index: circular-buffer start (rows, columns).
+
+    Returns:
+        (rows, cols) float32 array, ``out[ix, iy]`` ascending in x and y.
+    """
+    if len(dims) != 2:
+        raise MapFormatError(f"layer {name!r}: layout has {len(dims)} dims, grid_map layers have 2")
+    labels = (dims[0][0], dims[1][0])
+    if labels == ("row_index", "column_index"):
+        col_major = False
+        n_rows, n_cols = dims[0][1], dims[1][1]
+    elif labels in (("column_index", "row_index"), ("", "")):
+        # grid_map writes column-major (Eigen's default); unlabeled layouts follow that convention.
+        col_major = True
+        n_cols, n_rows = dims[0][1], dims[1][1]
+    else:
+        raise MapFormatError(
+            f"layer {name!r}: unknown layout labels {labels}; expected ('column_index', 'row_index') "
+            "or ('row_index', 'column_index')"
+        )
+    if (n_rows, n_cols) != (rows, cols):
+        raise MapFormatError(
+            f"layer {name!r}: layout is {n_rows} rows x {n_cols} cols but info.length/resolution gives "
+            f"{rows} x {cols}"
+        )
+    n = rows * cols
+    if data_offset < 0 or data.size - data_offset != n:
+        raise MapFormatError(
+            f"layer {name!r}: data has {data.size} values (data_offset {data_offset}) but the layout "
+            f"needs rows*cols = {rows}*{cols} = {n}"
+        )
+    flat = np.asarray(data[data_offset:], dtype=np.float32)
+    # storage matrix M[r, c]
+    storage = flat.reshape(cols, rows).T if col_major else flat.reshape(rows, cols)
+    if not (0 <= outer_start_index < rows and 0 <= inner_start_index < cols):
+        raise MapFormatError(
+            f"start index ({outer_start_index}, {inner_start_index}) is outside the {rows} x {cols} map"
+        )
+    # unwrap the circular buffer: logical index (i, j) lives at M[(i + outer) % rows, (j + inner) % cols]
+    logical = np.roll(storage, shift=(-outer_start_index, -inner_start_index), axis=(0, 1))
+    # grid_map index (0, 0) is the (+x, +y) corner: flip both axes to ascend in x and y
+    return np.ascontiguousarray(logical[::-1, ::-1])
+
+
+def array_to_gridmap_layer(
+    arr: np.ndarray, outer_start_index: int = 0, inner_start_index: int = 0
+) -> tuple[np.ndarray, list[tuple[str, int, int]]]:
+    """Inverse of :func:`gridmap_layer_to_array`: ``arr[ix, iy]`` -> (flat column-major data, dims)."""
+    rows, cols = arr.shape
+    logical = np.asarray(arr, dtype=np.float32)[::-1, ::-1]
+    storage = np.roll(logical, shift=(outer_start_index, inner_start_index), axis=(0, 1))
+    flat = np.ascontiguousarray(storage.T).reshape(-1)  # column-major
+    dims = [("column_index", cols, rows * cols), ("row_index", rows, rows)]
+    return flat, dims
+
+
+def _cells_from_length(length: float, resolution: float, axis: str) -> int:
+    n = length / resolution
+    k = int(round(n))
+    if k < 1 or abs(n - k) > 1e-3:
+        raise MapFormatError(
+            f"info.length_{axis} = {length} is not a whole number of cells of resolution {resolution}"
+        )
+    return k
+
+
+def _gridmap_msg_to_map(msg: Any, layer: str, where: str) -> ElevationMap:
+    info = msg.info
+    header = getattr(msg, "header", None) or getattr(info, "header", None)
+    frame_id = getattr(header, "frame_id", "") or "map"
+    res = float(info.resolution)
+    if not math.isfinite(res) or res <= 0:
+        raise MapFormatError(f"{where}: info.resolution must be positive and finite, got {res}")
+    rows = _cells_from_length(float(info.length_x), res, "x")
+    cols = _cells_from_length(float(info.length_y), res, "y")
+    q = info.pose.orientation
+    quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+    # grid_map has no rotation; identity (or the all-zero default some tools leave) is accepted
+    if not (np.allclose(quat, [0, 0, 0, 1], atol=1e-6) or np.allclose(quat, 0.0)):
+        raise MapFormatError(
+            f"{where}: info.pose.orientation {quat.tolist()} is not identity; rotated maps are not supported"
+        )
+    layers = list(msg.layers)
+    if len(layers) != len(msg.data):
+        raise MapFormatError(f"{where}: {len(layers)} layer names but {len(msg.data)} data arrays")
+    if layer not in layers:
+        raise MapFormatError(f"{where}: no layer {layer!r}; available layers: {layers}")
+    arrays = {}
+    for name, arr in zip(layers, msg.data):
+        dims = [(str(d.label), int(d.size), int(d.stride)) for d in arr.layout.dim]
+        arrays[name] = gridmap_layer_to_array(
+            np.asarray(arr.data),
+            dims,
+            int(arr.layout.data_offset),
+            rows,
+            cols,
+            int(msg.outer_start_index),
+            int(msg.inner_start_index),
+            name=name,
+        )
+    heights = arrays.pop(layer)
+    pos = info.pose.position
+    origin = (float(pos.x) - float(info.length_x) / 2.0, float(pos.y) - float(info.length_y) / 2.0)
+    try:
+        return ElevationMap(heights, resolution=res, origin=origin, layers=arrays, frame_id=frame_id)
+    except ValueError as err:
+        raise MapFormatError(f"{where}: {err}") from None
+
+
+def _map_to_gridmap_msg(
+    m: ElevationMap, ros_version: int, start_index: tuple[int, int], stamp_ns: int
+) -> Any:
+    store = gridmap_typestore(ros_version)
+    T = store.types
+    nx, ny = m.shape
+    outer, inner = (int(s) for s in start_index)
+    if not (0 <= outer < nx and 0 <= inner < ny):
+        raise ValueError(f"start_index {start_index} must lie inside the {nx} x {ny} map")
+    if "elevation" in m.layers:
+        raise ValueError("map has an extra layer named 'elevation', which clashes with heights")
+    names = ["elevation"] + list(m.layers)
+    data = []
+    for name in names:
+        arr = m.heights if name == "elevation" else m.layers[name]
+        flat, dims = array_to_gridmap_layer(arr, outer, inner)
+        layout = T["std_msgs/msg/MultiArrayLayout"](
+            dim=[T["std_msgs/msg/MultiArrayDimension"](label=lb, size=s, stride=st) for lb, s, st in dims],
+            data_offset=0,
+        )
+        data.append(T["std_msgs/msg/Float32MultiArray"](layout=layout, data=flat))
+    stamp = T["builtin_interfaces/msg/Time"](sec=int(stamp_ns // 10**9), nanosec=int(stamp_ns % 10**9))
+    if ros_version == 1:
+        header = T["std_msgs/msg/Header"](seq=0, stamp=stamp, frame_id=m.frame_id)
+    else:
+        header = T["std_msgs/msg/Header"](stamp=stamp, frame_id=m.frame_id)
+    lx, ly = nx * m.resolution, ny * m.resolution
+    pose = T["geometry_msgs/msg/Pose"](
+        position=T["geometry_msgs/msg/Point"](x=m.origin[0] + lx / 2, y=m.origin[1] + ly / 2, z=0.0),
+        orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+    )
+    info_kw = dict(resolution=m.resolution, length_x=lx, length_y=ly, pose=pose)
+    if ros_version == 1:
+        info = T["grid_map_msgs/msg/GridMapInfo"](header=header, **info_kw)
+        return T[GRIDMAP_TYPE](
+            info=info,
+            layers=names,
+            basic_layers=[],
+            data=data,
+            outer_start_index=outer,
+            inner_start_index=inner,
+        )
+    info = T["grid_map_msgs/msg/GridMapInfo"](**info_kw)
+    return T[GRIDMAP_TYPE](
+        header=header,
+        info=info,
+        layers=names,
+        basic_layers=[],
+        data=data,
+        outer_start_index=outer,
+        inner_start_index=inner,
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# bag I/O (rosbags)
+
+
+def write_gridmap_bag(
+    path: str | os.PathLike, topic: str, messages: list[tuple[int, Any]], ros_version: int
+) -> None:
+    """Write GridMap message objects ``[(timestamp_ns, msg), ...]`` (built with
+    :func:`gridmap_typestore` types) to a new bag at ``path`` (.bag = ROS 1; .db3 / .mcap = ROS 2)."""
+    p = Path(path)
+    suffix = p.suffix.lower()
+    store = gridmap_typestore(ros_version)
+    if suffix == ".bag":
+        if ros_version != 1:
+            raise ValueError(".bag files are ROS 1: build the messages with gridmap_typestore(1)")
+        from rosbags.rosbag1 import Writer as Writer1
+
+        with Writer1(p) as w:
+            conn = w.add_connection(topic, GRIDMAP_TYPE, typestore=store)
+            for t, msg in messages:
+                w.write(conn, int(t), store.serialize_ros1(msg, GRIDMAP_TYPE))
+        return
+    if suffix not in (".db3", ".mcap"):
+        raise MapFormatError(f"unknown bag extension {p.suffix!r}; use .bag, .db3 or .mcap")
+    if ros_version != 2:
+        raise ValueError(f"{suffix} files are ROS 2: build the messages with gridmap_typestore(2)")
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Writer2
+
+    plugin = StoragePlugin.SQLITE3 if suffix == ".db3" else StoragePlugin.MCAP
+    # rosbag2's writer makes a bag *directory*; the storage file inside it is a complete bag on its
+    # own (rosbags reads bare .db3 / .mcap files), so keep only that file.
+    with tempfile.TemporaryDirectory(prefix=".vp_bag_", dir=p.parent) as tmp:
+        bagdir = Path(tmp) / "bag"
+        with Writer2(bagdir, version=9, storage_plugin=plugin) as w:
+            conn = w.add_connection(topic, GRIDMAP_TYPE, typestore=store)
+            for t, msg in messages:
+                w.write(conn, int(t), store.serialize_cdr(msg, GRIDMAP_TYPE))
+        files = [f for f in bagdir.iterdir() if f.suffix == suffix]
+        if len(files) != 1:
+            raise RuntimeError(f"rosbag2 writer produced {[f.name for f in bagdir.iterdir()]}")
+        shutil.move(str(files[0]), str(p))
+
+
+def _save_bag(
+    m: ElevationMap, path: Path, *, topic: str, start_index: tuple[int, int], timestamp_ns: int
+) -> None:
+    ros_version = 1 if path.suffix.lower() == ".bag" else 2
+    msg = _map_to_gridmap_msg(m, ros_version, start_index, timestamp_ns)
+    write_gridmap_bag(path, topic, [(timestamp_ns, msg)], ros_version)
+
+
+def _is_gridmap(msgtype: str) -> bool:
+    return msgtype in (GRIDMAP_TYPE, "grid_map_msgs/GridMap")
+
+
+def _load_bag(path: Path, topic: str | None, layer: str, index: int) -> ElevationMap:
+    from rosbags.highlevel import AnyReader
+
+    where = str(path)
+    is_ros1 = path.suffix.lower() == ".bag"
+    fallback = gridmap_typestore(1 if is_ros1 else 2)
+    try:
+        reader = AnyReader([path], default_typestore=fallback)
+        reader.open()
+    except MapFormatError:
+        raise
+    except Exception as err:  # ReaderError, sqlite / mcap / struct errors on truncated or corrupt files
+        raise MapFormatError(f"cannot open bag {where!r}: {type(err).__name__}: {err}") from None
+    try:
+        topics = {}
+        for c in reader.connections:
+            topics.setdefault(c.topic, c.msgtype)
+        gridmap_topics = sorted(t for t, ty in topics.items() if _is_gridmap(ty))
+        if topic is None:
+            if len(gridmap_topics) != 1:
+                what = "no grid_map_msgs/GridMap topic" if not gridmap_topics else "several GridMap topics"
+                raise MapFormatError(
+                    f"{where}: {what}; pass topic= one of {gridmap_topics or '[]'} "
+                    f"(all topics: {sorted(topics)})"
+                )
+            topic = gridmap_topics[0]
+        elif topic not in topics:
+            raise MapFormatError(
+                f"{where}: no topic {topic!r}; GridMap topics: {gridmap_topics}, all topics: {sorted(topics)}"
+            )
+        elif not _is_gridmap(topics[topic]):
+            raise MapFormatError(
+                f"{where}: topic {topic!r} carries {topics[topic]}, not grid_map_msgs/GridMap; "
+                f"GridMap topics: {gridmap_topics}"
+            )
+        conns = [c for c in reader.connections if c.topic == topic]
+        chosen = None
+        count = 0
+        # keep only what `index` needs: the i-th message, or the last |index| messages
+        tail: collections.deque = (
+            collections.deque(maxlen=max(1, -index)) if index < 0 else collections.deque()
+        )
+        try:
+            for conn, _t, raw in reader.messages(connections=conns):
+                if index >= 0:
+                    if count == index:
+                        chosen = (conn, raw)
+                        count += 1
+                        break
+                else:
+                    tail.append((conn, raw))
+                count += 1
+        except Exception as err:
+            raise MapFormatError(
+                f"{where}: bag is truncated or corrupt while reading {topic!r} ({type(err).__name__}: {err})"
+            ) from None
+        if index < 0:
+            if count < -index:
+                raise MapFormatError(f"{where}: index {index} but topic {topic!r} has {count} message(s)")
+            chosen = tail[0]
+        elif chosen is None:
+            raise MapFormatError(f"{where}: index {index} but topic {topic!r} has {count} message(s)")
+        conn, raw = chosen
+        msg = _deserialize(reader, fallback, raw, conn.msgtype, is_ros1, where)
+    finally:
+        try:
+            reader.close()
+        except Exception:
+            pass
+    return _gridmap_msg_to_map(msg, layer, f"{where} topic {topic!r}")
+
+
+def _deserialize(reader: Any, fallback: Any, raw: bytes, msgtype: str, is_ros1: bool, where: str) -> Any:
+    try:
+        if msgtype in reader.typestore.fielddefs:
+            return reader.deserialize(raw, msgtype)
+        # bag without a definition for this type (old .db3): use the registered grid_map types
+        return fallback.deserialize_ros1(raw, msgtype) if is_ros1 else fallback.deserialize_cdr(raw, msgtype)
+    except Exception as err:
+        raise MapFormatError(
+            f"{where}: cannot decode {msgtype} message ({type(err).__name__}: {err})"
+        ) from None
+
+
+# --------------------------------------------------------------------------------------------------
+# `vertiplan map` CLI
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``vertiplan map {info,convert,generate,list}``."""
+    p = subparsers.add_parser("map", help="inspect, convert and generate elevation maps")
+    sub = p.add_subparsers(dest="map_command", required=True)
+
+    def source_args(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--topic", default=None, help="bag topic with grid_map_msgs/GridMap")
+        sp.add_argument("--layer", default="elevation", help="layer used as heights (default elevation)")
+        sp.add_argument("--index", type=int, default=-1, help="which message of the topic (-1 = last)")
+        sp.add_argument("--resolution", type=float, default=None, help="cell size in m (.npy input)")
+        sp.add_argument("--origin", type=float, nargs=2, default=(0.0, 0.0), metavar=("X", "Y"))
+
+    info = sub.add_parser("info", help="print size, resolution, height range, unknown fraction")
+    info.add_argument("path")
+    source_args(info)
+
+    conv = sub.add_parser("convert", help="convert between .npz, .npy (input), .bag, .db3, .mcap")
+    conv.add_argument("input")
+    conv.add_argument("output")
+    source_args(conv)
+    conv.add_argument("--out-topic", default=DEFAULT_TOPIC, help="topic written to a bag output")
+    conv.add_argument("--force", action="store_true", help="replace OUTPUT if it exists")
+
+    gen = sub.add_parser("generate", help="generate a terrain (see `vertiplan map list`) and save it")
+    gen.add_argument("name")
+    gen.add_argument("output")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--param", action="append", default=[], metavar="K=V", help="generator parameter")
+    gen.add_argument("--holes", type=float, default=0.0, help="add sensor-like NaN holes (fraction)")
+    gen.add_argument("--noise", type=float, default=0.0, help="add Gaussian height noise (std, m)")
+    gen.add_argument("--force", action="store_true", help="replace OUTPUT if it exists")
+
+    sub.add_parser("list", help="list terrain generators and their parameters")
+    return p
+
+
+def _parse_params(items: list[str]) -> dict[str, Any]:
+    params: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--param expects K=V, got {item!r}")
+        try:
+            params[key.strip()] = ast.literal_eval(value.strip())
+        except (ValueError, SyntaxError):
+            params[key.strip()] = value.strip()
+    return params
+
+
+def describe_map(m: ElevationMap) -> str:
+    """Human-readable summary of a map (what ``vertiplan map info`` prints)."""
+    nx, ny = m.shape
+    lx, ly = m.size
+    lo, hi = m.height_range()
+    x0, x1, y0, y1 = m.bounds
+    lines = [
+        f"size:       {lx:g} m x {ly:g} m",
+        f"cells:      {nx} x {ny} = {nx * ny}",
+        f"resolution: {m.resolution:g} m",
+        f"origin:     ({m.origin[0]:g}, {m.origin[1]:g})  bounds x [{x0:g}, {x1:g}] y [{y0:g}, {y1:g}]",
+        f"height:     [{lo:.4f}, {hi:.4f}] m",
+        f"unknown:    {m.unknown_fraction:.2%}",
+        f"frame_id:   {m.frame_id}",
+        f"layers:     {['elevation (heights)'] + list(m.layers)}",
+    ]
+    return "\n".join(lines)
+
+
+def _load_from_args(path: str, args: argparse.Namespace) -> ElevationMap:
+    return load_map(
+        path,
+        topic=args.topic,
+        layer=args.layer,
+        index=args.index,
+        resolution=args.resolution,
+        origin=tuple(args.origin),
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run a ``vertiplan map`` subcommand; returns the exit status (2 on bad input)."""
+    try:
+        if args.map_command == "info":
+            m = _load_from_args(args.path, args)
+            print(f"map:        {args.path}")
+            print(describe_map(m))
+        elif args.map_command == "convert":
+            if Path(args.output).exists() and not args.force:
+                raise FileExistsError(f"{args.output!r} exists; pass --force to replace it")
+            m = _load_from_args(args.input, args)
+            out = save_map(m, args.output, topic=args.out_topic)
+            print(f"wrote {out}: {m!r}")
+        elif args.map_command == "generate":
+            from vertiplan.terrain.generators import add_sensor_artifacts, generate
+
+            if Path(args.output).exists() and not args.force:
+                raise FileExistsError(f"{args.output!r} exists; pass --force to replace it")
+            m = generate(args.name, seed=args.seed, **_parse_params(args.param))
+            if args.holes > 0 or args.noise > 0:
+                m = add_sensor_artifacts(m, seed=args.seed, hole_fraction=args.holes, noise_std=args.noise)
+            out = save_map(m, args.output)
+            print(f"wrote {out}: {m!r}")
+        elif args.map_command == "list":
+            from vertiplan.terrain.generators import describe_generators
+
+            print(describe_generators())
+        else:  # argparse enforces the choices; kept for direct callers
+            raise ValueError(f"unknown map command {args.map_command!r}")
+    except (ValueError, FileNotFoundError, FileExistsError) as err:
+        print(f"vertiplan map: error: {err}", file=sys.stderr)
+        return 2
+    return 0

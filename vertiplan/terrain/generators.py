@@ -1,0 +1,490 @@
+"""Procedural terrains (deterministic by seed) and sensor-like artifacts.
+
+Every generator returns an :class:`~vertiplan.types.ElevationMap` with origin (0, 0), cell centres at
+``(i + 0.5) * resolution``, heights >= 0 and the floor at z = 0::
+
+    m = generate("rock_testbed", seed=3)                 # 3.1 m x 1.3 m at 0.01 m
+    m = generate("ramp", slope_deg=20.0)
+    noisy = add_sensor_artifacts(m, seed=0, hole_fraction=0.05, noise_std=0.005)
+
+``GENERATORS`` maps each name to its function; ``generate`` checks the parameter names and values
+and raises ValueError naming the problem.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from scipy import ndimage
+
+from vertiplan.types import ElevationMap
+
+__all__ = ["GENERATORS", "generate", "add_sensor_artifacts", "describe_generators"]
+
+MAX_CELLS = 25_000_000
+"""Largest grid a generator builds (about 100 MB of float32); bigger requests are refused."""
+
+
+# --------------------------------------------------------------------------------------------------
+# helpers
+
+
+def _check_positive(name: str, value: Any) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise ValueError(f"{name} must be a finite positive number, got {value!r}")
+    return v
+
+
+def _check_nonneg(name: str, value: Any) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(v) or v < 0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return v
+
+
+def _grid(length: float, width: float, resolution: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cell-centre coordinates: x (nx,), y (ny,) for a map of ``length`` (x) by ``width`` (y)."""
+    length = _check_positive("length", length)
+    width = _check_positive("width", width)
+    resolution = _check_positive("resolution", resolution)
+    nx, ny = int(round(length / resolution)), int(round(width / resolution))
+    if nx < 2 or ny < 2:
+        raise ValueError(
+            f"map of {length} m x {width} m at resolution {resolution} m has {nx} x {ny} cells; need >= 2 x 2"
+        )
+    if nx * ny > MAX_CELLS:
+        raise ValueError(
+            f"map of {nx} x {ny} cells exceeds the {MAX_CELLS} cell limit; use a coarser resolution"
+        )
+    return (np.arange(nx) + 0.5) * resolution, (np.arange(ny) + 0.5) * resolution
+
+
+def _make(h: np.ndarray, resolution: float) -> ElevationMap:
+    # the floor is z = 0 by contract; clip rounding noise below it
+    return ElevationMap(
+        np.maximum(h, 0.0).astype(np.float32), resolution=float(resolution), origin=(0.0, 0.0)
+    )
+
+
+def _dome(
+    h: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    res: float,
+    cx: float,
+    cy: float,
+    a: float,
+    b: float,
+    angle: float,
+    height: float,
+    sharp: float,
+) -> None:
+    """Add (by max) a rounded rock: ``height * (1 - d^2)^sharp`` with d the rotated elliptical distance
+    (semi-axes a, b). ``sharp >= 1`` keeps the flank slope finite at the foot, so small rocks stay
+    climbable; larger ``sharp`` gives a smoother foot and a pointier top."""
+    r = max(a, b)
+    i0, i1 = np.searchsorted(x, [cx - r - res, cx + r + res])
+    j0, j1 = np.searchsorted(y, [cy - r - res, cy + r + res])
+    if i0 >= i1 or j0 >= j1:
+        return
+    dx = x[i0:i1, None] - cx
+    dy = y[None, j0:j1] - cy
+    c, s = math.cos(angle), math.sin(angle)
+    u = (c * dx + s * dy) / a
+    v = (-s * dx + c * dy) / b
+    d2 = u * u + v * v
+    dome = height * np.clip(1.0 - d2, 0.0, None) ** sharp
+    np.maximum(h[i0:i1, j0:j1], dome, out=h[i0:i1, j0:j1])
+
+
+# --------------------------------------------------------------------------------------------------
+# generators
+
+
+def flat(length: float = 4.0, width: float = 2.0, resolution: float = 0.02, seed: int = 0) -> ElevationMap:
+    """Flat ground at z = 0, ``length`` (x) by ``width`` (y) metres. ``seed`` is unused."""
+    x, y = _grid(length, width, resolution)
+    return _make(np.zeros((x.size, y.size)), resolution)
+
+
+def ramp(
+    slope_deg: float = 15.0,
+    run_in: float = 1.0,
+    ramp_length: float | None = None,
+    length: float = 5.0,
+    width: float = 2.0,
+    resolution: float = 0.02,
+    seed: int = 0,
+) -> ElevationMap:
+    """Flat run-in of ``run_in`` m, then a slope of ``slope_deg`` degrees rising along +x (a negative
+    slope descends: the map is then lifted so its lowest point is z = 0). The slope lasts
+    ``ramp_length`` m (None = to the map's end) and is followed by a flat top."""
+    x, y = _grid(length, width, resolution)
+    slope_deg = float(slope_deg)
+    if not math.isfinite(slope_deg) or abs(slope_deg) >= 80.0:
+        raise ValueError(f"slope_deg must be finite and within (-80, 80) degrees, got {slope_deg!r}")
+    run_in = _check_nonneg("run_in", run_in)
+    span = np.clip(x - run_in, 0.0, None)
+    if ramp_length is not None:
+        span = np.minimum(span, _check_positive("ramp_length", ramp_length))
+    hx = math.tan(math.radians(slope_deg)) * span
+    hx -= hx.min()
+    return _make(np.repeat(hx[:, None], y.size, axis=1), resolution)
+
+
+def step(
+    height: float = 0.1,
+    step_x: float = 2.0,
+    length: float = 4.0,
+    width: float = 2.0,
+    resolution: float = 0.02,
+    seed: int = 0,
+) -> ElevationMap:
+    """Flat ground with an up-step of ``height`` m (>= 0) at x = ``step_x`` (the edge lies between the
+    cells whose centres straddle it)."""
+    x, y = _grid(length, width, resolution)
+    height = _check_nonneg("height", height)
+    step_x = float(step_x)
+    if not 0.0 < step_x < x[-1] + resolution / 2:
+        raise ValueError(f"step_x must lie inside the map (0, {length}), got {step_x!r}")
+    hx = np.where(x >= step_x, height, 0.0)
+    return _make(np.repeat(hx[:, None], y.size, axis=1), resolution)
+
+
+def side_slope(
+    max_deg: float = 40.0,
+    run_in: float = 1.0,
+    length: float = 6.0,
+    width: float = 2.0,
+    resolution: float = 0.02,
+    seed: int = 0,
+) -> ElevationMap:
+    """A cross slope along +y whose angle grows linearly with x, from 0 at x = ``run_in`` to ``max_deg``
+    degrees at the map's far end: ``h = tan(angle(x)) * y`` (so the y = 0 edge is the floor). Driving
+    along +x tilts the robot more and more in roll."""
+    x, y = _grid(length, width, resolution)
+    max_deg = float(max_deg)
+    if not math.isfinite(max_deg) or not 0.0 <= max_deg < 80.0:
+        raise ValueError(f"max_deg must be within [0, 80) degrees, got {max_deg!r}")
+    run_in = _check_nonneg("run_in", run_in)
+    if run_in >= float(length):
+        raise ValueError(f"run_in ({run_in}) must be shorter than length ({length})")
+    angle = np.radians(max_deg) * np.clip((x - run_in) / (float(length) - run_in), 0.0, 1.0)
+    return _make(np.tan(angle)[:, None] * y[None, :], resolution)
+
+
+def boulder_field(
+    density: float = 0.3,
+    max_height: float = 0.5,
+    min_height: float = 0.05,
+    max_radius: float = 0.6,
+    clear_radius: float = 0.5,
+    length: float = 10.0,
+    width: float = 10.0,
+    resolution: float = 0.02,
+    seed: int = 0,
+) -> ElevationMap:
+    """Flat ground with rounded boulders scattered uniformly: about ``density`` boulders per m^2,
+    heights in [min_height, max_height] m (small ones more common), footprint semi-axes up to
+    ``max_radius`` m. A disc of ``clear_radius`` m around the map centre stays flat (a start spot)."""
+    x, y = _grid(length, width, resolution)
+    density = _check_nonneg("density", density)
+    max_height = _check_positive("max_height", max_height)
+    min_height = _check_positive("min_height", min_height)
+    max_radius = _check_positive("max_radius", max_radius)
+    clear_radius = _check_nonneg("clear_radius", clear_radius)
+    if min_height > max_height:
+        raise ValueError(f"min_height ({min_height}) must not exceed max_height ({max_height})")
+    rng = np.random.default_rng(seed)
+    h = np.zeros((x.size, y.size))
+    lx, ly = x.size * resolution, y.size * resolution
+    n = int(rng.poisson(density * lx * ly))
+    cxy = rng.uniform([0.0, 0.0], [lx, ly], size=(n, 2))
+    heights = min_height + (max_height - min_height) * rng.uniform(size=n) ** 2
+    for k in range(n):
+        a = min(max_radius, heights[k] * rng.uniform(0.8, 1.8) + 0.05)
+        b = a * rng.uniform(0.6, 1.0)
+        ang, sharp = rng.uniform(0, math.pi), rng.uniform(1.0, 1.8)
+        cx, cy = cxy[k]
+        if math.hypot(cx - lx / 2, cy - ly / 2) < clear_radius + a:
+            continue
+        _dome(h, x, y, resolution, cx, cy, a, b, ang, heights[k], sharp)
+    return _make(h, resolution)
+
+
+def rock_testbed(
+    density: float = 35.0,
+    max_height: float = 0.6,
+    min_height: float = 0.04,
+    start_zone: float = 0.45,
+    goal_zone: float = 0.45,
+    corridor_width: float = 0.38,
+    corridor_max_height: float = 0.08,
+    blockers: int = 3,
+    smooth: float = 1.5,
+    length: float = 3.1,
+    width: float = 1.3,
+    resolution: float = 0.01,
+    seed: int = 0,
+) -> ElevationMap:
+    """A modular rock testbed like the VertiCoder paper's: 3.1 m x 1.3 m at 1 cm, rounded rocks of
+    varied size up to ``max_height`` (0.6 m) between a flat start zone (x < ``start_zone``) and a flat
+    goal zone (x > length - ``goal_zone``).
+
+    Rocks (rotated elliptical domes, small ones more common, combined by max so they pile up) are
+    drawn at about ``density`` per m^2 of the rock area. A winding lane of ``corridor_width`` m, whose
+    centre leaves y = width/2 by 0.36-0.42 m mid-bed, holds only rocks up to
+    ``corridor_max_height`` m, so a careful path exists; up to ``blockers`` (0-3) rocks of 0.18-0.3 m
+    sit across y = width/2 mid-bed, so the straight drive along the centre line meets rocks.
+    ``smooth`` (cells) is the Gaussian blur that rounds the creases where rocks meet.
+    """
+    x, y = _grid(length, width, resolution)
+    density = _check_nonneg("density", density)
+    max_height = _check_positive("max_height", max_height)
+    min_height = _check_positive("min_height", min_height)
+    start_zone = _check_nonneg("start_zone", start_zone)
+    goal_zone = _check_nonneg("goal_zone", goal_zone)
+    corridor_width = _check_nonneg("corridor_width", corridor_width)
+    corridor_max_height = _check_nonneg("corridor_max_height", corridor_max_height)
+    smooth = _check_nonneg("smooth", smooth)
+    if min_height > max_height:
+        raise ValueError(f"min_height ({min_height}) must not exceed max_height ({max_height})")
+    if isinstance(blockers, bool) or not isinstance(blockers, (int, np.integer)) or not 0 <= blockers <= 3:
+        raise ValueError(f"blockers must be an integer in [0, 3], got {blockers!r}")
+    lx, ly = x.size * resolution, y.size * resolution
+    x_lo, x_hi = start_zone, lx - goal_zone
+    if x_hi - x_lo < 0.4:
+        raise ValueError(
+            f"start_zone + goal_zone ({start_zone} + {goal_zone}) leave less than 0.4 m of rock bed "
+            f"in a {lx} m long testbed"
+        )
+    rng = np.random.default_rng(seed)
+    yc = ly / 2
+    hw = corridor_width / 2
+
+    # lane centre: enters and leaves on the centre line (where the robot starts and ends), shifts to
+    # one side with smooth S-bends of ~0.6 m (drivable at well under full steering lock) and stays
+    # there mid-bed, so the centre line is free of the lane for most of the bed
+    amp = rng.choice([-1.0, 1.0]) * min(rng.uniform(0.36, 0.42), max(0.0, ly / 2 - hw - 0.04))
+    wobble = rng.uniform(-0.04, 0.04)
+    xs = np.linspace(x_lo, x_hi, 300)
+    ts = (xs - x_lo) / (x_hi - x_lo)
+    bend = min(0.45, 0.6 / (x_hi - x_lo))
+    ramp_in = np.clip(np.minimum(ts, 1.0 - ts) / bend, 0.0, 1.0)
+    shift = ramp_in * ramp_in * (3.0 - 2.0 * ramp_in)  # smoothstep
+    lane_y = yc + shift * (amp + wobble * np.sin(2 * np.pi * ts))
+
+    def hits_lane(cx: float, cy: float, a: float, b: float, ang: float) -> bool:
+        # the rock footprint grown by the lane half-width lies inside the ellipse of semi-axes
+        # (a + hw, b + hw): a rock is clear of the lane when no lane-centre point is inside that
+        c, s = math.cos(ang), math.sin(ang)
+        u = (c * (xs - cx) + s * (lane_y - cy)) / (a + hw)
+        v = (-s * (xs - cx) + c * (lane_y - cy)) / (b + hw)
+        return bool(np.min(u * u + v * v) < 1.0)
+
+    h = np.zeros((x.size, y.size))
+    margin = 3 * smooth * resolution  # the blur spreads a rock this far
+
+    def try_rock(cx: float, cy: float, height: float, sharp: float, a: float, b: float, ang: float) -> bool:
+        r = max(a, b)
+        # keep the footprint (plus the blur) out of the flat zones
+        if cx - r - margin < x_lo or cx + r + margin > x_hi:
+            return False
+        if height > corridor_max_height and hits_lane(cx, cy, a, b, ang):
+            return False
+        _dome(h, x, y, resolution, cx, cy, a, b, ang, height, sharp)
+        return True
+
+    # blockers across the centre line mid-bed, where the lane is away from it: x-aligned rocks as wide
+    # (across y) as the gap to the lane allows, so the straight drive along y = width/2 meets them
+    placed = 0
+    for frac in (0.3, 0.5, 0.7)[: int(blockers)]:
+        bx = x_lo + (x_hi - x_lo) * (frac + rng.uniform(-0.05, 0.05))
+        by = yc + rng.uniform(-0.02, 0.02)
+        gap = float(np.min(np.hypot(xs - bx, lane_y - by))) - hw - 0.01
+        ba = rng.uniform(0.12, 0.2)
+        bb = min(ba, gap)
+        if bb < 0.04:
+            continue
+        hb = min(max_height, max(min_height, rng.uniform(0.18, 0.3)))
+        for _ in range(20):
+            if try_rock(bx, by, hb, rng.uniform(1.0, 1.4), ba, bb, 0.0):
+                placed += 1
+                break
+            ba *= 0.9
+            bb = min(bb, ba)
+
+    target = int(round(density * (x_hi - x_lo) * ly))
+    attempts = 0
+    while placed < target and attempts < 30 * max(target, 1):
+        attempts += 1
+        height = min_height + (max_height - min_height) * rng.uniform() ** 2.2
+        a = height * rng.uniform(0.7, 1.2) + rng.uniform(0.04, 0.08)
+        b = a * rng.uniform(0.55, 1.0)
+        cx, cy = rng.uniform(x_lo, x_hi), rng.uniform(0.0, ly)
+        if try_rock(cx, cy, height, rng.uniform(1.0, 1.8), a, b, rng.uniform(0, math.pi)):
+            placed += 1
+    if smooth > 0:
+        h = ndimage.gaussian_filter(h, sigma=smooth, mode="nearest")
+    h[x < x_lo, :] = 0.0
+    h[x > x_hi, :] = 0.0
+    return _make(np.minimum(h, max_height), resolution)
+
+
+GENERATORS: dict[str, Callable[..., ElevationMap]] = {
+    "rock_testbed": rock_testbed,
+    "flat": flat,
+    "ramp": ramp,
+    "step": step,
+    "side_slope": side_slope,
+    "boulder_field": boulder_field,
+}
+"""Generator name -> function(**params, seed) -> ElevationMap."""
+
+
+def _params_of(fn: Callable[..., ElevationMap]) -> dict[str, Any]:
+    return {k: p.default for k, p in inspect.signature(fn).parameters.items() if k != "seed"}
+
+
+def generate(name: str, seed: int = 0, **params: Any) -> ElevationMap:
+    """Build the terrain ``name`` (one of ``GENERATORS``) with ``seed`` and generator ``params``.
+
+    Same name, seed and params -> identical map. Raises ValueError for an unknown name (listing the
+    valid ones), an unknown parameter (listing the generator's), or a bad value (naming it).
+    """
+    if name not in GENERATORS:
+        raise ValueError(f"unknown terrain generator {name!r}; valid names: {sorted(GENERATORS)}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    fn = GENERATORS[name]
+    valid = _params_of(fn)
+    unknown = sorted(set(params) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {unknown} for generator {name!r}; valid: {sorted(valid)}")
+    return fn(seed=int(seed), **params)
+
+
+def describe_generators() -> str:
+    """One line per generator: name and parameters with defaults."""
+    lines = []
+    for name, fn in GENERATORS.items():
+        ps = ", ".join(f"{k}={v!r}" for k, v in _params_of(fn).items())
+        doc = (fn.__doc__ or "").strip().split(".")[0].replace("\n", " ")
+        lines.append(f"{name}: {doc}.\n    params: {ps}")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------------
+# sensor artifacts
+
+
+def _shadow_mask(
+    h: np.ndarray, res: float, sensor: tuple[float, float, float], n_steps: int = 48
+) -> np.ndarray:
+    """Cells hidden from a point sensor at ``sensor`` (x, y, z), map frame with origin (0, 0): a cell is
+    shadowed when the terrain along the straight ray from the sensor rises above the line of sight."""
+    nx, ny = h.shape
+    hf = np.where(np.isnan(h), -np.inf, h)
+    xi = (np.arange(nx) + 0.5) * res
+    yi = (np.arange(ny) + 0.5) * res
+    tx, ty = np.meshgrid(xi, yi, indexing="ij")
+    sx, sy, sz = sensor
+    shadow = np.zeros((nx, ny), dtype=bool)
+    tz = np.where(np.isfinite(hf), hf, 0.0)
+    # march along each ray from the sensor to the cell, excluding both ends (the cell itself and
+    # anything within one cell of it cannot occlude it)
+    dist = np.hypot(tx - sx, ty - sy)
+    for s in np.linspace(0.0, 1.0, n_steps + 2)[1:-1]:
+        px, py = sx + s * (tx - sx), sy + s * (ty - sy)
+        ix = np.floor(px / res).astype(np.int64)
+        iy = np.floor(py / res).astype(np.int64)
+        on = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny) & ((1.0 - s) * dist > 1.5 * res)
+        ground = np.full((nx, ny), -np.inf)
+        ground[on] = hf[ix[on], iy[on]]
+        sight = sz + s * (tz - sz)
+        shadow |= ground > sight + 1e-3
+    return shadow
+
+
+def add_sensor_artifacts(
+    m: ElevationMap,
+    seed: int = 0,
+    hole_fraction: float = 0.05,
+    noise_std: float = 0.005,
+    shadow_share: float = 0.5,
+    sensor_height: float = 0.6,
+    blob_radius: tuple[float, float] = (1.5, 6.0),
+) -> ElevationMap:
+    """Make a clean map look like one built from a depth sensor: NaN holes and Gaussian height noise.
+
+    Holes: first the occlusion shadows behind tall terrain, seen from a sensor at the middle of the
+    map's low-x edge, ``sensor_height`` m above the highest known cell (raised until the shadows use at
+    most ``shadow_share`` of the hole budget); then random round blobs (radius ``blob_radius`` cells)
+    until the unknown fraction reaches ``hole_fraction`` (cells already NaN count). Noise:
+    N(0, ``noise_std``) m added to every known cell. ``layers`` and geometry are kept. Deterministic by
+    ``seed``. ``hole_fraction=0`` adds no holes; ``noise_std=0`` no noise.
+    """
+    if not isinstance(m, ElevationMap):
+        raise ValueError(f"add_sensor_artifacts needs an ElevationMap, got {type(m).__name__}")
+    hole_fraction = float(hole_fraction)
+    if not math.isfinite(hole_fraction) or not 0.0 <= hole_fraction < 1.0:
+        raise ValueError(f"hole_fraction must be in [0, 1), got {hole_fraction!r}")
+    noise_std = _check_nonneg("noise_std", noise_std)
+    shadow_share = float(shadow_share)
+    if not 0.0 <= shadow_share <= 1.0:
+        raise ValueError(f"shadow_share must be in [0, 1], got {shadow_share!r}")
+    sensor_height = _check_positive("sensor_height", sensor_height)
+    r_lo, r_hi = (float(r) for r in blob_radius)
+    if not 0 < r_lo <= r_hi:
+        raise ValueError(f"blob_radius must be (min, max) cells with 0 < min <= max, got {blob_radius!r}")
+    rng = np.random.default_rng(seed)
+    h = np.array(m.heights, dtype=np.float64)
+    nx, ny = h.shape
+    res = m.resolution
+    unknown = np.isnan(h)
+    target = int(round(hole_fraction * h.size))
+
+    if target > unknown.sum() and shadow_share > 0:
+        budget = shadow_share * (target - unknown.sum())
+        top = float(np.nanmax(h))
+        z = sensor_height
+        for _ in range(12):
+            shadow = _shadow_mask(h, res, (-0.1, ny * res / 2, top + z)) & ~unknown
+            if shadow.sum() <= budget:
+                unknown |= shadow
+                break
+            z *= 1.6
+
+    # blobs until the budget is spent; each blob paints a small disc window
+    rr = int(math.ceil(r_hi)) + 1
+    oy, ox = np.mgrid[-rr : rr + 1, -rr : rr + 1]
+    guard = 0
+    while unknown.sum() < target and guard < 100_000:
+        guard += 1
+        cx, cy = rng.integers(0, nx), rng.integers(0, ny)
+        radius = rng.uniform(r_lo, r_hi)
+        disc = (ox**2 + (oy * rng.uniform(0.6, 1.0)) ** 2) <= radius**2
+        ix, iy = cx + ox[disc], cy + oy[disc]
+        keep = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+        missing = target - int(unknown.sum())
+        cells = np.flatnonzero(~unknown[ix[keep], iy[keep]])
+        if cells.size > missing:  # trim the last blob so the fraction lands on the target
+            cells = cells[:missing]
+        unknown[ix[keep][cells], iy[keep][cells]] = True
+    if unknown.all():
+        raise ValueError("hole_fraction leaves no known cell")
+    if noise_std > 0:
+        h = h + rng.normal(0.0, noise_std, size=h.shape)
+    h[unknown] = np.nan
+    return m.replace(heights=h.astype(np.float32))
