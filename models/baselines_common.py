@@ -1,0 +1,117 @@
+"""Pieces shared by the E2E, TAL and WM-VCT baselines: MLPs, normalisation stats, batch access, and
+the common ``Dynamics`` wrapper (action checks, inference mode, device, the State's history)."""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from vertiplan.dynamics import check_actions
+from vertiplan.geometry import pose_delta
+from vertiplan.terrain import MapGrid
+from vertiplan.types import ElevationMap, State
+
+
+def mlp(sizes: Sequence[int], *, dropout: float = 0.0, norm: bool = True) -> nn.Sequential:
+    """Linear -> [LayerNorm] -> LeakyReLU -> [Dropout] between ``sizes``; plain Linear at the end."""
+    if len(sizes) < 2:
+        raise ValueError(f"an MLP needs at least input and output sizes, got {list(sizes)}")
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(nn.Linear(int(a), int(b)))
+        if i < len(sizes) - 2:
+            if norm:
+                layers.append(nn.LayerNorm(int(b)))
+            layers.append(nn.LeakyReLU(0.01))
+            if dropout > 0:
+                layers.append(nn.Dropout(dropout))
+    return nn.Sequential(*layers)
+
+
+def delta_scale_from(stats: Mapping[str, Any] | None) -> list[float]:
+    """The (6,) per-dimension pose-delta scale (``stats["delta_scale"]``, max |delta| on the train
+    split) as a list of positive floats; ones when ``stats`` is None."""
+    if stats is None:
+        return [1.0] * 6
+    if "delta_scale" not in stats:
+        raise ValueError(f"stats has no 'delta_scale' (keys: {sorted(stats)})")
+    s = np.asarray(
+        stats["delta_scale"].detach().cpu()
+        if isinstance(stats["delta_scale"], Tensor)
+        else stats["delta_scale"],
+        dtype=np.float64,
+    ).reshape(-1)
+    if s.shape != (6,) or not np.isfinite(s).all():
+        raise ValueError(f"stats['delta_scale'] must be 6 finite numbers, got {s.tolist()}")
+    # a dimension that never moved in the data (e.g. dz on flat ground) must not divide by zero
+    return [float(max(v, 1e-4)) for v in s]
+
+
+def check_delta_scale(values: Sequence[float]) -> list[float]:
+    vals = [float(v) for v in values]
+    if len(vals) != 6 or not all(math.isfinite(v) and v > 0 for v in vals):
+        raise ValueError(f"delta_scale must be 6 finite positive numbers, got {list(values)}")
+    return vals
+
+
+def need(batch: Mapping[str, Any], key: str, shape_tail: tuple[int, ...]) -> Tensor:
+    """``batch[key]`` as a float tensor whose trailing dims are ``shape_tail`` (ValueError otherwise)."""
+    if key not in batch:
+        raise ValueError(f"batch has no {key!r} (keys: {sorted(batch)})")
+    t = batch[key]
+    if not isinstance(t, Tensor):
+        t = torch.as_tensor(np.asarray(t))
+    if t.ndim != 1 + len(shape_tail) or tuple(t.shape[1:]) != shape_tail:
+        raise ValueError(
+            f"batch[{key!r}] must have shape (B, {', '.join(map(str, shape_tail))}), got {tuple(t.shape)}"
+        )
+    return t.float()
+
+
+def state_history(state: State, K: int, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+    """From a State: current pose (K, 6), last body-frame delta p_{t-1} -> p_t (K, 6) and the previous
+    action a_{t-1} = ``state.actions[-1]`` (K, 2), float32 on ``device``, repeated over K."""
+    if not isinstance(state, State):
+        raise ValueError(f"state must be a vertiplan.State, got {type(state).__name__}")
+    poses = torch.as_tensor(state.poses, dtype=torch.float64)
+    pose = torch.as_tensor(state.pose, dtype=torch.float64)
+    prev = poses[-2] if poses.shape[0] >= 2 else pose
+    delta = pose_delta(prev, pose)
+    aprev = torch.as_tensor(state.actions[-1], dtype=torch.float64)
+
+    def rep(t: Tensor) -> Tensor:
+        return t.to(device=device, dtype=torch.float32).unsqueeze(0).expand(K, -1).contiguous()
+
+    return rep(pose), rep(delta), rep(aprev)
+
+
+class ModelDynamics:
+    """``Dynamics`` around a trained module: a private eval-mode copy on ``device``; ``rollout``
+    checks the actions, runs under ``torch.inference_mode`` and hands the module's ``_rollout`` the
+    State's history and the map as a :class:`MapGrid` on the same device."""
+
+    def __init__(self, module: nn.Module, name: str, device: Any = "cpu") -> None:
+        self.name = name
+        self.device = torch.device(device)
+        self.module = copy.deepcopy(module).to(self.device).eval()
+        for p in self.module.parameters():
+            p.requires_grad_(False)
+
+    def rollout(self, state: State, actions: Tensor, map: ElevationMap | MapGrid) -> Tensor:
+        """(K, H, 2) actions -> (K, H, 6) float32 poses in physical units (see the module's docs)."""
+        check_actions(actions)
+        with torch.inference_mode():
+            a = actions.to(self.device, torch.float32)
+            pose, delta, aprev = state_history(state, a.shape[0], self.device)
+            grid = MapGrid.from_map(map, self.device)
+            out = self.module._rollout(pose, delta, aprev, a, grid)
+            return out.float()
+
+    def __repr__(self) -> str:
+        return f"{type(self.module).__name__}Dynamics(name={self.name!r}, device={self.device})"

@@ -1,0 +1,182 @@
+"""E2E baselines (REFERENCE.md section 1): ResNet patch encoder + MLP [512, 256, 512, 64, n], given the
+current pose and action explicitly, for the FKD, IKD, BC and PR tasks.
+
+Inputs (one window at time t, WindowDataset keys, physical units; normalised inside):
+    patch      ``patches[:, -1]`` (40, 40), the patch under p_t (one input channel)
+    motion     ``deltas[:, -1] / delta_scale`` (6): the last body-frame delta p_{t-1} -> p_t
+    attitude   ``poses[:, -1, 3:5]`` (2): current roll and pitch, rad
+    a_prev     ``actions[:, -2]`` (2): a_{t-1}, the command that led to p_t
+    a_t        ``actions[:, -1]`` (2) for FKD and PR; zeros for IKD and BC (they must not see a_t)
+    task input IKD: ``target_delta / delta_scale`` (6); BC: ``goal / goal_scale`` (2)
+Outputs: FKD the body-frame delta p_t -> p_{t+1} (trained on delta / delta_scale, composed onto p_t
+in physical units); IKD and BC the action a_t (clamped to [-1, 1] by :meth:`E2E.predict`); PR the
+next patch (40, 40) through tanh (patch units are in [-1, 1]).
+
+Size: ``depth=18, width=64`` is the paper's E2E-18 (11.7 M parameters with the MLP; ``depth=50`` gives
+E2E-50). The shipped default is the slim ``width=16`` (1.1 M parameters, about 2 MB in fp16), because
+the paper-size encoder alone (22 MB fp16) would not fit the repository's 30 MB weight budget next to
+VertiCoder, TAL and WM-VCT, and because it trains on 2 CPU cores in minutes.
+
+The FKD model is a ``Dynamics`` through :meth:`E2E.dynamics`: the rollout is autoregressive; each
+step crops the K patches under the K predicted poses from the map, runs the network once for all K
+and composes the predicted deltas.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from vertiplan.models.baselines_common import (
+    ModelDynamics,
+    check_delta_scale,
+    delta_scale_from,
+    mlp,
+    need,
+)
+from vertiplan.models.resnet import ResNet
+
+from vertiplan.geometry import compose_delta
+from vertiplan.terrain import MapGrid, extract_patches
+
+TASKS = {"fkd": 6, "ikd": 2, "bc": 2, "pr": 1600}
+_TASK_EXTRA = {"fkd": 0, "ikd": 6, "bc": 2, "pr": 0}
+
+
+@dataclass
+class E2EConfig:
+    """Architecture + normalisation of :class:`E2E`. Defaults = the shipped slim E2E-18 FKD."""
+
+    task: str = "fkd"
+    depth: int = 18
+    width: int = 16
+    hidden: tuple[int, ...] = (512, 256, 512, 64)
+    dropout: float = 0.0
+    delta_scale: list[float] = field(default_factory=lambda: [1.0] * 6)
+    goal_scale: float = 2.0
+    """BC goals (robot-frame x, y, m) are divided by this (a goal ~2 s ahead at <= 1 m/s)."""
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise ValueError(f"E2E task must be one of {sorted(TASKS)}, got {self.task!r}")
+        self.hidden = tuple(int(h) for h in self.hidden)
+        self.delta_scale = check_delta_scale(self.delta_scale)
+        if not self.goal_scale > 0:
+            raise ValueError(f"goal_scale must be positive, got {self.goal_scale!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> E2EConfig:
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown E2EConfig fields: {sorted(unknown)}")
+        return cls(**dict(d))
+
+
+class E2E(nn.Module):
+    """ResNet + MLP end-to-end model for one task ("fkd", "ikd", "bc" or "pr")."""
+
+    def __init__(self, config: E2EConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config or E2EConfig()
+        self.encoder = ResNet(config.depth, in_channels=1, width=config.width)
+        n_in = self.encoder.out_features + 12 + _TASK_EXTRA[config.task]
+        self.head = mlp([n_in, *config.hidden, TASKS[config.task]], dropout=config.dropout)
+        self.register_buffer("delta_scale", torch.tensor(config.delta_scale, dtype=torch.float32))
+
+    @classmethod
+    def from_stats(cls, stats: Mapping[str, Any] | None, **overrides: Any) -> E2E:
+        """Build with the dataset's normalisation ``stats`` (``delta_scale``) and config overrides."""
+        return cls(E2EConfig(**{**overrides, "delta_scale": delta_scale_from(stats)}))
+
+    @property
+    def task(self) -> str:
+        return self.config.task
+
+    def forward(
+        self,
+        patch: Tensor,
+        delta: Tensor,
+        attitude: Tensor,
+        a_prev: Tensor,
+        a_t: Tensor,
+        extra: Tensor | None = None,
+    ) -> Tensor:
+        """Raw (normalised) network output (B, n). patch (B, 40, 40); delta (B, 6) physical;
+        attitude (B, 2) roll, pitch rad; a_prev, a_t (B, 2); extra: IKD target delta (B, 6) physical,
+        BC goal (B, 2) m; None for FKD / PR."""
+        feat = self.encoder(patch.unsqueeze(1))
+        parts = [feat, delta / self.delta_scale, attitude, a_prev, a_t]
+        if self.task == "ikd":
+            parts.append(extra / self.delta_scale)
+        elif self.task == "bc":
+            parts.append(extra / self.config.goal_scale)
+        return self.head(torch.cat(parts, -1))
+
+    def predict(self, *args: Tensor) -> Tensor:
+        """Physical output: FKD delta (B, 6); IKD / BC action (B, 2) in [-1, 1]; PR patch (B, 40, 40)."""
+        out = self.forward(*args)
+        if self.task == "fkd":
+            return out * self.delta_scale
+        if self.task == "pr":
+            return torch.tanh(out).reshape(-1, 40, 40)
+        return out.clamp(-1.0, 1.0)
+
+    def _inputs(self, batch: Mapping[str, Any]) -> tuple[Tensor, ...]:
+        patches = need(batch, "patches", (20, 40, 40))
+        deltas = need(batch, "deltas", (20, 6))
+        poses = need(batch, "poses", (20, 6))
+        actions = need(batch, "actions", (20, 2))
+        a_t = actions[:, -1] if self.task in ("fkd", "pr") else torch.zeros_like(actions[:, -1])
+        extra = None
+        if self.task == "ikd":
+            extra = need(batch, "target_delta", (6,))
+        elif self.task == "bc":
+            extra = need(batch, "goal", (2,))
+        return patches[:, -1], deltas[:, -1], poses[:, -1, 3:5], actions[:, -2], a_t, extra
+
+    def loss(self, batch: Mapping[str, Any]) -> tuple[Tensor, dict[str, float]]:
+        """MSE on normalised targets (the paper's metric): FKD delta / delta_scale, IKD / BC action,
+        PR next patch (patch units)."""
+        out = self.forward(*self._inputs(batch))
+        if self.task == "fkd":
+            target = need(batch, "target_delta", (6,)) / self.delta_scale
+        elif self.task == "pr":
+            out = torch.tanh(out)
+            target = need(batch, "next_patch", (40, 40)).reshape(out.shape[0], -1)
+        else:
+            target = need(batch, "target_action", (2,))
+        loss = F.mse_loss(out, target)
+        return loss, {f"{self.task}_mse": float(loss.detach())}
+
+    def dynamics(self, device: Any = "cpu") -> ModelDynamics:
+        """The FKD model as a ``Dynamics`` (name "e2e") on ``device``."""
+        if self.task != "fkd":
+            raise ValueError(f"only the FKD E2E model is a Dynamics, this one is {self.task!r}")
+        return ModelDynamics(self, "e2e", device)
+
+    def _rollout(self, pose: Tensor, delta: Tensor, a_prev: Tensor, actions: Tensor, grid: MapGrid) -> Tensor:
+        """Autoregressive FKD rollout: (K, 6) start, (K, H, 2) actions -> (K, H, 6) poses."""
+        K, H, _ = actions.shape
+        out = torch.empty((K, H, 6), dtype=torch.float32, device=actions.device)
+        for h in range(H):  # one batched network call per horizon step, all K samples at once
+            patch, _ = extract_patches(grid, pose)
+            a_t = actions[:, h]
+            delta = self.predict(patch, delta, pose[:, 3:5], a_prev, a_t)
+            pose = compose_delta(pose, delta)
+            out[:, h] = pose
+            a_prev = a_t
+        return out
+
+
+def build_e2e(config: Mapping[str, Any]) -> E2E:
+    """Builder for ``load_checkpoint``: an :class:`E2E` from its JSON config dict."""
+    return E2E(E2EConfig.from_dict(config))

@@ -1,0 +1,140 @@
+"""Kinematic baseline: planar Ackermann bicycle + the map surface for z, roll and pitch.
+
+This is the terrain-aware, non-learned forward model (the ``kinematic-mppi`` pipeline and the fallback
+dynamics of the planner tests). It knows nothing of slip, suspension or getting stuck; it is exact on
+flat ground at steady speed, which is what the simulator does there.
+
+Model (one control step of ``dt`` seconds, action (throttle, steering) in [-1, 1]):
+    v     = throttle * robot.max_speed                        ground speed, m/s
+    delta = steering * robot.max_steer                        bicycle-equivalent steering angle, rad
+    omega = v * tan(delta) / robot.wheelbase                  yaw rate, rad/s
+    yaw'  = yaw + omega * dt
+    (x', y') = (x, y) + chord * (cos, sin)(yaw + omega dt / 2),  chord = v dt sinc(omega dt / 2)
+i.e. exact integration of a constant-curvature arc in the horizontal plane (the pose point is treated
+as the bicycle's reference point). Then the chassis is set on the terrain: the heights under the four
+wheel contact points (+-wheelbase/2 along the heading, +-track/2 across) give the slopes along and
+across the heading, s_x and s_y, hence the plane normal n = (-s_x, -s_y, 1) / N (N = |(s_x, s_y, 1)|)
+in the heading frame, and
+    pitch = -atan(s_x),  roll = atan2(s_y, sqrt(1 + s_x^2)),  z = mean wheel height + rest_height * N
+which is the exact attitude of the chassis on a planar slope, with the chassis origin ``rest_height``
+above the ground along the normal. ``rest_height`` defaults to the simulator's flat-ground rest height
+of the chassis frame, ``robot.ground_clearance + robot.chassis_height / 2`` (0.11 m for the v4w; the
+MuJoCo simulator reports 0.1100 m at rest on flat ground).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from vertiplan.dynamics import check_actions
+from vertiplan.geometry import wrap_angle
+from vertiplan.terrain import MapGrid, height_at
+from vertiplan.types import DT, ElevationMap, RobotSpec, State
+
+__all__ = ["KinematicDynamics", "planar_rollout", "terrain_attitude", "rest_height_of"]
+
+
+def rest_height_of(robot: RobotSpec) -> float:
+    """Height (m) of the chassis frame above flat ground at rest (what the simulator reports as z)."""
+    return float(robot.ground_clearance + 0.5 * robot.chassis_height)
+
+
+def planar_rollout(
+    xy0: Tensor, yaw0: Tensor, actions: Tensor, robot: RobotSpec, dt: float = DT
+) -> tuple[Tensor, Tensor]:
+    """Planar Ackermann bicycle over a horizon, all steps at once (no loop).
+
+    Args:
+        xy0: (K, 2) start positions, m. yaw0: (K,) start headings, rad.
+        actions: (K, H, 2) (throttle, steering) in [-1, 1].
+    Returns:
+        xy (K, H, 2) positions after each step, yaw (K, H) headings after each step (wrapped).
+    """
+    v = actions[..., 0] * robot.max_speed
+    omega = v * torch.tan(actions[..., 1] * robot.max_steer) / robot.wheelbase
+    dyaw = omega * dt
+    yaw_after = yaw0.unsqueeze(-1) + torch.cumsum(dyaw, dim=-1)  # unwrapped, keeps the cumsum exact
+    yaw_mid = yaw_after - 0.5 * dyaw
+    # chord of a constant-curvature arc: v dt * sin(a) / a with a = omega dt / 2 (torch.sinc is
+    # normalised: sinc(x) = sin(pi x) / (pi x)), so it is exact for turns and for straight lines.
+    chord = v * dt * torch.sinc(dyaw / (2.0 * math.pi))
+    step = torch.stack([chord * torch.cos(yaw_mid), chord * torch.sin(yaw_mid)], -1)
+    xy = xy0.unsqueeze(-2) + torch.cumsum(step, dim=-2)
+    return xy, wrap_angle(yaw_after)
+
+
+def terrain_attitude(
+    grid: MapGrid | ElevationMap, xy: Tensor, yaw: Tensor, robot: RobotSpec, rest_height: float
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Chassis z, roll, pitch (each (...)) for a robot at ``xy`` (..., 2) heading ``yaw`` (...),
+    resting on the plane through the terrain heights under its four wheel contact points."""
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    hl, ht = 0.5 * robot.wheelbase, 0.5 * robot.track
+    # body-frame contact points: front-left, front-right, rear-left, rear-right
+    bx = torch.tensor([hl, hl, -hl, -hl], dtype=xy.dtype, device=xy.device)
+    by = torch.tensor([ht, -ht, ht, -ht], dtype=xy.dtype, device=xy.device)
+    wx = xy[..., 0:1] + c.unsqueeze(-1) * bx - s.unsqueeze(-1) * by
+    wy = xy[..., 1:2] + s.unsqueeze(-1) * bx + c.unsqueeze(-1) * by
+    h = height_at(grid, torch.stack([wx, wy], -1))  # (..., 4)
+    fl, fr, rl, rr = h.unbind(-1)
+    s_x = ((fl + fr) - (rl + rr)) / (2.0 * robot.wheelbase)  # rise per metre along the heading
+    s_y = ((fl + rl) - (fr + rr)) / (2.0 * robot.track)  # rise per metre towards the left
+    norm = torch.sqrt(1.0 + s_x * s_x + s_y * s_y)
+    pitch = -torch.atan(s_x)  # nose up is negative pitch with R = Rz Ry Rx
+    roll = torch.atan2(s_y, torch.sqrt(1.0 + s_x * s_x))  # left side up is positive roll
+    z = h.mean(-1) + rest_height * norm
+    return z, roll, pitch
+
+
+class KinematicDynamics:
+    """Planar Ackermann + terrain-surface forward model implementing the ``Dynamics`` protocol.
+
+    Args:
+        robot: geometry and action mapping (``max_speed``, ``max_steer``, ``wheelbase``, ``track``).
+        device: torch device the rollout runs on.
+        rest_height: chassis-frame height above flat ground at rest, m (default
+            :func:`rest_height_of`, the simulator's value).
+        dt: control period, s.
+    """
+
+    name = "kinematic"
+
+    def __init__(
+        self,
+        robot: RobotSpec | None = None,
+        device: Any = "cpu",
+        rest_height: float | None = None,
+        dt: float = DT,
+    ) -> None:
+        self.robot = robot if robot is not None else RobotSpec.v4w()
+        if not isinstance(self.robot, RobotSpec):
+            raise ValueError(f"robot must be a RobotSpec, got {type(self.robot).__name__}")
+        self.device = torch.device(device)
+        self.rest_height = rest_height_of(self.robot) if rest_height is None else float(rest_height)
+        if not math.isfinite(self.rest_height) or self.rest_height < 0:
+            raise ValueError(f"rest_height must be finite and >= 0, got {rest_height!r}")
+        if not math.isfinite(dt) or dt <= 0:
+            raise ValueError(f"dt must be finite and positive, got {dt!r}")
+        self.dt = float(dt)
+
+    def rollout(self, state: State, actions: Tensor, map: ElevationMap | MapGrid) -> Tensor:
+        """(K, H, 2) actions from ``state.pose`` on ``map`` -> (K, H, 6) float32 poses (physical units).
+
+        x, y, yaw follow :func:`planar_rollout`; z, roll, pitch :func:`terrain_attitude`. Only
+        ``state.pose``'s x, y, yaw are used (the model has no memory)."""
+        check_actions(actions)
+        with torch.inference_mode():
+            a = actions.to(self.device, torch.float32)
+            K = a.shape[0]
+            pose = torch.as_tensor(state.pose, dtype=torch.float32, device=self.device)
+            xy, yaw = planar_rollout(pose[:2].expand(K, 2), pose[5].expand(K), a, self.robot, self.dt)
+            grid = MapGrid.from_map(map, self.device)
+            z, roll, pitch = terrain_attitude(grid, xy, yaw, self.robot, self.rest_height)
+            return torch.stack([xy[..., 0], xy[..., 1], z, roll, pitch, yaw], -1)
+
+    def __repr__(self) -> str:
+        return f"KinematicDynamics(device={self.device}, rest_height={self.rest_height:.4f})"
