@@ -1,0 +1,183 @@
+"""Closed-loop, lock-step episodes: a planner drives the simulated robot to a goal.
+
+    sim = vp.sim.Simulator(m)
+    result = vp.sim.run_episode(sim, planner, vp.Goal(2.8, 0.65), start=(0.3, 0.65, 0.0))
+    result.success, result.reason, result.time
+
+Each control step: ``plan = planner.plan(state, goal)`` (its wall time is recorded), the logger sees
+(sim, state, plan, goal), then ``sim.step(plan.actions[0])``. The simulator waits for the planner, so
+a slow planner changes the wall time of an episode, never its outcome.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import time as _time
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from vertiplan.sim.simulator import Simulator
+from vertiplan.types import DT, Goal, Plan, State
+
+REASONS = ("goal", "rollover", "stuck", "off_map", "timeout")
+
+
+class EpisodeLogger(Protocol):
+    """Receives every control step of an episode (e.g. a rerun recorder).
+
+    ``log_step`` is called before the planned action is applied. ``log_result`` (optional) is called
+    once at the end.
+    """
+
+    def log_step(self, sim: Simulator, state: State, plan: Plan, goal: Goal) -> None: ...
+
+
+@dataclass
+class EpisodeResult:
+    """Outcome of :func:`run_episode`.
+
+    ``poses`` (T + 1, 6): the start pose and the pose after each of the T steps; ``actions`` (T, 2):
+    ``actions[k]`` was applied at ``poses[k]`` (the dataset convention). ``time`` = T * 0.1 s simulated.
+    ``mean_abs_roll`` / ``mean_abs_pitch`` (rad) average over ``poses``; ``plan_seconds`` (T,) is the
+    wall time of each ``plan`` call. ``reason`` is one of "goal", "rollover", "stuck", "off_map",
+    "timeout"; ``success`` is ``reason == "goal"``.
+    """
+
+    success: bool
+    reason: str
+    time: float
+    poses: np.ndarray
+    actions: np.ndarray
+    mean_abs_roll: float
+    mean_abs_pitch: float
+    plan_seconds: np.ndarray
+    goal: Goal | None = None
+    final_distance: float = math.nan
+    """Distance (m) from the final position to the goal."""
+    path_length: float = 0.0
+    """Horizontal distance driven, metres."""
+    max_abs_roll: float = 0.0
+    max_abs_pitch: float = 0.0
+    wall_time: float = 0.0
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> str:
+        ms = 1e3 * float(np.mean(self.plan_seconds)) if len(self.plan_seconds) else 0.0
+        return (
+            f"{self.reason}: t={self.time:.1f} s, {self.final_distance:.2f} m from goal, "
+            f"path {self.path_length:.2f} m, mean |roll| {math.degrees(self.mean_abs_roll):.1f} deg, "
+            f"mean |pitch| {math.degrees(self.mean_abs_pitch):.1f} deg, plan {ms:.1f} ms/step"
+        )
+
+
+def _call_reset(planner: Any, seed: int) -> None:
+    reset = getattr(planner, "reset", None)
+    if reset is None:
+        return
+    try:
+        takes_seed = "seed" in inspect.signature(reset).parameters
+    except (TypeError, ValueError):
+        takes_seed = False
+    if takes_seed:
+        reset(seed=seed)
+    else:
+        reset()
+
+
+def run_episode(
+    sim: Simulator,
+    planner: Any,
+    goal: Goal,
+    max_time: float = 60.0,
+    seed: int = 0,
+    logger: EpisodeLogger | Any = None,
+    start: Any = None,
+) -> EpisodeResult:
+    """Drive ``sim`` with ``planner`` towards ``goal`` until the goal, a failure or ``max_time``.
+
+    Args:
+        sim: the simulator, already ``reset`` (or pass ``start``).
+        planner: anything with ``plan(state, goal) -> Plan``; ``reset()`` is called first if it has one
+            (with ``seed=seed`` when its ``reset`` accepts a seed).
+        goal: reached when the robot's xy is within ``goal.tolerance``.
+        max_time: simulated seconds before "timeout".
+        seed: handed to the planner's reset (the loop itself has no randomness).
+        logger: None, an object with ``log_step(sim, state, plan, goal)`` (and optionally
+            ``log_result(result)``), or a callable taking (sim, state, plan, goal).
+        start: optional (x, y, yaw): ``sim.reset(start)`` first.
+    Returns:
+        :class:`EpisodeResult`. A planner action outside [-1, 1] raises ValueError (never clipped).
+    """
+    if not isinstance(sim, Simulator):
+        raise ValueError(f"sim must be a vertiplan.sim.Simulator, got {type(sim).__name__}")
+    if not isinstance(goal, Goal):
+        raise ValueError(f"goal must be a vertiplan.Goal, got {type(goal).__name__}")
+    if not hasattr(planner, "plan"):
+        raise ValueError(f"planner must have plan(state, goal), got {type(planner).__name__}")
+    max_time = float(max_time)
+    if not math.isfinite(max_time) or max_time <= 0:
+        raise ValueError(f"max_time must be a positive number of seconds, got {max_time}")
+    if logger is not None and not (hasattr(logger, "log_step") or callable(logger)):
+        raise ValueError("logger must have log_step(sim, state, plan, goal) or be callable")
+    if start is not None:
+        sim.reset(start)
+    if sim.state is None:
+        raise ValueError("the simulator has not been reset: call sim.reset(pose) or pass start=")
+    if sim.failure is not None:
+        raise ValueError(f"the simulator's episode is already over ({sim.failure}); reset it first")
+    _call_reset(planner, seed)
+
+    t_wall = _time.perf_counter()
+    state = sim.state
+    poses = [state.pose.copy()]
+    actions: list[np.ndarray] = []
+    plan_s: list[float] = []
+    max_steps = int(math.ceil(max_time / DT - 1e-9))
+    reason = "goal" if goal.reached(state.pose) else None
+    while reason is None:
+        if len(actions) >= max_steps:
+            reason = "timeout"
+            break
+        t0 = _time.perf_counter()
+        plan = planner.plan(state, goal)
+        plan_s.append(_time.perf_counter() - t0)
+        if not isinstance(plan, Plan) or len(plan.actions) < 1:
+            raise ValueError(f"planner.plan must return a Plan with at least one action, got {plan!r}")
+        if logger is not None:
+            (logger.log_step if hasattr(logger, "log_step") else logger)(sim, state, plan, goal)
+        a = np.asarray(plan.actions[0], dtype=np.float64)
+        try:
+            state = sim.step(a)
+        except ValueError as exc:
+            raise ValueError(f"planner returned an invalid action {a}: {exc}") from exc
+        actions.append(a.copy())
+        poses.append(state.pose.copy())
+        if sim.failure is not None:
+            reason = sim.failure
+        elif goal.reached(state.pose):
+            reason = "goal"
+
+    P = np.asarray(poses)
+    A = np.asarray(actions, dtype=np.float64).reshape(-1, 2)
+    result = EpisodeResult(
+        success=reason == "goal",
+        reason=reason,
+        time=len(A) * DT,
+        poses=P,
+        actions=A,
+        mean_abs_roll=float(np.abs(P[:, 3]).mean()),
+        mean_abs_pitch=float(np.abs(P[:, 4]).mean()),
+        plan_seconds=np.asarray(plan_s),
+        goal=goal,
+        final_distance=float(np.hypot(*(P[-1, :2] - goal.xy))),
+        path_length=float(np.hypot(*np.diff(P[:, :2], axis=0).T).sum()) if len(P) > 1 else 0.0,
+        max_abs_roll=float(np.abs(P[:, 3]).max()),
+        max_abs_pitch=float(np.abs(P[:, 4]).max()),
+        wall_time=_time.perf_counter() - t_wall,
+    )
+    if logger is not None and hasattr(logger, "log_result"):
+        logger.log_result(result)
+    return result
