@@ -5,13 +5,19 @@ dynamics of the planner tests). It knows nothing of slip, suspension or getting 
 flat ground at steady speed, which is what the simulator does there.
 
 Model (one control step of ``dt`` seconds, action (throttle, steering) in [-1, 1]):
-    v     = throttle * robot.max_speed                        ground speed, m/s
+    v     = throttle * robot.max_speed                        rear-axle ground speed, m/s
     delta = steering * robot.max_steer                        bicycle-equivalent steering angle, rad
     omega = v * tan(delta) / robot.wheelbase                  yaw rate, rad/s
+    beta  = atan(tan(delta) / 2)                              slip angle of the chassis centre
     yaw'  = yaw + omega * dt
-    (x', y') = (x, y) + chord * (cos, sin)(yaw + omega dt / 2),  chord = v dt sinc(omega dt / 2)
-i.e. exact integration of a constant-curvature arc in the horizontal plane (the pose point is treated
-as the bicycle's reference point). Then the chassis is set on the terrain: the heights under the four
+    (x', y') = (x, y) + chord * (cos, sin)(yaw + beta + omega dt / 2),
+               chord = v / cos(beta) * dt * sinc(omega dt / 2)
+i.e. exact integration of the kinematic bicycle for the pose point, which is the chassis centre
+(half a wheelbase ahead of the rear axle, as in the simulator): it moves on a circle of radius
+sqrt(R^2 + (wheelbase/2)^2), R = wheelbase / tan(delta), at speed v / cos(beta), heading yaw + beta.
+(Against the MuJoCo robot at steady speed this puts the pose ~2 cm off after 2 s of a tight turn,
+versus ~16 cm when the centre is treated as the reference point; the simulator's yaw rate is ~2-4 %
+below omega because its tyres slip.) Then the chassis is set on the terrain: the heights under the four
 wheel contact points (+-wheelbase/2 along the heading, +-track/2 across) give the slopes along and
 across the heading, s_x and s_y, hence the plane normal n = (-s_x, -s_y, 1) / N (N = |(s_x, s_y, 1)|)
 in the heading frame, and
@@ -55,13 +61,15 @@ def planar_rollout(
         xy (K, H, 2) positions after each step, yaw (K, H) headings after each step (wrapped).
     """
     v = actions[..., 0] * robot.max_speed
-    omega = v * torch.tan(actions[..., 1] * robot.max_steer) / robot.wheelbase
+    tan_d = torch.tan(actions[..., 1] * robot.max_steer)
+    omega = v * tan_d / robot.wheelbase
+    beta = torch.atan(0.5 * tan_d)  # the chassis centre sits half a wheelbase ahead of the rear axle
     dyaw = omega * dt
     yaw_after = yaw0.unsqueeze(-1) + torch.cumsum(dyaw, dim=-1)  # unwrapped, keeps the cumsum exact
-    yaw_mid = yaw_after - 0.5 * dyaw
-    # chord of a constant-curvature arc: v dt * sin(a) / a with a = omega dt / 2 (torch.sinc is
+    yaw_mid = yaw_after - 0.5 * dyaw + beta
+    # chord of a constant-curvature arc: speed dt * sin(a) / a with a = omega dt / 2 (torch.sinc is
     # normalised: sinc(x) = sin(pi x) / (pi x)), so it is exact for turns and for straight lines.
-    chord = v * dt * torch.sinc(dyaw / (2.0 * math.pi))
+    chord = v / torch.cos(beta) * dt * torch.sinc(dyaw / (2.0 * math.pi))
     step = torch.stack([chord * torch.cos(yaw_mid), chord * torch.sin(yaw_mid)], -1)
     xy = xy0.unsqueeze(-2) + torch.cumsum(step, dim=-2)
     return xy, wrap_angle(yaw_after)
