@@ -380,8 +380,9 @@ def describe_generators() -> str:
     lines = []
     for name, fn in GENERATORS.items():
         ps = ", ".join(f"{k}={v!r}" for k, v in _params_of(fn).items())
-        doc = (fn.__doc__ or "").strip().split(".")[0].replace("\n", " ")
-        lines.append(f"{name}: {doc}.\n    params: {ps}")
+        doc = " ".join((fn.__doc__ or "").split())
+        first = doc.split(". ")[0].rstrip(".")  # first sentence ("3.1 m" does not end one)
+        lines.append(f"{name}: {first}.\n    params: {ps}")
     return "\n".join(lines)
 
 

@@ -1,0 +1,207 @@
+"""Terrain generators: determinism, geometry of each terrain, the rock testbed spec, sensor artifacts."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+import vertiplan as vp
+from vertiplan.terrain import GENERATORS, add_sensor_artifacts, generate
+
+ALL = sorted(GENERATORS)
+
+
+def test_registry_names() -> None:
+    assert set(GENERATORS) == {"rock_testbed", "flat", "ramp", "step", "side_slope", "boulder_field"}
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_deterministic_floor_and_origin(name: str) -> None:
+    a, b = generate(name, seed=7), generate(name, seed=7)
+    assert isinstance(a, vp.ElevationMap)
+    assert np.array_equal(a.heights, b.heights)
+    assert a.origin == (0.0, 0.0)
+    assert a.heights.dtype == np.float32 and np.isfinite(a.heights).all()
+    assert a.heights.min() == 0.0  # floor at z = 0, nothing below it
+
+
+@pytest.mark.parametrize("name", ["rock_testbed", "boulder_field"])
+def test_seed_changes_random_terrains(name: str) -> None:
+    assert not np.array_equal(generate(name, seed=1).heights, generate(name, seed=2).heights)
+
+
+def _passable(m: vp.ElevationMap, start, goal, max_h: float = 0.1, half_width: float = 0.15) -> bool:
+    """Is there a path for a disc of radius ``half_width`` over cells no higher than ``max_h``?"""
+    occ = m.heights > max_h
+    r = int(round(half_width / m.resolution))
+    yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
+    occ = ndimage.binary_dilation(occ, structure=(xx**2 + yy**2) <= r * r)
+    lab, _ = ndimage.label(~occ)
+
+    def cell(p):
+        return int(p[0] / m.resolution), int(p[1] / m.resolution)
+
+    a, b = lab[cell(start)], lab[cell(goal)]
+    return bool(a != 0 and a == b)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_rock_testbed_spec(seed: int) -> None:
+    m = generate("rock_testbed", seed=seed)
+    assert m.shape == (310, 130) and m.resolution == 0.01
+    assert m.size == pytest.approx((3.1, 1.3))
+    h = m.heights
+    assert h.max() <= 0.6 + 1e-6
+    assert h.max() >= 0.25  # real rocks, not pebbles
+    x = (np.arange(m.shape[0]) + 0.5) * m.resolution
+    y = (np.arange(m.shape[1]) + 0.5) * m.resolution
+    # flat start zone x < 0.45 and goal zone x > 2.65 (the robot is placed there)
+    assert np.all(h[x < 0.45] == 0.0) and np.all(h[x > 2.65] == 0.0)
+    # the straight drive along y = 0.65 meets rocks that stop a 0.06 m-wheel robot
+    on_line = h[(x > 0.3) & (x < 2.8)][:, np.argmin(np.abs(y - 0.65))]
+    assert on_line.max() >= 0.15
+    # dense: a good share of the rock bed is covered by rocks
+    bed = h[(x > 0.45) & (x < 2.65)]
+    assert (bed > 0.03).mean() > 0.3
+    # ... and a careful path exists from start to goal
+    assert _passable(m, (0.3, 0.65), (2.8, 0.65))
+    # rounded rocks: no cliff steeper than the domes' flanks allow (no vertical walls between cells)
+    assert np.abs(np.diff(h, axis=0)).max() < 0.06 and np.abs(np.diff(h, axis=1)).max() < 0.06
+
+
+def test_rock_testbed_params() -> None:
+    low = generate("rock_testbed", seed=0, max_height=0.2)
+    assert 0.1 < low.heights.max() <= 0.2 + 1e-6
+    sparse = generate("rock_testbed", seed=0, density=3.0)
+    dense = generate("rock_testbed", seed=0, density=40.0)
+    assert (sparse.heights > 0.03).mean() < (dense.heights > 0.03).mean()
+    small = generate("rock_testbed", seed=0, length=2.0, width=1.0, resolution=0.02)
+    assert small.shape == (100, 50)
+
+
+def test_flat() -> None:
+    m = generate("flat", length=2.0, width=1.0, resolution=0.05)
+    assert m.shape == (40, 20) and not m.heights.any()
+
+
+def test_ramp_slope_is_analytic() -> None:
+    m = generate("ramp", slope_deg=20.0, run_in=1.0, length=4.0, width=1.0, resolution=0.02)
+    x = (np.arange(m.shape[0]) + 0.5) * 0.02
+    expect = math.tan(math.radians(20.0)) * np.clip(x - 1.0, 0, None)
+    np.testing.assert_allclose(m.heights[:, 0], expect, atol=1e-5)
+    assert np.all(m.heights == m.heights[:, :1])  # constant across y
+    top = generate("ramp", slope_deg=10.0, run_in=0.5, ramp_length=1.0, length=3.0)
+    assert top.heights.max() == pytest.approx(math.tan(math.radians(10.0)) * 1.0, abs=1e-5)
+    down = generate("ramp", slope_deg=-15.0)
+    assert down.heights.min() == 0.0 and down.heights[0, 0] > down.heights[-1, 0]
+
+
+def test_step_height_and_position() -> None:
+    m = generate("step", height=0.12, step_x=1.5, length=3.0, width=1.0, resolution=0.01)
+    x = (np.arange(m.shape[0]) + 0.5) * 0.01
+    assert np.all(m.heights[x < 1.5] == 0.0)
+    np.testing.assert_allclose(m.heights[x >= 1.5], 0.12, atol=1e-7)
+
+
+def test_side_slope_angle_grows_with_x() -> None:
+    m = generate("side_slope", max_deg=40.0, run_in=1.0, length=6.0, width=2.0, resolution=0.02)
+    h = m.heights
+    slope_y = np.degrees(np.arctan(np.diff(h, axis=1).mean(axis=1) / m.resolution))
+    x = (np.arange(m.shape[0]) + 0.5) * m.resolution
+    assert np.all(slope_y[x < 1.0] == 0.0)
+    assert np.all(np.diff(slope_y) >= -1e-4)  # grows monotonically along x
+    assert slope_y[-1] == pytest.approx(40.0 * (x[-1] - 1.0) / 5.0, abs=0.1)
+    assert np.all(h[:, 0] <= h[:, -1])
+
+
+def test_boulder_field() -> None:
+    m = generate("boulder_field", seed=3)
+    assert m.shape == (500, 500) and m.resolution == 0.02
+    assert 0.2 < m.heights.max() <= 0.5 + 1e-6
+    lab, n = ndimage.label(m.heights > 0.02)
+    assert n >= 10  # scattered, several separate boulders
+    c = m.shape[0] // 2
+    assert m.heights[c - 10 : c + 10, c - 10 : c + 10].max() == 0.0  # clear start spot in the middle
+
+
+@pytest.mark.parametrize(
+    "name,params,match",
+    [
+        ("nope", {}, r"unknown terrain generator 'nope'.*boulder_field.*rock_testbed"),
+        ("step", {"height": -0.1}, "height must be a finite number >= 0"),
+        ("rock_testbed", {"max_height": -1.0}, "max_height"),
+        ("rock_testbed", {"bogus": 1}, r"unknown parameter\(s\) \['bogus'\].*density"),
+        ("flat", {"resolution": 0.0}, "resolution"),
+        ("flat", {"length": float("nan")}, "length"),
+        ("flat", {"length": 1000.0, "width": 1000.0, "resolution": 0.01}, "cell limit"),
+        ("ramp", {"slope_deg": 95.0}, "slope_deg"),
+        ("step", {"step_x": 9.0}, "step_x"),
+        ("side_slope", {"max_deg": -5.0}, "max_deg"),
+        ("boulder_field", {"min_height": 0.9, "max_height": 0.5}, "min_height"),
+        ("rock_testbed", {"length": 0.8}, "start_zone"),
+    ],
+)
+def test_bad_params(name: str, params: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        generate(name, seed=0, **params)
+
+
+def test_bad_seed() -> None:
+    with pytest.raises(ValueError, match="seed"):
+        generate("flat", seed=-1)
+
+
+# --------------------------------------------------------------------------------------------- artifacts
+
+
+def test_sensor_artifacts_fraction_noise_and_determinism() -> None:
+    m = generate("rock_testbed", seed=1)
+    a = add_sensor_artifacts(m, seed=5, hole_fraction=0.08, noise_std=0.01)
+    b = add_sensor_artifacts(m, seed=5, hole_fraction=0.08, noise_std=0.01)
+    c = add_sensor_artifacts(m, seed=6, hole_fraction=0.08, noise_std=0.01)
+    assert np.array_equal(a.heights, b.heights, equal_nan=True)
+    assert not np.array_equal(a.heights, c.heights, equal_nan=True)
+    assert a.unknown_fraction == pytest.approx(0.08, abs=0.002)
+    known = ~np.isnan(a.heights)
+    resid = a.heights[known] - m.heights[known]
+    assert resid.std() == pytest.approx(0.01, rel=0.05) and abs(resid.mean()) < 1e-3
+    assert a.resolution == m.resolution and a.origin == m.origin and a.shape == m.shape
+    clean = add_sensor_artifacts(m, seed=0, hole_fraction=0.0, noise_std=0.0)
+    assert np.array_equal(clean.heights, m.heights)
+
+
+def test_shadow_behind_tall_rock() -> None:
+    """Occlusion shadows fall on the far side of a tall rock, as seen from the low-x edge."""
+    h = np.zeros((200, 100), dtype=np.float32)
+    xx, yy = np.meshgrid(np.arange(200), np.arange(100), indexing="ij")
+    h[(xx - 60) ** 2 + (yy - 50) ** 2 <= 10**2] = 0.5  # a 0.5 m column, radius 0.1 m, at x = 0.6
+    m = vp.ElevationMap(h, resolution=0.01)
+    a = add_sensor_artifacts(m, seed=0, hole_fraction=0.1, noise_std=0.0, shadow_share=1.0, sensor_height=0.3)
+    nan = np.isnan(a.heights)
+    assert nan[75:90, 48:52].all()  # right behind the column
+    assert nan.mean() == pytest.approx(0.1, abs=0.002)
+    # with blobs only, that spot is a hole no more often than anywhere else (~10%, over seeds)
+    spot = [
+        np.isnan(add_sensor_artifacts(m, seed=s, hole_fraction=0.1, noise_std=0.0, shadow_share=0.0).heights)[
+            75:90, 48:52
+        ].mean()
+        for s in range(10)
+    ]
+    assert np.mean(spot) < 0.3
+
+
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        ({"hole_fraction": 1.0}, "hole_fraction"),
+        ({"hole_fraction": -0.1}, "hole_fraction"),
+        ({"noise_std": -1.0}, "noise_std"),
+        ({"shadow_share": 2.0}, "shadow_share"),
+    ],
+)
+def test_sensor_artifacts_validation(kw: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        add_sensor_artifacts(generate("flat"), seed=0, **kw)
