@@ -296,6 +296,7 @@ class MPPIPlanner:
         self.device = self.mppi.device
         self.return_rollouts = bool(return_rollouts)
         self.n_rollouts = int(n_rollouts)
+        self.name = f"{getattr(dynamics, 'name', 'custom')}-mppi"
         self.map: ElevationMap | None = None
         if map is not None:
             self.set_map(map)
@@ -310,8 +311,10 @@ class MPPIPlanner:
         self.map = m
         self._grid = MapGrid.from_map(m, device=self.device)
 
-    def reset(self) -> None:
-        """Start a new episode: forget the warm start, re-seed."""
+    def reset(self, seed: int | None = None) -> None:
+        """Start a new episode: forget the warm start, re-seed (with ``seed`` if given)."""
+        if seed is not None:
+            self.mppi.seed = int(seed)
         self.mppi.reset()
 
     def _rollout(self, state: State, actions: Tensor) -> Tensor:

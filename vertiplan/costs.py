@@ -231,10 +231,10 @@ class HighCentreCost(CostTerm):
     """Terrain under the chassis too high relative to the wheel contact points (from the map).
 
     For each pose, the wheel contacts (+-wheelbase/2, +-track/2) span a bilinear ground surface; the
-    gap = terrain height - that surface is probed at a 3 x 3 grid under the chassis (between the
-    axles, inside the tyres). x = max(0, gap - soft * clearance) / ((1 - soft) * clearance), where
-    clearance = robot.ground_clearance; raw = mean over the horizon of x^2 (capped). Reaches 1 when
-    the chassis touches the terrain. Dimensionless."""
+    gap = terrain height - that surface is probed at 5 points under the chassis (3 on the centre line
+    between the axles, 2 across the middle inside the tyres).
+    x = max(0, gap - soft * clearance) / ((1 - soft) * clearance), clearance = robot.ground_clearance;
+    raw = mean over the horizon of x^2 (capped); 1 when the chassis touches the terrain. Dimensionless."""
 
     name = "high_centre"
 
@@ -251,10 +251,8 @@ class HighCentreCost(CostTerm):
         py = hy - r.wheel_width
         f32 = dict(dtype=poses.dtype, device=poses.device)
         wheels = torch.tensor([[hx, hy], [hx, -hy], [-hx, hy], [-hx, -hy]], **f32)
-        gx, gy = torch.meshgrid(
-            torch.tensor([-px, 0.0, px], **f32), torch.tensor([-py, 0.0, py], **f32), indexing="ij"
-        )
-        probes = torch.stack([gx.reshape(-1), gy.reshape(-1)], -1)
+        # the centre line (a narrow rock between the tyre tracks) and across the middle
+        probes = torch.tensor([[-px, 0.0], [0.0, 0.0], [px, 0.0], [0.0, py], [0.0, -py]], **f32)
         h = _height(ctx, _body_points(poses, torch.cat([wheels, probes], 0)))
         hfl, hfr, hrl, hrr = h[..., 0:1], h[..., 1:2], h[..., 2:3], h[..., 3:4]
         u = (probes[:, 0] + hx) / (2 * hx)  # 0 at the rear axle, 1 at the front
@@ -270,7 +268,7 @@ class SteepFaceCost(CostTerm):
     """Climbing faces too steep: terrain rising ahead of the leading wheels faster than the robot climbs.
 
     For each pose the leading wheels (front when throttle >= 0, rear when reversing) probe the terrain
-    at 0.5, 1 and 2 wheel radii ahead along the heading; slope = max rise / distance. x =
+    at 1 and 2 wheel radii ahead along the heading; slope = max rise / distance. x =
     max(0, slope - tan(soft)) / (tan(hard) - tan(soft)); raw = mean over moving steps of x^2 (capped),
     so a face at ``hard_deg`` scores 1 per step. Dimensionless."""
 
@@ -286,7 +284,7 @@ class SteepFaceCost(CostTerm):
     def evaluate(self, poses, actions, ctx):
         r = ctx.robot
         hx, hy = r.wheelbase / 2, r.track / 2
-        dists = (0.5 * r.wheel_radius, r.wheel_radius, 2 * r.wheel_radius)
+        dists = (r.wheel_radius, 2 * r.wheel_radius)
         forward = (actions[..., 0] >= 0).to(poses.dtype)  # (K, H)
         f32 = dict(dtype=poses.dtype, device=poses.device)
         # contact points then probes, for the front pair (+x) and the rear pair (-x)
