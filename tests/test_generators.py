@@ -205,3 +205,71 @@ def test_shadow_behind_tall_rock() -> None:
 def test_sensor_artifacts_validation(kw: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         add_sensor_artifacts(generate("flat"), seed=0, **kw)
+
+
+# --------------------------------------------------------------------------------------------- in MuJoCo
+
+
+def _careful_path(m: vp.ElevationMap, start, goal, max_h: float = 0.06, cell: float = 0.02) -> np.ndarray:
+    """Shortest path over cells no higher than ``max_h`` that keeps clear of rocks and map edges
+    (Dijkstra on a coarse grid), smoothed: (N, 2) xy."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    f = int(round(cell / m.resolution))
+    nx, ny = m.shape[0] // f, m.shape[1] // f
+    h = m.heights[: nx * f, : ny * f].reshape(nx, f, ny, f).max(axis=(1, 3))
+    clear = ndimage.distance_transform_edt(np.pad(h <= max_h, 1))[1:-1, 1:-1] * cell
+    cost = (1.0 + 20.0 * np.clip(0.3 - clear, 0, None) / 0.3 + 100.0 * (clear < 0.12)).reshape(-1)
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    src, dst, w = [], [], []
+    for dx, dy in [(1, 0), (0, 1), (1, 1), (1, -1)]:
+        a = idx[max(0, -dx) : nx - max(0, dx), max(0, -dy) : ny - max(0, dy)].reshape(-1)
+        b = idx[max(0, -dx) + dx : nx - max(0, dx) + dx, max(0, -dy) + dy : ny - max(0, dy) + dy].reshape(-1)
+        wab = 0.5 * (cost[a] + cost[b]) * math.hypot(dx, dy)
+        src += [a, b]
+        dst += [b, a]
+        w += [wab, wab]
+    graph = csr_matrix((np.concatenate(w), (np.concatenate(src), np.concatenate(dst))), shape=(nx * ny,) * 2)
+    s, g = idx[int(start[0] / cell), int(start[1] / cell)], idx[int(goal[0] / cell), int(goal[1] / cell)]
+    _, pred = dijkstra(graph, indices=s, return_predecessors=True)
+    path = [g]
+    while path[-1] != s:
+        path.append(pred[path[-1]])
+    xy = (np.array([[i // ny, i % ny] for i in path[::-1]]) + 0.5) * cell
+    return ndimage.uniform_filter1d(xy, 15, axis=0, mode="nearest")
+
+
+def _drive(m: vp.ElevationMap, path: np.ndarray | None, max_steps: int = 200):
+    """Pure pursuit along ``path`` (or straight ahead when None) in the MuJoCo simulator."""
+    from vertiplan.sim import Simulator
+
+    sim = Simulator(m, seed=0)
+    state = sim.reset((0.3, 0.65, 0.0))
+    goal = vp.Goal(2.8, 0.65)
+    tilt = 0.0
+    for _ in range(max_steps):
+        steer = 0.0
+        if path is not None:
+            p = state.pose
+            d = np.hypot(path[:, 0] - p[0], path[:, 1] - p[1])
+            j = int(np.argmin(d))
+            while j < len(path) - 1 and d[j] < 0.3:
+                j += 1
+            alpha = math.remainder(math.atan2(path[j, 1] - p[1], path[j, 0] - p[0]) - p[5], 2 * math.pi)
+            steer = float(np.clip(math.atan2(2 * 0.32 * math.sin(alpha), 0.3) / 0.6, -1, 1))
+        state = sim.step(np.array([0.35 if path is not None else 0.6, steer]))
+        tilt = max(tilt, abs(state.pose[3]), abs(state.pose[4]))
+        if sim.failure or goal.reached(state.pose):
+            break
+    return goal.reached(state.pose), sim.failure, math.degrees(tilt)
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_rock_testbed_in_simulator(seed: int) -> None:
+    """In MuJoCo, the straight drive along y = 0.65 fails on the rocks, a careful path reaches the goal."""
+    m = generate("rock_testbed", seed=seed)
+    reached, failure, _ = _drive(m, None)
+    assert not reached and failure in ("rollover", "stuck")
+    reached, failure, tilt = _drive(m, _careful_path(m, (0.3, 0.65), (2.8, 0.65)))
+    assert reached and failure is None and tilt < 30.0

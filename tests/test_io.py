@@ -367,3 +367,11 @@ def test_lazy_top_level_exports(tmp_path: Path) -> None:
     m = _map()
     vp.save_map(m, tmp_path / "m.mcap")
     _same(m, vp.load_map(tmp_path / "m.mcap"))
+
+
+def test_ros1_definitions_match_grid_map_md5() -> None:
+    """The registered .msg text hashes to the md5sums of the real grid_map_msgs package (ROS 1), so our
+    bags are readable by ROS tools and real bags pass rosbags' hash check against our types."""
+    store = gridmap_typestore(1)
+    assert store.generate_msgdef(GRIDMAP_TYPE)[1] == "95681e052b1f73bf87b7eb984382b401"
+    assert store.generate_msgdef("grid_map_msgs/msg/GridMapInfo")[1] == "43ee5430e1c253682111cb6bedac0ef9"
