@@ -51,3 +51,46 @@ class ToyModel(nn.Module):
         pred = self(batch["deltas"], batch["actions"])
         loss = torch.mean((pred.float() - batch["target_delta"]) ** 2)
         return loss, {"mse": float(loss.detach())}
+
+
+class SyntheticFullWindows(Dataset):
+    """``n`` deterministic samples with every WindowDataset key (shapes as in CONTRACT.md); the
+    target delta depends on the action and on the patch, so models have something to learn."""
+
+    def __init__(self, n: int = 96, seed: int = 0) -> None:
+        g = torch.Generator().manual_seed(seed)
+        base = torch.randn(n, 21, 1, 1, generator=g) * 0.3
+        ramp = torch.linspace(-1, 1, 40)
+        self.patches_all = (base * ramp[None, None, :, None]).clamp(-1, 1).expand(n, 21, 40, 40).contiguous()
+        self.actions = torch.rand(n, 20, 2, generator=g) * 2 - 1
+        self.deltas = torch.randn(n, 20, 6, generator=g) * 0.02
+        self.poses = torch.cumsum(self.deltas, 1)
+        slope = base[:, 19, 0, 0]
+        self.target_delta = torch.stack(
+            [
+                0.1 * self.actions[:, -1, 0],
+                0.01 * self.actions[:, -1, 1],
+                0.05 * slope,
+                0.0 * slope,
+                0.1 * slope,
+                0.05 * self.actions[:, -1, 1],
+            ],
+            -1,
+        )
+        self.goal = torch.randn(n, 2, generator=g)
+
+    def __len__(self) -> int:
+        return self.actions.shape[0]
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {
+            "patches": self.patches_all[i, :20],
+            "next_patch": self.patches_all[i, 20],
+            "poses": self.poses[i],
+            "deltas": self.deltas[i],
+            "actions": self.actions[i],
+            "target_delta": self.target_delta[i],
+            "next_pose": self.poses[i, -1] + self.target_delta[i],
+            "goal": self.goal[i],
+            "target_action": self.actions[i, -1],
+        }

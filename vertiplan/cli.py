@@ -10,6 +10,7 @@ import sys
 # subcommand -> module that provides add_parser(subparsers) and run(args) -> int
 COMMANDS = {
     "map": "vertiplan.io",
+    "train": "vertiplan.models.train",
 }
 
 
