@@ -115,3 +115,42 @@ class ModelDynamics:
 
     def __repr__(self) -> str:
         return f"{type(self.module).__name__}Dynamics(name={self.name!r}, device={self.device})"
+
+
+def build_baseline(arch: Mapping[str, Any], stats: Mapping[str, Any] | None = None) -> nn.Module:
+    """Rebuild an E2E / TAL / WM-VCT module from its ``arch()`` dict (a checkpoint's ``config["arch"]``);
+    ``stats`` (``delta_scale``), when given, override the normalisation stored in ``arch``."""
+    from vertiplan.models.e2e import E2E, E2EConfig
+    from vertiplan.models.tal import TAL, TALConfig
+    from vertiplan.models.wmvct import WMVCT, WMVCTConfig
+
+    kinds = {"e2e": (E2E, E2EConfig), "tal": (TAL, TALConfig), "wmvct": (WMVCT, WMVCTConfig)}
+    if not isinstance(arch, Mapping) or arch.get("kind") not in kinds or "config" not in arch:
+        raise ValueError(f"arch must be a dict with kind in {sorted(kinds)} and a 'config', got {arch!r}")
+    cls, cfg_cls = kinds[arch["kind"]]
+    cfg = dict(arch["config"])
+    if stats is not None and "delta_scale" in stats:
+        cfg["delta_scale"] = delta_scale_from(stats)
+    return cls(cfg_cls.from_dict(cfg))
+
+
+def load_baseline(path_stem: Any, device: Any = "cpu", kind: str | None = None) -> nn.Module:
+    """Load an E2E / TAL / WM-VCT checkpoint (``<stem>.safetensors`` + ``<stem>.json``) written by
+    ``vertiplan.models.checkpoint.save_checkpoint``; ``kind`` (optional) must match ``arch.kind``."""
+    from vertiplan.models.checkpoint import load_checkpoint
+
+    expect = {"arch": {"kind": kind}} if kind else None
+    module = load_checkpoint(
+        path_stem, lambda c: build_baseline(c["arch"], c.get("stats")), expect=expect, device=device
+    )
+    return module.eval()
+
+
+def load_default_dynamics(stem: Any, device: Any = "cpu", **kwargs: Any) -> ModelDynamics:
+    """``vertiplan.models.load_default`` builder for the shipped "e2e", "tal" and "wmvct" weights:
+    the checkpoint at ``stem`` (whose file name is the kind) as a Dynamics on ``device``."""
+    if kwargs:
+        raise ValueError(f"unexpected options for a baseline default: {sorted(kwargs)}")
+    from pathlib import Path
+
+    return load_baseline(stem, "cpu", kind=Path(stem).name).dynamics(device)

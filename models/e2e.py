@@ -92,6 +92,13 @@ class E2E(nn.Module):
         self.head = mlp([n_in, *config.hidden, TASKS[config.task]], dropout=config.dropout)
         self.register_buffer("delta_scale", torch.tensor(config.delta_scale, dtype=torch.float32))
 
+    def arch(self) -> dict[str, Any]:
+        """Architecture dict for checkpoints (rebuilt by ``baselines_common.build_baseline``)."""
+        return {"kind": "e2e", "config": self.config.to_dict()}
+
+    def stats(self) -> dict[str, list[float]]:
+        return {"delta_scale": [float(v) for v in self.delta_scale]}
+
     @classmethod
     def from_stats(cls, stats: Mapping[str, Any] | None, **overrides: Any) -> E2E:
         """Build with the dataset's normalisation ``stats`` (``delta_scale``) and config overrides."""
@@ -175,8 +182,3 @@ class E2E(nn.Module):
             out[:, h] = pose
             a_prev = a_t
         return out
-
-
-def build_e2e(config: Mapping[str, Any]) -> E2E:
-    """Builder for ``load_checkpoint``: an :class:`E2E` from its JSON config dict."""
-    return E2E(E2EConfig.from_dict(config))

@@ -120,6 +120,13 @@ class TAL(nn.Module):
         self.attitude_head = mlp([n, *cfg.head_hidden, 2])
         self.register_buffer("delta_scale", torch.tensor(cfg.delta_scale, dtype=torch.float32))
 
+    def arch(self) -> dict[str, Any]:
+        """Architecture dict for checkpoints (rebuilt by ``baselines_common.build_baseline``)."""
+        return {"kind": "tal", "config": self.config.to_dict()}
+
+    def stats(self) -> dict[str, list[float]]:
+        return {"delta_scale": [float(v) for v in self.delta_scale]}
+
     @classmethod
     def from_stats(cls, stats: Mapping[str, Any] | None, **overrides: Any) -> TAL:
         return cls(TALConfig(**{**overrides, "delta_scale": delta_scale_from(stats)}))
@@ -202,8 +209,3 @@ class TALWindows(torch.utils.data.Dataset):
         window, offset = tal_inputs(self.map_of(index), pose, self.config)
         sample["tal_window"], sample["tal_offset"] = window, offset
         return sample
-
-
-def build_tal(config: Mapping[str, Any]) -> TAL:
-    """Builder for ``load_checkpoint``: a :class:`TAL` from its JSON config dict."""
-    return TAL(TALConfig.from_dict(config))

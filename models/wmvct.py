@@ -74,6 +74,13 @@ class WMVCT(nn.Module):
         self.net = mlp([2 * side * side, *cfg.hidden, 3], dropout=cfg.dropout)
         self.register_buffer("delta_scale", torch.tensor(cfg.delta_scale, dtype=torch.float32))
 
+    def arch(self) -> dict[str, Any]:
+        """Architecture dict for checkpoints (rebuilt by ``baselines_common.build_baseline``)."""
+        return {"kind": "wmvct", "config": self.config.to_dict()}
+
+    def stats(self) -> dict[str, list[float]]:
+        return {"delta_scale": [float(v) for v in self.delta_scale]}
+
     @classmethod
     def from_stats(cls, stats: Mapping[str, Any] | None, **overrides: Any) -> WMVCT:
         return cls(WMVCTConfig(**{**overrides, "delta_scale": delta_scale_from(stats)}))
@@ -124,8 +131,3 @@ class WMVCT(nn.Module):
             cur = torch.stack([xy[:, h, 0], xy[:, h, 1], z, pred[:, 1], pred[:, 2], yaw[:, h]], -1)
             out[:, h] = cur
         return out
-
-
-def build_wmvct(config: Mapping[str, Any]) -> WMVCT:
-    """Builder for ``load_checkpoint``: a :class:`WMVCT` from its JSON config dict."""
-    return WMVCT(WMVCTConfig.from_dict(config))
