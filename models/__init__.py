@@ -16,6 +16,9 @@ WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 # stem = WEIGHTS_DIR / name and returns a Dynamics. Each model owner adds ONE line here.
 DEFAULTS: dict[str, str] = {
     "verticoder": "vertiplan.models.verticoder_dynamics:load_default",
+    "e2e": "vertiplan.models.baselines_common:load_default_dynamics",
+    "tal": "vertiplan.models.baselines_common:load_default_dynamics",
+    "wmvct": "vertiplan.models.baselines_common:load_default_dynamics",
 }
 
 
