@@ -11,6 +11,7 @@ import sys
 COMMANDS = {
     "map": "vertiplan.io",
     "train": "vertiplan.models.train",
+    "collect": "vertiplan.data.collect",
 }
 
 
