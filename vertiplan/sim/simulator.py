@@ -33,6 +33,11 @@ FALL_DEPTH = 0.5
 """Chassis this far (m) below the terrain under it counts as off_map (it fell through or off)."""
 SETTLE_TIME = 0.8
 """Seconds of zero-command physics after placing the robot in ``reset``."""
+SETTLE_MAX = 2.0
+"""Longest settling (s): settling continues past ``SETTLE_TIME`` while the chassis still moves faster
+than ``SETTLED_SPEED`` m/s or ``SETTLED_RATE`` rad/s."""
+SETTLED_SPEED = 0.02
+SETTLED_RATE = 0.1
 DROP_CLEARANCE = 0.02
 """Gap (m) between the highest terrain under the footprint and the tyres when the robot is placed."""
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -205,6 +210,10 @@ class Simulator:
         # free joint: linear velocity is world-frame, angular velocity is body-frame.
         return np.concatenate([qvel[:3], R @ qvel[3:6]])
 
+    def _is_settled(self) -> bool:
+        v = self.data.qvel[:6]
+        return bool(np.linalg.norm(v[:3]) < SETTLED_SPEED and np.linalg.norm(v[3:6]) < SETTLED_RATE)
+
     def on_map(self, xy: np.ndarray, margin: float = 0.0) -> bool:
         x0, x1, y0, y1 = self.map.bounds
         return bool(x0 + margin <= xy[0] <= x1 - margin and y0 + margin <= xy[1] <= y1 - margin)
@@ -233,8 +242,11 @@ class Simulator:
         """Place the robot at (x, y, yaw), let it settle with zero commands, return the at-rest State.
 
         The robot is dropped from ``DROP_CLEARANCE`` above the highest terrain under its footprint
-        and simulated for ``SETTLE_TIME`` s with braked wheels; time is then reset to 0. Raises
-        ValueError if (x, y) is not on the map (with a margin of half the robot's length).
+        and simulated with braked wheels (zero commands) for ``SETTLE_TIME`` s, or longer (up to
+        ``SETTLE_MAX`` s) while it still moves; time is then reset to 0. On rough ground the settled
+        pose can differ from the requested one (it slid off a rock), and a spot too steep to stand on
+        can already end the episode: check ``sim.failure`` after ``reset``. Raises ValueError if
+        (x, y) is not on the map or closer to its edge than half the robot's length.
         """
         try:
             p = np.asarray(pose, dtype=np.float64).reshape(-1)
@@ -273,6 +285,11 @@ class Simulator:
         self.data.ctrl[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
         mujoco.mj_step(self.model, self.data, nstep=int(round(SETTLE_TIME / self.physics_dt)))
+        # Dropped onto a rock it may still be sliding or tipping: settle longer, up to SETTLE_MAX.
+        extra = 0.0
+        while extra < SETTLE_MAX - SETTLE_TIME - 1e-9 and not self._is_settled():
+            mujoco.mj_step(self.model, self.data, nstep=self.substeps)
+            extra += DT
         self.data.time = 0.0
 
         self.failure = None
