@@ -30,21 +30,28 @@ PATCH_SHAPE = (40, 40)
 CLIP = 0.5
 """Relative heights are clipped to +-CLIP metres, then divided by CLIP."""
 
-# Poses per grid_sample call: keeps the (chunk, 40, 40, 2) sampling grid and the output in cache
-# instead of streaming ~400 MB through memory for 1024 x 20 poses at once.
-_CHUNK = 2048
+# Poses per grid_sample call on the CPU: keeps the (chunk, 40, 40, 2) sampling grid (6.5 MB) and the
+# chunk's output in cache and reuses the allocations, instead of page-faulting and streaming ~400 MB
+# per call for 1024 x 20 poses. Measured on this 2-core CPU: 512 beat 1024, 2048 and one chunk
+# (CPU time ~170 vs 180 / 250 / 320 ms). CUDA runs in one chunk.
+_CHUNK = 512
 
 
 @lru_cache(maxsize=32)
 def _body_offsets(
     length: float, width: float, shape: tuple[int, int], device: torch.device, dtype: torch.dtype
-) -> tuple[Tensor, Tensor]:
-    """Body-frame sample coordinates: a (n_i,) along x (rear -> front), b (n_j,) along y (right ->
-    left), at the centres of the n_i x n_j cells that tile the footprint rectangle."""
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Body-frame sample coordinates at the centres of the n_i x n_j cells tiling the footprint.
+
+    Returns a (n_i,) along x (rear -> front), b (n_j,) along y (right -> left), and the homogeneous
+    sample matrix (3, n_i * n_j) = rows (a_i, b_j, 1) in row-major (i, j) order."""
     ni, nj = shape
     a = (torch.arange(ni, dtype=torch.float64) + 0.5) * (length / ni) - 0.5 * length
     b = (torch.arange(nj, dtype=torch.float64) + 0.5) * (width / nj) - 0.5 * width
-    return a.to(device=device, dtype=dtype), b.to(device=device, dtype=dtype)
+    base = torch.stack(
+        [a[:, None].expand(ni, nj).reshape(-1), b[None, :].expand(ni, nj).reshape(-1), torch.ones(ni * nj)]
+    )
+    return a.to(device=device, dtype=dtype), b.to(device=device, dtype=dtype), base.to(device, torch.float32)
 
 
 def _check_params(length: float, width: float, shape: Any) -> tuple[float, float, tuple[int, int]]:
@@ -119,10 +126,14 @@ def extract_patches(
     p = p.reshape(-1, 6)
     n = p.shape[0]
     ni, nj = shape
+    if n == 0:
+        empty = torch.empty((*batch, ni, nj), dtype=torch.float32, device=grid.device)
+        return empty, torch.empty(batch, dtype=torch.bool, device=grid.device)
     out = torch.empty((n, ni, nj), dtype=torch.float32, device=grid.device)
     valid = torch.empty((n,), dtype=torch.bool, device=grid.device)
-    for s in range(0, n, _CHUNK):
-        e = min(n, s + _CHUNK)
+    chunk = _CHUNK if grid.device.type == "cpu" else n
+    for s in range(0, n, chunk):
+        e = min(n, s + chunk)
         _patch_chunk(grid, p[s:e], length, width, shape, out[s:e], valid[s:e])
     return out.reshape(*batch, ni, nj), valid.reshape(batch)
 
@@ -136,41 +147,40 @@ def _patch_chunk(
     out: Tensor,
     valid: Tensor,
 ) -> None:
-    """Fill ``out`` (n, ni, nj) and ``valid`` (n,) for poses ``p`` (n, 6)."""
+    """Write patches (n, ni, nj) into ``out`` and flags (n,) into ``valid`` for poses ``p`` (n, 6)."""
     n = p.shape[0]
-    if n == 0:
-        return
     ni, nj = shape
     nx, ny = grid.shape
     res = grid.resolution
     dt = p.dtype
-    a, b = _body_offsets(length, width, shape, grid.device, dt)
+    a, b, base = _body_offsets(length, width, shape, grid.device, dt)
     c, s = torch.cos(p[:, 5]), torch.sin(p[:, 5])
 
     # grid_sample(align_corners=True) puts normalised -1 / +1 on the first / last cell centre, so the
     # normalised coordinate of world x is kx * (x - x_first_centre) - 1, kx = 2 / (res * (nx - 1)).
-    # Sample (a_i, b_j) of a pose lies at xy + R(yaw) (a_i, b_j); grid_sample wants (W, H) = (iy, ix).
+    # Sample (a_i, b_j) of a pose lies at xy + R(yaw) (a_i, b_j), an affine map of (a, b, 1):
+    # theta (n, 2, 3), rows = normalised (W, H) = (map iy, map ix) coordinates as grid_sample wants.
     kx = 2.0 / (res * (nx - 1))
     ky = 2.0 / (res * (ny - 1))
-    t = torch.stack(
+    theta = torch.stack(
         [
-            ky * (p[:, 1] - (grid.origin[1] + 0.5 * res)) - 1.0,
-            kx * (p[:, 0] - (grid.origin[0] + 0.5 * res)) - 1.0,
+            torch.stack([ky * s, ky * c, ky * (p[:, 1] - (grid.origin[1] + 0.5 * res)) - 1.0], -1),
+            torch.stack([kx * c, -kx * s, kx * (p[:, 0] - (grid.origin[0] + 0.5 * res)) - 1.0], -1),
         ],
-        -1,
-    )  # (n, 2)
-    col_a = torch.stack([ky * s, kx * c], -1)  # d(normalised)/d a
-    col_b = torch.stack([ky * c, -kx * s], -1)  # d(normalised)/d b
-    along = (t[:, None, :] + col_a[:, None, :] * a[None, :, None]).to(torch.float32)  # (n, ni, 2)
-    across = (col_b[:, None, :] * b[None, :, None]).to(torch.float32)  # (n, nj, 2)
-    g = along[:, :, None, :] + across[:, None, :, :]  # (n, ni, nj, 2)
+        -2,
+    ).to(torch.float32)
+    # One small GEMM writes the grid planar (n, 2, ni*nj); grid_sample reads the permuted view
+    # (n, ni, nj, 2) without a copy. This is ~3x cheaper than broadcasting adds into an interleaved
+    # (..., 2) layout on the CPU.
+    g = torch.matmul(theta, base).view(n, 2, ni, nj).permute(0, 2, 3, 1)
 
     # Expanding the single map over the batch costs no copy, and lets the CPU kernel parallelise
     # over poses (it splits work along the batch dimension).
     img = grid.heights[None, None].expand(n, 1, nx, ny)
     h = F.grid_sample(img, g, mode="bilinear", padding_mode="border", align_corners=True)[:, 0]
     z = p[:, 2].to(torch.float32)[:, None, None]
-    torch.clamp(h.sub_(z), -CLIP, CLIP, out=out).mul_(1.0 / CLIP)
+    # The subtraction writes straight into the caller's buffer (no extra copy of the output).
+    torch.sub(h, z, out=out).clamp_(-CLIP, CLIP).mul_(1.0 / CLIP)
 
     # Off-map: the samples' convex hull is the rectangle of the 4 corner samples and the map is an
     # axis-aligned box, so checking those 4 (in the poses' dtype) is exact.
