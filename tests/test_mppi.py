@@ -15,6 +15,15 @@ from vertiplan.costs import INFEASIBLE_COST, CostTerm, RolloverCost
 from vertiplan.terrain.generators import flat
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Small batches on a shared 2-core machine: one torch thread is ~10x faster than two."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 class Integrator:
     """Point mass whose velocity is the action: x_{h+1} = x_h + a_h * dt (a 2D integrator).
     Records every batch of actions it is asked to roll out."""

@@ -1,0 +1,175 @@
+"""Named pipelines: listing, errors, kinematic-mppi driving (open loop and closed loop in MuJoCo),
+obstacle avoidance, and a finite plan from every pipeline on a rock testbed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from vertiplan.models.kinematic import KinematicDynamics
+from vertiplan.planners import list_planners, make_planner
+from vertiplan.planners.pipelines import MPPI_DEFAULTS, PipelineUnavailable
+
+import vertiplan as vp
+from vertiplan.sim.episode import run_episode
+from vertiplan.terrain.generators import flat
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Small batches on a shared 2-core machine: one torch thread is ~10x faster than two."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+NAMES = [
+    "verticoder-mppi",
+    "tal-mppi",
+    "wmvct-mppi",
+    "e2e-mppi",
+    "kinematic-mppi",
+    "oracle-mppi",
+    "pure-pursuit",
+]
+REST_Z = 0.11
+
+
+def _drive(planner, dyn, m, state, goal, steps):
+    """Open loop in the kinematic model's world: apply plan.actions[0] and step ``dyn``."""
+    traj = [state.pose]
+    for _ in range(steps):
+        plan = planner.plan(state, goal)
+        a = torch.as_tensor(plan.actions[:1], dtype=torch.float32)[None]
+        pose = dyn.rollout(state, a, m)[0, 0].double().numpy()
+        state = vp.State(
+            pose=pose,
+            poses=np.concatenate([state.poses[1:], pose[None]]),
+            actions=np.concatenate([state.actions[1:], plan.actions[:1]]),
+            time=state.time + vp.DT,
+        )
+        traj.append(pose)
+        if goal.reached(pose):
+            break
+    return np.array(traj)
+
+
+def test_list_planners_and_unknown_name():
+    listed = list_planners()
+    assert [n for n, _ in listed] == NAMES
+    assert all(isinstance(d, str) and len(d) > 10 for _, d in listed)
+    with pytest.raises(ValueError, match="unknown planner 'nope'.*kinematic-mppi"):
+        make_planner("nope")
+    with pytest.raises(ValueError, match="map must be"):
+        make_planner("kinematic-mppi", map=np.zeros((10, 10)))
+    with pytest.raises(PipelineUnavailable, match="needs sim="):
+        make_planner("oracle-mppi", map=flat())
+    with pytest.raises(ValueError, match="pure-pursuit takes no"):
+        make_planner("pure-pursuit", map=flat(), K=64)
+
+
+def test_mppi_pipelines_share_costs_and_settings():
+    m = flat()
+    dyn = KinematicDynamics()
+    a = make_planner("kinematic-mppi", map=m)
+    b = make_planner("verticoder-mppi", map=m, dynamics=dyn)  # same model: a fair-comparison check
+    for p in (a, b):
+        assert p.mppi.K == MPPI_DEFAULTS["K"] and p.mppi.H == MPPI_DEFAULTS["H"]
+        assert p.mppi.temperature == MPPI_DEFAULTS["temperature"]
+    assert [repr(t) for t in a.costs.terms] == [repr(t) for t in b.costs.terms]
+    st = vp.State.at_rest(np.array([0.5, 1.0, REST_Z, 0, 0, 0]))
+    np.testing.assert_array_equal(a.plan(st, vp.Goal(3, 1)).actions, b.plan(st, vp.Goal(3, 1)).actions)
+    c = make_planner("kinematic-mppi", map=m, K=32, H=7, weights={"goal": 3.0})
+    assert c.mppi.K == 32 and c.mppi.H == 7
+    assert {t.name: t.weight for t in c.costs.terms}["goal"] == 3.0
+
+
+def test_kinematic_mppi_drives_to_a_goal_on_flat_ground():
+    m = flat(4.0, 2.0, 0.02)
+    dyn = KinematicDynamics()
+    pl = make_planner("kinematic-mppi", map=m, seed=0, K=128)
+    goal = vp.Goal(3.0, 1.4)
+    traj = _drive(pl, dyn, m, vp.State.at_rest(np.array([0.5, 1.0, REST_Z, 0, 0, 0])), goal, 60)
+    assert goal.reached(traj[-1])
+    assert len(traj) < 45  # 2.5 m at up to 1 m/s: no dithering
+
+
+def test_kinematic_mppi_avoids_a_tall_block():
+    h = np.zeros((200, 100), np.float32)
+    h[75:100, 30:70] = 0.3  # 0.3 m block, x in [1.5, 2.0], y in [0.6, 1.4], straight in the way
+    m = vp.ElevationMap(h, 0.02)
+    dyn = KinematicDynamics()
+    pl = make_planner("kinematic-mppi", map=m, seed=0, K=128)
+    goal = vp.Goal(3.2, 1.0)
+    traj = _drive(pl, dyn, m, vp.State.at_rest(np.array([0.5, 1.0, REST_Z, 0, 0, 0])), goal, 80)
+    assert goal.reached(traj[-1])
+    assert traj[:, 2].max() < REST_Z + 0.02  # never climbed onto the block
+    on_block = (traj[:, 0] > 1.4) & (traj[:, 0] < 2.1) & (traj[:, 1] > 0.5) & (traj[:, 1] < 1.5)
+    assert not on_block.any()
+
+
+def test_kinematic_mppi_reaches_the_goal_closed_loop_in_the_simulator():
+    m = flat(4.0, 2.0, 0.02)
+    sim = vp.sim.Simulator(m, seed=0)
+    pl = make_planner("kinematic-mppi", map=m, seed=0, K=128)
+    res = run_episode(sim, pl, vp.Goal(3.0, 1.3), max_time=15.0, start=(0.5, 1.0, 0.0))
+    assert res.success and res.reason == "goal"
+    assert res.time < 6.0
+    assert res.mean_abs_roll < 0.05 and res.mean_abs_pitch < 0.05
+
+
+def _check_plan(plan, H):
+    assert plan.actions.shape == (H, 2) and plan.poses.shape == (H, 6)
+    assert np.isfinite(plan.actions).all() and np.isfinite(plan.poses).all() and np.isfinite(plan.cost)
+    assert np.abs(plan.actions).max() <= 1.0
+
+
+def _random_dynamics(name):
+    """Randomly initialised learned models (shape/finiteness checks only, not planning quality)."""
+    torch.manual_seed(0)
+    if name == "verticoder-mppi":
+        from vertiplan.models.heads import FKD
+        from vertiplan.models.verticoder import VertiCoder
+
+        return FKD(VertiCoder()).dynamics(dtype="fp32")
+    if name == "e2e-mppi":
+        from vertiplan.models.e2e import E2E
+
+        return E2E().dynamics()
+    if name == "tal-mppi":
+        from vertiplan.models.tal import TAL
+
+        return TAL().dynamics()
+    from vertiplan.models.wmvct import WMVCT
+
+    return WMVCT().dynamics()
+
+
+ROCK = {}
+
+
+def _rock():
+    if not ROCK:
+        m = vp.terrain.generate("rock_testbed", seed=2)
+        sim = vp.sim.Simulator(m, seed=0)
+        ROCK.update(map=m, sim=sim, state=sim.reset((0.3, 0.65, 0.0)), goal=vp.Goal(2.8, 0.65))
+    return ROCK
+
+
+@pytest.mark.parametrize("name", ["verticoder-mppi", "tal-mppi", "wmvct-mppi", "e2e-mppi"])
+def test_learned_pipelines_plan_finite_with_random_models_on_a_rock_testbed(name):
+    r = _rock()
+    pl = make_planner(name, map=r["map"], seed=0, dynamics=_random_dynamics(name), K=16, H=6)
+    _check_plan(pl.plan(r["state"], r["goal"]), 6)
+
+
+@pytest.mark.parametrize("name", ["kinematic-mppi", "oracle-mppi", "pure-pursuit"])
+def test_non_learned_pipelines_plan_finite_on_a_rock_testbed(name):
+    r = _rock()
+    kw = {"pure-pursuit": {}, "oracle-mppi": dict(sim=r["sim"], K=8, H=5)}.get(name, dict(K=64, H=10))
+    pl = make_planner(name, map=r["map"], seed=0, **kw)
+    plan = pl.plan(r["state"], r["goal"])
+    _check_plan(plan, plan.actions.shape[0])
+    if name != "pure-pursuit":
+        assert plan.actions[0, 0] > 0  # heads towards the goal (ahead, +x)
