@@ -322,6 +322,17 @@ def test_bad_actions_and_poses_raise_value_error():
 
 
 # ----------------------------------------------------------------------------- oracle
+def test_rollout_in_chunks_equals_one_call(monkeypatch):
+    import vertiplan.sim.simulator as simmod
+
+    sim = Simulator(_bumpy_map(), n_threads=1)
+    sim.reset((1.0, 0.8, 0.3))
+    acts = np.stack([np.abs(_random_actions(s, 4)) * [0.7, 1.0] for s in range(5)])
+    whole = sim.rollout(acts)
+    monkeypatch.setattr(simmod, "ROLLOUT_CHUNK_STEPS", 400)  # 2 sequences of 200 steps per call
+    np.testing.assert_array_equal(sim.rollout(acts), whole)
+
+
 def test_rollout_matches_stepping_and_leaves_sim_untouched():
     sim = Simulator(_bumpy_map(), n_threads=2)
     sim.reset((1.0, 0.8, 0.3))

@@ -40,6 +40,8 @@ SETTLED_SPEED = 0.02
 SETTLED_RATE = 0.1
 DROP_CLEARANCE = 0.02
 """Gap (m) between the highest terrain under the footprint and the tyres when the robot is placed."""
+ROLLOUT_CHUNK_STEPS = 200_000
+"""Physics steps (summed over sequences) per ``mujoco.rollout`` call in :meth:`Simulator.rollout`."""
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 """What ``get_physics_state`` saves: everything the integrator needs, incl. ctrl and warm-start."""
 
@@ -378,21 +380,28 @@ class Simulator:
         init = np.empty(mujoco.mj_stateSize(self.model, full_spec))
         mujoco.mj_getState(self.model, scratch, init, full_spec)
         warm = scratch.qacc_warmstart.copy()
-        ctrl = ackermann_controls(a, self.robot)  # (K, H, nu)
-        ctrl = np.repeat(ctrl, self.substeps, axis=1)  # (K, H * substeps, nu)
         nthread = min(self.n_threads, K)
         while len(self._rollout_datas) < nthread:
             self._rollout_datas.append(mujoco.MjData(self.model))
-        states, _ = mj_rollout.rollout(
-            self.model,
-            self._rollout_datas[:nthread],
-            np.tile(init, (K, 1)),
-            np.ascontiguousarray(ctrl),
-            initial_warmstart=np.tile(warm, (K, 1)),
-        )
-        # FULLPHYSICS layout starts with time (1) then qpos; the chassis free joint is qpos[0:7].
-        q = states[:, self.substeps - 1 :: self.substeps, 1:8]  # (K, H, 7) at control-step ends
-        return np.concatenate([q[..., :3], quat_to_euler(q[..., 3:7])], -1)
+        out = np.empty((K, H, 6))
+        # mujoco.rollout returns every physics step's state; chunks over K bound that buffer.
+        chunk = max(nthread, ROLLOUT_CHUNK_STEPS // (H * self.substeps))
+        for k0 in range(0, K, chunk):
+            k1 = min(K, k0 + chunk)
+            ctrl = ackermann_controls(a[k0:k1], self.robot)  # (k, H, nu)
+            ctrl = np.repeat(ctrl, self.substeps, axis=1)  # (k, H * substeps, nu)
+            states, _ = mj_rollout.rollout(
+                self.model,
+                self._rollout_datas[:nthread],
+                np.tile(init, (k1 - k0, 1)),
+                np.ascontiguousarray(ctrl),
+                initial_warmstart=np.tile(warm, (k1 - k0, 1)),
+            )
+            # FULLPHYSICS layout starts with time (1) then qpos; the chassis free joint is qpos[0:7].
+            q = states[:, self.substeps - 1 :: self.substeps, 1:8]  # (k, H, 7) at control-step ends
+            out[k0:k1, :, :3] = q[..., :3]
+            out[k0:k1, :, 3:] = quat_to_euler(q[..., 3:7])
+        return out
 
 
 class OracleDynamics:
