@@ -390,32 +390,32 @@ def describe_generators() -> str:
 # sensor artifacts
 
 
-def _shadow_mask(
-    h: np.ndarray, res: float, sensor: tuple[float, float, float], n_steps: int = 48
+def _min_visible_height(
+    h: np.ndarray, res: float, sensor_xy: tuple[float, float], n_steps: int = 48
 ) -> np.ndarray:
-    """Cells hidden from a point sensor at ``sensor`` (x, y, z), map frame with origin (0, 0): a cell is
-    shadowed when the terrain along the straight ray from the sensor rises above the line of sight."""
+    """For each cell, the lowest sensor height (z, map frame) from which a point sensor at ``sensor_xy``
+    sees it: the terrain along the straight ray must stay below the line of sight. With the ray point
+    p_s = sensor + s (cell - sensor), the cell is seen from height Z iff for every s in (0, 1)
+    ``h(p_s) <= Z + s (h_cell - Z)``, i.e. ``Z >= (h(p_s) - s h_cell) / (1 - s)``. Computed once, so
+    any sensor height is then a single comparison. NaN cells neither occlude nor count."""
     nx, ny = h.shape
-    hf = np.where(np.isnan(h), -np.inf, h)
-    xi = (np.arange(nx) + 0.5) * res
-    yi = (np.arange(ny) + 0.5) * res
-    tx, ty = np.meshgrid(xi, yi, indexing="ij")
-    sx, sy, sz = sensor
-    shadow = np.zeros((nx, ny), dtype=bool)
-    tz = np.where(np.isfinite(hf), hf, 0.0)
-    # march along each ray from the sensor to the cell, excluding both ends (the cell itself and
-    # anything within one cell of it cannot occlude it)
-    dist = np.hypot(tx - sx, ty - sy)
+    # -inf border: ray samples off the map land there and never occlude
+    hp = np.full((nx + 2, ny + 2), -np.inf, dtype=np.float32)
+    hp[1:-1, 1:-1] = np.where(np.isnan(h), -np.inf, h)
+    tz = np.where(np.isnan(h), 0.0, h).astype(np.float32)
+    tx, ty = np.meshgrid((np.arange(nx) + 0.5) * res, (np.arange(ny) + 0.5) * res, indexing="ij")
+    sx, sy = sensor_xy
+    dx, dy = (tx - sx).astype(np.float32), (ty - sy).astype(np.float32)
+    dist = np.hypot(dx, dy)
+    zmin = np.full((nx, ny), -np.inf, dtype=np.float32)
     for s in np.linspace(0.0, 1.0, n_steps + 2)[1:-1]:
-        px, py = sx + s * (tx - sx), sy + s * (ty - sy)
-        ix = np.floor(px / res).astype(np.int64)
-        iy = np.floor(py / res).astype(np.int64)
-        on = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny) & ((1.0 - s) * dist > 1.5 * res)
-        ground = np.full((nx, ny), -np.inf)
-        ground[on] = hf[ix[on], iy[on]]
-        sight = sz + s * (tz - sz)
-        shadow |= ground > sight + 1e-3
-    return shadow
+        ix = np.clip(np.floor((sx + s * dx) / res), -1, nx).astype(np.int64) + 1
+        iy = np.clip(np.floor((sy + s * dy) / res), -1, ny).astype(np.int64) + 1
+        ground = hp[ix, iy]
+        # samples within 1.5 cells of the target cell are the cell's own slope, not an occluder
+        ground[(1.0 - s) * dist <= 1.5 * res] = -np.inf
+        np.maximum(zmin, (ground - np.float32(1e-3) - np.float32(s) * tz) / np.float32(1.0 - s), out=zmin)
+    return zmin
 
 
 def add_sensor_artifacts(
@@ -456,14 +456,18 @@ def add_sensor_artifacts(
     unknown = np.isnan(h)
     target = int(round(hole_fraction * h.size))
 
-    if target > unknown.sum() and shadow_share > 0:
-        budget = shadow_share * (target - unknown.sum())
-        top = float(np.nanmax(h))
-        z = sensor_height
-        for _ in range(12):
-            shadow = _shadow_mask(h, res, (-0.1, ny * res / 2, top + z)) & ~unknown
-            if shadow.sum() <= budget:
+    count = int(unknown.sum())
+    if target > count and shadow_share > 0:
+        budget = shadow_share * (target - count)
+        # sensor in the middle of the low-x edge, just off the map, looking along +x
+        zmin = _min_visible_height(h, res, (-0.1, ny * res / 2))
+        top, z = float(np.nanmax(h)), sensor_height
+        for _ in range(12):  # raise the sensor until the shadows fit their share of the budget
+            shadow = (zmin > top + z) & ~unknown
+            n_shadow = int(shadow.sum())
+            if n_shadow <= budget:
                 unknown |= shadow
+                count += n_shadow
                 break
             z *= 1.6
 
@@ -471,18 +475,18 @@ def add_sensor_artifacts(
     rr = int(math.ceil(r_hi)) + 1
     oy, ox = np.mgrid[-rr : rr + 1, -rr : rr + 1]
     guard = 0
-    while unknown.sum() < target and guard < 100_000:
+    while count < target and guard < 1_000_000:
         guard += 1
         cx, cy = rng.integers(0, nx), rng.integers(0, ny)
         radius = rng.uniform(r_lo, r_hi)
         disc = (ox**2 + (oy * rng.uniform(0.6, 1.0)) ** 2) <= radius**2
         ix, iy = cx + ox[disc], cy + oy[disc]
         keep = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
-        missing = target - int(unknown.sum())
-        cells = np.flatnonzero(~unknown[ix[keep], iy[keep]])
-        if cells.size > missing:  # trim the last blob so the fraction lands on the target
-            cells = cells[:missing]
-        unknown[ix[keep][cells], iy[keep][cells]] = True
+        ix, iy = ix[keep], iy[keep]
+        cells = np.flatnonzero(~unknown[ix, iy])
+        cells = cells[: target - count]  # trim the last blob so the fraction lands on the target
+        unknown[ix[cells], iy[cells]] = True
+        count += cells.size
     if unknown.all():
         raise ValueError("hole_fraction leaves no known cell")
     if noise_std > 0:
