@@ -66,9 +66,9 @@ def _learned_dynamics(model: str, device: str, pipeline: str) -> Any:
         kwargs["device"] = device
     try:
         dyn = load_default(model, **kwargs)
-    except (FileNotFoundError, OSError) as e:
+    except (FileNotFoundError, OSError, ValueError) as e:  # load_default: ValueError when weights are missing
         raise PipelineUnavailable(
-            f"{pipeline}: the shipped weights for {model!r} are missing ({e}); train them or pass dynamics="
+            f"{pipeline}: cannot load the shipped {model!r} model ({e}); or pass dynamics="
         ) from e
     if not kwargs and hasattr(dyn, "to"):
         dyn = dyn.to(device)

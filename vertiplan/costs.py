@@ -128,12 +128,12 @@ class CostTerm:
 
 
 def _body_points(poses: Tensor, offsets: Tensor) -> Tensor:
-    """World xy (K, H, P, 2) of body-frame points ``offsets`` (P, 2) under poses (K, H, 6).
+    """World xy (K, H, P, 2) of body-frame points ``offsets`` (P, 2) or (K, H, P, 2) under poses (K, H, 6).
 
     Rotated by yaw only: the planar footprint is what the map is queried at (roll/pitch tilt moves a
     wheel's ground contact by millimetres at the angles a feasible trajectory has)."""
     c, s = torch.cos(poses[..., 5:6]), torch.sin(poses[..., 5:6])
-    ox, oy = offsets[:, 0], offsets[:, 1]
+    ox, oy = offsets[..., 0], offsets[..., 1]  # (P,) or per pose (K, H, P)
     x = poses[..., 0:1] + c * ox - s * oy
     y = poses[..., 1:2] + s * ox + c * oy
     return torch.stack([x, y], -1)
@@ -285,18 +285,15 @@ class SteepFaceCost(CostTerm):
         r = ctx.robot
         hx, hy = r.wheelbase / 2, r.track / 2
         dists = (r.wheel_radius, 2 * r.wheel_radius)
-        forward = (actions[..., 0] >= 0).to(poses.dtype)  # (K, H)
+        # only the leading pair is probed: front wheels when driving forward, rear when reversing
+        lead = torch.where(actions[..., 0] >= 0, 1.0, -1.0).to(poses.dtype)[..., None]  # (K, H, 1)
         f32 = dict(dtype=poses.dtype, device=poses.device)
-        # contact points then probes, for the front pair (+x) and the rear pair (-x)
-        pts = []
-        for sx in (1.0, -1.0):
-            for sy in (1.0, -1.0):
-                pts.append([sx * hx, sy * hy])
-                pts += [[sx * (hx + d), sy * hy] for d in dists]
-        h = _height(ctx, _body_points(poses, torch.tensor(pts, **f32))).unflatten(-1, (2, 2, 1 + len(dists)))
-        rise = h[..., 1:] - h[..., :1]  # (K, H, end, side, probe)
-        slope = (rise / torch.tensor(dists, **f32)).amax(-1).amax(-1)  # (K, H, end)
-        slope = forward * slope[..., 0] + (1 - forward) * slope[..., 1]
+        ax = torch.tensor([hx, hx + dists[0], hx + dists[1]] * 2, **f32)  # contact, probe, probe per side
+        ay = torch.tensor([hy] * 3 + [-hy] * 3, **f32)
+        offsets = torch.stack([lead * ax, ay.expand_as(lead * ax)], -1)  # (K, H, 6, 2)
+        h = _height(ctx, _body_points(poses, offsets)).unflatten(-1, (2, 3))  # (K, H, side, point)
+        rise = h[..., 1:] - h[..., :1]
+        slope = (rise / torch.tensor(dists, **f32)).amax(-1).amax(-1)  # (K, H)
         moving = (actions[..., 0].abs() > 0.05).to(poses.dtype)
         x = ((slope - self.t_soft) / (self.t_hard - self.t_soft)).clamp(0.0, 30.0)
         return (moving * x * x).mean(-1), None
