@@ -206,6 +206,22 @@ def test_chunked_batches_equal_one_chunk(monkeypatch):
     assert torch.equal(whole, chunked) and torch.equal(vwhole, vchunked)
 
 
+def test_out_buffers_are_filled_and_returned():
+    m = _holey_map(seed=14)
+    poses = torch.as_tensor(_random_poses(m, 30, seed=15)).view(5, 6, 6)
+    want, want_valid = extract_patches(m, poses)
+    buf = (torch.full((5, 6, 40, 40), 7.0), torch.zeros((5, 6), dtype=torch.bool))
+    got, valid = extract_patches(m, poses, out=buf)
+    assert got is buf[0] and valid is buf[1]
+    assert torch.equal(got, want) and torch.equal(valid, want_valid)
+    with pytest.raises(ValueError, match="out patches"):
+        extract_patches(m, poses, out=(torch.zeros(30, 40, 40), buf[1]))
+    with pytest.raises(ValueError, match="out valid"):
+        extract_patches(m, poses, out=(buf[0], torch.zeros((5, 6))))
+    with pytest.raises(ValueError, match="pair"):
+        extract_patches(m, poses, out=buf[0])
+
+
 def test_off_map_patch_is_edge_clamped_and_invalid():
     m = _holey_map(seed=9)
     x0, _, y0, _ = m.bounds

@@ -75,6 +75,7 @@ def extract_patches(
     length: float = PATCH_LENGTH,
     width: float = PATCH_WIDTH,
     shape: tuple[int, int] = PATCH_SHAPE,
+    out: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Heading-aligned height patches under ``poses``, in one batched call.
 
@@ -83,6 +84,8 @@ def extract_patches(
         poses: (..., 6) = (x, y, z, roll, pitch, yaw), metres / radians; tensor or array.
         length: patch extent along the heading, metres. width: across, metres.
         shape: (n_i, n_j) samples along / across.
+        out: optional preallocated (patches, valid) to write into, shaped and placed like the result
+            (float32 / bool, contiguous, on the grid's device); lets a rollout loop reuse its buffers.
 
     Returns:
         patches: (..., n_i, n_j) float32 tensor. ``patches[..., i, j]`` samples body-frame point
@@ -102,7 +105,8 @@ def extract_patches(
     poses go to the grid's device. Arrays run on the CPU (or the MapGrid's device).
 
     Raises:
-        ValueError: poses' last dim is not 6, poses contain NaN/inf, or bad length/width/shape.
+        ValueError: poses' last dim is not 6, poses contain NaN/inf, bad length/width/shape, or an
+            ``out`` of the wrong shape, dtype or device.
     """
     length, width, shape = _check_params(length, width, shape)
     if isinstance(poses, Tensor):
@@ -126,16 +130,34 @@ def extract_patches(
     p = p.reshape(-1, 6)
     n = p.shape[0]
     ni, nj = shape
+    if out is None:
+        res_p = torch.empty((*batch, ni, nj), dtype=torch.float32, device=grid.device)
+        res_v = torch.empty(batch, dtype=torch.bool, device=grid.device)
+    else:
+        res_p, res_v = _check_out(out, (*batch, ni, nj), grid.device)
     if n == 0:
-        empty = torch.empty((*batch, ni, nj), dtype=torch.float32, device=grid.device)
-        return empty, torch.empty(batch, dtype=torch.bool, device=grid.device)
-    out = torch.empty((n, ni, nj), dtype=torch.float32, device=grid.device)
-    valid = torch.empty((n,), dtype=torch.bool, device=grid.device)
+        return res_p, res_v
+    out_p, valid = res_p.view(n, ni, nj), res_v.view(n)
     chunk = _CHUNK if grid.device.type == "cpu" else n
     for s in range(0, n, chunk):
         e = min(n, s + chunk)
-        _patch_chunk(grid, p[s:e], length, width, shape, out[s:e], valid[s:e])
-    return out.reshape(*batch, ni, nj), valid.reshape(batch)
+        _patch_chunk(grid, p[s:e], length, width, shape, out_p[s:e], valid[s:e])
+    return res_p, res_v
+
+
+def _check_out(out: Any, shape: tuple[int, ...], device: torch.device) -> tuple[Tensor, Tensor]:
+    try:
+        op, ov = out
+    except (TypeError, ValueError):
+        raise ValueError("out must be a (patches, valid) pair of tensors") from None
+    checks = (("patches", op, torch.float32, shape), ("valid", ov, torch.bool, shape[:-2]))
+    for name, t, dtype, want in checks:
+        if not isinstance(t, Tensor) or t.dtype != dtype or tuple(t.shape) != tuple(want):
+            got = f"{t.dtype} {tuple(t.shape)}" if isinstance(t, Tensor) else type(t).__name__
+            raise ValueError(f"out {name} must be a {dtype} tensor of shape {tuple(want)}, got {got}")
+        if t.device != device or not t.is_contiguous():
+            raise ValueError(f"out {name} must be contiguous on {device}, got {t.device}")
+    return op, ov
 
 
 def _patch_chunk(
