@@ -118,5 +118,4 @@ def test_console_script(tmp_path: Path) -> None:
         timeout=120,
     )
     assert r.returncode == 0, r.stderr
-    r = subprocess.run([exe, "map", "info", str(out)], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0 and "250 x 100" in r.stdout
+    assert "wrote" in r.stdout and load_map(out).shape == (250, 100)
