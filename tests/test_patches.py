@@ -222,6 +222,14 @@ def test_out_buffers_are_filled_and_returned():
         extract_patches(m, poses, out=buf[0])
 
 
+def test_poses_requiring_grad_are_accepted():
+    m = _holey_map(seed=16)
+    poses = torch.as_tensor(_random_poses(m, 4, seed=17)).requires_grad_(True)
+    got, _ = extract_patches(m, poses)
+    assert not got.requires_grad
+    assert torch.equal(got, extract_patches(m, poses.detach())[0])
+
+
 def test_off_map_patch_is_edge_clamped_and_invalid():
     m = _holey_map(seed=9)
     x0, _, y0, _ = m.bounds

@@ -101,6 +101,9 @@ def extract_patches(
     their nearest-known fill (:class:`MapGrid`); off-map samples take the nearest edge cell's height.
     Such patches still hold finite numbers, but ``valid`` flags them.
 
+    Not differentiable: computed under ``torch.no_grad()`` (poses may require grad; no graph is
+    kept).
+
     Device: a tensor ``poses`` with an ElevationMap runs on the tensor's device; with a MapGrid the
     poses go to the grid's device. Arrays run on the CPU (or the MapGrid's device).
 
@@ -139,9 +142,11 @@ def extract_patches(
         return res_p, res_v
     out_p, valid = res_p.view(n, ni, nj), res_v.view(n)
     chunk = _CHUNK if grid.device.type == "cpu" else n
-    for s in range(0, n, chunk):
-        e = min(n, s + chunk)
-        _patch_chunk(grid, p[s:e], length, width, shape, out_p[s:e], valid[s:e])
+    # Patches are model inputs, not differentiated through (in-place writes into the buffers).
+    with torch.no_grad():
+        for s in range(0, n, chunk):
+            e = min(n, s + chunk)
+            _patch_chunk(grid, p[s:e], length, width, shape, out_p[s:e], valid[s:e])
     return res_p, res_v
 
 
