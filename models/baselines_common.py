@@ -131,6 +131,8 @@ def build_baseline(arch: Mapping[str, Any], stats: Mapping[str, Any] | None = No
     cfg = dict(arch["config"])
     if stats is not None and "delta_scale" in stats:
         cfg["delta_scale"] = delta_scale_from(stats)
+    if stats is not None and "goal_scale" in stats and "goal_scale" in cfg:
+        cfg["goal_scale"] = [float(v) for v in stats["goal_scale"]]
     return cls(cfg_cls.from_dict(cfg))
 
 

@@ -24,10 +24,12 @@ and composes the predicted deltas.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -57,16 +59,18 @@ class E2EConfig:
     hidden: tuple[int, ...] = (512, 256, 512, 64)
     dropout: float = 0.0
     delta_scale: list[float] = field(default_factory=lambda: [1.0] * 6)
-    goal_scale: float = 2.0
-    """BC goals (robot-frame x, y, m) are divided by this (a goal ~2 s ahead at <= 1 m/s)."""
+    goal_scale: list[float] = field(default_factory=lambda: [2.0, 2.0])
+    """BC goals (robot-frame x, y, m) are divided by this (the data's max |goal|, ``stats["goal_scale"]``)."""
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
             raise ValueError(f"E2E task must be one of {sorted(TASKS)}, got {self.task!r}")
         self.hidden = tuple(int(h) for h in self.hidden)
         self.delta_scale = check_delta_scale(self.delta_scale)
-        if not self.goal_scale > 0:
-            raise ValueError(f"goal_scale must be positive, got {self.goal_scale!r}")
+        gs = [float(v) for v in np.asarray(self.goal_scale, dtype=np.float64).reshape(-1)]
+        if len(gs) != 2 or not all(math.isfinite(v) and v > 0 for v in gs):
+            raise ValueError(f"goal_scale must be 2 finite positive numbers, got {self.goal_scale!r}")
+        self.goal_scale = gs
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -91,18 +95,27 @@ class E2E(nn.Module):
         n_in = self.encoder.out_features + 12 + _TASK_EXTRA[config.task]
         self.head = mlp([n_in, *config.hidden, TASKS[config.task]], dropout=config.dropout)
         self.register_buffer("delta_scale", torch.tensor(config.delta_scale, dtype=torch.float32))
+        self.register_buffer("goal_scale", torch.tensor(config.goal_scale, dtype=torch.float32))
 
     def arch(self) -> dict[str, Any]:
         """Architecture dict for checkpoints (rebuilt by ``baselines_common.build_baseline``)."""
         return {"kind": "e2e", "config": self.config.to_dict()}
 
     def stats(self) -> dict[str, list[float]]:
-        return {"delta_scale": [float(v) for v in self.delta_scale]}
+        return {
+            "delta_scale": [float(v) for v in self.delta_scale],
+            "goal_scale": [float(v) for v in self.goal_scale],
+        }
 
     @classmethod
     def from_stats(cls, stats: Mapping[str, Any] | None, **overrides: Any) -> E2E:
         """Build with the dataset's normalisation ``stats`` (``delta_scale``) and config overrides."""
-        return cls(E2EConfig(**{**overrides, "delta_scale": delta_scale_from(stats)}))
+        kw = {**overrides, "delta_scale": delta_scale_from(stats)}
+        if stats is not None and "goal_scale" in stats:
+            g = stats["goal_scale"]
+            g = np.asarray(g.detach().cpu() if isinstance(g, Tensor) else g, dtype=np.float64).reshape(-1)
+            kw["goal_scale"] = [max(float(v), 1e-3) for v in np.broadcast_to(g, (2,))]
+        return cls(E2EConfig(**kw))
 
     @property
     def task(self) -> str:
@@ -125,7 +138,7 @@ class E2E(nn.Module):
         if self.task == "ikd":
             parts.append(extra / self.delta_scale)
         elif self.task == "bc":
-            parts.append(extra / self.config.goal_scale)
+            parts.append(extra / self.goal_scale)
         return self.head(torch.cat(parts, -1))
 
     def predict(self, *args: Tensor) -> Tensor:

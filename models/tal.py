@@ -193,12 +193,18 @@ class TAL(nn.Module):
 
 class TALWindows(torch.utils.data.Dataset):
     """Adds "tal_window" and "tal_offset" to each sample of ``base`` (a WindowDataset or any dataset
-    of dict samples with absolute "poses" (20, 6)); ``map_of(index)`` returns the sample's terrain."""
+    of dict samples with absolute "poses" (20, 6)).
+
+    ``map_of(index)`` returns sample ``index``'s terrain; when None, ``base`` must be a
+    :class:`vertiplan.data.WindowDataset` and the map comes from the sample's "episode"
+    (:func:`window_dataset_map_of`)."""
 
     def __init__(
-        self, base: Any, map_of: Callable[[int], ElevationMap], config: TALConfig | None = None
+        self, base: Any, map_of: Callable[[int], ElevationMap] | None = None, config: TALConfig | None = None
     ) -> None:
-        self.base, self.map_of, self.config = base, map_of, config or TALConfig()
+        self.base, self.config = base, config or TALConfig()
+        self.map_of = map_of
+        self._episode_map = window_dataset_map_of(base) if map_of is None else None
 
     def __len__(self) -> int:
         return len(self.base)
@@ -206,6 +212,32 @@ class TALWindows(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict[str, Any]:
         sample = dict(self.base[index])
         pose = torch.as_tensor(sample["poses"], dtype=torch.float32)[-1]
-        window, offset = tal_inputs(self.map_of(index), pose, self.config)
+        if self.map_of is not None:
+            m = self.map_of(index)
+        else:
+            if "episode" not in sample:
+                raise ValueError("TALWindows without map_of needs samples with an 'episode' index")
+            m = self._episode_map(int(sample["episode"]))
+        window, offset = tal_inputs(m, pose, self.config)
         sample["tal_window"], sample["tal_offset"] = window, offset
         return sample
+
+
+def window_dataset_map_of(ds: Any) -> Callable[[int], ElevationMap]:
+    """``episode index -> ElevationMap`` for a :class:`vertiplan.data.WindowDataset` (maps regenerated
+    from each episode's terrain reference once, then kept)."""
+    from vertiplan.data.format import terrain_map
+
+    if not hasattr(ds, "episodes"):
+        raise ValueError(f"{type(ds).__name__} has no .episodes; pass map_of to TALWindows")
+    cache: dict[int, ElevationMap] = {}
+
+    def episode_map(e: int) -> ElevationMap:
+        if e not in cache:
+            m = terrain_map(ds.episodes[e])
+            if m is None:
+                raise ValueError(f"episode {e} of {ds!r} embeds only patches: TAL needs its map")
+            cache[e] = m
+        return cache[e]
+
+    return episode_map

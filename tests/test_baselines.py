@@ -20,7 +20,7 @@ import vertiplan as vp
 from vertiplan.dynamics import Dynamics
 from vertiplan.terrain import extract_patches
 
-STATS = {"delta_scale": [0.1, 0.02, 0.03, 0.05, 0.05, 0.12]}
+STATS = {"delta_scale": [0.1, 0.02, 0.03, 0.05, 0.05, 0.12], "goal_scale": [1.5, 1.0]}
 
 
 @pytest.fixture(autouse=True)
@@ -259,3 +259,46 @@ def test_fp16_shipping_size_is_small(tmp_path):
         total += w.stat().st_size
     assert total < 4e6, total  # all three baselines together, bytes
     np.testing.assert_array_less(0, total)
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    from vertiplan.data.collect import collect
+
+    root = tmp_path_factory.mktemp("bl_data")
+    collect(
+        root,
+        minutes_rock=0.1,
+        minutes_flat=0.0,
+        workers=1,
+        seed=0,
+        episode_seconds=3.0,
+        progress=False,
+        test_fraction=0.0,
+    )
+    return root
+
+
+def test_real_window_batches_train_every_baseline(tiny_dataset):
+    from torch.utils.data import DataLoader
+
+    from vertiplan.data import WindowDataset
+    from vertiplan.data.format import terrain_map
+
+    ds = WindowDataset(tiny_dataset, "train")
+    tw = TALWindows(ds)  # maps from the samples' episodes
+    s = tw[len(tw) // 2]
+    window, offset = tal_inputs(terrain_map(ds.episodes[int(s["episode"])]), s["poses"][-1])
+    torch.testing.assert_close(s["tal_window"], window)
+    torch.testing.assert_close(s["tal_offset"], offset)
+    batch = next(iter(DataLoader(tw, batch_size=16, shuffle=False)))
+    for model in [E2E.from_stats(ds.stats, task=t) for t in ("fkd", "ikd", "bc", "pr")] + [
+        TAL.from_stats(ds.stats),
+        WMVCT.from_stats(ds.stats),
+    ]:
+        loss, logs = model.loss(batch)
+        assert torch.isfinite(loss) and loss > 0, type(model).__name__
+        loss.backward()
+    torch.testing.assert_close(
+        TAL.from_stats(ds.stats).delta_scale, ds.stats["delta_scale"].float().clamp_min(1e-4)
+    )
