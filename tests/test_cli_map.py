@@ -37,7 +37,8 @@ def test_generate_info_convert(tmp_path: Path, capsys: pytest.CaptureFixture[str
         assert np.array_equal(back.heights, m.heights)
         capsys.readouterr()
         assert main(["map", "info", str(bag), "--topic", "/grid"]) == 0
-        assert "310 x 130 = 40300" in capsys.readouterr().out
+        text = capsys.readouterr().out
+        assert "310 x 130 = 40300" in text and "/grid [grid_map_msgs/msg/GridMap] 1 message(s)" in text
 
 
 def test_generate_with_artifacts_and_info_unknown(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -38,7 +38,7 @@ import numpy as np
 
 from vertiplan.types import ElevationMap
 
-__all__ = ["MapFormatError", "load_map", "save_map", "add_parser", "run", "NPZ_FORMAT_VERSION"]
+__all__ = ["MapFormatError", "load_map", "save_map", "bag_topics", "add_parser", "run", "NPZ_FORMAT_VERSION"]
 
 NPZ_FORMAT_VERSION = 1
 """Version of the native .npz layout written by :func:`save_map`."""
@@ -581,6 +581,20 @@ def _save_bag(
     write_gridmap_bag(path, topic, [(timestamp_ns, msg)], ros_version)
 
 
+def bag_topics(path: str | os.PathLike) -> dict[str, tuple[str, int]]:
+    """Topics of a bag (.bag, .db3, .mcap or ROS 2 directory): ``{topic: (msgtype, message count)}``."""
+    from rosbags.highlevel import AnyReader
+
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"bag {str(p)!r} does not exist")
+    try:
+        with AnyReader([p], default_typestore=gridmap_typestore(1 if p.suffix.lower() == ".bag" else 2)) as r:
+            return {t: (info.msgtype or "?", int(info.msgcount)) for t, info in sorted(r.topics.items())}
+    except Exception as err:
+        raise MapFormatError(f"cannot open bag {str(p)!r}: {type(err).__name__}: {err}") from None
+
+
 def _is_gridmap(msgtype: str) -> bool:
     return msgtype in (GRIDMAP_TYPE, "grid_map_msgs/GridMap")
 
@@ -758,6 +772,11 @@ def run(args: argparse.Namespace) -> int:
         if args.map_command == "info":
             m = _load_from_args(args.path, args)
             print(f"map:        {args.path}")
+            p = Path(args.path)
+            if p.is_dir() or p.suffix.lower() in BAG_SUFFIXES:
+                for t, (ty, n) in bag_topics(p).items():
+                    mark = "  <- GridMap" if _is_gridmap(ty) else ""
+                    print(f"topic:      {t} [{ty}] {n} message(s){mark}")
             print(describe_map(m))
         elif args.map_command == "convert":
             if Path(args.output).exists() and not args.force:
