@@ -7,6 +7,8 @@ import argparse
 import importlib
 import sys
 
+from vertiplan import __version__
+
 # subcommand -> module that provides add_parser(subparsers) and run(args) -> int
 COMMANDS = {
     "map": "vertiplan.io",
@@ -16,15 +18,24 @@ COMMANDS = {
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog="vertiplan", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    modules = {}
+    parser.add_argument("--version", action="version", version=f"vertiplan {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    # Import only the module of the command asked for: the others pull in torch, MuJoCo or OMPL,
+    # and `vertiplan map info` should start in well under a second.
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    module = None
     for name, modname in COMMANDS.items():
-        mod = importlib.import_module(modname)
-        mod.add_parser(sub)
-        modules[name] = mod
+        if name == chosen:
+            module = importlib.import_module(modname)
+            module.add_parser(sub)
+        else:
+            sub.add_parser(name, help=f"(see `vertiplan {name} --help`)", add_help=False)
     args = parser.parse_args(argv)
-    return int(modules[args.command].run(args) or 0)
+    if module is None:  # e.g. an option-only argv; argparse has already reported what is missing
+        parser.error(f"unknown command {args.command!r}")
+    return int(module.run(args) or 0)
 
 
 if __name__ == "__main__":
