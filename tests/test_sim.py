@@ -165,11 +165,12 @@ def test_rounded_015m_rock_is_climbed():
     assert poses[:, 2].max() > poses[0, 2] + 0.08  # and went over it, not around it
 
 
-def test_tall_steep_rock_leaves_robot_stuck_with_spinning_wheels():
+@pytest.mark.parametrize("shape", ["ellipsoid", "capsules"])
+def test_tall_steep_rock_leaves_robot_stuck_with_spinning_wheels(shape):
     X, Y = grid(3.0, 1.2)
     d = np.hypot((X - 1.5) / 0.2, (Y - 0.6) / 0.5)
     h = 0.30 * np.sqrt(np.clip(1.0 - d**2, 0.0, 1.0))  # 0.30 m half-ellipsoid, near-vertical flank
-    sim = Simulator(vp.ElevationMap(h, RES))
+    sim = Simulator(vp.ElevationMap(h, RES), chassis_shape=shape)
     sim.reset((0.6, 0.6, 0.0))
     poses = drive(sim, [1.0, 0.0], 8.0)
     assert sim.failure == "stuck"
@@ -182,13 +183,14 @@ def test_tall_steep_rock_leaves_robot_stuck_with_spinning_wheels():
     assert np.linalg.norm(sim.state.velocity[:2]) < 0.02
 
 
-def test_narrow_rock_between_tyre_tracks_high_centres_robot():
+@pytest.mark.parametrize("shape", ["ellipsoid", "capsules"])
+def test_narrow_rock_between_tyre_tracks_high_centres_robot(shape):
     X, Y = grid(3.0, 1.2)
     r = vp.RobotSpec.v4w()
     # A 0.15 m ridge, ~0.1 m wide (well inside the 0.215 m gap between the tyres), rising over 0.3 m.
     h = 0.15 * np.clip((X - 1.0) / 0.3, 0.0, 1.0) * np.exp(-0.5 * ((Y - 0.6) / 0.03) ** 2)
     assert (h[:, np.abs(Y[0] - 0.6) > 0.5 * (r.track - r.wheel_width)] < 0.01).all()
-    sim = Simulator(vp.ElevationMap(h, RES))
+    sim = Simulator(vp.ElevationMap(h, RES), chassis_shape=shape)
     sim.reset((0.5, 0.6, 0.0))
     drive(sim, [0.5, 0.0], 10.0)
     assert sim.failure == "stuck"
@@ -319,6 +321,8 @@ def test_bad_actions_and_poses_raise_value_error():
         Simulator(sim.map, physics_dt=0.003)
     with pytest.raises(ValueError, match="ElevationMap"):
         Simulator(np.zeros((10, 10)))
+    with pytest.raises(ValueError, match="chassis_shape"):
+        Simulator(sim.map, chassis_shape="box")
 
 
 # ----------------------------------------------------------------------------- oracle

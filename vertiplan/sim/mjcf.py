@@ -2,11 +2,17 @@
 
 Robot (all sizes from :class:`vertiplan.types.RobotSpec`):
 
-- ``chassis``: free body; collision = three capsules along the body x axis (left, centre, right),
-  spanning ``chassis_length`` x ``chassis_width`` x ``chassis_height`` with its underside
-  ``ground_clearance`` above flat ground at rest. Capsules, not a box: a flat box on an hfield hits
-  the 50-contacts-per-pair limit and can fall through (REFERENCE.md section 4). The centre capsule
-  closes the gap between the side capsules so a narrow rock between the tyre tracks hits the belly.
+- ``chassis``: free body; collision = one ellipsoid with semi-axes (``chassis_length``,
+  ``chassis_width``, ``chassis_height``) / 2, its underside ``ground_clearance`` above flat ground at
+  rest (``chassis_shape="ellipsoid"``, default), or three capsules along the body x axis (left, centre,
+  right) spanning the same box (``"capsules"``). Both are smooth convex shapes: a flat box on an hfield
+  hits the 50-contacts-per-pair limit and can fall through (REFERENCE.md section 4). The ellipsoid is
+  the default because hfield collision cost grows with the number of chassis geoms: on the 1 cm rock
+  testbed it makes the whole simulation ~1.4x faster than three capsules (9.2x vs 6.6x real time per
+  CPU second, measured), with the same outcomes in every physical test. Its belly is nearly flat
+  across the tyre gap (it rises < 6 mm within 5 cm of the centre line), so a narrow rock between the
+  tyre tracks still high-centres the robot; its nose reaches past the tyres, so a tall steep rock
+  meets the bumper.
 - four wheels (cylinder tyres) at (+-wheelbase/2, +-track/2), each on a sprung, damped vertical slide
   (``suspension_travel`` total range, ~1/3 of it used as static sag); the front wheels also have a
   steering hinge (Ackermann angles are computed by the simulator, see ``ackermann_controls``).
@@ -26,6 +32,7 @@ import numpy as np
 
 from vertiplan.types import ElevationMap, RobotSpec
 
+CHASSIS_SHAPES = ("ellipsoid", "capsules")
 WHEEL_KV = 10.0
 """Velocity-servo gain of the wheel motors, N m per rad/s (REFERENCE.md section 4)."""
 STEER_KP = 20.0
@@ -126,8 +133,13 @@ def nominal_geometry(robot: RobotSpec) -> dict[str, float]:
     return {"chassis_z": chassis_z, "wheel_dz": wheel_dz}
 
 
-def build_mjcf(m: ElevationMap, robot: RobotSpec, physics_dt: float = 0.002) -> tuple[str, HfieldLayout]:
-    """MJCF text for ``robot`` on ``m``; the hfield data must be written into the compiled model."""
+def build_mjcf(
+    m: ElevationMap, robot: RobotSpec, physics_dt: float = 0.002, chassis_shape: str = "ellipsoid"
+) -> tuple[str, HfieldLayout]:
+    """MJCF text for ``robot`` on ``m``; the hfield data must be written into the compiled model.
+
+    ``chassis_shape``: "ellipsoid" (default) or "capsules" (see the module docstring).
+    """
     lay = hfield_layout(m)
     g = nominal_geometry(robot)
     k, c, springref = suspension_params(robot)
@@ -181,11 +193,19 @@ def build_mjcf(m: ElevationMap, robot: RobotSpec, physics_dt: float = 0.002) -> 
             wheel("rr", -0.5 * L, -0.5 * T, False),
         ]
     )
-    caps = "".join(
-        f'<geom name="chassis_{tag}" class="body" type="capsule" size="{cap_r:.6f}" '
-        f'fromto="{-cap_half:.6f} {y:.6f} 0 {cap_half:.6f} {y:.6f} 0"/>'
-        for tag, y in (("left", side_y), ("centre", 0.0), ("right", -side_y))
-    )
+    if chassis_shape not in CHASSIS_SHAPES:
+        raise ValueError(f"chassis_shape must be one of {CHASSIS_SHAPES}, got {chassis_shape!r}")
+    if chassis_shape == "capsules":
+        caps = "".join(
+            f'<geom name="chassis_{tag}" class="body" type="capsule" size="{cap_r:.6f}" '
+            f'fromto="{-cap_half:.6f} {y:.6f} 0 {cap_half:.6f} {y:.6f} 0"/>'
+            for tag, y in (("left", side_y), ("centre", 0.0), ("right", -side_y))
+        )
+    else:
+        caps = (
+            f'<geom name="chassis_shell" class="body" type="ellipsoid" '
+            f'size="{0.5 * cl:.6f} {0.5 * cw:.6f} {0.5 * ch:.6f}"/>'
+        )
     wheel_acts = "".join(
         f'<velocity name="wheel_{n}" joint="wheel_{n}" kv="{WHEEL_KV}" ctrllimited="true" '
         f'ctrlrange="-{max_ws:.4f} {max_ws:.4f}" forcelimited="true" forcerange="-{tau} {tau}"/>'

@@ -129,6 +129,8 @@ class Simulator:
         friction_jitter: relative half-width of a uniform per-episode multiplier on tyre and terrain
             friction (0 = off).
         n_threads: threads used by :meth:`rollout` (default: all CPUs, at most the batch size).
+        chassis_shape: chassis collision shape, "ellipsoid" (default, faster) or "capsules"
+            (:mod:`vertiplan.sim.mjcf`).
     """
 
     def __init__(
@@ -140,6 +142,7 @@ class Simulator:
         *,
         friction_jitter: float = 0.0,
         n_threads: int | None = None,
+        chassis_shape: str = "ellipsoid",
     ) -> None:
         if not isinstance(map, ElevationMap):
             raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(map).__name__}")
@@ -163,7 +166,7 @@ class Simulator:
         self.n_threads = max(1, int(n_threads if n_threads is not None else (os.cpu_count() or 1)))
         self._rng = np.random.default_rng(self.seed)
 
-        xml, lay = build_mjcf(map, robot, physics_dt)
+        xml, lay = build_mjcf(map, robot, physics_dt, chassis_shape=chassis_shape)
         self.mjcf = xml
         self.model = mujoco.MjModel.from_xml_string(xml)
         self.model.hfield_data[:] = lay.data
