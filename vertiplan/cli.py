@@ -1,5 +1,8 @@
-"""The `vertiplan` command line. Each subcommand lives in the module that owns the feature and
-registers itself here through ``add_parser(subparsers)`` + ``run(args)``."""
+"""vertiplan: plan robot motion over rocks, ledges and boulders (demo, collect, train, replan, bench, map).
+
+Each subcommand lives in the module that owns the feature and registers itself here through
+``add_parser(subparsers)`` + ``run(args)``.
+"""
 
 from __future__ import annotations
 
