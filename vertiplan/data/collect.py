@@ -19,6 +19,8 @@ Resuming. Each episode is written atomically (temporary file + ``os.replace``), 
 ``complete: false`` until the end. Rerunning the same command validates the episodes already there
 (corrupt or truncated ones are re-collected), simulates only the missing ones and writes
 ``meta.json``; so a killed run continues where it stopped, without duplicates or lost episodes.
+A finished dataset can be grown (rerun with more minutes: the existing episodes are the prefix of
+the larger dataset), never silently shrunk.
 
 Split. Test episodes are those driven on held-out terrains: per stream, about ``test_fraction`` of
 the terrains used (at least one when a stream used two or more), chosen by a seeded hash. The test
@@ -292,6 +294,14 @@ def _check_out_dir(out: Path, cfg: CollectConfig) -> None:
                 f"{out} holds a collection made with other settings ({', '.join(diff)} differ); "
                 "rerun with the same settings to resume it, or choose another --out"
             )
+        if old.get("complete"):
+            oc = src.get("config", {})
+            for key in ("minutes_rock", "minutes_flat"):
+                if getattr(cfg, key) < float(oc.get(key, 0.0)):
+                    raise ValueError(
+                        f"{out} already holds a finished dataset with {key} = {oc.get(key)}; it can grow "
+                        f"but not shrink (asked {getattr(cfg, key)}); choose another --out for a smaller one"
+                    )
         return
     others = [p.name for p in out.iterdir() if p.name != "episodes"]
     if others:

@@ -56,7 +56,15 @@ from vertiplan.data.format import (
 from vertiplan.geometry import pose_delta
 from vertiplan.types import HISTORY
 
-__all__ = ["WindowDataset", "load_stats", "compute_stats", "episode_patches", "episode_arrays", "GOAL_STEPS"]
+__all__ = [
+    "WindowDataset",
+    "load_stats",
+    "compute_stats",
+    "episode_patches",
+    "episode_arrays",
+    "write_dataset",
+    "GOAL_STEPS",
+]
 
 GOAL_STEPS = 20
 """The BC goal is the pose this many steps (2 s) ahead, clipped at the episode's end."""
@@ -367,3 +375,47 @@ class WindowDataset(Dataset):
             + (f", {len(self.skipped)} skipped" if self.skipped else "")
             + ")"
         )
+
+
+def write_dataset(
+    root: str | Path,
+    episodes: Sequence[Episode],
+    splits: Sequence[str],
+    *,
+    source: dict[str, Any] | None = None,
+    robot: dict[str, float] | None = None,
+    records: Sequence[dict[str, Any]] | None = None,
+) -> dict[str, Any]:
+    """Write ``episodes`` (with their split names, "train" / "test") as a complete dataset folder:
+    ``episodes/ep_XXXXX.npz`` in order, plus ``meta.json`` with train-only statistics.
+
+    ``records`` optionally adds fields to each episode's meta.json record. Returns the meta dict.
+    """
+    from vertiplan.data.format import episode_name, new_meta, save_episode, write_meta
+    from vertiplan.types import RobotSpec
+
+    if len(episodes) != len(splits):
+        raise ValueError(f"got {len(episodes)} episodes but {len(splits)} split names")
+    bad = sorted(set(splits) - {"train", "test"})
+    if bad:
+        raise ValueError(f"split names must be 'train' or 'test', got {bad}")
+    root = Path(root)
+    (root / "episodes").mkdir(parents=True, exist_ok=True)
+    recs = []
+    for i, (ep, split) in enumerate(zip(episodes, splits)):
+        name = episode_name(i)
+        save_episode(root / "episodes" / f"{name}.npz", ep)
+        rec = {"name": name, "kind": ep.kind, "steps": ep.steps, "failure": ep.failure, "terrain": ep.terrain}
+        rec.update(records[i] if records is not None else {})
+        rec["split"] = split
+        recs.append(rec)
+    meta = new_meta(robot or RobotSpec.v4w().to_dict(), source or {"type": "custom"})
+    train = [ep for ep, s in zip(episodes, splits) if s == "train"]
+    meta.update(
+        episodes=recs,
+        splits={s: [r["name"] for r in recs if r["split"] == s] for s in ("train", "test")},
+        stats=compute_stats(train) if train else {},
+        complete=True,
+    )
+    write_meta(root, meta)
+    return meta

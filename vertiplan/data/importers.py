@@ -33,7 +33,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from vertiplan.data.format import PATCH_SHAPE, Episode, episode_name, new_meta, save_episode, write_meta
+from vertiplan.data.format import PATCH_SHAPE, Episode
 from vertiplan.types import DT, RobotSpec
 
 __all__ = ["import_vertiencoder", "footprint_to_patch"]
@@ -187,37 +187,22 @@ def import_vertiencoder(
     )
     order = np.random.default_rng(seed).permutation(n_bags)
     test_ids = set(order[:n_test].tolist())
-    (out / "episodes").mkdir(parents=True, exist_ok=True)
-    records = []
-    for i, (bag, ep) in enumerate(episodes):
-        name = episode_name(i)
-        save_episode(out / "episodes" / f"{name}.npz", ep)
-        records.append(
-            {
-                "name": name,
-                "kind": "imported",
-                "bag_name": bag,
-                "steps": ep.steps,
-                "failure": ep.failure,
-                "terrain": ep.terrain,
-                "split": "test" if i in test_ids else "train",
-            }
-        )
-    from vertiplan.data.dataset import compute_stats
+    from vertiplan.data.dataset import write_dataset
 
-    splits = {s: [r["name"] for r in records if r["split"] == s] for s in ("train", "test")}
-    train = [ep for i, (_, ep) in enumerate(episodes) if i not in test_ids]
-    meta = new_meta(
-        (robot or RobotSpec.v4w()).to_dict(),
-        {
+    meta = write_dataset(
+        out,
+        [ep for _, ep in episodes],
+        ["test" if i in test_ids else "train" for i in range(n_bags)],
+        source={
             "type": "import:vertiencoder",
             "file": pickle_path.name,
             "seed": int(seed),
             "test_fraction": test_fraction,
         },
+        robot=(robot or RobotSpec.v4w()).to_dict(),
+        records=[{"bag_name": bag} for bag, _ in episodes],
     )
-    meta.update(episodes=records, splits=splits, stats=compute_stats(train), complete=True)
-    write_meta(out, meta)
+    records, splits = meta["episodes"], meta["splits"]
     steps = sum(r["steps"] for r in records)
     return {
         "out": str(out),
