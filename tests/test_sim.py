@@ -140,6 +140,21 @@ def test_steady_turn_matches_ackermann_yaw_rate(flat_sim, steering):
     assert rate == pytest.approx(want, rel=0.06), f"yaw rate {rate:.3f} rad/s, Ackermann {want:.3f}"
 
 
+def test_robot_spec_parameters_reach_the_model():
+    r = vp.RobotSpec(mass=6.0, max_speed=0.6, friction=0.8, wheel_torque=0.9, wheelbase=0.36)
+    sim = Simulator(vp.ElevationMap(np.zeros((150, 100)), RES), robot=r)
+    assert sim.model.body_mass.sum() == pytest.approx(6.0)
+    assert sim.model.geom("tyre_fl").friction[0] == pytest.approx(0.8)
+    assert sim.model.geom("terrain").friction[0] == pytest.approx(0.8)
+    wheel_acts = [sim.model.actuator(f"wheel_{n}") for n in ("fl", "fr", "rl", "rr")]
+    assert all(a.forcerange[1] == pytest.approx(0.9) for a in wheel_acts)
+    front = sim.model.body("knuckle_fl").pos[0] - sim.model.body("knuckle_rl").pos[0]
+    assert front == pytest.approx(0.36)
+    sim.reset((1.0, 1.0, 0.0))
+    poses = drive(sim, [1.0, 0.0], 2.0)
+    assert (poses[-1, 0] - poses[-11, 0]) == pytest.approx(0.6, rel=0.03)  # full throttle = max_speed
+
+
 def test_ackermann_split_inner_wheel_steers_more():
     r = vp.RobotSpec.v4w()
     c = ackermann_controls(np.array([1.0, 1.0]), r)  # full left
