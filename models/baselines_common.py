@@ -91,15 +91,35 @@ def state_history(state: State, K: int, device: torch.device) -> tuple[Tensor, T
     return rep(pose), rep(delta), rep(aprev)
 
 
+PRECISIONS = ("fp32", "bf16")
+
+
+def network_autocast(module: nn.Module, device: torch.device) -> Any:
+    """Autocast context for a baseline's NETWORK calls during a rollout: bf16 when the module's
+    ``rollout_precision`` is "bf16", else a no-op. Pose arithmetic (compose_delta, kinematics) always
+    stays outside it, in fp32: bf16 keeps ~3 significant digits, i.e. centimetres at x = 3 m."""
+    enabled = getattr(module, "rollout_precision", "fp32") == "bf16"
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=enabled)
+
+
 class ModelDynamics:
     """``Dynamics`` around a trained module: a private eval-mode copy on ``device``; ``rollout``
     checks the actions, runs under ``torch.inference_mode`` and hands the module's ``_rollout`` the
-    State's history and the map as a :class:`MapGrid` on the same device."""
+    State's history and the map as a :class:`MapGrid` on the same device.
 
-    def __init__(self, module: nn.Module, name: str, device: Any = "cpu") -> None:
+    ``precision``: "fp32" (default, exact batching) or "bf16" (networks under bf16 autocast, poses in
+    fp32; ~2-3x faster convolutions on CPUs with AMX, ~0.5 % relative error in the network output).
+    Conv weights are kept channels-last, which is faster for these small 2D convolutions on CPU."""
+
+    def __init__(self, module: nn.Module, name: str, device: Any = "cpu", precision: str = "fp32") -> None:
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         self.name = name
         self.device = torch.device(device)
+        self.precision = precision
         self.module = copy.deepcopy(module).to(self.device).eval()
+        self.module.to(memory_format=torch.channels_last)
+        self.module.rollout_precision = precision
         for p in self.module.parameters():
             p.requires_grad_(False)
 
@@ -114,7 +134,10 @@ class ModelDynamics:
             return out.float()
 
     def __repr__(self) -> str:
-        return f"{type(self.module).__name__}Dynamics(name={self.name!r}, device={self.device})"
+        return (
+            f"{type(self.module).__name__}Dynamics(name={self.name!r}, device={self.device}, "
+            f"precision={self.precision!r})"
+        )
 
 
 def build_baseline(arch: Mapping[str, Any], stats: Mapping[str, Any] | None = None) -> nn.Module:
@@ -148,11 +171,13 @@ def load_baseline(path_stem: Any, device: Any = "cpu", kind: str | None = None) 
     return module.eval()
 
 
-def load_default_dynamics(stem: Any, device: Any = "cpu", **kwargs: Any) -> ModelDynamics:
+def load_default_dynamics(
+    stem: Any, device: Any = "cpu", precision: str = "fp32", **kwargs: Any
+) -> ModelDynamics:
     """``vertiplan.models.load_default`` builder for the shipped "e2e", "tal" and "wmvct" weights:
     the checkpoint at ``stem`` (whose file name is the kind) as a Dynamics on ``device``."""
     if kwargs:
         raise ValueError(f"unexpected options for a baseline default: {sorted(kwargs)}")
     from pathlib import Path
 
-    return load_baseline(stem, "cpu", kind=Path(stem).name).dynamics(device)
+    return load_baseline(stem, "cpu", kind=Path(stem).name).dynamics(device, precision=precision)

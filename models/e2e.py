@@ -39,6 +39,7 @@ from vertiplan.models.baselines_common import (
     delta_scale_from,
     mlp,
     need,
+    network_autocast,
 )
 from vertiplan.models.resnet import ResNet
 
@@ -133,7 +134,10 @@ class E2E(nn.Module):
         """Raw (normalised) network output (B, n). patch (B, 40, 40); delta (B, 6) physical;
         attitude (B, 2) roll, pitch rad; a_prev, a_t (B, 2); extra: IKD target delta (B, 6) physical,
         BC goal (B, 2) m; None for FKD / PR."""
-        feat = self.encoder(patch.unsqueeze(1))
+        x = patch.unsqueeze(1)
+        if self.encoder.features[0].weight.is_contiguous(memory_format=torch.channels_last):
+            x = x.contiguous(memory_format=torch.channels_last)  # a Dynamics copy keeps convs channels-last
+        feat = self.encoder(x)
         parts = [feat, delta / self.delta_scale, attitude, a_prev, a_t]
         if self.task == "ikd":
             parts.append(extra / self.delta_scale)
@@ -177,11 +181,11 @@ class E2E(nn.Module):
         loss = F.mse_loss(out, target)
         return loss, {f"{self.task}_mse": float(loss.detach())}
 
-    def dynamics(self, device: Any = "cpu") -> ModelDynamics:
+    def dynamics(self, device: Any = "cpu", precision: str = "fp32") -> ModelDynamics:
         """The FKD model as a ``Dynamics`` (name "e2e") on ``device``."""
         if self.task != "fkd":
             raise ValueError(f"only the FKD E2E model is a Dynamics, this one is {self.task!r}")
-        return ModelDynamics(self, "e2e", device)
+        return ModelDynamics(self, "e2e", device, precision)
 
     def _rollout(self, pose: Tensor, delta: Tensor, a_prev: Tensor, actions: Tensor, grid: MapGrid) -> Tensor:
         """Autoregressive FKD rollout: (K, 6) start, (K, H, 2) actions -> (K, H, 6) poses."""
@@ -190,7 +194,9 @@ class E2E(nn.Module):
         for h in range(H):  # one batched network call per horizon step, all K samples at once
             patch, _ = extract_patches(grid, pose)
             a_t = actions[:, h]
-            delta = self.predict(patch, delta, pose[:, 3:5], a_prev, a_t)
+            with network_autocast(self, actions.device):
+                raw = self.forward(patch, delta, pose[:, 3:5], a_prev, a_t)
+            delta = raw.float() * self.delta_scale
             pose = compose_delta(pose, delta)
             out[:, h] = pose
             a_prev = a_t

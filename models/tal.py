@@ -31,7 +31,14 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from vertiplan.models.baselines_common import ModelDynamics, check_delta_scale, delta_scale_from, mlp, need
+from vertiplan.models.baselines_common import (
+    ModelDynamics,
+    check_delta_scale,
+    delta_scale_from,
+    mlp,
+    need,
+    network_autocast,
+)
 
 from vertiplan.geometry import compose_delta, wrap_angle
 from vertiplan.terrain import MapGrid, extract_patches
@@ -151,9 +158,10 @@ class TAL(nn.Module):
     ) -> tuple[Tensor, Tensor]:
         """One physical step: poses (B, 6), last deltas (B, 6), actions (B, 2) -> (next pose, delta)."""
         window, offset = tal_inputs(grid, pose, self.config)
-        d4, att = self.forward(window, offset, pose[:, 3:5], delta, action)
-        d4 = d4 * self.delta_scale[_PLANAR]
-        rp = att * self.config.angle_scale
+        with network_autocast(self, pose.device):
+            d4, att = self.forward(window, offset, pose[:, 3:5], delta, action)
+        d4 = d4.float() * self.delta_scale[_PLANAR]
+        rp = att.float() * self.config.angle_scale
         drp = wrap_angle(rp - pose[:, 3:5])
         new_delta = torch.stack([d4[:, 0], d4[:, 1], d4[:, 2], drp[:, 0], drp[:, 1], d4[:, 3]], -1)
         return compose_delta(pose, new_delta), new_delta
@@ -178,9 +186,9 @@ class TAL(nn.Module):
             "attitude_mse": float(l_att.detach()),
         }
 
-    def dynamics(self, device: Any = "cpu") -> ModelDynamics:
+    def dynamics(self, device: Any = "cpu", precision: str = "fp32") -> ModelDynamics:
         """This model as a ``Dynamics`` (name "tal") on ``device``."""
-        return ModelDynamics(self, "tal", device)
+        return ModelDynamics(self, "tal", device, precision)
 
     def _rollout(self, pose: Tensor, delta: Tensor, a_prev: Tensor, actions: Tensor, grid: MapGrid) -> Tensor:
         K, H, _ = actions.shape

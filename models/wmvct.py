@@ -22,7 +22,14 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from vertiplan.models.baselines_common import ModelDynamics, check_delta_scale, delta_scale_from, mlp, need
+from vertiplan.models.baselines_common import (
+    ModelDynamics,
+    check_delta_scale,
+    delta_scale_from,
+    mlp,
+    need,
+    network_autocast,
+)
 from vertiplan.models.kinematic import planar_rollout
 
 from vertiplan.terrain import MapGrid, extract_patches
@@ -111,9 +118,9 @@ class WMVCT(nn.Module):
         loss = F.mse_loss(out, target)
         return loss, {"fkd_mse": float(loss.detach())}
 
-    def dynamics(self, device: Any = "cpu") -> ModelDynamics:
+    def dynamics(self, device: Any = "cpu", precision: str = "fp32") -> ModelDynamics:
         """This model as a ``Dynamics`` (name "wmvct") on ``device``."""
-        return ModelDynamics(self, "wmvct", device)
+        return ModelDynamics(self, "wmvct", device, precision)
 
     def _rollout(self, pose: Tensor, delta: Tensor, a_prev: Tensor, actions: Tensor, grid: MapGrid) -> Tensor:
         K, H, _ = actions.shape
@@ -121,13 +128,16 @@ class WMVCT(nn.Module):
         scale = self._scale(actions.device)
         out = torch.empty((K, H, 6), dtype=torch.float32, device=actions.device)
         z = pose[:, 2]
-        cur = pose
+        prev_patch, _ = extract_patches(grid, pose)
         for h in range(H):  # z depends on the previous step's z; one batched MLP call per step
-            planar = torch.stack([xy[:, h, 0], xy[:, h, 1], z, cur[:, 3], cur[:, 4], yaw[:, h]], -1)
-            prev_patch, _ = extract_patches(grid, cur)
+            planar = torch.stack([xy[:, h, 0], xy[:, h, 1], z, pose[:, 3], pose[:, 4], yaw[:, h]], -1)
             new_patch, _ = extract_patches(grid, planar)
-            pred = self.forward(prev_patch, new_patch) * scale
+            with network_autocast(self, actions.device):
+                pred = self.forward(prev_patch, new_patch).float() * scale
             z = z + pred[:, 0]
-            cur = torch.stack([xy[:, h, 0], xy[:, h, 1], z, pred[:, 1], pred[:, 2], yaw[:, h]], -1)
-            out[:, h] = cur
+            out[:, h] = torch.stack([xy[:, h, 0], xy[:, h, 1], z, pred[:, 1], pred[:, 2], yaw[:, h]], -1)
+            # the next step's previous footprint is this new one re-referenced to the new z (the same
+            # re-referencing the loss applies to next_patch): identical to cropping it again except
+            # at cells clipped at +-0.5 m, and it saves one patch extraction per step
+            prev_patch = (new_patch - (pred[:, 0] / CLIP)[:, None, None]).clamp(-1.0, 1.0)
         return out
