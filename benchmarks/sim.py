@@ -19,18 +19,19 @@ Writes benchmarks/results/sim.json, sim.md and sim.png.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-import vertiplan as vp
-from vertiplan.sim import Simulator
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import vertiplan as vp  # noqa: E402
+from benchmarks._common import markdown_table, write_results  # noqa: E402
+from vertiplan.sim import Simulator  # noqa: E402
 
 TARGET_RTF = 10.0
 """Issue target: at least 10x real time on the rock testbed on one core."""
@@ -122,96 +123,77 @@ def bench_rollout(m: vp.ElevationMap, K: int, H: int, n_threads: int, seed: int)
 
 
 def run(quick: bool = False, seed: int = 0, out_dir: Path | str | None = None) -> dict:
-    """Run the benchmark; write JSON/markdown/PNG into ``out_dir`` (default benchmarks/results)."""
+    """Run the benchmark; write sim.json / sim.md / sim.png into ``out_dir`` (default
+    benchmarks/results) with :func:`benchmarks._common.write_results`. Returns the JSON payload."""
+    import mujoco
+
     seconds = {"rock_testbed": 10.0, "boulder_field": 10.0, "flat_2cm": 5.0}
     if quick:
         seconds = {k: v / 4 for k, v in seconds.items()}
-    results: dict = {
-        "benchmark": "sim",
-        "seed": seed,
-        "quick": quick,
-        "machine": {
-            "cpu_count": os.cpu_count(),
-            "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-            "python": sys.version.split()[0],
-            "platform": platform.platform(),
-        },
-        "target_rtf_rock_testbed": TARGET_RTF,
-        "stepping": {},
-    }
-    import mujoco
-
-    results["machine"]["mujoco"] = mujoco.__version__
+    rows = []
     for name, secs in seconds.items():
         m, desc = _terrain(name, seed)
         r = bench_stepping(m, secs, seed)
-        r["terrain"] = desc
-        results["stepping"][name] = r
+        rows.append(
+            {
+                "terrain": desc,
+                "cells": r["cells"],
+                "sim_s": r["simulated_s"],
+                "rtf_cpu": round(r["rtf_cpu"], 2),
+                "rtf_wall": round(r["rtf_wall"], 2),
+                "ms_per_control_step_cpu": round(r["ms_per_control_step_cpu"], 3),
+                "mean_contacts": round(r["mean_contacts"], 1),
+                "resets": r["resets"],
+                "failures": ", ".join(f"{k} {v}" for k, v in sorted(r["failures"].items())) or "-",
+            }
+        )
         print(f"{desc:36s} RTF {r['rtf_cpu']:6.1f}x (CPU)  {r['rtf_wall']:6.1f}x (wall)", flush=True)
     m, _ = _terrain("rock_testbed", seed)
     K, H = (32, 10) if quick else (64, 20)
-    results["rollout"] = [bench_rollout(m, K, H, t, seed) for t in sorted({1, os.cpu_count() or 1})]
-    for r in results["rollout"]:
+    rollout = [bench_rollout(m, K, H, t, seed) for t in sorted({1, os.cpu_count() or 1})]
+    for r in rollout:
         print(f"oracle rollout K={r['K']} H={r['H']} threads={r['threads']}: {r['wall_s']:.2f} s", flush=True)
-    rt = results["stepping"]["rock_testbed"]["rtf_cpu"]
-    results["meets_target"] = bool(rt >= TARGET_RTF)
-
-    out = Path(out_dir) if out_dir is not None else Path(__file__).resolve().parent / "results"
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "sim.json").write_text(json.dumps(results, indent=2))
-    lines = [
-        "# Simulator speed (one robot, single-threaded stepping)",
-        "",
-        f"Load average during the run: {results['machine']['load_avg_1min']}, "
-        f"{results['machine']['cpu_count']} CPUs, MuJoCo {mujoco.__version__}.",
-        "",
-        "| terrain | cells | sim s | RTF (CPU) | RTF (wall) | ms / control step (CPU) | mean contacts |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for r in results["stepping"].values():
-        lines.append(
-            f"| {r['terrain']} | {r['cells']} | {r['simulated_s']:.1f} | {r['rtf_cpu']:.1f}x | "
-            f"{r['rtf_wall']:.1f}x | {r['ms_per_control_step_cpu']:.2f} | {r['mean_contacts']:.1f} |"
+    rt = rows[0]["rtf_cpu"]
+    met = rt >= TARGET_RTF
+    notes = (
+        "One robot, single-threaded stepping, smooth weaving drive (throttle 0.5), reset at the start "
+        "after each failure (resets not counted). RTF = simulated seconds per second; CPU = per CPU "
+        "second of this process (the one-core figure, steadier on a shared machine), wall = per "
+        f"wall-clock second. MuJoCo {mujoco.__version__}, physics dt 2 ms.\n\n"
+        f"Target: >= {TARGET_RTF:g}x real time on the rock testbed on one core: "
+        f"{'met' if met else 'NOT met'} ({rt:.1f}x CPU-time RTF).\n\n"
+        "Oracle `Simulator.rollout` (mujoco.rollout, K sequences x H control steps from one state):\n\n"
+        + markdown_table(
+            [
+                {
+                    "K": r["K"],
+                    "H": r["H"],
+                    "threads": r["threads"],
+                    "wall_s": round(r["wall_s"], 3),
+                    "control_steps_per_s": round(r["control_steps_per_s"], 1),
+                    "rtf_wall": round(r["rtf_wall"], 2),
+                }
+                for r in rollout
+            ]
         )
-    lines += [
-        "",
-        f"Target: >= {TARGET_RTF:g}x real time on the rock testbed on one core "
-        f"({'met' if results['meets_target'] else 'NOT met'}: {rt:.1f}x CPU-time RTF).",
-        "",
-        "| oracle rollout | threads | wall s | control steps / s | RTF (wall) |",
-        "|---|---|---|---|---|",
-    ]
-    for r in results["rollout"]:
-        lines.append(
-            f"| K={r['K']} x H={r['H']} | {r['threads']} | {r['wall_s']:.2f} | "
-            f"{r['control_steps_per_s']:.0f} | {r['rtf_wall']:.1f}x |"
-        )
-    (out / "sim.md").write_text("\n".join(lines) + "\n")
-    try:
-        import matplotlib
+    )
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        names = list(results["stepping"])
-        cpu = [results["stepping"][n]["rtf_cpu"] for n in names]
-        wall = [results["stepping"][n]["rtf_wall"] for n in names]
-        x = np.arange(len(names))
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        ax.bar(x - 0.2, cpu, 0.4, label="CPU time")
-        ax.bar(x + 0.2, wall, 0.4, label="wall clock")
+    def plot(ax, rows):
+        x = np.arange(len(rows))
+        ax.bar(x - 0.2, [r["rtf_cpu"] for r in rows], 0.4, label="per CPU second")
+        ax.bar(x + 0.2, [r["rtf_wall"] for r in rows], 0.4, label="per wall second")
         ax.axhline(TARGET_RTF, color="k", ls="--", lw=1, label=f"target {TARGET_RTF:g}x")
-        ax.set_xticks(x, names)
+        ax.set_xticks(x, [r["terrain"].split(" @")[0] for r in rows])
         ax.set_ylabel("simulated s / s")
-        ax.set_title("MuJoCo Verti-4-Wheeler real-time factor")
         ax.legend()
-        fig.tight_layout()
-        fig.savefig(out / "sim.png", dpi=100)
-        plt.close(fig)
-    except ImportError:
-        pass
-    print(f"wrote {out / 'sim.json'}, {out / 'sim.md'}")
-    return results
+
+    meta = {"seed": seed, "quick": quick, "target_rtf_rock_testbed": TARGET_RTF, "meets_target": met}
+    meta["rollout"] = rollout
+    paths = write_results(
+        "sim", rows, "Simulator speed (MuJoCo Verti-4-Wheeler)", plot, meta=meta, notes=notes, out_dir=out_dir
+    )
+    print("wrote", ", ".join(str(p) for p in paths.values()))
+    return {"rows": rows, "meta": meta}
 
 
 def main(argv: list[str] | None = None) -> int:
