@@ -34,10 +34,11 @@ resumable training state (vertiplan.models.train).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -116,37 +117,6 @@ def _iter_batches(dataset: Dataset, batch_size: int, workers: int = 0):
     yield from loader
 
 
-def materialize(
-    dataset: Dataset,
-    keys: tuple[str, ...],
-    *,
-    last_patch_only: bool = False,
-    batch_size: int = 256,
-    workers: int = 0,
-    desc: str = "loading",
-    progress: bool = True,
-) -> DictTensorDataset:
-    """Read ``keys`` of every sample of ``dataset`` into memory (one pass).
-
-    ``last_patch_only``: keep only ``patches[-1]`` (the patch under p_t) as "patch" (40, 40)."""
-    out: dict[str, list[Tensor]] = {}
-    bar = _bar(len(dataset), desc, progress)
-    for batch in _iter_batches(dataset, batch_size, workers):
-        for k in keys:
-            if k not in batch:
-                raise ValueError(f"dataset samples have no {k!r} (keys: {sorted(batch)})")
-            v = batch[k]
-            if k == "patches" and last_patch_only:
-                out.setdefault("patch", []).append(v[:, -1].contiguous())
-            else:
-                out.setdefault(k, []).append(v)
-        if bar is not None:
-            bar.update(len(next(iter(batch.values()))))
-    if bar is not None:
-        bar.close()
-    return DictTensorDataset({k: torch.cat(v) for k, v in out.items()})
-
-
 def _bar(total: int, desc: str, progress: bool):
     if not progress:
         return None
@@ -155,11 +125,77 @@ def _bar(total: int, desc: str, progress: bool):
     return tqdm(total=total, desc=desc, leave=False, dynamic_ncols=True)
 
 
-class PatchDataset(Dataset):
-    """One patch per window (the patch under p_t) as {"patches": (40, 40)}, for the SWAE."""
+SMALL_KEYS = ("poses", "deltas", "actions", "target_delta", "next_pose", "goal", "target_action", "episode")
 
-    def __init__(self, base: DictTensorDataset) -> None:
-        self.patch = base.tensors["patch"]
+
+@dataclass
+class WindowCache:
+    """A whole window dataset in memory with every distinct patch stored once.
+
+    ``small``: per-window tensors (N, ...) of the :data:`SMALL_KEYS` the data has;
+    ``patches`` (U, 40, 40): the distinct patches; ``index`` (N, T+1) int64: window i's patches are
+    ``patches[index[i, :T]]`` and its next patch ``patches[index[i, T]]``. Consecutive windows share
+    T-1 patches, so U is about N and the cache is ~T times smaller than the windows.
+    """
+
+    small: dict[str, Tensor]
+    patches: Tensor
+    index: Tensor
+
+    def __len__(self) -> int:
+        return int(self.index.shape[0])
+
+    @property
+    def history(self) -> int:
+        return int(self.index.shape[1]) - 1
+
+    def subset(self, idx: Sequence[int] | Tensor) -> WindowCache:
+        """The windows ``idx`` (sharing the patch store)."""
+        idx = torch.as_tensor(idx, dtype=torch.int64)
+        return WindowCache({k: v[idx] for k, v in self.small.items()}, self.patches, self.index[idx])
+
+
+def build_window_cache(dataset: Dataset, *, progress: bool = True, workers: int = 0) -> WindowCache:
+    """Read every window of ``dataset`` once; patches are deduplicated by their exact bytes."""
+    import hashlib
+
+    seen: dict[bytes, int] = {}
+    uniq: list[Tensor] = []
+    small: dict[str, list[Tensor]] = {}
+    index: list[Tensor] = []
+    bar = _bar(len(dataset), "reading windows", progress)
+    for batch in _iter_batches(dataset, 256, workers):
+        if "patches" not in batch or "next_patch" not in batch:
+            raise ValueError("the dataset has no patches (WindowDataset(..., patches=True) is needed)")
+        allp = torch.cat([batch["patches"], batch["next_patch"][:, None]], 1).float().contiguous()
+        arr = allp.numpy()
+        idx = torch.empty(allp.shape[:2], dtype=torch.int64)
+        for i in range(arr.shape[0]):
+            for j in range(arr.shape[1]):
+                key = hashlib.blake2b(arr[i, j].tobytes(), digest_size=16).digest()
+                k = seen.get(key)
+                if k is None:
+                    k = seen[key] = len(uniq)
+                    uniq.append(allp[i, j].clone())
+                idx[i, j] = k
+        index.append(idx)
+        for k in SMALL_KEYS:
+            if k in batch:
+                small.setdefault(k, []).append(batch[k])
+        if bar is not None:
+            bar.update(allp.shape[0])
+    if bar is not None:
+        bar.close()
+    if not index:
+        raise ValueError("the dataset is empty")
+    return WindowCache({k: torch.cat(v) for k, v in small.items()}, torch.stack(uniq), torch.cat(index))
+
+
+class PatchDataset(Dataset):
+    """Each distinct patch once, as {"patches": (40, 40)} (the SWAE's training data)."""
+
+    def __init__(self, patches: Tensor) -> None:
+        self.patch = patches
 
     def __len__(self) -> int:
         return int(self.patch.shape[0])
@@ -168,47 +204,151 @@ class PatchDataset(Dataset):
         return {"patches": self.patch[i]}
 
 
+class CachedWindows(Dataset):
+    """Windows served from a :class:`WindowCache`.
+
+    ``latents`` (U, d): samples carry "patch_latents" (T, d) and "next_latent" (d,) (for
+    :class:`LatentInjected`); ``with_patches``: "patches" (T, 40, 40) and "next_patch";
+    ``last_patch_only``: "patches" is the patch under p_t repeated T times (a broadcast view, for
+    E2E and WM-VCT, which read only ``patches[:, -1]``); ``next_patch``: add "next_patch";
+    ``extra``: more per-window tensors (N, ...) to add (e.g. "ctx")."""
+
+    def __init__(
+        self,
+        cache: WindowCache,
+        *,
+        latents: Tensor | None = None,
+        with_patches: bool = False,
+        last_patch_only: bool = False,
+        next_patch: bool = False,
+        extra: Mapping[str, Tensor] | None = None,
+    ) -> None:
+        self.cache, self.latents = cache, latents
+        self.with_patches, self.last_only, self.next_patch = with_patches, last_patch_only, next_patch
+        self.extra = dict(extra or {})
+
+    def __len__(self) -> int:
+        return len(self.cache)
+
+    def __getitem__(self, i: int) -> dict[str, Tensor]:
+        c, t = self.cache, self.cache.history
+        s = {k: v[i] for k, v in c.small.items()}
+        idx = c.index[i]
+        if self.latents is not None:
+            s["patch_latents"] = self.latents[idx[:t]]
+            s["next_latent"] = self.latents[idx[t]]
+        if self.with_patches:
+            s["patches"] = c.patches[idx[:t]]
+        elif self.last_only:
+            s["patches"] = c.patches[idx[t - 1]].expand(t, *c.patches.shape[1:])
+        if self.next_patch or self.with_patches:
+            s["next_patch"] = c.patches[idx[t]]
+        for k, v in self.extra.items():
+            s[k] = v[i]
+        return s
+
+
+@torch.no_grad()
+def encode_patches(swae: nn.Module, patches: Tensor, batch_size: int = 512, progress: bool = True) -> Tensor:
+    """SWAE latents (U, d) of patches (U, 40, 40), eval mode, fp32."""
+    was = swae.training
+    swae.eval()
+    out = []
+    bar = _bar(patches.shape[0], "SWAE latents", progress)
+    for i in range(0, patches.shape[0], batch_size):
+        out.append(swae.encode(patches[i : i + batch_size].float()))
+        if bar is not None:
+            bar.update(out[-1].shape[0])
+    if bar is not None:
+        bar.close()
+    swae.train(was)
+    return torch.cat(out)
+
+
+def _swae_of(model: nn.Module) -> nn.Module:
+    return model.backbone.swae if hasattr(model, "backbone") else model.swae
+
+
+@contextlib.contextmanager
+def swae_latents(model: nn.Module, window: Tensor, nxt: Tensor | None):
+    """While active, the model's frozen SWAE answers ``encode`` with precomputed latents: ``window``
+    (B, T, d) for a (B, T, 40, 40) input, ``nxt`` (B, d) for a (B, 40, 40) one. VertiCoder keeps its
+    SWAE frozen and in eval mode, so this is the same function minus the convolutions."""
+    swae = _swae_of(model)
+
+    def encode(patches: Tensor) -> Tensor:
+        if patches.ndim == 4 and tuple(patches.shape[:2]) == tuple(window.shape[:2]):
+            return window
+        if patches.ndim == 3 and nxt is not None and patches.shape[0] == nxt.shape[0]:
+            return nxt
+        raise ValueError(f"no cached latents for patches of shape {tuple(patches.shape)}")
+
+    swae.encode = encode  # an instance attribute shadows the method
+    try:
+        yield
+    finally:
+        del swae.encode
+
+
+def _placeholder_patches(latents: Tensor, patch_shape: tuple[int, ...]) -> Tensor:
+    # a zero-stride view of the right shape: passes the models' shape checks, costs no memory
+    return torch.zeros((), device=latents.device).expand(*latents.shape[:-1], *patch_shape)
+
+
+class LatentInjected(nn.Module):
+    """Trains a VertiCoder or a head model on batches with precomputed SWAE latents
+    ("patch_latents" (B, T, d), "next_latent" (B, d)) through the model's own ``loss``
+    (see :func:`swae_latents`)."""
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.model = model
+        self.patch_shape = tuple(_swae_of(model).config.patch_shape)
+
+    def loss(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
+        lat, nxt = batch["patch_latents"], batch.get("next_latent")
+        b = dict(batch)
+        b["patches"] = _placeholder_patches(lat, self.patch_shape)
+        if "next_patch" not in b and nxt is not None:
+            b["next_patch"] = _placeholder_patches(nxt, self.patch_shape)
+        with swae_latents(self.model, lat, nxt):
+            return self.model.loss(b)
+
+    @torch.no_grad()
+    def ctx(self, dataset: Dataset, batch_size: int = 256, progress: bool = True) -> Tensor:
+        """ctx (N, d) of every window of a latent ``dataset`` (eval mode, the head's own masking)."""
+        was = self.model.training
+        self.model.eval()
+        outs = []
+        bar = _bar(len(dataset), f"ctx for {getattr(self.model, 'kind', 'model')}", progress)
+        for batch in _iter_batches(dataset, batch_size):
+            lat = batch["patch_latents"]
+            with swae_latents(self.model, lat, None):
+                patches = _placeholder_patches(lat, self.patch_shape)
+                outs.append(self.model.ctx(patches, batch["deltas"], batch["actions"]).float())
+            if bar is not None:
+                bar.update(lat.shape[0])
+        if bar is not None:
+            bar.close()
+        self.model.train(was)
+        return torch.cat(outs)
+
+
 _PLACEHOLDER = torch.zeros(())
 
 
 class FrozenCtxCache(nn.Module):
-    """Trains a frozen-backbone head on precomputed ctx.
+    """Trains a frozen-backbone head on precomputed ctx (batch["ctx"] (B, d)).
 
-    ``loss(batch)`` runs the head model's own ``loss`` with its ``ctx`` method answering from
-    ``batch["ctx"]`` (computed once by :meth:`compute`), so the loss is exactly the head's, without
-    re-encoding every window every epoch. Only valid while the backbone is frozen (eval mode: ctx is
-    deterministic); the constructor checks that.
-    """
+    ``loss(batch)`` runs the head model's own ``loss`` with its ``ctx`` method answering from the
+    batch, so the loss is exactly the head's without re-encoding every window every epoch. Only
+    valid while the backbone is frozen (eval mode: ctx is deterministic); the constructor checks."""
 
     def __init__(self, model: nn.Module) -> None:
         super().__init__()
         if not getattr(model, "frozen", False):
             raise ValueError("FrozenCtxCache needs a head model with a frozen backbone")
         self.model = model
-
-    @torch.no_grad()
-    def compute(
-        self, dataset: Dataset, batch_size: int = 128, progress: bool = True, device: str = "cpu"
-    ) -> Tensor:
-        """ctx (N, d) of every window of ``dataset``, with the head's masking (a_t hidden for IKD/BC)."""
-        was = self.model.training
-        self.model.eval()
-        outs = []
-        bar = _bar(len(dataset), f"ctx for {self.model.kind}", progress)
-        for batch in _iter_batches(dataset, batch_size):
-            outs.append(
-                self.model.ctx(
-                    batch["patches"].to(device), batch["deltas"].to(device), batch["actions"].to(device)
-                )
-                .float()
-                .cpu()
-            )
-            if bar is not None:
-                bar.update(outs[-1].shape[0])
-        if bar is not None:
-            bar.close()
-        self.model.train(was)
-        return torch.cat(outs)
 
     def loss(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
         ctx = batch["ctx"]
@@ -217,6 +357,13 @@ class FrozenCtxCache(nn.Module):
             return self.model.loss({**batch, "patches": _PLACEHOLDER})
         finally:
             del self.model.ctx
+
+
+def unwrap(module: nn.Module) -> nn.Module:
+    """The model inside a training wrapper (:class:`LatentInjected`, :class:`FrozenCtxCache`)."""
+    while isinstance(module, (LatentInjected, FrozenCtxCache)):
+        module = module.model
+    return module
 
 
 # ----------------------------------------------------------------------------------------------
@@ -323,75 +470,70 @@ def _json_kw(text: str | None) -> dict[str, Any]:
     return kw
 
 
-# keys each stage's loss reads (what :func:`prepare_dataset` keeps in memory)
-_KEYS = {
-    "e2e": ("patches", "deltas", "poses", "actions", "target_delta", "goal", "target_action", "next_patch"),
-    "wmvct": ("patches", "poses", "next_pose", "next_patch"),
-    "tal": ("poses", "deltas", "actions", "target_delta", "next_pose"),
-}
-_HEAD_KEYS = ("deltas", "actions", "target_delta", "target_action", "goal", "next_patch")
+def tal_tensors(module: nn.Module, cache: WindowCache, maps: Sequence[Any]) -> dict[str, Tensor]:
+    """TAL's "tal_window" (N, c, c) and "tal_offset" (N, 4) for every cached window, one batched
+    :func:`vertiplan.models.tal.tal_inputs` call per episode (``maps[e]`` = terrain of episode e)."""
+    from vertiplan.models.tal import tal_inputs
 
-
-class _LastPatchWindows(Dataset):
-    """Samples whose "patches" is the last patch repeated over the window (a broadcast view, no copy):
-    for models that read only ``patches[:, -1]`` (E2E, WM-VCT), so only one patch per window is held
-    in memory. ``test_stages`` checks the loss equals the full-window loss."""
-
-    def __init__(self, base: DictTensorDataset, history: int = 20) -> None:
-        self.base, self.history = base, history
-
-    def __len__(self) -> int:
-        return len(self.base)
-
-    def __getitem__(self, i: int) -> dict[str, Tensor]:
-        s = self.base[i]
-        p = s.pop("patch")
-        s["patches"] = p.expand(self.history, *p.shape)
-        return s
+    if "episode" not in cache.small:
+        raise ValueError("TAL needs each window's episode index (WindowDataset's 'episode' key)")
+    ep = cache.small["episode"].long()
+    pose = cache.small["poses"][:, -1]
+    c = module.config.cells
+    win = torch.empty(len(cache), c, c)
+    off = torch.empty(len(cache), 4)
+    for e in torch.unique(ep).tolist():
+        sel = (ep == e).nonzero().squeeze(1)
+        w, o = tal_inputs(maps[e], pose[sel], module.config)
+        win[sel], off[sel] = w.float(), o.float()
+    return {"tal_window": win, "tal_offset": off}
 
 
 def prepare_dataset(
     stage: str,
     module: nn.Module,
-    data: Dataset,
+    cache: WindowCache,
     *,
-    map_of: Callable[[int], Any] | None = None,
+    maps: Sequence[Any] | None = None,
     progress: bool = True,
-    device: str = "cpu",
-    workers: int = 0,
 ) -> tuple[nn.Module, Dataset]:
-    """(module to train, dataset to train it on) for ``stage``: wraps frozen heads in
-    :class:`FrozenCtxCache`, reduces the SWAE's data to one patch per window, adds TAL's map windows."""
+    """(module to train, dataset to train it on) for ``stage`` from a :class:`WindowCache`: the SWAE
+    trains on the distinct patches; VertiCoder and fine-tuned heads on precomputed SWAE latents
+    (:class:`LatentInjected`); frozen heads on precomputed ctx (:class:`FrozenCtxCache`); E2E and
+    WM-VCT on the last patch of each window; TAL on its map windows."""
     if stage == "swae":
-        return module, PatchDataset(
-            materialize(
-                data, ("patches",), last_patch_only=True, desc="patches", progress=progress, workers=workers
+        return module, PatchDataset(cache.patches)
+    if stage == "verticoder" or stage in HEAD_STAGES:
+        lat = encode_patches(_swae_of(module), cache.patches, progress=progress)
+        latent_ds = CachedWindows(cache, latents=lat, next_patch=(stage == "pr"))
+        wrapper = LatentInjected(module)
+        if stage in HEAD_STAGES and getattr(module, "frozen", False):
+            ctx = wrapper.ctx(latent_ds, progress=progress)
+            return FrozenCtxCache(module), CachedWindows(
+                cache, next_patch=(stage == "pr"), extra={"ctx": ctx}
             )
-        )
-    if stage in HEAD_STAGES and getattr(module, "frozen", False):
-        wrapper = FrozenCtxCache(module)
-        keys = tuple(k for k in _HEAD_KEYS if k != "next_patch" or stage == "pr")
-        small = materialize(data, keys, desc="windows", progress=progress, workers=workers)
-        small.tensors["ctx"] = wrapper.compute(data, progress=progress)
-        return wrapper, small
+        return wrapper, latent_ds
     if stage in ("e2e", "wmvct"):
-        small = materialize(
-            data, _KEYS[stage], last_patch_only=True, desc="windows", progress=progress, workers=workers
-        )
-        return module, _LastPatchWindows(small)
+        return module, CachedWindows(cache, last_patch_only=True, next_patch=True)
     if stage == "tal":
-        if map_of is None:
-            raise ValueError("stage 'tal' needs the terrain map of every sample (map_of)")
-        from vertiplan.models.tal import TALWindows
+        if maps is None:
+            raise ValueError("stage 'tal' needs the terrain map of every episode")
+        return module, CachedWindows(cache, extra=tal_tensors(module, cache, maps))
+    raise ValueError(f"unknown stage {stage!r}")
 
-        return module, materialize(
-            TALWindows(data, map_of, module.config),
-            (*_KEYS["tal"], "tal_window", "tal_offset"),
-            desc="TAL windows",
-            progress=progress,
-            workers=workers,
-        )
-    return module, data
+
+def episode_maps(dataset: Any) -> list[Any]:
+    """The terrain map of every episode of a WindowDataset (each distinct terrain generated once)."""
+    from vertiplan.data.format import terrain_map
+
+    cache: dict[str, Any] = {}
+    maps = []
+    for ep in dataset.episodes:
+        key = json.dumps(ep.terrain, sort_keys=True)
+        if key not in cache or ep.terrain.get("embedded"):
+            cache[key] = terrain_map(ep)
+        maps.append(cache[key])
+    return maps
 
 
 # ----------------------------------------------------------------------------------------------
@@ -422,27 +564,46 @@ def config_from_args(stage: str, args: argparse.Namespace) -> TrainConfig:
     )
 
 
+def stage_args(stage: str, **options: Any) -> argparse.Namespace:
+    """CLI-equivalent options for :func:`train_stage` from Python, e.g.
+    ``stage_args("fkd", backbone="runs/vc/model", finetune=True, epochs=3)``."""
+    p = argparse.ArgumentParser()
+    add_stage_arguments(p)
+    args = p.parse_args([stage, "--data", str(options.pop("data", "")), "--out", str(options.pop("out", ""))])
+    for k, v in options.items():
+        if not hasattr(args, k):
+            raise ValueError(f"unknown training option {k!r}")
+        setattr(args, k, v)
+    return args
+
+
 def train_stage(
     stage: str,
     args: argparse.Namespace,
-    train_data: Dataset,
+    data: Dataset | WindowCache,
     out: str | Path,
     *,
     stats: Mapping[str, Any] | None = None,
-    map_of: Callable[[int], Any] | None = None,
+    maps: Sequence[Any] | None = None,
     data_hash: str | None = None,
     robot: Mapping[str, Any] | None = None,
     stop_after: int | None = None,
 ) -> TrainResult:
-    """Build, train and export one stage on an in-memory dataset (the CLI's work minus data loading).
+    """Build, train and export one stage (the CLI's work minus loading the dataset folder).
 
-    ``args`` carries the CLI options (see :func:`add_stage_arguments`; missing ones take the stage
-    defaults). Returns the :class:`TrainResult`; the checkpoint is ``OUT/model``."""
+    ``data``: a window dataset (WindowDataset keys) or a :class:`WindowCache` of one (build it once
+    with :func:`build_window_cache` to train several stages); ``maps``: per-episode terrain (TAL).
+    ``args``: the CLI options (:func:`stage_args`). Returns the :class:`TrainResult` (``module`` is the
+    trained model); the checkpoint is ``OUT/model``."""
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; expected one of {sorted(STAGES)}")
     cfg = config_from_args(stage, args)
     if stage == "e2e" and getattr(args, "task", None) not in E2E_TASKS:
         raise ValueError(f"stage 'e2e' needs --task one of {E2E_TASKS}, got {getattr(args, 'task', None)!r}")
+    if getattr(args, "threads", None):
+        torch.set_num_threads(int(args.threads))
+    t0 = time.perf_counter()
+    cache = data if isinstance(data, WindowCache) else build_window_cache(data, progress=cfg.progress)
     seed_everything(cfg.seed)
     module = build_stage_module(stage, args, stats)
     if getattr(args, "init", None):
@@ -454,9 +615,7 @@ def train_stage(
                 f"unexpected {unexpected[:5]})"
             )
     device = str(resolve_device(cfg.device))
-    trainee, dataset = prepare_dataset(
-        stage, module, train_data, map_of=map_of, progress=cfg.progress, device="cpu", workers=cfg.workers
-    )
+    trainee, dataset = prepare_dataset(stage, module, cache, maps=maps, progress=cfg.progress)
     learn, total = count_parameters(module)
     extra = {
         "stage": stage,
@@ -473,10 +632,9 @@ def train_stage(
     def export(m: nn.Module, stem: Path) -> None:
         from vertiplan.models.checkpoint import save_checkpoint
 
-        inner = m.model if isinstance(m, FrozenCtxCache) else m
+        inner = unwrap(m)
         save_checkpoint(stem, inner, export_config(inner, extra))
 
-    t0 = time.perf_counter()
     res = fit(
         trainee,
         dataset,
@@ -487,8 +645,7 @@ def train_stage(
         meta={"data_hash": data_hash},
         stop_after=stop_after,
     )
-    if isinstance(res.module, FrozenCtxCache):
-        res.module = res.module.model
+    res.module = unwrap(res.module)
     res.seconds = time.perf_counter() - t0
     return res
 
@@ -502,31 +659,24 @@ def _stage_id(stage: str, args: argparse.Namespace) -> str:
     return stage
 
 
-def load_window_data(root: str | Path, split: str = "train", **kw: Any):
-    """(WindowDataset, map_of(index) or None) for a dataset folder."""
-    from vertiplan.data import WindowDataset
-
-    ds = WindowDataset(root, split=split, **kw)
-    map_of = getattr(ds, "map_of", None)
-    return ds, map_of
-
-
 def run_stage(args: argparse.Namespace) -> TrainResult:
     """The ``vertiplan train`` command: load ``--data``, train ``args.stage`` into ``--out``."""
+    from vertiplan.data import WindowDataset
+
     stage = args.stage
-    data, map_of = load_window_data(args.data, "train")
-    stats = getattr(data, "stats", None)
-    meta_robot = getattr(data, "robot", None)
     t0 = time.perf_counter()
+    data = WindowDataset(args.data, split="train")
+    maps = episode_maps(data) if stage == "tal" else None
+    robot = data.meta.get("robot")
     res = train_stage(
         stage,
         args,
         data,
         args.out,
-        stats=stats,
-        map_of=map_of,
+        stats=data.stats,
+        maps=maps,
         data_hash=data_fingerprint(args.data),
-        robot=meta_robot.to_dict() if hasattr(meta_robot, "to_dict") else meta_robot,
+        robot=robot,
     )
     losses = ", ".join(f"{v:.4g}" for v in res.epoch_losses[-3:])
     print(
@@ -568,5 +718,6 @@ def add_stage_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--amp", default="auto", choices=("auto", "bf16", "off"), help="bf16 autocast")
     p.add_argument("--max-steps", type=int, help="cap on the total optimiser steps")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--threads", type=int, help="torch CPU threads (1 is fastest on a busy machine)")
     p.add_argument("--save-every", type=int, default=0, help="also checkpoint every N steps")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
