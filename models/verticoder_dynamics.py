@@ -27,6 +27,7 @@ What the optimised :meth:`VerticoderDynamics.rollout` does differently from
 from __future__ import annotations
 
 import copy
+import math
 import time
 from typing import Any
 
@@ -72,11 +73,47 @@ def _check_inputs(actions: Tensor, device: torch.device) -> Tensor:
     return actions.to(device=device, dtype=torch.float32)
 
 
-def _attention(q: Tensor, k: Tensor, v: Tensor) -> Tensor:
-    """softmax(q k^T / sqrt(hd)) v with the softmax in fp32. For 61 tokens two batched matmuls beat
-    the CPU flash-attention kernel (measured), and fp32 softmax keeps bf16 close to fp32."""
-    s = torch.matmul(q, k.transpose(-1, -2)).float() * (q.shape[-1] ** -0.5)
+ATTENTION = "sdpa"
+"""Attention kernel of the fast path: "sdpa" (torch's fused CPU/CUDA kernel, no padding) or
+"matmul" (two batched matmuls, token axis padded to a multiple of 8, -inf bias on the pad keys,
+fp32 softmax). Chosen by measurement (see the report); both are tested against the reference."""
+
+
+def _attention(q: Tensor, k: Tensor, v: Tensor, key_bias: Tensor | None) -> Tensor:
+    """softmax(q k^T + key_bias) v with q already scaled by 1/sqrt(hd). ``key_bias`` None: fused
+    SDPA; else the padded matmul form (CPU softmax over 64 is ~5x faster than over 61)."""
+    if key_bias is None:
+        return F.scaled_dot_product_attention(q, k, v, scale=1.0)
+    s = torch.matmul(q, k.transpose(-1, -2)).float() + key_bias
     return torch.matmul(torch.softmax(s, -1).to(q.dtype), v)
+
+
+class _FastEncoder:
+    """The BN-folded SWAE encoder with pre-cast weights; bf16 runs in channels-last layout (oneDNN's
+    fast path for bf16 convolutions here: ~2x), fp32 in the default layout (faster for fp32)."""
+
+    def __init__(self, fused: nn.Module, dtype: torch.dtype) -> None:
+        self.dtype = dtype
+        self.channels_last = dtype == torch.bfloat16
+        fmt = torch.channels_last if self.channels_last else torch.contiguous_format
+        convs = [m for m in fused.conv if isinstance(m, nn.Conv2d)]
+        self.slope = next(m for m in fused.conv if isinstance(m, nn.LeakyReLU)).negative_slope
+        self.convs = [
+            (m.weight.detach().to(dtype).contiguous(memory_format=fmt), m.bias.detach().to(dtype))
+            for m in convs
+        ]
+        self.fc = (fused.fc.weight.detach().to(dtype), fused.fc.bias.detach().to(dtype))
+        self.patch_shape = fused.patch_shape
+
+    def __call__(self, patches: Tensor) -> Tensor:
+        """(..., 40, 40) -> (..., latent) in the compute dtype."""
+        lead = patches.shape[:-2]
+        x = patches.reshape(-1, 1, *self.patch_shape).to(self.dtype)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        for w, b in self.convs:
+            x = F.leaky_relu(F.conv2d(x, w, b, 2, 1), self.slope)
+        return F.linear(x.flatten(1), *self.fc).reshape(*lead, -1)
 
 
 class _Layer:
@@ -86,13 +123,17 @@ class _Layer:
         att = layer.self_attn
 
         def c(t: Tensor) -> Tensor:
-            return t.detach().to(dtype).contiguous()
+            return t.detach().to(dtype, copy=True).contiguous()  # a copy: the model stays untouched
 
         d = att.embed_dim
         self.n_heads = att.num_heads
         self.ln1 = (c(layer.norm1.weight), c(layer.norm1.bias), layer.norm1.eps)
         self.ln2 = (c(layer.norm2.weight), c(layer.norm2.bias), layer.norm2.eps)
         self.w_qkv, self.b_qkv = c(att.in_proj_weight), c(att.in_proj_bias)
+        # 1/sqrt(head dim) folded into the query projection: one multiply less per score
+        scale = (d // att.num_heads) ** -0.5
+        self.w_qkv[:d] *= scale
+        self.b_qkv[:d] *= scale
         self.w_q, self.b_q = self.w_qkv[:d], self.b_qkv[:d]
         self.w_kv, self.b_kv = self.w_qkv[d:].contiguous(), self.b_qkv[d:].contiguous()
         self.w_o, self.b_o = c(att.out_proj.weight), c(att.out_proj.bias)
@@ -108,16 +149,16 @@ class _Layer:
     def _ff(self, x: Tensor) -> Tensor:
         return F.linear(F.gelu(F.linear(self._ln(x, self.ln2), self.w1, self.b1)), self.w2, self.b2)
 
-    def full(self, x: Tensor) -> Tensor:
+    def full(self, x: Tensor, key_bias: Tensor | None) -> Tensor:
         k, n, d = x.shape
         nh = self.n_heads
         qkv = F.linear(self._ln(x, self.ln1), self.w_qkv, self.b_qkv).view(k, n, 3, nh, d // nh)
         q, kk, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # (K, nh, N, hd)
-        a = _attention(q, kk, v).transpose(1, 2).reshape(k, n, d)
+        a = _attention(q, kk, v, key_bias).transpose(1, 2).reshape(k, n, d)
         x = x + F.linear(a, self.w_o, self.b_o)
         return x + self._ff(x)
 
-    def ctx_only(self, x: Tensor) -> Tensor:
+    def ctx_only(self, x: Tensor, key_bias: Tensor | None) -> Tensor:
         """The layer's output at position 0 only, (K, d): the ctx row is the only query."""
         k, n, d = x.shape
         nh = self.n_heads
@@ -125,7 +166,7 @@ class _Layer:
         q = F.linear(h[:, 0], self.w_q, self.b_q).view(k, nh, 1, d // nh)
         kv = F.linear(h, self.w_kv, self.b_kv).view(k, n, 2, nh, d // nh)
         kk, v = kv.permute(2, 0, 3, 1, 4).unbind(0)
-        a = _attention(q, kk, v).reshape(k, d)
+        a = _attention(q, kk, v, key_bias).reshape(k, d)
         x0 = x[:, 0] + F.linear(a, self.w_o, self.b_o)
         return x0 + self._ff(x0)
 
@@ -140,6 +181,7 @@ class VerticoderDynamics:
         device: where rollouts run ("cpu", "cuda", ...).
         dtype: "fp32", "bf16" or "auto" (bf16 on CPU: faster here with AMX, and within
             ``BF16_TOLERANCE_M`` of fp32 over a 20-step horizon; bf16 on CUDA when supported).
+        attention: "sdpa" or "matmul" (see ``ATTENTION``); None = the module default.
     """
 
     name = "verticoder"
@@ -151,7 +193,9 @@ class VerticoderDynamics:
         stats: dict[str, Any] | None = None,
         device: str | torch.device = "cpu",
         dtype: str = "auto",
+        attention: str | None = None,
     ) -> None:
+        self.attention = ATTENTION if attention is None else attention
         if not isinstance(backbone, VertiCoder):
             raise ValueError(f"backbone must be a VertiCoder, got {type(backbone).__name__}")
         if not isinstance(fkd_head, MLPHead) or fkd_head.out_dim != 6:
@@ -183,7 +227,15 @@ class VerticoderDynamics:
             self._cd = cd
             self._layers = [_Layer(layer, cd) for layer in bb.encoder.layers]
             self._final_ln = (bb.norm.weight.detach().to(cd), bb.norm.bias.detach().to(cd), bb.norm.eps)
-            self._enc = bb.swae.fused_encoder().to(device=self.device, dtype=cd)
+            self._enc = _FastEncoder(bb.swae.fused_encoder(), cd)
+            n = self.config.n_tokens
+            if self.attention not in ("sdpa", "matmul"):
+                raise ValueError(f"attention must be 'sdpa' or 'matmul', got {self.attention!r}")
+            self._n_pad = n if self.attention == "sdpa" else -(-n // 8) * 8
+            self._key_bias = None
+            if self.attention == "matmul":
+                self._key_bias = torch.zeros(self._n_pad, device=self.device)
+                self._key_bias[n:] = -math.inf
             self._pos = bb.pos_embed.detach().to(cd)
             self._scale = bb.delta_scale.clamp_min(DELTA_SCALE_MIN).detach().float()
             ps, as_, ds = bb.slots
@@ -220,7 +272,7 @@ class VerticoderDynamics:
             pose_buf[:, 1:t_hist] = bb.pose_tok(hist_nd).to(cd)
             act_full = torch.cat([hist_acts[1:].expand(k, t_hist - 1, 2), acts], 1)  # (K, T-1+H, 2)
             act_tok = bb.action_tok(act_full).to(cd)
-            seq = torch.empty(k, self.config.n_tokens, d, dtype=cd, device=self.device)
+            seq = torch.zeros(k, self._n_pad, d, dtype=cd, device=self.device)  # pad rows stay 0
             seq[:, 0] = self._ctx_row
             seq[:, self._ds_first] = self._pose0_row
             ps, as_, _ = self._slots
@@ -256,8 +308,8 @@ class VerticoderDynamics:
     def _ctx(self, seq: Tensor) -> Tensor:
         x = seq
         for layer in self._layers[:-1]:
-            x = layer.full(x)
-        x0 = self._layers[-1].ctx_only(x)
+            x = layer.full(x, self._key_bias)
+        x0 = self._layers[-1].ctx_only(x, self._key_bias)
         w, b, eps = self._final_ln
         return F.layer_norm(x0, (x0.shape[-1],), w, b, eps)
 
@@ -338,3 +390,70 @@ def flops_per_step(backbone: VertiCoder, head: MLPHead, k: int, optimised: bool 
     else:
         per = cfg.history * swae + cfg.n_layers * full_layer + head_f + 3 * cfg.history * 2 * 6 * d
     return float(k * per)
+
+
+def benchmark(
+    ks: tuple[int, ...] = (64, 256, 1024),
+    horizon: int = 20,
+    reference_k: int = 256,
+    reps: int = 2,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Time the rollout (random weights of the default architecture, a generated rock testbed):
+    samples-steps/s per K and compute dtype, and optimised vs reference at ``reference_k``
+    (``reference_k=0`` skips the slow reference). Returns a JSON-able dict; best of ``reps``."""
+    from vertiplan.models.heads import FKD
+
+    from vertiplan.terrain import generate
+
+    torch.manual_seed(seed)
+    m = generate("rock_testbed", seed=seed)
+    fkd = FKD(VertiCoder(), stats={"delta_scale": [0.1, 0.03, 0.03, 0.05, 0.05, 0.1]}).eval()
+    state = State.at_rest([0.4, 0.65, 0.1, 0.0, 0.0, 0.0])
+    g = torch.Generator().manual_seed(seed)
+    res: dict[str, Any] = {"horizon": horizon, "threads": torch.get_num_threads(), "rollout": []}
+
+    def best(fn) -> float:
+        times = []
+        for _ in range(reps):
+            t = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t)
+        return min(times)
+
+    dyns = {dt: fkd.dynamics(dtype=dt) for dt in COMPUTE_DTYPES}
+    for k in ks:
+        a = torch.rand(k, horizon, 2, generator=g) * 2 - 1
+        for dt, dyn in dyns.items():
+            dyn.rollout(state, a[:, :2], m)  # warm-up (allocator, oneDNN kernels for this K)
+            sec = best(lambda dyn=dyn, a=a: dyn.rollout(state, a, m))
+            flops = dyn.flops_per_step(k) * horizon
+            res["rollout"].append(
+                {"K": k, "dtype": dt, "seconds": sec, "sample_steps_per_s": k * horizon / sec,
+                 "gflops_per_s": flops / sec / 1e9, "timing": dict(dyn.last_timing)}
+            )  # fmt: skip
+    if reference_k:
+        a = torch.rand(reference_k, horizon, 2, generator=g) * 2 - 1
+        dyn = dyns["fp32"]
+        dyn.reference_rollout(state, a[:, :1], m)  # warm-up
+        t = time.perf_counter()
+        ref = dyn.reference_rollout(state, a, m)
+        t_ref = time.perf_counter() - t
+        out = {dt: d.rollout(state, a, m) for dt, d in dyns.items()}
+        t_opt = {dt: best(lambda d=d: d.rollout(state, a, m)) for dt, d in dyns.items()}
+        res["reference"] = {
+            "K": reference_k,
+            "reference_fp32_s": t_ref,
+            **{f"optimised_{dt}_s": s for dt, s in t_opt.items()},
+            **{f"speedup_{dt}": t_ref / s for dt, s in t_opt.items()},
+            **{f"max_abs_diff_{dt}": float((o - ref).abs().max()) for dt, o in out.items()},
+        }
+    return res
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    ks = tuple(int(k) for k in sys.argv[1].split(",")) if len(sys.argv) > 1 else (64, 256, 1024)
+    print(json.dumps(benchmark(ks, reference_k=int(sys.argv[2]) if len(sys.argv) > 2 else 256), indent=1))

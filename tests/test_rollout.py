@@ -61,13 +61,19 @@ def scene():
     return m, state, actions
 
 
-@pytest.mark.parametrize("ordering", ["sequential", "interleaved"])
-def test_optimised_matches_reference_fp32(scene, ordering):
+@pytest.mark.parametrize(
+    "ordering,attention", [("sequential", "sdpa"), ("interleaved", "sdpa"), ("sequential", "matmul")]
+)
+def test_optimised_matches_reference_fp32(scene, ordering, attention):
     m, state, actions = scene
-    dyn = make_fkd(ordering).dynamics(dtype="fp32")
+    fkd = make_fkd(ordering)
+    dyn = VerticoderDynamics(fkd.backbone, fkd.head, dtype="fp32", attention=attention)
     assert isinstance(dyn, Dynamics) and dyn.name == "verticoder"
     out = dyn.rollout(state, actions, m)
     ref = dyn.reference_rollout(state, actions, m)
+    # building the fast path (pre-cast, pre-scaled weights) must leave the model's weights untouched
+    for k, t in fkd.backbone.state_dict().items():
+        assert torch.equal(t, dyn.backbone.state_dict()[k]), k
     assert out.shape == (6, 8, 6) and out.dtype == torch.float32 and torch.isfinite(out).all()
     assert (out - ref).abs().max() < FP32_TOL
     # the rollout really moves and depends on the actions (not a constant)
