@@ -259,7 +259,8 @@ class MPPIPlanner:
         costs: a :class:`vertiplan.costs.CostFunction` or a list of cost terms (default: the shared set).
         map: the ElevationMap to plan on (or set later with :meth:`set_map`).
         robot: geometry the costs use (default: ``dynamics.robot`` if it has one, else V4W).
-        return_rollouts: put the top-``n_rollouts`` sampled rollouts (by cost) into ``Plan.info``.
+        return_rollouts: put the top-``n_rollouts`` sampled rollouts (by cost; None = all K) of the
+            last iteration into ``Plan.info``.
         **mppi: K, H, temperature, sigma, iterations, noise, smoothing, time_budget, include_nominal,
             seed, device (see :class:`MPPI`); ``device`` defaults to ``dynamics.device``.
 
@@ -278,7 +279,7 @@ class MPPIPlanner:
         *,
         robot: RobotSpec | None = None,
         return_rollouts: bool = False,
-        n_rollouts: int = 64,
+        n_rollouts: int | None = 64,
         **mppi: Any,
     ) -> None:
         if not callable(getattr(dynamics, "rollout", None)):
@@ -295,7 +296,9 @@ class MPPIPlanner:
         self.mppi = MPPI(**mppi)
         self.device = self.mppi.device
         self.return_rollouts = bool(return_rollouts)
-        self.n_rollouts = int(n_rollouts)
+        self.n_rollouts = None if n_rollouts is None else int(n_rollouts)
+        if self.n_rollouts is not None and self.n_rollouts < 1:
+            raise ValueError(f"n_rollouts must be >= 1 or None (all), got {n_rollouts}")
         self.name = f"{getattr(dynamics, 'name', 'custom')}-mppi"
         self.map: ElevationMap | None = None
         if map is not None:
@@ -407,7 +410,8 @@ class MPPIPlanner:
             dynamics=getattr(self.dynamics, "name", "?"),
         )
         if self.return_rollouts:
-            n = min(self.n_rollouts, last_res.total.shape[0])
+            k_all = last_res.total.shape[0]
+            n = k_all if self.n_rollouts is None else min(self.n_rollouts, k_all)
             order = torch.argsort(last_res.total)[:n]
             info["rollouts"] = last_poses[order].float().cpu().numpy()
             info["rollout_costs"] = last_res.total[order].float().cpu().numpy()

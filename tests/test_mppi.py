@@ -195,6 +195,8 @@ def test_rollouts_info_ess_and_timings():
     s = plan.info["seconds"]
     assert s["total"] >= s["dynamics"] > 0 and s["costs"] > 0
     assert set(plan.info["costs"]) == {"plan", "mean"}
+    everything = _planner(return_rollouts=True, n_rollouts=None).plan(STATE, GOAL)
+    assert everything.info["rollouts"].shape == (128, 8, 6)
 
 
 def test_smooth_noise_has_sigma_marginals_and_step_correlation():
