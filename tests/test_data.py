@@ -217,7 +217,7 @@ def test_regenerated_terrain_patches_and_caches(tmp_path):
     m = generate("boulder_field", seed=5, **params)
     T = 30
     k = np.arange(T + 1)
-    poses = np.stack([0.5 + 0.03 * k, 0.5 + 0.0 * k, 0.1 + 0.0 * k, 0 * k, 0 * k, 0.01 * k], -1)
+    poses = np.stack([0.5 + 0.05 * k, 0.5 + 0.0 * k, 0.1 + 0.0 * k, 0 * k, 0 * k, 0.01 * k], -1)
     ep = Episode(poses=poses, actions=np.full((T, 2), 0.3, np.float32), terrain=ref, kind="rock")
     write_dataset(tmp_path / "ds", [ep], ["train"])
     want, valid = extract_patches(m, poses)
@@ -233,7 +233,16 @@ def test_regenerated_terrain_patches_and_caches(tmp_path):
             torch.testing.assert_close(s["patches"], want[rows])
             torch.testing.assert_close(s["next_patch"], want[t + 1])
             assert torch.equal(s["patch_valid"], valid[rows])
+    # the robot drives off the map's far edge: later patches are invalid and can be dropped
+    assert valid[0] and not valid[-1]
+    ds_valid = WindowDataset(tmp_path / "ds", "train", drop_invalid=True)
+    n_ok = sum(bool(valid[max(0, t - 19) : t + 2].all()) for t in range(T))
+    assert 0 < len(ds_valid) == n_ok < len(ds_mem)
+    assert all(
+        bool(ds_valid[i]["patch_valid"].all() and ds_valid[i]["next_patch_valid"]) for i in range(n_ok)
+    )
     st = load_stats(tmp_path / "ds")
+    assert st["patch_valid_fraction"] == pytest.approx(valid.float().mean().item())
     assert st["patch_mean"].item() == pytest.approx(want.double().mean().item(), abs=1e-5)
 
 
