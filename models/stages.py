@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -496,6 +497,7 @@ def prepare_dataset(
     *,
     maps: Sequence[Any] | None = None,
     progress: bool = True,
+    ctx_cache: Path | None = None,
 ) -> tuple[nn.Module, Dataset]:
     """(module to train, dataset to train it on) for ``stage`` from a :class:`WindowCache`: the SWAE
     trains on the distinct patches; VertiCoder and fine-tuned heads on precomputed SWAE latents
@@ -508,7 +510,7 @@ def prepare_dataset(
         latent_ds = CachedWindows(cache, latents=lat, next_patch=(stage == "pr"))
         wrapper = LatentInjected(module)
         if stage in HEAD_STAGES and getattr(module, "frozen", False):
-            ctx = wrapper.ctx(latent_ds, progress=progress)
+            ctx = _cached_ctx(wrapper, latent_ds, ctx_cache, progress)
             return FrozenCtxCache(module), CachedWindows(
                 cache, next_patch=(stage == "pr"), extra={"ctx": ctx}
             )
@@ -520,6 +522,40 @@ def prepare_dataset(
             raise ValueError("stage 'tal' needs the terrain map of every episode")
         return module, CachedWindows(cache, extra=tal_tensors(module, cache, maps))
     raise ValueError(f"unknown stage {stage!r}")
+
+
+def _cached_ctx(wrapper: LatentInjected, dataset: Dataset, path: Path | None, progress: bool) -> Tensor:
+    """ctx of every window, read from / written to ``path`` (safetensors) when given."""
+    from safetensors.torch import load_file, save_file
+
+    if path is not None and path.is_file():
+        ctx = load_file(str(path))["ctx"]
+        if ctx.shape[0] == len(dataset):
+            return ctx
+    ctx = wrapper.ctx(dataset, progress=progress)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        save_file({"ctx": ctx.contiguous()}, str(tmp))
+        os.replace(tmp, path)
+    return ctx
+
+
+def ctx_cache_path(
+    cache_dir: str | Path | None, backbone: str | Path, mask_last_action: bool, data_hash: str | None, n: int
+) -> Path | None:
+    """Where a frozen backbone's ctx over a dataset is cached: keyed by the backbone's weights hash,
+    the data, the masking (IKD/BC hide a_t) and the number of windows. None without a cache dir or
+    without a data hash (data of unknown identity is never cached)."""
+    if cache_dir is None or data_hash is None:
+        return None
+    import hashlib
+
+    from vertiplan.models.checkpoint import read_config
+
+    sha = read_config(backbone)["weights_sha256"]
+    key = hashlib.sha256(f"{sha}|{data_hash}|{int(mask_last_action)}|{n}".encode()).hexdigest()[:20]
+    return Path(cache_dir) / f"ctx-{key}.safetensors"
 
 
 def episode_maps(dataset: Any) -> list[Any]:
@@ -615,7 +651,18 @@ def train_stage(
                 f"unexpected {unexpected[:5]})"
             )
     device = str(resolve_device(cfg.device))
-    trainee, dataset = prepare_dataset(stage, module, cache, maps=maps, progress=cfg.progress)
+    ctx_path = None
+    if stage in HEAD_STAGES and not args.finetune:
+        ctx_path = ctx_cache_path(
+            getattr(args, "cache_dir", None),
+            args.backbone,
+            bool(getattr(module, "mask_last_action", False)),
+            data_hash,
+            len(cache),
+        )
+    trainee, dataset = prepare_dataset(
+        stage, module, cache, maps=maps, progress=cfg.progress, ctx_cache=ctx_path
+    )
     learn, total = count_parameters(module)
     extra = {
         "stage": stage,
@@ -665,7 +712,10 @@ def run_stage(args: argparse.Namespace) -> TrainResult:
 
     stage = args.stage
     t0 = time.perf_counter()
-    data = WindowDataset(args.data, split="train")
+    try:  # patches sampled once per episode and kept on disk for the next stage
+        data = WindowDataset(args.data, split="train", cache="disk")
+    except OSError:  # read-only dataset folder
+        data = WindowDataset(args.data, split="train")
     maps = episode_maps(data) if stage == "tal" else None
     robot = data.meta.get("robot")
     res = train_stage(
@@ -719,5 +769,6 @@ def add_stage_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-steps", type=int, help="cap on the total optimiser steps")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--threads", type=int, help="torch CPU threads (1 is fastest on a busy machine)")
+    p.add_argument("--cache-dir", help="frozen heads: cache the backbone's ctx here (shared by stages)")
     p.add_argument("--save-every", type=int, default=0, help="also checkpoint every N steps")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -59,9 +59,12 @@ class SyntheticFullWindows(Dataset):
 
     def __init__(self, n: int = 96, seed: int = 0) -> None:
         g = torch.Generator().manual_seed(seed)
-        base = torch.randn(n, 21, 1, 1, generator=g) * 0.3
+        # one terrain sequence; window i sees steps i..i+19 and next step i+20, like consecutive
+        # windows of an episode (so they share 19 patches)
+        seq = torch.randn(n + 20, 1, 1, generator=g) * 0.3
         ramp = torch.linspace(-1, 1, 40)
-        self.patches_all = (base * ramp[None, None, :, None]).clamp(-1, 1).expand(n, 21, 40, 40).contiguous()
+        self.seq = (seq * ramp[None, :, None]).clamp(-1, 1).expand(n + 20, 40, 40).contiguous()
+        base = seq[torch.arange(n)[:, None] + torch.arange(21)[None]]  # (n, 21, 1, 1)
         self.actions = torch.rand(n, 20, 2, generator=g) * 2 - 1
         self.deltas = torch.randn(n, 20, 6, generator=g) * 0.02
         self.poses = torch.cumsum(self.deltas, 1)
@@ -84,8 +87,8 @@ class SyntheticFullWindows(Dataset):
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         return {
-            "patches": self.patches_all[i, :20],
-            "next_patch": self.patches_all[i, 20],
+            "patches": self.seq[i : i + 20],
+            "next_patch": self.seq[i + 20],
             "poses": self.poses[i],
             "deltas": self.deltas[i],
             "actions": self.actions[i],

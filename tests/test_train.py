@@ -222,3 +222,153 @@ def test_bad_input_is_rejected(tmp_path):
         fit(frozen, SyntheticWindows(64), tmp_path / "b", _cfg(), stage="toy")
     with pytest.raises(ValueError, match="loss"):
         fit(torch.nn.Linear(2, 2), SyntheticWindows(64), tmp_path / "c", _cfg(), stage="toy")
+
+
+# ----------------------------------------------------------------------------------------------
+# stages: the speed-ups must not change the losses
+
+
+def _tiny_vc_stack(tmp_path):
+    """A tiny trained-for-a-few-steps SWAE -> VertiCoder on synthetic windows (+ the window cache)."""
+    from _train_toy import SyntheticFullWindows
+    from vertiplan.models.stages import build_window_cache, stage_args, train_stage
+
+    data = SyntheticFullWindows(64)
+    cache = build_window_cache(data, progress=False)
+    stats = {"delta_scale": [0.1] * 6, "goal_scale": [2.0, 2.0]}
+    kw = dict(no_progress=True, amp="off", device="cpu", epochs=1)
+    train_stage(
+        "swae",
+        stage_args("swae", **kw, batch_size=32, arch='{"latent_dim": 16, "channels": [4, 4, 4, 4, 4]}'),
+        cache,
+        tmp_path / "swae",
+        stats=stats,
+    )
+    train_stage(
+        "verticoder",
+        stage_args(
+            "verticoder",
+            **kw,
+            batch_size=16,
+            swae=str(tmp_path / "swae/model"),
+            arch='{"d_model": 16, "n_heads": 2, "d_ff": 32, "n_layers": 1}',
+        ),
+        cache,
+        tmp_path / "vc",
+        stats=stats,
+    )
+    return data, cache, stats, kw
+
+
+def test_window_cache_dedupes_and_reconstructs_windows():
+    from _train_toy import SyntheticFullWindows
+    from vertiplan.models.stages import CachedWindows, build_window_cache
+
+    data = SyntheticFullWindows(40)
+    cache = build_window_cache(data, progress=False)
+    # consecutive windows share 19 patches: 40 windows hold 40 + 20 distinct patches, not 40 * 21
+    assert cache.patches.shape[0] == 60
+    full = CachedWindows(cache, with_patches=True)
+    last = CachedWindows(cache, last_patch_only=True, next_patch=True)
+    for i in (0, 17, 39):
+        s = data[i]
+        assert torch.equal(full[i]["patches"], s["patches"])
+        assert torch.equal(full[i]["next_patch"], s["next_patch"])
+        assert torch.equal(last[i]["patches"][-1], s["patches"][-1])
+        assert torch.equal(full[i]["target_delta"], s["target_delta"])
+
+
+def test_latent_and_ctx_caches_give_the_models_own_loss(tmp_path):
+    from vertiplan.models.heads import FKD, IKD, PR
+    from vertiplan.models.stages import (
+        CachedWindows,
+        FrozenCtxCache,
+        LatentInjected,
+        _load_vc_family,
+        encode_patches,
+    )
+
+    data, cache, stats, _ = _tiny_vc_stack(tmp_path)
+    vc = _load_vc_family(tmp_path / "vc/model", "verticoder").eval()
+    lat = encode_patches(vc.swae, cache.patches, progress=False)
+    idx = list(range(12))
+    full = collate([data[i] for i in idx])
+    cached = collate([CachedWindows(cache, latents=lat, next_patch=True)[i] for i in idx])
+    torch.manual_seed(3)  # the pretext's random masking must see the same RNG stream
+    direct = vc.loss(full)[0]
+    torch.manual_seed(3)
+    injected = LatentInjected(vc).loss(cached)[0]
+    torch.testing.assert_close(injected, direct, rtol=1e-5, atol=1e-6)
+    for cls in (FKD, IKD, PR):
+        head = cls(vc, frozen=True, stats=stats).eval()
+        ref = head.loss(full)[0]
+        torch.testing.assert_close(LatentInjected(head).loss(cached)[0], ref, rtol=1e-5, atol=1e-6)
+        ctx = LatentInjected(head).ctx(CachedWindows(cache, latents=lat), progress=False)[idx]
+        torch.testing.assert_close(
+            FrozenCtxCache(head).loss({**cached, "ctx": ctx})[0], ref, rtol=1e-5, atol=1e-6
+        )
+    with pytest.raises(ValueError, match="frozen"):
+        FrozenCtxCache(FKD(vc, frozen=False))
+
+
+def test_frozen_head_leaves_backbone_and_finetune_changes_it(tmp_path):
+    from vertiplan.models.stages import _load_vc_family, load_trained, stage_args, train_stage
+
+    data, cache, stats, kw = _tiny_vc_stack(tmp_path)
+    vc = _load_vc_family(tmp_path / "vc/model", "verticoder")
+    bb = str(tmp_path / "vc/model")
+    frozen = train_stage("fkd", stage_args("fkd", **kw, backbone=bb), cache, tmp_path / "f", stats=stats)
+    fine = train_stage(
+        "fkd", stage_args("fkd", **kw, backbone=bb, finetune=True), cache, tmp_path / "t", stats=stats
+    )
+    ref = vc.state_dict()
+    for name, t in frozen.module.backbone.state_dict().items():
+        assert torch.equal(t, ref[name]), name
+    moved = [
+        n
+        for n, t in fine.module.backbone.state_dict().items()
+        if not n.startswith("swae.") and not torch.equal(t, ref[n])
+    ]
+    assert moved, "fine-tuning did not change the backbone"
+    for n, t in fine.module.backbone.swae.state_dict().items():  # the SWAE stays frozen either way
+        assert torch.equal(t, vc.swae.state_dict()[n]), n
+    # the exported checkpoint reloads to the same weights
+    again = load_trained(tmp_path / "t/model")
+    for n, t in fine.module.state_dict().items():
+        assert torch.equal(again.state_dict()[n], t), n
+
+
+def test_last_patch_view_gives_e2e_and_wmvct_their_full_window_loss():
+    from _train_toy import SyntheticFullWindows
+    from vertiplan.models.e2e import E2E
+    from vertiplan.models.stages import CachedWindows, build_window_cache
+    from vertiplan.models.wmvct import WMVCT
+
+    data = SyntheticFullWindows(16)
+    cache = build_window_cache(data, progress=False)
+    full = collate([data[i] for i in range(16)])
+    view = collate([CachedWindows(cache, last_patch_only=True, next_patch=True)[i] for i in range(16)])
+    torch.manual_seed(0)
+    for m in (
+        E2E.from_stats({"delta_scale": [0.1] * 6}, width=4),
+        WMVCT.from_stats({"delta_scale": [0.1] * 6}),
+    ):
+        m.eval()
+        torch.testing.assert_close(m.loss(view)[0], m.loss(full)[0])
+
+
+def test_stage_errors_are_clear(tmp_path):
+    from _train_toy import SyntheticFullWindows
+    from vertiplan.models.stages import stage_args, train_stage
+
+    data = SyntheticFullWindows(40)
+    with pytest.raises(ValueError, match="--swae"):
+        train_stage("verticoder", stage_args("verticoder", no_progress=True), data, tmp_path / "a")
+    with pytest.raises(ValueError, match="--backbone"):
+        train_stage("ikd", stage_args("ikd", no_progress=True), data, tmp_path / "b")
+    with pytest.raises(ValueError, match="unknown stage"):
+        train_stage("gpt", stage_args("swae"), data, tmp_path / "c")
+    with pytest.raises(ValueError, match="--arch"):
+        train_stage("swae", stage_args("swae", arch="{nope"), data, tmp_path / "d")
+    with pytest.raises(ValueError, match="unknown training option"):
+        stage_args("swae", colour="red")
