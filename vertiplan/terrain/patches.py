@@ -32,8 +32,9 @@ CLIP = 0.5
 
 # Poses per grid_sample call on the CPU: keeps the (chunk, 40, 40, 2) sampling grid (6.5 MB) and the
 # chunk's output in cache and reuses the allocations, instead of page-faulting and streaming ~400 MB
-# per call for 1024 x 20 poses. Measured on this 2-core CPU: 512 beat 1024, 2048 and one chunk
-# (CPU time ~170 vs 180 / 250 / 320 ms). CUDA runs in one chunk.
+# per call for 1024 x 20 poses. Measured on this (shared, 2-core) CPU with one thread: 512 beat
+# 2048, 8192 and one chunk (CPU time ~180 vs 200 / 310 / 320 ms). With T threads a chunk holds
+# 512 * T poses. CUDA runs in one chunk.
 _CHUNK = 512
 
 
@@ -141,7 +142,9 @@ def extract_patches(
     if n == 0:
         return res_p, res_v
     out_p, valid = res_p.view(n, ni, nj), res_v.view(n)
-    chunk = _CHUNK if grid.device.type == "cpu" else n
+    # ~_CHUNK poses per thread per call: each thread's share stays cache-sized, and fewer parallel
+    # regions mean less waiting for descheduled threads on a busy machine.
+    chunk = _CHUNK * max(1, torch.get_num_threads()) if grid.device.type == "cpu" else n
     # Patches are model inputs, not differentiated through (in-place writes into the buffers).
     with torch.no_grad():
         for s in range(0, n, chunk):
