@@ -99,9 +99,10 @@ class Slow:
 def test_lock_step_slow_planner_same_outcome(flat):
     goal = vp.Goal(2.0, 2.0)
     fast = run_episode(Simulator(flat), PurePursuit(), goal, max_time=2.0, start=(0.5, 0.5, 0.3))
-    slow = run_episode(Simulator(flat), Slow(PurePursuit(), 0.01), goal, max_time=2.0, start=(0.5, 0.5, 0.3))
+    slow = run_episode(Simulator(flat), Slow(PurePursuit(), 0.05), goal, max_time=2.0, start=(0.5, 0.5, 0.3))
     np.testing.assert_array_equal(fast.poses, slow.poses)
-    assert slow.plan_seconds.min() >= 0.01 > fast.plan_seconds.max()
+    # medians: a loaded machine can stall any single call
+    assert slow.plan_seconds.min() >= 0.05 > np.median(fast.plan_seconds)
 
 
 class Bad:

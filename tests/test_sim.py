@@ -218,13 +218,16 @@ def test_steepening_side_slope_ends_in_rollover():
     theta = np.radians(60.0 * np.clip((X - 0.5) / 3.0, 0.0, 1.0))  # 0 deg at x=0.5 to 60 at x=3.5
     h = np.tan(theta) * (Y - 1.0)
     h -= h.min()
-    sim = Simulator(vp.ElevationMap(h, RES))
+    # Grippy tyres (mu 1.2: sliding starts at 50 deg) so that tipping (~46 deg) comes first; with
+    # mu = 1.0 the robot slides downhill at 45 deg instead (and then noses over).
+    sim = Simulator(vp.ElevationMap(h, RES), robot=vp.RobotSpec(friction=1.2))
     sim.reset((0.4, 1.0, 0.0))
     poses = drive(sim, [0.4, 0.0], 15.0)
     assert sim.failure == "rollover"
     assert abs(sim.state.pose[3]) > math.radians(60)  # rolled (not pitched) over
     slope_at_failure = 60.0 * np.clip((poses[-1, 0] - 0.5) / 3.0, 0.0, 1.0)
-    assert 35.0 < slope_at_failure < 55.0  # tips near its static tip angle (~45 deg), not at 60
+    assert 40.0 < slope_at_failure < 52.0  # tips near its static tip angle (~46 deg), not at 60
+    assert abs(poses[-1, 1] - 1.0) < 0.3  # tipped over, did not slide down the slope first
     with pytest.raises(RuntimeError, match="rollover"):
         sim.step([0.4, 0.0])
 
@@ -239,6 +242,18 @@ def test_driving_off_the_map_edge_is_off_map():
         sim.step([0.0, 0.0])
     sim.reset((1.0, 0.6, 0.0))  # reset starts a new episode
     assert sim.failure is None
+
+
+@pytest.mark.parametrize("slope_deg", [20.0, 40.0])
+def test_reset_on_a_side_slope_lands_on_four_wheels(slope_deg):
+    X, Y = grid(2.0, 2.0)
+    sim = Simulator(vp.ElevationMap(np.tan(np.radians(slope_deg)) * Y, RES))
+    st = sim.reset((1.0, 1.0, 0.0))
+    assert sim.failure is None
+    # body roll = slope + a few degrees of suspension lean (downhill springs carry more load)
+    assert math.degrees(st.pose[3]) == pytest.approx(slope_deg, abs=5.0)
+    assert abs(st.pose[1] - 1.0) < 0.05  # braked wheels hold it (friction 1.0 holds up to 45 deg)
+    assert terrain_contacts(sim) >= {"tyre_fl", "tyre_fr", "tyre_rl", "tyre_rr"}
 
 
 def test_stuck_needs_commanded_throttle():

@@ -262,7 +262,6 @@ class Simulator:
         x, y, yaw = p
         r = self.robot
         half_len = 0.5 * max(r.chassis_length, r.wheelbase + 2 * r.wheel_radius)
-        half_wid = 0.5 * max(r.chassis_width, r.track + r.wheel_width)
         if not self.on_map(p[:2], margin=0.0):
             raise ValueError(f"reset pose ({x:.3f}, {y:.3f}) is outside the map bounds {self.map.bounds}")
         if not self.on_map(p[:2], margin=min(half_len, 0.25 * min(self.map.size))):
@@ -270,23 +269,14 @@ class Simulator:
                 f"reset pose ({x:.3f}, {y:.3f}) is too close to the map edge {self.map.bounds} "
                 f"for the robot (needs {half_len:.2f} m)"
             )
-        # Highest terrain under the footprint rectangle (sampled every half cell).
-        c, s = math.cos(yaw), math.sin(yaw)
-        step = 0.5 * self.map.resolution
-        u = np.arange(-half_len, half_len + 1e-9, step)
-        v = np.arange(-half_wid, half_wid + 1e-9, step)
-        uu, vv = np.meshgrid(u, v, indexing="ij")
-        pts = np.stack([x + c * uu - s * vv, y + s * uu + c * vv], -1)
-        h_max = float(self.terrain_height(pts).max())
-        g = nominal_geometry(r)
+        qpos7 = self._placement(x, y, yaw)
 
         if self.friction_jitter > 0.0:
             f = self._rng.uniform(1.0 - self.friction_jitter, 1.0 + self.friction_jitter)
             self.model.geom_friction[:] = self._base_friction
             self.model.geom_friction[:, 0] *= f
         mujoco.mj_resetData(self.model, self.data)
-        self.data.qpos[:3] = (x, y, h_max + g["chassis_z"] + DROP_CLEARANCE)
-        self.data.qpos[3:7] = (math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw))
+        self.data.qpos[:7] = qpos7
         self.data.ctrl[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
         mujoco.mj_step(self.model, self.data, nstep=int(round(SETTLE_TIME / self.physics_dt)))
@@ -309,6 +299,55 @@ class Simulator:
         self.state = st
         self._check_failure(pose6)  # e.g. placed on a slope too steep to stand on
         return st
+
+    def _placement(self, x: float, y: float, yaw: float) -> np.ndarray:
+        """Free-joint qpos (7,) that puts the robot just above the terrain at (x, y, yaw).
+
+        Roll and pitch follow the plane through the terrain under the four wheels (so a robot put on
+        a slope lands on all four wheels instead of dropping its downhill side), and the height is
+        the lowest one at which no tyre or belly sample point is below the terrain, plus
+        ``DROP_CLEARANCE``.
+        """
+        r = self.robot
+        g = nominal_geometry(r)
+        c, s = math.cos(yaw), math.sin(yaw)
+        hl, ht = 0.5 * r.wheelbase, 0.5 * r.track
+        wx = np.array([hl, hl, -hl, -hl])
+        wy = np.array([ht, -ht, ht, -ht])
+        hw = self.terrain_height(np.stack([x + c * wx - s * wy, y + s * wx + c * wy], -1))
+        s_x = ((hw[0] + hw[1]) - (hw[2] + hw[3])) / (2.0 * r.wheelbase)
+        s_y = ((hw[0] + hw[2]) - (hw[1] + hw[3])) / (2.0 * r.track)
+        pitch = -math.atan(s_x)
+        roll = math.atan2(s_y, math.sqrt(1.0 + s_x * s_x))
+        # Body-frame sample points of everything that can touch the ground: the lower half of each
+        # tyre (3 lines across its width) and the chassis underside (a grid over its footprint).
+        phi = np.linspace(-0.5 * math.pi, 0.5 * math.pi, 9)
+        pts = []
+        for cx, cy in zip(wx, wy):
+            for dy in (-0.5 * r.wheel_width, 0.0, 0.5 * r.wheel_width):
+                pts.append(
+                    np.stack(
+                        [
+                            cx + r.wheel_radius * np.sin(phi),
+                            np.full_like(phi, cy + dy),
+                            g["wheel_dz"] - r.wheel_radius * np.cos(phi),
+                        ],
+                        -1,
+                    )
+                )
+        step = max(0.5 * self.map.resolution, 0.01)
+        u = np.arange(-0.5 * r.chassis_length, 0.5 * r.chassis_length + 1e-9, step)
+        v = np.arange(-0.5 * r.chassis_width, 0.5 * r.chassis_width + 1e-9, step)
+        uu, vv = np.meshgrid(u, v, indexing="ij")
+        pts.append(np.stack([uu.ravel(), vv.ravel(), np.full(uu.size, -0.5 * r.chassis_height)], -1))
+        body = np.concatenate(pts, 0)
+        q = np.empty(4)
+        mujoco.mju_euler2Quat(q, np.array([roll, pitch, yaw]), "XYZ")  # extrinsic x, y, z = Rz Ry Rx
+        R = quat_to_matrix(q)
+        world = body @ R.T
+        h = self.terrain_height(world[:, :2] + np.array([x, y]))
+        z = float(np.max(h - world[:, 2])) + DROP_CLEARANCE
+        return np.concatenate([[x, y, z], q])
 
     def step(self, action: object) -> State:
         """Apply ``action`` = (throttle, steering) for one control step (0.1 s) and return the State.
