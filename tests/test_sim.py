@@ -138,6 +138,10 @@ def test_steady_turn_matches_ackermann_yaw_rate(flat_sim, steering):
     want = throttle * r.max_speed * math.tan(steering * r.max_steer) / r.wheelbase
     assert np.sign(rate) == np.sign(steering)  # steering > 0 turns left (yaw grows)
     assert rate == pytest.approx(want, rel=0.06), f"yaw rate {rate:.3f} rad/s, Ackermann {want:.3f}"
+    # State.velocity is the world-frame twist: its wz is the yaw rate, |v_xy| the (rear-axle-ish) speed
+    vel = flat_sim.state.velocity
+    assert vel[5] == pytest.approx(rate, rel=0.03)
+    assert np.hypot(vel[0], vel[1]) == pytest.approx(throttle * r.max_speed, rel=0.1)
 
 
 def test_robot_spec_parameters_reach_the_model():
