@@ -17,6 +17,9 @@ COMMANDS = {
     "map": "vertiplan.io",
     "train": "vertiplan.models.train",
     "collect": "vertiplan.data.collect",
+    "demo": "vertiplan.demo",
+    "replan": "vertiplan.replan",
+    "bench": "vertiplan.bench",
 }
 
 

@@ -1,0 +1,115 @@
+"""`vertiplan bench`: run the benchmark scripts in the repository's benchmarks/ folder.
+
+    vertiplan bench --list               # the available benchmarks, one line each
+    vertiplan bench --quick              # all of them, quick settings (what `make bench` runs)
+    vertiplan bench planning sim         # the named ones, full settings
+
+Each benchmark is ``benchmarks/<name>.py`` (files starting with ``_`` are helpers); it is run as its own
+process with this Python (``--quick`` passed on when given) from the repository root, and writes its
+results to benchmarks/results/. benchmarks/ lives in the source checkout next to the vertiplan package,
+so `vertiplan bench` needs a clone of the repository (it is not part of the installed wheel).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+
+class BenchmarkNotFound(ValueError):
+    """A requested benchmark does not exist (the message lists the available ones)."""
+
+
+def benchmarks_dir() -> Path:
+    """The repository's benchmarks/ folder (next to the vertiplan package). ValueError when absent."""
+    import vertiplan
+
+    d = Path(vertiplan.__file__).resolve().parent.parent / "benchmarks"
+    if not d.is_dir():
+        raise ValueError(
+            f"no benchmarks/ folder at {d}: `vertiplan bench` runs the scripts of a source checkout "
+            "(git clone the repository and `pip install -e .` it)"
+        )
+    return d
+
+
+def available(root: Path | None = None) -> dict[str, Path]:
+    """name -> script path of every benchmark (``benchmarks/<name>.py``, not starting with ``_``)."""
+    root = benchmarks_dir() if root is None else Path(root)
+    return {p.stem: p for p in sorted(root.glob("*.py")) if not p.stem.startswith("_")}
+
+
+def describe(path: Path) -> str:
+    """First line of a script's module docstring (read without importing it)."""
+    try:
+        doc = ast.get_docstring(ast.parse(path.read_text()))
+    except (SyntaxError, OSError, UnicodeDecodeError):
+        doc = None
+    return doc.strip().splitlines()[0] if doc else ""
+
+
+def resolve(names: list[str], root: Path | None = None) -> dict[str, Path]:
+    """The scripts for ``names`` (all when empty), in the given order; BenchmarkNotFound if any is unknown."""
+    avail = available(root)
+    if not avail:
+        raise BenchmarkNotFound(f"no benchmark scripts in {benchmarks_dir() if root is None else root}")
+    if not names:
+        return avail
+    unknown = [n for n in names if n.removesuffix(".py") not in avail]
+    if unknown:
+        raise BenchmarkNotFound(
+            f"unknown benchmark(s) {', '.join(repr(n) for n in unknown)}; available: {', '.join(avail)}"
+        )
+    return {n.removesuffix(".py"): avail[n.removesuffix(".py")] for n in names}
+
+
+def run_benchmarks(names: list[str], quick: bool = False, root: Path | None = None) -> dict[str, int]:
+    """Run the named benchmarks (all when empty), one process each; returns name -> exit status."""
+    scripts = resolve(names, root)
+    status = {}
+    for name, script in scripts.items():
+        cmd = [sys.executable, str(script)] + (["--quick"] if quick else [])
+        print(f"== bench {name}: {' '.join(cmd[1:])}", flush=True)
+        t0 = time.perf_counter()
+        rc = subprocess.run(cmd, cwd=script.parent.parent).returncode
+        status[name] = rc
+        verdict = "ok" if rc == 0 else f"FAILED (exit {rc})"
+        print(f"== bench {name}: {verdict} in {time.perf_counter() - t0:.0f} s")
+    return status
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``vertiplan bench``."""
+    p = subparsers.add_parser(
+        "bench",
+        help="run the benchmarks (benchmarks/*.py); results go to benchmarks/results/",
+        description=__doc__.splitlines()[0],
+    )
+    p.add_argument("names", nargs="*", metavar="NAME", help="benchmarks to run (default: all)")
+    p.add_argument("--quick", action="store_true", help="quick settings (passes --quick to each script)")
+    p.add_argument("--list", action="store_true", help="list the available benchmarks and exit")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``vertiplan bench``; 2 on an unknown name (nothing is run), 1 if a benchmark failed."""
+    try:
+        if args.list:
+            for name, path in available().items():
+                print(f"{name:12s} {describe(path)}")
+            return 0
+        scripts = resolve(list(args.names))
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    status = run_benchmarks(list(scripts), quick=args.quick)
+    failed = [n for n, rc in status.items() if rc != 0]
+    if failed:
+        print(f"failed: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0

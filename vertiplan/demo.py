@@ -1,0 +1,258 @@
+"""`vertiplan demo`: plan across a generated rock testbed, closed loop in the MuJoCo simulator.
+
+    vertiplan demo                                   # verticoder-mppi with the shipped weights
+    vertiplan demo --planner kinematic-mppi --seed 1 --out demo.rrd
+    rerun demo.rrd                                   # open the recording (viewer ships with rerun-sdk)
+
+Generates the terrain (``--terrain``, seeded by ``--seed``), resets the simulator at one end
+(x = x_min + 0.3 m, mid-width, heading +x; (0.3, 0.65) on the 3.1 x 1.3 m rock testbed), drives the
+planner to the other end (x = x_max - 0.3 m: (2.8, 0.65)) until the goal, a failure (rollover, stuck,
+off the map) or ``--max-time`` simulated seconds, prints a summary and writes a rerun recording.
+
+The same as a function: :func:`run_demo`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vertiplan.types import Goal
+
+DEFAULT_PLANNER = "verticoder-mppi"
+# Per-pipeline sample budget: a learned model's rollout costs one transformer/CNN call per horizon step
+# for all K samples, so learned pipelines get fewer samples to finish in a few minutes on 2 CPU cores.
+DEMO_BUDGET = {"kinematic-mppi": dict(K=128, H=20), "oracle-mppi": dict(K=32, H=15)}
+LEARNED_BUDGET = dict(K=64, H=20)
+WEIGHTS_HINT = (
+    "The shipped weights for this pipeline are not installed (models/weights/). "
+    "Run the demo without learned weights with:  vertiplan demo --planner kinematic-mppi"
+)
+
+
+def demo_endpoints(m: Any, margin: float = 0.3) -> tuple[tuple[float, float, float], Goal]:
+    """Start pose (x, y, yaw) and goal for driving the length of map ``m`` (along +x, mid-width)."""
+    x0, x1, y0, y1 = m.bounds
+    if x1 - x0 <= 2 * margin + 0.5:
+        raise ValueError(f"map is too short ({x1 - x0:.2f} m along x) for a demo drive")
+    yc = 0.5 * (y0 + y1)
+    return (x0 + margin, yc, 0.0), Goal(x1 - margin, yc)
+
+
+class _Progress:
+    """Episode logger: forwards to an optional RerunLogger and advances a tqdm bar over sim time."""
+
+    def __init__(self, rerun_logger: Any, max_time: float, enabled: bool = True) -> None:
+        from tqdm import tqdm
+
+        self.viz = rerun_logger
+        self.bar = tqdm(
+            total=round(max_time, 1),
+            unit="s",
+            desc="sim time",
+            bar_format="{desc}: {n:.1f}/{total:.1f} s |{bar}| {elapsed} wall{postfix}",
+            mininterval=1.0,
+            disable=not enabled,
+            file=sys.stderr,
+        )
+
+    def log_step(self, sim: Any, state: Any, plan: Any, goal: Goal) -> None:
+        if self.viz is not None:
+            self.viz.log_step(sim, state, plan, goal)
+        d = math.hypot(state.pose[0] - goal.x, state.pose[1] - goal.y)
+        ms = 1e3 * plan.info.get("seconds", {}).get("total", 0.0)
+        self.bar.set_postfix_str(f"{d:.2f} m to goal, plan {ms:.0f} ms", refresh=False)
+        self.bar.update(round(state.time + 0.1 - self.bar.n, 1))
+
+    def log_result(self, result: Any) -> None:
+        if self.viz is not None:
+            self.viz.log_result(result)
+        self.bar.close()
+
+
+def run_demo(
+    planner: str = DEFAULT_PLANNER,
+    seed: int = 0,
+    out: str | Path | None = "demo.rrd",
+    max_time: float = 40.0,
+    terrain: str = "rock_testbed",
+    K: int | None = None,
+    H: int | None = None,
+    top_n: int | None = 32,
+    all_rollouts: bool = False,
+    spawn: bool = False,
+    device: str = "cpu",
+    progress: bool = True,
+) -> Any:
+    """Run the demo episode; returns the :class:`vertiplan.sim.EpisodeResult` (``info["rrd"]`` = path).
+
+    Args:
+        planner: pipeline name (:func:`vertiplan.planners.list_planners`).
+        seed: seeds the terrain, the simulator and the planner.
+        out: .rrd file to write (None: no recording unless ``spawn``).
+        max_time: simulated seconds before the episode times out.
+        terrain: generator name (:data:`vertiplan.terrain.GENERATORS`).
+        K, H: MPPI samples / horizon (default per pipeline: :data:`DEMO_BUDGET`, else K=64, H=20).
+        top_n: rollouts logged per step (lowest cost first); ``all_rollouts`` logs all K.
+        spawn: stream to a live rerun viewer as well.
+    Raises:
+        ValueError (PipelineUnavailable for missing weights) on bad settings.
+    """
+    from vertiplan.planners import make_planner
+    from vertiplan.sim import Simulator, run_episode
+    from vertiplan.terrain import GENERATORS, generate
+    from vertiplan.viz import RerunLogger
+
+    if terrain not in GENERATORS:
+        raise ValueError(f"unknown terrain {terrain!r}; choose one of {', '.join(GENERATORS)}")
+    if not (math.isfinite(max_time) and max_time > 0):
+        raise ValueError(f"max_time must be a positive number of seconds, got {max_time}")
+    if out is not None and Path(out).suffix != ".rrd":
+        raise ValueError(f"--out must be an .rrd file, got {str(out)!r}")
+    m = generate(terrain, seed=seed)
+    start, goal = demo_endpoints(m)
+    sim = Simulator(m, seed=seed)
+    sim.reset(start)
+    is_mppi = planner.endswith("-mppi")
+    budget = dict(DEMO_BUDGET.get(planner, LEARNED_BUDGET))
+    if K is not None:
+        budget["K"] = int(K)
+    if H is not None:
+        budget["H"] = int(H)
+    kw: dict[str, Any] = {}
+    if is_mppi:
+        kw = dict(budget, return_rollouts=True, n_rollouts=budget["K"] if all_rollouts else (top_n or 32))
+    elif K is not None or H is not None:
+        raise ValueError(f"{planner} is not an MPPI pipeline: it takes no K / H")
+    if planner == "oracle-mppi":
+        kw["sim"] = sim
+    pl = make_planner(planner, map=m, seed=seed, device=device, **kw)
+    viz = None
+    if out is not None or spawn:
+        viz = RerunLogger(
+            out,
+            map=m,
+            spawn=spawn,
+            top_n=None if all_rollouts else top_n,
+            robot=sim.robot,
+            recording_id=f"vertiplan-demo-{planner}-{terrain}-seed{seed}",
+        )
+    logger = _Progress(viz, max_time, enabled=progress)
+    try:
+        result = run_episode(sim, pl, goal, max_time=max_time, seed=seed, logger=logger)
+    finally:
+        logger.bar.close()
+        if viz is not None:
+            viz.close()
+    result.info.update(
+        planner=planner,
+        terrain=terrain,
+        seed=seed,
+        start=start,
+        rrd=None if out is None else str(out),
+        **budget,
+    )
+    return result
+
+
+def format_summary(result: Any) -> str:
+    """Human-readable multi-line summary of a demo episode."""
+    i = result.info
+    ps = np.asarray(result.plan_seconds) * 1e3
+    failure = result.reason if result.reason in ("rollover", "stuck", "off_map") else "none"
+    lines = [
+        f"planner:       {i.get('planner')}"
+        + (f" (K={i['K']}, H={i['H']})" if str(i.get("planner", "")).endswith("-mppi") else ""),
+        f"terrain:       {i.get('terrain')} seed {i.get('seed')}, "
+        f"start {tuple(round(v, 2) for v in i['start'])} -> goal ({result.goal.x:.2f}, {result.goal.y:.2f})",
+        f"success:       {'yes' if result.success else 'no'} (reason: {result.reason})",
+        f"time:          {result.time:.1f} s simulated, {result.wall_time:.1f} s wall",
+        f"rollover/stuck: {failure}",
+        f"final distance: {result.final_distance:.2f} m to goal, path {result.path_length:.2f} m",
+        f"mean |roll|:   {math.degrees(result.mean_abs_roll):.1f} deg "
+        f"(max {math.degrees(result.max_abs_roll):.1f})",
+        f"mean |pitch|:  {math.degrees(result.mean_abs_pitch):.1f} deg "
+        f"(max {math.degrees(result.max_abs_pitch):.1f})",
+        f"plan time:     mean {ps.mean() if len(ps) else 0:.1f} ms, max {ps.max() if len(ps) else 0:.1f} ms"
+        f" over {len(ps)} steps",
+    ]
+    return "\n".join(lines)
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``vertiplan demo``."""
+    p = subparsers.add_parser(
+        "demo",
+        help="plan across a generated rock testbed in the simulator, print a summary, write an .rrd",
+        description=__doc__.splitlines()[0],
+    )
+    p.add_argument("--planner", default=DEFAULT_PLANNER, help=f"pipeline (default {DEFAULT_PLANNER})")
+    p.add_argument("--seed", type=int, default=0, help="terrain, simulator and planner seed")
+    p.add_argument("--out", default="demo.rrd", help="rerun recording to write (default demo.rrd)")
+    p.add_argument("--no-rrd", action="store_true", help="write no recording")
+    p.add_argument("--max-time", type=float, default=40.0, help="simulated seconds before timeout")
+    p.add_argument("--terrain", default="rock_testbed", help="terrain generator (see `vertiplan map list`)")
+    p.add_argument("--K", type=int, default=None, help="MPPI samples (default 64 learned, 128 kinematic)")
+    p.add_argument("--H", type=int, default=None, help="MPPI horizon steps (default 20)")
+    p.add_argument("--top-n", type=int, default=32, help="rollouts logged per step (lowest cost first)")
+    p.add_argument("--all-rollouts", action="store_true", help="log all K rollouts every step (bigger .rrd)")
+    p.add_argument("--spawn", action="store_true", help="also stream to a live rerun viewer")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch CPU threads (default 1: fastest for these batch sizes)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``vertiplan demo``; 0 when the episode ran (whatever its outcome), 2 on bad input."""
+    from vertiplan.planners.pipelines import PipelineUnavailable
+
+    if args.threads < 1:
+        print(f"error: --threads must be >= 1, got {args.threads}", file=sys.stderr)
+        return 2
+    import torch
+
+    torch.set_num_threads(args.threads)
+    out = None if args.no_rrd else args.out
+    print(
+        f"vertiplan demo: {args.planner} on {args.terrain} (seed {args.seed}), "
+        f"up to {args.max_time:g} s simulated"
+    )
+    t0 = time.perf_counter()
+    try:
+        result = run_demo(
+            planner=args.planner,
+            seed=args.seed,
+            out=out,
+            max_time=args.max_time,
+            terrain=args.terrain,
+            K=args.K,
+            H=args.H,
+            top_n=args.top_n,
+            all_rollouts=args.all_rollouts,
+            spawn=args.spawn,
+            device=args.device,
+            progress=not args.no_progress,
+        )
+    except PipelineUnavailable as e:
+        print(f"error: {e}", file=sys.stderr)
+        if "weights" in str(e):
+            print(WEIGHTS_HINT, file=sys.stderr)
+        return 2
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(format_summary(result))
+    if out is not None:
+        size = Path(out).stat().st_size / 1e6
+        print(f"recording:     wrote {out} ({size:.1f} MB) in {time.perf_counter() - t0:.1f} s")
+        print(f"open it with:  rerun {out}")
+    return 0

@@ -1,0 +1,431 @@
+"""Rerun visualisation of planning: the map, the robot, sampled rollouts, the plan, goal and metrics.
+
+    import vertiplan as vp
+    from vertiplan.viz import RerunLogger
+    with RerunLogger("episode.rrd", map=m) as log:           # headless: writes an .rrd
+        vp.sim.run_episode(sim, planner, goal, logger=log)
+    # open it with `rerun episode.rrd` (the viewer ships with rerun-sdk)
+
+Entity layout (all in the world frame, metres):
+
+- ``world/map``            Mesh3D of the elevation map (static), coloured by height, NaN cells left out;
+- ``world/robot``          Transform3D of the current pose, with static children ``world/robot/body``
+                           (Boxes3D, the chassis) and ``world/robot/axes`` (Arrows3D, body x/y/z);
+- ``world/rollouts``       LineStrips3D of the sampled rollouts (lowest cost first), coloured by cost
+                           (green = cheap, red = expensive, dark grey = infeasible);
+- ``world/plan``           LineStrips3D of the chosen trajectory (current pose + predicted poses);
+- ``world/goal``           Points3D at the goal (radius = the goal tolerance);
+- ``world/path``           LineStrips3D of the driven path (logged at the end of an episode);
+- ``metrics/cost/<term>``  Scalars: per-term cost of the chosen plan (``Plan.info["costs"]["plan"]``),
+                           ``metrics/cost/total`` its total;
+- ``metrics/ess``, ``metrics/plan_ms``, ``metrics/roll_deg``, ``metrics/pitch_deg``: Scalars;
+- ``log``                  TextLog of planner warnings (infeasible, fallback) and the episode result.
+
+Everything is on the ``sim_time`` timeline (a duration, seconds: ``State.time``) and a ``step``
+sequence. Each :class:`RerunLogger` owns an explicit ``rr.RecordingStream`` (never the global one), so
+loggers in tests or parallel runs do not interfere. Wall-clock ``log_time`` is switched off, so two
+runs with the same seed write the same data (up to rerun's row ids).
+
+Size: the map mesh is downsampled (block mean over NaN-aware blocks) to at most ``max_map_vertices``
+vertices and only the ``top_n`` lowest-cost rollouts are logged per step (``top_n=None``: all that the
+plan carries; build the planner with ``return_rollouts=True, n_rollouts=K`` to get all K samples).
+"""
+
+from __future__ import annotations
+
+import math
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import torch
+
+from vertiplan.costs import INFEASIBLE_COST
+from vertiplan.geometry import euler_to_matrix
+from vertiplan.types import ElevationMap, Goal, Plan, RobotSpec, State
+
+__all__ = [
+    "RerunLogger",
+    "new_recording",
+    "map_mesh_arrays",
+    "log_map",
+    "log_robot",
+    "log_pose",
+    "log_goal",
+    "log_rollouts",
+    "log_plan",
+    "log_metrics",
+    "log_path",
+    "cost_colors",
+    "height_colors",
+]
+
+# Colour stops (value in [0, 1] -> RGB) for heights: dark blue-green floor up to light sand tops.
+_HEIGHT_STOPS = np.array(
+    [
+        [0.0, 40, 60, 90],
+        [0.25, 50, 120, 110],
+        [0.5, 150, 160, 90],
+        [0.75, 200, 170, 110],
+        [1.0, 245, 235, 215],
+    ]
+)
+# Costs: green (cheap) -> yellow -> red (expensive).
+_COST_STOPS = np.array([[0.0, 30, 200, 60], [0.5, 240, 220, 40], [1.0, 220, 40, 30]])
+_INFEASIBLE_RGBA = (70, 70, 70, 120)
+
+
+def _ramp(v: np.ndarray, stops: np.ndarray, alpha: int = 255) -> np.ndarray:
+    """Piecewise-linear colour map: values (N,) in [0, 1] -> (N, 4) uint8 RGBA."""
+    v = np.clip(np.nan_to_num(np.asarray(v, dtype=np.float64), nan=0.0), 0.0, 1.0)
+    rgb = np.stack([np.interp(v, stops[:, 0], stops[:, c]) for c in (1, 2, 3)], -1)
+    out = np.empty((len(v), 4), dtype=np.uint8)
+    out[:, :3] = np.round(rgb).astype(np.uint8)
+    out[:, 3] = alpha
+    return out
+
+
+def height_colors(z: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """(N,) heights (m) -> (N, 4) uint8 RGBA, ``lo`` dark to ``hi`` light."""
+    span = hi - lo if hi > lo else 1.0
+    return _ramp((np.asarray(z) - lo) / span, _HEIGHT_STOPS)
+
+
+def cost_colors(costs: np.ndarray, alpha: int = 200) -> np.ndarray:
+    """(N,) rollout costs -> (N, 4) uint8 RGBA: green (lowest feasible) to red (highest feasible) by rank
+    of log-cost; infeasible (cost >= INFEASIBLE_COST or non-finite) dark grey, translucent."""
+    c = np.asarray(costs, dtype=np.float64).reshape(-1)
+    out = np.empty((len(c), 4), dtype=np.uint8)
+    out[:] = _INFEASIBLE_RGBA
+    ok = np.isfinite(c) & (c < INFEASIBLE_COST)
+    if ok.any():
+        # log scale: MPPI costs span orders of magnitude; a linear map would paint all but one sample red
+        lc = np.log1p(np.maximum(c[ok] - c[ok].min(), 0.0))
+        span = lc.max()
+        out[ok] = _ramp(lc / span if span > 0 else np.zeros_like(lc), _COST_STOPS, alpha)
+    return out
+
+
+def new_recording(
+    path: str | Path | None = None,
+    *,
+    spawn: bool = False,
+    recording_id: str | None = None,
+    application_id: str = "vertiplan",
+) -> rr.RecordingStream:
+    """An explicit (non-global) recording stream writing to ``path`` (.rrd) and/or a spawned viewer.
+
+    Args:
+        path: .rrd file to write (its folder must exist); None with ``spawn=False`` raises ValueError.
+        spawn: also start the rerun viewer and stream to it live.
+        recording_id: rerun recording id (default a random UUID); same id = same recording in a viewer.
+    """
+    if path is None and not spawn:
+        raise ValueError("new_recording needs a path to write an .rrd to, or spawn=True for a live viewer")
+    if path is not None:
+        path = Path(path)
+        if path.suffix != ".rrd":
+            raise ValueError(f"rerun recordings are .rrd files, got {str(path)!r}")
+        if not path.parent.exists():
+            raise ValueError(f"folder {str(path.parent)!r} for the recording does not exist")
+    # headless: batch rows into few large chunks (per-chunk overhead dominates small per-step logs);
+    # live: the default low-latency batching so the viewer updates every step
+    batcher = None if spawn else rr.ChunkBatcherConfig(flush_tick=5.0, flush_num_bytes=8 << 20)
+    rec = rr.RecordingStream(
+        application_id, recording_id=recording_id or str(uuid.uuid4()), batcher_config=batcher
+    )
+    rec.set_log_time_enabled(False)  # no wall-clock column: deterministic, smaller files
+    if spawn:
+        # start the viewer without connecting, then send to it and (optionally) the file at once
+        rec.spawn(connect=False)
+        sinks = [rr.GrpcSink()] + ([rr.FileSink(str(path))] if path is not None else [])
+        rec.set_sinks(*sinks)
+    else:
+        rec.save(str(path))
+    return rec
+
+
+# ------------------------------------------------------------------------------------------------ map
+def map_mesh_arrays(
+    m: ElevationMap, max_vertices: int = 20000
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Triangle mesh of an elevation map, downsampled to at most ``max_vertices`` vertices.
+
+    Cells are averaged in ``s x s`` blocks (NaN-aware; a block with no known cell is unknown), the
+    smallest ``s`` that fits. One vertex per known (block) cell centre; each 2 x 2 group of known
+    vertices gives two triangles, so unknown cells leave holes instead of being drawn at a made-up height.
+
+    Returns:
+        vertices (V, 3) float32 (x, y, z) m, triangles (T, 3) uint32, colours (V, 4) uint8, stride s.
+    """
+    if not isinstance(m, ElevationMap):
+        raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(m).__name__}")
+    if max_vertices < 4:
+        raise ValueError(f"max_vertices must be >= 4, got {max_vertices}")
+    h = np.asarray(m.heights, dtype=np.float64)
+    nx, ny = h.shape
+    s = max(1, math.ceil(math.sqrt(nx * ny / max_vertices)))
+    while math.ceil(nx / s) * math.ceil(ny / s) > max_vertices:
+        s += 1
+    bx, by = math.ceil(nx / s), math.ceil(ny / s)
+    if s > 1:
+        pad = np.full((bx * s, by * s), np.nan)
+        pad[:nx, :ny] = h
+        blocks = pad.reshape(bx, s, by, s)
+        known = np.isfinite(blocks)
+        n = known.sum((1, 3))
+        hb = np.where(n > 0, np.where(known, blocks, 0.0).sum((1, 3)) / np.maximum(n, 1), np.nan)
+        # block centre = mean of the centres of its cells that exist (edge blocks may be partial)
+        cx = np.array([(min((i + 1) * s, nx) + i * s) / 2.0 for i in range(bx)])
+        cy = np.array([(min((j + 1) * s, ny) + j * s) / 2.0 for j in range(by)])
+    else:
+        hb = h
+        cx, cy = np.arange(nx) + 0.5, np.arange(ny) + 0.5
+    xs = m.origin[0] + cx * m.resolution
+    ys = m.origin[1] + cy * m.resolution
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    ok = np.isfinite(hb)
+    index = np.full(hb.shape, -1, dtype=np.int64)
+    index[ok] = np.arange(int(ok.sum()))
+    verts = np.stack([X[ok], Y[ok], hb[ok]], -1).astype(np.float32)
+    a, b = index[:-1, :-1], index[1:, :-1]  # quad corners (i, j), (i+1, j), (i, j+1), (i+1, j+1)
+    c, d = index[:-1, 1:], index[1:, 1:]
+    quad = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0)
+    # counter-clockwise seen from above (+z): normals point up
+    t1 = np.stack([a[quad], b[quad], d[quad]], -1)
+    t2 = np.stack([a[quad], d[quad], c[quad]], -1)
+    tris = np.concatenate([t1, t2], 0).astype(np.uint32)
+    lo, hi = m.height_range()
+    return verts, tris, height_colors(verts[:, 2], lo, hi), s
+
+
+def log_map(
+    rec: rr.RecordingStream, m: ElevationMap, path: str = "world/map", max_vertices: int = 20000
+) -> int:
+    """Log ``m`` as a static Mesh3D at ``path``; returns the downsampling stride used."""
+    verts, tris, colors, s = map_mesh_arrays(m, max_vertices)
+    rec.log(path, rr.Mesh3D(vertex_positions=verts, triangle_indices=tris, vertex_colors=colors), static=True)
+    return s
+
+
+# ---------------------------------------------------------------------------------------------- robot
+def _rotation(pose: np.ndarray) -> np.ndarray:
+    return euler_to_matrix(torch.as_tensor(np.asarray(pose[3:6], dtype=np.float64))).numpy()
+
+
+def log_robot(rec: rr.RecordingStream, robot: RobotSpec | None = None, path: str = "world/robot") -> None:
+    """Log the robot's static geometry (chassis box, body axes) under ``path`` (body frame)."""
+    robot = robot or RobotSpec.v4w()
+    half = [robot.chassis_length / 2, robot.chassis_width / 2, robot.chassis_height / 2]
+    rec.log(
+        f"{path}/body",
+        rr.Boxes3D(half_sizes=[half], colors=[(60, 130, 230, 255)], fill_mode="solid"),
+        static=True,
+    )
+    L = 0.5 * robot.chassis_length
+    rec.log(
+        f"{path}/axes",
+        rr.Arrows3D(
+            vectors=[[L, 0, 0], [0, L / 2, 0], [0, 0, L / 2]],
+            colors=[(230, 40, 40), (40, 200, 40), (40, 80, 230)],
+            radii=0.008,
+        ),
+        static=True,
+    )
+
+
+def log_pose(rec: rr.RecordingStream, pose: np.ndarray, path: str = "world/robot") -> None:
+    """Log the robot's pose (6,) (x, y, z, roll, pitch, yaw) as a Transform3D at the current time."""
+    pose = np.asarray(pose, dtype=np.float64).reshape(6)
+    rec.log(path, rr.Transform3D(translation=pose[:3], mat3x3=_rotation(pose)))
+
+
+def log_goal(rec: rr.RecordingStream, goal: Goal, z: float = 0.0, path: str = "world/goal") -> None:
+    """Log ``goal`` as a Points3D at (x, y, z) with radius = its tolerance."""
+    rec.log(
+        path,
+        rr.Points3D(
+            [[goal.x, goal.y, z]], radii=[goal.tolerance], colors=[(250, 60, 200, 160)], labels=["goal"]
+        ),
+    )
+
+
+def log_rollouts(
+    rec: rr.RecordingStream,
+    rollouts: np.ndarray,
+    costs: np.ndarray,
+    start: np.ndarray | None = None,
+    top_n: int | None = 32,
+    path: str = "world/rollouts",
+) -> int:
+    """Log sampled rollouts (N, H, 6) as LineStrips3D coloured by cost (N,); ``start`` (6,) prepended.
+
+    Only the ``top_n`` lowest-cost ones are logged (None: all). Returns the number logged.
+    """
+    R = np.asarray(rollouts, dtype=np.float32)
+    c = np.asarray(costs, dtype=np.float64).reshape(-1)
+    if R.ndim != 3 or R.shape[-1] != 6 or R.shape[0] != len(c):
+        raise ValueError(f"rollouts must be (N, H, 6) with N costs, got {R.shape} and {c.shape}")
+    order = np.argsort(np.where(np.isfinite(c), c, np.inf), kind="stable")
+    if top_n is not None:
+        order = order[: max(0, int(top_n))]
+    pts = R[order, :, :3]
+    if start is not None:
+        s = np.broadcast_to(np.asarray(start, dtype=np.float32)[:3], (len(order), 1, 3))
+        pts = np.concatenate([s, pts], 1)
+    # cheapest drawn last (on top) and widest
+    rec.log(path, rr.LineStrips3D(list(pts[::-1]), colors=cost_colors(c[order])[::-1], radii=0.003))
+    return len(order)
+
+
+def log_plan(
+    rec: rr.RecordingStream, plan: Plan, start: np.ndarray | None = None, path: str = "world/plan"
+) -> None:
+    """Log the chosen trajectory ``plan.poses`` (H, 6) (with ``start`` (6,) prepended) as a thick strip."""
+    pts = np.asarray(plan.poses, dtype=np.float32)[:, :3]
+    if start is not None:
+        pts = np.concatenate([np.asarray(start, dtype=np.float32)[None, :3], pts], 0)
+    rec.log(path, rr.LineStrips3D([pts], colors=[(20, 120, 255, 255)], radii=0.008, labels=["plan"]))
+
+
+def log_metrics(
+    rec: rr.RecordingStream, plan: Plan, pose: np.ndarray | None = None, prefix: str = "metrics"
+) -> dict:
+    """Log the plan's per-term costs, total cost, ESS and plan time (ms) as Scalars; and |roll|, |pitch|
+    (deg) of ``pose``. Returns {entity path: value} of what was logged."""
+    info = plan.info or {}
+    vals: dict[str, float] = {f"{prefix}/cost/total": float(plan.cost)}
+    for term, v in (info.get("costs") or {}).get("plan", {}).items():
+        vals[f"{prefix}/cost/{term}"] = float(v)
+    if "ess" in info:
+        vals[f"{prefix}/ess"] = float(info["ess"])
+    secs = info.get("seconds") or {}
+    if "total" in secs:
+        vals[f"{prefix}/plan_ms"] = 1e3 * float(secs["total"])
+    if pose is not None:
+        vals[f"{prefix}/roll_deg"] = math.degrees(abs(float(pose[3])))
+        vals[f"{prefix}/pitch_deg"] = math.degrees(abs(float(pose[4])))
+    for p, v in vals.items():
+        if math.isfinite(v):
+            rec.log(p, rr.Scalars([v]))
+    return vals
+
+
+def log_path(rec: rr.RecordingStream, poses: np.ndarray, path: str = "world/path") -> None:
+    """Log a driven path (T, 6) as one strip."""
+    pts = np.asarray(poses, dtype=np.float32).reshape(-1, 6)[:, :3]
+    rec.log(path, rr.LineStrips3D([pts], colors=[(255, 140, 0, 255)], radii=0.006, labels=["driven"]))
+
+
+# --------------------------------------------------------------------------------------------- logger
+class RerunLogger:
+    """Episode logger for :func:`vertiplan.sim.run_episode` (``log_step(sim, state, plan, goal)``) and for
+    open-loop planning (:meth:`log_plan_step`), writing one recording.
+
+    Args:
+        path: .rrd file to write, or None with ``spawn=True``.
+        map: the map to log (else taken from ``sim.map`` at the first step).
+        spawn: also open the live viewer.
+        top_n: rollouts logged per step, lowest cost first (None: all the plan carries).
+        robot: geometry for the chassis box (else ``sim.robot``, else V4W).
+        max_map_vertices: mesh size bound (see :func:`map_mesh_arrays`).
+        recording_id: rerun recording id (default random).
+    """
+
+    def __init__(
+        self,
+        path: str | Path | None = None,
+        *,
+        map: ElevationMap | None = None,  # noqa: A002 - the library's name for it
+        spawn: bool = False,
+        top_n: int | None = 32,
+        robot: RobotSpec | None = None,
+        max_map_vertices: int = 20000,
+        recording_id: str | None = None,
+    ) -> None:
+        self.path = None if path is None else Path(path)
+        self.rec = new_recording(self.path, spawn=spawn, recording_id=recording_id)
+        self.top_n = top_n
+        self.max_map_vertices = int(max_map_vertices)
+        self.robot = robot
+        self.map = map
+        self.steps = 0
+        self._map_logged = False
+        self._robot_logged = False
+        self._goal: Goal | None = None
+        self._closed = False
+        if map is not None:
+            self._log_map(map)
+
+    def _log_map(self, m: ElevationMap) -> None:
+        log_map(self.rec, m, max_vertices=self.max_map_vertices)
+        self.map = m
+        self._map_logged = True
+
+    def _ground(self, x: float, y: float) -> float:
+        if self.map is None:
+            return 0.0
+        from vertiplan.terrain import height_at
+
+        z = float(height_at(self.map, np.array([x, y])))
+        return z if math.isfinite(z) else 0.0
+
+    def set_time(self, t: float, step: int | None = None) -> None:
+        """Set the ``sim_time`` (s) and ``step`` timelines for what is logged next."""
+        self.rec.set_time("sim_time", duration=float(t))
+        self.rec.set_time("step", sequence=int(self.steps if step is None else step))
+
+    def log_plan_step(self, state: State, plan: Plan, goal: Goal, robot: RobotSpec | None = None) -> None:
+        """Log one planning step: pose, goal (when it changes), rollouts, plan, metrics, warnings."""
+        if self._closed:
+            raise ValueError("this RerunLogger is closed")
+        if not self._robot_logged:
+            log_robot(self.rec, robot or self.robot)
+            self._robot_logged = True
+        self.set_time(state.time)
+        log_pose(self.rec, state.pose)
+        if goal != self._goal:
+            log_goal(self.rec, goal, self._ground(goal.x, goal.y) + 0.05)
+            self._goal = goal
+        info = plan.info or {}
+        if "rollouts" in info and "rollout_costs" in info:
+            log_rollouts(self.rec, info["rollouts"], info["rollout_costs"], state.pose, self.top_n)
+        log_plan(self.rec, plan, state.pose)
+        log_metrics(self.rec, plan, state.pose)
+        if info.get("infeasible") or info.get("fallback"):
+            level = rr.TextLogLevel.WARN if info.get("infeasible") else rr.TextLogLevel.INFO
+            self.rec.log("log", rr.TextLog(str(info.get("reason", "fallback")), level=level))
+        self.steps += 1
+
+    def log_step(self, sim: Any, state: State, plan: Plan, goal: Goal) -> None:
+        """``run_episode`` hook: called each control step before the plan's first action is applied."""
+        if not self._map_logged and getattr(sim, "map", None) is not None:
+            self._log_map(sim.map)
+        self.log_plan_step(state, plan, goal, robot=self.robot or getattr(sim, "robot", None))
+
+    def log_result(self, result: Any) -> None:
+        """``run_episode`` hook at the end: the final pose, the driven path and the outcome text."""
+        t = float(getattr(result, "time", 0.0))
+        self.set_time(t)
+        poses = np.asarray(result.poses)
+        if len(poses):
+            log_pose(self.rec, poses[-1])
+            log_path(self.rec, poses)
+        text = result.summary() if hasattr(result, "summary") else str(result)
+        level = rr.TextLogLevel.INFO if getattr(result, "success", False) else rr.TextLogLevel.WARN
+        self.rec.log("log", rr.TextLog(f"episode end: {text}", level=level))
+
+    def close(self) -> None:
+        """Flush everything to the file/viewer (the .rrd is complete after this)."""
+        if not self._closed:
+            self.rec.flush()
+            self.rec.disconnect()
+            self._closed = True
+
+    def __enter__(self) -> RerunLogger:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
