@@ -25,6 +25,10 @@ __all__ = ["TeleopConfig", "TeleopPolicy", "sample_start_pose"]
 class TeleopConfig:
     """Tunables of :class:`TeleopPolicy` (defaults give rock-crawling speeds of ~0.3-0.6 m/s)."""
 
+    version: int = 2
+    """Behaviour version of the policy code: bumped when the code changes what it does, so that a
+    collection is never resumed with episodes from a different policy (it is part of the settings)."""
+
     throttle_range: tuple[float, float] = (0.3, 0.8)
     """Cruise throttle, drawn per target."""
     steer_gain: float = 1.6
@@ -53,12 +57,16 @@ class TeleopConfig:
     low_target_height: float = 0.12
     """Targets prefer terrain below this height (a person aims at spots they can reach), m."""
     p_low_target: float = 0.7
-    p_bold: float = 0.3
+    p_bold: float = 0.2
     """Chance per target that the driver ignores rocks and drives straight at it (climbs, rollovers)."""
     rock_step: float = 0.1
     """A careful driver steers around terrain this much higher than under the robot, m."""
     tilt_slowdown: float = 0.9
     """A careful driver scales throttle by 1 - (|roll| + |pitch|) / this (rad), at least 0.3."""
+    recover_tilt: float = 0.5
+    """A careful driver backs off when |roll| or |pitch| exceeds this (rad)..."""
+    p_recover: float = 0.7
+    """... if they react in time (chance per tilt event)."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -187,6 +195,9 @@ class TeleopPolicy:
                     self._start_mode("push", 3.5, throttle=1.0, steer=float(np.clip(self._action[1], -1, 1)))
                 else:
                     self._start_mode("reverse", 1.0 + 1.5 * u[1], -0.6, -math.copysign(0.8, err))
+            elif not self._bold and max(abs(pose[3]), abs(pose[4])) > c.recover_tilt and u[2] < c.p_recover:
+                # Tipping: back down the way it came (undo the steering).
+                self._start_mode("reverse", 1.0 + 0.8 * u[1], -0.5, -float(self._action[1]))
             elif abs(err) > 2.3 and dist < 1.2 and u[0] < 0.04:
                 # Target behind and close: back up while turning (a three-point turn).
                 self._start_mode("reverse", 1.0 + 1.5 * u[1], -0.5, -math.copysign(1.0, err))
@@ -224,11 +235,18 @@ class TeleopPolicy:
     def _avoid_rocks(self, pose: np.ndarray, err: float) -> float:
         """Heading error to steer by: the target direction, bent around tall rocks just ahead."""
         offsets = np.array([0.0, -0.4, 0.4, -0.8, 0.8])
-        heads = pose[5] + err + offsets
-        dist = np.array([0.25, 0.4])
-        pts = pose[:2] + dist[None, :, None] * np.stack([np.cos(heads), np.sin(heads)], -1)[:, None, :]
+        heads = pose[5] + err + offsets  # (H,)
+        fwd = np.stack([np.cos(heads), np.sin(heads)], -1)  # (H, 2)
+        left = np.stack([-fwd[:, 1], fwd[:, 0]], -1)
+        along = np.array([0.2, 0.35, 0.5])
+        across = np.array([-0.13, 0.0, 0.13])  # both tyre tracks and the belly
+        pts = (
+            pose[:2]
+            + along[None, :, None, None] * fwd[:, None, None, :]
+            + across[None, None, :, None] * left[:, None, None, :]
+        )  # (H, 3, 3, 2)
         here = float(self._height(pose[:2]))
-        rise = (self._height(pts) - here).max(axis=1)
+        rise = (self._height(pts) - here).reshape(len(offsets), -1).max(axis=1)
         cost = np.abs(offsets) + 10.0 * np.maximum(rise - self.cfg.rock_step, 0.0)
         return float(err + offsets[int(np.argmin(cost))])
 
