@@ -77,7 +77,7 @@ def test_goal_past_the_map_edge_ends_off_map_and_timeout(flat):
     sim = Simulator(flat)
     res = run_episode(sim, PurePursuit(speed=0.8), vp.Goal(5.0, 1.5), max_time=20.0, start=(2.0, 1.5, 0))
     assert res.reason == "off_map" and not res.success
-    assert res.poses[-1, 0] > flat.bounds[1]
+    assert res.poses[-1, 0] + 0.5 * sim.robot.wheelbase > flat.bounds[1]  # front wheels left the map
     res = run_episode(sim, PurePursuit(speed=0.3), vp.Goal(3.5, 1.5), max_time=1.0, start=(0.5, 1.5, 0))
     assert res.reason == "timeout" and len(res.actions) == 10 and res.time == pytest.approx(1.0)
 

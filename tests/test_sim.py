@@ -241,7 +241,9 @@ def test_driving_off_the_map_edge_is_off_map():
     sim.reset((1.0, 0.6, 0.0))
     poses = drive(sim, [0.6, 0.0], 5.0)
     assert sim.failure == "off_map"
-    assert poses[-1, 0] > 2.0 and poses[-2, 0] <= 2.0  # flagged on the step that left the map
+    # flagged on the step the front wheel centres left the map (x_max = 2.0)
+    half_l = 0.5 * sim.robot.wheelbase
+    assert poses[-1, 0] + half_l > 2.0 and poses[-2, 0] + half_l <= 2.0
     with pytest.raises(RuntimeError, match="off_map"):
         sim.step([0.0, 0.0])
     sim.reset((1.0, 0.6, 0.0))  # reset starts a new episode

@@ -7,9 +7,9 @@
 
 Failures (DESIGN.md): rollover = |roll| or |pitch| > 60 deg or the body's up axis below horizontal;
 stuck = every command over the last 3 s had |throttle| >= 0.2 but the chassis never got 5 cm (in xy)
-from where it was 3 s ago; off_map = chassis xy outside the map bounds, or the chassis more than
-``FALL_DEPTH`` below the terrain (fell through). Once a failure is set the episode is over: ``step``
-raises RuntimeError until the next ``reset``.
+from where it was 3 s ago; off_map = the chassis or any wheel centre (xy) outside the map bounds, or
+the chassis more than ``FALL_DEPTH`` below the terrain (fell through). Once a failure is set the
+episode is over: ``step`` raises RuntimeError until the next ``reset``.
 """
 
 from __future__ import annotations
@@ -387,7 +387,13 @@ class Simulator:
         if abs(roll) > ROLLOVER_ANGLE or abs(pitch) > ROLLOVER_ANGLE or R[2, 2] < 0.0:
             self.failure = "rollover"
             return
-        if not self.on_map(pose6[:2]):
+        # Off the map as soon as a wheel centre leaves it: past the edge the hfield ends in a cliff,
+        # so anything simulated there (nose-diving off the edge) is an artifact, not terrain.
+        r = self.robot
+        hl, ht = 0.5 * r.wheelbase, 0.5 * r.track
+        offs = np.array([[hl, ht, 0.0], [hl, -ht, 0.0], [-hl, ht, 0.0], [-hl, -ht, 0.0]])
+        wheels_xy = pose6[:2] + (offs @ R.T)[:, :2]
+        if not self.on_map(pose6[:2]) or not all(self.on_map(w) for w in wheels_xy):
             self.failure = "off_map"
             return
         if pose6[2] < float(self.terrain_height(pose6[:2])) - FALL_DEPTH:
