@@ -10,6 +10,16 @@ stuck = every command over the last 3 s had |throttle| >= 0.2 but the chassis ne
 from where it was 3 s ago; off_map = the chassis or any wheel centre (xy) outside the map bounds, or
 the chassis more than ``FALL_DEPTH`` below the terrain (fell through). Once a failure is set the
 episode is over: ``step`` raises RuntimeError until the next ``reset``.
+
+Actions: (throttle, steering) in [-1, 1] (anything else raises ValueError; nothing is clipped).
+throttle * ``max_speed`` is the speed target at the rear-axle centre, each wheel's velocity servo
+gets that times its distance to the turning centre (see :func:`vertiplan.sim.mjcf.ackermann_controls`);
+throttle 0 holds the wheels (a geared crawler does not coast). steering * ``max_steer`` is the
+bicycle angle, split into Ackermann inner/outer angles for the front wheels' position servos. Each
+action is held for one control step (0.1 s = 50 physics steps of 2 ms).
+
+Pose: the chassis frame (centre of the chassis box; at rest on flat ground z = ground_clearance +
+chassis_height / 2), angles in DESIGN.md's R = Rz(yaw) Ry(pitch) Rx(roll) convention.
 """
 
 from __future__ import annotations
