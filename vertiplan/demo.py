@@ -104,11 +104,14 @@ def run_demo(
     Raises:
         ValueError (PipelineUnavailable for missing weights) on bad settings.
     """
-    from vertiplan.planners import make_planner
+    from vertiplan.planners import list_planners, make_planner
     from vertiplan.sim import Simulator, run_episode
     from vertiplan.terrain import GENERATORS, generate
     from vertiplan.viz import RerunLogger
 
+    names = [n for n, _ in list_planners()]
+    if planner not in names:
+        raise ValueError(f"unknown planner {planner!r}; choose one of {', '.join(names)}")
     if terrain not in GENERATORS:
         raise ValueError(f"unknown terrain {terrain!r}; choose one of {', '.join(GENERATORS)}")
     if not (math.isfinite(max_time) and max_time > 0):

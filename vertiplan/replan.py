@@ -144,6 +144,11 @@ def replan(
         raise ValueError(f"out must be an .rrd file, got {str(out)!r}")
     state = start_state(m, *start)
     if isinstance(planner, str):
+        from vertiplan.planners import list_planners
+
+        names = [n for n, _ in list_planners()]
+        if planner not in names:
+            raise ValueError(f"unknown planner {planner!r}; choose one of {', '.join(names)}")
         if planner == "oracle-mppi":
             raise ValueError("oracle-mppi needs the simulator; replan plans on a recorded map without one")
         kw: dict[str, Any] = {}
@@ -244,6 +249,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--H", type=int, default=None, help="MPPI horizon steps")
     p.add_argument("--top-n", type=int, default=32, help="rollouts logged per step")
     p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch CPU threads (default 1: fastest for these batch sizes)"
+    )
     p.add_argument("--quiet", action="store_true", help="print only the summary, not every step")
     return p
 
@@ -253,6 +261,12 @@ def run(args: argparse.Namespace) -> int:
     from vertiplan.io import load_map
 
     out = None if args.no_rrd else args.out
+    if args.threads < 1:
+        print(f"error: --threads must be >= 1, got {args.threads}", file=sys.stderr)
+        return 2
+    import torch
+
+    torch.set_num_threads(args.threads)
 
     def show(k: int, state: State, plan: Plan) -> None:
         if args.quiet:
@@ -300,8 +314,10 @@ def run(args: argparse.Namespace) -> int:
     if res.costs:
         mean = {k: float(np.mean([c.get(k, np.nan) for c in res.costs])) for k in res.costs[0]}
         print(f"mean per-term plan cost: {_fmt_costs(mean)}")
-    path = " ".join(f"({px:.2f},{py:.2f})" for px, py in res.poses[:: max(1, len(res.poses) // 20), :2])
-    print(f"path: {path} ({x:.2f},{y:.2f})")
+    idx = list(range(0, len(res.poses), max(1, len(res.poses) // 20)))
+    if idx[-1] != len(res.poses) - 1:
+        idx.append(len(res.poses) - 1)
+    print("path: " + " ".join(f"({res.poses[i, 0]:.2f},{res.poses[i, 1]:.2f})" for i in idx))
     if out is not None:
         print(f"wrote {out} ({Path(out).stat().st_size / 1e6:.1f} MB); open it with: rerun {out}")
     return 0

@@ -1,0 +1,95 @@
+"""`vertiplan demo` end to end (tiny budget, real simulator and planner); `vertiplan bench` list/errors."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun.chunk as rrc
+import torch
+import vertiplan.models
+
+from vertiplan.bench import available, describe
+from vertiplan.cli import main
+from vertiplan.demo import demo_endpoints, run_demo
+
+torch.set_num_threads(1)
+
+TINY = ["--planner", "kinematic-mppi", "--K", "32", "--H", "10", "--max-time", "3", "--no-progress"]
+
+
+def _entities(path: Path) -> dict[str, int]:
+    """entity path -> number of rows, read with rerun's RrdReader."""
+    counts: dict[str, int] = {}
+    for chunk in rrc.RrdReader(path).stream().to_chunks():
+        counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
+    return counts
+
+
+def test_demo_cli_writes_summary_and_recording(tmp_path, capsys):
+    out = tmp_path / "demo.rrd"
+    assert main(["demo", *TINY, "--seed", "0", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    for key in ["success:", "time:", "rollover/stuck:", "mean |roll|:", "mean |pitch|:", "plan time:"]:
+        assert key in text, text
+    assert "kinematic-mppi (K=32, H=10)" in text
+    assert f"open it with:  rerun {out}" in text
+    sim_t = float(re.search(r"time:\s+([\d.]+) s simulated", text).group(1))
+    steps = int(re.search(r"over (\d+) steps", text).group(1))
+    reason = re.search(r"\(reason: (\w+)\)", text).group(1)
+    assert reason in ("goal", "timeout", "rollover", "stuck", "off_map")
+    assert 0 < sim_t <= 3.0 + 1e-9 and steps == round(sim_t / 0.1)
+    assert out.exists() and 0 < out.stat().st_size < 3e6
+    counts = _entities(out)
+    for name in ["map", "robot", "rollouts", "plan", "goal", "path"]:
+        assert f"/world/{name}" in counts, sorted(counts)
+    assert counts["/world/robot"] == steps + 1  # one pose per step + the final pose
+    assert counts["/world/rollouts"] == steps and counts["/metrics/ess"] == steps
+
+
+def test_demo_same_seed_same_episode_and_endpoints():
+    a = run_demo("kinematic-mppi", seed=1, out=None, max_time=1.5, K=16, H=8, progress=False)
+    b = run_demo("kinematic-mppi", seed=1, out=None, max_time=1.5, K=16, H=8, progress=False)
+    np.testing.assert_array_equal(a.poses, b.poses)
+    np.testing.assert_allclose(a.poses[0, [0, 1, 5]], [0.3, 0.65, 0.0], atol=0.03)  # reset at one end
+    assert (a.goal.x, a.goal.y) == pytest.approx((2.8, 0.65)) and a.info["K"] == 16 and a.info["H"] == 8
+    assert a.poses[-1, 0] > a.poses[0, 0] + 0.2  # it drove towards the goal
+
+
+def test_demo_bad_input_gives_clear_errors(tmp_path, capsys):
+    assert main(["demo", *TINY, "--out", str(tmp_path / "x.txt")]) == 2
+    assert ".rrd" in capsys.readouterr().err
+    assert main(["demo", "--planner", "nope", "--K", "8", "--no-rrd", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown planner 'nope'" in err and "kinematic-mppi" in err
+    assert main(["demo", *TINY, "--terrain", "moon", "--no-rrd"]) == 2
+    assert "rock_testbed" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="too short"):
+        demo_endpoints(type("M", (), {"bounds": (0.0, 0.8, 0.0, 1.0)})())
+
+
+def test_demo_verticoder_weights_missing_error_or_runs(tmp_path, capsys):
+    weights = Path(vertiplan.models.__file__).parent / "weights" / "verticoder.safetensors"
+    out = tmp_path / "v.rrd"
+    args = ["demo", "--K", "8", "--H", "4", "--max-time", "0.3", "--no-progress", "--out", str(out)]
+    rc = main(args)  # the default planner is verticoder-mppi
+    cap = capsys.readouterr()
+    if weights.exists():
+        assert rc == 0 and "verticoder-mppi (K=8, H=4)" in cap.out and out.exists()
+    else:
+        assert rc == 2 and not out.exists()
+        assert "verticoder" in cap.err and "--planner kinematic-mppi" in cap.err
+
+
+def test_bench_lists_and_rejects_unknown(capsys):
+    names = available()
+    assert {"planning", "sim", "patches"} <= set(names) and not any(n.startswith("_") for n in names)
+    assert describe(names["planning"]).startswith("Planning benchmarks")
+    assert main(["bench", "--list"]) == 0
+    listed = capsys.readouterr().out
+    assert all(re.search(rf"^{n}\s", listed, re.M) for n in names)
+    assert main(["bench", "planning", "no_such_bench"]) == 2
+    err = capsys.readouterr().err
+    assert "'no_such_bench'" in err and "available: " in err and "planning" in err
