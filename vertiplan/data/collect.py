@@ -206,6 +206,16 @@ def _init_worker() -> None:
     import torch
 
     torch.set_num_threads(1)
+    if sys.platform.startswith("linux"):
+        # Die with the parent: a killed `vertiplan collect` must not leave workers behind (an
+        # episode they were writing is only a temporary file, removed on resume).
+        try:
+            import ctypes
+            import signal
+
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
 
 
 def _job(out: str, cfg_dict: dict[str, Any], kind: str, k: int) -> tuple[str, int, int, str, float]:
