@@ -398,10 +398,12 @@ def benchmark(
     reference_k: int = 256,
     reps: int = 2,
     seed: int = 0,
+    log: Any = None,
 ) -> dict[str, Any]:
     """Time the rollout (random weights of the default architecture, a generated rock testbed):
     samples-steps/s per K and compute dtype, and optimised vs reference at ``reference_k``
-    (``reference_k=0`` skips the slow reference). Returns a JSON-able dict; best of ``reps``."""
+    (``reference_k=0`` skips the slow reference). Returns a JSON-able dict; best of ``reps``.
+    ``log(str)`` (optional) is called with each result as it is measured."""
     from vertiplan.models.heads import FKD
 
     from vertiplan.terrain import generate
@@ -432,6 +434,8 @@ def benchmark(
                 {"K": k, "dtype": dt, "seconds": sec, "sample_steps_per_s": k * horizon / sec,
                  "gflops_per_s": flops / sec / 1e9, "timing": dict(dyn.last_timing)}
             )  # fmt: skip
+            if log:
+                log(str(res["rollout"][-1]))
     if reference_k:
         a = torch.rand(reference_k, horizon, 2, generator=g) * 2 - 1
         dyn = dyns["fp32"]
@@ -456,4 +460,10 @@ if __name__ == "__main__":
     import sys
 
     ks = tuple(int(k) for k in sys.argv[1].split(",")) if len(sys.argv) > 1 else (64, 256, 1024)
-    print(json.dumps(benchmark(ks, reference_k=int(sys.argv[2]) if len(sys.argv) > 2 else 256), indent=1))
+    ref_k = int(sys.argv[2]) if len(sys.argv) > 2 else 256
+    reps = int(sys.argv[3]) if len(sys.argv) > 3 else 2
+    print(
+        json.dumps(
+            benchmark(ks, reference_k=ref_k, reps=reps, log=lambda s: print(s, file=sys.stderr)), indent=1
+        )
+    )
