@@ -44,10 +44,21 @@ from vertiplan.types import ElevationMap, State
 
 COMPUTE_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 DEFAULT_DTYPE = "bf16"
-"""Default compute dtype on CPU when ``dtype="auto"`` (measured faster here; see the report /
-benchmarks/planning.py). On CUDA "auto" picks bf16 when the card supports it."""
+"""Compute dtype of ``dtype="auto"`` on a CPU with native bf16 (AMX or AVX512-BF16; measured ~2x
+faster than fp32 here, see benchmark()); other CPUs get fp32. On CUDA, bf16 when supported."""
 BF16_TOLERANCE_M = 0.02
 """Documented bound on |bf16 - fp32| predicted positions over H=20 steps that tests check (metres)."""
+
+
+def cpu_has_fast_bf16() -> bool:
+    """True when /proc/cpuinfo lists AMX-BF16 or AVX512-BF16 (elsewhere bf16 matmuls are emulated
+    and slower than fp32)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = f.read()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
 def _state_tensors(state: State, history: int, device: torch.device) -> tuple[Tensor, Tensor]:
@@ -207,7 +218,7 @@ class VerticoderDynamics:
             if self.device.type == "cuda":
                 dtype = "bf16" if torch.cuda.is_bf16_supported() else "fp32"
             else:
-                dtype = DEFAULT_DTYPE
+                dtype = DEFAULT_DTYPE if cpu_has_fast_bf16() else "fp32"
         if dtype not in COMPUTE_DTYPES:
             raise ValueError(f"dtype must be 'fp32', 'bf16' or 'auto', got {dtype!r}")
         self.dtype = dtype

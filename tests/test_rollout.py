@@ -8,7 +8,12 @@ import torch
 from vertiplan.models.heads import FKD
 from vertiplan.models.swae import SWAEConfig
 from vertiplan.models.verticoder import VertiCoder, VertiCoderConfig
-from vertiplan.models.verticoder_dynamics import BF16_TOLERANCE_M, VerticoderDynamics, flops_per_step
+from vertiplan.models.verticoder_dynamics import (
+    BF16_TOLERANCE_M,
+    VerticoderDynamics,
+    cpu_has_fast_bf16,
+    flops_per_step,
+)
 
 import vertiplan as vp
 from vertiplan.dynamics import Dynamics
@@ -160,3 +165,9 @@ def test_flops_estimate():
     assert 0.08e9 < opt / 256 < 0.14e9
     assert ref > 3 * opt
     assert fkd.dynamics().flops_per_step(256) == opt
+
+
+def test_auto_dtype_follows_the_cpu():
+    dyn = make_fkd().dynamics()
+    assert dyn.dtype == ("bf16" if cpu_has_fast_bf16() else "fp32")
+    assert make_fkd().dynamics(dtype="fp32").dtype == "fp32"
