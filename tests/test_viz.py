@@ -157,6 +157,8 @@ def test_logged_entities_and_values_round_trip(tmp_path):
     assert [r["Scalars:scalars"][0] for r in data["/metrics/cost/total"]] == pytest.approx(
         [p.cost for p in plans]
     )
+    # the viewer layout travels in the file
+    assert [b.application_id for b in rrc.RrdReader(path).blueprints()] == ["vertiplan"]
     # rerun's own CLI accepts the file
     rerun_cli = Path(sys.executable).parent / "rerun"
     proc = subprocess.run([str(rerun_cli), "rrd", "verify", str(path)], capture_output=True, text=True)

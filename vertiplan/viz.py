@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 import torch
 
 from vertiplan.costs import INFEASIBLE_COST
@@ -49,6 +50,7 @@ from vertiplan.types import ElevationMap, Goal, Plan, RobotSpec, State
 __all__ = [
     "RerunLogger",
     "new_recording",
+    "default_blueprint",
     "map_mesh_arrays",
     "log_map",
     "log_robot",
@@ -108,6 +110,27 @@ def cost_colors(costs: np.ndarray, alpha: int = 200) -> np.ndarray:
     return out
 
 
+def default_blueprint() -> rrb.Blueprint:
+    """Viewer layout: the 3D world on the left; per-term costs, ESS, plan time, |roll|/|pitch| and the
+    text log stacked on the right."""
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="/world", name="world"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="/metrics/cost", name="plan cost per term"),
+                rrb.TimeSeriesView(contents=["/metrics/ess"], name="effective sample size"),
+                rrb.TimeSeriesView(contents=["/metrics/plan_ms"], name="plan time (ms)"),
+                rrb.TimeSeriesView(
+                    contents=["/metrics/roll_deg", "/metrics/pitch_deg"], name="|roll|, |pitch| (deg)"
+                ),
+                rrb.TextLogView(origin="/log", name="log"),
+            ),
+            column_shares=[2, 1],
+        ),
+        collapse_panels=True,
+    )
+
+
 def new_recording(
     path: str | Path | None = None,
     *,
@@ -141,9 +164,9 @@ def new_recording(
         # start the viewer without connecting, then send to it and (optionally) the file at once
         rec.spawn(connect=False)
         sinks = [rr.GrpcSink()] + ([rr.FileSink(str(path))] if path is not None else [])
-        rec.set_sinks(*sinks)
+        rec.set_sinks(*sinks, default_blueprint=default_blueprint())
     else:
-        rec.save(str(path))
+        rec.save(str(path), default_blueprint=default_blueprint())
     return rec
 
 
