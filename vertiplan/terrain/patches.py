@@ -41,18 +41,13 @@ _CHUNK = 512
 @lru_cache(maxsize=32)
 def _body_offsets(
     length: float, width: float, shape: tuple[int, int], device: torch.device, dtype: torch.dtype
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Body-frame sample coordinates at the centres of the n_i x n_j cells tiling the footprint.
-
-    Returns a (n_i,) along x (rear -> front), b (n_j,) along y (right -> left), and the homogeneous
-    sample matrix (3, n_i * n_j) = rows (a_i, b_j, 1) in row-major (i, j) order."""
+) -> tuple[Tensor, Tensor]:
+    """Body-frame sample coordinates: a (n_i,) along x (rear -> front), b (n_j,) along y (right ->
+    left), at the centres of the n_i x n_j cells that tile the footprint rectangle."""
     ni, nj = shape
     a = (torch.arange(ni, dtype=torch.float64) + 0.5) * (length / ni) - 0.5 * length
     b = (torch.arange(nj, dtype=torch.float64) + 0.5) * (width / nj) - 0.5 * width
-    base = torch.stack(
-        [a[:, None].expand(ni, nj).reshape(-1), b[None, :].expand(ni, nj).reshape(-1), torch.ones(ni * nj)]
-    )
-    return a.to(device=device, dtype=dtype), b.to(device=device, dtype=dtype), base.to(device, torch.float32)
+    return a.to(device=device, dtype=dtype), b.to(device=device, dtype=dtype)
 
 
 def _check_params(length: float, width: float, shape: Any) -> tuple[float, float, tuple[int, int]]:
@@ -147,9 +142,10 @@ def extract_patches(
     chunk = _CHUNK * max(1, torch.get_num_threads()) if grid.device.type == "cpu" else n
     # Patches are model inputs, not differentiated through (in-place writes into the buffers).
     with torch.no_grad():
+        rows, cols, z = _pose_terms(grid, p, length, width, shape, valid)
         for s in range(0, n, chunk):
             e = min(n, s + chunk)
-            _patch_chunk(grid, p[s:e], length, width, shape, out_p[s:e], valid[s:e])
+            _sample_chunk(grid, rows[s:e], cols[s:e], z[s:e], out_p[s:e], valid[s:e])
     return res_p, res_v
 
 
@@ -168,28 +164,23 @@ def _check_out(out: Any, shape: tuple[int, ...], device: torch.device) -> tuple[
     return op, ov
 
 
-def _patch_chunk(
-    grid: MapGrid,
-    p: Tensor,
-    length: float,
-    width: float,
-    shape: tuple[int, int],
-    out: Tensor,
-    valid: Tensor,
-) -> None:
-    """Write patches (n, ni, nj) into ``out`` and flags (n,) into ``valid`` for poses ``p`` (n, 6)."""
-    n = p.shape[0]
-    ni, nj = shape
+def _pose_terms(
+    grid: MapGrid, p: Tensor, length: float, width: float, shape: tuple[int, int], valid: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-pose work, done once for the whole batch (the chunk loop then runs only big kernels).
+
+    Returns float32 row terms (n, 2, ni), column terms (n, 2, nj) of the normalised sampling grid and
+    z (n, 1, 1); writes the off-map test into ``valid`` (n,)."""
     nx, ny = grid.shape
     res = grid.resolution
-    dt = p.dtype
-    a, b, base = _body_offsets(length, width, shape, grid.device, dt)
+    a, b = _body_offsets(length, width, shape, grid.device, p.dtype)
     c, s = torch.cos(p[:, 5]), torch.sin(p[:, 5])
 
     # grid_sample(align_corners=True) puts normalised -1 / +1 on the first / last cell centre, so the
     # normalised coordinate of world x is kx * (x - x_first_centre) - 1, kx = 2 / (res * (nx - 1)).
     # Sample (a_i, b_j) of a pose lies at xy + R(yaw) (a_i, b_j), an affine map of (a, b, 1):
-    # theta (n, 2, 3), rows = normalised (W, H) = (map iy, map ix) coordinates as grid_sample wants.
+    # theta (n, 2, 3), rows = normalised (W, H) = (map iy, map ix) coordinates as grid_sample wants,
+    # columns = coefficients of a, b and 1. Computed in the poses' dtype, then float32.
     kx = 2.0 / (res * (nx - 1))
     ky = 2.0 / (res * (ny - 1))
     theta = torch.stack(
@@ -198,19 +189,10 @@ def _patch_chunk(
             torch.stack([kx * c, -kx * s, kx * (p[:, 0] - (grid.origin[0] + 0.5 * res)) - 1.0], -1),
         ],
         -2,
-    ).to(torch.float32)
-    # One small GEMM writes the grid planar (n, 2, ni*nj); grid_sample reads the permuted view
-    # (n, ni, nj, 2) without a copy. This is ~3x cheaper than broadcasting adds into an interleaved
-    # (..., 2) layout on the CPU.
-    g = torch.matmul(theta, base).view(n, 2, ni, nj).permute(0, 2, 3, 1)
-
-    # Expanding the single map over the batch costs no copy, and lets the CPU kernel parallelise
-    # over poses (it splits work along the batch dimension).
-    img = grid.heights[None, None].expand(n, 1, nx, ny)
-    h = F.grid_sample(img, g, mode="bilinear", padding_mode="border", align_corners=True)[:, 0]
+    )
+    rows = (theta[:, :, None, 2] + theta[:, :, None, 0] * a).to(torch.float32)
+    cols = (theta[:, :, None, 1] * b).to(torch.float32)
     z = p[:, 2].to(torch.float32)[:, None, None]
-    # The subtraction writes straight into the caller's buffer (no extra copy of the output).
-    torch.sub(h, z, out=out).clamp_(-CLIP, CLIP).mul_(1.0 / CLIP)
 
     # Off-map: the samples' convex hull is the rectangle of the 4 corner samples and the map is an
     # axis-aligned box, so checking those 4 (in the poses' dtype) is exact.
@@ -219,12 +201,32 @@ def _patch_chunk(
     cx = p[:, 0:1] + c[:, None] * ca - s[:, None] * cb
     cy = p[:, 1:2] + s[:, None] * ca + c[:, None] * cb
     x0, x1, y0, y1 = grid.bounds
-    ok = ((cx >= x0) & (cx <= x1) & (cy >= y0) & (cy <= y1)).all(-1)
+    valid.copy_(((cx >= x0) & (cx <= x1) & (cy >= y0) & (cy <= y1)).all(-1))
+    return rows, cols, z
+
+
+def _sample_chunk(grid: MapGrid, rows: Tensor, cols: Tensor, z: Tensor, out: Tensor, valid: Tensor) -> None:
+    """Sample one chunk: patches into ``out`` (n, ni, nj); the unknown-cell test and-ed into ``valid``."""
+    n, ni, nj = out.shape
+    nx, ny = grid.shape
+    # The grid is written planar (n, 2, ni, nj) by one broadcast add of the row and column terms;
+    # grid_sample reads the permuted view (n, ni, nj, 2) without a copy. Cheaper than adds into an
+    # interleaved (..., 2) layout, and unlike a GEMM it needs no BLAS thread pool.
+    planar = torch.empty((n, 2, ni, nj), dtype=torch.float32, device=out.device)
+    torch.add(rows[..., None], cols[:, :, None, :], out=planar)
+    g = planar.permute(0, 2, 3, 1)
+
+    # Expanding the single map over the batch costs no copy, and lets the CPU kernel parallelise
+    # over poses (it splits work along the batch dimension).
+    img = grid.heights[None, None].expand(n, 1, nx, ny)
+    h = F.grid_sample(img, g, mode="bilinear", padding_mode="border", align_corners=True)[:, 0]
+    # The subtraction writes straight into the caller's buffer (no extra copy of the output).
+    torch.sub(h, z, out=out).clamp_(-CLIP, CLIP).mul_(1.0 / CLIP)
+
     if not grid.all_known:
         # quad_known[i, j] covers centre indices u in [i, i+1] x [j, j+1]. With align_corners=False
         # on its (nx-1, ny-1) grid, the same normalised coordinate lands on pixel u - 0.5, so
         # nearest sampling returns quad floor(u) (clamped to the edge quads, as the bilinear stencil).
         q = grid.quad_known[None, None].expand(n, 1, nx - 1, ny - 1)
         kq = F.grid_sample(q, g, mode="nearest", padding_mode="border", align_corners=False)
-        ok &= kq.reshape(n, -1).amin(-1) > 0.5
-    valid.copy_(ok)
+        valid &= kq.reshape(n, -1).amin(-1) > 0.5
