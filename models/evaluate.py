@@ -94,7 +94,9 @@ def task_mse(
 ) -> float:
     """Mean squared error on normalised targets over ``dataset`` (module docstring), eval mode.
 
-    ``delta_scale`` (6,) (FKD only) is the dataset's train-split ``stats["delta_scale"]``."""
+    ``delta_scale`` (6,) (FKD only) is the dataset's train-split ``stats["delta_scale"]``. Samples may
+    carry precomputed SWAE latents ("patch_latents", as :class:`vertiplan.models.stages.CachedWindows`
+    serves them) instead of patches for VertiCoder heads: the same numbers, much faster."""
     if task not in TASKS:
         raise ValueError(f"task must be one of {TASKS}, got {task!r}")
     if len(dataset) == 0:
@@ -109,7 +111,16 @@ def task_mse(
     try:
         for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate):
             batch = {k: (v.to(device) if isinstance(v, Tensor) else v) for k, v in batch.items()}
-            pred = predict(model, task, batch).float()
+            if "patch_latents" in batch and hasattr(model, "backbone"):
+                # windows with precomputed SWAE latents (vertiplan.models.stages.CachedWindows)
+                from vertiplan.models.stages import _placeholder_patches, swae_latents
+
+                lat = batch["patch_latents"]
+                batch["patches"] = _placeholder_patches(lat, tuple(model.backbone.swae.config.patch_shape))
+                with swae_latents(model, lat, batch.get("next_latent")):
+                    pred = predict(model, task, batch).float()
+            else:
+                pred = predict(model, task, batch).float()
             err = pred - _target(task, batch).float()
             if task == "fkd":
                 err = err / scale.to(err.device)

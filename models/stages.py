@@ -772,3 +772,144 @@ def add_stage_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache-dir", help="frozen heads: cache the backbone's ctx here (shared by stages)")
     p.add_argument("--save-every", type=int, default=0, help="also checkpoint every N steps")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+# ----------------------------------------------------------------------------------------------
+# shipped default weights (models/weights/, see models/weights/TRAIN.sh)
+
+
+class _HeadPart(nn.Module):
+    """The parameters of a head model that are not its backbone (the MLP head, BC's goal scale),
+    sharing storage with the model: loading into it loads into the model."""
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.head = model.head
+        if hasattr(model, "goal_scale"):
+            self.register_buffer("goal_scale", model.goal_scale)
+
+
+def save_head_only(
+    stem: str | Path, model: nn.Module, backbone_name: str, weights_dir: Path, **kw: Any
+) -> None:
+    """Write a frozen head model as its head alone (a few kB), referring to the full checkpoint
+    ``weights_dir/backbone_name`` whose backbone it was trained on (checked by hash on load)."""
+    from vertiplan.models.checkpoint import read_config, save_checkpoint
+
+    if not getattr(model, "frozen", False):
+        raise ValueError("only a frozen head can be stored without its backbone")
+    cfg = dict(getattr(model, "checkpoint_config", {}))
+    cfg = {
+        k: v
+        for k, v in cfg.items()
+        if k not in ("tensors", "weights_sha256", "format_version", "storage_dtype")
+    }
+    cfg.update(
+        arch=model.arch(),
+        stats=model.stats(),
+        head_only=True,
+        backbone_weights=backbone_name,
+        backbone_sha256=read_config(weights_dir / backbone_name)["weights_sha256"],
+    )
+    save_checkpoint(stem, _HeadPart(model), cfg, **kw)
+
+
+def load_head(stem: str | Path, device: str | torch.device = "cpu") -> nn.Module:
+    """Load a head model saved by :func:`save_head_only` (its backbone comes from the checkpoint
+    named in its config, next to it) or a full head checkpoint. Returns the model in eval mode."""
+    from vertiplan.models.checkpoint import CheckpointError, load_checkpoint, read_config
+    from vertiplan.models.heads import HEADS
+
+    stem = Path(stem)
+    cfg = read_config(stem)
+    if not cfg.get("head_only"):
+        return load_trained(stem, device=device).eval()
+    bstem = stem.parent / cfg["backbone_weights"]
+    bcfg = read_config(bstem)
+    if bcfg.get("weights_sha256") != cfg.get("backbone_sha256"):
+        raise CheckpointError(f"{stem}: its backbone checkpoint {bstem} has changed (weights hash differs)")
+    backbone = load_trained(bstem)
+    backbone = backbone.backbone if hasattr(backbone, "backbone") else backbone
+    kind = cfg["arch"]["kind"]
+    head_cfg = cfg["arch"].get("head", {})
+    kw = {"hidden": tuple(head_cfg["hidden"])} if "hidden" in head_cfg else {}
+    holder: dict[str, nn.Module] = {}
+
+    def build(c: dict[str, Any]) -> nn.Module:
+        holder["model"] = HEADS[kind](
+            backbone, frozen=True, stats=c.get("stats"), dropout=head_cfg.get("dropout", 0.1), **kw
+        )
+        return _HeadPart(holder["model"])
+
+    load_checkpoint(stem, build)
+    model = holder["model"].to(device).eval()
+    model.checkpoint_config = cfg
+    return model
+
+
+def load_default_head(kind: str, device: str | torch.device = "cpu") -> nn.Module:
+    """A shipped VertiCoder head model: kind "fkd", "ikd", "bc" or "pr" (models/weights/)."""
+    from vertiplan.models import weights_stem
+
+    if kind not in HEAD_STAGES:
+        raise ValueError(f"kind must be one of {HEAD_STAGES}, got {kind!r}")
+    return load_head(weights_stem("verticoder" if kind == "fkd" else f"verticoder_{kind}"), device=device)
+
+
+def export_weights(
+    runs_dir: str | Path, weights_dir: str | Path, fkd_run: str = "fkd_finetune"
+) -> dict[str, int]:
+    """Copy the shipped defaults from a training-runs folder (benchmarks/models.py layout) into
+    ``weights_dir`` in fp16: swae, verticoder (the FKD model ``fkd_run``), verticoder_pretext (when
+    the FKD model was fine-tuned, the backbone the frozen heads sit on), verticoder_ikd/_bc/_pr (head
+    only), e2e (FKD), tal, wmvct. Returns file sizes in bytes."""
+    from vertiplan.models.checkpoint import read_config, save_checkpoint
+
+    runs, wd = Path(runs_dir), Path(weights_dir)
+    wd.mkdir(parents=True, exist_ok=True)
+
+    def full(run: str, name: str) -> None:
+        m = load_trained(runs / run / "model")
+        cfg = {
+            k: v
+            for k, v in read_config(runs / run / "model").items()
+            if k not in ("tensors", "weights_sha256", "format_version", "storage_dtype")
+        }
+        cfg["exported_from"] = run
+        save_checkpoint(wd / name, m, cfg, dtype="fp16")
+
+    full("swae", "swae")
+    full(fkd_run, "verticoder")
+    base = "verticoder"
+    if load_trained(runs / fkd_run / "model").frozen is False:
+        full("vc", "verticoder_pretext")
+        base = "verticoder_pretext"
+    for h in ("ikd", "bc", "pr"):
+        save_head_only(
+            wd / f"verticoder_{h}", load_trained(runs / f"{h}_frozen" / "model"), base, wd, dtype="fp16"
+        )
+    full("e2e_fkd", "e2e")
+    full("tal", "tal")
+    full("wmvct", "wmvct")
+    return {p.name: p.stat().st_size for p in sorted(wd.iterdir()) if p.suffix in (".safetensors", ".json")}
+
+
+def _export_main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m vertiplan.models.stages",
+        description="export trained runs as the shipped default weights",
+    )
+    p.add_argument("command", choices=["export"])
+    p.add_argument("--runs", required=True, help="training runs folder (benchmarks/models.py layout)")
+    p.add_argument("--weights", required=True, help="destination, normally models/weights")
+    p.add_argument("--fkd", default="fkd_finetune", help="which FKD run ships as 'verticoder'")
+    a = p.parse_args(argv)
+    sizes = export_weights(a.runs, a.weights, a.fkd)
+    for k, v in sizes.items():
+        print(f"{v / 1e6:8.3f} MB  {k}")
+    print(f"{sum(sizes.values()) / 1e6:8.3f} MB  total")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_export_main())

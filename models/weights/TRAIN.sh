@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# Reproduces the shipped default weights in models/weights/ with vertiplan's own commands.
+#
+#   DATA=data/sim_v1 RUNS=runs/sim_v1 bash models/weights/TRAIN.sh
+#
+# 1. collects the simulated dataset if $DATA does not exist (30 simulated minutes, seed 0);
+# 2. trains, in two parallel lanes of one torch thread each (sized for a shared 2-core CPU):
+#    lane A: SWAE -> VertiCoder pretext -> frozen FKD/IKD/BC/PR heads -> fine-tuned FKD
+#    lane B: E2E-18-slim FKD, TAL, WM-VCT
+# 3. exports them (fp16) into models/weights/ (python -m vertiplan.models.stages).
+# Every run is resumable: rerun the script after a kill and it continues where it stopped.
+# The options are those of the first ten runs of benchmarks/models.py (FULL_RUNS), so the benchmark
+# with --runs $RUNS reuses these runs. Logs: $LOGS/train_<run>.log, with wall times.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+PY=${PY:-.venv/bin/python}
+VP=${VP:-.venv/bin/vertiplan}
+DATA=${DATA:-data/sim_v1}
+RUNS=${RUNS:-runs/sim_v1}
+LOGS=${LOGS:-$RUNS/logs}
+SEED=${SEED:-0}
+mkdir -p "$RUNS" "$LOGS"
+
+if [ ! -f "$DATA/meta.json" ]; then
+  $VP collect --out "$DATA" --minutes-rock 20 --minutes-flat 10 --workers 2 --seed 0
+fi
+
+COMMON="--data $DATA --seed $SEED --threads 1 --no-progress"
+
+train() {  # train RUN STAGE [options...]
+  local run=$1; shift
+  local t0=$SECONDS
+  echo "[$(date -u +%H:%M:%S)] start $run: vertiplan train $* $COMMON --out $RUNS/$run" >> "$LOGS/train_$run.log"
+  nice -n 5 $VP train "$@" $COMMON --out "$RUNS/$run" >> "$LOGS/train_$run.log" 2>&1
+  echo "[$(date -u +%H:%M:%S)] done $run in $((SECONDS - t0)) s" | tee -a "$LOGS/train_$run.log"
+}
+
+lane_a() {
+  train swae swae --epochs 3 --batch-size 64
+  train vc verticoder --epochs 3 --batch-size 64 --swae "$RUNS/swae/model"
+  for h in fkd ikd bc pr; do
+    train "${h}_frozen" "$h" --epochs 10 --backbone "$RUNS/vc/model" --cache-dir "$RUNS/ctx_cache"
+  done
+  train fkd_finetune fkd --epochs 1 --lr 3e-4 --backbone "$RUNS/vc/model" --finetune \
+    --init "$RUNS/fkd_frozen/model"
+}
+
+lane_b() {
+  train e2e_fkd e2e --epochs 4 --task fkd
+  train tal tal --epochs 10
+  train wmvct wmvct --epochs 10
+}
+
+T0=$SECONDS
+lane_a &
+A=$!
+lane_b &
+B=$!
+wait $A
+wait $B
+echo "[$(date -u +%H:%M:%S)] all runs done in $((SECONDS - T0)) s"
+
+# the FKD model that ships as "verticoder" (FKD=fkd_frozen to ship the frozen one)
+$PY -m vertiplan.models.stages export --runs "$RUNS" --weights models/weights --fkd "${FKD:-fkd_finetune}"
