@@ -28,7 +28,8 @@ from vertiplan.types import Goal
 DEFAULT_PLANNER = "verticoder-mppi"
 # Per-pipeline sample budget: a learned model's rollout costs one transformer/CNN call per horizon step
 # for all K samples, so learned pipelines get fewer samples to finish in a few minutes on 2 CPU cores.
-DEMO_BUDGET = {"kinematic-mppi": dict(K=128, H=20), "oracle-mppi": dict(K=32, H=15)}
+# oracle-mppi rolls MuJoCo itself out (K x H physics steps x 50 substeps per plan): seconds per plan.
+DEMO_BUDGET = {"kinematic-mppi": dict(K=128, H=20), "oracle-mppi": dict(K=16, H=10)}
 LEARNED_BUDGET = dict(K=64, H=20)
 WEIGHTS_HINT = (
     "The shipped weights for this pipeline are not installed (models/weights/). "
@@ -195,9 +196,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="plan across a generated rock testbed in the simulator, print a summary, write an .rrd",
         description=__doc__.splitlines()[0],
     )
-    p.add_argument("--planner", default=DEFAULT_PLANNER, help=f"pipeline (default {DEFAULT_PLANNER})")
+    from vertiplan.planners.pipelines import list_planners
+
+    names = ", ".join(n for n, _ in list_planners())
+    p.add_argument("--planner", default=DEFAULT_PLANNER, help=f"one of {names} (default {DEFAULT_PLANNER})")
     p.add_argument("--seed", type=int, default=0, help="terrain, simulator and planner seed")
-    p.add_argument("--out", default="demo.rrd", help="rerun recording to write (default demo.rrd)")
+    p.add_argument(
+        "--out", default="demo.rrd", help="rerun recording to write, replaced if it exists (default demo.rrd)"
+    )
     p.add_argument("--no-rrd", action="store_true", help="write no recording")
     p.add_argument("--max-time", type=float, default=40.0, help="simulated seconds before timeout")
     p.add_argument("--terrain", default="rock_testbed", help="terrain generator (see `vertiplan map list`)")

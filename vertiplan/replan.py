@@ -236,12 +236,18 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--start", type=float, nargs=3, required=True, metavar=("X", "Y", "YAW"), help="m, m, rad")
     p.add_argument("--goal", type=float, nargs=2, required=True, metavar=("X", "Y"), help="m")
     p.add_argument("--tolerance", type=float, default=0.2, help="goal tolerance, m (default 0.2)")
-    p.add_argument("--planner", default="kinematic-mppi", help="pipeline (default kinematic-mppi)")
+    p.add_argument(
+        "--planner", default="kinematic-mppi", help="any pipeline but oracle-mppi (default kinematic-mppi)"
+    )
     p.add_argument("--topic", default=None, help="bag topic with grid_map_msgs/GridMap")
     p.add_argument("--layer", default="elevation", help="map layer used as heights (default elevation)")
     p.add_argument("--index", type=int, default=-1, help="which GridMap message of the topic (-1 = last)")
     p.add_argument("--resolution", type=float, default=None, help="cell size in m (.npy input)")
-    p.add_argument("--out", default="replan.rrd", help="rerun recording (default replan.rrd)")
+    p.add_argument(
+        "--out",
+        default="replan.rrd",
+        help="rerun recording to write, replaced if it exists (default replan.rrd)",
+    )
     p.add_argument("--no-rrd", action="store_true", help="write no recording")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=100, help="plan steps (0.1 s each) at most (default 100)")
