@@ -121,3 +121,27 @@ def test_replan_bad_input(flat_npz, tmp_path, capsys):
     vp.save_map(vp.ElevationMap(h, resolution=0.02), holes)
     assert main(["replan", str(holes), *base, "--start", "0.3", "0.5", "0", "--goal", "1.5", "0.5"]) == 2
     assert "unknown (NaN) map cell" in capsys.readouterr().err
+
+
+def test_replan_from_a_grid_map_bag_with_topic_and_layer(tmp_path, capsys):
+    m = vp.terrain.generate("step", seed=0, length=2.0, width=1.0, step_x=1.0, height=0.05)
+    bag = tmp_path / "map.bag"
+    vp.save_map(m, bag, topic="/mapping/grid")
+    argv = [
+        "replan",
+        str(bag),
+        "--topic",
+        "/mapping/grid",
+        "--layer",
+        "elevation",
+        "--start",
+        "0.3",
+        "0.5",
+        "0",
+    ]
+    argv += ["--goal", "1.6", "0.5", "--K", "32", "--H", "10", "--steps", "3", "--no-rrd"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "100x50 cells @ 0.02 m" in text and "z in [0.000, 0.050] m" in text and "after 3 steps" in text
+    assert main([*argv[:3], "/nope", *argv[4:]]) == 2  # a topic the bag does not have
+    assert "/nope" in capsys.readouterr().err
