@@ -93,3 +93,36 @@ def test_bench_lists_and_rejects_unknown(capsys):
     assert main(["bench", "planning", "no_such_bench"]) == 2
     err = capsys.readouterr().err
     assert "'no_such_bench'" in err and "available: " in err and "planning" in err
+
+
+def test_demo_learned_pipeline_from_a_checkpoint(tmp_path, capsys):
+    """The verticoder-mppi demo path end to end with a (random, tiny) VertiCoder FKD checkpoint."""
+    from vertiplan.models.checkpoint import save_checkpoint
+    from vertiplan.models.heads import FKD
+    from vertiplan.models.swae import SWAEConfig
+    from vertiplan.models.verticoder import VertiCoder, VertiCoderConfig
+
+    torch.manual_seed(0)
+    cfg = VertiCoderConfig(d_model=32, n_layers=1, n_heads=2, d_ff=64, swae=SWAEConfig(latent_dim=32))
+    save_checkpoint(tmp_path / "fkd", FKD(VertiCoder(cfg)))
+    out = tmp_path / "vc.rrd"
+    argv = [
+        "demo",
+        "--planner",
+        "verticoder-mppi",
+        "--weights",
+        str(tmp_path / "fkd"),
+        "--K",
+        "8",
+        "--H",
+        "4",
+    ]
+    argv += ["--max-time", "0.5", "--no-progress", "--out", str(out)]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "verticoder-mppi (K=8, H=4)" in text and "over 5 steps" in text and out.exists()
+    assert _entities(out)["/world/rollouts"] == 5
+    assert main([*argv[:2], "kinematic-mppi", *argv[3:]]) == 2
+    assert "--weights is for the learned pipelines" in capsys.readouterr().err
+    assert main([*argv[:4], str(tmp_path / "nope"), *argv[5:]]) == 2
+    assert "nope.safetensors does not exist" in capsys.readouterr().err

@@ -37,6 +37,28 @@ WEIGHTS_HINT = (
 )
 
 
+def load_weights(planner: str, stem: str | Path, device: str = "cpu") -> Any:
+    """The Dynamics of a learned pipeline (``<model>-mppi``) from the checkpoint ``stem``
+    (``<stem>.safetensors`` + ``<stem>.json``), built by the loader of that model's shipped default."""
+    import importlib
+
+    from vertiplan.models import DEFAULTS
+
+    model = planner.removesuffix("-mppi")
+    if not planner.endswith("-mppi") or model not in DEFAULTS:
+        raise ValueError(
+            f"--weights is for the learned pipelines ({', '.join(f'{n}-mppi' for n in DEFAULTS)})"
+        )
+    stem = Path(stem)
+    if stem.suffix in (".safetensors", ".json"):
+        stem = stem.with_suffix("")
+    for ext in (".safetensors", ".json"):
+        if not stem.with_name(stem.name + ext).is_file():
+            raise ValueError(f"checkpoint file {stem}{ext} does not exist")
+    modname, fn = DEFAULTS[model].split(":")
+    return getattr(importlib.import_module(modname), fn)(stem, device=device)
+
+
 def demo_endpoints(m: Any, margin: float = 0.3) -> tuple[tuple[float, float, float], Goal]:
     """Start pose (x, y, yaw) and goal for driving the length of map ``m`` (along +x, mid-width)."""
     x0, x1, y0, y1 = m.bounds
@@ -90,6 +112,7 @@ def run_demo(
     spawn: bool = False,
     device: str = "cpu",
     progress: bool = True,
+    dynamics: Any = None,
 ) -> Any:
     """Run the demo episode; returns the :class:`vertiplan.sim.EpisodeResult` (``info["rrd"]`` = path).
 
@@ -102,6 +125,7 @@ def run_demo(
         K, H: MPPI samples / horizon (default per pipeline: :data:`DEMO_BUDGET`, else K=64, H=20).
         top_n: rollouts logged per step (lowest cost first); ``all_rollouts`` logs all K.
         spawn: stream to a live rerun viewer as well.
+        dynamics: replaces the pipeline's dynamics (e.g. your own trained model, see :func:`load_weights`).
     Raises:
         ValueError (PipelineUnavailable for missing weights) on bad settings.
     """
@@ -136,6 +160,8 @@ def run_demo(
         raise ValueError(f"{planner} is not an MPPI pipeline: it takes no K / H")
     if planner == "oracle-mppi":
         kw["sim"] = sim
+    if dynamics is not None:
+        kw["dynamics"] = dynamics
     pl = make_planner(planner, map=m, seed=seed, device=device, **kw)
     viz = None
     if out is not None or spawn:
@@ -202,6 +228,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--planner", default=DEFAULT_PLANNER, help=f"one of {names} (default {DEFAULT_PLANNER})")
     p.add_argument("--seed", type=int, default=0, help="terrain, simulator and planner seed")
     p.add_argument(
+        "--weights",
+        default=None,
+        metavar="STEM",
+        help="checkpoint STEM(.safetensors/.json) for a learned pipeline, instead of the shipped weights",
+    )
+    p.add_argument(
         "--out", default="demo.rrd", help="rerun recording to write, replaced if it exists (default demo.rrd)"
     )
     p.add_argument("--no-rrd", action="store_true", help="write no recording")
@@ -237,6 +269,7 @@ def run(args: argparse.Namespace) -> int:
     )
     t0 = time.perf_counter()
     try:
+        dyn = None if args.weights is None else load_weights(args.planner, args.weights, args.device)
         result = run_demo(
             planner=args.planner,
             seed=args.seed,
@@ -250,6 +283,7 @@ def run(args: argparse.Namespace) -> int:
             spawn=args.spawn,
             device=args.device,
             progress=not args.no_progress,
+            dynamics=dyn,
         )
     except PipelineUnavailable as e:
         print(f"error: {e}", file=sys.stderr)
