@@ -115,6 +115,7 @@ def replan(
     top_n: int | None = 32,
     device: str = "cpu",
     on_step: Any = None,
+    dynamics: Any = None,
 ) -> ReplanResult:
     """Plan open loop on ``m`` from ``start`` (x, y, yaw) towards ``goal`` for up to ``steps`` steps.
 
@@ -123,6 +124,7 @@ def replan(
         out: .rrd file to write (None: none).
         K, H: MPPI overrides for a named ``*-mppi`` pipeline.
         on_step: optional callable(step, state, plan) after each plan (e.g. printing).
+        dynamics: replaces a named pipeline's dynamics (e.g. :func:`vertiplan.demo.load_weights`).
     """
     from vertiplan.planners import make_planner
 
@@ -161,6 +163,8 @@ def replan(
         elif K is not None or H is not None:
             raise ValueError(f"{planner} is not an MPPI pipeline: it takes no K / H")
         name = planner
+        if dynamics is not None:
+            kw["dynamics"] = dynamics
         pl = make_planner(planner, map=m, seed=seed, device=device, **kw)
     else:
         pl, name = planner, getattr(planner, "name", type(planner).__name__)
@@ -239,6 +243,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--planner", default="kinematic-mppi", help="any pipeline but oracle-mppi (default kinematic-mppi)"
     )
+    p.add_argument("--weights", default=None, metavar="STEM", help="checkpoint for a learned pipeline")
     p.add_argument("--topic", default=None, help="bag topic with grid_map_msgs/GridMap")
     p.add_argument("--layer", default="elevation", help="map layer used as heights (default elevation)")
     p.add_argument("--index", type=int, default=-1, help="which GridMap message of the topic (-1 = last)")
@@ -291,6 +296,11 @@ def run(args: argparse.Namespace) -> int:
             args.map, topic=args.topic, layer=args.layer, index=args.index, resolution=args.resolution
         )
         goal = Goal(args.goal[0], args.goal[1], tolerance=args.tolerance)
+        dyn = None
+        if args.weights is not None:
+            from vertiplan.demo import load_weights
+
+            dyn = load_weights(args.planner, args.weights, args.device)
         print(f"replan: {args.planner} on {args.map}: {m!r}")
         print(f"start {tuple(args.start)} -> goal ({goal.x}, {goal.y}), up to {args.steps} steps")
         res = replan(
@@ -306,6 +316,7 @@ def run(args: argparse.Namespace) -> int:
             top_n=args.top_n,
             device=args.device,
             on_step=show,
+            dynamics=dyn,
         )
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
