@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{repeats} runs after a warm-up. `ratio` = extract time / time of one plain "
         "`F.grid_sample` call with the same output size (the raw sampling cost), measured in the same "
         "run. `extract_out` reuses preallocated output buffers (`out=`). A ratio below 1 is possible: "
-        "extract_patches samples in 512-pose chunks that stay in "
+        "extract_patches samples in chunks of 512 poses per thread that stay in "
         "cache, while the single plain call streams a 262 MB grid through memory."
     )
     paths = write_results(
