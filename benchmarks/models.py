@@ -112,6 +112,22 @@ FULL_RUNS: dict[str, tuple[str, dict[str, Any]]] = {
     "vc": ("verticoder", {"epochs": 3, "batch_size": 64, "swae": "{runs}/swae/model"}),
     **{f"{h}_frozen": (h, dict(_FROZEN)) for h in ("fkd", "ikd", "bc", "pr")},
     # fine-tuning starts from the frozen-trained head (linear probe, then fine-tune)
+    "fkd_finetune": (
+        "fkd",
+        {
+            "epochs": 1,
+            "lr": 3e-4,
+            "backbone": "{runs}/vc/model",
+            "finetune": True,
+            "init": "{runs}/fkd_frozen/model",
+        },
+    ),
+    "e2e_fkd": ("e2e", {"epochs": 4, "task": "fkd"}),
+    "tal": ("tal", {"epochs": 10}),
+    "wmvct": ("wmvct", {"epochs": 10}),
+    # the rest is benchmark-only, sized for a shared 2-core CPU: the other fine-tuned heads get 150
+    # steps (4800 windows); the E2E IKD / BC / PR baselines 2 epochs; the pretext ablations compare
+    # three short pretexts of EQUAL budget (150 steps of 64 windows), with heads on 6000 windows.
     **{
         f"{h}_finetune": (
             h,
@@ -121,31 +137,31 @@ FULL_RUNS: dict[str, tuple[str, dict[str, Any]]] = {
                 "backbone": "{runs}/vc/model",
                 "finetune": True,
                 "init": f"{{runs}}/{h}_frozen/model",
+                "max_steps": 150,
             },
         )
-        for h in ("fkd", "ikd", "bc", "pr")
+        for h in ("ikd", "bc", "pr")
     },
-    "e2e_fkd": ("e2e", {"epochs": 4, "task": "fkd"}),
-    "tal": ("tal", {"epochs": 10}),
-    "wmvct": ("wmvct", {"epochs": 10}),
-    # ablations: the same pretext budget as "vc", one setting changed
-    "vc_mask90": (
-        "verticoder",
-        {"epochs": 3, "batch_size": 64, "swae": "{runs}/swae/model", "mask_ratio": 0.9},
-    ),
-    "vc_interleaved": (
-        "verticoder",
-        {"epochs": 3, "batch_size": 64, "swae": "{runs}/swae/model", "ordering": "interleaved"},
-    ),
+    **{f"e2e_{t}": ("e2e", {"epochs": 2, "task": t}) for t in ("ikd", "bc", "pr")},
     **{
-        f"{h}_frozen_{v}": (h, {**_FROZEN, "backbone": f"{{runs}}/vc_{v}/model"})
-        for h in ("fkd", "pr")
-        for v in ("mask90", "interleaved")
+        f"vc_abl_{v}": (
+            "verticoder",
+            {"epochs": 1, "batch_size": 64, "max_steps": 150, "swae": "{runs}/swae/model", **o},
+        )
+        for v, o in (
+            ("mask75_seq", {}),
+            ("mask90", {"mask_ratio": 0.9}),
+            ("interleaved", {"ordering": "interleaved"}),
+        )
     },
-    **{f"e2e_{t}": ("e2e", {"epochs": 4, "task": t}) for t in ("ikd", "bc", "pr")},
+    **{
+        f"{h}_abl_{v}": (h, {**_FROZEN, "backbone": f"{{runs}}/vc_abl_{v}/model", "max_windows": 6000})
+        for v in ("mask75_seq", "mask90", "interleaved")
+        for h in ("fkd", "pr")
+    },
 }
 """Run name -> (stage, ``vertiplan train`` options). The first ten are the shipped defaults
-(models/weights/TRAIN.sh runs exactly these, so the benchmark reuses them)."""
+(models/weights/TRAIN.sh runs exactly these, with the same options, so the benchmark reuses them)."""
 
 
 def quick_runs() -> dict[str, tuple[str, dict[str, Any]]]:
@@ -282,12 +298,13 @@ def run(
     table += [{"source": "paper (real robot)", **r} for r in PAPER_TABLE1]
 
     ablations = []
-    for label, fkd_run, pr_run in (
-        ("mask 75%", "fkd_frozen", "pr_frozen"),
-        ("mask 90%", "fkd_frozen_mask90", "pr_frozen_mask90"),
-        ("sequential", "fkd_frozen", "pr_frozen"),
-        ("interleaved", "fkd_frozen_interleaved", "pr_frozen_interleaved"),
+    for label, v in (
+        ("mask 75%", "mask75_seq"),
+        ("mask 90%", "mask90"),
+        ("sequential", "mask75_seq"),
+        ("interleaved", "interleaved"),
     ):
+        fkd_run, pr_run = f"fkd_abl_{v}", f"pr_abl_{v}"
         ftr, fte = scores(fkd_run, "fkd")
         p = PAPER_ABLATIONS[label]
         ablations.append(

@@ -640,6 +640,11 @@ def train_stage(
         torch.set_num_threads(int(args.threads))
     t0 = time.perf_counter()
     cache = data if isinstance(data, WindowCache) else build_window_cache(data, progress=cfg.progress)
+    max_windows = getattr(args, "max_windows", None)
+    if max_windows is not None and len(cache) > max_windows:
+        # a seeded random subset of the windows (the same subset for the same seed and data)
+        pick = torch.randperm(len(cache), generator=torch.Generator().manual_seed(cfg.seed))[:max_windows]
+        cache = cache.subset(pick.sort().values)
     seed_everything(cfg.seed)
     module = build_stage_module(stage, args, stats)
     if getattr(args, "init", None):
@@ -729,6 +734,9 @@ def run_stage(args: argparse.Namespace) -> TrainResult:
         robot=robot,
     )
     losses = ", ".join(f"{v:.4g}" for v in res.epoch_losses[-3:])
+    dist = torch.distributed
+    if dist.is_available() and dist.is_initialized() and dist.get_rank() != 0:
+        return res  # only rank 0 reports
     print(
         f"{_stage_id(stage, args)}: {res.steps} steps, amp {res.amp}, {time.perf_counter() - t0:.1f} s; "
         f"last epoch losses {losses}; checkpoint {Path(args.out) / 'model'}.safetensors",
@@ -767,6 +775,7 @@ def add_stage_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
     p.add_argument("--amp", default="auto", choices=("auto", "bf16", "off"), help="bf16 autocast")
     p.add_argument("--max-steps", type=int, help="cap on the total optimiser steps")
+    p.add_argument("--max-windows", type=int, help="train on a seeded random subset of this many windows")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--threads", type=int, help="torch CPU threads (1 is fastest on a busy machine)")
     p.add_argument("--cache-dir", help="frozen heads: cache the backbone's ctx here (shared by stages)")
