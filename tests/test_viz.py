@@ -114,7 +114,7 @@ def test_logged_entities_and_values_round_trip(tmp_path):
         plans.append(plan)
         states.append(state)
     data = read_rrd(path)
-    world = ["map", "robot", "robot/body", "robot/axes", "goal", "rollouts", "plan"]
+    world = ["map", "robot", "robot/body", "robot/wheels", "robot/axes", "goal", "rollouts", "plan"]
     metrics = ["ess", "plan_ms", "cost/total", "cost/goal", "cost/rollover", "roll_deg", "pitch_deg"]
     for entity in [f"/world/{w}" for w in world] + [f"/metrics/{k}" for k in metrics]:
         assert entity in data, f"{entity} missing; logged: {sorted(data)}"

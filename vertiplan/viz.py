@@ -10,7 +10,8 @@ Entity layout (all in the world frame, metres):
 
 - ``world/map``            Mesh3D of the elevation map (static), coloured by height, NaN cells left out;
 - ``world/robot``          Transform3D of the current pose, with static children ``world/robot/body``
-                           (Boxes3D, the chassis) and ``world/robot/axes`` (Arrows3D, body x/y/z);
+                           (Boxes3D, the chassis), ``world/robot/wheels`` (Cylinders3D) and
+                           ``world/robot/axes`` (Arrows3D, body x/y/z);
 - ``world/rollouts``       LineStrips3D of the sampled rollouts (lowest cost first), coloured by cost
                            (green = cheap, red = expensive, dark grey = infeasible);
 - ``world/plan``           LineStrips3D of the chosen trajectory (current pose + predicted poses);
@@ -245,6 +246,24 @@ def log_robot(rec: rr.RecordingStream, robot: RobotSpec | None = None, path: str
     rec.log(
         f"{path}/body",
         rr.Boxes3D(half_sizes=[half], colors=[(60, 130, 230, 255)], fill_mode="solid"),
+        static=True,
+    )
+    # wheels: axles along body y, touching the ground when the chassis frame is at its rest height
+    # ground_clearance + chassis_height / 2 (the simulator's; models.kinematic.rest_height_of, not imported:
+    # core vertiplan does not depend on vertiplan.models)
+    hx, hy = 0.5 * robot.wheelbase, 0.5 * robot.track
+    zc = robot.wheel_radius - (robot.ground_clearance + 0.5 * robot.chassis_height)
+    s = math.sqrt(0.5)
+    rec.log(
+        f"{path}/wheels",
+        rr.Cylinders3D(
+            lengths=[robot.wheel_width] * 4,
+            radii=[robot.wheel_radius] * 4,
+            centers=[[hx, hy, zc], [hx, -hy, zc], [-hx, hy, zc], [-hx, -hy, zc]],
+            quaternions=[[s, 0.0, 0.0, s]] * 4,  # xyzw: +90 deg about x takes the cylinder's z axis to y
+            colors=[(30, 30, 30, 255)] * 4,
+            fill_mode="solid",
+        ),
         static=True,
     )
     L = 0.5 * robot.chassis_length
