@@ -634,6 +634,8 @@ def train_stage(
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; expected one of {sorted(STAGES)}")
     cfg = config_from_args(stage, args)
+    if getattr(args, "resume", False) and not (Path(out) / "train_state.json").is_file():
+        raise ValueError(f"--resume: {out} holds no training state to continue from")
     if stage == "e2e" and getattr(args, "task", None) not in E2E_TASKS:
         raise ValueError(f"stage 'e2e' needs --task one of {E2E_TASKS}, got {getattr(args, 'task', None)!r}")
     if getattr(args, "threads", None):
@@ -780,6 +782,11 @@ def add_stage_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, help="torch CPU threads (1 is fastest on a busy machine)")
     p.add_argument("--cache-dir", help="frozen heads: cache the backbone's ctx here (shared by stages)")
     p.add_argument("--save-every", type=int, default=0, help="also checkpoint every N steps")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="require a checkpoint in --out to continue from (without it, one is used when present)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

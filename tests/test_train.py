@@ -370,5 +370,7 @@ def test_stage_errors_are_clear(tmp_path):
         train_stage("gpt", stage_args("swae"), data, tmp_path / "c")
     with pytest.raises(ValueError, match="--arch"):
         train_stage("swae", stage_args("swae", arch="{nope"), data, tmp_path / "d")
+    with pytest.raises(ValueError, match="--resume"):
+        train_stage("swae", stage_args("swae", resume=True), data, tmp_path / "e")
     with pytest.raises(ValueError, match="unknown training option"):
         stage_args("swae", colour="red")
