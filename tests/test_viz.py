@@ -14,7 +14,14 @@ from vertiplan.planners import make_planner
 
 import vertiplan as vp
 from vertiplan.replan import advance, start_state
-from vertiplan.viz import RerunLogger, cost_colors, log_rollouts, map_mesh_arrays, new_recording
+from vertiplan.viz import (
+    RerunLogger,
+    cost_colors,
+    log_rollouts,
+    map_mesh_arrays,
+    mesh_normals,
+    new_recording,
+)
 
 torch.set_num_threads(1)
 
@@ -73,6 +80,18 @@ def test_mesh_downsampling_block_means_nan_aware():
         map_mesh_arrays(big, max_vertices=2)
 
 
+def test_mesh_normals_flat_and_ramp():
+    v, t, _, _ = map_mesh_arrays(vp.terrain.generate("flat", seed=0, length=1.0, width=0.5))
+    np.testing.assert_allclose(mesh_normals(v, t), np.tile([0.0, 0.0, 1.0], (len(v), 1)), atol=1e-6)
+    x = (np.arange(20) + 0.5) * 0.05
+    m = vp.ElevationMap(np.repeat((x * np.tan(np.radians(15)))[:, None], 10, 1), resolution=0.05)
+    v, t, _, _ = map_mesh_arrays(m)
+    expect = [-np.sin(np.radians(15)), 0.0, np.cos(np.radians(15))]
+    np.testing.assert_allclose(mesh_normals(v, t), np.tile(expect, (len(v), 1)), atol=1e-5)
+    lone = mesh_normals(np.zeros((3, 3)), np.zeros((0, 3), np.uint32))
+    np.testing.assert_array_equal(lone, np.tile([0.0, 0.0, 1.0], (3, 1)))
+
+
 def test_cost_colours_rank_cheap_green_expensive_red_infeasible_grey():
     c = cost_colors(np.array([5.0, 1.0, 1e6, np.nan, 100.0]))
     assert tuple(c[1, :3]) == (30, 200, 60)  # cheapest
@@ -123,6 +142,7 @@ def test_logged_entities_and_values_round_trip(tmp_path):
     (mesh,) = data["/world/map"]
     np.testing.assert_allclose(np.array(mesh["Mesh3D:vertex_positions"]), verts, atol=1e-6)
     assert len(mesh["Mesh3D:triangle_indices"]) == len(tris)
+    np.testing.assert_allclose(np.array(mesh["Mesh3D:vertex_normals"]), mesh_normals(verts, tris), atol=1e-6)
     # goal: logged once (it did not change), at its coordinates, radius = tolerance
     (g,) = data["/world/goal"]
     gx, gy, gz = g["Points3D:positions"][0]

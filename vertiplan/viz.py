@@ -53,6 +53,7 @@ __all__ = [
     "new_recording",
     "default_blueprint",
     "map_mesh_arrays",
+    "mesh_normals",
     "log_map",
     "log_robot",
     "log_pose",
@@ -225,12 +226,32 @@ def map_mesh_arrays(
     return verts, tris, height_colors(verts[:, 2], lo, hi), s
 
 
+def mesh_normals(verts: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """Unit vertex normals (V, 3) float32: area-weighted sum of the normals of the triangles (T, 3) around
+    each vertex (so the viewer shades the terrain's relief); (0, 0, 1) for a vertex in no triangle."""
+    v = np.asarray(verts, dtype=np.float64)
+    t = np.asarray(tris, dtype=np.int64).reshape(-1, 3)
+    face = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])  # length = 2 x area
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, t[:, k], face)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    out = np.where(norm > 0, n / np.where(norm > 0, norm, 1.0), [0.0, 0.0, 1.0])
+    return out.astype(np.float32)
+
+
 def log_map(
     rec: rr.RecordingStream, m: ElevationMap, path: str = "world/map", max_vertices: int = 20000
 ) -> int:
-    """Log ``m`` as a static Mesh3D at ``path``; returns the downsampling stride used."""
+    """Log ``m`` as a static Mesh3D at ``path`` (height colours, vertex normals); returns the stride used."""
     verts, tris, colors, s = map_mesh_arrays(m, max_vertices)
-    rec.log(path, rr.Mesh3D(vertex_positions=verts, triangle_indices=tris, vertex_colors=colors), static=True)
+    mesh = rr.Mesh3D(
+        vertex_positions=verts,
+        triangle_indices=tris,
+        vertex_normals=mesh_normals(verts, tris),
+        vertex_colors=colors,
+    )
+    rec.log(path, mesh, static=True)
     return s
 
 
