@@ -126,3 +126,22 @@ def test_demo_learned_pipeline_from_a_checkpoint(tmp_path, capsys):
     assert "--weights is for the learned pipelines" in capsys.readouterr().err
     assert main([*argv[:4], str(tmp_path / "nope"), *argv[5:]]) == 2
     assert "nope.safetensors does not exist" in capsys.readouterr().err
+
+
+def test_bench_runs_scripts_from_the_repo_root_with_quick_and_args(tmp_path, capsys):
+    from vertiplan.bench import run_benchmarks
+
+    root = tmp_path / "benchmarks"
+    root.mkdir()
+    script = "import os, sys, pathlib\n"
+    script += 'pathlib.Path("ran_{0}.txt").write_text(os.getcwd() + " " + " ".join(sys.argv[1:]))\n'
+    (root / "alpha.py").write_text(script.format("alpha"))
+    (root / "beta.py").write_text(script.format("beta") + "sys.exit(3)\n")
+    (root / "_helper.py").write_text("raise SystemExit('helpers are not benchmarks')\n")
+    assert list(available(root)) == ["alpha", "beta"]
+    status = run_benchmarks(["beta", "alpha"], quick=True, root=root, extra=["--sections", "x y"])
+    assert status == {"beta": 3, "alpha": 0}
+    assert (tmp_path / "ran_alpha.txt").read_text() == f"{tmp_path} --quick --sections x y"
+    assert "== bench beta: FAILED (exit 3)" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="available: alpha, beta"):
+        run_benchmarks(["gamma"], root=root)

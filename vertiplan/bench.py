@@ -3,6 +3,7 @@
     vertiplan bench --list               # the available benchmarks, one line each
     vertiplan bench --quick              # all of them, quick settings (what `make bench` runs)
     vertiplan bench planning sim         # the named ones, full settings
+    vertiplan bench planning --quick --args "--sections throughput"   # extra options for the script(s)
 
 Each benchmark is ``benchmarks/<name>.py`` (files starting with ``_`` are helpers); it is run as its own
 process with this Python (``--quick`` passed on when given) from the repository root, and writes its
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import shlex
 import subprocess
 import sys
 import time
@@ -68,12 +70,15 @@ def resolve(names: list[str], root: Path | None = None) -> dict[str, Path]:
     return {n.removesuffix(".py"): avail[n.removesuffix(".py")] for n in names}
 
 
-def run_benchmarks(names: list[str], quick: bool = False, root: Path | None = None) -> dict[str, int]:
-    """Run the named benchmarks (all when empty), one process each; returns name -> exit status."""
+def run_benchmarks(
+    names: list[str], quick: bool = False, root: Path | None = None, extra: list[str] | None = None
+) -> dict[str, int]:
+    """Run the named benchmarks (all when empty), one process each, from the folder above ``root``
+    (the repository); ``--quick`` and then ``extra`` are passed on. Returns name -> exit status."""
     scripts = resolve(names, root)
     status = {}
     for name, script in scripts.items():
-        cmd = [sys.executable, str(script)] + (["--quick"] if quick else [])
+        cmd = [sys.executable, str(script)] + (["--quick"] if quick else []) + list(extra or [])
         print(f"== bench {name}: {' '.join(cmd[1:])}", flush=True)
         t0 = time.perf_counter()
         rc = subprocess.run(cmd, cwd=script.parent.parent).returncode
@@ -93,6 +98,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("names", nargs="*", metavar="NAME", help="benchmarks to run (default: all)")
     p.add_argument("--quick", action="store_true", help="quick settings (passes --quick to each script)")
     p.add_argument("--list", action="store_true", help="list the available benchmarks and exit")
+    p.add_argument(
+        "--args", default="", metavar="'OPTS'", help="extra options passed to each script (quoted)"
+    )
     return p
 
 
@@ -104,10 +112,11 @@ def run(args: argparse.Namespace) -> int:
                 print(f"{name:12s} {describe(path)}")
             return 0
         scripts = resolve(list(args.names))
+        extra = shlex.split(args.args)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    status = run_benchmarks(list(scripts), quick=args.quick)
+    status = run_benchmarks(list(scripts), quick=args.quick, extra=extra)
     failed = [n for n, rc in status.items() if rc != 0]
     if failed:
         print(f"failed: {', '.join(failed)}", file=sys.stderr)
