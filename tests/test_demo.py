@@ -50,7 +50,7 @@ def test_demo_cli_writes_summary_and_recording(tmp_path, capsys):
 
 
 def test_demo_same_seed_same_episode_and_endpoints():
-    a = run_demo("kinematic-mppi", seed=1, out=None, max_time=1.5, K=16, H=8, progress=False)
+    a = run_demo("kinematic-mppi", seed=1, out=None, max_time=1.5, K=16, H=8, progress=True)
     b = run_demo("kinematic-mppi", seed=1, out=None, max_time=1.5, K=16, H=8, progress=False)
     np.testing.assert_array_equal(a.poses, b.poses)
     np.testing.assert_allclose(a.poses[0, [0, 1, 5]], [0.3, 0.65, 0.0], atol=0.03)  # reset at one end
