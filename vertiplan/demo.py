@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from vertiplan.types import Goal
+from vertiplan.types import DT, Goal
 
 DEFAULT_PLANNER = "verticoder-mppi"
 # Per-pipeline sample budget: a learned model's rollout costs one transformer/CNN call per horizon step
@@ -91,7 +91,9 @@ class _Progress:
         d = math.hypot(state.pose[0] - goal.x, state.pose[1] - goal.y)
         ms = 1e3 * plan.info.get("seconds", {}).get("total", 0.0)
         self.bar.set_postfix_str(f"{d:.2f} m to goal, plan {ms:.0f} ms", refresh=False)
-        self.bar.update(round(state.time + 0.1 - self.bar.n, 1))
+        # set n (sim seconds after this step) rather than summing increments: no float drift past total
+        self.bar.n = min(self.bar.total, round(state.time + DT, 1))
+        self.bar.update(0)  # redraws at most every mininterval
 
     def log_result(self, result: Any) -> None:
         if self.viz is not None:
