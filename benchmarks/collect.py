@@ -4,7 +4,8 @@ Collects the same small dataset (same seed, so the same episodes) twice into tem
 1 and with 2 worker processes, and reports simulated seconds per wall second and the 2-vs-1 ratio.
 Wall time covers the whole `collect` call (process start-up, simulation, writing episodes,
 statistics); the ratio is at most 2 on 2 free cores, less when the machine is shared (the load
-average is recorded next to the numbers).
+average is recorded next to the numbers). CPU seconds (this process + worker processes) give the
+load-independent throughput per core.
 
     .venv/bin/python benchmarks/collect.py            # ~2 x 2 simulated minutes
     .venv/bin/python benchmarks/collect.py --quick    # ~2 x 0.6 simulated minutes
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import sys
 import tempfile
 import time
@@ -25,6 +27,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks._common import write_results  # noqa: E402
 from vertiplan.data.collect import collect  # noqa: E402
+
+
+def _cpu() -> float:
+    """CPU seconds of this process plus its finished children (the worker processes)."""
+    a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for workers in (1, 2):
             load0 = os.getloadavg()[0]
+            c0 = _cpu()
             t0 = time.perf_counter()
             s = collect(
                 Path(tmp) / f"w{workers}",
@@ -52,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
                 progress=False,
             )
             wall = time.perf_counter() - t0
+            cpu = _cpu() - c0
             rows.append(
                 {
                     "workers": workers,
@@ -59,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
                     "simulated_s": round(s["simulated_now_s"], 1),
                     "wall_s": round(wall, 2),
                     "sim_s_per_wall_s": round(s["simulated_now_s"] / wall, 3),
+                    "cpu_s": round(cpu, 2),
+                    "sim_s_per_cpu_s": round(s["simulated_now_s"] / cpu, 3),
                     "load_avg_before": round(load0, 2),
                 }
             )
@@ -83,7 +95,10 @@ def main(argv: list[str] | None = None) -> int:
         notes=(
             f"Same dataset ({rock} min rock testbed @ 1 cm + {flat} min flat, seed {args.seed}, 15 s "
             f"episodes) collected with 1 and with 2 worker processes; ratio 2 vs 1 = **{ratio:.2f}**. "
-            f"{os.cpu_count()} CPUs, shared with other jobs (see load)."
+            f"{os.cpu_count()} CPUs, shared with other jobs (see load): when the load average is "
+            "above the core count, a second worker cannot get a second core and the wall-clock "
+            "ratio says more about the machine than about vertiplan; sim_s_per_cpu_s (simulated "
+            "seconds per CPU second of all collect processes) is the load-independent figure."
         ),
         out_dir=args.out_dir,
     )
