@@ -371,10 +371,27 @@ def unwrap(module: nn.Module) -> nn.Module:
 # building and exporting modules
 
 
+def check_finished(path: str | Path) -> None:
+    """ValueError when the checkpoint ``path`` belongs to a training run that has not finished
+    (its folder's train_state.json says so): every epoch exports a checkpoint, and building on a
+    half-trained dependency would silently give a worse model."""
+    from vertiplan.models.checkpoint import checkpoint_paths
+
+    state = checkpoint_paths(path)[1].parent / "train_state.json"
+    if state.is_file():
+        info = json.loads(state.read_text())
+        if not info.get("final", False):
+            raise ValueError(
+                f"{path} is from an unfinished training run ({state}: step {info.get('global_step')} of "
+                f"{info.get('total_steps')}); finish it first"
+            )
+
+
 def _load_vc_family(path: str | Path, kind: str) -> nn.Module:
     from vertiplan.models.checkpoint import load_checkpoint
     from vertiplan.models.heads import build_from_config
 
+    check_finished(path)
     return load_checkpoint(path, build_from_config, expect={"arch": {"kind": kind}})
 
 
@@ -650,6 +667,7 @@ def train_stage(
     seed_everything(cfg.seed)
     module = build_stage_module(stage, args, stats)
     if getattr(args, "init", None):
+        check_finished(args.init)
         init = load_trained(args.init)
         missing, unexpected = module.load_state_dict(init.state_dict(), strict=False)
         if missing or unexpected:

@@ -370,6 +370,21 @@ def test_stage_errors_are_clear(tmp_path):
         train_stage("gpt", stage_args("swae"), data, tmp_path / "c")
     with pytest.raises(ValueError, match="--arch"):
         train_stage("swae", stage_args("swae", arch="{nope"), data, tmp_path / "d")
+    tiny = '{"latent_dim": 16, "channels": [4, 4, 4, 4, 4]}'
+    train_stage(
+        "swae",
+        stage_args("swae", no_progress=True, arch=tiny, batch_size=8),
+        data,
+        tmp_path / "s",
+        stop_after=1,
+    )  # a run killed after one step
+    with pytest.raises(ValueError, match="unfinished training run"):
+        train_stage(
+            "verticoder",
+            stage_args("verticoder", no_progress=True, swae=str(tmp_path / "s/model")),
+            data,
+            tmp_path / "v",
+        )
     with pytest.raises(ValueError, match="--resume"):
         train_stage("swae", stage_args("swae", resume=True), data, tmp_path / "e")
     with pytest.raises(ValueError, match="unknown training option"):
