@@ -253,7 +253,8 @@ def run(
             stage, args, train_cache, runs_dir / name, stats=stats, maps=maps, data_hash=dhash, robot=robot
         )
         models[name] = res.module.eval()
-        train_seconds[name] = round(res.seconds, 1)
+        # the run's own training time (summed epochs from its log), also when reused from an earlier run
+        train_seconds[name] = round(sum(h.get("seconds", 0.0) for h in res.history), 1)
         print(f"[bench] {name}: {res.steps} steps, {res.seconds:.1f} s", file=sys.stderr, flush=True)
     if only:  # training lanes only; a later run without --only evaluates everything
         return {"trained": sorted(models), "train_seconds": train_seconds}
