@@ -224,3 +224,16 @@ def test_meta_is_json_without_timestamps(base):
     meta = json.loads((root / "meta.json").read_text())
     assert "workers" not in json.dumps(meta["source"])  # the dataset does not depend on it
     assert meta["source"]["config"]["seed"] == 3
+
+
+def test_cli_reports_bad_input_in_one_line(base, tmp_path, capsys):
+    from vertiplan.cli import main
+
+    root, _ = base
+    assert main(["collect", "--out", str(root), "--seed", "9", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and "seed" in err and "Traceback" not in err
+    pkl = tmp_path / "x.pkl"
+    pkl.write_bytes(b"not even a pickle")
+    assert main(["collect", "--out", str(tmp_path / "imp"), "--import-vertiencoder", str(pkl)]) == 2
+    assert "arbitrary code" in capsys.readouterr().err

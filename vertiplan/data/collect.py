@@ -552,6 +552,14 @@ def add_parser(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    try:
+        return _run(args)
+    except ValueError as exc:  # bad input: one clear line, not a traceback
+        print(f"vertiplan collect: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
     if args.import_vertiencoder:
         from vertiplan.data.importers import import_vertiencoder
 
