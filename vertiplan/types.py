@@ -53,7 +53,8 @@ class ElevationMap:
     frame_id: str = "map"
 
     def __post_init__(self) -> None:
-        h = np.asarray(self.heights, dtype=np.float32)
+        # A private copy: the map is immutable, and freezing the caller's own array would surprise them.
+        h = np.array(self.heights, dtype=np.float32, copy=True)
         if h.ndim != 2:
             raise ValueError(f"heights must be a 2D (nx, ny) array, got shape {h.shape}")
         if h.shape[0] < 2 or h.shape[1] < 2:
