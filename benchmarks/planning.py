@@ -138,33 +138,45 @@ def throughput(quick: bool, log) -> tuple[list[dict], dict]:
     return rows, {"matmul_peak_GFLOP_per_s": {k: v / 1e9 for k, v in peaks.items()}, "weights": sources}
 
 
-def verticoder_vs_reference(K: int, H: int, log) -> dict:
+def verticoder_vs_reference(K: int, H: int, log) -> list[dict]:
+    """Optimised VertiCoder rollout (its default dtype, and fp32) vs the plain reference, same inputs."""
+    from vertiplan.geometry import wrap_angle
+
     m, st = rock_state()
     dyn, src = load_model("verticoder")
     a = random_actions(K, H)
-    dyn.rollout(st, a[:4, :2], m)
-    t_opt = time_call(lambda: dyn.rollout(st, a, m), repeats=1, warmup=0)
-    fast = dyn.rollout(st, a, m)
     t0 = time.perf_counter()
     ref = dyn.reference_rollout(st, a, m)
     t_ref = time.perf_counter() - t0
-    diff = (fast - ref).abs()
-    row = {
-        "section": "verticoder optimised vs reference",
-        "K": K,
-        "H": H,
-        "weights": src,
-        "dtype": getattr(dyn, "dtype", "?"),
-        "optimised_s": t_opt["wall_s"],
-        "reference_s": t_ref,
-        "speedup": t_ref / t_opt["wall_s"],
-        "max_abs_diff_xyz_m": float(diff[..., :3].max()),
-        "max_abs_diff_rpy_rad": float(diff[..., 3:].max()),
-    }
-    log(
-        f"  VertiCoder optimised {row['optimised_s']:.2f} s vs reference {t_ref:.2f} s: x{row['speedup']:.2f}"
-    )
-    return row
+    variants = [(getattr(dyn, "dtype", "?"), dyn)]
+    if getattr(dyn, "dtype", "fp32") != "fp32" and hasattr(dyn, "backbone"):
+        from vertiplan.models.verticoder_dynamics import VerticoderDynamics
+
+        variants.append(("fp32", VerticoderDynamics(dyn.backbone, dyn.head, device=dyn.device, dtype="fp32")))
+    rows = []
+    for dtype, d in variants:
+        d.rollout(st, a[:4, :2], m)  # warm-up
+        t0 = time.perf_counter()
+        fast = d.rollout(st, a, m)
+        t_opt = time.perf_counter() - t0
+        rows.append(
+            {
+                "K": K,
+                "H": H,
+                "weights": src,
+                "dtype": dtype,
+                "optimised_s": t_opt,
+                "reference_s": t_ref,
+                "speedup": t_ref / t_opt,
+                "max_abs_diff_xyz_m": float((fast[..., :3] - ref[..., :3]).abs().max()),
+                "max_abs_diff_rpy_rad": float(wrap_angle(fast[..., 3:] - ref[..., 3:]).abs().max()),
+                "max_abs_diff_step1_xyz_m": float((fast[:, 0, :3] - ref[:, 0, :3]).abs().max()),
+            }
+        )
+        log(
+            f"  VertiCoder optimised ({dtype}) {t_opt:.2f} s vs reference {t_ref:.2f} s: x{t_ref / t_opt:.2f}"
+        )
+    return rows
 
 
 def mppi_overhead(model: str, K: int, H: int, log, repeats: int = 2) -> dict:
@@ -278,7 +290,11 @@ def closed_loop(quick: bool, log) -> tuple[list[dict], dict]:
 
     seeds = [100, 101] if quick else [100, 101, 102, 103, 104]
     settings = dict(K=64, H=15) if quick else dict(K=128, H=20)
-    oracle_settings = dict(K=16, H=10)  # MuJoCo rollouts: ~K*H*50 physics steps per plan
+    # MuJoCo rollouts cost ~K*H*50 physics steps per plan (~4 s at K=16, H=10 on 2 shared cores), so the
+    # oracle gets fewer samples, fewer episodes and less time.
+    oracle_settings = dict(K=16, H=10)
+    oracle_seeds = seeds[:1]
+    oracle_max_time = 8.0 if quick else 30.0
     max_time = 30.0
     rows = []
     names = [
@@ -291,7 +307,7 @@ def closed_loop(quick: bool, log) -> tuple[list[dict], dict]:
         "e2e-mppi",
     ]
     for name in names:
-        for seed in seeds:
+        for seed in oracle_seeds if name == "oracle-mppi" else seeds:
             m = vp.terrain.generate("rock_testbed", seed=seed)
             sim = vp.sim.Simulator(m, seed=seed)
             kw: dict[str, Any] = {}
@@ -308,7 +324,8 @@ def closed_loop(quick: bool, log) -> tuple[list[dict], dict]:
                 log(f"  {name} seed {seed}: not run ({str(e)[:80]})")
                 continue
             t0 = time.perf_counter()
-            r = run_episode(sim, pl, GOAL, max_time=max_time, seed=seed, start=START)
+            t_max = oracle_max_time if name == "oracle-mppi" else max_time
+            r = run_episode(sim, pl, GOAL, max_time=t_max, seed=seed, start=START)
             rows.append(
                 {
                     "pipeline": name,
@@ -389,31 +406,54 @@ def main(argv: list[str] | None = None) -> int:
         )
     if "mppi" in sections:
         log("== MPPI: optimised vs reference, overhead, peer")
-        rows = [verticoder_vs_reference(256, 20, log)]
-        rows.append(mppi_overhead("verticoder", 256, 20, log, repeats=1 if args.quick else 2))
-        rows.append(mppi_overhead("kinematic", 256, 20, log, repeats=5))
-        rows += peer("verticoder", 256, 20, 1 if args.quick else 2, log)
-        rows += peer("kinematic", 256, 20, 5, log)
+        ref_rows = verticoder_vs_reference(256, 20, log)
+        over_rows = [
+            mppi_overhead("verticoder", 256, 20, log, repeats=1 if args.quick else 2),
+            mppi_overhead("kinematic", 256, 20, log, repeats=5),
+        ]
+        peer_rows = peer("verticoder", 256, 20, 1 if args.quick else 2, log) + peer(
+            "kinematic", 256, 20, 5, log
+        )
 
         def plot(ax, rows):
-            r = [x for x in rows if x.get("section", "").startswith("peer")]
-            labels = [f"{x['model']}\n{x['planner'][19:35]}" for x in r]
-            y = np.arange(len(r))
-            ax.barh(y - 0.2, [x["s_per_iter"] for x in r], 0.4, label="vertiplan MPPI")
-            ax.barh(y + 0.2, [x["pytorch_mppi_s_per_iter"] for x in r], 0.4, label="pytorch_mppi")
+            labels = [f"{x['model']}: {x['planner'].split('(')[1].rstrip(')')[:20]}" for x in rows]
+            y = np.arange(len(rows))
+            ax.barh(y - 0.2, [x["s_per_iter"] for x in rows], 0.4, label="vertiplan MPPI")
+            ax.barh(y + 0.2, [x["pytorch_mppi_s_per_iter"] for x in rows], 0.4, label="pytorch_mppi")
             ax.set_yticks(y, labels, fontsize=6)
             ax.set_xscale("log")
             ax.set_xlabel("seconds per iteration (K=256, H=20)")
             ax.legend(fontsize=7)
 
+        meta = {"threads": args.threads, "mppi_defaults": MPPI_DEFAULTS}
         write_results(
-            "planning_mppi",
-            rows,
-            "MPPI: optimised rollout, overhead, pytorch_mppi peer",
+            "planning_rollout_reference",
+            ref_rows,
+            "VertiCoder rollout: optimised vs plain reference (same inputs)",
+            meta=meta,
+            notes="Same random actions and rock-testbed state for both; differences are per output, angles "
+            "wrapped. " + random_note,
+            out_dir=args.out_dir,
+        )
+        write_results(
+            "planning_overhead",
+            over_rows,
+            "MPPI overhead: share of plan() outside Dynamics.rollout",
+            meta=meta,
+            notes="Outside = noise sampling, cost terms, weighting, bookkeeping; learned models crop their "
+            "patches inside rollout, so patches count as dynamics. Target <= 15% at K=256, H=20. "
+            + random_note,
+            out_dir=args.out_dir,
+        )
+        write_results(
+            "planning_peer",
+            peer_rows,
+            "Peer: the same dynamics and costs driven by pytorch_mppi",
             plot,
-            meta={"threads": args.threads, "mppi_defaults": MPPI_DEFAULTS},
-            notes="Overhead = share of plan() wall time outside Dynamics.rollout (sampling, costs, "
-            "weighting; the patches are cropped inside the learned models' rollout). " + random_note,
+            meta=meta,
+            notes="Equal K, H, lambda, sigma, bounds, same start state; final plan cost = the shared cost "
+            "function on each planner's returned action sequence. A randomly initialised model predicts "
+            "infeasible motion for every sample (cost ~1e6 for both planners). " + random_note,
             out_dir=args.out_dir,
         )
     if "closed_loop" in sections:
@@ -440,7 +480,9 @@ def main(argv: list[str] | None = None) -> int:
             notes=f"Start {START[:2]}, goal ({GOAL.x}, {GOAL.y}) +- {GOAL.tolerance} m, max "
             f"{meta['max_time']} s simulated. MPPI pipelines K={meta['settings']['K']}, "
             f"H={meta['settings']['H']} (oracle-mppi K={meta['oracle_settings']['K']}, "
-            f"H={meta['oracle_settings']['H']}: MuJoCo rollouts are slow on 2 cores). Learned "
+            f"H={meta['oracle_settings']['H']}, seeds {meta['oracle_seeds']}, "
+            f"max {meta['oracle_max_time']} s: "
+            "MuJoCo rollouts are slow on 2 cores). Learned "
             "pipelines without shipped weights are listed as not run.",
             out_dir=args.out_dir,
         )
