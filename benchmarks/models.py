@@ -248,7 +248,7 @@ def run(
         if only and name not in only:
             continue
         o = _resolve(opt, runs_dir)
-        args = stage_args(stage, seed=seed, no_progress=quick, device="cpu", **o)
+        args = stage_args(stage, seed=seed, no_progress=True, device="cpu", **o)
         res = train_stage(
             stage, args, train_cache, runs_dir / name, stats=stats, maps=maps, data_hash=dhash, robot=robot
         )
