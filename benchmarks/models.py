@@ -325,11 +325,13 @@ def run(
     t0 = time.perf_counter()
     test_maps = episode_maps(test_ds)
     episodes = [
-        EpisodeData(ep.poses, ep.actions, m, n)
+        EpisodeData(ep.poses, ep.actions, m, n, ep.kind)
         for ep, m, n in zip(test_ds.episodes, test_maps, test_ds.names)
     ]
     horizons = (1, 5, 10, 20)
     starts = start_points(episodes, max(horizons), n_starts, seed=seed)
+    rock = [i for i, ep in enumerate(episodes) if ep.kind == "rock"]
+    rock_starts = [s for s in starts if s[0] in set(rock)]
     forward = {
         "VertiCoder FKD (frozen)": models["fkd_frozen"].dynamics(),
         "VertiCoder FKD (fine-tuned)": models["fkd_finetune"].dynamics(),
@@ -349,6 +351,13 @@ def run(
         for h in horizons:
             row[f"rot_{h}_deg"] = err["rot_deg"][h]
         row["n_starts"] = err["n"]
+        if rock_starts:  # the same starts, rock-testbed episodes only (flat ground is the easy part)
+            er = multistep_errors(dyn, episodes, rock_starts, (10,))
+            row["pos_10_m_rock"], row["rot_10_deg_rock"], row["n_rock"] = (
+                er["pos_m"][10],
+                er["rot_deg"][10],
+                er["n"],
+            )
         row["rollout_s"] = round(time.perf_counter() - t1, 2)
         multistep.append(row)
     t_multi = time.perf_counter() - t0

@@ -177,12 +177,14 @@ def state_at(poses: np.ndarray, actions: np.ndarray, t: int, history: int = 20) 
 
 @dataclass
 class EpisodeData:
-    """A held-out episode: ``poses`` (T+1, 6), ``actions`` (T, 2), its terrain ``map``."""
+    """A held-out episode: ``poses`` (T+1, 6), ``actions`` (T, 2), its terrain ``map``; ``kind``
+    ("rock", "flat", ...) as recorded by the collector."""
 
     poses: np.ndarray
     actions: np.ndarray
     map: ElevationMap
     name: str = ""
+    kind: str = ""
 
 
 def rotation_error_deg(p: Tensor, q: Tensor) -> Tensor:
