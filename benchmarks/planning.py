@@ -343,12 +343,9 @@ def closed_loop(quick: bool, log) -> tuple[list[dict], dict]:
                 }
             )
             log(f"  {name} seed {seed}: {r.reason} in {r.time:.1f} s (x={r.poses[-1][0]:.2f})")
-    return rows, {
-        "seeds": seeds,
-        "settings": settings,
-        "oracle_settings": oracle_settings,
-        "max_time": max_time,
-    }
+    meta = {"seeds": seeds, "settings": settings, "max_time": max_time}
+    meta.update(oracle_settings=oracle_settings, oracle_seeds=oracle_seeds, oracle_max_time=oracle_max_time)
+    return rows, meta
 
 
 # ------------------------------------------------------------------------------------------ main
