@@ -264,8 +264,9 @@ class MPPIPlanner:
         **mppi: K, H, temperature, sigma, iterations, noise, smoothing, time_budget, include_nominal,
             seed, device (see :class:`MPPI`); ``device`` defaults to ``dynamics.device``.
 
-    ``Plan.info`` keys: "costs" {"plan": {term: value}, "mean": {term: sample mean}} (weighted, last
-    iteration), "infeasible" (bool), "reason" (str, when infeasible or on fallback), "fallback",
+    ``Plan.info`` keys: "costs" {"plan": {term: value}, "mean": {term: sample mean}} (weighted; "mean"
+    over the last iteration's samples; when infeasible, "plan" holds the rejected optimised plan's
+    terms, which say why), "infeasible" (bool), "reason" (str, when infeasible or on fallback), "fallback",
     "ess", "iterations", "K", "H", "temperature", "seconds" {"total", "dynamics", "costs", "other"},
     "n_infeasible", and with ``return_rollouts``: "rollouts" (N, H, 6), "rollout_costs" (N,),
     "rollout_actions" (N, H, 2) as float32 numpy arrays, lowest cost first.

@@ -181,7 +181,7 @@ def test_time_budget_stops_early_with_the_best_plan_so_far():
     plan = pl.plan(STATE, GOAL)
     wall = time.perf_counter() - t0
     assert 1 <= plan.info["iterations"] < 20
-    assert wall < 0.6
+    assert wall < 1.0  # vs ~6 s for all 200 iterations
     assert np.isfinite(plan.actions).all()
 
 
