@@ -318,9 +318,8 @@ def closed_loop(quick: bool, log) -> tuple[list[dict], dict]:
             try:
                 pl = make_planner(name, map=m, seed=seed, **kw)
             except ValueError as e:
-                rows.append(
-                    {"pipeline": name, "seed": seed, "success": None, "reason": f"not run: {e}"[:120]}
-                )
+                why = "no shipped weights" if "shipped" in str(e) else str(e)[:100]
+                rows.append({"pipeline": name, "seed": seed, "success": None, "reason": f"not run: {why}"})
                 log(f"  {name} seed {seed}: not run ({str(e)[:80]})")
                 continue
             t0 = time.perf_counter()
