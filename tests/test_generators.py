@@ -220,7 +220,11 @@ def _careful_path(m: vp.ElevationMap, start, goal, max_h: float = 0.06, cell: fl
     nx, ny = m.shape[0] // f, m.shape[1] // f
     h = m.heights[: nx * f, : ny * f].reshape(nx, f, ny, f).max(axis=(1, 3))
     clear = ndimage.distance_transform_edt(np.pad(h <= max_h, 1))[1:-1, 1:-1] * cell
-    cost = (1.0 + 20.0 * np.clip(0.3 - clear, 0, None) / 0.3 + 100.0 * (clear < 0.12)).reshape(-1)
+    # The simulator ends an episode as soon as a wheel centre leaves the map: keep 0.2 m off the edges.
+    ix, iy = np.meshgrid((np.arange(nx) + 0.5) * cell, (np.arange(ny) + 0.5) * cell, indexing="ij")
+    edge = np.minimum.reduce([ix, iy, nx * cell - ix, ny * cell - iy])
+    cost = 1.0 + 20.0 * np.clip(0.3 - clear, 0, None) / 0.3 + 100.0 * ((clear < 0.12) | (edge < 0.2))
+    cost = cost.reshape(-1)
     idx = np.arange(nx * ny).reshape(nx, ny)
     src, dst, w = [], [], []
     for dx, dy in [(1, 0), (0, 1), (1, 1), (1, -1)]:
