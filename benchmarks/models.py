@@ -125,9 +125,9 @@ FULL_RUNS: dict[str, tuple[str, dict[str, Any]]] = {
     "e2e_fkd": ("e2e", {"epochs": 4, "task": "fkd"}),
     "tal": ("tal", {"epochs": 10}),
     "wmvct": ("wmvct", {"epochs": 10}),
-    # the rest is benchmark-only, sized for a shared 2-core CPU: the other fine-tuned heads get 150
-    # steps (4800 windows); the E2E IKD / BC / PR baselines 2 epochs; the pretext ablations compare
-    # three short pretexts of EQUAL budget (150 steps of 64 windows), with heads on 6000 windows.
+    # the rest is benchmark-only: the other fine-tuned heads and E2E baselines with the same budget as
+    # their FKD counterparts above; the pretext ablations compare three short pretexts of EQUAL budget
+    # (150 steps of 64 windows, sized for a shared 2-core CPU), with frozen heads on 6000 windows.
     **{
         f"{h}_finetune": (
             h,
@@ -137,12 +137,11 @@ FULL_RUNS: dict[str, tuple[str, dict[str, Any]]] = {
                 "backbone": "{runs}/vc/model",
                 "finetune": True,
                 "init": f"{{runs}}/{h}_frozen/model",
-                "max_steps": 150,
             },
         )
         for h in ("ikd", "bc", "pr")
     },
-    **{f"e2e_{t}": ("e2e", {"epochs": 2, "task": t}) for t in ("ikd", "bc", "pr")},
+    **{f"e2e_{t}": ("e2e", {"epochs": 4, "task": t}) for t in ("ikd", "bc", "pr")},
     **{
         f"vc_abl_{v}": (
             "verticoder",
