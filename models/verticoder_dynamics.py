@@ -13,15 +13,22 @@ What the optimised :meth:`VerticoderDynamics.rollout` does differently from
 
 - the history's 20 patches are cropped and SWAE-encoded once for all K samples (not K x H times);
   each horizon step crops and encodes only the K new patches (one batched call each);
+- the transformer runs ``chunk`` (64) samples per pass, so intermediates stay cache-resident and
+  are not page-faulted in fresh from the OS at every op (see ``CHUNK``);
+- on CPU, every linear layer and convolution is one oneDNN call with prepacked weights and the
+  bias / exact GELU / LeakyReLU fused; the SWAE's first conv (1 channel) is an im2col GEMM and its
+  last conv (3x3 -> 2x2) one dense GEMM (see :class:`_FastEncoder`);
 - all action tokens are computed once; tokens live in preallocated (K, 20 + H, d) buffers and the
   window is a sliding view copied into one preallocated (K, 61, d) sequence buffer;
 - BatchNorm folded into the SWAE convolutions; weights pre-cast to the compute dtype;
 - the last transformer layer is computed for the ctx query only: K and V still need every token,
   but Q, the attention output, the output projection and the feed-forward run on one row instead
   of 61 (about 5/6 of that layer's FLOPs saved);
-- optional bf16 compute (``dtype="bf16"``; LayerNorm statistics, softmax, the FKD head and the pose
-  composition stay fp32), which uses AMX on CPUs that have it;
-- one transformer call per horizon step for all K windows, no Python loop over samples, no autograd.
+- optional bf16 compute (``dtype="bf16"``; LayerNorm statistics, softmax internals and GEMM
+  accumulation are fp32, the FKD head and the pose composition run in fp32), which uses AMX on CPUs
+  that have it;
+- one transformer call per horizon step and chunk of samples, no Python loop over samples, no
+  autograd.
 """
 
 from __future__ import annotations
@@ -84,10 +91,20 @@ def _check_inputs(actions: Tensor, device: torch.device) -> Tensor:
     return actions.to(device=device, dtype=torch.float32)
 
 
-ATTENTION = "sdpa"
+CHUNK = 64
+"""Samples per transformer pass. A (64, 64, 512) bf16 feed-forward activation is 4 MB: the
+intermediates of a pass stay near the L2 (4 MB here) and below glibc's mmap threshold, so they are
+neither re-faulted from the OS on every call nor streamed from DRAM (K=256 in one pass spent ~25%
+of the rollout in page faults of fresh 16 MB buffers). Measured at K=256, bf16, 1 thread: chunk 16
+1.24 s, 32 1.09 s, 48 1.14 s, 64 1.02-1.08 s, 96 1.09 s, 128 1.29 s."""
+
+ATTENTION = "matmul"
 """Attention kernel of the fast path: "sdpa" (torch's fused CPU/CUDA kernel, no padding) or
-"matmul" (two batched matmuls, token axis padded to a multiple of 8, -inf bias on the pad keys,
-fp32 softmax). Chosen by measurement (see the report); both are tested against the reference."""
+"matmul" (two bmm's with heads folded into the batch, token axis padded to a multiple of 8, -inf
+bias on the pad keys, softmax in the compute dtype with fp32 internals). Chosen by measurement:
+at seq 61, hd 32 torch's CPU flash kernel runs at ~30 GFLOP/s; with chunking and fused linears the
+rollout (K=256, bf16, 1 thread) takes 1.32 s with "sdpa", 1.09 s with "matmul". Both are tested
+against the reference."""
 
 
 def _attention(q: Tensor, k: Tensor, v: Tensor, key_bias: Tensor | None) -> Tensor:
@@ -95,17 +112,76 @@ def _attention(q: Tensor, k: Tensor, v: Tensor, key_bias: Tensor | None) -> Tens
     SDPA; else the padded matmul form (CPU softmax over 64 is ~5x faster than over 61)."""
     if key_bias is None:
         return F.scaled_dot_product_attention(q, k, v, scale=1.0)
-    s = torch.matmul(q, k.transpose(-1, -2)).float() + key_bias
-    return torch.matmul(torch.softmax(s, -1).to(q.dtype), v)
+    s = torch.matmul(q, k.transpose(-1, -2))
+    s += key_bias
+    # bf16 softmax: torch computes it in fp32 internally and rounds once, like .float() -> .to(bf16)
+    return torch.matmul(torch.softmax(s, -1), v)
+
+
+def mkldnn_fused_ops_available(device: torch.device) -> bool:
+    """True when the rollout can use oneDNN's fused, weight-prepacked ops (CPU builds with mkldnn):
+    GEMM + bias + activation in one call, no per-call weight reorder, no bias broadcast copy."""
+    return (
+        device.type == "cpu"
+        and torch.backends.mkldnn.is_available()
+        and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+        and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+    )
+
+
+class _Linear:
+    """y = act(x W^T + b) with the weight pre-cast (and on CPU prepacked for oneDNN). ``act``: None,
+    "gelu" (exact erf GELU, as trained; fused: computed on the fp32 accumulator, rounded once) or
+    "leaky_relu" (``slope``)."""
+
+    def __init__(
+        self, w: Tensor, b: Tensor | None, dtype: torch.dtype, fused: bool, act: str | None = None,
+        slope: float = 0.0,
+    ) -> None:  # fmt: skip
+        self.w = w.detach().to(dtype, copy=True).contiguous()
+        self.b = None if b is None else b.detach().to(dtype, copy=True).contiguous()
+        self.act, self.slope = act, slope
+        self.fused = fused
+        if fused:
+            self.wp = torch.ops.mkldnn._reorder_linear_weight(self.w)
+            self.attr = act or "none"
+            self.scalars = [slope] if act == "leaky_relu" else []
+            self.algo = "none" if act == "gelu" else ""
+
+    def __call__(self, x: Tensor) -> Tensor:
+        if self.fused:
+            return torch.ops.mkldnn._linear_pointwise(x, self.wp, self.b, self.attr, self.scalars, self.algo)
+        y = F.linear(x, self.w, self.b)
+        if self.act == "gelu":
+            return F.gelu(y)
+        if self.act == "leaky_relu":
+            return F.leaky_relu(y, self.slope)
+        return y
+
+
+def _conv_as_dense(w: Tensor, in_hw: tuple[int, int], stride: int, padding: int) -> Tensor:
+    """The (cout * Ho * Wo, cin * H * W) matrix of a bias-free conv on an H x W input, rows in
+    (h, w, c) order and columns in (h, w, c) order (channels-last flattening)."""
+    cout, cin = w.shape[:2]
+    h, wd = in_hw
+    eye = torch.eye(cin * h * wd, dtype=torch.float64).view(-1, h, wd, cin).permute(0, 3, 1, 2)
+    y = F.conv2d(eye, w.detach().double(), None, stride, padding)  # (cin*H*W, cout, Ho, Wo)
+    return y.permute(0, 2, 3, 1).reshape(cin * h * wd, -1).t().contiguous()
 
 
 class _FastEncoder:
-    """The BN-folded SWAE encoder with pre-cast weights; bf16 runs in channels-last layout (oneDNN's
-    fast path for bf16 convolutions here: ~2x), fp32 in the default layout (faster for fp32)."""
+    """The BN-folded SWAE encoder with pre-cast weights.
 
-    def __init__(self, fused: nn.Module, dtype: torch.dtype) -> None:
+    Fused path (CPU with oneDNN): every layer is one oneDNN call with bias and LeakyReLU fused and
+    prepacked weights, channels-last throughout; the first conv (1 input channel, where oneDNN's conv
+    is slowest) is an im2col GEMM; the last conv, whose 3x3 -> 2x2 output makes its dense matrix no
+    larger than the conv itself, is one dense GEMM (measured 14 ms -> 2 ms at K=256). Otherwise:
+    bf16 runs in channels-last layout (oneDNN's fast path for bf16 convolutions here: ~2x), fp32 in
+    the default layout."""
+
+    def __init__(self, fused: nn.Module, dtype: torch.dtype, use_mkldnn: bool = False) -> None:
         self.dtype = dtype
-        self.channels_last = dtype == torch.bfloat16
+        self.channels_last = dtype == torch.bfloat16 or use_mkldnn
         fmt = torch.channels_last if self.channels_last else torch.contiguous_format
         convs = [m for m in fused.conv if isinstance(m, nn.Conv2d)]
         self.slope = next(m for m in fused.conv if isinstance(m, nn.LeakyReLU)).negative_slope
@@ -115,10 +191,47 @@ class _FastEncoder:
         ]
         self.fc = (fused.fc.weight.detach().to(dtype), fused.fc.bias.detach().to(dtype))
         self.patch_shape = fused.patch_shape
+        self.use_mkldnn = use_mkldnn and all(
+            m.kernel_size == (3, 3) and m.stride == (2, 2) and m.padding == (1, 1) and m.groups == 1
+            for m in convs
+        )
+        if self.use_mkldnn:
+            self._build_mkldnn(convs, fused.fc)
+
+    def _build_mkldnn(self, convs: list[nn.Conv2d], fc: nn.Linear) -> None:
+        dt, ops = self.dtype, torch.ops.mkldnn
+        sizes = [tuple(self.patch_shape)]
+        for _ in convs:
+            sizes.append(((sizes[-1][0] - 1) // 2 + 1, (sizes[-1][1] - 1) // 2 + 1))
+        first, last = convs[0], convs[-1]
+        self.first = None
+        if first.in_channels == 1:  # im2col GEMM: (N*Ho*Wo, 9) x (9, c1)
+            self.first = _Linear(first.weight.reshape(first.out_channels, 9), first.bias, dt, True,
+                                 "leaky_relu", self.slope)  # fmt: skip
+        # the last conv as a dense GEMM when its matrix costs no more than 1.5x the conv's FLOPs
+        (h, w), (ho, wo) = sizes[-2], sizes[-1]
+        self.dense = None
+        if h * w <= 1.5 * 9 * ho * wo and len(convs) > 1:
+            wd = _conv_as_dense(last.weight, (h, w), 2, 1)
+            self.dense = _Linear(wd, last.bias.detach().repeat(ho * wo), dt, True, "leaky_relu", self.slope)
+        mid = convs[(1 if self.first else 0) : (len(convs) - 1 if self.dense else len(convs))]
+        i0 = 1 if self.first else 0
+        self.mid = []
+        for j, m in enumerate(mid):
+            wgt = m.weight.detach().to(dt).contiguous(memory_format=torch.channels_last)
+            size = [1, m.in_channels, *sizes[i0 + j]]
+            wp = ops._reorder_convolution_weight(wgt, [1, 1], [2, 2], [1, 1], 1, size)
+            self.mid.append((wp, m.bias.detach().to(dt)))
+        # fc weight columns from NCHW (c, h, w) flattening to the channels-last (h, w, c) order
+        c, (hl, wl) = last.out_channels, sizes[-1]
+        fw = fc.weight.detach().view(-1, c, hl, wl).permute(0, 2, 3, 1).reshape(fc.out_features, -1)
+        self.fc_fused = _Linear(fw, fc.bias, dt, True)
 
     def __call__(self, patches: Tensor) -> Tensor:
         """(..., 40, 40) -> (..., latent) in the compute dtype."""
         lead = patches.shape[:-2]
+        if self.use_mkldnn:
+            return self._mkldnn(patches.reshape(-1, *self.patch_shape)).reshape(*lead, -1)
         x = patches.reshape(-1, 1, *self.patch_shape).to(self.dtype)
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
@@ -126,11 +239,30 @@ class _FastEncoder:
             x = F.leaky_relu(F.conv2d(x, w, b, 2, 1), self.slope)
         return F.linear(x.flatten(1), *self.fc).reshape(*lead, -1)
 
+    def _mkldnn(self, p: Tensor) -> Tensor:
+        n, h, w = p.shape
+        if self.first is not None:
+            xp = F.pad(p.to(self.dtype), (1, 1, 1, 1))  # (N, H+2, W+2)
+            ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+            hp, wp = h + 2, w + 2
+            cols = xp.as_strided((n, ho, wo, 3, 3), (hp * wp, 2 * wp, 2, wp, 1)).reshape(n * ho * wo, 9)
+            x = self.first(cols).view(n, ho, wo, -1).permute(0, 3, 1, 2)  # NCHW view, channels-last
+        else:
+            x = p.to(self.dtype).reshape(n, 1, h, w).contiguous(memory_format=torch.channels_last)
+        for wp_, b in self.mid:
+            x = torch.ops.mkldnn._convolution_pointwise(
+                x, wp_, b, [1, 1], [2, 2], [1, 1], 1, "leaky_relu", [self.slope], ""
+            )
+        x = x.permute(0, 2, 3, 1).reshape(n, -1)  # channels-last memory: (h, w, c) flattening
+        if self.dense is not None:
+            x = self.dense(x)
+        return self.fc_fused(x)
+
 
 class _Layer:
     """One pre-norm encoder layer's weights, pre-cast to the compute dtype."""
 
-    def __init__(self, layer: nn.TransformerEncoderLayer, dtype: torch.dtype) -> None:
+    def __init__(self, layer: nn.TransformerEncoderLayer, dtype: torch.dtype, fused: bool = False) -> None:
         att = layer.self_attn
 
         def c(t: Tensor) -> Tensor:
@@ -140,16 +272,19 @@ class _Layer:
         self.n_heads = att.num_heads
         self.ln1 = (c(layer.norm1.weight), c(layer.norm1.bias), layer.norm1.eps)
         self.ln2 = (c(layer.norm2.weight), c(layer.norm2.bias), layer.norm2.eps)
-        self.w_qkv, self.b_qkv = c(att.in_proj_weight), c(att.in_proj_bias)
+        w_qkv, b_qkv = c(att.in_proj_weight), c(att.in_proj_bias)
         # 1/sqrt(head dim) folded into the query projection: one multiply less per score
         scale = (d // att.num_heads) ** -0.5
-        self.w_qkv[:d] *= scale
-        self.b_qkv[:d] *= scale
-        self.w_q, self.b_q = self.w_qkv[:d], self.b_qkv[:d]
-        self.w_kv, self.b_kv = self.w_qkv[d:].contiguous(), self.b_qkv[d:].contiguous()
-        self.w_o, self.b_o = c(att.out_proj.weight), c(att.out_proj.bias)
-        self.w1, self.b1 = c(layer.linear1.weight), c(layer.linear1.bias)
-        self.w2, self.b2 = c(layer.linear2.weight), c(layer.linear2.bias)
+        w_qkv[:d] *= scale
+        b_qkv[:d] *= scale
+        self.qkv = _Linear(w_qkv, b_qkv, dtype, fused)
+        self.q = _Linear(w_qkv[:d], b_qkv[:d], dtype, fused)
+        self.kv = _Linear(w_qkv[d:], b_qkv[d:], dtype, fused)
+        self.o = _Linear(att.out_proj.weight, att.out_proj.bias, dtype, fused)
+        if not isinstance(layer.activation, nn.GELU) and layer.activation is not F.gelu:
+            raise ValueError("the fast rollout implements GELU layers only")
+        self.ff1 = _Linear(layer.linear1.weight, layer.linear1.bias, dtype, fused, "gelu")
+        self.ff2 = _Linear(layer.linear2.weight, layer.linear2.bias, dtype, fused)
         if not layer.norm_first:
             raise ValueError("the fast rollout implements pre-norm layers only")
 
@@ -158,15 +293,24 @@ class _Layer:
         return F.layer_norm(x, (x.shape[-1],), p[0], p[1], p[2])
 
     def _ff(self, x: Tensor) -> Tensor:
-        return F.linear(F.gelu(F.linear(self._ln(x, self.ln2), self.w1, self.b1)), self.w2, self.b2)
+        return self.ff2(self.ff1(self._ln(x, self.ln2)))
 
     def full(self, x: Tensor, key_bias: Tensor | None) -> Tensor:
         k, n, d = x.shape
         nh = self.n_heads
-        qkv = F.linear(self._ln(x, self.ln1), self.w_qkv, self.b_qkv).view(k, n, 3, nh, d // nh)
-        q, kk, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # (K, nh, N, hd)
-        a = _attention(q, kk, v, key_bias).transpose(1, 2).reshape(k, n, d)
-        x = x + F.linear(a, self.w_o, self.b_o)
+        hd = d // nh
+        qkv = self.qkv(self._ln(x, self.ln1)).view(k, n, 3, nh, hd).permute(2, 0, 3, 1, 4)
+        if key_bias is None:
+            q, kk, v = qkv.unbind(0)  # (K, nh, N, hd) views: SDPA takes the strides as they are
+            a = _attention(q, kk, v, None)
+        else:
+            # one copy into head-major (3, K*nh, N, hd); bmm then reads k^T through strides
+            q, kk, v = qkv.reshape(3, k * nh, n, hd).unbind(0)
+            s = torch.bmm(q, kk.transpose(1, 2))
+            s += key_bias  # -inf on the pad keys
+            a = torch.bmm(torch.softmax(s, -1), v).view(k, nh, n, hd)
+        a = a.transpose(1, 2).reshape(k, n, d)
+        x = x + self.o(a)
         return x + self._ff(x)
 
     def ctx_only(self, x: Tensor, key_bias: Tensor | None) -> Tensor:
@@ -174,11 +318,11 @@ class _Layer:
         k, n, d = x.shape
         nh = self.n_heads
         h = self._ln(x, self.ln1)
-        q = F.linear(h[:, 0], self.w_q, self.b_q).view(k, nh, 1, d // nh)
-        kv = F.linear(h, self.w_kv, self.b_kv).view(k, n, 2, nh, d // nh)
+        q = self.q(h[:, 0]).view(k, nh, 1, d // nh)
+        kv = self.kv(h).view(k, n, 2, nh, d // nh)
         kk, v = kv.permute(2, 0, 3, 1, 4).unbind(0)
         a = _attention(q, kk, v, key_bias).reshape(k, d)
-        x0 = x[:, 0] + F.linear(a, self.w_o, self.b_o)
+        x0 = x[:, 0] + self.o(a)
         return x0 + self._ff(x0)
 
 
@@ -193,6 +337,9 @@ class VerticoderDynamics:
         dtype: "fp32", "bf16" or "auto" (bf16 on CPU: faster here with AMX, and within
             ``BF16_TOLERANCE_M`` of fp32 over a 20-step horizon; bf16 on CUDA when supported).
         attention: "sdpa" or "matmul" (see ``ATTENTION``); None = the module default.
+        fused: use oneDNN's fused prepacked ops (see :func:`mkldnn_fused_ops_available`); None =
+            wherever available (CPU). Same function either way; False is the portable path.
+        chunk: samples per transformer call (see ``CHUNK``); None = the module default.
     """
 
     name = "verticoder"
@@ -205,8 +352,13 @@ class VerticoderDynamics:
         device: str | torch.device = "cpu",
         dtype: str = "auto",
         attention: str | None = None,
+        fused: bool | None = None,
+        chunk: int | None = None,
     ) -> None:
         self.attention = ATTENTION if attention is None else attention
+        self.chunk = CHUNK if chunk is None else int(chunk)
+        if self.chunk < 1:
+            raise ValueError(f"chunk must be >= 1, got {chunk!r}")
         if not isinstance(backbone, VertiCoder):
             raise ValueError(f"backbone must be a VertiCoder, got {type(backbone).__name__}")
         if not isinstance(fkd_head, MLPHead) or fkd_head.out_dim != 6:
@@ -214,6 +366,9 @@ class VerticoderDynamics:
         if fkd_head.in_dim != backbone.config.d_model:
             raise ValueError(f"fkd_head takes {fkd_head.in_dim} inputs, ctx has {backbone.config.d_model}")
         self.device = torch.device(device)
+        self.fused = mkldnn_fused_ops_available(self.device) if fused is None else bool(fused)
+        if self.fused and not mkldnn_fused_ops_available(self.device):
+            raise ValueError(f"fused=True needs a CPU device with oneDNN (mkldnn), got {self.device}")
         if dtype == "auto":
             if self.device.type == "cuda":
                 dtype = "bf16" if torch.cuda.is_bf16_supported() else "fp32"
@@ -236,16 +391,16 @@ class VerticoderDynamics:
         bb = self.backbone
         with torch.no_grad():
             self._cd = cd
-            self._layers = [_Layer(layer, cd) for layer in bb.encoder.layers]
+            self._layers = [_Layer(layer, cd, self.fused) for layer in bb.encoder.layers]
             self._final_ln = (bb.norm.weight.detach().to(cd), bb.norm.bias.detach().to(cd), bb.norm.eps)
-            self._enc = _FastEncoder(bb.swae.fused_encoder(), cd)
+            self._enc = _FastEncoder(bb.swae.fused_encoder(), cd, self.fused)
             n = self.config.n_tokens
             if self.attention not in ("sdpa", "matmul"):
                 raise ValueError(f"attention must be 'sdpa' or 'matmul', got {self.attention!r}")
             self._n_pad = n if self.attention == "sdpa" else -(-n // 8) * 8
             self._key_bias = None
             if self.attention == "matmul":
-                self._key_bias = torch.zeros(self._n_pad, device=self.device)
+                self._key_bias = torch.zeros(self._n_pad, device=self.device, dtype=cd)
                 self._key_bias[n:] = -math.inf
             self._pos = bb.pos_embed.detach().to(cd)
             self._scale = bb.delta_scale.clamp_min(DELTA_SCALE_MIN).detach().float()
@@ -317,6 +472,13 @@ class VerticoderDynamics:
         return out
 
     def _ctx(self, seq: Tensor) -> Tensor:
+        """(K, N, d) sequences -> (K, d) ctx, ``chunk`` samples per transformer pass."""
+        c = self.chunk
+        if seq.shape[0] <= c:
+            return self._ctx_chunk(seq)
+        return torch.cat([self._ctx_chunk(seq[i : i + c]) for i in range(0, seq.shape[0], c)])
+
+    def _ctx_chunk(self, seq: Tensor) -> Tensor:
         x = seq
         for layer in self._layers[:-1]:
             x = layer.full(x, self._key_bias)

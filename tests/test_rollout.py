@@ -13,6 +13,7 @@ from vertiplan.models.verticoder_dynamics import (
     VerticoderDynamics,
     cpu_has_fast_bf16,
     flops_per_step,
+    mkldnn_fused_ops_available,
 )
 
 import vertiplan as vp
@@ -67,12 +68,23 @@ def scene():
 
 
 @pytest.mark.parametrize(
-    "ordering,attention", [("sequential", "sdpa"), ("interleaved", "sdpa"), ("sequential", "matmul")]
+    "ordering,attention,fused,chunk",
+    [
+        ("sequential", "sdpa", None, None),
+        ("interleaved", "sdpa", None, None),
+        ("sequential", "matmul", None, None),
+        ("interleaved", "matmul", None, 4),  # K=6 in chunks of 4 + 2
+        ("sequential", "matmul", False, 4),  # the portable (non-oneDNN) path, as on CUDA
+        ("sequential", "sdpa", False, None),
+    ],
 )
-def test_optimised_matches_reference_fp32(scene, ordering, attention):
+def test_optimised_matches_reference_fp32(scene, ordering, attention, fused, chunk):
     m, state, actions = scene
     fkd = make_fkd(ordering)
-    dyn = VerticoderDynamics(fkd.backbone, fkd.head, dtype="fp32", attention=attention)
+    dyn = VerticoderDynamics(
+        fkd.backbone, fkd.head, dtype="fp32", attention=attention, fused=fused, chunk=chunk
+    )
+    assert dyn.fused == (mkldnn_fused_ops_available(dyn.device) if fused is None else fused)
     assert isinstance(dyn, Dynamics) and dyn.name == "verticoder"
     out = dyn.rollout(state, actions, m)
     ref = dyn.reference_rollout(state, actions, m)
@@ -115,12 +127,13 @@ def test_deterministic_and_samples_independent(scene):
     assert (single[0] - a[2]).abs().max() < 1e-5
 
 
-def test_bf16_close_to_fp32(scene):
+@pytest.mark.parametrize("fused", [None, False])
+def test_bf16_close_to_fp32(scene, fused):
     m, state, actions = scene
     fkd = make_fkd(small=False)
     a = actions[:, :8]
     fp32 = fkd.dynamics(dtype="fp32").rollout(state, a, m)
-    bf16 = VerticoderDynamics(fkd.backbone, fkd.head, dtype="bf16").rollout(state, a, m)
+    bf16 = VerticoderDynamics(fkd.backbone, fkd.head, dtype="bf16", fused=fused, chunk=4).rollout(state, a, m)
     assert bf16.dtype == torch.float32 and torch.isfinite(bf16).all()
     assert (bf16[..., :3] - fp32[..., :3]).abs().max() < BF16_TOLERANCE_M
 
@@ -154,6 +167,8 @@ def test_bad_inputs_rejected(scene):
         dyn.rollout(state.poses, actions, m)
     with pytest.raises(ValueError, match="dtype"):
         VerticoderDynamics(dyn.backbone, dyn.head, dtype="fp8")
+    with pytest.raises(ValueError, match="chunk"):
+        VerticoderDynamics(dyn.backbone, dyn.head, chunk=0)
 
 
 def test_flops_estimate():
