@@ -107,15 +107,29 @@ rollout (K=256, bf16, 1 thread) takes 1.32 s with "sdpa", 1.09 s with "matmul". 
 against the reference."""
 
 
-def _attention(q: Tensor, k: Tensor, v: Tensor, key_bias: Tensor | None) -> Tensor:
-    """softmax(q k^T + key_bias) v with q already scaled by 1/sqrt(hd). ``key_bias`` None: fused
-    SDPA; else the padded matmul form (CPU softmax over 64 is ~5x faster than over 61)."""
-    if key_bias is None:
-        return F.scaled_dot_product_attention(q, k, v, scale=1.0)
-    s = torch.matmul(q, k.transpose(-1, -2))
-    s += key_bias
+def _padded_heads(ws: dict[tuple[int, ...], Tensor], x: Tensor, n_pad: int) -> Tensor:
+    """(m, K, nh, N, hd) (a permuted view of a projection) copied into a cached zero-padded
+    (m, K*nh, n_pad, hd) head-major buffer. Only rows < N are ever written, so the pad rows stay 0:
+    the token axis is padded for the attention only (the linears, LayerNorms and GELU run on N rows)."""
+    m, k, nh, n, hd = x.shape
+    key = (m, k, nh, n_pad, hd, x.dtype.itemsize)
+    buf = ws.get(key)
+    if buf is None or buf.dtype != x.dtype or buf.device != x.device:
+        buf = ws[key] = torch.zeros(m, k * nh, n_pad, hd, dtype=x.dtype, device=x.device)
+    buf.view(m, k, nh, n_pad, hd)[:, :, :, :n].copy_(x)
+    return buf
+
+
+def _softmax_attention(q: Tensor, k: Tensor, v: Tensor, n: int) -> Tensor:
+    """softmax(q k^T) v over batched heads (B, Nq, hd) x (B, n_pad, hd), keys >= ``n`` masked; q
+    already scaled by 1/sqrt(hd). Padding the key axis to a multiple of 8 makes CPU bmm ~2x and
+    softmax ~4x faster than at 61; the pad columns are set to -inf (a fill over 3 of 64 columns,
+    cheaper than adding a bias over all of them)."""
+    s = torch.bmm(q, k.transpose(1, 2))
+    if s.shape[-1] > n:
+        s[:, :, n:] = -math.inf
     # bf16 softmax: torch computes it in fp32 internally and rounds once, like .float() -> .to(bf16)
-    return torch.matmul(torch.softmax(s, -1), v)
+    return torch.bmm(torch.softmax(s, -1), v)
 
 
 def mkldnn_fused_ops_available(device: torch.device) -> bool:
@@ -295,33 +309,39 @@ class _Layer:
     def _ff(self, x: Tensor) -> Tensor:
         return self.ff2(self.ff1(self._ln(x, self.ln2)))
 
-    def full(self, x: Tensor, key_bias: Tensor | None) -> Tensor:
+    def full(self, x: Tensor, n_pad: int | None, ws: dict) -> Tensor:
+        """(K, N, d) -> (K, N, d). ``n_pad`` None: torch's SDPA; else bmm attention with the key
+        axis padded to ``n_pad`` in the cached buffers ``ws``."""
         k, n, d = x.shape
         nh = self.n_heads
         hd = d // nh
         qkv = self.qkv(self._ln(x, self.ln1)).view(k, n, 3, nh, hd).permute(2, 0, 3, 1, 4)
-        if key_bias is None:
+        if n_pad is None:
             q, kk, v = qkv.unbind(0)  # (K, nh, N, hd) views: SDPA takes the strides as they are
-            a = _attention(q, kk, v, None)
+            a = F.scaled_dot_product_attention(q, kk, v, scale=1.0)
         else:
-            # one copy into head-major (3, K*nh, N, hd); bmm then reads k^T through strides
-            q, kk, v = qkv.reshape(3, k * nh, n, hd).unbind(0)
-            s = torch.bmm(q, kk.transpose(1, 2))
-            s += key_bias  # -inf on the pad keys
-            a = torch.bmm(torch.softmax(s, -1), v).view(k, nh, n, hd)
+            # one copy into head-major (3, K*nh, n_pad, hd); bmm then reads k^T through strides
+            q, kk, v = _padded_heads(ws, qkv, n_pad).unbind(0)
+            a = _softmax_attention(q, kk, v, n).view(k, nh, n_pad, hd)[:, :, :n]
         a = a.transpose(1, 2).reshape(k, n, d)
         x = x + self.o(a)
         return x + self._ff(x)
 
-    def ctx_only(self, x: Tensor, key_bias: Tensor | None) -> Tensor:
+    def ctx_only(self, x: Tensor, n_pad: int | None, ws: dict) -> Tensor:
         """The layer's output at position 0 only, (K, d): the ctx row is the only query."""
         k, n, d = x.shape
         nh = self.n_heads
+        hd = d // nh
         h = self._ln(x, self.ln1)
-        q = self.q(h[:, 0]).view(k, nh, 1, d // nh)
-        kv = self.kv(h).view(k, n, 2, nh, d // nh)
-        kk, v = kv.permute(2, 0, 3, 1, 4).unbind(0)
-        a = _attention(q, kk, v, key_bias).reshape(k, d)
+        kv = self.kv(h).view(k, n, 2, nh, hd).permute(2, 0, 3, 1, 4)
+        if n_pad is None:
+            q = self.q(h[:, 0]).view(k, nh, 1, hd)
+            kk, v = kv.unbind(0)
+            a = F.scaled_dot_product_attention(q, kk, v, scale=1.0).reshape(k, d)
+        else:
+            q = self.q(h[:, 0]).view(k * nh, 1, hd)
+            kk, v = _padded_heads(ws, kv, n_pad).unbind(0)
+            a = _softmax_attention(q, kk, v, n).reshape(k, d)
         x0 = x[:, 0] + self.o(a)
         return x0 + self._ff(x0)
 
@@ -397,11 +417,11 @@ class VerticoderDynamics:
             n = self.config.n_tokens
             if self.attention not in ("sdpa", "matmul"):
                 raise ValueError(f"attention must be 'sdpa' or 'matmul', got {self.attention!r}")
-            self._n_pad = n if self.attention == "sdpa" else -(-n // 8) * 8
-            self._key_bias = None
-            if self.attention == "matmul":
-                self._key_bias = torch.zeros(self._n_pad, device=self.device, dtype=cd)
-                self._key_bias[n:] = -math.inf
+            # key-axis length of the bmm attention (None: SDPA)
+            self._attn_pad = None if self.attention == "sdpa" else -(-n // 8) * 8
+            # zero-padded head-major attention buffers by shape, reused across calls (so a
+            # rollout is not re-entrant from several threads on one VerticoderDynamics)
+            self._ws: dict[tuple[int, ...], Tensor] = {}
             self._pos = bb.pos_embed.detach().to(cd)
             self._scale = bb.delta_scale.clamp_min(DELTA_SCALE_MIN).detach().float()
             ps, as_, ds = bb.slots
@@ -438,7 +458,7 @@ class VerticoderDynamics:
             pose_buf[:, 1:t_hist] = bb.pose_tok(hist_nd).to(cd)
             act_full = torch.cat([hist_acts[1:].expand(k, t_hist - 1, 2), acts], 1)  # (K, T-1+H, 2)
             act_tok = bb.action_tok(act_full).to(cd)
-            seq = torch.zeros(k, self._n_pad, d, dtype=cd, device=self.device)  # pad rows stay 0
+            seq = torch.empty(k, self.config.n_tokens, d, dtype=cd, device=self.device)
             seq[:, 0] = self._ctx_row
             seq[:, self._ds_first] = self._pose0_row
             ps, as_, _ = self._slots
@@ -481,8 +501,8 @@ class VerticoderDynamics:
     def _ctx_chunk(self, seq: Tensor) -> Tensor:
         x = seq
         for layer in self._layers[:-1]:
-            x = layer.full(x, self._key_bias)
-        x0 = self._layers[-1].ctx_only(x, self._key_bias)
+            x = layer.full(x, self._attn_pad, self._ws)
+        x0 = self._layers[-1].ctx_only(x, self._attn_pad, self._ws)
         w, b, eps = self._final_ln
         return F.layer_norm(x0, (x0.shape[-1],), w, b, eps)
 
