@@ -115,7 +115,7 @@ FULL_RUNS: dict[str, tuple[str, dict[str, Any]]] = {
     "fkd_finetune": (
         "fkd",
         {
-            "epochs": 1,
+            "epochs": 4,
             "lr": 3e-4,
             "backbone": "{runs}/vc/model",
             "finetune": True,
@@ -132,7 +132,7 @@ FULL_RUNS: dict[str, tuple[str, dict[str, Any]]] = {
         f"{h}_finetune": (
             h,
             {
-                "epochs": 1,
+                "epochs": 4,
                 "lr": 3e-4,
                 "backbone": "{runs}/vc/model",
                 "finetune": True,

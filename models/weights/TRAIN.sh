@@ -41,7 +41,7 @@ lane_a() {
   for h in fkd ikd bc pr; do
     train "${h}_frozen" "$h" --epochs 10 --backbone "$RUNS/vc/model" --cache-dir "$RUNS/ctx_cache"
   done
-  train fkd_finetune fkd --epochs 1 --lr 3e-4 --backbone "$RUNS/vc/model" --finetune \
+  train fkd_finetune fkd --epochs 4 --lr 3e-4 --backbone "$RUNS/vc/model" --finetune \
     --init "$RUNS/fkd_frozen/model"
 }
 
