@@ -1,16 +1,18 @@
-"""Pieces shared by the E2E, TAL and WM-VCT baselines: MLPs, normalisation stats, batch access, and
-the common ``Dynamics`` wrapper (action checks, inference mode, device, the State's history)."""
+"""Pieces shared by the E2E, TAL and WM-VCT baselines: MLPs, normalisation stats, batch access, the
+common ``Dynamics`` wrapper (action checks, inference mode, device, the State's history) and the
+common module base (checkpoint ``arch()`` / ``stats()``, ``from_stats``, ``dynamics()``)."""
 
 from __future__ import annotations
 
 import copy
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 from torch import Tensor, nn
+from vertiplan.models.config import ConfigDict
 
 from vertiplan.dynamics import check_actions
 from vertiplan.geometry import pose_delta
@@ -140,23 +142,57 @@ class ModelDynamics:
         )
 
 
+class BaselineModule(nn.Module):
+    """Checkpoint and ``Dynamics`` plumbing shared by E2E, TAL and WM-VCT. A subclass sets ``kind``
+    (its ``arch()["kind"]`` and Dynamics name) and ``config_cls`` (a :class:`ConfigDict` dataclass
+    with a ``delta_scale`` field), keeps its config in ``self.config`` and registers the
+    ``delta_scale`` buffer."""
+
+    kind: ClassVar[str]
+    config_cls: ClassVar[type[ConfigDict]]
+    config: Any
+    delta_scale: Tensor
+
+    def arch(self) -> dict[str, Any]:
+        """Architecture dict for checkpoints (rebuilt by :func:`build_baseline`)."""
+        return {"kind": self.kind, "config": self.config.to_dict()}
+
+    def stats(self) -> dict[str, list[float]]:
+        """Normalisation statistics for checkpoints (the config's, as stored in the buffers)."""
+        return {"delta_scale": [float(v) for v in self.delta_scale]}
+
+    @classmethod
+    def stats_config(cls, stats: Mapping[str, Any] | None) -> dict[str, Any]:
+        """The config fields :meth:`from_stats` takes from the dataset's ``stats``."""
+        return {"delta_scale": delta_scale_from(stats)}
+
+    @classmethod
+    def from_stats(cls, stats: Mapping[str, Any] | None, **overrides: Any) -> Any:
+        """Build with the dataset's normalisation ``stats`` (``delta_scale``) and config overrides."""
+        return cls(cls.config_cls(**{**overrides, **cls.stats_config(stats)}))
+
+    def dynamics(self, device: Any = "cpu", precision: str = "fp32") -> ModelDynamics:
+        """This model as a ``Dynamics`` (named ``kind``) on ``device``."""
+        return ModelDynamics(self, self.kind, device, precision)
+
+
 def build_baseline(arch: Mapping[str, Any], stats: Mapping[str, Any] | None = None) -> nn.Module:
     """Rebuild an E2E / TAL / WM-VCT module from its ``arch()`` dict (a checkpoint's ``config["arch"]``);
     ``stats`` (``delta_scale``), when given, override the normalisation stored in ``arch``."""
-    from vertiplan.models.e2e import E2E, E2EConfig
-    from vertiplan.models.tal import TAL, TALConfig
-    from vertiplan.models.wmvct import WMVCT, WMVCTConfig
+    from vertiplan.models.e2e import E2E
+    from vertiplan.models.tal import TAL
+    from vertiplan.models.wmvct import WMVCT
 
-    kinds = {"e2e": (E2E, E2EConfig), "tal": (TAL, TALConfig), "wmvct": (WMVCT, WMVCTConfig)}
+    kinds = {cls.kind: cls for cls in (E2E, TAL, WMVCT)}
     if not isinstance(arch, Mapping) or arch.get("kind") not in kinds or "config" not in arch:
         raise ValueError(f"arch must be a dict with kind in {sorted(kinds)} and a 'config', got {arch!r}")
-    cls, cfg_cls = kinds[arch["kind"]]
+    cls = kinds[arch["kind"]]
     cfg = dict(arch["config"])
     if stats is not None and "delta_scale" in stats:
         cfg["delta_scale"] = delta_scale_from(stats)
     if stats is not None and "goal_scale" in stats and "goal_scale" in cfg:
         cfg["goal_scale"] = [float(v) for v in stats["goal_scale"]]
-    return cls(cfg_cls.from_dict(cfg))
+    return cls(cls.config_cls.from_dict(cfg))
 
 
 def load_baseline(path_stem: Any, device: Any = "cpu", kind: str | None = None) -> nn.Module:

@@ -26,21 +26,22 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import Tensor, nn
+from torch import Tensor
 from vertiplan.models.baselines_common import (
+    BaselineModule,
     ModelDynamics,
     check_delta_scale,
-    delta_scale_from,
     mlp,
     need,
     network_autocast,
 )
+from vertiplan.models.config import ConfigDict
 from vertiplan.models.resnet import ResNet
 
 from vertiplan.geometry import compose_delta
@@ -51,7 +52,7 @@ _TASK_EXTRA = {"fkd": 0, "ikd": 6, "bc": 2, "pr": 0}
 
 
 @dataclass
-class E2EConfig:
+class E2EConfig(ConfigDict):
     """Architecture + normalisation of :class:`E2E`. Defaults = the shipped slim E2E-18 FKD."""
 
     task: str = "fkd"
@@ -73,21 +74,13 @@ class E2EConfig:
             raise ValueError(f"goal_scale must be 2 finite positive numbers, got {self.goal_scale!r}")
         self.goal_scale = gs
 
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["hidden"] = list(self.hidden)
-        return d
 
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> E2EConfig:
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown E2EConfig fields: {sorted(unknown)}")
-        return cls(**dict(d))
+class E2E(BaselineModule):
+    """ResNet + MLP end-to-end model for one task ("fkd", "ikd", "bc" or "pr"). ``arch()``,
+    ``from_stats`` and ``dynamics()`` (name "e2e", FKD only): :class:`BaselineModule`."""
 
-
-class E2E(nn.Module):
-    """ResNet + MLP end-to-end model for one task ("fkd", "ikd", "bc" or "pr")."""
+    kind = "e2e"
+    config_cls = E2EConfig
 
     def __init__(self, config: E2EConfig | None = None) -> None:
         super().__init__()
@@ -98,25 +91,18 @@ class E2E(nn.Module):
         self.register_buffer("delta_scale", torch.tensor(config.delta_scale, dtype=torch.float32))
         self.register_buffer("goal_scale", torch.tensor(config.goal_scale, dtype=torch.float32))
 
-    def arch(self) -> dict[str, Any]:
-        """Architecture dict for checkpoints (rebuilt by ``baselines_common.build_baseline``)."""
-        return {"kind": "e2e", "config": self.config.to_dict()}
-
     def stats(self) -> dict[str, list[float]]:
-        return {
-            "delta_scale": [float(v) for v in self.delta_scale],
-            "goal_scale": [float(v) for v in self.goal_scale],
-        }
+        return {**super().stats(), "goal_scale": [float(v) for v in self.goal_scale]}
 
     @classmethod
-    def from_stats(cls, stats: Mapping[str, Any] | None, **overrides: Any) -> E2E:
-        """Build with the dataset's normalisation ``stats`` (``delta_scale``) and config overrides."""
-        kw = {**overrides, "delta_scale": delta_scale_from(stats)}
+    def stats_config(cls, stats: Mapping[str, Any] | None) -> dict[str, Any]:
+        """``delta_scale`` and, when ``stats`` has it, ``goal_scale`` (each at least 1 mm)."""
+        kw = super().stats_config(stats)
         if stats is not None and "goal_scale" in stats:
             g = stats["goal_scale"]
             g = np.asarray(g.detach().cpu() if isinstance(g, Tensor) else g, dtype=np.float64).reshape(-1)
             kw["goal_scale"] = [max(float(v), 1e-3) for v in np.broadcast_to(g, (2,))]
-        return cls(E2EConfig(**kw))
+        return kw
 
     @property
     def task(self) -> str:
@@ -185,7 +171,7 @@ class E2E(nn.Module):
         """The FKD model as a ``Dynamics`` (name "e2e") on ``device``."""
         if self.task != "fkd":
             raise ValueError(f"only the FKD E2E model is a Dynamics, this one is {self.task!r}")
-        return ModelDynamics(self, "e2e", device, precision)
+        return super().dynamics(device, precision)
 
     def _rollout(self, pose: Tensor, delta: Tensor, a_prev: Tensor, actions: Tensor, grid: MapGrid) -> Tensor:
         """Autoregressive FKD rollout: (K, 6) start, (K, H, 2) actions -> (K, H, 6) poses."""

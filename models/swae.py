@@ -11,18 +11,20 @@ pose z, clipped to +-0.5 m and divided by 0.5, so values in [-1, 1]); no further
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from vertiplan.models.config import ConfigDict
 
 PATCH_SHAPE = (40, 40)
 
 
 @dataclass
-class SWAEConfig:
+class SWAEConfig(ConfigDict):
     """Architecture of :class:`SWAE`; the defaults are the paper's."""
 
     latent_dim: int = 128
@@ -32,19 +34,10 @@ class SWAEConfig:
     sw_weight: float = 1.0
     extra: dict[str, Any] = field(default_factory=dict)
 
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["channels"] = list(self.channels)
-        d["patch_shape"] = list(self.patch_shape)
-        return d
-
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> SWAEConfig:
-        known = set(cls.__dataclass_fields__)
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown SWAEConfig fields: {sorted(unknown)}")
-        d = dict(d)
+    def from_dict(cls, d: Mapping[str, Any]) -> SWAEConfig:
+        # SWAEConfig has no __post_init__: JSON's lists become the tuple fields here
+        d = cls.known_fields(d)
         if "channels" in d:
             d["channels"] = tuple(int(c) for c in d["channels"])
         if "patch_shape" in d:

@@ -25,20 +25,20 @@ poses; :class:`TALWindows` wraps a dataset whose samples can be mapped to their 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from vertiplan.models.baselines_common import (
-    ModelDynamics,
+    BaselineModule,
     check_delta_scale,
-    delta_scale_from,
     mlp,
     need,
     network_autocast,
 )
+from vertiplan.models.config import ConfigDict
 
 from vertiplan.geometry import compose_delta, wrap_angle
 from vertiplan.terrain import MapGrid, extract_patches
@@ -48,7 +48,7 @@ _PLANAR = [0, 1, 2, 5]  # dx, dy, dz, dyaw
 
 
 @dataclass
-class TALConfig:
+class TALConfig(ConfigDict):
     """Architecture + normalisation of :class:`TAL` (defaults = the shipped model)."""
 
     window: float = 1.28
@@ -73,18 +73,6 @@ class TALConfig:
         if self.cells % (2 ** len(self.channels)) != 0:
             raise ValueError(f"cells ({self.cells}) must be divisible by 2**len(channels)")
 
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["channels"], d["head_hidden"] = list(self.channels), list(self.head_hidden)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> TALConfig:
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown TALConfig fields: {sorted(unknown)}")
-        return cls(**dict(d))
-
 
 def tal_inputs(
     map: ElevationMap | MapGrid, poses: Tensor, config: TALConfig | None = None
@@ -105,8 +93,12 @@ def tal_inputs(
     return window, offset
 
 
-class TAL(nn.Module):
-    """Terrain-attentive FKD: (window, offset, state, command) -> next pose (module docstring)."""
+class TAL(BaselineModule):
+    """Terrain-attentive FKD: (window, offset, state, command) -> next pose (module docstring).
+    ``arch()``, ``stats()``, ``from_stats`` and ``dynamics()`` (name "tal"): :class:`BaselineModule`."""
+
+    kind = "tal"
+    config_cls = TALConfig
 
     def __init__(self, config: TALConfig | None = None) -> None:
         super().__init__()
@@ -126,17 +118,6 @@ class TAL(nn.Module):
         self.delta_head = mlp([n, *cfg.head_hidden, 4])
         self.attitude_head = mlp([n, *cfg.head_hidden, 2])
         self.register_buffer("delta_scale", torch.tensor(cfg.delta_scale, dtype=torch.float32))
-
-    def arch(self) -> dict[str, Any]:
-        """Architecture dict for checkpoints (rebuilt by ``baselines_common.build_baseline``)."""
-        return {"kind": "tal", "config": self.config.to_dict()}
-
-    def stats(self) -> dict[str, list[float]]:
-        return {"delta_scale": [float(v) for v in self.delta_scale]}
-
-    @classmethod
-    def from_stats(cls, stats: Mapping[str, Any] | None, **overrides: Any) -> TAL:
-        return cls(TALConfig(**{**overrides, "delta_scale": delta_scale_from(stats)}))
 
     def gate(self, offset: Tensor) -> Tensor:
         """Terrain attention (B, F) in (0, 1) from the map offset (B, 4)."""
@@ -185,10 +166,6 @@ class TAL(nn.Module):
             "delta_mse": float(l_delta.detach()),
             "attitude_mse": float(l_att.detach()),
         }
-
-    def dynamics(self, device: Any = "cpu", precision: str = "fp32") -> ModelDynamics:
-        """This model as a ``Dynamics`` (name "tal") on ``device``."""
-        return ModelDynamics(self, "tal", device, precision)
 
     def _rollout(self, pose: Tensor, delta: Tensor, a_prev: Tensor, actions: Tensor, grid: MapGrid) -> Tensor:
         K, H, _ = actions.shape

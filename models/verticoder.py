@@ -26,12 +26,13 @@ masked positions), the clean (detached) token embeddings there).
 from __future__ import annotations
 
 import copy
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from vertiplan.models.config import ConfigDict
 from vertiplan.models.swae import SWAE, SWAEConfig
 
 from vertiplan.types import HISTORY
@@ -42,7 +43,7 @@ DELTA_SCALE_MIN = 1e-4
 
 
 @dataclass
-class VertiCoderConfig:
+class VertiCoderConfig(ConfigDict):
     """Architecture of :class:`VertiCoder`; the defaults are the paper's."""
 
     d_model: int = 128
@@ -76,21 +77,6 @@ class VertiCoderConfig:
     @property
     def n_tokens(self) -> int:
         return 1 + 3 * self.history
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["swae"] = self.swae.to_dict()
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> VertiCoderConfig:
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown VertiCoderConfig fields: {sorted(unknown)}")
-        d = dict(d)
-        if "swae" in d:
-            d["swae"] = SWAEConfig.from_dict(d["swae"])
-        return cls(**d)
 
 
 def token_slots(ordering: str, history: int) -> tuple[slice, slice, slice]:

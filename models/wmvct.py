@@ -16,20 +16,20 @@ clip(next_patch + (z_{t+1} - z_t) / 0.5, -1, 1), which is what the rollout sees.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor, nn
+from torch import Tensor
 from vertiplan.models.baselines_common import (
-    ModelDynamics,
+    BaselineModule,
     check_delta_scale,
-    delta_scale_from,
     mlp,
     need,
     network_autocast,
 )
+from vertiplan.models.config import ConfigDict
 from vertiplan.models.kinematic import planar_rollout
 
 from vertiplan.terrain import MapGrid, extract_patches
@@ -38,7 +38,7 @@ from vertiplan.types import DT, RobotSpec
 
 
 @dataclass
-class WMVCTConfig:
+class WMVCTConfig(ConfigDict):
     """Architecture, robot and normalisation of :class:`WMVCT` (defaults = the shipped model)."""
 
     pool: int = 2
@@ -57,21 +57,13 @@ class WMVCTConfig:
         if not self.angle_scale > 0:
             raise ValueError(f"angle_scale must be positive, got {self.angle_scale!r}")
 
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["hidden"] = list(self.hidden)
-        return d
 
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> WMVCTConfig:
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown WMVCTConfig fields: {sorted(unknown)}")
-        return cls(**dict(d))
+class WMVCT(BaselineModule):
+    """Footprint MLP for (dz, roll, pitch) on top of planar Ackermann kinematics.
+    ``arch()``, ``stats()``, ``from_stats`` and ``dynamics()`` (name "wmvct"): :class:`BaselineModule`."""
 
-
-class WMVCT(nn.Module):
-    """Footprint MLP for (dz, roll, pitch) on top of planar Ackermann kinematics."""
+    kind = "wmvct"
+    config_cls = WMVCTConfig
 
     def __init__(self, config: WMVCTConfig | None = None) -> None:
         super().__init__()
@@ -80,17 +72,6 @@ class WMVCT(nn.Module):
         side = 40 // cfg.pool
         self.net = mlp([2 * side * side, *cfg.hidden, 3], dropout=cfg.dropout)
         self.register_buffer("delta_scale", torch.tensor(cfg.delta_scale, dtype=torch.float32))
-
-    def arch(self) -> dict[str, Any]:
-        """Architecture dict for checkpoints (rebuilt by ``baselines_common.build_baseline``)."""
-        return {"kind": "wmvct", "config": self.config.to_dict()}
-
-    def stats(self) -> dict[str, list[float]]:
-        return {"delta_scale": [float(v) for v in self.delta_scale]}
-
-    @classmethod
-    def from_stats(cls, stats: Mapping[str, Any] | None, **overrides: Any) -> WMVCT:
-        return cls(WMVCTConfig(**{**overrides, "delta_scale": delta_scale_from(stats)}))
 
     def forward(self, prev_patch: Tensor, new_patch: Tensor) -> Tensor:
         """(B, 40, 40) footprints relative to z_t -> normalised (dz, roll, pitch) (B, 3)."""
@@ -117,10 +98,6 @@ class WMVCT(nn.Module):
         target = torch.stack([dz, nxt[:, 3], nxt[:, 4]], -1) / self._scale(out.device)
         loss = F.mse_loss(out, target)
         return loss, {"fkd_mse": float(loss.detach())}
-
-    def dynamics(self, device: Any = "cpu", precision: str = "fp32") -> ModelDynamics:
-        """This model as a ``Dynamics`` (name "wmvct") on ``device``."""
-        return ModelDynamics(self, "wmvct", device, precision)
 
     def _rollout(self, pose: Tensor, delta: Tensor, a_prev: Tensor, actions: Tensor, grid: MapGrid) -> Tensor:
         K, H, _ = actions.shape
