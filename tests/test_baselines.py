@@ -23,13 +23,7 @@ from vertiplan.terrain import extract_patches
 STATS = {"delta_scale": [0.1, 0.02, 0.03, 0.05, 0.05, 0.12], "goal_scale": [1.5, 1.0]}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # these models are tiny; on a shared 2-core machine one thread per test process is fastest
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -14,14 +14,7 @@ import vertiplan as vp
 from vertiplan.sim.episode import run_episode
 from vertiplan.terrain.generators import flat
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small batches on a shared 2-core machine: one torch thread is ~10x faster than two."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 NAMES = [
