@@ -217,6 +217,25 @@ def format_summary(result: Any) -> str:
     return "\n".join(lines)
 
 
+def add_threads_option(p: argparse.ArgumentParser) -> None:
+    """``--threads N`` (torch CPU threads, default 1) of the planning commands (demo, replan)."""
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch CPU threads (default 1: fastest for these batch sizes)"
+    )
+
+
+def set_threads(threads: int) -> bool:
+    """``torch.set_num_threads(threads)`` for a planning command; False, after an error line on stderr,
+    when ``threads`` < 1 (the command then returns 2)."""
+    if threads < 1:
+        print(f"error: --threads must be >= 1, got {threads}", file=sys.stderr)
+        return False
+    import torch
+
+    torch.set_num_threads(threads)
+    return True
+
+
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``vertiplan demo``."""
     p = subparsers.add_parser(
@@ -247,9 +266,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--all-rollouts", action="store_true", help="log all K rollouts every step (bigger .rrd)")
     p.add_argument("--spawn", action="store_true", help="also stream to a live rerun viewer")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
-    p.add_argument(
-        "--threads", type=int, default=1, help="torch CPU threads (default 1: fastest for these batch sizes)"
-    )
+    add_threads_option(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -258,12 +275,8 @@ def run(args: argparse.Namespace) -> int:
     """Run ``vertiplan demo``; 0 when the episode ran (whatever its outcome), 2 on bad input."""
     from vertiplan.planners.pipelines import PipelineUnavailable
 
-    if args.threads < 1:
-        print(f"error: --threads must be >= 1, got {args.threads}", file=sys.stderr)
+    if not set_threads(args.threads):
         return 2
-    import torch
-
-    torch.set_num_threads(args.threads)
     out = None if args.no_rrd else args.out
     print(
         f"vertiplan demo: {args.planner} on {args.terrain} (seed {args.seed}), "

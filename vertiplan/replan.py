@@ -231,6 +231,8 @@ def _fmt_costs(c: dict[str, float]) -> str:
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``vertiplan replan``."""
+    from vertiplan.demo import add_threads_option
+
     p = subparsers.add_parser(
         "replan",
         help="offline planning on a recorded map (.npz, .npy, grid_map bag), open loop, writes an .rrd",
@@ -260,24 +262,19 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--H", type=int, default=None, help="MPPI horizon steps")
     p.add_argument("--top-n", type=int, default=32, help="rollouts logged per step")
     p.add_argument("--device", default="cpu")
-    p.add_argument(
-        "--threads", type=int, default=1, help="torch CPU threads (default 1: fastest for these batch sizes)"
-    )
+    add_threads_option(p)
     p.add_argument("--quiet", action="store_true", help="print only the summary, not every step")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``vertiplan replan``; 0 when planning ran, 2 on bad input."""
+    from vertiplan.demo import set_threads
     from vertiplan.io import load_map
 
     out = None if args.no_rrd else args.out
-    if args.threads < 1:
-        print(f"error: --threads must be >= 1, got {args.threads}", file=sys.stderr)
+    if not set_threads(args.threads):
         return 2
-    import torch
-
-    torch.set_num_threads(args.threads)
 
     def show(k: int, state: State, plan: Plan) -> None:
         if args.quiet:
