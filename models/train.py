@@ -15,7 +15,8 @@ One loop trains anything with ``loss(batch: dict) -> (Tensor, dict[str, float])`
   uninterrupted one (bit-exact on the same machine and thread count; tests/test_train.py checks);
 - ``amp="auto"``: on CPU, time a few steps with and without bf16 autocast on a copy of the module and
   keep the faster (the choice is logged and saved, so a resumed run keeps it); on CUDA, bf16 when the
-  card supports it;
+  card supports it. Being a timing, the choice can differ between machines or loads: pass
+  ``amp="off"`` or ``"bf16"`` when two fresh runs must give bit-identical weights;
 - data-parallel training under ``torchrun`` (gloo on CPU, nccl on CUDA) with a
   ``DistributedSampler``; ``batch_size`` is the GLOBAL batch (split across processes), so results do
   not depend on the number of processes more than floating point does. Only rank 0 writes files.

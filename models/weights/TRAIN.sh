@@ -9,6 +9,11 @@
 #    lane B: E2E-18-slim FKD, TAL, WM-VCT
 # 3. exports them (fp16) into models/weights/ (python -m vertiplan.models.stages).
 # Every run is resumable: rerun the script after a kill and it continues where it stopped.
+# --amp is pinned to what `--amp auto` chose (by timing) for the shipped runs, so that a rerun does
+# the same arithmetic whatever the machine's load (auto may pick differently elsewhere).
+# Shipped run (2026-12-13, 2 shared x86-64 cores, 1 torch thread per lane): lane A 2214 s
+# (swae 554, vc 555, heads 143/103/64/108, fine-tuned FKD 687), lane B 586 s (e2e 441, tal 89,
+# wmvct 56); about 37 min in all.
 # The options are those of the first ten runs of benchmarks/models.py (FULL_RUNS), so the benchmark
 # with --runs $RUNS reuses these runs. Logs: $LOGS/train_<run>.log, with wall times.
 set -euo pipefail
@@ -36,19 +41,20 @@ train() {  # train RUN STAGE [options...]
 }
 
 lane_a() {
-  train swae swae --epochs 3 --batch-size 64
-  train vc verticoder --epochs 3 --batch-size 64 --swae "$RUNS/swae/model"
-  for h in fkd ikd bc pr; do
-    train "${h}_frozen" "$h" --epochs 10 --backbone "$RUNS/vc/model" --cache-dir "$RUNS/ctx_cache"
+  train swae swae --epochs 3 --batch-size 64 --amp off
+  train vc verticoder --epochs 3 --batch-size 64 --swae "$RUNS/swae/model" --amp bf16
+  for h in fkd ikd bc; do
+    train "${h}_frozen" "$h" --epochs 10 --backbone "$RUNS/vc/model" --cache-dir "$RUNS/ctx_cache" --amp off
   done
+  train pr_frozen pr --epochs 10 --backbone "$RUNS/vc/model" --cache-dir "$RUNS/ctx_cache" --amp bf16
   train fkd_finetune fkd --epochs 4 --lr 3e-4 --backbone "$RUNS/vc/model" --finetune \
-    --init "$RUNS/fkd_frozen/model"
+    --init "$RUNS/fkd_frozen/model" --amp off
 }
 
 lane_b() {
-  train e2e_fkd e2e --epochs 4 --task fkd
-  train tal tal --epochs 10
-  train wmvct wmvct --epochs 10
+  train e2e_fkd e2e --epochs 4 --task fkd --amp off
+  train tal tal --epochs 10 --amp off
+  train wmvct wmvct --epochs 10 --amp off
 }
 
 T0=$SECONDS
