@@ -1,8 +1,8 @@
 """vertiplan: kinodynamic planning over vertically challenging terrain.
 
-    import vertiplan as vp
-    m = vp.terrain.generate("rock_testbed", seed=3)
-    planner = vp.planners.make_planner("verticoder-mppi", map=m, seed=0)
+import vertiplan as vp
+m = vp.terrain.generate("rock_testbed", seed=3)
+planner = vp.planners.make_planner("verticoder-mppi", map=m, seed=0)
 """
 
 from __future__ import annotations
@@ -15,8 +15,21 @@ from vertiplan.types import DT, HISTORY, ElevationMap, Goal, Plan, RobotSpec, St
 __version__ = "0.1.0"
 
 __all__ = [
-    "DT", "HISTORY", "ElevationMap", "Goal", "Plan", "RobotSpec", "State",
-    "load_map", "save_map", "terrain", "sim", "data", "planners", "models", "geometry",
+    "DT",
+    "HISTORY",
+    "ElevationMap",
+    "Goal",
+    "Plan",
+    "RobotSpec",
+    "State",
+    "load_map",
+    "save_map",
+    "terrain",
+    "sim",
+    "data",
+    "planners",
+    "models",
+    "geometry",
 ]
 
 # Submodules load on first use: `import vertiplan` stays light (no MuJoCo, no OMPL) and

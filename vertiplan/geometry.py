@@ -42,7 +42,7 @@ def matrix_to_euler(R: Tensor) -> Tensor:
     """
     sp = (-R[..., 2, 0]).clamp(-1.0, 1.0)
     pitch = torch.asin(sp)
-    cp = torch.sqrt((R[..., 2, 1] ** 2 + R[..., 2, 2] ** 2))
+    cp = torch.sqrt(R[..., 2, 1] ** 2 + R[..., 2, 2] ** 2)
     eps = 1e-6 if R.dtype == torch.float64 else 1e-5
     regular = cp > eps
     roll = torch.where(regular, torch.atan2(R[..., 2, 1], R[..., 2, 2]), torch.zeros_like(sp))
