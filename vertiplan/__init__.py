@@ -1,8 +1,8 @@
 """vertiplan: kinodynamic planning over vertically challenging terrain.
 
-import vertiplan as vp
-m = vp.terrain.generate("rock_testbed", seed=3)
-planner = vp.planners.make_planner("verticoder-mppi", map=m, seed=0)
+>>> import vertiplan as vp
+>>> m = vp.terrain.generate("rock_testbed", seed=3)
+>>> planner = vp.planners.make_planner("verticoder-mppi", map=m, seed=0)
 """
 
 from __future__ import annotations
