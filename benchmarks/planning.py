@@ -14,6 +14,7 @@ thread is much faster than two for these batch sizes).
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -284,8 +285,12 @@ def peer(model: str, K: int, H: int, iterations: int, log) -> list[dict]:
     return rows
 
 
-def closed_loop(quick: bool, log) -> tuple[list[dict], dict]:
-    """Each pipeline on held-out rock testbeds (seeds 100+), from one end to the other."""
+def closed_loop(quick: bool, log, terrain_params: dict | None = None) -> tuple[list[dict], dict]:
+    """Each pipeline on held-out rock testbeds (seeds 100+), from one end to the other.
+
+    ``terrain_params`` go to the rock_testbed generator, e.g. ``{"corridor_max_height": 0.2}`` puts
+    climbable-but-risky rocks into the otherwise easy corridor (a harder, more telling test)."""
+    terrain_params = dict(terrain_params or {})
     from vertiplan.sim.episode import run_episode
 
     seeds = [100, 101] if quick else [100, 101, 102, 103, 104]
@@ -308,7 +313,7 @@ def closed_loop(quick: bool, log) -> tuple[list[dict], dict]:
     ]
     for name in names:
         for seed in oracle_seeds if name == "oracle-mppi" else seeds:
-            m = vp.terrain.generate("rock_testbed", seed=seed)
+            m = vp.terrain.generate("rock_testbed", seed=seed, **terrain_params)
             sim = vp.sim.Simulator(m, seed=seed)
             kw: dict[str, Any] = {}
             if name == "oracle-mppi":
@@ -342,7 +347,7 @@ def closed_loop(quick: bool, log) -> tuple[list[dict], dict]:
                 }
             )
             log(f"  {name} seed {seed}: {r.reason} in {r.time:.1f} s (x={r.poses[-1][0]:.2f})")
-    meta = {"seeds": seeds, "settings": settings, "max_time": max_time}
+    meta = {"seeds": seeds, "settings": settings, "max_time": max_time, "terrain_params": terrain_params}
     meta.update(oracle_settings=oracle_settings, oracle_seeds=oracle_seeds, oracle_max_time=oracle_max_time)
     return rows, meta
 
@@ -354,6 +359,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--sections", default="throughput,mppi,closed_loop", help="comma-separated subset")
     ap.add_argument("--out-dir", default=None, help="results folder (default benchmarks/results)")
+    ap.add_argument(
+        "--terrain-params",
+        type=json.loads,
+        default=None,
+        help="closed loop: rock_testbed parameters as JSON, e.g. '{\"corridor_max_height\": 0.2}'",
+    )
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     sections = set(args.sections.split(","))
@@ -454,7 +465,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     if "closed_loop" in sections:
         log("== closed loop (held-out rock testbeds)")
-        rows, meta = closed_loop(args.quick, log)
+        rows, meta = closed_loop(args.quick, log, args.terrain_params)
 
         def plot(ax, rows):
             names = list(dict.fromkeys(r["pipeline"] for r in rows))
