@@ -45,3 +45,12 @@ def load_default(name: str, device: Any = "cpu", **kwargs: Any):
         )
     modname, fn = DEFAULTS[name].split(":")
     return getattr(importlib.import_module(modname), fn)(stem, device=device, **kwargs)
+
+
+def load_default_head(kind: str, device: Any = "cpu"):
+    """A shipped VertiCoder head ("fkd", "ikd", "bc" or "pr") as a trained module (not a Dynamics):
+    IKD -> action from ctx and a desired next pose, BC -> action towards a robot-frame goal,
+    PR -> next patch. See :func:`vertiplan.models.stages.load_default_head`."""
+    from vertiplan.models.stages import load_default_head as _load
+
+    return _load(kind, device=device)
