@@ -642,6 +642,10 @@ def fit(
 
     partial = {"sum": 0.0, "n": 0}  # running loss of the epoch in progress (mid-epoch checkpoints)
 
+    def result() -> TrainResult:
+        took = time.perf_counter() - t_start
+        return TrainResult(module, out / MODEL_STEM, epoch_losses, global_step, amp, took, resumed, history)
+
     def checkpoint(epoch: int, step_in_epoch: int, final: bool) -> None:
         rngs = _gather_rngs(world) if distributed else None
         if not is_main:
@@ -727,16 +731,7 @@ def fit(
                 if stop["flag"] and _agree(stop["flag"], distributed):
                     checkpoint(epoch, step_in_epoch, final=False)
                     say(f"[train] {stage}: stopped at global step {global_step}; rerun to resume")
-                    return TrainResult(
-                        module,
-                        out / MODEL_STEM,
-                        epoch_losses,
-                        global_step,
-                        amp,
-                        time.perf_counter() - t_start,
-                        resumed,
-                        history,
-                    )
+                    return result()
                 if cfg.save_every and global_step % cfg.save_every == 0 and step_in_epoch < steps_per_epoch:
                     checkpoint(epoch, step_in_epoch, final=False)
             if bar is not None:
@@ -771,16 +766,7 @@ def fit(
     finally:
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)
-    return TrainResult(
-        module,
-        out / MODEL_STEM,
-        epoch_losses,
-        global_step,
-        amp,
-        time.perf_counter() - t_start,
-        resumed,
-        history,
-    )
+    return result()
 
 
 def _in_main_thread() -> bool:
