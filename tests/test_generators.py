@@ -245,24 +245,20 @@ def _careful_path(m: vp.ElevationMap, start, goal, max_h: float = 0.06, cell: fl
 
 
 def _drive(m: vp.ElevationMap, path: np.ndarray | None, max_steps: int = 200):
-    """Pure pursuit along ``path`` (or straight ahead when None) in the MuJoCo simulator."""
+    """The library's pure pursuit along ``path`` (or straight at the goal when None) in MuJoCo."""
+    from vertiplan.planners.pure_pursuit import PurePursuit
+
     from vertiplan.sim import Simulator
 
     sim = Simulator(m, seed=0)
     state = sim.reset((0.3, 0.65, 0.0))
     goal = vp.Goal(2.8, 0.65)
+    pilot = PurePursuit(lookahead=0.3, speed=0.35 if path is not None else 0.6)
+    if path is not None:
+        pilot.set_path(path)
     tilt = 0.0
     for _ in range(max_steps):
-        steer = 0.0
-        if path is not None:
-            p = state.pose
-            d = np.hypot(path[:, 0] - p[0], path[:, 1] - p[1])
-            j = int(np.argmin(d))
-            while j < len(path) - 1 and d[j] < 0.3:
-                j += 1
-            alpha = math.remainder(math.atan2(path[j, 1] - p[1], path[j, 0] - p[0]) - p[5], 2 * math.pi)
-            steer = float(np.clip(math.atan2(2 * 0.32 * math.sin(alpha), 0.3) / 0.6, -1, 1))
-        state = sim.step(np.array([0.35 if path is not None else 0.6, steer]))
+        state = sim.step(pilot.plan(state, goal).actions[0])
         tilt = max(tilt, abs(state.pose[3]), abs(state.pose[4]))
         if sim.failure or goal.reached(state.pose):
             break
