@@ -20,18 +20,23 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from vertiplan.machine import cpu_info, library_versions
+
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
-__all__ = ["RESULTS_DIR", "machine_info", "time_call", "markdown_table", "write_results"]
+__all__ = ["RESULTS_DIR", "machine_info", "machine_line", "time_call", "markdown_table", "write_results"]
 
 
 def machine_info() -> dict[str, Any]:
     """Platform facts worth keeping next to a timing (and the load, since the CPU may be shared)."""
+    cpu = cpu_info()
     info: dict[str, Any] = {
         "python": platform.python_version(),
         "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
+        "processor": cpu["model"],
+        "cpu_count": cpu["cores"],
+        "cpu_flags": cpu["flags"],
+        "versions": library_versions(),
         "time_utc": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
     }
     try:
@@ -47,6 +52,17 @@ def machine_info() -> dict[str, Any]:
     except ImportError:
         pass
     return info
+
+
+def machine_line(machine: dict[str, Any]) -> str:
+    """One line naming the CPU, its matmul-relevant flags and the critical library versions."""
+    flags = ",".join(f for f, on in machine.get("cpu_flags", {}).items() if on) or "none"
+    versions = " ".join(f"{k} {v}" for k, v in machine.get("versions", {}).items() if v)
+    return (
+        f"Machine: {machine.get('processor')}, {machine.get('cpu_count')} CPUs (flags: {flags}), {versions}, "
+        f"torch threads {machine.get('torch_threads', '-')}, load {machine.get('load_average_1min', '-')}, "
+        f"{machine['time_utc']}"
+    )
 
 
 def time_call(
@@ -127,12 +143,7 @@ def write_results(
     if notes:
         md += [notes.strip(), ""]
     md += [markdown_table(rows)]
-    md += [
-        f"Machine: {machine.get('processor')}, {machine.get('cpu_count')} CPUs, torch "
-        f"{machine.get('torch', '-')}, load {machine.get('load_average_1min', '-')}, "
-        f"{machine['time_utc']}; command: `{' '.join([Path(sys.argv[0]).name, *sys.argv[1:]])}`",
-        "",
-    ]
+    md += [machine_line(machine) + f"; command: `{' '.join([Path(sys.argv[0]).name, *sys.argv[1:]])}`", ""]
     paths["md"].write_text("\n".join(md))
     if plot is not None:
         import matplotlib

@@ -32,7 +32,6 @@ def test_wheel_contains_mapped_packages_and_imports(tmp_path: Path) -> None:
             "wheel",
             "--no-deps",
             "--no-build-isolation",
-            "-q",
             "-w",
             str(wheels),
             str(src),
@@ -42,6 +41,8 @@ def test_wheel_contains_mapped_packages_and_imports(tmp_path: Path) -> None:
         timeout=300,
     )
     assert r.returncode == 0, r.stdout + r.stderr
+    # a quiet install: no setuptools deprecation notices (package data, license table, ...)
+    assert "Warning" not in r.stdout + r.stderr, r.stdout + r.stderr
     (whl,) = wheels.glob("vertiplan-*.whl")
     names = set(zipfile.ZipFile(whl).namelist())
     for f in (
@@ -53,6 +54,9 @@ def test_wheel_contains_mapped_packages_and_imports(tmp_path: Path) -> None:
     ):
         assert f in names, f"{f} missing from {whl.name}"
     assert not any(n.startswith(("planners/", "models/")) for n in names), "top-level planners/models leaked"
+    # the shipped weights travel with a non-editable install
+    shipped = sorted(p.name for p in (ROOT / "models" / "weights").iterdir() if p.suffix in (".safetensors", ".json"))
+    assert shipped and all(f"vertiplan/models/weights/{n}" in names for n in shipped), sorted(names)
     entry = [n for n in names if n.endswith("entry_points.txt")]
     assert entry and "vertiplan = vertiplan.cli:main" in zipfile.ZipFile(whl).read(entry[0]).decode()
 
@@ -61,6 +65,7 @@ def test_wheel_contains_mapped_packages_and_imports(tmp_path: Path) -> None:
     zipfile.ZipFile(whl).extractall(site)
     code = (
         "import vertiplan, vertiplan.planners, vertiplan.models, vertiplan.terrain, vertiplan.io\n"
+        "assert vertiplan.models.load_default('tal') is not None\n"
         "for mod in (vertiplan, vertiplan.planners, vertiplan.models, vertiplan.io):\n"
         "    print(mod.__file__)\n"
     )

@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from vertiplan.machine import installed_version
 from vertiplan.data.format import (
     Episode,
     EpisodeError,
@@ -286,6 +287,18 @@ def _choose_test_terrains(cfg: CollectConfig, kind: str, terrains: list[int]) ->
     return set(order[:n_test])
 
 
+def _warn_on_version_change(out: Path, meta: dict) -> None:
+    """Resuming a dataset made with another MuJoCo mixes two physics in one dataset: say so."""
+    made = meta.get("versions", {}).get("mujoco")
+    now = installed_version("mujoco")
+    if made != now:
+        warnings.warn(
+            f"{out} was collected with mujoco {made or 'of an unrecorded version'}, this is mujoco {now}: "
+            "resumed episodes come from other physics (use another --out for a clean dataset)",
+            stacklevel=3,
+        )
+
+
 def _check_out_dir(out: Path, cfg: CollectConfig) -> None:
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a folder")
@@ -304,6 +317,7 @@ def _check_out_dir(out: Path, cfg: CollectConfig) -> None:
                 f"{out} holds a collection made with other settings ({', '.join(diff)} differ); "
                 "rerun with the same settings to resume it, or choose another --out"
             )
+        _warn_on_version_change(out, old)
         if old.get("complete"):
             oc = src.get("config", {})
             for key in ("minutes_rock", "minutes_flat"):

@@ -71,6 +71,7 @@ from typing import Any
 
 import numpy as np
 
+from vertiplan.machine import library_versions
 from vertiplan.types import DT, HISTORY, ElevationMap
 
 FORMAT_NAME = "vertiplan-dataset"
@@ -303,6 +304,8 @@ def new_meta(robot: dict[str, float], source: dict[str, Any]) -> dict[str, Any]:
         "history": HISTORY,
         "robot": dict(robot),
         "source": source,
+        # physics and numerics versions: a dataset made with another MuJoCo is other ground truth
+        "versions": library_versions(("mujoco", "numpy", "torch")),
         "episodes": [],
         "splits": {"train": [], "test": []},
         "stats": {},
