@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 
 import numpy as np
 import pytest
@@ -237,3 +238,20 @@ def test_cli_reports_bad_input_in_one_line(base, tmp_path, capsys):
     pkl.write_bytes(b"not even a pickle")
     assert main(["collect", "--out", str(tmp_path / "imp"), "--import-vertiencoder", str(pkl)]) == 2
     assert "arbitrary code" in capsys.readouterr().err
+
+
+def test_meta_records_mujoco_and_resume_with_another_version_warns(base, tmp_path):
+    import mujoco
+
+    root, _ = base
+    assert read_meta(root)["versions"]["mujoco"] == mujoco.__version__
+    out = tmp_path / "other_physics"
+    shutil.copytree(root, out)
+    meta = read_meta(out)
+    meta["versions"]["mujoco"] = "3.1.0"
+    write_meta(out, meta)
+    with pytest.warns(UserWarning, match=r"collected with mujoco 3\.1\.0, this is mujoco"):
+        collect(out, workers=1, **SMALL)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the same version resumes silently
+        collect(root, workers=1, **SMALL)

@@ -55,7 +55,9 @@ def test_wheel_contains_mapped_packages_and_imports(tmp_path: Path) -> None:
         assert f in names, f"{f} missing from {whl.name}"
     assert not any(n.startswith(("planners/", "models/")) for n in names), "top-level planners/models leaked"
     # the shipped weights travel with a non-editable install
-    shipped = sorted(p.name for p in (ROOT / "models" / "weights").iterdir() if p.suffix in (".safetensors", ".json"))
+    shipped = sorted(
+        p.name for p in (ROOT / "models" / "weights").iterdir() if p.suffix in (".safetensors", ".json")
+    )
     assert shipped and all(f"vertiplan/models/weights/{n}" in names for n in shipped), sorted(names)
     entry = [n for n in names if n.endswith("entry_points.txt")]
     assert entry and "vertiplan = vertiplan.cli:main" in zipfile.ZipFile(whl).read(entry[0]).decode()

@@ -76,7 +76,10 @@ def version_drift(lock: str | Path, packages: tuple[str, ...] = CRITICAL_PACKAGE
         elif have is None:
             drift.append(f"{p}: not installed ({Path(lock).name} pins {want})")
         elif have != want and ("+" in want or have.split("+", 1)[0] != want):
-            drift.append(f"{p}: installed {have}, {Path(lock).name} pins {want} (run `make setup` or `make lock`)")
+            drift.append(
+                f"{p}: installed {have}, {Path(lock).name} pins {want} "
+                "(reinstall: rm .venv/.installed && make setup; or upgrade on purpose: make lock)"
+            )
     return drift
 
 

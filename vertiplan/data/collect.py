@@ -44,7 +44,6 @@ from typing import Any
 
 import numpy as np
 
-from vertiplan.machine import installed_version
 from vertiplan.data.format import (
     Episode,
     EpisodeError,
@@ -56,6 +55,7 @@ from vertiplan.data.format import (
     write_meta,
 )
 from vertiplan.data.policy import TeleopConfig, TeleopPolicy, sample_start_pose
+from vertiplan.machine import installed_version
 from vertiplan.types import DT, RobotSpec
 
 __all__ = ["CollectConfig", "collect", "collect_episode", "terrain_reference", "add_parser", "run"]
