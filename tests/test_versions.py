@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from vertiplan.machine import CRITICAL_PACKAGES, cpu_info, read_lock, version_drift
+from vertiplan.machine import CRITICAL_PACKAGES, cpu_info, installed_version, read_lock, version_drift
 
 LOCK = Path(__file__).resolve().parents[1] / "requirements.lock"
 
@@ -34,7 +34,7 @@ def test_drift_names_the_package_and_both_versions(tmp_path: Path) -> None:
     lock.write_text(text)
     (line,) = version_drift(lock)
     assert line.startswith("mujoco: installed ") and "pins 3.1.0" in line, line
-    assert read_lock(LOCK)["mujoco"] in line
+    assert f"installed {installed_version('mujoco')}," in line
 
 
 def test_cpu_info_reports_model_cores_and_flags() -> None:
