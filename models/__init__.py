@@ -13,7 +13,7 @@ from typing import Any
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 # name -> "module:function". The function is called as fn(stem: Path, device=..., **kwargs) with
-# stem = WEIGHTS_DIR / name and returns a Dynamics. Each model owner adds ONE line here.
+# stem = the checkpoint stem and returns a Dynamics. A new model adds one line here.
 DEFAULTS: dict[str, str] = {
     "verticoder": "vertiplan.models.verticoder_dynamics:load_default",
     "e2e": "vertiplan.models.baselines_common:load_default_dynamics",
@@ -32,19 +32,37 @@ def weights_stem(name: str) -> Path:
     return WEIGHTS_DIR / name
 
 
+def load_dynamics(name: str, stem: str | Path | None = None, device: Any = "cpu", **kwargs: Any):
+    """The model ``name`` (a :func:`list_defaults` name) as a Dynamics on ``device``, from the checkpoint
+    ``stem`` (``<stem>.safetensors`` + ``<stem>.json``; a path ending in either suffix is accepted;
+    default: the shipped weights). Extra kwargs go to the model's builder, e.g. ``dtype="fp32"`` for
+    VertiCoder. ValueError for an unknown name or missing files."""
+    if name not in DEFAULTS:
+        raise ValueError(f"unknown default model {name!r}; available: {list_defaults()}")
+    if stem is None:
+        stem = weights_stem(name)
+        missing = [e for e in (".safetensors", ".json") if not stem.with_name(name + e).is_file()]
+        if missing:
+            raise ValueError(
+                f"no shipped weights for {name!r} at {stem}.safetensors/.json; train them with "
+                f"`vertiplan train ...` (see README) and export the checkpoint there"
+            )
+    else:
+        stem = Path(stem)
+        if stem.suffix in (".safetensors", ".json"):
+            stem = stem.with_suffix("")
+        for ext in (".safetensors", ".json"):
+            if not stem.with_name(stem.name + ext).is_file():
+                raise ValueError(f"checkpoint file {stem}{ext} does not exist")
+    modname, fn = DEFAULTS[name].split(":")
+    builder = getattr(importlib.import_module(modname), fn)
+    return builder(stem, device=device, **kwargs)
+
+
 def load_default(name: str, device: Any = "cpu", **kwargs: Any):
     """The shipped default model ``name`` as a Dynamics on ``device`` (extra kwargs go to its
     builder, e.g. ``dtype="fp32"`` for VertiCoder). ValueError for an unknown name or missing weights."""
-    if name not in DEFAULTS:
-        raise ValueError(f"unknown default model {name!r}; available: {list_defaults()}")
-    stem = weights_stem(name)
-    if not stem.with_name(name + ".safetensors").is_file() or not stem.with_name(name + ".json").is_file():
-        raise ValueError(
-            f"no shipped weights for {name!r} at {stem}.safetensors/.json; train them with "
-            f"`vertiplan train ...` (see README) and export the checkpoint there"
-        )
-    modname, fn = DEFAULTS[name].split(":")
-    return getattr(importlib.import_module(modname), fn)(stem, device=device, **kwargs)
+    return load_dynamics(name, None, device=device, **kwargs)
 
 
 def load_default_head(kind: str, device: Any = "cpu"):

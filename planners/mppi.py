@@ -38,10 +38,9 @@ the cost terms (:mod:`vertiplan.costs`) and a map, and answers ``plan(state, goa
 
 from __future__ import annotations
 
-import inspect
 import math
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -51,9 +50,9 @@ from torch import Tensor
 
 from vertiplan.costs import INFEASIBLE_COST, CostContext, CostFunction, CostResult, CostTerm, summarize
 from vertiplan.dynamics import Dynamics
-from vertiplan.types import DT, ElevationMap, Goal, Plan, RobotSpec, State
-
-NOISE_KINDS = ("gaussian", "smooth")
+from vertiplan.planning import MPPISettings
+from vertiplan.terrain import MapGrid
+from vertiplan.types import DT, ElevationMap, Goal, Plan, PlanInfo, PlanTimings, RobotSpec, State
 
 
 def _sync(device: torch.device) -> None:
@@ -91,81 +90,32 @@ class MPPIResult:
 
 
 class MPPI:
-    """The MPPI optimiser (module docstring). Every setting is a plain attribute, changeable at run time.
+    """The MPPI optimiser (module docstring), configured by an :class:`MPPISettings` in ``settings``
+    (checked on every assignment, so ``opt.settings.K = 512`` takes effect at the next solve).
 
     Args:
-        K: samples per iteration (>= 2). H: horizon steps (>= 1).
-        temperature: lambda > 0, in cost units; smaller = greedier (ESS falls).
-        sigma: noise std per action dim (throttle, steering), in action units.
-        iterations: optimisation iterations per solve (>= 1).
-        noise: "gaussian" (white) or "smooth" (AR(1) low-pass, correlation ``smoothing`` in [0, 1)).
-        time_budget: seconds per solve, or None; at least one iteration always runs.
-        include_nominal: sample 0 is the current plan without noise.
+        settings: the settings (default: ``MPPISettings()``); ``**overrides`` replace single fields,
+            e.g. ``MPPI(K=64, H=10)``.
         seed, device: the generator's seed and the device everything runs on.
     """
 
     def __init__(
         self,
-        K: int = 256,
-        H: int = 20,
-        temperature: float = 0.1,
-        sigma: Sequence[float] = (0.4, 0.5),
-        iterations: int = 1,
-        noise: str = "smooth",
-        smoothing: float = 0.6,
-        time_budget: float | None = None,
-        include_nominal: bool = True,
-        control_cost: float = 0.05,
+        settings: MPPISettings | None = None,
+        *,
         seed: int = 0,
         device: str | torch.device = "cpu",
+        **overrides: Any,
     ) -> None:
         self.device = torch.device(device)
-        self.K, self.H = int(K), int(H)
-        self.temperature = float(temperature)
-        self.sigma = torch.as_tensor(sigma, dtype=torch.float32, device=self.device).reshape(-1)
-        self.iterations = int(iterations)
-        self.noise = str(noise)
-        self.smoothing = float(smoothing)
-        self.time_budget = None if time_budget is None else float(time_budget)
-        self.include_nominal = bool(include_nominal)
-        self.control_cost = float(control_cost)
+        self.settings = (settings or MPPISettings()).replace(**overrides)
         self.seed = int(seed)
-        self.validate()
         self.generator = torch.Generator(device=self.device)
         self.reset()
 
-    def validate(self) -> None:
-        """Raise ValueError naming the first bad setting (called before every solve)."""
-        if self.K < 2:
-            raise ValueError(f"K (samples) must be >= 2, got {self.K}")
-        if self.H < 1:
-            raise ValueError(f"H (horizon) must be >= 1, got {self.H}")
-        if not (math.isfinite(self.temperature) and self.temperature > 0):
-            raise ValueError(f"temperature (lambda) must be > 0, got {self.temperature}")
-        if (
-            self.sigma.shape != (2,)
-            or not bool(torch.isfinite(self.sigma).all())
-            or bool((self.sigma <= 0).any())
-        ):
-            raise ValueError(
-                f"sigma must be 2 positive numbers (throttle, steering), got {self.sigma.tolist()}"
-            )
-        if self.iterations < 1:
-            raise ValueError(f"iterations must be >= 1, got {self.iterations}")
-        if self.noise not in NOISE_KINDS:
-            raise ValueError(f"noise must be one of {NOISE_KINDS}, got {self.noise!r}")
-        if not 0.0 <= self.smoothing < 1.0:
-            raise ValueError(f"smoothing must be in [0, 1), got {self.smoothing}")
-        if not (math.isfinite(self.control_cost) and self.control_cost >= 0):
-            raise ValueError(f"control_cost (gamma) must be finite and >= 0, got {self.control_cost}")
-        if self.time_budget is not None and not (math.isfinite(self.time_budget) and self.time_budget > 0):
-            raise ValueError(
-                f"time_budget must be a positive number of seconds or None, got {self.time_budget}"
-            )
-
     def reset(self) -> None:
         """Forget the plan (U = 0, i.e. stopped) and re-seed the generator."""
-        self.U = torch.zeros(self.H, 2, device=self.device)
+        self.U = torch.zeros(self.settings.H, 2, device=self.device)
         self.generator.manual_seed(self.seed)
         self.solves = 0
 
@@ -175,42 +125,47 @@ class MPPI:
 
     def _fit_horizon(self) -> None:
         # H may change at run time: truncate, or extend by repeating the last action.
-        if self.U.shape[0] > self.H:
-            self.U = self.U[: self.H]
-        elif self.U.shape[0] < self.H:
-            self.U = torch.cat([self.U, self.U[-1:].expand(self.H - self.U.shape[0], 2)], 0)
+        H = self.settings.H
+        if self.U.shape[0] > H:
+            self.U = self.U[:H]
+        elif self.U.shape[0] < H:
+            self.U = torch.cat([self.U, self.U[-1:].expand(H - self.U.shape[0], 2)], 0)
+
+    def _sigma(self) -> Tensor:
+        return torch.tensor(self.settings.sigma, dtype=torch.float32, device=self.device)
 
     def sample_noise(self) -> Tensor:
         """(K, H, 2) noise with per-step std ``sigma`` (white or AR(1)-smoothed along H)."""
-        w = torch.randn(self.K, self.H, 2, generator=self.generator, device=self.device)
-        if self.noise == "smooth" and self.smoothing > 0 and self.H > 1:
-            a = self.smoothing
+        s = self.settings
+        w = torch.randn(s.K, s.H, 2, generator=self.generator, device=self.device)
+        if s.noise == "smooth" and s.smoothing > 0 and s.H > 1:
+            a = s.smoothing
             b = math.sqrt(1.0 - a * a)
             out = torch.empty_like(w)
             out[:, 0] = w[:, 0]
-            for h in range(1, self.H):  # H is short (10-50); K is vectorised
+            for h in range(1, s.H):  # H is short (10-50); K is vectorised
                 out[:, h] = a * out[:, h - 1] + b * w[:, h]
             w = out
-        return w * self.sigma
+        return w * self._sigma()
 
     def optimize(self, evaluate: Callable[[Tensor], Evaluation]) -> MPPIResult:
         """Run the iterations on the current nominal plan ``self.U`` and update it in place."""
-        self.validate()
+        s = self.settings
         self._fit_horizon()
         t_start = time.perf_counter()
         t_eval = 0.0
-        lam = self.temperature
-        inv_var = 1.0 / self.sigma**2
+        lam = s.temperature
+        inv_var = 1.0 / self._sigma() ** 2
         best_actions, best_cost = None, math.inf
         last = None
         it = 0
-        while it < self.iterations:
-            if it > 0 and self.time_budget is not None:
+        while it < s.iterations:
+            if it > 0 and s.time_budget is not None:
                 per_iter = (time.perf_counter() - t_start) / it
-                if time.perf_counter() - t_start + per_iter > self.time_budget:
+                if time.perf_counter() - t_start + per_iter > s.time_budget:
                     break
             eps = self.sample_noise()
-            if self.include_nominal:
+            if s.include_nominal:
                 eps[0] = 0.0
             V = (self.U + eps).clamp(-1.0, 1.0)
             eps_c = V - self.U  # the clamped perturbation (module docstring)
@@ -229,7 +184,7 @@ class MPPI:
                 if float(S[k]) < best_cost:
                     best_cost, best_actions = float(S[k]), V[k].clone()
             # importance-sampling (control-cost) term, scaled by gamma = control_cost (Nav2's "gamma")
-            control = self.control_cost * lam * (eps_c * (self.U * inv_var)).sum((1, 2))
+            control = s.control_cost * lam * (eps_c * (self.U * inv_var)).sum((1, 2))
             total = S + control
             weights = torch.softmax(-(total - total.min()) / lam, 0)  # log-sum-exp stable
             self.U = (self.U + (weights[:, None, None] * eps_c).sum(0)).clamp(-1.0, 1.0)
@@ -252,85 +207,80 @@ class MPPI:
 
 
 class MPPIPlanner:
-    """MPPI over a Dynamics and cost terms on a map: ``plan(state, goal) -> Plan``.
+    """MPPI over a Dynamics and cost terms on a map: a :class:`vertiplan.planning.Planner`.
 
     Args:
         dynamics: any :class:`vertiplan.dynamics.Dynamics` (``rollout(state, actions, map)``).
         costs: a :class:`vertiplan.costs.CostFunction` or a list of cost terms (default: the shared set).
         map: the ElevationMap to plan on (or set later with :meth:`set_map`).
-        robot: geometry the costs use (default: ``dynamics.robot`` if it has one, else V4W).
-        return_rollouts: put the top-``n_rollouts`` sampled rollouts (by cost; None = all K) of the
-            last iteration into ``Plan.info``.
-        **mppi: K, H, temperature, sigma, iterations, noise, smoothing, time_budget, include_nominal,
-            seed, device (see :class:`MPPI`); ``device`` defaults to ``dynamics.device``.
+        settings: the :class:`MPPISettings` (default ``MPPISettings()``); ``**overrides`` replace
+            single fields (``K=64, return_rollouts=True``). ``self.mppi`` is the live settings object:
+            ``planner.mppi.H = 10`` applies from the next solve.
+        robot: geometry the costs use (default V4W).
+        seed: seeds the sampling (``reset(seed)`` re-seeds). device: default ``dynamics.device``.
+        name: the planner's name (default ``"<dynamics.name>-mppi"``).
 
-    ``Plan.info`` keys: "costs" {"plan": {term: value}, "mean": {term: sample mean}} (weighted; "mean"
-    over the last iteration's samples; when infeasible, "plan" holds the rejected optimised plan's
-    terms, which say why), "infeasible" (bool), "reason" (str, when infeasible or on fallback), "fallback",
-    "ess", "iterations", "K", "H", "temperature", "seconds" {"total", "dynamics", "costs", "other"},
-    "n_infeasible", and with ``return_rollouts``: "rollouts" (N, H, 6), "rollout_costs" (N,),
-    "rollout_actions" (N, H, 2) as float32 numpy arrays, lowest cost first.
+    ``Plan.info`` (:class:`vertiplan.PlanInfo`): ``costs`` / ``mean_costs`` per term, ``infeasible``
+    and ``reason`` (the plan is then the safe action, stop), ``fallback`` ("best_sample" when the
+    optimised plan was infeasible but a sample was not), ``ess``, ``iterations``, ``n_infeasible``,
+    ``settings`` (a copy), ``seconds`` (total, dynamics, costs, other) and, with
+    ``settings.return_rollouts``, the top ``n_rollouts`` rollouts, their costs and actions.
     """
 
     def __init__(
         self,
         dynamics: Dynamics,
         costs: CostFunction | Iterable[CostTerm] | None = None,
-        map: ElevationMap | None = None,  # noqa: A002 - public name from the design
+        map: ElevationMap | None = None,
         *,
+        settings: MPPISettings | None = None,
         robot: RobotSpec | None = None,
-        return_rollouts: bool = False,
-        n_rollouts: int | None = 64,
-        **mppi: Any,
+        seed: int = 0,
+        device: str | torch.device | None = None,
+        name: str | None = None,
+        **overrides: Any,
     ) -> None:
-        if not callable(getattr(dynamics, "rollout", None)):
+        if not isinstance(dynamics, Dynamics):
             raise ValueError(
-                f"dynamics must have rollout(state, actions, map), got {type(dynamics).__name__}"
+                "dynamics must be a vertiplan.dynamics.Dynamics (name, device, "
+                f"rollout(state, actions, map)), got {type(dynamics).__name__}"
             )
         self.dynamics = dynamics
         self.costs = costs if isinstance(costs, CostFunction) else CostFunction(costs)
-        self.robot = robot or getattr(dynamics, "robot", None) or RobotSpec.v4w()
-        mppi.setdefault("device", getattr(dynamics, "device", "cpu"))
-        unknown = set(mppi) - (set(inspect.signature(MPPI.__init__).parameters) - {"self"})
-        if unknown:
-            raise ValueError(f"unknown MPPI setting(s) {sorted(unknown)}")
-        self.mppi = MPPI(**mppi)
-        self.device = self.mppi.device
-        self.return_rollouts = bool(return_rollouts)
-        self.n_rollouts = None if n_rollouts is None else int(n_rollouts)
-        if self.n_rollouts is not None and self.n_rollouts < 1:
-            raise ValueError(f"n_rollouts must be >= 1 or None (all), got {n_rollouts}")
-        self.name = f"{getattr(dynamics, 'name', 'custom')}-mppi"
+        self.robot = robot or RobotSpec.v4w()
+        self.optimizer = MPPI(
+            settings, seed=seed, device=dynamics.device if device is None else device, **overrides
+        )
+        self.device = self.optimizer.device
+        self.name = name or f"{dynamics.name}-mppi"
         self.map: ElevationMap | None = None
         if map is not None:
             self.set_map(map)
 
-    # --- planner interface -------------------------------------------------------------------
+    @property
+    def mppi(self) -> MPPISettings:
+        """The live :class:`MPPISettings` (checked on assignment; used from the next solve)."""
+        return self.optimizer.settings
+
+    @mppi.setter
+    def mppi(self, settings: MPPISettings) -> None:
+        if not isinstance(settings, MPPISettings):
+            raise ValueError(f"mppi must be an MPPISettings, got {type(settings).__name__}")
+        self.optimizer.settings = settings
+
+    # --- Planner protocol ----------------------------------------------------------------------
     def set_map(self, m: ElevationMap) -> None:
         """Plan on ``m`` from now on (the map grid for the costs is built once here)."""
         if not isinstance(m, ElevationMap):
             raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(m).__name__}")
-        from vertiplan.terrain import MapGrid
-
         self.map = m
         self._grid = MapGrid.from_map(m, device=self.device)
 
     def reset(self, seed: int | None = None) -> None:
         """Start a new episode: forget the warm start, re-seed (with ``seed`` if given)."""
         if seed is not None:
-            self.mppi.seed = int(seed)
-        self.mppi.reset()
-
-    def _rollout(self, state: State, actions: Tensor) -> Tensor:
-        dev = getattr(self.dynamics, "device", self.device)
-        with torch.inference_mode():
-            poses = self.dynamics.rollout(state, actions.to(dev), self.map)
-        if not isinstance(poses, Tensor) or tuple(poses.shape) != (*actions.shape[:2], 6):
-            got = tuple(poses.shape) if isinstance(poses, Tensor) else type(poses).__name__
-            raise ValueError(
-                f"dynamics {getattr(self.dynamics, 'name', '?')} returned {got}, expected (K, H, 6)"
-            )
-        return poses.to(self.device, torch.float32)
+            self.optimizer.seed = int(seed)
+        self.optimizer.reset()
 
     def plan(self, state: State, goal: Goal) -> Plan:
         """One MPPI solve from ``state`` towards ``goal`` -> Plan (actions (H, 2), poses (H, 6))."""
@@ -341,96 +291,128 @@ class MPPIPlanner:
         if not isinstance(goal, Goal):
             raise ValueError(f"goal must be a vertiplan.Goal, got {type(goal).__name__}")
         t0 = time.perf_counter()
-        ctx = CostContext(
-            goal=goal,
-            map=self._grid,
-            state=state,
-            robot=self.robot,
-            dt=DT,
-            device=self.device,
-            bounds=self.map.bounds,
-        )
-        timers = {"dynamics": 0.0, "costs": 0.0}
-
-        def evaluate(V: Tensor) -> Evaluation:
-            ta = time.perf_counter()
-            poses = self._rollout(state, V)
-            _sync(self.device)
-            tb = time.perf_counter()
-            with torch.inference_mode():
-                res = self.costs(poses, V, ctx)
-            _sync(self.device)
-            timers["dynamics"] += tb - ta
-            timers["costs"] += time.perf_counter() - tb
-            return Evaluation(cost=res.total, infeasible=res.infeasible, payload=(poses, res))
-
+        evaluate = _Evaluator(self, state, goal)
+        opt = self.optimizer
         with torch.inference_mode():
-            if self.mppi.solves > 0:
-                self.mppi.shift()
-            r = self.mppi.optimize(evaluate)
+            if opt.solves > 0:
+                opt.shift()
+            r = opt.optimize(evaluate)
             # Score the optimised plan itself (one more rollout, K = 1).
-            U = r.U.clone()
-            final = evaluate(U[None])
-            fposes, fres = final.payload
-        info: dict[str, Any] = {"infeasible": False, "fallback": None}
-        actions, poses, cost, res_idx = U, fposes[0], float(fres.total[0]), (fres, 0)
-        if bool(fres.infeasible[0]):
-            if r.any_feasible:
-                # The weighted mean of good samples can still be bad (e.g. two ways round a rock
-                # averaged into the rock): fall back to the best sample actually rolled out.
-                b = r.best_actions[None]
-                ev = evaluate(b)
-                actions, poses, cost, res_idx = b[0], ev.payload[0][0], float(ev.cost[0]), (ev.payload[1], 0)
-                self.mppi.U = b[0].clone()
-                info["fallback"] = "best_sample"
-                info["reason"] = "optimised plan infeasible (" + _why(fres, 0) + "); returned the best sample"
-            else:
-                info["infeasible"] = True
-                last_res: CostResult = r.last.payload[1]
-                counts = {k: int(v.sum()) for k, v in last_res.reasons.items()}
-                info["reason"] = (
-                    f"all {self.mppi.K} samples infeasible in all {r.iterations} iteration(s): "
-                    + ", ".join(f"{k} {n}" for k, n in counts.items())
-                    + "; returned the safe action (stop)"
-                )
-                actions = torch.zeros(self.mppi.H, 2, device=self.device)
-                poses = torch.as_tensor(state.pose, dtype=torch.float32, device=self.device).expand(
-                    self.mppi.H, 6
-                )
-                self.mppi.U = actions.clone()  # next solve starts from standing still
+            chosen = _Chosen.of(r.U.clone(), evaluate(r.U.clone()[None]))
+            info = PlanInfo(planner=self.name, dynamics=self.dynamics.name)
+            if bool(chosen.res.infeasible[0]):
+                chosen = self._recover(state, r, chosen, evaluate, info)
         last_poses, last_res = r.last.payload
-        plan_res, i = res_idx
-        info["costs"] = {"plan": summarize(plan_res, i), "mean": summarize(last_res)}
-        info["n_infeasible"] = int(last_res.infeasible.sum())
-        info.update(
-            ess=r.ess,
-            iterations=r.iterations,
-            K=self.mppi.K,
-            H=self.mppi.H,
-            temperature=self.mppi.temperature,
-            dynamics=getattr(self.dynamics, "name", "?"),
-        )
-        if self.return_rollouts:
-            k_all = last_res.total.shape[0]
-            n = k_all if self.n_rollouts is None else min(self.n_rollouts, k_all)
-            order = torch.argsort(last_res.total)[:n]
-            info["rollouts"] = last_poses[order].float().cpu().numpy()
-            info["rollout_costs"] = last_res.total[order].float().cpu().numpy()
-            info["rollout_actions"] = r.samples[order].float().cpu().numpy()
+        info.costs, info.mean_costs = summarize(chosen.res, 0), summarize(last_res)
+        info.n_infeasible = int(last_res.infeasible.sum())
+        info.ess, info.iterations, info.settings = r.ess, r.iterations, opt.settings.replace()
+        if opt.settings.return_rollouts:
+            self._attach_rollouts(info, r, last_poses, last_res)
         total = time.perf_counter() - t0
-        info["seconds"] = {
-            "total": total,
-            "dynamics": timers["dynamics"],
-            "costs": timers["costs"],
-            "other": max(0.0, total - timers["dynamics"] - timers["costs"]),
-        }
-        a = actions.float().cpu().numpy().astype(np.float64)
-        p = poses.float().cpu().numpy().astype(np.float64)
+        dyn_s, cost_s = evaluate.seconds["dynamics"], evaluate.seconds["costs"]
+        info.seconds = PlanTimings(
+            total=total, dynamics=dyn_s, costs=cost_s, other=max(0.0, total - dyn_s - cost_s)
+        )
+        a = chosen.actions.float().cpu().numpy().astype(np.float64)
+        p = chosen.poses.float().cpu().numpy().astype(np.float64)
         if not (np.isfinite(a).all() and np.isfinite(p).all()):  # defensive: never hand out NaN
             a = np.zeros_like(a)
             p = np.repeat(state.pose[None], a.shape[0], 0)
-            info.update(infeasible=True, reason="non-finite plan replaced by the safe action (stop)")
-        return Plan(actions=a, poses=p, cost=min(cost, 10 * INFEASIBLE_COST), info=info)
+            info.infeasible, info.reason = True, "non-finite plan replaced by the safe action (stop)"
+        return Plan(actions=a, poses=p, cost=min(chosen.cost, 10 * INFEASIBLE_COST), info=info)
+
+    # --- helpers ---------------------------------------------------------------------------------
+    def _recover(
+        self, state: State, r: MPPIResult, rejected: _Chosen, evaluate: _Evaluator, info: PlanInfo
+    ) -> _Chosen:
+        """The optimised plan is infeasible: the best feasible sample, else the safe action (stop)."""
+        opt = self.optimizer
+        if r.any_feasible:
+            # The weighted mean of good samples can still be bad (e.g. two ways round a rock
+            # averaged into the rock): fall back to the best sample actually rolled out.
+            b = r.best_actions[None]
+            chosen = _Chosen.of(b[0], evaluate(b))
+            opt.U = b[0].clone()
+            info.fallback = "best_sample"
+            info.reason = f"optimised plan infeasible ({_why(rejected.res, 0)}); returned the best sample"
+            return chosen
+        info.infeasible = True
+        last_res: CostResult = r.last.payload[1]
+        counts = {k: int(v.sum()) for k, v in last_res.reasons.items()}
+        info.reason = (
+            f"all {opt.settings.K} samples infeasible in all {r.iterations} iteration(s): "
+            + ", ".join(f"{k} {n}" for k, n in counts.items())
+            + "; returned the safe action (stop)"
+        )
+        H = opt.settings.H
+        stop = torch.zeros(H, 2, device=self.device)
+        opt.U = stop.clone()  # next solve starts from standing still
+        pose = torch.as_tensor(state.pose, dtype=torch.float32, device=self.device).expand(H, 6)
+        # the rejected plan's terms stay in info.costs: they say why it was rejected
+        return _Chosen(actions=stop, poses=pose, cost=rejected.cost, res=rejected.res)
+
+    def _attach_rollouts(self, info: PlanInfo, r: MPPIResult, poses: Tensor, res: CostResult) -> None:
+        k_all = res.total.shape[0]
+        n = self.mppi.n_rollouts
+        order = torch.argsort(res.total)[: k_all if n is None else min(n, k_all)]
+        info.rollouts = poses[order].float().cpu().numpy()
+        info.rollout_costs = res.total[order].float().cpu().numpy()
+        info.rollout_actions = r.samples[order].float().cpu().numpy()
+
+
+@dataclass
+class _Chosen:
+    """The plan handed out: ``actions`` (H, 2), ``poses`` (H, 6), ``cost`` and the cost result
+    (batch of one) whose terms go into ``PlanInfo.costs``."""
+
+    actions: Tensor
+    poses: Tensor
+    cost: float
+    res: CostResult
+
+    @classmethod
+    def of(cls, actions: Tensor, ev: Evaluation) -> _Chosen:
+        poses, res = ev.payload
+        return cls(actions=actions, poses=poses[0], cost=float(res.total[0]), res=res)
+
+
+class _Evaluator:
+    """``evaluate(V (K, H, 2)) -> Evaluation`` for one solve: rollout + costs, timing both."""
+
+    def __init__(self, planner: MPPIPlanner, state: State, goal: Goal) -> None:
+        self.planner, self.state = planner, state
+        self.ctx = CostContext(
+            goal=goal,
+            map=planner._grid,
+            state=state,
+            robot=planner.robot,
+            dt=DT,
+            device=planner.device,
+            bounds=planner.map.bounds,
+        )
+        self.seconds = {"dynamics": 0.0, "costs": 0.0}
+
+    def _rollout(self, actions: Tensor) -> Tensor:
+        pl = self.planner
+        with torch.inference_mode():
+            poses = pl.dynamics.rollout(self.state, actions.to(pl.dynamics.device), pl.map)
+        if not isinstance(poses, Tensor) or tuple(poses.shape) != (*actions.shape[:2], 6):
+            got = tuple(poses.shape) if isinstance(poses, Tensor) else type(poses).__name__
+            raise ValueError(f"dynamics {pl.dynamics.name} returned {got}, expected (K, H, 6)")
+        return poses.to(pl.device, torch.float32)
+
+    def __call__(self, V: Tensor) -> Evaluation:
+        dev = self.planner.device
+        ta = time.perf_counter()
+        poses = self._rollout(V)
+        _sync(dev)
+        tb = time.perf_counter()
+        with torch.inference_mode():
+            res = self.planner.costs(poses, V, self.ctx)
+        _sync(dev)
+        self.seconds["dynamics"] += tb - ta
+        self.seconds["costs"] += time.perf_counter() - tb
+        return Evaluation(cost=res.total, infeasible=res.infeasible, payload=(poses, res))
 
 
 def _why(res: CostResult, i: int) -> str:

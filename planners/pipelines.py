@@ -1,8 +1,9 @@
 """Named planning pipelines: ``make_planner(name, map=m, seed=0, ...)`` and ``list_planners()``.
 
 Every ``*-mppi`` pipeline is the same :class:`~vertiplan.planners.mppi.MPPIPlanner` with the same cost
-terms (:func:`vertiplan.costs.default_costs`) and the same MPPI settings (:data:`MPPI_DEFAULTS`); only
-the dynamics differ, so their results compare the models and nothing else.
+terms (:func:`vertiplan.costs.default_costs`) and the same MPPI settings (``MPPISettings()``, also
+readable as :data:`MPPI_DEFAULTS`); only the dynamics differ, so their results compare the models and
+nothing else.
 
     import vertiplan as vp
     m = vp.terrain.generate("rock_testbed", seed=3)
@@ -12,25 +13,21 @@ the dynamics differ, so their results compare the models and nothing else.
 
 from __future__ import annotations
 
-import inspect
-from collections.abc import Callable
+from collections.abc import Mapping
+from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
-from vertiplan.costs import CostFunction, default_costs
-from vertiplan.types import ElevationMap
+from vertiplan.planners.mppi import MPPIPlanner
+from vertiplan.planners.pure_pursuit import PURE_PURSUIT_SETTINGS, PurePursuit
 
-MPPI_DEFAULTS: dict[str, Any] = dict(
-    K=256,
-    H=20,
-    temperature=0.1,
-    sigma=(0.4, 0.5),
-    iterations=1,
-    noise="smooth",
-    smoothing=0.6,
-    control_cost=0.05,
-    include_nominal=True,
-)
-"""MPPI settings shared by every ``*-mppi`` pipeline (override any of them per call)."""
+from vertiplan.costs import CostFunction, default_costs
+from vertiplan.dynamics import Dynamics
+from vertiplan.planning import MPPISettings, Planner
+from vertiplan.types import ElevationMap, RobotSpec
+
+MPPI_DEFAULTS: Mapping[str, Any] = MappingProxyType(MPPISettings().to_dict())
+"""The MPPI settings every ``*-mppi`` pipeline starts from (read-only; override any per call)."""
 
 _LEARNED = {"verticoder-mppi": "verticoder", "tal-mppi": "tal", "wmvct-mppi": "wmvct", "e2e-mppi": "e2e"}
 
@@ -44,6 +41,11 @@ _DESCRIPTIONS = {
     "pure-pursuit": "terrain-blind pure pursuit towards the goal (simulator baseline)",
 }
 
+MPPI_PIPELINES = frozenset(n for n in _DESCRIPTIONS if n.endswith("-mppi"))
+"""Names of the pipelines that take MPPI settings (K, H, ...)."""
+LEARNED_PIPELINES = tuple(_LEARNED)
+"""Names of the pipelines whose dynamics is a learned model (shipped weights, or ``learned_dynamics``)."""
+
 
 class PipelineUnavailable(ValueError):
     """A pipeline cannot be built here (e.g. its shipped weights or a needed argument are missing)."""
@@ -54,37 +56,62 @@ def list_planners() -> list[tuple[str, str]]:
     return list(_DESCRIPTIONS.items())
 
 
-def _learned_dynamics(model: str, device: str, pipeline: str) -> Any:
+def check_planner_name(name: str) -> None:
+    """Raise ValueError unless ``name`` is a pipeline of :func:`list_planners` (the message lists them)."""
+    if name not in _DESCRIPTIONS:
+        raise ValueError(f"unknown planner {name!r}; choose one of {', '.join(_DESCRIPTIONS)}")
+
+
+def learned_dynamics(pipeline: str, stem: str | Path | None = None, device: str = "cpu") -> Dynamics:
+    """The Dynamics of the learned pipeline ``pipeline`` (``verticoder-mppi``, ``tal-mppi``, ...) from the
+    checkpoint ``stem`` (``<stem>.safetensors`` + ``<stem>.json``; None: the shipped weights).
+    ValueError for a pipeline without a learned model or missing files."""
+    check_planner_name(pipeline)
+    if pipeline not in _LEARNED:
+        raise ValueError(f"weights are for the learned pipelines ({', '.join(_LEARNED)}), not {pipeline!r}")
+    from vertiplan.models import load_dynamics
+
+    return load_dynamics(_LEARNED[pipeline], stem, device=device)
+
+
+def _dynamics(name: str, device: str, robot: RobotSpec | None, sim: Any) -> Dynamics:
+    """The default dynamics of the ``*-mppi`` pipeline ``name``."""
+    if name == "kinematic-mppi":
+        from vertiplan.models.kinematic import KinematicDynamics
+
+        return KinematicDynamics(robot=robot, device=device)
+    if name == "oracle-mppi":
+        from vertiplan.sim import OracleDynamics
+
+        return OracleDynamics(sim, device=device)
     try:
-        from vertiplan.models import load_default
-    except ImportError as e:
+        return learned_dynamics(name, None, device)
+    except (FileNotFoundError, OSError, ValueError) as e:  # ValueError when the weights are missing
         raise PipelineUnavailable(
-            f"{pipeline}: vertiplan.models.load_default is not available ({e}); pass dynamics= explicitly"
+            f"{name}: cannot load the shipped {_LEARNED[name]!r} model ({e}); or pass dynamics="
         ) from e
-    kwargs = {}
-    if "device" in inspect.signature(load_default).parameters:
-        kwargs["device"] = device
-    try:
-        dyn = load_default(model, **kwargs)
-    except (FileNotFoundError, OSError, ValueError) as e:  # load_default: ValueError when weights are missing
-        raise PipelineUnavailable(
-            f"{pipeline}: cannot load the shipped {model!r} model ({e}); or pass dynamics="
-        ) from e
-    if not kwargs and hasattr(dyn, "to"):
-        dyn = dyn.to(device)
-    return dyn
+
+
+def _pure_pursuit(
+    map: ElevationMap | None, seed: int, dynamics: Any, overrides: dict[str, Any]
+) -> PurePursuit:
+    bad = sorted(set(overrides) - set(PURE_PURSUIT_SETTINGS)) + (["dynamics"] if dynamics is not None else [])
+    if bad:
+        raise ValueError(f"pure-pursuit takes no {bad}; its settings are {list(PURE_PURSUIT_SETTINGS)}")
+    return PurePursuit(map=map, seed=seed, **overrides)
 
 
 def make_planner(
     name: str,
-    map: ElevationMap | None = None,  # noqa: A002 - public name from the design
+    map: ElevationMap | None = None,
     seed: int = 0,
     device: str = "cpu",
-    dynamics: Any = None,
+    dynamics: Dynamics | None = None,
     sim: Any = None,
     weights: dict[str, float] | None = None,
+    settings: MPPISettings | None = None,
     **overrides: Any,
-):
+) -> Planner:
     """Build the pipeline ``name`` (see :func:`list_planners`).
 
     Args:
@@ -96,66 +123,46 @@ def make_planner(
         dynamics: replace the pipeline's dynamics (e.g. a randomly initialised model in tests).
         sim: the :class:`vertiplan.sim.Simulator` (required by ``oracle-mppi``).
         weights: cost-term weight overrides by term name, e.g. ``{"rollover": 5.0}``.
-        **overrides: MPPI settings (K, H, temperature, sigma, iterations, noise, smoothing,
-            control_cost, time_budget, include_nominal), ``return_rollouts``, ``n_rollouts``,
-            ``costs`` (a list of cost terms replacing the default set), ``robot``; for
-            ``pure-pursuit`` they go to its constructor.
+        settings: the :class:`vertiplan.MPPISettings` to start from (default ``MPPISettings()``).
+        **overrides: single MPPI settings (K, H, temperature, sigma, iterations, noise, smoothing,
+            control_cost, time_budget, include_nominal, return_rollouts, n_rollouts), ``costs`` (a
+            list of cost terms replacing the default set), ``robot``; for ``pure-pursuit`` its
+            settings (robot, lookahead, speed, H).
     Returns:
-        a planner with ``plan(state, goal) -> Plan``, ``set_map(m)``, ``reset()`` and ``name``.
+        a :class:`vertiplan.Planner` named ``name``.
     """
-    if name not in _DESCRIPTIONS:
-        raise ValueError(f"unknown planner {name!r}; choose one of {', '.join(_DESCRIPTIONS)}")
+    check_planner_name(name)
     if map is not None and not isinstance(map, ElevationMap):
         raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(map).__name__}")
     if name == "pure-pursuit":
-        from vertiplan.planners.pure_pursuit import PurePursuit
-
-        params = inspect.signature(PurePursuit).parameters
-        bad = set(overrides) - set(params)
-        if bad or dynamics is not None:
-            raise ValueError(
-                f"pure-pursuit takes no {sorted(bad) or ['dynamics']}; its settings are {sorted(params)}"
+        if settings is not None or weights is not None:
+            raise ValueError("pure-pursuit takes no MPPI settings= or cost weights=")
+        return _pure_pursuit(map, seed, dynamics, overrides)
+    if name == "oracle-mppi":
+        if sim is None:
+            raise PipelineUnavailable(
+                "oracle-mppi needs sim= (a vertiplan.sim.Simulator): its dynamics is the simulator"
             )
-        kw = {k: v for k, v in (("map", map), ("seed", seed)) if k in params}
-        planner = PurePursuit(**kw, **overrides)
-        if map is not None and "map" not in params and hasattr(planner, "set_map"):
-            planner.set_map(map)
-        planner.name = name
-        return planner
-
-    from vertiplan.planners.mppi import MPPIPlanner
-
-    if dynamics is None:
-        if name == "kinematic-mppi":
-            from vertiplan.models.kinematic import KinematicDynamics
-
-            dynamics = KinematicDynamics(robot=overrides.get("robot"), device=device)
-        elif name == "oracle-mppi":
-            if sim is None:
-                raise PipelineUnavailable(
-                    "oracle-mppi needs sim= (a vertiplan.sim.Simulator): its dynamics is the simulator"
-                )
-            from vertiplan.sim import OracleDynamics
-
-            dynamics = OracleDynamics(sim, device=device)
-            if map is None:
-                map = sim.map  # noqa: A001
-            elif map is not sim.map:
-                raise ValueError("oracle-mppi plans on its simulator's own map: pass map=sim.map or no map")
-        else:
-            dynamics = _learned_dynamics(_LEARNED[name], device, name)
+        if map is None:
+            map = sim.map
+        elif map is not sim.map:
+            raise ValueError("oracle-mppi plans on its simulator's own map: pass map=sim.map or no map")
+    robot = overrides.pop("robot", None)
     costs = overrides.pop("costs", None)
     if costs is None:
         costs = default_costs(**(weights or {}))
     elif weights:
         raise ValueError("pass either costs= or weights=, not both")
-    settings = {**MPPI_DEFAULTS, **overrides}
-    planner = MPPIPlanner(dynamics, CostFunction(costs), map=map, seed=seed, device=device, **settings)
-    planner.name = name
-    return planner
-
-
-PIPELINES: dict[str, Callable[..., Any]] = {
-    n: (lambda n=n, **kw: make_planner(n, **kw)) for n in _DESCRIPTIONS
-}
-"""name -> factory(**kwargs) (the same as ``make_planner(name, **kwargs)``)."""
+    mppi = (settings or MPPISettings()).replace(**overrides)
+    if dynamics is None:
+        dynamics = _dynamics(name, device, robot, sim)
+    return MPPIPlanner(
+        dynamics,
+        CostFunction(costs),
+        map=map,
+        settings=mppi,
+        robot=robot,
+        seed=seed,
+        device=device,
+        name=name,
+    )

@@ -16,10 +16,14 @@ ignored).
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
-from vertiplan.types import DT, ElevationMap, Goal, Plan, RobotSpec, State
+from vertiplan.types import DT, ElevationMap, Goal, Plan, PlanInfo, PlanTimings, RobotSpec, State
+
+PURE_PURSUIT_SETTINGS = ("robot", "lookahead", "speed", "H")
+"""The keyword settings of :class:`PurePursuit` besides ``map`` and ``seed``."""
 
 
 def arc_poses(pose: np.ndarray, actions: np.ndarray, robot: RobotSpec, dt: float = DT) -> np.ndarray:
@@ -42,7 +46,7 @@ def arc_poses(pose: np.ndarray, actions: np.ndarray, robot: RobotSpec, dt: float
 
 
 class PurePursuit:
-    """Pure-pursuit controller towards a goal (see module docstring).
+    """Pure-pursuit controller towards a goal (see module docstring); a :class:`vertiplan.Planner`.
 
     Args:
         robot: geometry and action mapping.
@@ -51,9 +55,10 @@ class PurePursuit:
         H: plan length in control steps.
         map: accepted and ignored (terrain-blind); kept so every planner is built the same way.
         seed: unused (pure pursuit is deterministic); accepted for the common planner signature.
-    """
 
-    name = "pure-pursuit"
+    ``Plan.info.target`` is the look-ahead point steered at; ``Plan.cost`` the distance (m) from the
+    plan's last predicted pose to the goal.
+    """
 
     def __init__(
         self,
@@ -61,9 +66,10 @@ class PurePursuit:
         lookahead: float = 0.5,
         speed: float = 0.5,
         H: int = 20,
-        map: ElevationMap | None = None,  # noqa: A002 - planner-wide keyword
+        map: ElevationMap | None = None,
         seed: int = 0,
     ) -> None:
+        self.name = "pure-pursuit"
         self.robot = RobotSpec.v4w() if robot is None else robot
         if not (math.isfinite(lookahead) and lookahead > 0):
             raise ValueError(f"lookahead must be a positive distance in metres, got {lookahead}")
@@ -92,8 +98,9 @@ class PurePursuit:
         self._path = w
         self._fixed_path = True
 
-    def reset(self) -> None:
-        """Forget the straight-line path's start (a path given with ``set_path`` is kept)."""
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the straight-line path's start (a path given with ``set_path`` is kept); ``seed`` is
+        accepted for the Planner protocol (pure pursuit has no randomness)."""
         self._start = None
 
     def _target(self, xy: np.ndarray, goal: Goal) -> np.ndarray:
@@ -124,6 +131,7 @@ class PurePursuit:
 
     def plan(self, state: State, goal: Goal) -> Plan:
         """One pure-pursuit action, repeated ``H`` times, and its kinematic prediction."""
+        t0 = time.perf_counter()
         pose = state.pose
         xy = pose[:2]
         target = self._target(xy, goal)
@@ -143,4 +151,5 @@ class PurePursuit:
         actions = np.tile([throttle, steer], (self.H, 1))
         poses = arc_poses(pose, actions, self.robot)
         dist = float(np.hypot(*(goal.xy - poses[-1, :2])))
-        return Plan(actions=actions, poses=poses, cost=dist, info={"target": target, "alpha": alpha})
+        info = PlanInfo(planner=self.name, target=target, seconds=PlanTimings(total=time.perf_counter() - t0))
+        return Plan(actions=actions, poses=poses, cost=dist, info=info)

@@ -85,11 +85,16 @@ def test_goal_past_the_map_edge_ends_off_map_and_timeout(flat):
 class Slow:
     """Wraps a planner and sleeps: lock-step means only the wall time changes."""
 
+    name = "slow"
+
     def __init__(self, inner, delay: float) -> None:
         self.inner, self.delay = inner, delay
 
-    def reset(self) -> None:
-        self.inner.reset()
+    def set_map(self, m) -> None:
+        self.inner.set_map(m)
+
+    def reset(self, seed=None) -> None:
+        self.inner.reset(seed)
 
     def plan(self, state, goal):
         time.sleep(self.delay)
@@ -105,7 +110,10 @@ def test_lock_step_slow_planner_same_outcome(flat):
     assert slow.plan_seconds.min() >= 0.05 > np.median(fast.plan_seconds)
 
 
-class Bad:
+class Bad(Slow):
+    def __init__(self) -> None:
+        super().__init__(PurePursuit(), 0.0)
+
     def plan(self, state, goal):
         return vp.Plan(actions=np.array([[1.5, 0.0]]), poses=np.zeros((1, 6)), cost=0.0)
 

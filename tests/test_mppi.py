@@ -74,9 +74,9 @@ def test_converges_to_the_minimum_of_a_convex_cost():
     plan = pl.plan(STATE, GOAL)
     np.testing.assert_allclose(plan.actions, target, atol=0.06)
     assert np.abs(plan.actions - target).mean() < 0.03
-    assert plan.cost < 0.01 * start and plan.info["iterations"] == 20
+    assert plan.cost < 0.01 * start and plan.info.iterations == 20
     # cost terms and predicted poses belong to the returned plan
-    assert plan.info["costs"]["plan"]["target"] == pytest.approx(plan.cost, rel=1e-5)
+    assert plan.info.costs["target"] == pytest.approx(plan.cost, rel=1e-5)
     np.testing.assert_allclose(plan.poses[:, :2], 1.0 + np.cumsum(plan.actions, 0) * vp.DT, atol=1e-5)
     # smooth noise reaches the same minimum
     smooth = _planner(noise="smooth", smoothing=0.5, **kw).plan(STATE, GOAL)
@@ -88,7 +88,7 @@ def test_warm_start_shifts_the_previous_plan_by_one_step():
     dyn = Integrator()
     pl = _planner(dyn, iterations=1, include_nominal=True)
     first = pl.plan(STATE, GOAL)
-    prev_U = pl.mppi.U.clone()
+    prev_U = pl.optimizer.U.clone()
     np.testing.assert_allclose(first.actions, prev_U.numpy(), atol=1e-6)
     dyn.calls.clear()
     pl.plan(STATE, GOAL)
@@ -100,7 +100,7 @@ def test_warm_start_shifts_the_previous_plan_by_one_step():
     m.shift()
     assert m.U.tolist() == [[2, 3], [4, 5], [6, 7], [8, 9], [8, 9]]
     pl.reset()
-    assert bool((pl.mppi.U == 0).all())
+    assert bool((pl.optimizer.U == 0).all())
 
 
 def test_actions_stay_in_bounds_and_an_out_of_bounds_optimum_saturates():
@@ -138,21 +138,21 @@ def test_all_infeasible_returns_the_safe_action_with_a_reason():
     dyn = Integrator(roll=1.3)  # every rollout is rolled over (> 60 deg)
     pl = _planner(dyn, [TargetAction((0.5, 0.0)), RolloverCost()], iterations=2)
     plan = pl.plan(STATE, GOAL)
-    assert plan.info["infeasible"] is True
-    assert "rollover" in plan.info["reason"] and "safe action" in plan.info["reason"]
+    assert plan.info.infeasible is True
+    assert "rollover" in plan.info.reason and "safe action" in plan.info.reason
     np.testing.assert_array_equal(plan.actions, np.zeros((8, 2)))
     assert np.isfinite(plan.poses).all() and np.isfinite(plan.cost)
-    assert bool((pl.mppi.U == 0).all())  # the next solve starts from standing still
+    assert bool((pl.optimizer.U == 0).all())  # the next solve starts from standing still
     # a feasible world: not infeasible
     ok = _planner(Integrator(), [TargetAction((0.5, 0.0)), RolloverCost()]).plan(STATE, GOAL)
-    assert ok.info["infeasible"] is False and ok.cost < INFEASIBLE_COST
+    assert ok.info.infeasible is False and ok.cost < INFEASIBLE_COST
 
 
 def test_non_finite_dynamics_output_still_gives_a_finite_plan():
     pl = _planner(Integrator(nan=True), [TargetAction((0.5, 0.0))], iterations=3)
     plan = pl.plan(STATE, GOAL)
     assert np.isfinite(plan.actions).all() and np.isfinite(plan.poses).all()
-    assert plan.info["n_infeasible"] == 64  # every other sample returned NaN
+    assert plan.info.n_infeasible == 64  # every other sample returned NaN
 
 
 def test_same_seed_same_plan_and_different_seed_different_plan():
@@ -173,7 +173,7 @@ def test_time_budget_stops_early_with_the_best_plan_so_far():
     t0 = time.perf_counter()
     plan = pl.plan(STATE, GOAL)
     wall = time.perf_counter() - t0
-    assert 1 <= plan.info["iterations"] < 20
+    assert 1 <= plan.info.iterations < 20
     assert wall < 1.0  # vs ~6 s for all 200 iterations
     assert np.isfinite(plan.actions).all()
 
@@ -181,15 +181,22 @@ def test_time_budget_stops_early_with_the_best_plan_so_far():
 def test_rollouts_info_ess_and_timings():
     pl = _planner(return_rollouts=True, n_rollouts=10)
     plan = pl.plan(STATE, GOAL)
-    r, c = plan.info["rollouts"], plan.info["rollout_costs"]
-    assert r.shape == (10, 8, 6) and c.shape == (10,) and plan.info["rollout_actions"].shape == (10, 8, 2)
+    r, c = plan.info.rollouts, plan.info.rollout_costs
+    assert r.shape == (10, 8, 6) and c.shape == (10,) and plan.info.rollout_actions.shape == (10, 8, 2)
     assert np.all(np.diff(c) >= 0)  # lowest cost first
-    assert 1.0 <= plan.info["ess"] <= 128
-    s = plan.info["seconds"]
-    assert s["total"] >= s["dynamics"] > 0 and s["costs"] > 0
-    assert set(plan.info["costs"]) == {"plan", "mean"}
+    assert 1.0 <= plan.info.ess <= 128
+    s = plan.info.seconds
+    assert s.total >= s.dynamics > 0 and s.costs > 0
+    assert set(plan.info.costs) == set(plan.info.mean_costs) == {"target"}
+    # the dictionary view keeps the documented names
+    assert plan.info["costs"] == {"plan": plan.info.costs, "mean": plan.info.mean_costs}
+    assert (
+        plan.info["ess"] == plan.info.ess
+        and plan.info["K"] == 128
+        and plan.info["seconds"]["total"] == s.total
+    )
     everything = _planner(return_rollouts=True, n_rollouts=None).plan(STATE, GOAL)
-    assert everything.info["rollouts"].shape == (128, 8, 6)
+    assert everything.info.rollouts.shape == (128, 8, 6)
 
 
 def test_smooth_noise_has_sigma_marginals_and_step_correlation():

@@ -174,7 +174,7 @@ def test_learned_pipelines_with_shipped_weights_plan_finite_on_a_rock_testbed(na
     pl = make_planner(name, map=r["map"], seed=0, K=16, H=6)  # load_default: the shipped weights
     plan = pl.plan(r["state"], r["goal"])
     _check_plan(plan, 6)
-    assert plan.info["dynamics"] == pl.dynamics.name
+    assert plan.info.dynamics == pl.dynamics.name
     assert plan.actions[0, 0] > 0  # the goal is straight ahead (+x): a trained model drives forward
 
 

@@ -88,6 +88,6 @@ def test_goal():
 
 def test_plan_shapes_checked():
     p = vp.Plan(actions=np.zeros((10, 2)), poses=np.zeros((10, 6)), cost=1.0)
-    assert p.cost == 1.0 and p.info == {}
+    assert p.cost == 1.0 and p.info == vp.PlanInfo()
     with pytest.raises(ValueError, match="Plan.actions"):
         vp.Plan(actions=np.zeros((10, 3)), poses=np.zeros((10, 6)), cost=1.0)

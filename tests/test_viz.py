@@ -156,7 +156,7 @@ def test_logged_entities_and_values_round_trip(tmp_path):
         assert strips.shape == (len(strips), 9, 3)
         np.testing.assert_allclose(strips[:, 0], np.repeat(st.pose[None, :3], len(strips), 0), atol=1e-6)
         # drawn cheapest last: the last strip is the lowest-cost rollout
-        np.testing.assert_allclose(strips[-1, 1:], pl.info["rollouts"][0, :, :3], atol=1e-6)
+        np.testing.assert_allclose(strips[-1, 1:], pl.info.rollouts[0, :, :3], atol=1e-6)
     # chosen plan and robot pose per step
     for r, pl in zip(data["/world/plan"], plans):
         np.testing.assert_allclose(np.array(r["LineStrips3D:strips"][0])[1:], pl.poses[:, :3], atol=1e-5)
@@ -170,9 +170,9 @@ def test_logged_entities_and_values_round_trip(tmp_path):
     # scalars on the sim_time timeline
     ess = data["/metrics/ess"]
     assert [r["sim_time"].total_seconds() for r in ess] == pytest.approx([0.0, 0.1, 0.2, 0.3])
-    assert [r["Scalars:scalars"][0] for r in ess] == pytest.approx([p.info["ess"] for p in plans])
+    assert [r["Scalars:scalars"][0] for r in ess] == pytest.approx([p.info.ess for p in plans])
     assert [r["Scalars:scalars"][0] for r in data["/metrics/cost/goal"]] == pytest.approx(
-        [p.info["costs"]["plan"]["goal"] for p in plans], rel=1e-6
+        [p.info.costs["goal"] for p in plans], rel=1e-6
     )
     assert [r["Scalars:scalars"][0] for r in data["/metrics/cost/total"]] == pytest.approx(
         [p.cost for p in plans]

@@ -10,7 +10,8 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from vertiplan.types import DT, HISTORY, ElevationMap, Goal, Plan, RobotSpec, State
+from vertiplan.planning import MPPISettings, Planner
+from vertiplan.types import DT, HISTORY, ElevationMap, Goal, Plan, PlanInfo, PlanTimings, RobotSpec, State
 
 __version__ = "0.1.0"
 
@@ -20,6 +21,10 @@ __all__ = [
     "ElevationMap",
     "Goal",
     "Plan",
+    "PlanInfo",
+    "PlanTimings",
+    "Planner",
+    "MPPISettings",
     "RobotSpec",
     "State",
     "load_map",
@@ -34,7 +39,7 @@ __all__ = [
 
 # Submodules load on first use: `import vertiplan` stays light (no MuJoCo, no OMPL) and
 # vertiplan.planners / vertiplan.models can import vertiplan without a cycle.
-_SUBMODULES = {"terrain", "sim", "data", "planners", "models", "geometry", "costs", "viz", "io"}
+_SUBMODULES = {"terrain", "sim", "data", "planners", "models", "geometry", "costs", "viz", "io", "planning"}
 _LAZY_ATTRS = {"load_map": "vertiplan.io", "save_map": "vertiplan.io"}
 
 

@@ -1,4 +1,4 @@
-"""`vertiplan demo`: plan across a generated rock testbed, closed loop in the MuJoCo simulator.
+"""The demo (`vertiplan demo`): plan across a generated rock testbed, closed loop in the MuJoCo simulator.
 
     vertiplan demo                                   # verticoder-mppi with the shipped weights
     vertiplan demo --planner kinematic-mppi --seed 1 --out demo.rrd
@@ -14,10 +14,8 @@ The same as a function: :func:`run_demo`.
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -31,32 +29,6 @@ DEFAULT_PLANNER = "verticoder-mppi"
 # oracle-mppi rolls MuJoCo itself out (K x H physics steps x 50 substeps per plan): seconds per plan.
 DEMO_BUDGET = {"kinematic-mppi": dict(K=128, H=20), "oracle-mppi": dict(K=16, H=10)}
 LEARNED_BUDGET = dict(K=64, H=20)
-WEIGHTS_HINT = (
-    "The shipped weights for this pipeline are not installed (models/weights/). "
-    "Run the demo without learned weights with:  vertiplan demo --planner kinematic-mppi"
-)
-
-
-def load_weights(planner: str, stem: str | Path, device: str = "cpu") -> Any:
-    """The Dynamics of a learned pipeline (``<model>-mppi``) from the checkpoint ``stem``
-    (``<stem>.safetensors`` + ``<stem>.json``), built by the loader of that model's shipped default."""
-    import importlib
-
-    from vertiplan.models import DEFAULTS
-
-    model = planner.removesuffix("-mppi")
-    if not planner.endswith("-mppi") or model not in DEFAULTS:
-        raise ValueError(
-            f"--weights is for the learned pipelines ({', '.join(f'{n}-mppi' for n in DEFAULTS)})"
-        )
-    stem = Path(stem)
-    if stem.suffix in (".safetensors", ".json"):
-        stem = stem.with_suffix("")
-    for ext in (".safetensors", ".json"):
-        if not stem.with_name(stem.name + ext).is_file():
-            raise ValueError(f"checkpoint file {stem}{ext} does not exist")
-    modname, fn = DEFAULTS[model].split(":")
-    return getattr(importlib.import_module(modname), fn)(stem, device=device)
 
 
 def demo_endpoints(m: Any, margin: float = 0.3) -> tuple[tuple[float, float, float], Goal]:
@@ -89,7 +61,7 @@ class _Progress:
         if self.viz is not None:
             self.viz.log_step(sim, state, plan, goal)
         d = math.hypot(state.pose[0] - goal.x, state.pose[1] - goal.y)
-        ms = 1e3 * plan.info.get("seconds", {}).get("total", 0.0)
+        ms = 1e3 * plan.info.seconds.total
         self.bar.set_postfix_str(f"{d:.2f} m to goal, plan {ms:.0f} ms", refresh=False)
         # set n (sim seconds after this step) rather than summing increments: no float drift past total
         self.bar.n = min(self.bar.total, round(state.time + DT, 1))
@@ -127,18 +99,17 @@ def run_demo(
         K, H: MPPI samples / horizon (default per pipeline: :data:`DEMO_BUDGET`, else K=64, H=20).
         top_n: rollouts logged per step (lowest cost first); ``all_rollouts`` logs all K.
         spawn: stream to a live rerun viewer as well.
-        dynamics: replaces the pipeline's dynamics (e.g. your own trained model, see :func:`load_weights`).
+        dynamics: replaces the pipeline's dynamics (e.g. your own trained model, see
+            :func:`vertiplan.planners.pipelines.learned_dynamics`).
     Raises:
         ValueError (PipelineUnavailable for missing weights) on bad settings.
     """
-    from vertiplan.planners import list_planners, make_planner
+    from vertiplan.planners.pipelines import MPPI_PIPELINES, check_planner_name, make_planner
     from vertiplan.sim import Simulator, run_episode
     from vertiplan.terrain import GENERATORS, generate
     from vertiplan.viz import RerunLogger
 
-    names = [n for n, _ in list_planners()]
-    if planner not in names:
-        raise ValueError(f"unknown planner {planner!r}; choose one of {', '.join(names)}")
+    check_planner_name(planner)
     if terrain not in GENERATORS:
         raise ValueError(f"unknown terrain {terrain!r}; choose one of {', '.join(GENERATORS)}")
     if not (math.isfinite(max_time) and max_time > 0):
@@ -149,14 +120,13 @@ def run_demo(
     start, goal = demo_endpoints(m)
     sim = Simulator(m, seed=seed)
     sim.reset(start)
-    is_mppi = planner.endswith("-mppi")
     budget = dict(DEMO_BUDGET.get(planner, LEARNED_BUDGET))
     if K is not None:
         budget["K"] = int(K)
     if H is not None:
         budget["H"] = int(H)
     kw: dict[str, Any] = {}
-    if is_mppi:
+    if planner in MPPI_PIPELINES:
         kw = dict(budget, return_rollouts=True, n_rollouts=budget["K"] if all_rollouts else (top_n or 32))
     elif K is not None or H is not None:
         raise ValueError(f"{planner} is not an MPPI pipeline: it takes no K / H")
@@ -215,102 +185,3 @@ def format_summary(result: Any) -> str:
         f" over {len(ps)} steps",
     ]
     return "\n".join(lines)
-
-
-def add_threads_option(p: argparse.ArgumentParser) -> None:
-    """``--threads N`` (torch CPU threads, default 1) of the planning commands (demo, replan)."""
-    p.add_argument(
-        "--threads", type=int, default=1, help="torch CPU threads (default 1: fastest for these batch sizes)"
-    )
-
-
-def set_threads(threads: int) -> bool:
-    """``torch.set_num_threads(threads)`` for a planning command; False, after an error line on stderr,
-    when ``threads`` < 1 (the command then returns 2)."""
-    if threads < 1:
-        print(f"error: --threads must be >= 1, got {threads}", file=sys.stderr)
-        return False
-    import torch
-
-    torch.set_num_threads(threads)
-    return True
-
-
-def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Register ``vertiplan demo``."""
-    p = subparsers.add_parser(
-        "demo",
-        help="plan across a generated rock testbed in the simulator, print a summary, write an .rrd",
-        description=__doc__.splitlines()[0],
-    )
-    from vertiplan.planners.pipelines import list_planners
-
-    names = ", ".join(n for n, _ in list_planners())
-    p.add_argument("--planner", default=DEFAULT_PLANNER, help=f"one of {names} (default {DEFAULT_PLANNER})")
-    p.add_argument("--seed", type=int, default=0, help="terrain, simulator and planner seed")
-    p.add_argument(
-        "--weights",
-        default=None,
-        metavar="STEM",
-        help="checkpoint STEM(.safetensors/.json) for a learned pipeline, instead of the shipped weights",
-    )
-    p.add_argument(
-        "--out", default="demo.rrd", help="rerun recording to write, replaced if it exists (default demo.rrd)"
-    )
-    p.add_argument("--no-rrd", action="store_true", help="write no recording")
-    p.add_argument("--max-time", type=float, default=40.0, help="simulated seconds before timeout")
-    p.add_argument("--terrain", default="rock_testbed", help="terrain generator (see `vertiplan map list`)")
-    p.add_argument("--K", type=int, default=None, help="MPPI samples (default 64 learned, 128 kinematic)")
-    p.add_argument("--H", type=int, default=None, help="MPPI horizon steps (default 20)")
-    p.add_argument("--top-n", type=int, default=32, help="rollouts logged per step (lowest cost first)")
-    p.add_argument("--all-rollouts", action="store_true", help="log all K rollouts every step (bigger .rrd)")
-    p.add_argument("--spawn", action="store_true", help="also stream to a live rerun viewer")
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
-    add_threads_option(p)
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return p
-
-
-def run(args: argparse.Namespace) -> int:
-    """Run ``vertiplan demo``; 0 when the episode ran (whatever its outcome), 2 on bad input."""
-    from vertiplan.planners.pipelines import PipelineUnavailable
-
-    if not set_threads(args.threads):
-        return 2
-    out = None if args.no_rrd else args.out
-    print(
-        f"vertiplan demo: {args.planner} on {args.terrain} (seed {args.seed}), "
-        f"up to {args.max_time:g} s simulated"
-    )
-    t0 = time.perf_counter()
-    try:
-        dyn = None if args.weights is None else load_weights(args.planner, args.weights, args.device)
-        result = run_demo(
-            planner=args.planner,
-            seed=args.seed,
-            out=out,
-            max_time=args.max_time,
-            terrain=args.terrain,
-            K=args.K,
-            H=args.H,
-            top_n=args.top_n,
-            all_rollouts=args.all_rollouts,
-            spawn=args.spawn,
-            device=args.device,
-            progress=not args.no_progress,
-            dynamics=dyn,
-        )
-    except PipelineUnavailable as e:
-        print(f"error: {e}", file=sys.stderr)
-        if "weights" in str(e):
-            print(WEIGHTS_HINT, file=sys.stderr)
-        return 2
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(format_summary(result))
-    if out is not None:
-        size = Path(out).stat().st_size / 1e6
-        print(f"recording:     wrote {out} ({size:.1f} MB) in {time.perf_counter() - t0:.1f} s")
-        print(f"open it with:  rerun {out}")
-    return 0

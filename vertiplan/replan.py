@@ -1,4 +1,4 @@
-"""`vertiplan replan`: offline planning on a recorded elevation map (no simulator).
+"""Offline planning on a recorded elevation map, no simulator (the library behind `vertiplan replan`).
 
     vertiplan map generate rock_testbed map.npz
     vertiplan replan map.npz --start 0.3 0.65 0 --goal 2.8 0.65 --planner kinematic-mppi --out replan.rrd
@@ -15,9 +15,7 @@ The same as a function: :func:`replan`.
 
 from __future__ import annotations
 
-import argparse
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from vertiplan.dynamics import Dynamics
+from vertiplan.planning import Planner
 from vertiplan.types import DT, ElevationMap, Goal, Plan, RobotSpec, State
 
 
@@ -106,7 +106,7 @@ def replan(
     m: ElevationMap,
     start: tuple[float, float, float],
     goal: Goal,
-    planner: str | Any = "kinematic-mppi",
+    planner: str | Planner = "kinematic-mppi",
     seed: int = 0,
     steps: int = 100,
     out: str | Path | None = None,
@@ -115,19 +115,18 @@ def replan(
     top_n: int | None = 32,
     device: str = "cpu",
     on_step: Any = None,
-    dynamics: Any = None,
+    dynamics: Dynamics | None = None,
 ) -> ReplanResult:
     """Plan open loop on ``m`` from ``start`` (x, y, yaw) towards ``goal`` for up to ``steps`` steps.
 
     Args:
-        planner: a pipeline name (not ``oracle-mppi``: there is no simulator) or a planner object.
+        planner: a pipeline name (not ``oracle-mppi``: there is no simulator) or a :class:`vertiplan.Planner`.
         out: .rrd file to write (None: none).
         K, H: MPPI overrides for a named ``*-mppi`` pipeline.
         on_step: optional callable(step, state, plan) after each plan (e.g. printing).
-        dynamics: replaces a named pipeline's dynamics (e.g. :func:`vertiplan.demo.load_weights`).
+        dynamics: replaces a named pipeline's dynamics (e.g.
+            :func:`vertiplan.planners.pipelines.learned_dynamics`).
     """
-    from vertiplan.planners import make_planner
-
     if not isinstance(m, ElevationMap):
         raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(m).__name__}")
     if not isinstance(goal, Goal):
@@ -145,37 +144,9 @@ def replan(
     if out is not None and Path(out).suffix != ".rrd":
         raise ValueError(f"out must be an .rrd file, got {str(out)!r}")
     state = start_state(m, *start)
-    if isinstance(planner, str):
-        from vertiplan.planners import list_planners
-
-        names = [n for n, _ in list_planners()]
-        if planner not in names:
-            raise ValueError(f"unknown planner {planner!r}; choose one of {', '.join(names)}")
-        if planner == "oracle-mppi":
-            raise ValueError("oracle-mppi needs the simulator; replan plans on a recorded map without one")
-        kw: dict[str, Any] = {}
-        if planner.endswith("-mppi"):
-            kw = dict(return_rollouts=out is not None, n_rollouts=top_n or 32)
-            if K is not None:
-                kw["K"] = int(K)
-            if H is not None:
-                kw["H"] = int(H)
-        elif K is not None or H is not None:
-            raise ValueError(f"{planner} is not an MPPI pipeline: it takes no K / H")
-        name = planner
-        if dynamics is not None:
-            kw["dynamics"] = dynamics
-        pl = make_planner(planner, map=m, seed=seed, device=device, **kw)
-    else:
-        pl, name = planner, getattr(planner, "name", type(planner).__name__)
-        if hasattr(pl, "set_map"):
-            pl.set_map(m)
-    reset = getattr(pl, "reset", None)
-    if reset is not None:
-        try:
-            reset(seed=seed)
-        except TypeError:
-            reset()
+    pl = _build_planner(planner, m, seed, out is not None, K, H, top_n, device, dynamics)
+    name = pl.name
+    pl.reset(seed=seed)
     viz = None
     if out is not None:
         from vertiplan.viz import RerunLogger
@@ -195,8 +166,8 @@ def replan(
                 viz.log_plan_step(state, plan, goal)
             if on_step is not None:
                 on_step(k, state, plan)
-            infeasible += bool(plan.info.get("infeasible", False))
-            costs.append(dict((plan.info.get("costs") or {}).get("plan", {})))
+            infeasible += plan.info.infeasible
+            costs.append(dict(plan.info.costs))
             totals.append(plan.cost)
             actions.append(np.asarray(plan.actions[0], dtype=np.float64))
             state = advance(state, plan)
@@ -225,113 +196,32 @@ def replan(
     )
 
 
-def _fmt_costs(c: dict[str, float]) -> str:
-    return " ".join(f"{k}={v:.3g}" for k, v in c.items())
+def _build_planner(
+    planner: str | Planner,
+    m: ElevationMap,
+    seed: int,
+    rollouts: bool,
+    K: int | None,
+    H: int | None,
+    top_n: int | None,
+    device: str,
+    dynamics: Dynamics | None,
+) -> Planner:
+    """The planner ``replan`` drives: a pipeline built by name on ``m``, or the given one given ``m``."""
+    from vertiplan.planners.pipelines import MPPI_PIPELINES, check_planner_name, make_planner
 
-
-def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Register ``vertiplan replan``."""
-    from vertiplan.demo import add_threads_option
-
-    p = subparsers.add_parser(
-        "replan",
-        help="offline planning on a recorded map (.npz, .npy, grid_map bag), open loop, writes an .rrd",
-        description=__doc__.splitlines()[0],
-    )
-    p.add_argument("map", help="map file: .npz, .npy (needs --resolution), .bag, .db3, .mcap, ROS 2 bag dir")
-    p.add_argument("--start", type=float, nargs=3, required=True, metavar=("X", "Y", "YAW"), help="m, m, rad")
-    p.add_argument("--goal", type=float, nargs=2, required=True, metavar=("X", "Y"), help="m")
-    p.add_argument("--tolerance", type=float, default=0.2, help="goal tolerance, m (default 0.2)")
-    p.add_argument(
-        "--planner", default="kinematic-mppi", help="any pipeline but oracle-mppi (default kinematic-mppi)"
-    )
-    p.add_argument("--weights", default=None, metavar="STEM", help="checkpoint for a learned pipeline")
-    p.add_argument("--topic", default=None, help="bag topic with grid_map_msgs/GridMap")
-    p.add_argument("--layer", default="elevation", help="map layer used as heights (default elevation)")
-    p.add_argument("--index", type=int, default=-1, help="which GridMap message of the topic (-1 = last)")
-    p.add_argument("--resolution", type=float, default=None, help="cell size in m (.npy input)")
-    p.add_argument(
-        "--out",
-        default="replan.rrd",
-        help="rerun recording to write, replaced if it exists (default replan.rrd)",
-    )
-    p.add_argument("--no-rrd", action="store_true", help="write no recording")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=100, help="plan steps (0.1 s each) at most (default 100)")
-    p.add_argument("--K", type=int, default=None, help="MPPI samples")
-    p.add_argument("--H", type=int, default=None, help="MPPI horizon steps")
-    p.add_argument("--top-n", type=int, default=32, help="rollouts logged per step")
-    p.add_argument("--device", default="cpu")
-    add_threads_option(p)
-    p.add_argument("--quiet", action="store_true", help="print only the summary, not every step")
-    return p
-
-
-def run(args: argparse.Namespace) -> int:
-    """Run ``vertiplan replan``; 0 when planning ran, 2 on bad input."""
-    from vertiplan.demo import set_threads
-    from vertiplan.io import load_map
-
-    out = None if args.no_rrd else args.out
-    if not set_threads(args.threads):
-        return 2
-
-    def show(k: int, state: State, plan: Plan) -> None:
-        if args.quiet:
-            return
-        x, y, z, r, p, yw = state.pose
-        a = plan.actions[0]
-        print(
-            f"{k:4d} t={state.time:5.1f} x={x:6.3f} y={y:6.3f} z={z:6.3f} roll={math.degrees(r):6.1f} "
-            f"pitch={math.degrees(p):6.1f} yaw={math.degrees(yw):7.1f} | thr={a[0]:+.2f} steer={a[1]:+.2f} | "
-            f"cost={plan.cost:.4g} {_fmt_costs((plan.info.get('costs') or {}).get('plan', {}))}"
-            + (" INFEASIBLE" if plan.info.get("infeasible") else "")
-        )
-
-    try:
-        m = load_map(
-            args.map, topic=args.topic, layer=args.layer, index=args.index, resolution=args.resolution
-        )
-        goal = Goal(args.goal[0], args.goal[1], tolerance=args.tolerance)
-        dyn = None
-        if args.weights is not None:
-            from vertiplan.demo import load_weights
-
-            dyn = load_weights(args.planner, args.weights, args.device)
-        print(f"replan: {args.planner} on {args.map}: {m!r}")
-        print(f"start {tuple(args.start)} -> goal ({goal.x}, {goal.y}), up to {args.steps} steps")
-        res = replan(
-            m,
-            tuple(args.start),
-            goal,
-            planner=args.planner,
-            seed=args.seed,
-            steps=args.steps,
-            out=out,
-            K=args.K,
-            H=args.H,
-            top_n=args.top_n,
-            device=args.device,
-            on_step=show,
-            dynamics=dyn,
-        )
-    except (ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    x, y = res.poses[-1, :2]
-    mean_ms = 1e3 * res.plan_seconds.mean() if len(res.plan_seconds) else 0.0
-    print(
-        f"result: {'reached the goal' if res.reached else 'goal not reached'} after {len(res.actions)} steps "
-        f"({len(res.actions) * DT:.1f} s), final ({x:.3f}, {y:.3f}), {res.final_distance:.2f} m from goal, "
-        f"{res.infeasible_steps} infeasible plan(s), mean plan {mean_ms:.1f} ms"
-    )
-    if res.costs:
-        mean = {k: float(np.mean([c.get(k, np.nan) for c in res.costs])) for k in res.costs[0]}
-        print(f"mean per-term plan cost: {_fmt_costs(mean)}")
-    idx = list(range(0, len(res.poses), max(1, len(res.poses) // 20)))
-    if idx[-1] != len(res.poses) - 1:
-        idx.append(len(res.poses) - 1)
-    print("path: " + " ".join(f"({res.poses[i, 0]:.2f},{res.poses[i, 1]:.2f})" for i in idx))
-    if out is not None:
-        print(f"wrote {out} ({Path(out).stat().st_size / 1e6:.1f} MB); open it with: rerun {out}")
-    return 0
+    if not isinstance(planner, str):
+        if not isinstance(planner, Planner):
+            raise ValueError(f"planner must be a pipeline name or a vertiplan.Planner, got {planner!r}")
+        planner.set_map(m)
+        return planner
+    check_planner_name(planner)
+    if planner == "oracle-mppi":
+        raise ValueError("oracle-mppi needs the simulator; replan plans on a recorded map without one")
+    kw: dict[str, Any] = {}
+    if planner in MPPI_PIPELINES:
+        kw = dict(return_rollouts=rollouts, n_rollouts=top_n or 32)
+        kw.update({k: int(v) for k, v in (("K", K), ("H", H)) if v is not None})
+    elif K is not None or H is not None:
+        raise ValueError(f"{planner} is not an MPPI pipeline: it takes no K / H")
+    return make_planner(planner, map=m, seed=seed, device=device, dynamics=dynamics, **kw)

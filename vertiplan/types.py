@@ -1,6 +1,6 @@
 """Core value types shared by every part of vertiplan.
 
-Conventions (DESIGN.md): world ENU frame, metres / radians / seconds; a pose is
+Conventions: world ENU frame, metres / radians / seconds; a pose is
 (x, y, z, roll, pitch, yaw) with R = Rz(yaw) Ry(pitch) Rx(roll); an action is (throttle, steering),
 each in [-1, 1], steering > 0 turns left. Control period ``DT`` = 0.1 s; model history ``HISTORY`` = 20.
 """
@@ -11,9 +11,12 @@ import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from vertiplan.planning import MPPISettings
 
 DT = 0.1
 """Control period in seconds (10 Hz)."""
@@ -237,16 +240,116 @@ class Goal:
 
 
 @dataclass
+class PlanTimings:
+    """Wall time of one ``plan`` call, seconds: ``total``; inside it ``dynamics`` (rollouts), ``costs``
+    (cost terms), ``global_plan`` (a global path search, 0 when none ran) and ``other`` (the rest)."""
+
+    total: float = 0.0
+    dynamics: float = 0.0
+    costs: float = 0.0
+    global_plan: float = 0.0
+    other: float = 0.0
+
+
+@dataclass
+class PlanInfo:
+    """What a planner reports with a :class:`Plan`, besides the plan itself.
+
+    Per-term costs: ``costs`` {term: weighted cost} of the returned plan (when the plan is infeasible,
+    the rejected optimised plan's terms, which say why) and ``mean_costs`` {term: mean over the last
+    iteration's samples}. ``infeasible`` is True when no feasible plan was found (the plan is then the
+    safe action, stop) and ``reason`` says why; ``fallback`` names a fallback taken (e.g.
+    ``"best_sample"``, with ``reason``). Sampling planners fill ``ess`` (effective sample size, 1..K),
+    ``iterations``, ``n_infeasible`` (infeasible samples in the last iteration), ``settings`` (a copy
+    of the :class:`vertiplan.planning.MPPISettings` used) and, when asked for, ``rollouts`` (N, H, 6),
+    ``rollout_costs`` (N,) and ``rollout_actions`` (N, H, 2) as float32, lowest cost first.
+    ``global_path`` (N, 3): the (x, y, yaw) waypoints (m, rad) of a global path being followed;
+    ``target`` (2,): the world xy point (m) the planner steers at (pure pursuit's look-ahead point, a
+    tracker's local goal). ``seconds``: :class:`PlanTimings`. ``extra``: planner-specific diagnostics
+    that have no field here.
+
+    ``info[key]`` reads the same values by their dictionary names (``info["costs"]["plan"]``,
+    ``info["ess"]``, ``info["seconds"]["total"]``, ...; see :meth:`to_dict`).
+    """
+
+    planner: str = ""
+    dynamics: str | None = None
+    costs: dict[str, float] = field(default_factory=dict)
+    mean_costs: dict[str, float] = field(default_factory=dict)
+    infeasible: bool = False
+    reason: str = ""
+    fallback: str | None = None
+    ess: float | None = None
+    iterations: int = 0
+    n_infeasible: int = 0
+    settings: MPPISettings | None = None
+    seconds: PlanTimings = field(default_factory=PlanTimings)
+    rollouts: np.ndarray | None = None
+    rollout_costs: np.ndarray | None = None
+    rollout_actions: np.ndarray | None = None
+    global_path: np.ndarray | None = None
+    target: np.ndarray | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.global_path is not None:
+            self.global_path = _as_array("PlanInfo.global_path", self.global_path, (None, 3))
+        if self.target is not None:
+            self.target = _as_array("PlanInfo.target", self.target, (2,))
+        if not isinstance(self.seconds, PlanTimings):
+            raise ValueError(f"PlanInfo.seconds must be a PlanTimings, got {type(self.seconds).__name__}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """The values as a plain dictionary (for printing and JSON; arrays stay numpy arrays):
+        "planner", "dynamics", "costs" {"plan": ..., "mean": ...}, "infeasible", "reason", "fallback",
+        "ess", "iterations", "n_infeasible", "K", "H", "temperature" (with ``settings``), "seconds"
+        {"total", "dynamics", "costs", "global_plan", "other"}, and the array fields that are set."""
+        d: dict[str, Any] = {
+            "planner": self.planner,
+            "dynamics": self.dynamics,
+            "costs": {"plan": dict(self.costs), "mean": dict(self.mean_costs)},
+            "infeasible": self.infeasible,
+            "reason": self.reason,
+            "fallback": self.fallback,
+            "ess": self.ess,
+            "iterations": self.iterations,
+            "n_infeasible": self.n_infeasible,
+            "seconds": dataclasses.asdict(self.seconds),
+        }
+        if self.settings is not None:
+            d.update(K=self.settings.K, H=self.settings.H, temperature=self.settings.temperature)
+        arrays = {
+            "rollouts": self.rollouts,
+            "rollout_costs": self.rollout_costs,
+            "rollout_actions": self.rollout_actions,
+            "global_path": self.global_path,
+            "target": self.target,
+        }
+        d.update({k: v for k, v in arrays.items() if v is not None})
+        d.update(self.extra)
+        return d
+
+    def __getitem__(self, key: str) -> Any:
+        d = self.to_dict()
+        if key not in d:
+            raise KeyError(f"PlanInfo has no {key!r}; it has {sorted(d)}")
+        return d[key]
+
+
+@dataclass
 class Plan:
     """A planner's answer: ``actions`` (H, 2) to apply from now, predicted ``poses`` (H, 6) after each,
-    total ``cost``, and ``info`` (per-term costs, effective sample size, timings, optionally rollouts)."""
+    total ``cost``, and ``info`` (:class:`PlanInfo`: per-term costs, effective sample size, timings,
+    optionally the sampled rollouts)."""
 
     actions: np.ndarray
     poses: np.ndarray
     cost: float
-    info: dict[str, Any] = field(default_factory=dict)
+    info: PlanInfo = field(default_factory=PlanInfo)
 
     def __post_init__(self) -> None:
         self.actions = _as_array("Plan.actions", self.actions, (None, 2))
         self.poses = _as_array("Plan.poses", self.poses, (None, 6))
         self.cost = float(self.cost)
+        if not isinstance(self.info, PlanInfo):
+            raise ValueError(f"Plan.info must be a vertiplan.PlanInfo, got {type(self.info).__name__}")

@@ -17,7 +17,8 @@ Entity layout (all in the world frame, metres):
 - ``world/plan``           LineStrips3D of the chosen trajectory (current pose + predicted poses);
 - ``world/goal``           Points3D at the goal (radius = the goal tolerance);
 - ``world/path``           LineStrips3D of the driven path (logged at the end of an episode);
-- ``metrics/cost/<term>``  Scalars: per-term cost of the chosen plan (``Plan.info["costs"]["plan"]``),
+- ``world/global_path``    LineStrips3D of the global path being followed (``Plan.info.global_path``);
+- ``metrics/cost/<term>``  Scalars: per-term cost of the chosen plan (``Plan.info.costs``),
                            ``metrics/cost/total`` its total;
 - ``metrics/ess``, ``metrics/plan_ms``, ``metrics/roll_deg``, ``metrics/pitch_deg``: Scalars;
 - ``log``                  TextLog of planner warnings (infeasible, fallback) and the episode result.
@@ -37,7 +38,7 @@ from __future__ import annotations
 import math
 import uuid
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import rerun as rr
@@ -48,6 +49,9 @@ from vertiplan.costs import INFEASIBLE_COST
 from vertiplan.geometry import euler_to_matrix
 from vertiplan.types import ElevationMap, Goal, Plan, RobotSpec, State
 
+if TYPE_CHECKING:
+    from vertiplan.sim import EpisodeResult, Simulator
+
 __all__ = [
     "RerunLogger",
     "new_recording",
@@ -57,6 +61,7 @@ __all__ = [
     "log_map",
     "log_robot",
     "log_pose",
+    "log_global_path",
     "log_goal",
     "log_rollouts",
     "log_plan",
@@ -358,15 +363,13 @@ def log_metrics(
 ) -> dict:
     """Log the plan's per-term costs, total cost, ESS and plan time (ms) as Scalars; and |roll|, |pitch|
     (deg) of ``pose``. Returns {entity path: value} of what was logged."""
-    info = plan.info or {}
+    info = plan.info
     vals: dict[str, float] = {f"{prefix}/cost/total": float(plan.cost)}
-    for term, v in (info.get("costs") or {}).get("plan", {}).items():
+    for term, v in info.costs.items():
         vals[f"{prefix}/cost/{term}"] = float(v)
-    if "ess" in info:
-        vals[f"{prefix}/ess"] = float(info["ess"])
-    secs = info.get("seconds") or {}
-    if "total" in secs:
-        vals[f"{prefix}/plan_ms"] = 1e3 * float(secs["total"])
+    if info.ess is not None:
+        vals[f"{prefix}/ess"] = float(info.ess)
+    vals[f"{prefix}/plan_ms"] = 1e3 * info.seconds.total
     if pose is not None:
         vals[f"{prefix}/roll_deg"] = math.degrees(abs(float(pose[3])))
         vals[f"{prefix}/pitch_deg"] = math.degrees(abs(float(pose[4])))
@@ -374,6 +377,20 @@ def log_metrics(
         if math.isfinite(v):
             rec.log(p, rr.Scalars([v]))
     return vals
+
+
+def log_global_path(
+    rec: rr.RecordingStream, waypoints: np.ndarray, m: ElevationMap | None, path: str = "world/global_path"
+) -> None:
+    """Log a global path's (N, 3) (x, y, yaw) waypoints as one strip, 3 cm above the map surface."""
+    xy = np.asarray(waypoints, dtype=np.float64)[:, :2]
+    z = np.zeros(len(xy))
+    if m is not None:
+        from vertiplan.terrain import height_at
+
+        z = np.nan_to_num(np.asarray(height_at(m, xy), dtype=np.float64), nan=0.0)
+    pts = np.concatenate([xy, z[:, None] + 0.03], 1).astype(np.float32)
+    rec.log(path, rr.LineStrips3D([pts], colors=[(180, 60, 255, 255)], radii=0.005, labels=["global path"]))
 
 
 def log_path(rec: rr.RecordingStream, poses: np.ndarray, path: str = "world/path") -> None:
@@ -401,7 +418,7 @@ class RerunLogger:
         self,
         path: str | Path | None = None,
         *,
-        map: ElevationMap | None = None,  # noqa: A002 - the library's name for it
+        map: ElevationMap | None = None,
         spawn: bool = False,
         top_n: int | None = 32,
         robot: RobotSpec | None = None,
@@ -452,33 +469,33 @@ class RerunLogger:
         if goal != self._goal:
             log_goal(self.rec, goal, self._ground(goal.x, goal.y) + 0.05)
             self._goal = goal
-        info = plan.info or {}
-        if "rollouts" in info and "rollout_costs" in info:
-            log_rollouts(self.rec, info["rollouts"], info["rollout_costs"], state.pose, self.top_n)
+        info = plan.info
+        if info.rollouts is not None and info.rollout_costs is not None:
+            log_rollouts(self.rec, info.rollouts, info.rollout_costs, state.pose, self.top_n)
+        if info.global_path is not None:
+            log_global_path(self.rec, info.global_path, self.map)
         log_plan(self.rec, plan, state.pose)
         log_metrics(self.rec, plan, state.pose)
-        if info.get("infeasible") or info.get("fallback"):
-            level = rr.TextLogLevel.WARN if info.get("infeasible") else rr.TextLogLevel.INFO
-            self.rec.log("log", rr.TextLog(str(info.get("reason", "fallback")), level=level))
+        if info.infeasible or info.fallback:
+            level = rr.TextLogLevel.WARN if info.infeasible else rr.TextLogLevel.INFO
+            self.rec.log("log", rr.TextLog(info.reason or str(info.fallback), level=level))
         self.steps += 1
 
-    def log_step(self, sim: Any, state: State, plan: Plan, goal: Goal) -> None:
+    def log_step(self, sim: Simulator, state: State, plan: Plan, goal: Goal) -> None:
         """``run_episode`` hook: called each control step before the plan's first action is applied."""
-        if not self._map_logged and getattr(sim, "map", None) is not None:
+        if not self._map_logged:
             self._log_map(sim.map)
-        self.log_plan_step(state, plan, goal, robot=self.robot or getattr(sim, "robot", None))
+        self.log_plan_step(state, plan, goal, robot=self.robot or sim.robot)
 
-    def log_result(self, result: Any) -> None:
+    def log_result(self, result: EpisodeResult) -> None:
         """``run_episode`` hook at the end: the final pose, the driven path and the outcome text."""
-        t = float(getattr(result, "time", 0.0))
-        self.set_time(t)
+        self.set_time(result.time)
         poses = np.asarray(result.poses)
         if len(poses):
             log_pose(self.rec, poses[-1])
             log_path(self.rec, poses)
-        text = result.summary() if hasattr(result, "summary") else str(result)
-        level = rr.TextLogLevel.INFO if getattr(result, "success", False) else rr.TextLogLevel.WARN
-        self.rec.log("log", rr.TextLog(f"episode end: {text}", level=level))
+        level = rr.TextLogLevel.INFO if result.success else rr.TextLogLevel.WARN
+        self.rec.log("log", rr.TextLog(f"episode end: {result.summary()}", level=level))
 
     def close(self) -> None:
         """Flush everything to the file/viewer (the .rrd is complete after this)."""

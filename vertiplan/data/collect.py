@@ -1,4 +1,4 @@
-"""Simulated driving-data collection (`vertiplan collect`).
+"""Simulated driving-data collection (the library behind `vertiplan collect`).
 
     vertiplan collect --out data/sim --minutes-rock 30 --minutes-flat 30 --workers 2 --seed 0
 
@@ -29,7 +29,6 @@ split therefore measures generalisation to unseen terrain. Statistics come from 
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import re
@@ -58,7 +57,7 @@ from vertiplan.data.policy import TeleopConfig, TeleopPolicy, sample_start_pose
 from vertiplan.machine import installed_version
 from vertiplan.types import DT, RobotSpec
 
-__all__ = ["CollectConfig", "collect", "collect_episode", "terrain_reference", "add_parser", "run"]
+__all__ = ["CollectConfig", "collect", "collect_episode", "terrain_reference"]
 
 KINDS = ("rock", "flat")
 DEFAULT_PARAMS = {"rock": {}, "flat": {"length": 6.0, "width": 4.0}}
@@ -526,91 +525,3 @@ def collect(
     for r in records:
         summary["failures"][r["failure"]] = summary["failures"].get(r["failure"], 0) + 1
     return summary
-
-
-# ---------------------------------------------------------------------------------------------- CLI
-def _json_dict(text: str) -> dict[str, Any]:
-    try:
-        d = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise argparse.ArgumentTypeError(f"not JSON: {exc}") from None
-    if not isinstance(d, dict):
-        raise argparse.ArgumentTypeError("must be a JSON object, e.g. '{\"resolution\": 0.02}'")
-    return d
-
-
-def add_parser(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "collect",
-        help="simulate teleoperation-like driving and write a training dataset",
-        description=(
-            "Simulate teleoperation-like driving on rock testbeds and flat ground (MuJoCo) and write "
-            "a vertiplan dataset (meta.json + episodes/ep_XXXXX.npz). Rerun the same command to "
-            "resume a killed run. With --import-vertiencoder, convert a VertiEncoder/TAL pickle instead."
-        ),
-    )
-    p.add_argument("--out", required=True, help="dataset folder (created; an unfinished one is resumed)")
-    p.add_argument("--minutes-rock", type=float, default=30.0, help="simulated minutes on rock testbeds")
-    p.add_argument("--minutes-flat", type=float, default=30.0, help="simulated minutes on flat ground")
-    p.add_argument("--workers", type=int, default=2, help="parallel simulator processes")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--test-fraction", type=float, default=0.1, help="fraction of terrains held out for test")
-    p.add_argument("--episode-seconds", type=float, default=30.0, help="maximum episode length, s")
-    p.add_argument("--episodes-per-terrain", type=int, default=2)
-    p.add_argument("--rock-params", type=_json_dict, default=None, help="JSON params for rock_testbed")
-    p.add_argument("--flat-params", type=_json_dict, default=None, help="JSON params for the flat generator")
-    p.add_argument("--friction-jitter", type=float, default=0.0, help="per-episode relative friction jitter")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--import-vertiencoder", metavar="PKL", default=None, help="convert this pickle instead")
-    p.add_argument("--trust", action="store_true", help="allow unpickling --import-vertiencoder (runs code!)")
-
-
-def run(args: argparse.Namespace) -> int:
-    try:
-        return _run(args)
-    except ValueError as exc:  # bad input: one clear line, not a traceback
-        print(f"vertiplan collect: error: {exc}", file=sys.stderr)
-        return 2
-
-
-def _run(args: argparse.Namespace) -> int:
-    if args.import_vertiencoder:
-        from vertiplan.data.importers import import_vertiencoder
-
-        summary = import_vertiencoder(
-            args.import_vertiencoder,
-            args.out,
-            trust=args.trust,
-            test_fraction=args.test_fraction,
-            seed=args.seed,
-        )
-        print(json.dumps(summary, indent=1))
-        return 0
-    summary = collect(
-        args.out,
-        minutes_rock=args.minutes_rock,
-        minutes_flat=args.minutes_flat,
-        workers=args.workers,
-        seed=args.seed,
-        test_fraction=args.test_fraction,
-        episode_seconds=args.episode_seconds,
-        episodes_per_terrain=args.episodes_per_terrain,
-        rock_params=args.rock_params,
-        flat_params=args.flat_params,
-        friction_jitter=args.friction_jitter,
-        progress=not args.no_progress,
-    )
-    print(
-        f"collected {summary['episodes']} episodes ({summary['train_episodes']} train / "
-        f"{summary['test_episodes']} test; {summary['minutes']['rock']:.1f} min rock, "
-        f"{summary['minutes']['flat']:.1f} min flat; {summary['reused']} reused) in "
-        f"{summary['wall_s']:.1f} s -> {summary['out']}"
-    )
-    print("endings: " + ", ".join(f"{k} {v}" for k, v in sorted(summary["failures"].items())))
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    ap = argparse.ArgumentParser(prog="vertiplan-collect")
-    add_parser(ap.add_subparsers(dest="command", required=True))
-    sys.exit(run(ap.parse_args()))

@@ -11,28 +11,30 @@ a slow planner changes the wall time of an episode, never its outcome.
 
 from __future__ import annotations
 
-import inspect
 import math
 import time as _time
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from vertiplan.planning import Planner
 from vertiplan.sim.simulator import Simulator
 from vertiplan.types import DT, Goal, Plan, State
 
 REASONS = ("goal", "rollover", "stuck", "off_map", "timeout")
 
 
+@runtime_checkable
 class EpisodeLogger(Protocol):
     """Receives every control step of an episode (e.g. a rerun recorder).
 
-    ``log_step`` is called before the planned action is applied. ``log_result`` (optional) is called
-    once at the end.
+    ``log_step`` is called before the planned action is applied, ``log_result`` once at the end.
     """
 
     def log_step(self, sim: Simulator, state: State, plan: Plan, goal: Goal) -> None: ...
+
+    def log_result(self, result: EpisodeResult) -> None: ...
 
 
 @dataclass
@@ -73,40 +75,25 @@ class EpisodeResult:
         )
 
 
-def _call_reset(planner: Any, seed: int) -> None:
-    reset = getattr(planner, "reset", None)
-    if reset is None:
-        return
-    try:
-        takes_seed = "seed" in inspect.signature(reset).parameters
-    except (TypeError, ValueError):
-        takes_seed = False
-    if takes_seed:
-        reset(seed=seed)
-    else:
-        reset()
-
-
 def run_episode(
     sim: Simulator,
-    planner: Any,
+    planner: Planner,
     goal: Goal,
     max_time: float = 60.0,
     seed: int = 0,
-    logger: EpisodeLogger | Any = None,
+    logger: EpisodeLogger | None = None,
     start: Any = None,
 ) -> EpisodeResult:
     """Drive ``sim`` with ``planner`` towards ``goal`` until the goal, a failure or ``max_time``.
 
     Args:
         sim: the simulator, already ``reset`` (or pass ``start``).
-        planner: anything with ``plan(state, goal) -> Plan``; ``reset()`` is called first if it has one
-            (with ``seed=seed`` when its ``reset`` accepts a seed).
+        planner: a :class:`vertiplan.Planner`; ``planner.reset(seed=seed)`` is called first.
         goal: reached when the robot's xy is within ``goal.tolerance``.
         max_time: simulated seconds before "timeout".
         seed: handed to the planner's reset (the loop itself has no randomness).
-        logger: None, an object with ``log_step(sim, state, plan, goal)`` (and optionally
-            ``log_result(result)``), or a callable taking (sim, state, plan, goal).
+        logger: None or an :class:`EpisodeLogger` (``log_step(sim, state, plan, goal)`` every step,
+            ``log_result(result)`` at the end), e.g. :class:`vertiplan.viz.RerunLogger`.
         start: optional (x, y, yaw): ``sim.reset(start)`` first.
     Returns:
         :class:`EpisodeResult`. A planner action outside [-1, 1] raises ValueError (never clipped).
@@ -115,20 +102,25 @@ def run_episode(
         raise ValueError(f"sim must be a vertiplan.sim.Simulator, got {type(sim).__name__}")
     if not isinstance(goal, Goal):
         raise ValueError(f"goal must be a vertiplan.Goal, got {type(goal).__name__}")
-    if not hasattr(planner, "plan"):
-        raise ValueError(f"planner must have plan(state, goal), got {type(planner).__name__}")
+    if not isinstance(planner, Planner):
+        raise ValueError(
+            "planner must be a vertiplan.Planner (name, plan(state, goal), set_map(m), reset(seed)), "
+            f"got {type(planner).__name__}"
+        )
     max_time = float(max_time)
     if not math.isfinite(max_time) or max_time <= 0:
         raise ValueError(f"max_time must be a positive number of seconds, got {max_time}")
-    if logger is not None and not (hasattr(logger, "log_step") or callable(logger)):
-        raise ValueError("logger must have log_step(sim, state, plan, goal) or be callable")
+    if logger is not None and not isinstance(logger, EpisodeLogger):
+        raise ValueError(
+            "logger must be an EpisodeLogger: log_step(sim, state, plan, goal), log_result(result)"
+        )
     if start is not None:
         sim.reset(start)
     if sim.state is None:
         raise ValueError("the simulator has not been reset: call sim.reset(pose) or pass start=")
     if sim.failure is not None:
         raise ValueError(f"the simulator's episode is already over ({sim.failure}); reset it first")
-    _call_reset(planner, seed)
+    planner.reset(seed=seed)
 
     t_wall = _time.perf_counter()
     state = sim.state
@@ -147,7 +139,7 @@ def run_episode(
         if not isinstance(plan, Plan) or len(plan.actions) < 1:
             raise ValueError(f"planner.plan must return a Plan with at least one action, got {plan!r}")
         if logger is not None:
-            (logger.log_step if hasattr(logger, "log_step") else logger)(sim, state, plan, goal)
+            logger.log_step(sim, state, plan, goal)
         a = np.asarray(plan.actions[0], dtype=np.float64)
         try:
             state = sim.step(a)
@@ -178,6 +170,6 @@ def run_episode(
         max_abs_pitch=float(np.abs(P[:, 4]).max()),
         wall_time=_time.perf_counter() - t_wall,
     )
-    if logger is not None and hasattr(logger, "log_result"):
+    if logger is not None:
         logger.log_result(result)
     return result

@@ -1,7 +1,7 @@
 """vertiplan: plan robot motion over rocks, ledges and boulders (demo, collect, train, replan, bench, map).
 
-Each subcommand lives in the module that owns the feature and registers itself here through
-``add_parser(subparsers)`` + ``run(args)``.
+Each subcommand is a module (``vertiplan.cli.<name>``) with ``add_parser(subparsers)`` and
+``run(args) -> int``, thin over the library function that does the work.
 """
 
 from __future__ import annotations
@@ -14,12 +14,12 @@ from vertiplan import __version__
 
 # subcommand -> module that provides add_parser(subparsers) and run(args) -> int
 COMMANDS = {
-    "map": "vertiplan.io",
+    "map": "vertiplan.cli.map",
     "train": "vertiplan.models.train",
-    "collect": "vertiplan.data.collect",
-    "demo": "vertiplan.demo",
-    "replan": "vertiplan.replan",
-    "bench": "vertiplan.bench",
+    "collect": "vertiplan.cli.collect",
+    "demo": "vertiplan.cli.demo",
+    "replan": "vertiplan.cli.replan",
+    "bench": "vertiplan.cli.bench",
 }
 
 
@@ -42,7 +42,3 @@ def main(argv: list[str] | None = None) -> int:
     if module is None:  # e.g. an option-only argv; argparse has already reported what is missing
         parser.error(f"unknown command {args.command!r}")
     return int(module.run(args) or 0)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,39 @@
+"""Options and checks shared by the planning commands (demo, replan)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def add_threads_option(p: argparse.ArgumentParser) -> None:
+    """``--threads N`` (torch CPU threads, default 1) of the planning commands (demo, replan)."""
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch CPU threads (default 1: fastest for these batch sizes)"
+    )
+
+
+def set_threads(threads: int) -> bool:
+    """``torch.set_num_threads(threads)`` for a planning command; False, after an error line on stderr,
+    when ``threads`` < 1 (the command then returns 2)."""
+    if threads < 1:
+        print(f"error: --threads must be >= 1, got {threads}", file=sys.stderr)
+        return False
+    import torch
+
+    torch.set_num_threads(threads)
+    return True
+
+
+def weights_dynamics(planner: str, stem: str | Path | None, device: str) -> Any:
+    """The Dynamics for ``--weights STEM`` of a learned pipeline (None when no ``--weights``);
+    ValueError naming the learned pipelines when ``planner`` has no learned model."""
+    if stem is None:
+        return None
+    from vertiplan.planners.pipelines import LEARNED_PIPELINES, learned_dynamics
+
+    if planner not in LEARNED_PIPELINES:
+        raise ValueError(f"--weights is for the learned pipelines ({', '.join(LEARNED_PIPELINES)})")
+    return learned_dynamics(planner, stem, device)

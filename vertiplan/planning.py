@@ -1,0 +1,184 @@
+"""What every planner offers (:class:`Planner`) and the settings of the MPPI planners (:class:`MPPISettings`).
+
+A planner holds its map (``set_map``), because maps and robot states arrive at different rates, and
+answers ``plan(state, goal) -> Plan`` with a :class:`vertiplan.types.PlanInfo` in ``Plan.info``. Local
+planners (MPPI, trackers, pure pursuit) and global + local pipelines all implement :class:`Planner`,
+so episode runners, replanning, the demo and the benchmarks call them without probing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+from vertiplan.types import ElevationMap, Goal, Plan, State
+
+NOISE_KINDS = ("gaussian", "smooth")
+"""Values of :attr:`MPPISettings.noise`."""
+
+
+@runtime_checkable
+class Planner(Protocol):
+    """A planner: ``name``; ``plan(state, goal) -> Plan``; ``set_map(m)``; ``reset(seed=None)``.
+
+    ``plan`` returns ``Plan.actions`` (H, 2) to apply from now (``actions[0]`` next), the predicted
+    ``poses`` (H, 6) and a :class:`~vertiplan.types.PlanInfo`. ``set_map`` replaces the map planned on.
+    ``reset`` starts a new episode: it forgets warm starts and re-seeds the planner's randomness
+    (with ``seed`` when given, else with the seed it was built with), so the same seed replays the
+    same plans.
+    """
+
+    name: str
+
+    def plan(self, state: State, goal: Goal) -> Plan: ...
+
+    def set_map(self, m: ElevationMap) -> None: ...
+
+    def reset(self, seed: int | None = None) -> None: ...
+
+
+def _int(name: str, value: Any, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or value != int(value):
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    if int(value) < low:
+        raise ValueError(f"{name} must be >= {low}, got {value!r}")
+    return int(value)
+
+
+def _real(name: str, value: Any, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+    return float(value)
+
+
+def _check_positive(name: str, value: Any) -> float:
+    v = _real(name, value, "a finite number > 0")
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return v
+
+
+def _check_flag(name: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+    return value
+
+
+def _check_sigma(value: Any) -> tuple[float, float]:
+    try:
+        vals = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"sigma must be 2 positive numbers (throttle, steering), got {value!r}") from None
+    if len(vals) != 2 or not all(math.isfinite(v) and v > 0 for v in vals):
+        raise ValueError(f"sigma must be 2 positive numbers (throttle, steering), got {value!r}")
+    return vals  # type: ignore[return-value]
+
+
+def _check_noise(value: Any) -> str:
+    if value not in NOISE_KINDS:
+        raise ValueError(f"noise must be one of {NOISE_KINDS}, got {value!r}")
+    return str(value)
+
+
+def _check_smoothing(value: Any) -> float:
+    v = _real("smoothing", value, "a number in [0, 1)")
+    if not 0.0 <= v < 1.0:
+        raise ValueError(f"smoothing must be in [0, 1), got {value!r}")
+    return v
+
+
+def _check_control_cost(value: Any) -> float:
+    v = _real("control_cost", value, "a finite number >= 0")
+    if not (math.isfinite(v) and v >= 0):
+        raise ValueError(f"control_cost (gamma) must be finite and >= 0, got {value!r}")
+    return v
+
+
+def _check_time_budget(value: Any) -> float | None:
+    if value is None:
+        return None
+    v = _real("time_budget", value, "a positive number of seconds or None")
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"time_budget must be a positive number of seconds or None, got {value!r}")
+    return v
+
+
+def _check_n_rollouts(value: Any) -> int | None:
+    return None if value is None else _int("n_rollouts (None = all)", value, 1)
+
+
+_CHECKS = {
+    "K": lambda v: _int("K (samples)", v, 2),
+    "H": lambda v: _int("H (horizon)", v, 1),
+    "temperature": lambda v: _check_positive("temperature (lambda)", v),
+    "sigma": _check_sigma,
+    "iterations": lambda v: _int("iterations", v, 1),
+    "noise": _check_noise,
+    "smoothing": _check_smoothing,
+    "control_cost": _check_control_cost,
+    "time_budget": _check_time_budget,
+    "include_nominal": lambda v: _check_flag("include_nominal", v),
+    "return_rollouts": lambda v: _check_flag("return_rollouts", v),
+    "n_rollouts": _check_n_rollouts,
+}
+
+
+@dataclass
+class MPPISettings:
+    """Settings of an MPPI solve, checked when built and on every assignment.
+
+    ``settings.K = 32.7`` or ``settings.sigma = [0.3]`` raises ValueError naming the field;
+    ``settings.sigma = [0.3, 0.3]`` stores ``(0.3, 0.3)``; integral floats (``K = 64.0``) are accepted.
+
+    Attributes:
+        K: samples per iteration (>= 2). H: horizon, control steps of 0.1 s (>= 1).
+        temperature: lambda > 0, in cost units; smaller = greedier (the effective sample size falls).
+        sigma: noise std per action dimension (throttle, steering), action units.
+        iterations: optimisation iterations per solve (>= 1).
+        noise: "gaussian" (white) or "smooth" (AR(1) low pass along the horizon, correlation
+            ``smoothing`` in [0, 1); the per-step std stays ``sigma``).
+        control_cost: gamma >= 0, scale of the importance-sampling (control) term.
+        time_budget: seconds per solve, or None; at least one iteration always runs.
+        include_nominal: sample 0 is the current plan without noise.
+        return_rollouts: put the last iteration's sampled rollouts into ``Plan.info``.
+        n_rollouts: how many of them, lowest cost first (None = all K).
+    """
+
+    K: int = 256
+    H: int = 20
+    temperature: float = 0.1
+    sigma: tuple[float, float] = (0.4, 0.5)
+    iterations: int = 1
+    noise: str = "smooth"
+    smoothing: float = 0.6
+    control_cost: float = 0.05
+    time_budget: float | None = None
+    include_nominal: bool = True
+    return_rollouts: bool = False
+    n_rollouts: int | None = 64
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        check = _CHECKS.get(name)
+        if check is None:
+            raise ValueError(f"unknown MPPI setting {name!r}; the settings are {', '.join(_CHECKS)}")
+        object.__setattr__(self, name, check(value))
+
+    def replace(self, **changes: Any) -> MPPISettings:
+        """A copy with ``changes`` applied (ValueError naming any unknown or bad setting)."""
+        unknown = sorted(set(changes) - set(_CHECKS))
+        if unknown:
+            raise ValueError(f"unknown MPPI setting(s) {unknown}; the settings are {', '.join(_CHECKS)}")
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The settings as a plain dictionary (JSON-friendly)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> MPPISettings:
+        """Settings from a mapping of field names (ValueError naming unknown or bad ones)."""
+        return cls().replace(**dict(d))
