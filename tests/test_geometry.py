@@ -16,6 +16,7 @@ from vertiplan.geometry import (
     euler_to_matrix,
     matrix_to_euler,
     pose_delta,
+    quat_to_euler,
     up_vector,
     wrap_angle,
 )
@@ -151,3 +152,24 @@ def test_wrap_angle_range_and_equivalence(dtype, a):
 def test_up_vector_is_matrix_z_column(dtype, rpy):
     t = torch.as_tensor(rpy, dtype=dtype)
     assert torch.allclose(up_vector(t), euler_to_matrix(t)[..., :, 2], atol=TOL[dtype])
+
+
+def test_quat_to_euler_matches_matrix_to_euler_in_both_orders():
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(50, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    R = np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+    want = matrix_to_euler(torch.as_tensor(R)).numpy()
+    np.testing.assert_allclose(quat_to_euler(q), want, atol=1e-9)
+    xyzw = 3.0 * np.concatenate([q[:, 1:], q[:, :1]], 1)  # ROS order, not unit
+    np.testing.assert_allclose(quat_to_euler(xyzw, scalar_first=False, normalize=True), want, atol=1e-9)
+    with pytest.raises(ValueError, match="non-zero"):
+        quat_to_euler(np.zeros((1, 4)), normalize=True)

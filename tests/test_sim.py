@@ -16,7 +16,8 @@ import vertiplan as vp
 from vertiplan.dynamics import Dynamics
 from vertiplan.geometry import matrix_to_euler
 from vertiplan.sim import OracleDynamics, Simulator
-from vertiplan.sim.mjcf import ackermann_controls, fill_unknown
+from vertiplan.sim.mjcf import ackermann_controls
+from vertiplan.terrain.grid import fill_unknown
 
 RES = 0.02
 
@@ -81,9 +82,9 @@ def test_unknown_cells_take_the_nearest_known_height():
     h[6:, :] = 0.3
     h[4, 3] = np.nan  # nearest known cells are at height 0 (x index 3 or 5? 3 and 5 both 0)
     h[8, 2] = np.nan  # inside the 0.3 block
-    f = fill_unknown(h)
+    f, known = fill_unknown(h)
     assert f[4, 3] == 0.0 and f[8, 2] == pytest.approx(0.3)
-    assert not np.isnan(f).any()
+    assert not np.isnan(f).any() and known.sum() == h.size - 2 and not known[4, 3]
     Simulator(vp.ElevationMap(h, RES))  # builds with NaN cells
 
 

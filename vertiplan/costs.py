@@ -27,12 +27,12 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import torch
 from torch import Tensor
 
 from vertiplan.geometry import up_vector
+from vertiplan.terrain.grid import MapGrid
 from vertiplan.types import DT, ElevationMap, Goal, RobotSpec, State
 
 INFEASIBLE_COST = 1.0e6
@@ -41,15 +41,6 @@ total reaches this are treated as infeasible by the planner. Finite, so weights 
 
 _MAX_RAW = 1.0e4
 """Every raw term is clamped to [0, _MAX_RAW]: sums of weighted raws stay far below INFEASIBLE_COST."""
-
-
-def _map_grid(m: Any, device: torch.device | str):
-    """ElevationMap -> terrain.MapGrid on ``device`` (MapGrid passed through)."""
-    from vertiplan import terrain
-
-    if isinstance(m, ElevationMap):
-        return terrain.MapGrid.from_map(m, device=device)
-    return m
 
 
 @dataclass
@@ -62,7 +53,7 @@ class CostContext:
     """
 
     goal: Goal
-    map: Any
+    map: MapGrid | ElevationMap
     state: State
     robot: RobotSpec = field(default_factory=RobotSpec.v4w)
     dt: float = DT
@@ -81,14 +72,13 @@ class CostContext:
             raise ValueError(f"CostContext.dt must be a positive number of seconds, got {self.dt!r}")
         self.device = torch.device(self.device)
         if isinstance(self.map, ElevationMap):
-            if self.bounds is None:
-                self.bounds = self.map.bounds
-            self.map = _map_grid(self.map, self.device)
+            self.map = MapGrid.from_map(self.map, device=self.device)
+        if not isinstance(self.map, MapGrid):
+            raise ValueError(
+                f"CostContext.map must be a vertiplan.ElevationMap or MapGrid, got {type(self.map).__name__}"
+            )
         if self.bounds is None:
-            b = getattr(self.map, "bounds", None)
-            if b is None:
-                raise ValueError("CostContext needs map bounds: pass an ElevationMap or bounds=")
-            self.bounds = tuple(float(v) for v in b)
+            self.bounds = tuple(float(v) for v in self.map.bounds)
         f32 = dict(dtype=torch.float32, device=self.device)
         self.pose0 = torch.as_tensor(self.state.pose, **f32)
         self.prev_action = torch.as_tensor(self.state.actions[-1], **f32)
@@ -400,8 +390,8 @@ class CostFunction:
         if len(set(names)) != len(names):
             raise ValueError(f"cost term names must be unique, got {names}")
         for t in self.terms:
-            if not callable(getattr(t, "evaluate", None)) or not hasattr(t, "weight"):
-                raise ValueError(f"{t!r} is not a CostTerm (needs weight, name, evaluate)")
+            if not isinstance(t, CostTerm):
+                raise ValueError(f"{t!r} is not a vertiplan.costs.CostTerm")
 
     @property
     def names(self) -> list[str]:

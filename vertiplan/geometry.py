@@ -1,8 +1,9 @@
-"""Batched pose math in torch (any leading batch shape, any device, float32 or float64).
+"""Batched pose math in torch (any leading batch shape, any device, float32 or float64), and the
+quaternion -> Euler conversion in numpy (:func:`quat_to_euler`).
 
 Pose: (..., 6) = (x, y, z, roll, pitch, yaw), R = Rz(yaw) Ry(pitch) Rx(roll).
 
-Pose delta (DESIGN.md "body-frame delta"): for consecutive poses p1 -> p2,
+Pose delta (body frame): for consecutive poses p1 -> p2,
     delta[:3] = R(p1)^T (xyz2 - xyz1)          translation in p1's body frame
     delta[3:] = wrap(rpy2 - rpy1)               Euler-angle increments
 so ``compose_delta(p1, pose_delta(p1, p2)) == p2`` exactly (up to angle wrapping). This is the
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -52,6 +54,30 @@ def matrix_to_euler(R: Tensor) -> Tensor:
         torch.atan2(-R[..., 0, 1], R[..., 1, 1]),
     )
     return torch.stack([roll, pitch, yaw], -1)
+
+
+def quat_to_euler(q: np.ndarray, scalar_first: bool = True, normalize: bool = False) -> np.ndarray:
+    """(..., 4) quaternions -> (..., 3) roll, pitch, yaw (rad), R = Rz(yaw) Ry(pitch) Rx(roll).
+
+    ``scalar_first``: (w, x, y, z) as MuJoCo stores them; False: (x, y, z, w) as ROS does.
+    ``normalize``: divide by the norm first (ValueError for a zero quaternion); otherwise ``q`` must
+    already be unit. Same convention as :func:`matrix_to_euler` (pitch in [-pi/2, pi/2]).
+    """
+    q = np.asarray(q, dtype=np.float64)
+    w, x, y, z = (
+        (q[..., 0], q[..., 1], q[..., 2], q[..., 3])
+        if scalar_first
+        else (q[..., 3], q[..., 0], q[..., 1], q[..., 2])
+    )
+    if normalize:
+        n = np.sqrt(w * w + x * x + y * y + z * z)
+        if (n < 1e-9).any():
+            raise ValueError("quaternions must be non-zero")
+        w, x, y, z = w / n, x / n, y / n, z / n
+    roll = np.arctan2(2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(-2.0 * (x * z - w * y), -1.0, 1.0))
+    yaw = np.arctan2(2.0 * (x * y + w * z), 1.0 - 2.0 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=-1)
 
 
 def compose_delta(pose: Tensor, delta: Tensor) -> Tensor:

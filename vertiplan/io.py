@@ -62,22 +62,7 @@ class MapFormatError(ValueError):
 # grid_map_msgs definitions (grid_map 1.6 / ROS 1 noetic and grid_map 2.x / ROS 2). ROS 1 keeps the
 # header inside GridMapInfo; ROS 2 moved it to the top of GridMap.
 
-GRIDMAP_INFO_MSG_ROS1 = """\
-# Header (time and frame)
-Header header
-
-# Resolution of the grid [m/cell].
-float64 resolution
-
-# Length in x-direction [m].
-float64 length_x
-
-# Length in y-direction [m].
-float64 length_y
-
-# Pose of the grid map center in the frame defined in `header` [m].
-geometry_msgs/Pose pose
-"""
+_HEADER_FIELD = "# Header (time and frame)\n{} header\n\n"
 
 GRIDMAP_INFO_MSG_ROS2 = """\
 # Resolution of the grid [m/cell].
@@ -92,6 +77,7 @@ float64 length_y
 # Pose of the grid map center in the frame defined in `header` [m].
 geometry_msgs/Pose pose
 """
+GRIDMAP_INFO_MSG_ROS1 = _HEADER_FIELD.format("Header") + GRIDMAP_INFO_MSG_ROS2
 
 GRIDMAP_MSG_ROS1 = """\
 # Grid map header
@@ -114,31 +100,7 @@ uint16 outer_start_index
 # Column start index (default 0).
 uint16 inner_start_index
 """
-
-GRIDMAP_MSG_ROS2 = """\
-# Header (time and frame)
-std_msgs/Header header
-
-# Grid map header
-GridMapInfo info
-
-# Grid map layer names.
-string[] layers
-
-# Grid map basic layer names (optional). The basic layers
-# determine which layers from `layers` need to be valid
-# in order for a cell of the grid map to be valid.
-string[] basic_layers
-
-# Grid map data.
-std_msgs/Float32MultiArray[] data
-
-# Row start index (default 0).
-uint16 outer_start_index
-
-# Column start index (default 0).
-uint16 inner_start_index
-"""
+GRIDMAP_MSG_ROS2 = _HEADER_FIELD.format("std_msgs/Header") + GRIDMAP_MSG_ROS1
 
 _TYPESTORES: dict[int, Any] = {}
 
@@ -437,10 +399,10 @@ def _cells_from_length(length: float, resolution: float, axis: str) -> int:
     return k
 
 
-def _gridmap_msg_to_map(msg: Any, layer: str, where: str) -> ElevationMap:
+def _gridmap_msg_to_map(msg: Any, layer: str, where: str, is_ros1: bool) -> ElevationMap:
     info = msg.info
-    header = getattr(msg, "header", None) or getattr(info, "header", None)
-    frame_id = getattr(header, "frame_id", "") or "map"
+    header = info.header if is_ros1 else msg.header  # ROS 1 keeps the header inside GridMapInfo
+    frame_id = header.frame_id or "map"
     res = float(info.resolution)
     if not math.isfinite(res) or res <= 0:
         raise MapFormatError(f"{where}: info.resolution must be positive and finite, got {res}")
@@ -673,7 +635,7 @@ def _load_bag(path: Path, topic: str | None, layer: str, index: int) -> Elevatio
             reader.close()
         except Exception:
             pass
-    return _gridmap_msg_to_map(msg, layer, f"{where} topic {topic!r}")
+    return _gridmap_msg_to_map(msg, layer, f"{where} topic {topic!r}", is_ros1)
 
 
 def _deserialize(reader: Any, fallback: Any, raw: bytes, msgtype: str, is_ros1: bool, where: str) -> Any:

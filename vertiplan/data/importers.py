@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F
 
 from vertiplan.data.format import PATCH_SHAPE, Episode
+from vertiplan.geometry import quat_to_euler
 from vertiplan.types import DT, RobotSpec
 
 __all__ = ["import_vertiencoder", "footprint_to_patch"]
@@ -58,18 +59,6 @@ def footprint_to_patch(footprint: np.ndarray, z: float, flip_across: bool = Fals
     t = torch.as_tensor(np.ascontiguousarray(rel), dtype=torch.float32)[None, None]
     out = F.interpolate(t, size=PATCH_SHAPE, mode="bilinear", align_corners=False, antialias=True)
     return out[0, 0].clamp(-1.0, 1.0).numpy()
-
-
-def _quat_xyzw_to_rpy(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    n = np.sqrt(w * w + x * x + y * y + z * z)
-    if (n < 1e-9).any():
-        raise ValueError("pose quaternions must be non-zero")
-    x, y, z, w = x / n, y / n, z / n, w / n
-    roll = np.arctan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(-2 * (x * z - w * y), -1.0, 1.0))
-    yaw = np.arctan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
-    return np.stack([roll, pitch, yaw], -1)
 
 
 def _bags(obj: Any) -> list[tuple[str, dict]]:
@@ -148,7 +137,9 @@ def import_vertiencoder(
         if not np.isfinite(cmd).all() or np.abs(cmd).max() > 1.0 + 1e-6:
             raise ValueError(f"bag {bag!r}: cmd_vel must be finite (throttle, steering) in [-1, 1]")
         if pose.shape[1] == 7:
-            pose = np.concatenate([pose[:, :3], _quat_xyzw_to_rpy(pose[:, 3:])], 1)
+            pose = np.concatenate(
+                [pose[:, :3], quat_to_euler(pose[:, 3:], scalar_first=False, normalize=True)], 1
+            )
         if not np.isfinite(pose).all():
             raise ValueError(f"bag {bag!r}: pose contains non-finite values")
         patches = np.empty((n, *PATCH_SHAPE), dtype=np.float32)

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vertiplan.terrain.grid import fill_unknown
 from vertiplan.types import ElevationMap, RobotSpec
 
 CHASSIS_SHAPES = ("ellipsoid", "capsules")
@@ -73,25 +74,10 @@ class HfieldLayout:
     filled: np.ndarray  # (nx, ny) heights with NaN filled
 
 
-def fill_unknown(heights: np.ndarray) -> np.ndarray:
-    """Fill NaN cells with the height of the nearest known cell (Euclidean in cell units).
-
-    The rule is the same for any map: unknown terrain is assumed to continue the nearest measured
-    terrain (no invented cliffs or holes). Known cells are returned unchanged.
-    """
-    h = np.asarray(heights, dtype=np.float64)
-    nan = np.isnan(h)
-    if not nan.any():
-        return h.copy()
-    from scipy.ndimage import distance_transform_edt
-
-    _, idx = distance_transform_edt(nan, return_distances=True, return_indices=True)
-    return h[idx[0], idx[1]]
-
-
 def hfield_layout(m: ElevationMap) -> HfieldLayout:
     """Convert an ElevationMap to MuJoCo hfield parameters (see :class:`HfieldLayout`)."""
-    filled = fill_unknown(m.heights)
+    # float64 from here on: the hfield scaling below is computed in double precision
+    filled = fill_unknown(m.heights)[0].astype(np.float64)
     nx, ny = filled.shape
     zmin = float(filled.min())
     zrange = max(float(filled.max()) - zmin, 1e-3)

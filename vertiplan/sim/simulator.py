@@ -31,6 +31,7 @@ from collections import deque
 import mujoco
 import numpy as np
 
+from vertiplan.geometry import quat_to_euler
 from vertiplan.sim.mjcf import ACTUATORS, ackermann_controls, build_mjcf, nominal_geometry
 from vertiplan.types import DT, HISTORY, ElevationMap, RobotSpec, State
 
@@ -54,24 +55,6 @@ ROLLOUT_CHUNK_STEPS = 200_000
 """Physics steps (summed over sequences) per ``mujoco.rollout`` call in :meth:`Simulator.rollout`."""
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 """What ``get_physics_state`` saves: everything the integrator needs, incl. ctrl and warm-start."""
-
-
-def quat_to_euler(q: np.ndarray) -> np.ndarray:
-    """(..., 4) unit quaternions (w, x, y, z) -> (..., 3) roll, pitch, yaw with R = Rz Ry Rx.
-
-    Same convention as :func:`vertiplan.geometry.matrix_to_euler` (pitch in [-pi/2, pi/2]).
-    """
-    q = np.asarray(q, dtype=np.float64)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    r20 = 2.0 * (x * z - w * y)
-    r21 = 2.0 * (y * z + w * x)
-    r22 = 1.0 - 2.0 * (x * x + y * y)
-    r10 = 2.0 * (x * y + w * z)
-    r00 = 1.0 - 2.0 * (y * y + z * z)
-    pitch = np.arcsin(np.clip(-r20, -1.0, 1.0))
-    roll = np.arctan2(r21, r22)
-    yaw = np.arctan2(r10, r00)
-    return np.stack([roll, pitch, yaw], axis=-1)
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -131,7 +114,7 @@ class Simulator:
 
     Args:
         map: the terrain. NaN cells are filled with the nearest known height
-            (:func:`vertiplan.sim.mjcf.fill_unknown`).
+            (:func:`vertiplan.terrain.grid.fill_unknown`).
         robot: geometry, mass, actuation and friction.
         seed: drives the only randomness, the optional per-reset friction jitter; with
             ``friction_jitter=0`` (default) the simulator is fully deterministic.
