@@ -13,17 +13,19 @@ from pathlib import Path
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path, fsync: bool = True) -> Iterator[Path]:
+def atomic_path(path: str | Path, fsync: bool = True, keep_suffix: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on a clean exit it replaces ``path`` in one step.
 
     The temporary file lives in the same folder (``os.replace`` is atomic only within a file
     system) and is removed if the block raises. Errors name ``path``, not the temporary file.
+    ``keep_suffix``: the temporary name ends in ``path``'s suffix too (for writers that pick the
+    format by extension, e.g. rosbags).
 
         with atomic_path("model.safetensors") as tmp:
             save_file(tensors, str(tmp))
     """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}" + (path.suffix if keep_suffix else ""))
     try:
         yield tmp
         if fsync:

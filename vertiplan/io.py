@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from vertiplan.files import atomic_path
 from vertiplan.types import ElevationMap
 
 __all__ = [
@@ -215,13 +216,11 @@ def save_map(
             + ", ".join(BAG_SUFFIXES)
         )
     p.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix=".vp_save_", dir=p.parent) as tmp:
-        tmp_file = Path(tmp) / ("map" + suffix)
+    with atomic_path(p, keep_suffix=True) as tmp:
         if suffix == ".npz":
-            _save_npz(m, tmp_file)
+            _save_npz(m, tmp)
         else:
-            _save_bag(m, tmp_file, topic=topic, start_index=start_index, timestamp_ns=timestamp_ns)
-        os.replace(tmp_file, p)
+            _save_bag(m, tmp, topic=topic, start_index=start_index, timestamp_ns=timestamp_ns)
     return p
 
 

@@ -62,7 +62,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
 import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -71,6 +70,7 @@ from typing import Any
 
 import numpy as np
 
+from vertiplan.files import atomic_write_bytes, atomic_write_text
 from vertiplan.machine import library_versions
 from vertiplan.types import DT, HISTORY, ElevationMap
 
@@ -173,16 +173,6 @@ def episode_name(index: int) -> str:
     return f"ep_{int(index):05d}"
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file + fsync + os.replace (never half-written)."""
-    tmp = path.with_name(f"{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def write_npz(path: str | Path, arrays: Mapping[str, np.ndarray]) -> None:
     """Write ``arrays`` as a deflated .npz readable by ``np.load``, atomically and deterministically
     (fixed member timestamps and order, so the same arrays always give the same bytes)."""
@@ -195,7 +185,7 @@ def write_npz(path: str | Path, arrays: Mapping[str, np.ndarray]) -> None:
             member = io.BytesIO()
             np.lib.format.write_array(member, np.asanyarray(arr), allow_pickle=False)
             zf.writestr(info, member.getvalue())
-    _atomic_write_bytes(Path(path), buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def save_episode(path: str | Path, ep: Episode) -> None:
@@ -332,7 +322,7 @@ def _jsonable(x: Any) -> Any:
 def write_meta(root: str | Path, meta: Mapping[str, Any]) -> None:
     """Write ``root/meta.json`` atomically (sorted keys, deterministic bytes)."""
     text = json.dumps(_jsonable(dict(meta)), sort_keys=True, indent=1) + "\n"
-    _atomic_write_bytes(Path(root) / "meta.json", text.encode("utf-8"))
+    atomic_write_text(Path(root) / "meta.json", text)
 
 
 def read_meta(root: str | Path, require_complete: bool = True) -> dict[str, Any]:
