@@ -8,11 +8,12 @@ import math
 import numpy as np
 import pytest
 import torch
-from vertiplan.models.kinematic import KinematicDynamics, rest_height_of
+from vertiplan.models.kinematic import KinematicDynamics
 
 import vertiplan as vp
 from vertiplan.dynamics import Dynamics
 from vertiplan.sim import Simulator
+from vertiplan.terrain import rest_height_of
 
 ROBOT = vp.RobotSpec.v4w()
 

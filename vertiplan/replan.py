@@ -55,12 +55,11 @@ class ReplanResult:
 
 def start_state(m: ElevationMap, x: float, y: float, yaw: float, robot: RobotSpec | None = None) -> State:
     """A State at rest at (x, y, yaw) on map ``m``, with z, roll, pitch from the terrain surface
-    (:func:`vertiplan.models.kinematic.terrain_attitude`, rest height of the chassis frame
-    :func:`~vertiplan.models.kinematic.rest_height_of`). Raises ValueError off the map or on unknown cells."""
+    (:func:`vertiplan.terrain.terrain_attitude`, rest height of the chassis frame
+    :func:`~vertiplan.terrain.rest_height_of`). Raises ValueError off the map or on unknown cells."""
     import torch
 
-    from vertiplan.models.kinematic import rest_height_of, terrain_attitude
-    from vertiplan.terrain import MapGrid, inside, known_at
+    from vertiplan.terrain import MapGrid, inside, known_at, rest_height_of, terrain_attitude
 
     robot = robot or RobotSpec.v4w()
     vals = [float(v) for v in (x, y, yaw)]

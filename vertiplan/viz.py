@@ -47,6 +47,7 @@ import torch
 
 from vertiplan.costs import INFEASIBLE_COST
 from vertiplan.geometry import euler_to_matrix
+from vertiplan.terrain import rest_height_of
 from vertiplan.types import ElevationMap, Goal, Plan, RobotSpec, State
 
 if TYPE_CHECKING:
@@ -275,10 +276,8 @@ def log_robot(rec: rr.RecordingStream, robot: RobotSpec | None = None, path: str
         static=True,
     )
     # wheels: axles along body y, touching the ground when the chassis frame is at its rest height
-    # ground_clearance + chassis_height / 2 (the simulator's; models.kinematic.rest_height_of, not imported:
-    # core vertiplan does not depend on vertiplan.models)
     hx, hy = 0.5 * robot.wheelbase, 0.5 * robot.track
-    zc = robot.wheel_radius - (robot.ground_clearance + 0.5 * robot.chassis_height)
+    zc = robot.wheel_radius - rest_height_of(robot)
     s = math.sqrt(0.5)
     rec.log(
         f"{path}/wheels",

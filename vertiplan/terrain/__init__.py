@@ -1,4 +1,7 @@
-# Generators (maps engineer), map queries and patches (patches engineer); explicit re-exports.
+"""Terrain: generators, map queries (height, normal, slope, inside, known), patches, chassis attitude."""
+
+from vertiplan.terrain.attitude import rest_height_of as rest_height_of
+from vertiplan.terrain.attitude import terrain_attitude as terrain_attitude
 from vertiplan.terrain.generators import GENERATORS as GENERATORS
 from vertiplan.terrain.generators import add_sensor_artifacts as add_sensor_artifacts
 from vertiplan.terrain.generators import generate as generate
