@@ -33,6 +33,8 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import torch  # noqa: E402
+
+from benchmarks._common import write_results  # noqa: E402
 from vertiplan.models.evaluate import (  # noqa: E402
     ConstantVelocity,
     EpisodeData,
@@ -50,8 +52,6 @@ from vertiplan.models.stages import (  # noqa: E402
     train_stage,
 )
 from vertiplan.models.train import count_parameters, data_fingerprint  # noqa: E402
-
-from benchmarks._common import write_results  # noqa: E402
 
 # The paper's Table I and ablations (REFERENCE.md section 1), shown beside our numbers.
 PAPER_TABLE1 = [
@@ -212,9 +212,8 @@ def run(
     n_starts: int = 150,
     only: list[str] | None = None,
 ) -> dict[str, Any]:
-    from vertiplan.models.kinematic import KinematicDynamics
-
     from vertiplan.data import WindowDataset
+    from vertiplan.models.kinematic import KinematicDynamics
     from vertiplan.types import RobotSpec
 
     if threads:

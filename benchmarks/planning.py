@@ -27,11 +27,10 @@ import torch
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from vertiplan.planners.pipelines import MPPI_DEFAULTS, make_planner  # noqa: E402
-
 import vertiplan as vp  # noqa: E402
 from benchmarks._common import time_call, write_results  # noqa: E402
 from vertiplan.costs import CostContext, CostFunction, default_costs  # noqa: E402
+from vertiplan.planners.pipelines import MPPI_DEFAULTS, make_planner  # noqa: E402
 
 MODELS = ["verticoder", "tal", "wmvct", "e2e", "kinematic"]
 START = (0.3, 0.65, 0.0)

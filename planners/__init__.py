@@ -8,6 +8,5 @@ from vertiplan.planners.pipelines import check_planner_name as check_planner_nam
 from vertiplan.planners.pipelines import list_planners as list_planners
 from vertiplan.planners.pipelines import make_planner as make_planner
 from vertiplan.planners.pure_pursuit import PurePursuit as PurePursuit
-
 from vertiplan.planning import MPPISettings as MPPISettings
 from vertiplan.planning import Planner as Planner

@@ -18,11 +18,10 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from vertiplan.planners.mppi import MPPIPlanner
-from vertiplan.planners.pure_pursuit import PURE_PURSUIT_SETTINGS, PurePursuit
-
 from vertiplan.costs import CostFunction, default_costs
 from vertiplan.dynamics import Dynamics
+from vertiplan.planners.mppi import MPPIPlanner
+from vertiplan.planners.pure_pursuit import PURE_PURSUIT_SETTINGS, PurePursuit
 from vertiplan.planning import MPPISettings, Planner
 from vertiplan.types import ElevationMap, RobotSpec
 
@@ -60,6 +59,16 @@ def check_planner_name(name: str) -> None:
     """Raise ValueError unless ``name`` is a pipeline of :func:`list_planners` (the message lists them)."""
     if name not in _DESCRIPTIONS:
         raise ValueError(f"unknown planner {name!r}; choose one of {', '.join(_DESCRIPTIONS)}")
+
+
+def mppi_budget(name: str, K: int | None = None, H: int | None = None) -> dict[str, int]:
+    """``{"K": K, "H": H}`` (the ones given) for the pipeline ``name``; ValueError when ``name`` is not
+    an MPPI pipeline and K or H is given (the demo's and replan's ``--K`` / ``--H``)."""
+    check_planner_name(name)
+    given = {k: int(v) for k, v in (("K", K), ("H", H)) if v is not None}
+    if given and name not in MPPI_PIPELINES:
+        raise ValueError(f"{name} is not an MPPI pipeline: it takes no K / H")
+    return given
 
 
 def learned_dynamics(pipeline: str, stem: str | Path | None = None, device: str = "cpu") -> Dynamics:

@@ -8,6 +8,9 @@ import math
 import numpy as np
 import pytest
 import torch
+
+import vertiplan as vp
+from vertiplan.dynamics import Dynamics
 from vertiplan.models.baselines_common import build_baseline, load_baseline
 from vertiplan.models.checkpoint import save_checkpoint
 from vertiplan.models.e2e import E2E, E2EConfig
@@ -15,9 +18,6 @@ from vertiplan.models.kinematic import KinematicDynamics
 from vertiplan.models.resnet import ResNet
 from vertiplan.models.tal import TAL, TALWindows, tal_inputs
 from vertiplan.models.wmvct import WMVCT
-
-import vertiplan as vp
-from vertiplan.dynamics import Dynamics
 from vertiplan.terrain import extract_patches
 
 STATS = {"delta_scale": [0.1, 0.02, 0.03, 0.05, 0.05, 0.12], "goal_scale": [1.5, 1.0]}

@@ -78,10 +78,9 @@ def test_quick_benchmark_runs_end_to_end(heldout, tmp_path):
 
 
 def _heldout_episodes(root: Path):
+    from vertiplan.data import WindowDataset
     from vertiplan.models.evaluate import EpisodeData
     from vertiplan.models.stages import episode_maps
-
-    from vertiplan.data import WindowDataset
 
     episodes = []
     for split in ("train", "test"):  # every episode of this collect is held out for the shipped models
@@ -108,7 +107,6 @@ def test_shipped_fkd_beats_constant_velocity_on_heldout_terrain(heldout):
 
 def test_shipped_models_follow_the_simulator_on_a_flat_straight_drive():
     from vertiplan.models import load_default
-
     from vertiplan.sim import Simulator
     from vertiplan.terrain import generate
 
@@ -130,11 +128,10 @@ def test_shipped_models_follow_the_simulator_on_a_flat_straight_drive():
 
 
 def test_shipped_heads_load_and_answer_in_range(heldout):
+    from vertiplan.data import WindowDataset
     from vertiplan.models.evaluate import predict
     from vertiplan.models.stages import load_default_head
     from vertiplan.models.train import collate
-
-    from vertiplan.data import WindowDataset
 
     ds = WindowDataset(heldout, "test")
     batch = collate([ds[i] for i in range(0, len(ds), max(len(ds) // 16, 1))][:16])

@@ -7,8 +7,10 @@ import json
 import numpy as np
 import pytest
 import torch
-import vertiplan.models as vm
 from safetensors.torch import load_file, save_file
+
+import vertiplan as vp
+import vertiplan.models as vm
 from vertiplan.models.checkpoint import (
     FORMAT_VERSION,
     CheckpointError,
@@ -21,8 +23,6 @@ from vertiplan.models.heads import FKD, build_from_config
 from vertiplan.models.swae import SWAEConfig
 from vertiplan.models.verticoder import VertiCoder, VertiCoderConfig
 from vertiplan.models.verticoder_dynamics import VerticoderDynamics
-
-import vertiplan as vp
 
 torch.set_num_threads(1)
 STATS = {"delta_scale": [0.05, 0.01, 0.01, 0.02, 0.02, 0.05]}

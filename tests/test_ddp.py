@@ -33,6 +33,7 @@ def _worker(rank: int, world: int, port: int, tmp: str) -> None:
     torch.set_num_threads(1)
     import torch.distributed as dist
     from _train_toy import SyntheticWindows, ToyModel
+
     from vertiplan.models.train import TrainConfig, fit
 
     torch.manual_seed(rank)  # different initialisations: DDP must broadcast rank 0's weights

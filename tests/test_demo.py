@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import rerun.chunk as rrc
 import torch
-import vertiplan.models
 
+import vertiplan.models
 from vertiplan.bench import available, describe
 from vertiplan.cli import main
 from vertiplan.demo import demo_endpoints, run_demo

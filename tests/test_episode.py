@@ -7,9 +7,9 @@ import time
 
 import numpy as np
 import pytest
-from vertiplan.planners.pure_pursuit import PurePursuit, arc_poses
 
 import vertiplan as vp
+from vertiplan.planners.pure_pursuit import PurePursuit, arc_poses
 from vertiplan.sim import EpisodeResult, Simulator, run_episode
 
 RES = 0.02

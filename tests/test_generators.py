@@ -247,7 +247,6 @@ def _careful_path(m: vp.ElevationMap, start, goal, max_h: float = 0.06, cell: fl
 def _drive(m: vp.ElevationMap, path: np.ndarray | None, max_steps: int = 200):
     """The library's pure pursuit along ``path`` (or straight at the goal when None) in MuJoCo."""
     from vertiplan.planners.pure_pursuit import PurePursuit
-
     from vertiplan.sim import Simulator
 
     sim = Simulator(m, seed=0)

@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 import torch
-from vertiplan.models.kinematic import KinematicDynamics
 
 import vertiplan as vp
 from vertiplan.dynamics import Dynamics
+from vertiplan.models.kinematic import KinematicDynamics
 from vertiplan.sim import Simulator
 from vertiplan.terrain import rest_height_of
 

@@ -7,11 +7,11 @@ import time
 import numpy as np
 import pytest
 import torch
-from vertiplan.planners import MPPI, MPPIPlanner
-from vertiplan.planners.mppi import Evaluation
 
 import vertiplan as vp
 from vertiplan.costs import INFEASIBLE_COST, CostTerm, RolloverCost
+from vertiplan.planners import MPPI, MPPIPlanner
+from vertiplan.planners.mppi import Evaluation
 from vertiplan.terrain.generators import flat
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+
+import vertiplan as vp
 from vertiplan.models.kinematic import KinematicDynamics
 from vertiplan.planners import list_planners, make_planner
 from vertiplan.planners.pipelines import MPPI_DEFAULTS, PipelineUnavailable
-
-import vertiplan as vp
 from vertiplan.sim.episode import run_episode
 from vertiplan.terrain.generators import flat
 

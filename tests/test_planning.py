@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from vertiplan.planners import MPPIPlanner, PurePursuit, make_planner
 
 import vertiplan as vp
+from vertiplan.planners import MPPIPlanner, PurePursuit, make_planner
 from vertiplan.terrain.generators import flat
 
 

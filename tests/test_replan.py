@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import rerun.chunk as rrc
 import torch
-from vertiplan.models.kinematic import KinematicDynamics
 
 import vertiplan as vp
 from vertiplan.cli import main
+from vertiplan.models.kinematic import KinematicDynamics
 from vertiplan.replan import advance, replan, start_state
 
 torch.set_num_threads(1)

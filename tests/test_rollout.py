@@ -5,6 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+
+import vertiplan as vp
+from vertiplan.dynamics import Dynamics
 from vertiplan.models.heads import FKD
 from vertiplan.models.swae import SWAEConfig
 from vertiplan.models.verticoder import VertiCoder, VertiCoderConfig
@@ -15,9 +18,6 @@ from vertiplan.models.verticoder_dynamics import (
     flops_per_step,
     mkldnn_fused_ops_available,
 )
-
-import vertiplan as vp
-from vertiplan.dynamics import Dynamics
 
 torch.set_num_threads(1)
 STATS = {"delta_scale": [0.08, 0.02, 0.02, 0.05, 0.05, 0.08]}

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 from _train_toy import SyntheticWindows, ToyModel
+
 from vertiplan.models.train import (
     TrainConfig,
     _optimizer_from_flat,
@@ -231,6 +232,7 @@ def test_bad_input_is_rejected(tmp_path):
 def _tiny_vc_stack(tmp_path):
     """A tiny trained-for-a-few-steps SWAE -> VertiCoder on synthetic windows (+ the window cache)."""
     from _train_toy import SyntheticFullWindows
+
     from vertiplan.models.stages import build_window_cache, stage_args, train_stage
 
     data = SyntheticFullWindows(64)
@@ -262,6 +264,7 @@ def _tiny_vc_stack(tmp_path):
 
 def test_window_cache_dedupes_and_reconstructs_windows():
     from _train_toy import SyntheticFullWindows
+
     from vertiplan.models.stages import CachedWindows, build_window_cache
 
     data = SyntheticFullWindows(40)
@@ -340,6 +343,7 @@ def test_frozen_head_leaves_backbone_and_finetune_changes_it(tmp_path):
 
 def test_last_patch_view_gives_e2e_and_wmvct_their_full_window_loss():
     from _train_toy import SyntheticFullWindows
+
     from vertiplan.models.e2e import E2E
     from vertiplan.models.stages import CachedWindows, build_window_cache
     from vertiplan.models.wmvct import WMVCT
@@ -359,6 +363,7 @@ def test_last_patch_view_gives_e2e_and_wmvct_their_full_window_loss():
 
 def test_stage_errors_are_clear(tmp_path):
     from _train_toy import SyntheticFullWindows
+
     from vertiplan.models.stages import stage_args, train_stage
 
     data = SyntheticFullWindows(40)

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import pytest
 import torch
+
+from vertiplan.geometry import compose_delta
 from vertiplan.models.heads import BC, FKD, IKD, PR, build_model
 from vertiplan.models.swae import SWAE, SWAEConfig
 from vertiplan.models.verticoder import VertiCoder, VertiCoderConfig, token_order
-
-from vertiplan.geometry import compose_delta
 
 torch.set_num_threads(1)
 

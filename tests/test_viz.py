@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import rerun.chunk as rrc
 import torch
-from vertiplan.planners import make_planner
 
 import vertiplan as vp
+from vertiplan.planners import make_planner
 from vertiplan.replan import advance, start_state
 from vertiplan.viz import (
     RerunLogger,

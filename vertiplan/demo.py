@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from vertiplan.planners.pipelines import MPPI_PIPELINES, make_planner
 from vertiplan.types import DT, Goal
 
 DEFAULT_PLANNER = "verticoder-mppi"
@@ -73,6 +74,14 @@ class _Progress:
         self.bar.close()
 
 
+def demo_budget(planner: str, K: int | None = None, H: int | None = None) -> dict[str, int]:
+    """The demo's MPPI budget {"K", "H"} for ``planner`` (:data:`DEMO_BUDGET`, else
+    :data:`LEARNED_BUDGET`), with ``K`` / ``H`` when given (ValueError for a non-MPPI pipeline)."""
+    from vertiplan.planners.pipelines import mppi_budget
+
+    return {**DEMO_BUDGET.get(planner, LEARNED_BUDGET), **mppi_budget(planner, K, H)}
+
+
 def run_demo(
     planner: str = DEFAULT_PLANNER,
     seed: int = 0,
@@ -104,37 +113,27 @@ def run_demo(
     Raises:
         ValueError (PipelineUnavailable for missing weights) on bad settings.
     """
-    from vertiplan.planners.pipelines import MPPI_PIPELINES, check_planner_name, make_planner
     from vertiplan.sim import Simulator, run_episode
     from vertiplan.terrain import GENERATORS, generate
     from vertiplan.viz import RerunLogger
 
-    check_planner_name(planner)
     if terrain not in GENERATORS:
         raise ValueError(f"unknown terrain {terrain!r}; choose one of {', '.join(GENERATORS)}")
     if not (math.isfinite(max_time) and max_time > 0):
         raise ValueError(f"max_time must be a positive number of seconds, got {max_time}")
     if out is not None and Path(out).suffix != ".rrd":
         raise ValueError(f"--out must be an .rrd file, got {str(out)!r}")
+    budget = demo_budget(planner, K, H)
     m = generate(terrain, seed=seed)
     start, goal = demo_endpoints(m)
     sim = Simulator(m, seed=seed)
     sim.reset(start)
-    budget = dict(DEMO_BUDGET.get(planner, LEARNED_BUDGET))
-    if K is not None:
-        budget["K"] = int(K)
-    if H is not None:
-        budget["H"] = int(H)
-    kw: dict[str, Any] = {}
+    kw: dict[str, Any] = dict(device=device, dynamics=dynamics)
     if planner in MPPI_PIPELINES:
-        kw = dict(budget, return_rollouts=True, n_rollouts=budget["K"] if all_rollouts else (top_n or 32))
-    elif K is not None or H is not None:
-        raise ValueError(f"{planner} is not an MPPI pipeline: it takes no K / H")
+        kw.update(budget, return_rollouts=True, n_rollouts=budget["K"] if all_rollouts else (top_n or 32))
     if planner == "oracle-mppi":
         kw["sim"] = sim
-    if dynamics is not None:
-        kw["dynamics"] = dynamics
-    pl = make_planner(planner, map=m, seed=seed, device=device, **kw)
+    pl = make_planner(planner, map=m, seed=seed, **kw)
     viz = None
     if out is not None or spawn:
         viz = RerunLogger(

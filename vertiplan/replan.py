@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from vertiplan.dynamics import Dynamics
+from vertiplan.planners.pipelines import MPPI_PIPELINES, make_planner, mppi_budget
 from vertiplan.planning import Planner
 from vertiplan.types import DT, ElevationMap, Goal, Plan, RobotSpec, State
 
@@ -119,21 +120,41 @@ def replan(
     """Plan open loop on ``m`` from ``start`` (x, y, yaw) towards ``goal`` for up to ``steps`` steps.
 
     Args:
-        planner: a pipeline name (not ``oracle-mppi``: there is no simulator) or a :class:`vertiplan.Planner`.
+        planner: a pipeline name (not ``oracle-mppi``: there is no simulator) or a
+            :class:`vertiplan.Planner` (given ``m`` with ``set_map``).
         out: .rrd file to write (None: none).
         K, H: MPPI overrides for a named ``*-mppi`` pipeline.
         on_step: optional callable(step, state, plan) after each plan (e.g. printing).
         dynamics: replaces a named pipeline's dynamics (e.g.
             :func:`vertiplan.planners.pipelines.learned_dynamics`).
     """
+    _check_inputs(m, goal, steps, out)
+    state = start_state(m, *start)
+    pl = _build_planner(planner, m, seed, out is not None, K, H, top_n, device, dynamics)
+    pl.reset(seed=seed)
+    viz = None
+    if out is not None:
+        from vertiplan.viz import RerunLogger
+
+        viz = RerunLogger(out, map=m, top_n=top_n, recording_id=f"vertiplan-replan-{pl.name}-seed{seed}")
+    try:
+        res = _open_loop(pl, state, goal, int(steps), viz, on_step)
+    finally:
+        if viz is not None:
+            viz.close()
+    res.info = {"planner": pl.name, "rrd": None if out is None else str(out)}
+    return res
+
+
+def _check_inputs(m: ElevationMap, goal: Goal, steps: int, out: str | Path | None) -> None:
+    from vertiplan.terrain import inside
+
     if not isinstance(m, ElevationMap):
         raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(m).__name__}")
     if not isinstance(goal, Goal):
         raise ValueError(f"goal must be a vertiplan.Goal, got {type(goal).__name__}")
     if int(steps) < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
-    from vertiplan.terrain import inside
-
     if not bool(inside(m, goal.xy)):
         b = m.bounds
         raise ValueError(
@@ -142,46 +163,37 @@ def replan(
         )
     if out is not None and Path(out).suffix != ".rrd":
         raise ValueError(f"out must be an .rrd file, got {str(out)!r}")
-    state = start_state(m, *start)
-    pl = _build_planner(planner, m, seed, out is not None, K, H, top_n, device, dynamics)
-    name = pl.name
-    pl.reset(seed=seed)
-    viz = None
-    if out is not None:
-        from vertiplan.viz import RerunLogger
 
-        viz = RerunLogger(out, map=m, top_n=top_n, recording_id=f"vertiplan-replan-{name}-seed{seed}")
+
+def _open_loop(pl: Planner, state: State, goal: Goal, steps: int, viz: Any, on_step: Any) -> ReplanResult:
+    """Up to ``steps`` plan + :func:`advance` steps from ``state``, logged to ``viz`` (a RerunLogger)."""
     poses, actions, costs, totals, secs = [state.pose.copy()], [], [], [], []
     infeasible = 0
     reason = "goal" if goal.reached(state.pose) else "steps"
-    try:
-        for k in range(int(steps)):
-            if reason == "goal":
-                break
-            t0 = time.perf_counter()
-            plan = pl.plan(state, goal)
-            secs.append(time.perf_counter() - t0)
-            if viz is not None:
-                viz.log_plan_step(state, plan, goal)
-            if on_step is not None:
-                on_step(k, state, plan)
-            infeasible += plan.info.infeasible
-            costs.append(dict(plan.info.costs))
-            totals.append(plan.cost)
-            actions.append(np.asarray(plan.actions[0], dtype=np.float64))
-            state = advance(state, plan)
-            poses.append(state.pose.copy())
-            if goal.reached(state.pose):
-                reason = "goal"
+    for k in range(steps):
+        if reason == "goal":
+            break
+        t0 = time.perf_counter()
+        plan = pl.plan(state, goal)
+        secs.append(time.perf_counter() - t0)
         if viz is not None:
-            viz.set_time(state.time)
-            from vertiplan.viz import log_path, log_pose
+            viz.log_plan_step(state, plan, goal)
+        if on_step is not None:
+            on_step(k, state, plan)
+        infeasible += plan.info.infeasible
+        costs.append(dict(plan.info.costs))
+        totals.append(plan.cost)
+        actions.append(np.asarray(plan.actions[0], dtype=np.float64))
+        state = advance(state, plan)
+        poses.append(state.pose.copy())
+        if goal.reached(state.pose):
+            reason = "goal"
+    if viz is not None:
+        from vertiplan.viz import log_path, log_pose
 
-            log_pose(viz.rec, state.pose)
-            log_path(viz.rec, np.asarray(poses))
-    finally:
-        if viz is not None:
-            viz.close()
+        viz.set_time(state.time)
+        log_pose(viz.rec, state.pose)
+        log_path(viz.rec, np.asarray(poses))
     return ReplanResult(
         poses=np.asarray(poses),
         actions=np.asarray(actions, dtype=np.float64).reshape(-1, 2),
@@ -191,7 +203,6 @@ def replan(
         reason=reason,
         goal=goal,
         infeasible_steps=infeasible,
-        info={"planner": name, "rrd": None if out is None else str(out)},
     )
 
 
@@ -207,20 +218,14 @@ def _build_planner(
     dynamics: Dynamics | None,
 ) -> Planner:
     """The planner ``replan`` drives: a pipeline built by name on ``m``, or the given one given ``m``."""
-    from vertiplan.planners.pipelines import MPPI_PIPELINES, check_planner_name, make_planner
-
     if not isinstance(planner, str):
         if not isinstance(planner, Planner):
             raise ValueError(f"planner must be a pipeline name or a vertiplan.Planner, got {planner!r}")
         planner.set_map(m)
         return planner
-    check_planner_name(planner)
+    kw: dict[str, Any] = mppi_budget(planner, K, H)
     if planner == "oracle-mppi":
         raise ValueError("oracle-mppi needs the simulator; replan plans on a recorded map without one")
-    kw: dict[str, Any] = {}
     if planner in MPPI_PIPELINES:
-        kw = dict(return_rollouts=rollouts, n_rollouts=top_n or 32)
-        kw.update({k: int(v) for k, v in (("K", K), ("H", H)) if v is not None})
-    elif K is not None or H is not None:
-        raise ValueError(f"{planner} is not an MPPI pipeline: it takes no K / H")
+        kw.update(return_rollouts=rollouts, n_rollouts=top_n or 32)
     return make_planner(planner, map=m, seed=seed, device=device, dynamics=dynamics, **kw)

@@ -75,6 +75,56 @@ class EpisodeResult:
         )
 
 
+def _check_inputs(sim: Simulator, planner: Planner, goal: Goal, max_time: float, logger: Any) -> float:
+    """ValueError naming the first bad argument of :func:`run_episode`; returns ``max_time`` as a float."""
+    if not isinstance(sim, Simulator):
+        raise ValueError(f"sim must be a vertiplan.sim.Simulator, got {type(sim).__name__}")
+    if not isinstance(goal, Goal):
+        raise ValueError(f"goal must be a vertiplan.Goal, got {type(goal).__name__}")
+    if not isinstance(planner, Planner):
+        raise ValueError(
+            "planner must be a vertiplan.Planner (name, plan(state, goal), set_map(m), reset(seed)), "
+            f"got {type(planner).__name__}"
+        )
+    max_time = float(max_time)
+    if not math.isfinite(max_time) or max_time <= 0:
+        raise ValueError(f"max_time must be a positive number of seconds, got {max_time}")
+    if logger is not None and not isinstance(logger, EpisodeLogger):
+        raise ValueError(
+            "logger must be an EpisodeLogger: log_step(sim, state, plan, goal), log_result(result)"
+        )
+    return max_time
+
+
+def _result(
+    reason: str,
+    goal: Goal,
+    poses: list[np.ndarray],
+    actions: list[np.ndarray],
+    plan_s: list[float],
+    wall: float,
+) -> EpisodeResult:
+    """The :class:`EpisodeResult` of a finished episode (the start pose first in ``poses``)."""
+    P = np.asarray(poses)
+    A = np.asarray(actions, dtype=np.float64).reshape(-1, 2)
+    return EpisodeResult(
+        success=reason == "goal",
+        reason=reason,
+        time=len(A) * DT,
+        poses=P,
+        actions=A,
+        mean_abs_roll=float(np.abs(P[:, 3]).mean()),
+        mean_abs_pitch=float(np.abs(P[:, 4]).mean()),
+        plan_seconds=np.asarray(plan_s),
+        goal=goal,
+        final_distance=float(np.hypot(*(P[-1, :2] - goal.xy))),
+        path_length=float(np.hypot(*np.diff(P[:, :2], axis=0).T).sum()) if len(P) > 1 else 0.0,
+        max_abs_roll=float(np.abs(P[:, 3]).max()),
+        max_abs_pitch=float(np.abs(P[:, 4]).max()),
+        wall_time=wall,
+    )
+
+
 def run_episode(
     sim: Simulator,
     planner: Planner,
@@ -98,22 +148,7 @@ def run_episode(
     Returns:
         :class:`EpisodeResult`. A planner action outside [-1, 1] raises ValueError (never clipped).
     """
-    if not isinstance(sim, Simulator):
-        raise ValueError(f"sim must be a vertiplan.sim.Simulator, got {type(sim).__name__}")
-    if not isinstance(goal, Goal):
-        raise ValueError(f"goal must be a vertiplan.Goal, got {type(goal).__name__}")
-    if not isinstance(planner, Planner):
-        raise ValueError(
-            "planner must be a vertiplan.Planner (name, plan(state, goal), set_map(m), reset(seed)), "
-            f"got {type(planner).__name__}"
-        )
-    max_time = float(max_time)
-    if not math.isfinite(max_time) or max_time <= 0:
-        raise ValueError(f"max_time must be a positive number of seconds, got {max_time}")
-    if logger is not None and not isinstance(logger, EpisodeLogger):
-        raise ValueError(
-            "logger must be an EpisodeLogger: log_step(sim, state, plan, goal), log_result(result)"
-        )
+    max_time = _check_inputs(sim, planner, goal, max_time, logger)
     if start is not None:
         sim.reset(start)
     if sim.state is None:
@@ -151,25 +186,7 @@ def run_episode(
             reason = sim.failure
         elif goal.reached(state.pose):
             reason = "goal"
-
-    P = np.asarray(poses)
-    A = np.asarray(actions, dtype=np.float64).reshape(-1, 2)
-    result = EpisodeResult(
-        success=reason == "goal",
-        reason=reason,
-        time=len(A) * DT,
-        poses=P,
-        actions=A,
-        mean_abs_roll=float(np.abs(P[:, 3]).mean()),
-        mean_abs_pitch=float(np.abs(P[:, 4]).mean()),
-        plan_seconds=np.asarray(plan_s),
-        goal=goal,
-        final_distance=float(np.hypot(*(P[-1, :2] - goal.xy))),
-        path_length=float(np.hypot(*np.diff(P[:, :2], axis=0).T).sum()) if len(P) > 1 else 0.0,
-        max_abs_roll=float(np.abs(P[:, 3]).max()),
-        max_abs_pitch=float(np.abs(P[:, 4]).max()),
-        wall_time=_time.perf_counter() - t_wall,
-    )
+    result = _result(reason, goal, poses, actions, plan_s, _time.perf_counter() - t_wall)
     if logger is not None:
         logger.log_result(result)
     return result
