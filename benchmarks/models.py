@@ -43,6 +43,7 @@ from vertiplan.models.evaluate import (  # noqa: E402
     start_points,
     task_mse,
 )
+from vertiplan.models.heads import HeadModel  # noqa: E402
 from vertiplan.models.stages import (  # noqa: E402
     CachedWindows,
     build_window_cache,
@@ -53,7 +54,7 @@ from vertiplan.models.stages import (  # noqa: E402
 )
 from vertiplan.models.train import count_parameters, data_fingerprint  # noqa: E402
 
-# The paper's Table I and ablations (REFERENCE.md section 1), shown beside our numbers.
+# The paper's Table I and ablations (VertiCoder, Nazeri et al.), shown beside our numbers.
 PAPER_TABLE1 = [
     {
         "model": "E2E ResNet-18",
@@ -213,8 +214,6 @@ def run(
     only: list[str] | None = None,
 ) -> dict[str, Any]:
     from vertiplan.data import WindowDataset
-    from vertiplan.models.kinematic import KinematicDynamics
-    from vertiplan.types import RobotSpec
 
     if threads:
         torch.set_num_threads(threads)
@@ -222,65 +221,120 @@ def run(
     runs = quick_runs() if quick else FULL_RUNS
     if quick:
         n_eval, n_starts = 256, 4
+    if only and sorted(set(only) - set(runs)):
+        raise ValueError(f"unknown runs {sorted(set(only) - set(runs))}; known: {sorted(runs)}")
     try:
         train_ds = WindowDataset(data, "train", cache="disk")
         test_ds = WindowDataset(data, "test", cache="disk")
     except OSError:
         train_ds, test_ds = WindowDataset(data, "train"), WindowDataset(data, "test")
-    stats = train_ds.stats
     dhash = data_fingerprint(data)
-    robot = train_ds.meta.get("robot")
     t0 = time.perf_counter()
     train_cache = build_window_cache(train_ds, progress=not quick)
     test_cache = build_window_cache(test_ds, progress=not quick)
     t_cache = time.perf_counter() - t0
-    maps = episode_maps(train_ds)
+    models, train_seconds = _train_runs(runs, only, train_ds, train_cache, runs_dir, seed, dhash)
+    if only:  # training lanes only; a later run without --only evaluates everything
+        return {"trained": sorted(models), "train_seconds": train_seconds}
 
+    # evaluation data: windows with precomputed latents for VertiCoder models (same numbers, faster)
+    sub_train = train_cache.subset(_pick(len(train_cache), n_eval, seed))
+    sub_test = test_cache.subset(_pick(len(test_cache), n_eval, seed + 1))
+    scores = _Scores(models, sub_train, sub_test, train_ds.stats["delta_scale"])
+    t0 = time.perf_counter()
+    table = _table1(models, scores, quick)
+    ablations = _ablations(scores)
+    t_eval = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    multistep, n_starts_used, n_episodes = _multistep(
+        models, test_ds, train_ds.meta.get("robot"), n_starts, seed
+    )
+    t_multi = time.perf_counter() - t0
+
+    meta = {
+        "data": str(data),
+        "data_hash": dhash,
+        "train_windows": len(train_cache),
+        "test_windows": len(test_cache),
+        "eval_windows": {"train": len(sub_train), "test": len(sub_test)},
+        "quick": quick,
+        "seed": seed,
+        "runs_dir": str(runs_dir),
+        "runs": {k: [s, _resolve(o, runs_dir)] for k, (s, o) in runs.items()},
+        "train_seconds": train_seconds,
+        "cache_seconds": round(t_cache, 1),
+        "eval_seconds": round(t_eval, 1),
+        "multistep_seconds": round(t_multi, 1),
+        "total_seconds": round(time.perf_counter() - t_all, 1),
+        "torch_threads": torch.get_num_threads(),
+    }
+    paths = _write(table, ablations, multistep, meta, out_dir, n_starts_used, n_episodes)
+    return {"table1": table, "ablations": ablations, "multistep": multistep, "meta": meta, "paths": paths}
+
+
+def _train_runs(
+    runs: dict[str, Any],
+    only: list[str] | None,
+    train_ds: Any,
+    train_cache: Any,
+    runs_dir: Path,
+    seed: int,
+    dhash: str,
+) -> tuple[dict[str, torch.nn.Module], dict[str, float]]:
+    """Train (or reuse) every run; returns name -> module (eval mode) and name -> training seconds."""
+    maps = episode_maps(train_ds)
     models: dict[str, torch.nn.Module] = {}
     train_seconds: dict[str, float] = {}
-    if only:
-        unknown = sorted(set(only) - set(runs))
-        if unknown:
-            raise ValueError(f"unknown runs {unknown}; known: {sorted(runs)}")
     for name, (stage, opt) in runs.items():
         if only and name not in only:
             continue
         o = _resolve(opt, runs_dir)
         args = stage_args(stage, seed=seed, no_progress=True, device="cpu", **o)
         res = train_stage(
-            stage, args, train_cache, runs_dir / name, stats=stats, maps=maps, data_hash=dhash, robot=robot
+            stage,
+            args,
+            train_cache,
+            runs_dir / name,
+            stats=train_ds.stats,
+            maps=maps,
+            data_hash=dhash,
+            robot=train_ds.meta.get("robot"),
         )
         models[name] = res.module.eval()
         # the run's own training time (summed epochs from its log), also when reused from an earlier run
         train_seconds[name] = round(sum(h.get("seconds", 0.0) for h in res.history), 1)
         print(f"[bench] {name}: {res.steps} steps, {res.seconds:.1f} s", file=sys.stderr, flush=True)
-    if only:  # training lanes only; a later run without --only evaluates everything
-        return {"trained": sorted(models), "train_seconds": train_seconds}
+    return models, train_seconds
 
-    # evaluation data: windows with precomputed latents for VertiCoder models (same numbers, faster)
-    ds_scale = stats["delta_scale"]
-    sub_train = train_cache.subset(_pick(len(train_cache), n_eval, seed))
-    sub_test = test_cache.subset(_pick(len(test_cache), n_eval, seed + 1))
-    latent_sets: dict[str, tuple[CachedWindows, CachedWindows]] = {}
 
-    def eval_sets(model: torch.nn.Module) -> tuple[Any, Any]:
-        if hasattr(model, "backbone"):
+class _Scores:
+    """``scores(name, task) -> (train MSE, test MSE)`` of a trained run on the evaluation windows."""
+
+    def __init__(
+        self, models: dict[str, torch.nn.Module], sub_train: Any, sub_test: Any, ds_scale: Any
+    ) -> None:
+        self.models, self.sub, self.ds_scale = models, (sub_train, sub_test), ds_scale
+        self.latent_sets: dict[str, tuple[CachedWindows, CachedWindows]] = {}
+
+    def eval_sets(self, model: torch.nn.Module) -> tuple[Any, Any]:
+        if isinstance(model, HeadModel):
             swae = model.backbone.swae
             key = _weights_key(swae)  # every head copies the same frozen SWAE: encode once
-            if key not in latent_sets:
-                latent_sets[key] = tuple(
+            if key not in self.latent_sets:
+                self.latent_sets[key] = tuple(
                     CachedWindows(c, latents=encode_patches(swae, c.patches, progress=False), next_patch=True)
-                    for c in (sub_train, sub_test)
+                    for c in self.sub
                 )
-            return latent_sets[key]
-        return tuple(CachedWindows(c, with_patches=True) for c in (sub_train, sub_test))
+            return self.latent_sets[key]
+        return tuple(CachedWindows(c, with_patches=True) for c in self.sub)
 
-    def scores(name: str, task: str) -> tuple[float, float]:
-        m = models[name]
-        tr, te = eval_sets(m)
-        return task_mse(m, tr, task, ds_scale), task_mse(m, te, task, ds_scale)
+    def __call__(self, name: str, task: str) -> tuple[float, float]:
+        m = self.models[name]
+        tr, te = self.eval_sets(m)
+        return task_mse(m, tr, task, self.ds_scale), task_mse(m, te, task, self.ds_scale)
 
-    t0 = time.perf_counter()
+
+def _table1(models: dict[str, torch.nn.Module], scores: _Scores, quick: bool) -> list[dict[str, Any]]:
     table = []
     for label, prefix in (
         ("E2E-18 (slim, width 16)" if not quick else "E2E-18 (tiny)", "e2e_{}"),
@@ -294,8 +348,10 @@ def run(
             row[f"{task}_train"], row[f"{task}_test"] = scores(prefix.format(task), task)
         row["pr_test_psnr"] = psnr(scores(prefix.format("pr"), "pr")[1])
         table.append(row)
-    table += [{"source": "paper (real robot)", **r} for r in PAPER_TABLE1]
+    return table + [{"source": "paper (real robot)", **r} for r in PAPER_TABLE1]
 
+
+def _ablations(scores: _Scores) -> list[dict[str, Any]]:
     ablations = []
     for label, v in (
         ("mask 75%", "mask75_seq"),
@@ -303,24 +359,29 @@ def run(
         ("sequential", "mask75_seq"),
         ("interleaved", "interleaved"),
     ):
-        fkd_run, pr_run = f"fkd_abl_{v}", f"pr_abl_{v}"
-        ftr, fte = scores(fkd_run, "fkd")
+        ftr, fte = scores(f"fkd_abl_{v}", "fkd")
         p = PAPER_ABLATIONS[label]
         ablations.append(
             {
                 "variant": label,
                 "fkd_train": ftr,
                 "fkd_test": fte,
-                "pr_test_psnr": psnr(scores(pr_run, "pr")[1]),
+                "pr_test_psnr": psnr(scores(f"pr_abl_{v}", "pr")[1]),
                 "paper_fkd_train": p[0],
                 "paper_fkd_test": p[1],
                 "paper_pr_test_psnr": p[2],
             }
         )
-    t_eval = time.perf_counter() - t0
+    return ablations
 
-    # multi-step accuracy on held-out episodes
-    t0 = time.perf_counter()
+
+def _multistep(
+    models: dict[str, torch.nn.Module], test_ds: Any, robot: Any, n_starts: int, seed: int
+) -> tuple[list[dict[str, Any]], int, int]:
+    """Multi-step accuracy on held-out episodes: rows, number of start states, number of episodes."""
+    from vertiplan.models.kinematic import KinematicDynamics
+    from vertiplan.types import RobotSpec
+
     test_maps = episode_maps(test_ds)
     episodes = [
         EpisodeData(ep.poses, ep.actions, m, n, ep.kind)
@@ -328,8 +389,8 @@ def run(
     ]
     horizons = (1, 5, 10, 20)
     starts = start_points(episodes, max(horizons), n_starts, seed=seed)
-    rock = [i for i, ep in enumerate(episodes) if ep.kind == "rock"]
-    rock_starts = [s for s in starts if s[0] in set(rock)]
+    rock = {i for i, ep in enumerate(episodes) if ep.kind == "rock"}
+    rock_starts = [s for s in starts if s[0] in rock]
     forward = {
         "VertiCoder FKD (frozen)": models["fkd_frozen"].dynamics(),
         "VertiCoder FKD (fine-tuned)": models["fkd_finetune"].dynamics(),
@@ -358,25 +419,18 @@ def run(
             )
         row["rollout_s"] = round(time.perf_counter() - t1, 2)
         multistep.append(row)
-    t_multi = time.perf_counter() - t0
+    return multistep, len(starts), len(episodes)
 
-    meta = {
-        "data": str(data),
-        "data_hash": dhash,
-        "train_windows": len(train_cache),
-        "test_windows": len(test_cache),
-        "eval_windows": {"train": len(sub_train), "test": len(sub_test)},
-        "quick": quick,
-        "seed": seed,
-        "runs_dir": str(runs_dir),
-        "runs": {k: [s, _resolve(o, runs_dir)] for k, (s, o) in runs.items()},
-        "train_seconds": train_seconds,
-        "cache_seconds": round(t_cache, 1),
-        "eval_seconds": round(t_eval, 1),
-        "multistep_seconds": round(t_multi, 1),
-        "total_seconds": round(time.perf_counter() - t_all, 1),
-        "torch_threads": torch.get_num_threads(),
-    }
+
+def _write(
+    table: list,
+    ablations: list,
+    multistep: list,
+    meta: dict,
+    out_dir: Path | None,
+    n_starts: int,
+    n_episodes: int,
+) -> dict[str, Any]:
     notes = _notes(meta)
     paths = {}
     paths["table1"] = write_results(
@@ -403,12 +457,12 @@ def run(
         "Multi-step FKD error on held-out episodes (recorded actions)",
         _plot_multistep,
         meta=meta,
-        notes=notes + f"\n\n{len(starts)} start states on {len(episodes)} held-out "
+        notes=notes + f"\n\n{n_starts} start states on {n_episodes} held-out "
         "episodes; pos = 3-D position error (m), rot = angle of the relative rotation (deg), "
         "mean over starts.",
         out_dir=out_dir,
     )
-    return {"table1": table, "ablations": ablations, "multistep": multistep, "meta": meta, "paths": paths}
+    return paths
 
 
 def _weights_key(module: torch.nn.Module) -> str:

@@ -579,55 +579,8 @@ def _load_bag(path: Path, topic: str | None, layer: str, index: int) -> Elevatio
     except Exception as err:  # ReaderError, sqlite / mcap / struct errors on truncated or corrupt files
         raise MapFormatError(f"cannot open bag {where!r}: {type(err).__name__}: {err}") from None
     try:
-        topics = {}
-        for c in reader.connections:
-            topics.setdefault(c.topic, c.msgtype)
-        gridmap_topics = sorted(t for t, ty in topics.items() if is_gridmap_type(ty))
-        if topic is None:
-            if len(gridmap_topics) != 1:
-                what = "no grid_map_msgs/GridMap topic" if not gridmap_topics else "several GridMap topics"
-                raise MapFormatError(
-                    f"{where}: {what}; pass topic= one of {gridmap_topics or '[]'} "
-                    f"(all topics: {sorted(topics)})"
-                )
-            topic = gridmap_topics[0]
-        elif topic not in topics:
-            raise MapFormatError(
-                f"{where}: no topic {topic!r}; GridMap topics: {gridmap_topics}, all topics: {sorted(topics)}"
-            )
-        elif not is_gridmap_type(topics[topic]):
-            raise MapFormatError(
-                f"{where}: topic {topic!r} carries {topics[topic]}, not grid_map_msgs/GridMap; "
-                f"GridMap topics: {gridmap_topics}"
-            )
-        conns = [c for c in reader.connections if c.topic == topic]
-        chosen = None
-        count = 0
-        # keep only what `index` needs: the i-th message, or the last |index| messages
-        tail: collections.deque = (
-            collections.deque(maxlen=max(1, -index)) if index < 0 else collections.deque()
-        )
-        try:
-            for conn, _t, raw in reader.messages(connections=conns):
-                if index >= 0:
-                    if count == index:
-                        chosen = (conn, raw)
-                        count += 1
-                        break
-                else:
-                    tail.append((conn, raw))
-                count += 1
-        except Exception as err:
-            raise MapFormatError(
-                f"{where}: bag is truncated or corrupt while reading {topic!r} ({type(err).__name__}: {err})"
-            ) from None
-        if index < 0:
-            if count < -index:
-                raise MapFormatError(f"{where}: index {index} but topic {topic!r} has {count} message(s)")
-            chosen = tail[0]
-        elif chosen is None:
-            raise MapFormatError(f"{where}: index {index} but topic {topic!r} has {count} message(s)")
-        conn, raw = chosen
+        topic = _gridmap_topic(reader, topic, where)
+        conn, raw = _nth_message(reader, topic, index, where)
         msg = _deserialize(reader, fallback, raw, conn.msgtype, is_ros1, where)
     finally:
         try:
@@ -635,6 +588,61 @@ def _load_bag(path: Path, topic: str | None, layer: str, index: int) -> Elevatio
         except Exception:
             pass
     return _gridmap_msg_to_map(msg, layer, f"{where} topic {topic!r}", is_ros1)
+
+
+def _gridmap_topic(reader: Any, topic: str | None, where: str) -> str:
+    """The GridMap topic to read: ``topic`` (checked), or the bag's only GridMap topic when None."""
+    topics: dict[str, str] = {}
+    for c in reader.connections:
+        topics.setdefault(c.topic, c.msgtype)
+    gridmap_topics = sorted(t for t, ty in topics.items() if is_gridmap_type(ty))
+    if topic is None:
+        if len(gridmap_topics) != 1:
+            what = "no grid_map_msgs/GridMap topic" if not gridmap_topics else "several GridMap topics"
+            raise MapFormatError(
+                f"{where}: {what}; pass topic= one of {gridmap_topics or '[]'} (all topics: {sorted(topics)})"
+            )
+        return gridmap_topics[0]
+    if topic not in topics:
+        raise MapFormatError(
+            f"{where}: no topic {topic!r}; GridMap topics: {gridmap_topics}, all topics: {sorted(topics)}"
+        )
+    if not is_gridmap_type(topics[topic]):
+        raise MapFormatError(
+            f"{where}: topic {topic!r} carries {topics[topic]}, not grid_map_msgs/GridMap; "
+            f"GridMap topics: {gridmap_topics}"
+        )
+    return topic
+
+
+def _nth_message(reader: Any, topic: str, index: int, where: str) -> tuple[Any, bytes]:
+    """(connection, raw bytes) of message ``index`` of ``topic`` (negative: from the end)."""
+    conns = [c for c in reader.connections if c.topic == topic]
+    chosen = None
+    count = 0
+    # keep only what `index` needs: the i-th message, or the last |index| messages
+    tail: collections.deque = collections.deque(maxlen=max(1, -index)) if index < 0 else collections.deque()
+    try:
+        for conn, _t, raw in reader.messages(connections=conns):
+            if index >= 0:
+                if count == index:
+                    chosen = (conn, raw)
+                    count += 1
+                    break
+            else:
+                tail.append((conn, raw))
+            count += 1
+    except Exception as err:
+        raise MapFormatError(
+            f"{where}: bag is truncated or corrupt while reading {topic!r} ({type(err).__name__}: {err})"
+        ) from None
+    if index < 0:
+        if count < -index:
+            raise MapFormatError(f"{where}: index {index} but topic {topic!r} has {count} message(s)")
+        chosen = tail[0]
+    elif chosen is None:
+        raise MapFormatError(f"{where}: index {index} but topic {topic!r} has {count} message(s)")
+    return chosen
 
 
 def _deserialize(reader: Any, fallback: Any, raw: bytes, msgtype: str, is_ros1: bool, where: str) -> Any:

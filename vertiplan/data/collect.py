@@ -392,26 +392,7 @@ def collect(
     write_meta(out, meta)
 
     plan = _Plan(cfg)
-    for f in sorted(ep_dir.iterdir()):
-        if ".tmp" in f.name:  # left by a killed writer; the episode will be simulated again
-            f.unlink()
-            continue
-        mt = _EP_RE.match(f.name)
-        if not mt:
-            continue
-        i = int(mt.group(1))
-        kind, k = KINDS[i % 2], i // 2
-        try:
-            ep = load_episode(f)
-        except EpisodeError as exc:
-            warnings.warn(f"re-collecting {f.name}: {exc}", stacklevel=2)
-            f.unlink()
-            continue
-        if ep.kind != kind or ep.info.get("stream_index") != k or ep.info.get("seed") != cfg.seed:
-            warnings.warn(f"re-collecting {f.name}: it does not match these settings", stacklevel=2)
-            f.unlink()
-            continue
-        plan.done[kind][k] = (ep.steps, ep.failure)
+    _scan_existing(ep_dir, cfg, plan)
     reused = sum(len(d) for d in plan.done.values())
 
     total_min = cfg.minutes_rock + cfg.minutes_flat
@@ -425,50 +406,107 @@ def collect(
         bar.refresh()
 
     refresh()
-    simulated_now = 0
-    cfg_dict = asdict(cfg)
     try:
         if workers == 1:
-            while (job := plan.next_job()) is not None:
-                kind, k, steps, failure, _ = _job(str(out), cfg_dict, *job)
-                plan.done[kind][k] = (steps, failure)
-                simulated_now += steps
-                refresh()
+            simulated_now = _run_serial(out, cfg, plan, refresh)
         else:
-            import multiprocessing
-
-            method = start_method or (
-                "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-            )
-            ctx = get_context(method)
-            with ProcessPoolExecutor(
-                max_workers=int(workers), mp_context=ctx, initializer=_init_worker
-            ) as ex:
-                futures: dict[Future, tuple[str, int]] = {}
-                try:
-                    while True:
-                        while len(futures) < workers and (job := plan.next_job()) is not None:
-                            futures[ex.submit(_job, str(out), cfg_dict, *job)] = job
-                            plan.running[job[0]].add(job[1])
-                        if not futures:
-                            break
-                        finished, _ = wait(futures, return_when=FIRST_COMPLETED)
-                        for fut in finished:
-                            kind, k = futures.pop(fut)
-                            plan.running[kind].discard(k)
-                            _, _, steps, failure, _ = fut.result()
-                            plan.done[kind][k] = (steps, failure)
-                            simulated_now += steps
-                        refresh()
-                except BaseException:
-                    for fut in futures:
-                        fut.cancel()
-                    raise
+            simulated_now = _run_pool(out, cfg, plan, int(workers), start_method, refresh)
     finally:
         bar.close()
+    records = _cut_to_budget(ep_dir, cfg, plan)
+    records.sort(key=lambda r: r["name"])
+    splits = {s: [r["name"] for r in records if r["split"] == s] for s in ("train", "test")}
 
-    # Cut each stream at its budget; episodes simulated past the cut-off are removed so that the
-    # dataset does not depend on how many workers ran ahead.
+    from vertiplan.data.dataset import compute_stats
+
+    train_eps = (load_episode(ep_dir / f"{n}.npz") for n in splits["train"])
+    stats = compute_stats(train_eps) if splits["train"] else {}
+    meta["episodes"] = records
+    meta["splits"] = splits
+    meta["stats"] = stats
+    meta["complete"] = True
+    write_meta(out, meta)
+
+    summary = _summary(out, records, splits, reused, simulated_now, workers)
+    summary["wall_s"] = time.perf_counter() - t_start
+    return summary
+
+
+def _scan_existing(ep_dir: Path, cfg: CollectConfig, plan: _Plan) -> None:
+    """Record the valid episodes already in ``ep_dir`` in ``plan.done``; delete leftovers, corrupt
+    files and episodes of other settings (they are simulated again)."""
+    for f in sorted(ep_dir.iterdir()):
+        if ".tmp" in f.name:  # left by a killed writer; the episode will be simulated again
+            f.unlink()
+            continue
+        mt = _EP_RE.match(f.name)
+        if not mt:
+            continue
+        i = int(mt.group(1))
+        kind, k = KINDS[i % 2], i // 2
+        try:
+            ep = load_episode(f)
+        except EpisodeError as exc:
+            warnings.warn(f"re-collecting {f.name}: {exc}", stacklevel=3)
+            f.unlink()
+            continue
+        if ep.kind != kind or ep.info.get("stream_index") != k or ep.info.get("seed") != cfg.seed:
+            warnings.warn(f"re-collecting {f.name}: it does not match these settings", stacklevel=3)
+            f.unlink()
+            continue
+        plan.done[kind][k] = (ep.steps, ep.failure)
+
+
+def _run_serial(out: Path, cfg: CollectConfig, plan: _Plan, refresh: Any) -> int:
+    """Simulate the missing episodes in this process; returns the steps simulated."""
+    simulated, cfg_dict = 0, asdict(cfg)
+    while (job := plan.next_job()) is not None:
+        kind, k, steps, failure, _ = _job(str(out), cfg_dict, *job)
+        plan.done[kind][k] = (steps, failure)
+        simulated += steps
+        refresh()
+    return simulated
+
+
+def _run_pool(
+    out: Path, cfg: CollectConfig, plan: _Plan, workers: int, start_method: str | None, refresh: Any
+) -> int:
+    """Simulate the missing episodes on ``workers`` processes; returns the steps simulated."""
+    import multiprocessing
+
+    method = start_method or ("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
+    simulated, cfg_dict = 0, asdict(cfg)
+    with ProcessPoolExecutor(
+        max_workers=workers, mp_context=get_context(method), initializer=_init_worker
+    ) as ex:
+        futures: dict[Future, tuple[str, int]] = {}
+        try:
+            while True:
+                while len(futures) < workers and (job := plan.next_job()) is not None:
+                    futures[ex.submit(_job, str(out), cfg_dict, *job)] = job
+                    plan.running[job[0]].add(job[1])
+                if not futures:
+                    break
+                finished, _ = wait(futures, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    kind, k = futures.pop(fut)
+                    plan.running[kind].discard(k)
+                    _, _, steps, failure, _ = fut.result()
+                    plan.done[kind][k] = (steps, failure)
+                    simulated += steps
+                refresh()
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+    return simulated
+
+
+def _cut_to_budget(ep_dir: Path, cfg: CollectConfig, plan: _Plan) -> list[dict[str, Any]]:
+    """Cut each stream at its budget and return the episode records (with their split).
+
+    Episodes simulated past the cut-off are removed, so that the dataset does not depend on how many
+    workers ran ahead."""
     records = []
     for kind in KINDS:
         cut = plan.cutoff(kind)
@@ -494,20 +532,21 @@ def collect(
                     "split": "test" if j in test_t else "train",
                 }
             )
-    records.sort(key=lambda r: r["name"])
-    splits = {s: [r["name"] for r in records if r["split"] == s] for s in ("train", "test")}
+    return records
 
-    from vertiplan.data.dataset import compute_stats
 
-    train_eps = (load_episode(ep_dir / f"{n}.npz") for n in splits["train"])
-    stats = compute_stats(train_eps) if splits["train"] else {}
-    meta["episodes"] = records
-    meta["splits"] = splits
-    meta["stats"] = stats
-    meta["complete"] = True
-    write_meta(out, meta)
-
-    summary: dict[str, Any] = {
+def _summary(
+    out: Path,
+    records: list[dict[str, Any]],
+    splits: dict[str, list[str]],
+    reused: int,
+    simulated: int,
+    workers: int,
+) -> dict[str, Any]:
+    failures: dict[str, int] = {}
+    for r in records:
+        failures[r["failure"]] = failures.get(r["failure"], 0) + 1
+    return {
         "out": str(out),
         "episodes": len(records),
         "train_episodes": len(splits["train"]),
@@ -516,12 +555,9 @@ def collect(
         "minutes": {
             kind: sum(r["steps"] for r in records if r["kind"] == kind) * DT / 60.0 for kind in KINDS
         },
-        "failures": {},
+        "failures": failures,
         "reused": reused,
-        "simulated_now_s": simulated_now * DT,
-        "wall_s": time.perf_counter() - t_start,
+        "simulated_now_s": simulated * DT,
+        "wall_s": 0.0,
         "workers": int(workers),
     }
-    for r in records:
-        summary["failures"][r["failure"]] = summary["failures"].get(r["failure"], 0) + 1
-    return summary

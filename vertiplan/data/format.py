@@ -148,6 +148,15 @@ class Episode:
             raise EpisodeError(f"{where}: failure must be one of {FAILURES}, got {self.failure!r}")
         if self.velocities is not None and self.velocities.shape != p.shape:
             raise EpisodeError(f"{where}: velocities must have shape {p.shape}, got {self.velocities.shape}")
+        self._validate_terrain(where)
+        if self.patches is not None:
+            want = (p.shape[0], *PATCH_SHAPE)
+            if self.patches.shape != want:
+                raise EpisodeError(f"{where}: patches must have shape {want}, got {self.patches.shape}")
+            if not np.isfinite(self.patches).all():
+                raise EpisodeError(f"{where}: patches contain non-finite values")
+
+    def _validate_terrain(self, where: str) -> None:
         t = self.terrain
         if "generator" in t:
             if not isinstance(t.get("seed"), int) or not isinstance(t.get("params", {}), dict):
@@ -160,12 +169,6 @@ class Episode:
                 raise EpisodeError(f"{where}: terrain says embedded patches but the file holds none")
         else:
             raise EpisodeError(f"{where}: unknown terrain reference {t!r}")
-        if self.patches is not None:
-            want = (p.shape[0], *PATCH_SHAPE)
-            if self.patches.shape != want:
-                raise EpisodeError(f"{where}: patches must have shape {want}, got {self.patches.shape}")
-            if not np.isfinite(self.patches).all():
-                raise EpisodeError(f"{where}: patches contain non-finite values")
 
 
 def episode_name(index: int) -> str:

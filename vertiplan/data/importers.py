@@ -75,6 +75,67 @@ def _bags(obj: Any) -> list[tuple[str, dict]]:
     raise ValueError(f"unrecognised VertiEncoder pickle layout: top level is {type(obj).__name__}")
 
 
+def _bag_episode(bag: str, d: Any, base: Path, source: str, flip_across: bool) -> Episode | None:
+    """One bag of the pickle as an Episode (None, with a warning, when it has fewer than 2 samples);
+    ValueError naming the bag for anything malformed."""
+    if not isinstance(d, dict):
+        raise ValueError(f"bag {bag!r}: expected a dict, got {type(d).__name__}")
+    missing = [k for k in ("cmd_vel", "pose", "footprint") if k not in d]
+    if missing:
+        raise ValueError(f"bag {bag!r}: missing key(s) {missing} (has {sorted(d)})")
+    cmd = np.asarray(d["cmd_vel"], dtype=np.float64)
+    pose = np.asarray(d["pose"], dtype=np.float64)
+    fps = list(d["footprint"])
+    n = len(fps)
+    if cmd.ndim != 2 or cmd.shape[1] < 2 or pose.ndim != 2 or pose.shape[1] not in (6, 7):
+        raise ValueError(
+            f"bag {bag!r}: cmd_vel must be (N, 2) and pose (N, 6) or (N, 7), got {cmd.shape} and {pose.shape}"
+        )
+    if not (cmd.shape[0] == pose.shape[0] == n):
+        raise ValueError(
+            f"bag {bag!r}: lengths differ: cmd_vel {cmd.shape[0]}, pose {pose.shape[0]}, footprint {n}"
+        )
+    if n < 2:
+        warnings.warn(f"skipping bag {bag!r}: {n} sample(s), need at least 2", stacklevel=3)
+        return None
+    cmd = cmd[:, :2]
+    if not np.isfinite(cmd).all() or np.abs(cmd).max() > 1.0 + 1e-6:
+        raise ValueError(f"bag {bag!r}: cmd_vel must be finite (throttle, steering) in [-1, 1]")
+    if pose.shape[1] == 7:
+        pose = np.concatenate(
+            [pose[:, :3], quat_to_euler(pose[:, 3:], scalar_first=False, normalize=True)], 1
+        )
+    if not np.isfinite(pose).all():
+        raise ValueError(f"bag {bag!r}: pose contains non-finite values")
+    return Episode(
+        poses=pose,
+        actions=cmd[:-1].astype(np.float32),
+        failure="none",
+        terrain={"embedded": "patches"},
+        kind="imported",
+        starts_at_rest=False,
+        info={"bag_name": bag, "source": source},
+        patches=_bag_patches(bag, fps, pose, base, flip_across),
+    )
+
+
+def _bag_patches(bag: str, fps: list[Any], pose: np.ndarray, base: Path, flip_across: bool) -> np.ndarray:
+    """(N, 40, 40) patches from the bag's footprint .npy files (relative paths from ``base``)."""
+    patches = np.empty((len(fps), *PATCH_SHAPE), dtype=np.float32)
+    for k, fp in enumerate(fps):
+        p = Path(fp)
+        p = p if p.is_absolute() else base / p
+        try:
+            arr = np.load(p, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"bag {bag!r}: cannot read footprint {p}: {exc}") from exc
+        try:
+            patches[k] = footprint_to_patch(arr, pose[k, 2], flip_across=flip_across)
+        except ValueError as exc:
+            raise ValueError(f"bag {bag!r}: footprint {p}: {exc}") from exc
+    return patches
+
+
 def import_vertiencoder(
     pickle_path: str | Path,
     out: str | Path,
@@ -105,70 +166,17 @@ def import_vertiencoder(
     if (out / "meta.json").exists() or (out.exists() and any(out.iterdir())):
         raise ValueError(f"--out {out} must be a new or empty folder")
     with open(pickle_path, "rb") as f:
-        obj = pickle.load(f)  # noqa: S301 - guarded by trust=True above
+        obj = pickle.load(f)  # guarded by trust=True above
     base = pickle_path.parent
     bags = _bags(obj)
     episodes: list[tuple[str, Episode]] = []
     skipped = []
     for bag, d in bags:
-        if not isinstance(d, dict):
-            raise ValueError(f"bag {bag!r}: expected a dict, got {type(d).__name__}")
-        missing = [k for k in ("cmd_vel", "pose", "footprint") if k not in d]
-        if missing:
-            raise ValueError(f"bag {bag!r}: missing key(s) {missing} (has {sorted(d)})")
-        cmd = np.asarray(d["cmd_vel"], dtype=np.float64)
-        pose = np.asarray(d["pose"], dtype=np.float64)
-        fps = list(d["footprint"])
-        n = len(fps)
-        if cmd.ndim != 2 or cmd.shape[1] < 2 or pose.ndim != 2 or pose.shape[1] not in (6, 7):
-            raise ValueError(
-                f"bag {bag!r}: cmd_vel must be (N, 2) and pose (N, 6) or (N, 7), "
-                f"got {cmd.shape} and {pose.shape}"
-            )
-        if not (cmd.shape[0] == pose.shape[0] == n):
-            raise ValueError(
-                f"bag {bag!r}: lengths differ: cmd_vel {cmd.shape[0]}, pose {pose.shape[0]}, footprint {n}"
-            )
-        if n < 2:
-            warnings.warn(f"skipping bag {bag!r}: {n} sample(s), need at least 2", stacklevel=2)
+        ep = _bag_episode(bag, d, base, pickle_path.name, flip_across)
+        if ep is None:
             skipped.append(bag)
-            continue
-        cmd = cmd[:, :2]
-        if not np.isfinite(cmd).all() or np.abs(cmd).max() > 1.0 + 1e-6:
-            raise ValueError(f"bag {bag!r}: cmd_vel must be finite (throttle, steering) in [-1, 1]")
-        if pose.shape[1] == 7:
-            pose = np.concatenate(
-                [pose[:, :3], quat_to_euler(pose[:, 3:], scalar_first=False, normalize=True)], 1
-            )
-        if not np.isfinite(pose).all():
-            raise ValueError(f"bag {bag!r}: pose contains non-finite values")
-        patches = np.empty((n, *PATCH_SHAPE), dtype=np.float32)
-        for k, fp in enumerate(fps):
-            p = Path(fp)
-            p = p if p.is_absolute() else base / p
-            try:
-                arr = np.load(p, allow_pickle=False)
-            except (OSError, ValueError) as exc:
-                raise ValueError(f"bag {bag!r}: cannot read footprint {p}: {exc}") from exc
-            try:
-                patches[k] = footprint_to_patch(arr, pose[k, 2], flip_across=flip_across)
-            except ValueError as exc:
-                raise ValueError(f"bag {bag!r}: footprint {p}: {exc}") from exc
-        episodes.append(
-            (
-                bag,
-                Episode(
-                    poses=pose,
-                    actions=cmd[:-1].astype(np.float32),
-                    failure="none",
-                    terrain={"embedded": "patches"},
-                    kind="imported",
-                    starts_at_rest=False,
-                    info={"bag_name": bag, "source": str(pickle_path.name)},
-                    patches=patches,
-                ),
-            )
-        )
+        else:
+            episodes.append((bag, ep))
     if not episodes:
         raise ValueError(f"{pickle_path}: no bag with at least 2 samples")
 

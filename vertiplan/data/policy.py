@@ -190,22 +190,31 @@ class TeleopPolicy:
         elif self._mode != "drive":
             self._mode = "drive"
         if self._mode == "drive":
-            if stalled:
-                if u[0] < c.p_push_when_stalled:
-                    self._start_mode("push", 3.5, throttle=1.0, steer=float(np.clip(self._action[1], -1, 1)))
-                else:
-                    self._start_mode("reverse", 1.0 + 1.5 * u[1], -0.6, -math.copysign(0.8, err))
-            elif not self._bold and max(abs(pose[3]), abs(pose[4])) > c.recover_tilt and u[2] < c.p_recover:
-                # Tipping: back down the way it came (undo the steering).
-                self._start_mode("reverse", 1.0 + 0.8 * u[1], -0.5, -float(self._action[1]))
-            elif abs(err) > 2.3 and dist < 1.2 and u[0] < 0.04:
-                # Target behind and close: back up while turning (a three-point turn).
-                self._start_mode("reverse", 1.0 + 1.5 * u[1], -0.5, -math.copysign(1.0, err))
-            elif u[0] < c.p_stop:
-                self._start_mode("stop", 0.5 + 1.5 * u[1])
-            elif u[0] < c.p_stop + c.p_reverse:
-                self._start_mode("reverse", 1.0 + 1.5 * u[1], -(0.3 + 0.3 * u[2]), float(self._ou[1]))
+            self._next_mode(pose, err, dist, stalled, u)
+        return self._stick(pose, err)
 
+    def _next_mode(self, pose: np.ndarray, err: float, dist: float, stalled: bool, u: np.ndarray) -> None:
+        """While driving: start pushing, reversing or stopping (``u``: this step's 3 uniform draws)."""
+        c = self.cfg
+        if stalled:
+            if u[0] < c.p_push_when_stalled:
+                self._start_mode("push", 3.5, throttle=1.0, steer=float(np.clip(self._action[1], -1, 1)))
+            else:
+                self._start_mode("reverse", 1.0 + 1.5 * u[1], -0.6, -math.copysign(0.8, err))
+        elif not self._bold and max(abs(pose[3]), abs(pose[4])) > c.recover_tilt and u[2] < c.p_recover:
+            # Tipping: back down the way it came (undo the steering).
+            self._start_mode("reverse", 1.0 + 0.8 * u[1], -0.5, -float(self._action[1]))
+        elif abs(err) > 2.3 and dist < 1.2 and u[0] < 0.04:
+            # Target behind and close: back up while turning (a three-point turn).
+            self._start_mode("reverse", 1.0 + 1.5 * u[1], -0.5, -math.copysign(1.0, err))
+        elif u[0] < c.p_stop:
+            self._start_mode("stop", 0.5 + 1.5 * u[1])
+        elif u[0] < c.p_stop + c.p_reverse:
+            self._start_mode("reverse", 1.0 + 1.5 * u[1], -(0.3 + 0.3 * u[2]), float(self._ou[1]))
+
+    def _stick(self, pose: np.ndarray, err: float) -> np.ndarray:
+        """The smoothed (throttle, steering) of the current mode (heading error ``err`` to the target)."""
+        c = self.cfg
         if self._mode == "drive":
             slow = 1.0
             if not self._bold:

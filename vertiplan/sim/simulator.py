@@ -460,7 +460,7 @@ class OracleDynamics:
         self.sim = sim
         self.device = torch.device(device)
 
-    def rollout(self, state: State, actions, map: ElevationMap):  # noqa: A002 - protocol name
+    def rollout(self, state: State, actions, map: ElevationMap):
         import torch
 
         from vertiplan.dynamics import check_actions
