@@ -1,4 +1,4 @@
-"""The README's one-page Python example (DESIGN.md's public API) runs as written."""
+"""The README's one-page Python example (the public API) runs as written."""
 
 import os
 import re

@@ -26,7 +26,7 @@ from vertiplan.types import DT, Goal
 
 DEFAULT_PLANNER = "verticoder-mppi"
 # Per-pipeline sample budget: a learned model's rollout costs one transformer/CNN call per horizon step
-# for all K samples, so learned pipelines get fewer samples to finish in a few minutes on 2 CPU cores.
+# for all K samples, so learned pipelines get fewer samples to finish in minutes on a small CPU.
 # oracle-mppi rolls MuJoCo itself out (K x H physics steps x 50 substeps per plan): seconds per plan.
 DEMO_BUDGET = {"kinematic-mppi": dict(K=128, H=20), "oracle-mppi": dict(K=16, H=10)}
 LEARNED_BUDGET = dict(K=64, H=20)

@@ -1,7 +1,7 @@
 """`WindowDataset`: 20-step training windows over a vertiplan dataset folder, and its statistics.
 
 Window at time t of an episode with poses p_0..p_T and actions a_0..a_{T-1} (a_k applied at p_k),
-for k = t-19..t (CONTRACT.md):
+for k = t-19..t:
 
 =====================  =============  ==============================================================
 key                    shape          content

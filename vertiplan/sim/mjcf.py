@@ -6,10 +6,9 @@ Robot (all sizes from :class:`vertiplan.types.RobotSpec`):
   ``chassis_width``, ``chassis_height``) / 2, its underside ``ground_clearance`` above flat ground at
   rest (``chassis_shape="ellipsoid"``, default), or three capsules along the body x axis (left, centre,
   right) spanning the same box (``"capsules"``). Both are smooth convex shapes: a flat box on an hfield
-  hits the 50-contacts-per-pair limit and can fall through (REFERENCE.md section 4). The ellipsoid is
-  the default because hfield collision cost grows with the number of chassis geoms: on the 1 cm rock
-  testbed it makes the whole simulation ~1.4x faster than three capsules (9.2x vs 6.6x real time per
-  CPU second, measured), with the same outcomes in every physical test. Its belly is nearly flat
+  hits MuJoCo's 50-contacts-per-pair limit and can fall through. The ellipsoid is the default
+  because hfield collision cost grows with the number of chassis geoms (one geom instead of three),
+  with the same outcomes in every physical test. Its belly is nearly flat
   across the tyre gap (it rises < 6 mm within 5 cm of the centre line), so a narrow rock between the
   tyre tracks still high-centres the robot; its nose reaches past the tyres, so a tall steep rock
   meets the bumper.
@@ -35,7 +34,7 @@ from vertiplan.types import ElevationMap, RobotSpec
 
 CHASSIS_SHAPES = ("ellipsoid", "capsules")
 WHEEL_KV = 10.0
-"""Velocity-servo gain of the wheel motors, N m per rad/s (REFERENCE.md section 4)."""
+"""Velocity-servo gain of the wheel motors, N m per rad/s (~10 tracks commanded speeds on an hfield)."""
 STEER_KP = 20.0
 """Position-servo gain of the steering hinges, N m per rad."""
 STEER_TORQUE = 2.0

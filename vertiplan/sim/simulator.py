@@ -5,7 +5,7 @@
     state = sim.step(np.array([0.5, 0.0]))     # one 0.1 s control step
     sim.failure                                # None | "rollover" | "stuck" | "off_map"
 
-Failures (DESIGN.md): rollover = |roll| or |pitch| > 60 deg or the body's up axis below horizontal;
+Failures: rollover = |roll| or |pitch| > 60 deg or the body's up axis below horizontal;
 stuck = every command over the last 3 s had |throttle| >= 0.2 but the chassis never got 5 cm (in xy)
 from where it was 3 s ago; off_map = the chassis or any wheel centre (xy) outside the map bounds, or
 the chassis more than ``FALL_DEPTH`` below the terrain (fell through). Once a failure is set the
@@ -19,7 +19,7 @@ bicycle angle, split into Ackermann inner/outer angles for the front wheels' pos
 action is held for one control step (0.1 s = 50 physics steps of 2 ms).
 
 Pose: the chassis frame (centre of the chassis box; at rest on flat ground z = ground_clearance +
-chassis_height / 2), angles in DESIGN.md's R = Rz(yaw) Ry(pitch) Rx(roll) convention.
+chassis_height / 2), angles in the R = Rz(yaw) Ry(pitch) Rx(roll) convention.
 """
 
 from __future__ import annotations

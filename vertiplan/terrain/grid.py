@@ -4,7 +4,7 @@
 unknown (NaN) cells filled, so every batched query (patch extraction, height look-ups in costs and
 kinematic models) runs without touching numpy.
 
-Conventions (DESIGN.md): ``heights[ix, iy]`` is the height of the cell whose centre is
+Conventions: ``heights[ix, iy]`` is the height of the cell whose centre is
 ``origin + (i + 0.5) * resolution``. Heights between cell centres are bilinear; outside the square of
 cell centres the value of the nearest edge cell is used (clamped, i.e. constant extension), also off
 the map.

@@ -1,6 +1,6 @@
 """Batched, heading-aligned terrain patches under robot poses (the hot path of every model rollout).
 
-A patch is the 2.5D map resampled on a body-aligned grid centred on the robot (DESIGN.md):
+A patch is the 2.5D map resampled on a body-aligned grid centred on the robot:
 ``length`` (0.8 m) along the heading x ``width`` (0.32 m) across, ``shape`` (40, 40) samples, heights
 relative to the pose's z, clipped to +-0.5 m and divided by 0.5, so values lie in [-1, 1].
 """
@@ -32,9 +32,9 @@ CLIP = 0.5
 
 # Poses per grid_sample call on the CPU: keeps the (chunk, 40, 40, 2) sampling grid (6.5 MB) and the
 # chunk's output in cache and reuses the allocations, instead of page-faulting and streaming ~400 MB
-# per call for 1024 x 20 poses. Measured on this (shared, 2-core) CPU with one thread: 512 beat
-# 2048, 8192 and one chunk (CPU time ~180 vs 200 / 310 / 320 ms). With T threads a chunk holds
-# 512 * T poses. CUDA runs in one chunk.
+# per call for 1024 x 20 poses; with one thread 512 was the fastest of 512, 2048, 8192 and one
+# chunk when measured with benchmarks/patches.py. With T threads a chunk holds 512 * T poses. CUDA
+# runs in one chunk.
 _CHUNK = 512
 
 
