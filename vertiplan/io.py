@@ -472,20 +472,13 @@ def _map_to_gridmap_msg(
         position=T["geometry_msgs/msg/Point"](x=m.origin[0] + lx / 2, y=m.origin[1] + ly / 2, z=0.0),
         orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
     )
-    info_kw = dict(resolution=m.resolution, length_x=lx, length_y=ly, pose=pose)
-    if ros_version == 1:
-        info = T["grid_map_msgs/msg/GridMapInfo"](header=header, **info_kw)
-        return T[GRIDMAP_TYPE](
-            info=info,
-            layers=names,
-            basic_layers=[],
-            data=data,
-            outer_start_index=outer,
-            inner_start_index=inner,
-        )
-    info = T["grid_map_msgs/msg/GridMapInfo"](**info_kw)
+    # ROS 1 keeps the header inside GridMapInfo, ROS 2 at the top of GridMap
+    info_header, msg_header = ({"header": header}, {}) if ros_version == 1 else ({}, {"header": header})
+    info = T["grid_map_msgs/msg/GridMapInfo"](
+        resolution=m.resolution, length_x=lx, length_y=ly, pose=pose, **info_header
+    )
     return T[GRIDMAP_TYPE](
-        header=header,
+        **msg_header,
         info=info,
         layers=names,
         basic_layers=[],
