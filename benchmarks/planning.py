@@ -30,6 +30,7 @@ if __package__ in (None, ""):
 import vertiplan as vp  # noqa: E402
 from benchmarks._common import time_call, write_results  # noqa: E402
 from vertiplan.costs import CostContext, CostFunction, default_costs  # noqa: E402
+from vertiplan.models.verticoder_dynamics import VerticoderDynamics  # noqa: E402
 from vertiplan.planners.pipelines import MPPI_DEFAULTS, make_planner  # noqa: E402
 
 MODELS = ["verticoder", "tal", "wmvct", "e2e", "kinematic"]
@@ -125,10 +126,10 @@ def throughput(quick: bool, log) -> tuple[list[dict], dict]:
                     "wall_s": t["wall_s"],
                     "sample_steps_per_s": K * H / t["wall_s"],
                 }
-                if name == "verticoder" and hasattr(dyn, "flops_per_step"):
+                if isinstance(dyn, VerticoderDynamics):
                     fl = dyn.flops_per_step(K) * H / t["wall_s"]
                     row["GFLOP_per_s"] = fl / 1e9
-                    row["dtype"] = getattr(dyn, "dtype", "?")
+                    row["dtype"] = dyn.dtype
                     row["frac_fp32_peak"] = fl / peaks["fp32"]
                     row["frac_bf16_peak"] = fl / peaks["bf16"]
                 rows.append(row)
@@ -148,10 +149,8 @@ def verticoder_vs_reference(K: int, H: int, log) -> list[dict]:
     t0 = time.perf_counter()
     ref = dyn.reference_rollout(st, a, m)
     t_ref = time.perf_counter() - t0
-    variants = [(getattr(dyn, "dtype", "?"), dyn)]
-    if getattr(dyn, "dtype", "fp32") != "fp32" and hasattr(dyn, "backbone"):
-        from vertiplan.models.verticoder_dynamics import VerticoderDynamics
-
+    variants = [(dyn.dtype, dyn)]
+    if dyn.dtype != "fp32":
         variants.append(("fp32", VerticoderDynamics(dyn.backbone, dyn.head, device=dyn.device, dtype="fp32")))
     rows = []
     for dtype, d in variants:
@@ -187,8 +186,8 @@ def mppi_overhead(model: str, K: int, H: int, log, repeats: int = 2) -> dict:
     tot = dyn_s = cost_s = 0.0
     for _ in range(repeats):
         p = pl.plan(st, GOAL)
-        s = p.info["seconds"]
-        tot, dyn_s, cost_s = tot + s["total"], dyn_s + s["dynamics"], cost_s + s["costs"]
+        s = p.info.seconds
+        tot, dyn_s, cost_s = tot + s.total, dyn_s + s.dynamics, cost_s + s.costs
     row = {
         "section": "MPPI overhead (outside Dynamics.rollout)",
         "model": model,
@@ -352,6 +351,129 @@ def closed_loop(quick: bool, log, terrain_params: dict | None = None) -> tuple[l
 
 
 # ------------------------------------------------------------------------------------------ main
+RANDOM_NOTE = (
+    "Models marked random-init have no shipped weights yet: their timings are real, their plans are not."
+)
+
+
+def _section_throughput(args: argparse.Namespace, log) -> None:
+    log("== rollout throughput")
+    rows, meta = throughput(args.quick, log)
+    meta["threads"] = args.threads
+
+    def plot(ax, rows):
+        for name in MODELS:
+            for H, ls in ((10, "--"), (20, "-")):
+                r = [x for x in rows if x["model"] == name and x["H"] == H]
+                ax.plot(
+                    [x["K"] for x in r],
+                    [x["sample_steps_per_s"] for x in r],
+                    ls,
+                    marker="o",
+                    label=f"{name} H={H}",
+                )
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+        ax.set_xlabel("K (samples)")
+        ax.set_ylabel("sample-steps / s")
+        ax.legend(fontsize=6, ncol=2)
+
+    peak = meta["matmul_peak_GFLOP_per_s"]
+    write_results(
+        "planning_throughput",
+        rows,
+        "Rollout throughput per model",
+        plot,
+        meta=meta,
+        notes=f"Matmul peak measured in this run: fp32 {peak['fp32']:.1f} GFLOP/s, bf16 "
+        f"{peak['bf16']:.1f} GFLOP/s ({args.threads} thread(s)). {RANDOM_NOTE}",
+        out_dir=args.out_dir,
+    )
+
+
+def _section_mppi(args: argparse.Namespace, log) -> None:
+    log("== MPPI: optimised vs reference, overhead, peer")
+    ref_rows = verticoder_vs_reference(256, 20, log)
+    over_rows = [
+        mppi_overhead("verticoder", 256, 20, log, repeats=1 if args.quick else 2),
+        mppi_overhead("kinematic", 256, 20, log, repeats=5),
+    ]
+    peer_rows = peer("verticoder", 256, 20, 1 if args.quick else 2, log) + peer("kinematic", 256, 20, 5, log)
+
+    def plot(ax, rows):
+        labels = [f"{x['model']}: {x['planner'].split('(')[1].rstrip(')')[:20]}" for x in rows]
+        y = np.arange(len(rows))
+        ax.barh(y - 0.2, [x["s_per_iter"] for x in rows], 0.4, label="vertiplan MPPI")
+        ax.barh(y + 0.2, [x["pytorch_mppi_s_per_iter"] for x in rows], 0.4, label="pytorch_mppi")
+        ax.set_yticks(y, labels, fontsize=6)
+        ax.set_xscale("log")
+        ax.set_xlabel("seconds per iteration (K=256, H=20)")
+        ax.legend(fontsize=7)
+
+    meta = {"threads": args.threads, "mppi_defaults": dict(MPPI_DEFAULTS)}
+    write_results(
+        "planning_rollout_reference",
+        ref_rows,
+        "VertiCoder rollout: optimised vs plain reference (same inputs)",
+        meta=meta,
+        notes="Same random actions and rock-testbed state for both; differences are per output, angles "
+        "wrapped. " + RANDOM_NOTE,
+        out_dir=args.out_dir,
+    )
+    write_results(
+        "planning_overhead",
+        over_rows,
+        "MPPI overhead: share of plan() outside Dynamics.rollout",
+        meta=meta,
+        notes="Outside = noise sampling, cost terms, weighting, bookkeeping; learned models crop their "
+        "patches inside rollout, so patches count as dynamics. Target <= 15% at K=256, H=20. " + RANDOM_NOTE,
+        out_dir=args.out_dir,
+    )
+    write_results(
+        "planning_peer",
+        peer_rows,
+        "Peer: the same dynamics and costs driven by pytorch_mppi",
+        plot,
+        meta=meta,
+        notes="Equal K, H, lambda, sigma, bounds, same start state; final plan cost = the shared cost "
+        "function on each planner's returned action sequence. A randomly initialised model predicts "
+        "infeasible motion for every sample (cost ~1e6 for both planners). " + RANDOM_NOTE,
+        out_dir=args.out_dir,
+    )
+
+
+def _section_closed_loop(args: argparse.Namespace, log) -> None:
+    log("== closed loop (held-out rock testbeds)")
+    rows, meta = closed_loop(args.quick, log, args.terrain_params)
+
+    def plot(ax, rows):
+        names = list(dict.fromkeys(r["pipeline"] for r in rows))
+        rate = []
+        for n in names:
+            rs = [r for r in rows if r["pipeline"] == n and r["success"] is not None]
+            rate.append(np.mean([r["success"] for r in rs]) if rs else math.nan)
+        ax.bar(range(len(names)), rate)
+        ax.set_xticks(range(len(names)), names, rotation=30, fontsize=7)
+        ax.set_ylabel("success rate")
+        ax.set_ylim(0, 1)
+
+    write_results(
+        "planning_closed_loop",
+        rows,
+        "Closed loop on held-out rock testbeds",
+        plot,
+        meta=meta,
+        notes=f"Start {START[:2]}, goal ({GOAL.x}, {GOAL.y}) +- {GOAL.tolerance} m, max "
+        f"{meta['max_time']} s simulated. MPPI pipelines K={meta['settings']['K']}, "
+        f"H={meta['settings']['H']} (oracle-mppi K={meta['oracle_settings']['K']}, "
+        f"H={meta['oracle_settings']['H']}, seeds {meta['oracle_seeds']}, "
+        f"max {meta['oracle_max_time']} s: "
+        "MuJoCo rollouts are slow on 2 cores). Learned "
+        "pipelines without shipped weights are listed as not run.",
+        out_dir=args.out_dir,
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one repeat, 2 episodes per pipeline")
@@ -374,124 +496,12 @@ def main(argv: list[str] | None = None) -> int:
     def log(msg: str) -> None:
         print(msg, flush=True)
 
-    random_note = (
-        "Models marked random-init have no shipped weights yet: their timings are real, their plans are not."
-    )
     if "throughput" in sections:
-        log("== rollout throughput")
-        rows, meta = throughput(args.quick, log)
-        meta["threads"] = args.threads
-
-        def plot(ax, rows):
-            for name in MODELS:
-                for H, ls in ((10, "--"), (20, "-")):
-                    r = [x for x in rows if x["model"] == name and x["H"] == H]
-                    ax.plot(
-                        [x["K"] for x in r],
-                        [x["sample_steps_per_s"] for x in r],
-                        ls,
-                        marker="o",
-                        label=f"{name} H={H}",
-                    )
-            ax.set_xscale("log", base=2)
-            ax.set_yscale("log")
-            ax.set_xlabel("K (samples)")
-            ax.set_ylabel("sample-steps / s")
-            ax.legend(fontsize=6, ncol=2)
-
-        peak = meta["matmul_peak_GFLOP_per_s"]
-        write_results(
-            "planning_throughput",
-            rows,
-            "Rollout throughput per model",
-            plot,
-            meta=meta,
-            notes=f"Matmul peak measured in this run: fp32 {peak['fp32']:.1f} GFLOP/s, bf16 "
-            f"{peak['bf16']:.1f} GFLOP/s ({args.threads} thread(s)). {random_note}",
-            out_dir=args.out_dir,
-        )
+        _section_throughput(args, log)
     if "mppi" in sections:
-        log("== MPPI: optimised vs reference, overhead, peer")
-        ref_rows = verticoder_vs_reference(256, 20, log)
-        over_rows = [
-            mppi_overhead("verticoder", 256, 20, log, repeats=1 if args.quick else 2),
-            mppi_overhead("kinematic", 256, 20, log, repeats=5),
-        ]
-        peer_rows = peer("verticoder", 256, 20, 1 if args.quick else 2, log) + peer(
-            "kinematic", 256, 20, 5, log
-        )
-
-        def plot(ax, rows):
-            labels = [f"{x['model']}: {x['planner'].split('(')[1].rstrip(')')[:20]}" for x in rows]
-            y = np.arange(len(rows))
-            ax.barh(y - 0.2, [x["s_per_iter"] for x in rows], 0.4, label="vertiplan MPPI")
-            ax.barh(y + 0.2, [x["pytorch_mppi_s_per_iter"] for x in rows], 0.4, label="pytorch_mppi")
-            ax.set_yticks(y, labels, fontsize=6)
-            ax.set_xscale("log")
-            ax.set_xlabel("seconds per iteration (K=256, H=20)")
-            ax.legend(fontsize=7)
-
-        meta = {"threads": args.threads, "mppi_defaults": MPPI_DEFAULTS}
-        write_results(
-            "planning_rollout_reference",
-            ref_rows,
-            "VertiCoder rollout: optimised vs plain reference (same inputs)",
-            meta=meta,
-            notes="Same random actions and rock-testbed state for both; differences are per output, angles "
-            "wrapped. " + random_note,
-            out_dir=args.out_dir,
-        )
-        write_results(
-            "planning_overhead",
-            over_rows,
-            "MPPI overhead: share of plan() outside Dynamics.rollout",
-            meta=meta,
-            notes="Outside = noise sampling, cost terms, weighting, bookkeeping; learned models crop their "
-            "patches inside rollout, so patches count as dynamics. Target <= 15% at K=256, H=20. "
-            + random_note,
-            out_dir=args.out_dir,
-        )
-        write_results(
-            "planning_peer",
-            peer_rows,
-            "Peer: the same dynamics and costs driven by pytorch_mppi",
-            plot,
-            meta=meta,
-            notes="Equal K, H, lambda, sigma, bounds, same start state; final plan cost = the shared cost "
-            "function on each planner's returned action sequence. A randomly initialised model predicts "
-            "infeasible motion for every sample (cost ~1e6 for both planners). " + random_note,
-            out_dir=args.out_dir,
-        )
+        _section_mppi(args, log)
     if "closed_loop" in sections:
-        log("== closed loop (held-out rock testbeds)")
-        rows, meta = closed_loop(args.quick, log, args.terrain_params)
-
-        def plot(ax, rows):
-            names = list(dict.fromkeys(r["pipeline"] for r in rows))
-            rate = []
-            for n in names:
-                rs = [r for r in rows if r["pipeline"] == n and r["success"] is not None]
-                rate.append(np.mean([r["success"] for r in rs]) if rs else math.nan)
-            ax.bar(range(len(names)), rate)
-            ax.set_xticks(range(len(names)), names, rotation=30, fontsize=7)
-            ax.set_ylabel("success rate")
-            ax.set_ylim(0, 1)
-
-        write_results(
-            "planning_closed_loop",
-            rows,
-            "Closed loop on held-out rock testbeds",
-            plot,
-            meta=meta,
-            notes=f"Start {START[:2]}, goal ({GOAL.x}, {GOAL.y}) +- {GOAL.tolerance} m, max "
-            f"{meta['max_time']} s simulated. MPPI pipelines K={meta['settings']['K']}, "
-            f"H={meta['settings']['H']} (oracle-mppi K={meta['oracle_settings']['K']}, "
-            f"H={meta['oracle_settings']['H']}, seeds {meta['oracle_seeds']}, "
-            f"max {meta['oracle_max_time']} s: "
-            "MuJoCo rollouts are slow on 2 cores). Learned "
-            "pipelines without shipped weights are listed as not run.",
-            out_dir=args.out_dir,
-        )
+        _section_closed_loop(args, log)
     return 0
 
 
