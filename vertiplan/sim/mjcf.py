@@ -118,44 +118,24 @@ def nominal_geometry(robot: RobotSpec) -> dict[str, float]:
     return {"chassis_z": chassis_z, "wheel_dz": wheel_dz}
 
 
-def build_mjcf(
-    m: ElevationMap, robot: RobotSpec, physics_dt: float = 0.002, chassis_shape: str = "ellipsoid"
-) -> tuple[str, HfieldLayout]:
-    """MJCF text for ``robot`` on ``m``; the hfield data must be written into the compiled model.
+STEER_LIMIT = 1.45
+"""Steering joint range, rad: the Ackermann inner angle for ``max_steer`` up to ~1.2 rad."""
 
-    ``chassis_shape``: "ellipsoid" (default) or "capsules" (see the module docstring).
-    """
-    lay = hfield_layout(m)
-    g = nominal_geometry(robot)
+
+def _wheel_xml(robot: RobotSpec, g: dict, name: str, x: float, y: float, steer: bool) -> str:
+    """MJCF of one wheel: a sprung knuckle (steered at the front) carrying a tyre at (x, y)."""
     k, c, springref = suspension_params(robot)
     half_travel = 0.5 * robot.suspension_travel
-    mu = robot.friction
-    L, T, r, w = robot.wheelbase, robot.track, robot.wheel_radius, robot.wheel_width
-    cl, cw, ch = robot.chassis_length, robot.chassis_width, robot.chassis_height
-    cap_r = 0.5 * ch
-    cap_half = max(0.5 * cl - cap_r, 1e-3)
-    side_y = max(0.5 * cw - cap_r, 0.0)
-    chassis_mass = robot.mass - 4 * (WHEEL_MASS + KNUCKLE_MASS)
-    if chassis_mass <= 0.2 * robot.mass:
-        raise ValueError(f"RobotSpec.mass {robot.mass} kg is too small for four {WHEEL_MASS} kg wheels")
-    # Chassis inertia of a solid box with the chassis' outer dimensions.
-    ixx = chassis_mass * (cw**2 + ch**2) / 12.0
-    iyy = chassis_mass * (cl**2 + ch**2) / 12.0
-    izz = chassis_mass * (cl**2 + cw**2) / 12.0
+    r, w = robot.wheel_radius, robot.wheel_width
     wi_axis = 0.5 * WHEEL_MASS * r**2
     wi_side = WHEEL_MASS * (3 * r**2 + w**2) / 12.0
-    max_ws = 3.0 * robot.max_speed / r  # per-wheel speed targets exceed the reference in turns
-    steer_lim = 1.45  # rad; Ackermann inner angle for max_steer up to ~1.2 rad
-    tau = robot.wheel_torque
-
-    def wheel(name: str, x: float, y: float, steer: bool) -> str:
-        steer_joint = (
-            f'<joint name="steer_{name}" type="hinge" axis="0 0 1" range="-{steer_lim} {steer_lim}" '
-            f'limited="true" damping="0.2" armature="0.005"/>'
-            if steer
-            else ""
-        )
-        return f"""
+    steer_joint = (
+        f'<joint name="steer_{name}" type="hinge" axis="0 0 1" range="-{STEER_LIMIT} {STEER_LIMIT}" '
+        f'limited="true" damping="0.2" armature="0.005"/>'
+        if steer
+        else ""
+    )
+    return f"""
       <body name="knuckle_{name}" pos="{x:.6f} {y:.6f} {g["wheel_dz"]:.6f}">
         <joint name="susp_{name}" type="slide" axis="0 0 1" range="-{half_travel:.6f} {half_travel:.6f}"
                limited="true" stiffness="{k:.4f}" damping="{c:.4f}" springref="{springref:.6f}"
@@ -170,27 +150,57 @@ def build_mjcf(
         </body>
       </body>"""
 
-    wheels = "".join(
-        [
-            wheel("fl", 0.5 * L, 0.5 * T, True),
-            wheel("fr", 0.5 * L, -0.5 * T, True),
-            wheel("rl", -0.5 * L, 0.5 * T, False),
-            wheel("rr", -0.5 * L, -0.5 * T, False),
-        ]
-    )
-    if chassis_shape not in CHASSIS_SHAPES:
-        raise ValueError(f"chassis_shape must be one of {CHASSIS_SHAPES}, got {chassis_shape!r}")
+
+def _chassis_xml(robot: RobotSpec, chassis_shape: str) -> str:
+    """MJCF of the chassis collision geometry: one ellipsoid, or three capsules (module docstring)."""
+    cl, cw, ch = robot.chassis_length, robot.chassis_width, robot.chassis_height
     if chassis_shape == "capsules":
-        caps = "".join(
+        cap_r = 0.5 * ch
+        cap_half = max(0.5 * cl - cap_r, 1e-3)
+        side_y = max(0.5 * cw - cap_r, 0.0)
+        return "".join(
             f'<geom name="chassis_{tag}" class="body" type="capsule" size="{cap_r:.6f}" '
             f'fromto="{-cap_half:.6f} {y:.6f} 0 {cap_half:.6f} {y:.6f} 0"/>'
             for tag, y in (("left", side_y), ("centre", 0.0), ("right", -side_y))
         )
-    else:
-        caps = (
-            f'<geom name="chassis_shell" class="body" type="ellipsoid" '
-            f'size="{0.5 * cl:.6f} {0.5 * cw:.6f} {0.5 * ch:.6f}"/>'
-        )
+    return (
+        f'<geom name="chassis_shell" class="body" type="ellipsoid" '
+        f'size="{0.5 * cl:.6f} {0.5 * cw:.6f} {0.5 * ch:.6f}"/>'
+    )
+
+
+def build_mjcf(
+    m: ElevationMap, robot: RobotSpec, physics_dt: float = 0.002, chassis_shape: str = "ellipsoid"
+) -> tuple[str, HfieldLayout]:
+    """MJCF text for ``robot`` on ``m``; the hfield data must be written into the compiled model.
+
+    ``chassis_shape``: "ellipsoid" (default) or "capsules" (see the module docstring).
+    """
+    if chassis_shape not in CHASSIS_SHAPES:
+        raise ValueError(f"chassis_shape must be one of {CHASSIS_SHAPES}, got {chassis_shape!r}")
+    lay = hfield_layout(m)
+    g = nominal_geometry(robot)
+    mu = robot.friction
+    L, T, r = robot.wheelbase, robot.track, robot.wheel_radius
+    cl, cw, ch = robot.chassis_length, robot.chassis_width, robot.chassis_height
+    chassis_mass = robot.mass - 4 * (WHEEL_MASS + KNUCKLE_MASS)
+    if chassis_mass <= 0.2 * robot.mass:
+        raise ValueError(f"RobotSpec.mass {robot.mass} kg is too small for four {WHEEL_MASS} kg wheels")
+    # Chassis inertia of a solid box with the chassis' outer dimensions.
+    ixx = chassis_mass * (cw**2 + ch**2) / 12.0
+    iyy = chassis_mass * (cl**2 + ch**2) / 12.0
+    izz = chassis_mass * (cl**2 + cw**2) / 12.0
+    max_ws = 3.0 * robot.max_speed / r  # per-wheel speed targets exceed the reference in turns
+    tau = robot.wheel_torque
+    wheels = "".join(
+        [
+            _wheel_xml(robot, g, "fl", 0.5 * L, 0.5 * T, True),
+            _wheel_xml(robot, g, "fr", 0.5 * L, -0.5 * T, True),
+            _wheel_xml(robot, g, "rl", -0.5 * L, 0.5 * T, False),
+            _wheel_xml(robot, g, "rr", -0.5 * L, -0.5 * T, False),
+        ]
+    )
+    caps = _chassis_xml(robot, chassis_shape)
     wheel_acts = "".join(
         f'<velocity name="wheel_{n}" joint="wheel_{n}" kv="{WHEEL_KV}" ctrllimited="true" '
         f'ctrlrange="-{max_ws:.4f} {max_ws:.4f}" forcelimited="true" forcerange="-{tau} {tau}"/>'
@@ -221,9 +231,9 @@ def build_mjcf(
     </body>
   </worldbody>
   <actuator>
-    <position name="steer_fl" joint="steer_fl" kp="{STEER_KP}" ctrlrange="-{steer_lim} {steer_lim}"
+    <position name="steer_fl" joint="steer_fl" kp="{STEER_KP}" ctrlrange="-{STEER_LIMIT} {STEER_LIMIT}"
               forcelimited="true" forcerange="-{STEER_TORQUE} {STEER_TORQUE}"/>
-    <position name="steer_fr" joint="steer_fr" kp="{STEER_KP}" ctrlrange="-{steer_lim} {steer_lim}"
+    <position name="steer_fr" joint="steer_fr" kp="{STEER_KP}" ctrlrange="-{STEER_LIMIT} {STEER_LIMIT}"
               forcelimited="true" forcerange="-{STEER_TORQUE} {STEER_TORQUE}"/>
     {wheel_acts}
   </actuator>
