@@ -270,61 +270,8 @@ def rock_testbed(
             f"in a {lx} m long testbed"
         )
     rng = np.random.default_rng(seed)
-    yc = ly / 2
-    hw = corridor_width / 2
-
-    # lane centre: enters and leaves on the centre line (where the robot starts and ends), shifts to
-    # one side with smooth S-bends of ~0.6 m (drivable at well under full steering lock) and stays
-    # there mid-bed, so the centre line is free of the lane for most of the bed
-    amp = rng.choice([-1.0, 1.0]) * min(rng.uniform(0.36, 0.42), max(0.0, ly / 2 - hw - 0.04))
-    wobble = rng.uniform(-0.04, 0.04)
-    xs = np.linspace(x_lo, x_hi, 300)
-    ts = (xs - x_lo) / (x_hi - x_lo)
-    bend = min(0.45, 0.6 / (x_hi - x_lo))
-    ramp_in = np.clip(np.minimum(ts, 1.0 - ts) / bend, 0.0, 1.0)
-    shift = ramp_in * ramp_in * (3.0 - 2.0 * ramp_in)  # smoothstep
-    lane_y = yc + shift * (amp + wobble * np.sin(2 * np.pi * ts))
-
-    def hits_lane(cx: float, cy: float, a: float, b: float, ang: float) -> bool:
-        # the rock footprint grown by the lane half-width lies inside the ellipse of semi-axes
-        # (a + hw, b + hw): a rock is clear of the lane when no lane-centre point is inside that
-        c, s = math.cos(ang), math.sin(ang)
-        u = (c * (xs - cx) + s * (lane_y - cy)) / (a + hw)
-        v = (-s * (xs - cx) + c * (lane_y - cy)) / (b + hw)
-        return bool(np.min(u * u + v * v) < 1.0)
-
-    h = np.zeros((x.size, y.size))
-    margin = 3 * smooth * resolution  # the blur spreads a rock this far
-
-    def try_rock(cx: float, cy: float, height: float, sharp: float, a: float, b: float, ang: float) -> bool:
-        r = max(a, b)
-        # keep the footprint (plus the blur) out of the flat zones
-        if cx - r - margin < x_lo or cx + r + margin > x_hi:
-            return False
-        if height > corridor_max_height and hits_lane(cx, cy, a, b, ang):
-            return False
-        _dome(h, x, y, resolution, cx, cy, a, b, ang, height, sharp)
-        return True
-
-    # blockers across the centre line mid-bed, where the lane is away from it: x-aligned rocks as wide
-    # (across y) as the gap to the lane allows, so the straight drive along y = width/2 meets them
-    placed = 0
-    for frac in (0.3, 0.5, 0.7)[: int(blockers)]:
-        bx = x_lo + (x_hi - x_lo) * (frac + rng.uniform(-0.05, 0.05))
-        by = yc + rng.uniform(-0.02, 0.02)
-        gap = float(np.min(np.hypot(xs - bx, lane_y - by))) - hw - 0.01
-        ba = rng.uniform(0.12, 0.2)
-        bb = min(ba, gap)
-        if bb < 0.04:
-            continue
-        hb = min(max_height, max(min_height, rng.uniform(0.18, 0.3)))
-        for _ in range(20):
-            if try_rock(bx, by, hb, rng.uniform(1.0, 1.4), ba, bb, 0.0):
-                placed += 1
-                break
-            ba *= 0.9
-            bb = min(bb, ba)
-
+    bed = _RockBed(x, y, resolution, x_lo, x_hi, corridor_width / 2, corridor_max_height, smooth, rng)
+    placed = bed.place_blockers(int(blockers), min_height, max_height)
     target = int(round(density * (x_hi - x_lo) * ly))
     attempts = 0
     while placed < target and attempts < 30 * max(target, 1):
@@ -333,13 +280,91 @@ def rock_testbed(
         a = height * rng.uniform(0.7, 1.2) + rng.uniform(0.04, 0.08)
         b = a * rng.uniform(0.55, 1.0)
         cx, cy = rng.uniform(x_lo, x_hi), rng.uniform(0.0, ly)
-        if try_rock(cx, cy, height, rng.uniform(1.0, 1.8), a, b, rng.uniform(0, math.pi)):
+        if bed.try_rock(cx, cy, height, rng.uniform(1.0, 1.8), a, b, rng.uniform(0, math.pi)):
             placed += 1
+    h = bed.h
     if smooth > 0:
         h = ndimage.gaussian_filter(h, sigma=smooth, mode="nearest")
     h[x < x_lo, :] = 0.0
     h[x > x_hi, :] = 0.0
     return _make(np.minimum(h, max_height), resolution)
+
+
+class _RockBed:
+    """The rock bed of :func:`rock_testbed` being built: heights ``h``, the winding lane, rock placing."""
+
+    def __init__(
+        self,
+        x: np.ndarray,
+        y: np.ndarray,
+        resolution: float,
+        x_lo: float,
+        x_hi: float,
+        hw: float,
+        corridor_max_height: float,
+        smooth: float,
+        rng: np.random.Generator,
+    ) -> None:
+        self.x, self.y, self.resolution, self.rng = x, y, resolution, rng
+        self.x_lo, self.x_hi, self.hw, self.corridor_max_height = x_lo, x_hi, hw, corridor_max_height
+        ly = y.size * resolution
+        self.yc = ly / 2
+        # lane centre: enters and leaves on the centre line (where the robot starts and ends), shifts to
+        # one side with smooth S-bends of ~0.6 m (drivable at well under full steering lock) and stays
+        # there mid-bed, so the centre line is free of the lane for most of the bed
+        amp = rng.choice([-1.0, 1.0]) * min(rng.uniform(0.36, 0.42), max(0.0, ly / 2 - hw - 0.04))
+        wobble = rng.uniform(-0.04, 0.04)
+        self.xs = np.linspace(x_lo, x_hi, 300)
+        ts = (self.xs - x_lo) / (x_hi - x_lo)
+        bend = min(0.45, 0.6 / (x_hi - x_lo))
+        ramp_in = np.clip(np.minimum(ts, 1.0 - ts) / bend, 0.0, 1.0)
+        shift = ramp_in * ramp_in * (3.0 - 2.0 * ramp_in)  # smoothstep
+        self.lane_y = self.yc + shift * (amp + wobble * np.sin(2 * np.pi * ts))
+        self.h = np.zeros((x.size, y.size))
+        self.margin = 3 * smooth * resolution  # the blur spreads a rock this far
+
+    def hits_lane(self, cx: float, cy: float, a: float, b: float, ang: float) -> bool:
+        # the rock footprint grown by the lane half-width lies inside the ellipse of semi-axes
+        # (a + hw, b + hw): a rock is clear of the lane when no lane-centre point is inside that
+        c, s = math.cos(ang), math.sin(ang)
+        u = (c * (self.xs - cx) + s * (self.lane_y - cy)) / (a + self.hw)
+        v = (-s * (self.xs - cx) + c * (self.lane_y - cy)) / (b + self.hw)
+        return bool(np.min(u * u + v * v) < 1.0)
+
+    def try_rock(
+        self, cx: float, cy: float, height: float, sharp: float, a: float, b: float, ang: float
+    ) -> bool:
+        """Add the rock unless it reaches into a flat zone or (if taller than allowed) the lane."""
+        r = max(a, b)
+        # keep the footprint (plus the blur) out of the flat zones
+        if cx - r - self.margin < self.x_lo or cx + r + self.margin > self.x_hi:
+            return False
+        if height > self.corridor_max_height and self.hits_lane(cx, cy, a, b, ang):
+            return False
+        _dome(self.h, self.x, self.y, self.resolution, cx, cy, a, b, ang, height, sharp)
+        return True
+
+    def place_blockers(self, blockers: int, min_height: float, max_height: float) -> int:
+        """Blockers across the centre line mid-bed, where the lane is away from it: x-aligned rocks as
+        wide (across y) as the gap to the lane allows, so the straight drive along y = width/2 meets
+        them. Returns how many were placed."""
+        rng, placed = self.rng, 0
+        for frac in (0.3, 0.5, 0.7)[:blockers]:
+            bx = self.x_lo + (self.x_hi - self.x_lo) * (frac + rng.uniform(-0.05, 0.05))
+            by = self.yc + rng.uniform(-0.02, 0.02)
+            gap = float(np.min(np.hypot(self.xs - bx, self.lane_y - by))) - self.hw - 0.01
+            ba = rng.uniform(0.12, 0.2)
+            bb = min(ba, gap)
+            if bb < 0.04:
+                continue
+            hb = min(max_height, max(min_height, rng.uniform(0.18, 0.3)))
+            for _ in range(20):
+                if self.try_rock(bx, by, hb, rng.uniform(1.0, 1.4), ba, bb, 0.0):
+                    placed += 1
+                    break
+                ba *= 0.9
+                bb = min(bb, ba)
+        return placed
 
 
 GENERATORS: dict[str, Callable[..., ElevationMap]] = {
