@@ -358,8 +358,6 @@ def collect(
     seconds, simulated seconds simulated in this call (``simulated_now``), and the number of
     episodes that were already there (``reused``).
     """
-    from tqdm import tqdm
-
     if int(workers) != workers or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers}")
     cfg = CollectConfig(
@@ -395,24 +393,7 @@ def collect(
     _scan_existing(ep_dir, cfg, plan)
     reused = sum(len(d) for d in plan.done.values())
 
-    total_min = cfg.minutes_rock + cfg.minutes_flat
-    bar = tqdm(
-        total=round(total_min, 3), unit="sim-min", desc="collect", disable=not progress, file=sys.stderr
-    )
-
-    def refresh() -> None:
-        cov = sum(plan.covered_steps(k) for k in KINDS) * DT / 60.0
-        bar.n = round(min(cov, total_min), 3)
-        bar.refresh()
-
-    refresh()
-    try:
-        if workers == 1:
-            simulated_now = _run_serial(out, cfg, plan, refresh)
-        else:
-            simulated_now = _run_pool(out, cfg, plan, int(workers), start_method, refresh)
-    finally:
-        bar.close()
+    simulated_now = _simulate(out, cfg, plan, int(workers), start_method, progress)
     records = _cut_to_budget(ep_dir, cfg, plan)
     records.sort(key=lambda r: r["name"])
     splits = {s: [r["name"] for r in records if r["split"] == s] for s in ("train", "test")}
@@ -455,6 +436,31 @@ def _scan_existing(ep_dir: Path, cfg: CollectConfig, plan: _Plan) -> None:
             f.unlink()
             continue
         plan.done[kind][k] = (ep.steps, ep.failure)
+
+
+def _simulate(
+    out: Path, cfg: CollectConfig, plan: _Plan, workers: int, start_method: str | None, progress: bool
+) -> int:
+    """Simulate what ``plan`` still needs (a progress bar over simulated minutes); returns the steps."""
+    from tqdm import tqdm
+
+    total_min = cfg.minutes_rock + cfg.minutes_flat
+    bar = tqdm(
+        total=round(total_min, 3), unit="sim-min", desc="collect", disable=not progress, file=sys.stderr
+    )
+
+    def refresh() -> None:
+        cov = sum(plan.covered_steps(k) for k in KINDS) * DT / 60.0
+        bar.n = round(min(cov, total_min), 3)
+        bar.refresh()
+
+    refresh()
+    try:
+        if workers == 1:
+            return _run_serial(out, cfg, plan, refresh)
+        return _run_pool(out, cfg, plan, workers, start_method, refresh)
+    finally:
+        bar.close()
 
 
 def _run_serial(out: Path, cfg: CollectConfig, plan: _Plan, refresh: Any) -> int:
