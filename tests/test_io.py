@@ -265,7 +265,7 @@ def test_index_picks_message(tmp_path: Path) -> None:
     msgs = []
     for k in range(3):
         mk = base.replace(heights=np.nan_to_num(base.heights) + k)
-        from vertiplan.io import _map_to_gridmap_msg
+        from vertiplan.io.gridmap import _map_to_gridmap_msg
 
         msgs.append((k * 10**9, _map_to_gridmap_msg(mk, 1, (3, 2), k * 10**9)))
     p = tmp_path / "three.bag"
