@@ -1,5 +1,5 @@
 """Batched pose math in torch (any leading batch shape, any device, float32 or float64), and the
-quaternion -> Euler conversion in numpy (:func:`quat_to_euler`).
+quaternion <-> Euler conversions in numpy (for recorded and simulated orientations).
 
 Pose: (..., 6) = (x, y, z, roll, pitch, yaw), R = Rz(yaw) Ry(pitch) Rx(roll).
 
@@ -103,3 +103,20 @@ def up_vector(rpy: Tensor) -> Tensor:
     cp, sp = torch.cos(p), torch.sin(p)
     cy, sy = torch.cos(y), torch.sin(y)
     return torch.stack([cy * sp * cr + sy * sr, sy * sp * cr - cy * sr, cp * cr], -1)
+
+
+def euler_to_quat(rpy: np.ndarray) -> np.ndarray:
+    """(..., 3) roll, pitch, yaw (R = Rz Ry Rx) -> (..., 4) unit quaternions (w, x, y, z) (numpy);
+    the inverse of :func:`quat_to_euler`."""
+    rpy = np.asarray(rpy, dtype=np.float64)
+    hr, hp, hy = 0.5 * rpy[..., 0], 0.5 * rpy[..., 1], 0.5 * rpy[..., 2]
+    cr, sr, cp, sp, cy, sy = np.cos(hr), np.sin(hr), np.cos(hp), np.sin(hp), np.cos(hy), np.sin(hy)
+    return np.stack(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ],
+        axis=-1,
+    )
