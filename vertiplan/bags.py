@@ -405,10 +405,11 @@ def read_commands(
 class RecordedRun:
     """A recorded run on the 0.1 s control grid (see the module docstring for the conventions).
 
-    ``t`` (T,) seconds since ``start_ns`` (the stamp of the first grid step), ``t[k] = k * DT``; ``poses`` (T, 6); ``actions`` (T, 2): the
-    command applied from ``t[k]``; ``velocity`` (T, 6) world-frame (vx, vy, vz) and Euler-angle rates
-    from finite differences. ``info``: source topics, raw message counts, ``clipped_commands``,
-    ``max_pose_gap`` (s, the longest gap between recorded poses).
+    ``t`` (T,) seconds since ``start_ns`` (the stamp of the first grid step), ``t[k] = k * DT``;
+    ``poses`` (T, 6); ``actions`` (T, 2): the command applied from ``t[k]``; ``velocity`` (T, 6):
+    world-frame (vx, vy, vz) and Euler-angle rates from finite differences. ``info``: source
+    topics, raw message counts, ``clipped_commands``, ``max_pose_gap`` (s, the longest gap between
+    recorded poses).
     """
 
     t: np.ndarray
