@@ -14,17 +14,28 @@ Entity layout (all in the world frame, metres):
                            ``world/robot/axes`` (Arrows3D, body x/y/z);
 - ``world/rollouts``       LineStrips3D of the sampled rollouts (lowest cost first), coloured by cost
                            (green = cheap, red = expensive, dark grey = infeasible);
-- ``world/plan``           LineStrips3D of the chosen trajectory (current pose + predicted poses);
+- ``world/plan``           LineStrips3D of the chosen trajectory (current pose + predicted poses), thick
+                           magenta, drawn over the rollouts;
 - ``world/goal``           Points3D at the goal (radius = the goal tolerance);
-- ``world/path``           LineStrips3D of the driven path (logged at the end of an episode);
+- ``world/path``           LineStrips3D of the driven path, a trail that grows every step;
 - ``world/global_path``    LineStrips3D of the global path being followed (``Plan.info.global_path``);
+- ``world/recorded_path``  LineStrips3D of a recorded run's whole path (bag replay only, static);
+- ``legend``               TextDocument: what each colour means (cost ramp, plan, trail, robot axes);
 - ``metrics/cost/<term>``  Scalars: per-term cost of the chosen plan (``Plan.info.costs``),
                            ``metrics/cost/total`` its total;
 - ``metrics/ess``, ``metrics/plan_ms``, ``metrics/roll_deg``, ``metrics/pitch_deg``: Scalars;
 - ``log``                  TextLog of planner warnings (infeasible, fallback) and the episode result.
 
 Everything is on the ``sim_time`` timeline (a duration, seconds: ``State.time``) and a ``step``
-sequence. Each :class:`RerunLogger` owns an explicit ``rr.RecordingStream`` (never the global one), so
+sequence (a bag replay adds ``ros_time``, the recording's own clock, and logs ``world/map`` on the
+timeline, one mesh per received map).
+
+Default view (:func:`default_blueprint`): the 3D eye sits high and oblique, looking down at the box
+that holds the map and the robot's route (start to goal), so the robot, the rollouts and the plan are
+in sight on opening (``follow=True``: the eye tracks the robot instead); on the right the legend, the
+total plan cost, one small plot per cost term (each on its own scale), ESS, plan time, |roll|/|pitch|
+and the text log. :class:`RerunLogger` sends this layout once it knows the route and the cost terms
+(its first step). Each :class:`RerunLogger` owns an explicit ``rr.RecordingStream`` (never the global one), so
 loggers in tests or parallel runs do not interfere. Wall-clock ``log_time`` is switched off, so two
 runs with the same seed write the same data (up to rerun's row ids).
 
@@ -85,6 +96,9 @@ _HEIGHT_STOPS = np.array(
 # Costs: green (cheap) -> yellow -> red (expensive).
 _COST_STOPS = np.array([[0.0, 30, 200, 60], [0.5, 240, 220, 40], [1.0, 220, 40, 30]])
 _INFEASIBLE_RGBA = (70, 70, 70, 120)
+PLAN_RGBA = (255, 0, 230, 255)
+TRAIL_RGBA = (255, 140, 0, 255)
+RECORDED_RGBA = (240, 240, 240, 200)
 
 
 def _ramp(v: np.ndarray, stops: np.ndarray, alpha: int = 255) -> np.ndarray:
@@ -118,21 +132,79 @@ def cost_colors(costs: np.ndarray, alpha: int = 200) -> np.ndarray:
     return out
 
 
-def default_blueprint() -> rrb.Blueprint:
-    """Viewer layout: the 3D world on the left; per-term costs, ESS, plan time, |roll|/|pitch| and the
-    text log stacked on the right."""
+LEGEND_MD = """\
+**plan** thick magenta, over the rollouts · **rollouts** by cost, cheapest to dearest (log scale):
+green → yellow → red; dark grey = infeasible · **driven path** orange trail · **recorded path**
+(bag replay) white · **robot** blue box, red arrow = heading (body x), green = left (y) · **goal**
+pink sphere (radius = tolerance)
+"""
+
+
+def camera_eye(
+    box: tuple[float, float, float, float], z: tuple[float, float] = (0.0, 0.0)
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eye position and look target (3,) that frame the xy ``box`` (x0, x1, y0, y1) from high up and to
+    the side: about 56 deg above the horizon, from the -y side and a little behind (-x), far enough
+    that the whole box fits the view (the viewer's default field of view is ~55 deg)."""
+    x0, x1, y0, y1 = (float(v) for v in box)
+    target = np.array([(x0 + x1) / 2, (y0 + y1) / 2, float(np.mean(z))])
+    span = max(x1 - x0, 1.6 * (y1 - y0), 0.8)
+    direction = np.array([-0.25, -0.8, 1.3])
+    eye = target + direction / np.linalg.norm(direction) * 0.95 * span
+    return eye, target
+
+
+def default_blueprint(
+    box: tuple[float, float, float, float] | None = None,
+    z: tuple[float, float] = (0.0, 0.0),
+    terms: list[str] | tuple[str, ...] = (),
+    follow: bool = False,
+) -> rrb.Blueprint:
+    """Viewer layout: the 3D world on the left, eye framed on ``box`` (x0, x1, y0, y1; see
+    :func:`camera_eye`; None: the viewer's own default); ``follow`` tracks ``world/robot``. On the right:
+    the legend, the total plan cost, one panel per cost term in ``terms`` (each readable on its own
+    scale), ESS, plan time, |roll|/|pitch| and the text log."""
+    eye = None
+    if box is not None:
+        position, target = camera_eye(box, z)
+        eye = rrb.EyeControls3D(
+            kind=rrb.Eye3DKind.Orbital,
+            position=position,
+            look_target=target,
+            eye_up=(0.0, 0.0, 1.0),
+            tracking_entity="/world/robot" if follow else None,
+        )
+    hidden = rrb.PlotLegend(visible=False)  # each panel's title names its one series
+    term_views = [
+        rrb.TimeSeriesView(contents=[f"/metrics/cost/{t}"], name=f"cost: {t}", plot_legend=hidden)
+        for t in terms
+    ]
+    right: list[Any] = [
+        rrb.TextDocumentView(origin="/legend", name="legend"),
+        rrb.TimeSeriesView(contents=["/metrics/cost/total"], name="plan cost: total", plot_legend=hidden),
+    ]
+    shares = [1.0, 1.2]
+    if term_views:
+        right.append(rrb.Grid(*term_views, grid_columns=2, name="plan cost per term"))
+        shares.append(1.0 * math.ceil(len(term_views) / 2))
+    elif not terms:
+        right.append(rrb.TimeSeriesView(origin="/metrics/cost", name="plan cost per term"))
+        shares.append(1.5)
+    right += [
+        rrb.Tabs(
+            rrb.TimeSeriesView(contents=["/metrics/ess"], name="effective sample size", plot_legend=hidden),
+            rrb.TimeSeriesView(contents=["/metrics/plan_ms"], name="plan time (ms)", plot_legend=hidden),
+            rrb.TimeSeriesView(
+                contents=["/metrics/roll_deg", "/metrics/pitch_deg"], name="|roll|, |pitch| (deg)"
+            ),
+        ),
+        rrb.TextLogView(origin="/log", name="log"),
+    ]
+    shares += [1.3, 0.8]
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(origin="/world", name="world"),
-            rrb.Vertical(
-                rrb.TimeSeriesView(origin="/metrics/cost", name="plan cost per term"),
-                rrb.TimeSeriesView(contents=["/metrics/ess"], name="effective sample size"),
-                rrb.TimeSeriesView(contents=["/metrics/plan_ms"], name="plan time (ms)"),
-                rrb.TimeSeriesView(
-                    contents=["/metrics/roll_deg", "/metrics/pitch_deg"], name="|roll|, |pitch| (deg)"
-                ),
-                rrb.TextLogView(origin="/log", name="log"),
-            ),
+            rrb.Spatial3DView(origin="/world", name="world", eye_controls=eye),
+            rrb.Vertical(*right, row_shares=shares),
             column_shares=[2, 1],
         ),
         collapse_panels=True,
@@ -145,6 +217,7 @@ def new_recording(
     spawn: bool = False,
     recording_id: str | None = None,
     application_id: str = "vertiplan",
+    blueprint: bool = True,
 ) -> rr.RecordingStream:
     """An explicit (non-global) recording stream writing to ``path`` (.rrd) and/or a spawned viewer.
 
@@ -152,6 +225,8 @@ def new_recording(
         path: .rrd file to write (its folder must exist); None with ``spawn=False`` raises ValueError.
         spawn: also start the rerun viewer and stream to it live.
         recording_id: rerun recording id (default a random UUID); same id = same recording in a viewer.
+        blueprint: send :func:`default_blueprint` now (False: the caller sends its own layout later,
+            e.g. :class:`RerunLogger` once it knows the route, so the file holds one layout).
     """
     if path is None and not spawn:
         raise ValueError("new_recording needs a path to write an .rrd to, or spawn=True for a live viewer")
@@ -172,9 +247,9 @@ def new_recording(
         # start the viewer without connecting, then send to it and (optionally) the file at once
         rec.spawn(connect=False)
         sinks = [rr.GrpcSink()] + ([rr.FileSink(str(path))] if path is not None else [])
-        rec.set_sinks(*sinks, default_blueprint=default_blueprint())
+        rec.set_sinks(*sinks, default_blueprint=default_blueprint() if blueprint else None)
     else:
-        rec.save(str(path), default_blueprint=default_blueprint())
+        rec.save(str(path), default_blueprint=default_blueprint() if blueprint else None)
     return rec
 
 
@@ -291,13 +366,16 @@ def log_robot(rec: rr.RecordingStream, robot: RobotSpec | None = None, path: str
         ),
         static=True,
     )
-    L = 0.5 * robot.chassis_length
+    # from the top of the chassis, the x (heading) arrow reaching well past the front bumper: inside the
+    # box, or starting at its centre, it would be hidden by the body
+    L, top = robot.chassis_length, 0.5 * robot.chassis_height + 0.01
     rec.log(
         f"{path}/axes",
         rr.Arrows3D(
-            vectors=[[L, 0, 0], [0, L / 2, 0], [0, 0, L / 2]],
-            colors=[(230, 40, 40), (40, 200, 40), (40, 80, 230)],
-            radii=0.008,
+            origins=[[0, 0, top]] * 3,
+            vectors=[[0.85 * L, 0, 0], [0, 0.35 * L, 0], [0, 0, 0.35 * L]],
+            colors=[(240, 30, 30), (40, 210, 40), (60, 110, 255)],
+            radii=[0.012, 0.007, 0.007],
         ),
         static=True,
     )
@@ -354,7 +432,8 @@ def log_plan(
     pts = np.asarray(plan.poses, dtype=np.float32)[:, :3]
     if start is not None:
         pts = np.concatenate([np.asarray(start, dtype=np.float32)[None, :3], pts], 0)
-    rec.log(path, rr.LineStrips3D([pts], colors=[(20, 120, 255, 255)], radii=0.008, labels=["plan"]))
+    # magenta and thick: it must stand out from the robot (blue) and the rollouts (green to red)
+    rec.log(path, rr.LineStrips3D([pts], colors=[PLAN_RGBA], radii=0.014, labels=["plan"]))
 
 
 def log_metrics(
@@ -392,10 +471,26 @@ def log_global_path(
     rec.log(path, rr.LineStrips3D([pts], colors=[(180, 60, 255, 255)], radii=0.005, labels=["global path"]))
 
 
-def log_path(rec: rr.RecordingStream, poses: np.ndarray, path: str = "world/path") -> None:
-    """Log a driven path (T, 6) as one strip."""
+def log_path(
+    rec: rr.RecordingStream,
+    poses: np.ndarray,
+    path: str = "world/path",
+    color: tuple[int, int, int, int] = TRAIL_RGBA,
+    label: str = "driven",
+    static: bool = False,
+) -> None:
+    """Log a driven path (T, 6) as one strip (orange; ``color``/``label`` for a recorded path)."""
     pts = np.asarray(poses, dtype=np.float32).reshape(-1, 6)[:, :3]
-    rec.log(path, rr.LineStrips3D([pts], colors=[(255, 140, 0, 255)], radii=0.006, labels=["driven"]))
+    rec.log(path, rr.LineStrips3D([pts], colors=[color], radii=0.006, labels=[label]), static=static)
+
+
+def _cost_terms(plan: Plan) -> list[str]:
+    """Names of the plan's per-term costs (the plots the layout gets one panel each for)."""
+    info = plan.info
+    costs = getattr(info, "costs", None)
+    if isinstance(info, dict):
+        costs = (info.get("costs") or {}).get("plan", {})
+    return [str(k) for k in (costs or {})]
 
 
 # --------------------------------------------------------------------------------------------- logger
@@ -411,6 +506,9 @@ class RerunLogger:
         robot: geometry for the chassis box (else ``sim.robot``, else V4W).
         max_map_vertices: mesh size bound (see :func:`map_mesh_arrays`).
         recording_id: rerun recording id (default random).
+        follow: the default 3D eye tracks the robot (else it stays framed on the map and the route).
+        route: (x0, x1, y0, y1) box the default eye frames (default: the start pose and the goal of
+            the first step, 0.5 m around them, within the map).
     """
 
     def __init__(
@@ -423,9 +521,11 @@ class RerunLogger:
         robot: RobotSpec | None = None,
         max_map_vertices: int = 20000,
         recording_id: str | None = None,
+        follow: bool = False,
+        route: tuple[float, float, float, float] | None = None,
     ) -> None:
         self.path = None if path is None else Path(path)
-        self.rec = new_recording(self.path, spawn=spawn, recording_id=recording_id)
+        self.rec = new_recording(self.path, spawn=spawn, recording_id=recording_id, blueprint=False)
         self.top_n = top_n
         self.max_map_vertices = int(max_map_vertices)
         self.robot = robot
@@ -435,6 +535,11 @@ class RerunLogger:
         self._robot_logged = False
         self._goal: Goal | None = None
         self._closed = False
+        self.follow = bool(follow)
+        self.route = route
+        self._trail: list[np.ndarray] = []
+        self._blueprint_sent = False
+        self.rec.log("legend", rr.TextDocument(LEGEND_MD, media_type=rr.MediaType.MARKDOWN), static=True)
         if map is not None:
             self._log_map(map)
 
@@ -442,6 +547,45 @@ class RerunLogger:
         log_map(self.rec, m, max_vertices=self.max_map_vertices)
         self.map = m
         self._map_logged = True
+
+    def log_map_at(self, m: ElevationMap, t: float) -> None:
+        """Log ``m`` as the map from time ``t`` (s) on (a map stream: each received map replaces the
+        last on the timeline). Use instead of a static ``map=``: a static map hides the timeline's."""
+        self.set_time(t)
+        verts, tris, colors, _ = map_mesh_arrays(m, self.max_map_vertices)
+        mesh = rr.Mesh3D(
+            vertex_positions=verts,
+            triangle_indices=tris,
+            vertex_normals=mesh_normals(verts, tris),
+            vertex_colors=colors,
+        )
+        self.rec.log("world/map", mesh)
+        self.map = m
+        self._map_logged = True
+
+    def send_blueprint(self, state: State, goal: Goal, terms: list[str]) -> None:
+        """Send the default layout framed on the route (``route``, else the start and the goal) and
+        with one panel per cost term (done by the first logged step)."""
+        if self.route is not None:
+            box = tuple(float(v) for v in self.route)
+        else:
+            xs = (float(state.pose[0]), goal.x)
+            ys = (float(state.pose[1]), goal.y)
+            box = (min(xs) - 0.5, max(xs) + 0.5, min(ys) - 0.5, max(ys) + 0.5)
+            if self.map is not None:
+                b = self.map.bounds
+                clipped = (max(box[0], b[0]), min(box[1], b[1]), max(box[2], b[2]), min(box[3], b[3]))
+                if clipped[1] > clipped[0] and clipped[3] > clipped[2]:
+                    box = clipped
+        z = self.map.height_range() if self.map is not None else (float(state.pose[2]),) * 2
+        self.rec.send_blueprint(default_blueprint(box, z, terms, follow=self.follow))
+        self._blueprint_sent = True
+
+    def _log_trail(self, pose: np.ndarray) -> None:
+        """Grow the driven-path trail by ``pose`` (6,) and log it (visible during playback)."""
+        self._trail.append(np.asarray(pose, dtype=np.float64)[:6].copy())
+        if len(self._trail) > 1:
+            log_path(self.rec, np.asarray(self._trail))
 
     def _ground(self, x: float, y: float) -> float:
         if self.map is None:
@@ -464,7 +608,10 @@ class RerunLogger:
             log_robot(self.rec, robot or self.robot)
             self._robot_logged = True
         self.set_time(state.time)
+        if not self._blueprint_sent:
+            self.send_blueprint(state, goal, _cost_terms(plan))
         log_pose(self.rec, state.pose)
+        self._log_trail(state.pose)
         if goal != self._goal:
             log_goal(self.rec, goal, self._ground(goal.x, goal.y) + 0.05)
             self._goal = goal
@@ -493,12 +640,16 @@ class RerunLogger:
         if len(poses):
             log_pose(self.rec, poses[-1])
             log_path(self.rec, poses)
+            self._trail = [p for p in poses]
         level = rr.TextLogLevel.INFO if result.success else rr.TextLogLevel.WARN
         self.rec.log("log", rr.TextLog(f"episode end: {result.summary()}", level=level))
 
     def close(self) -> None:
         """Flush everything to the file/viewer (the .rrd is complete after this)."""
         if not self._closed:
+            if not self._blueprint_sent:  # nothing was planned: the generic layout, framed on the map
+                self.rec.send_blueprint(default_blueprint(self.map.bounds if self.map is not None else None))
+                self._blueprint_sent = True
             self.rec.flush()
             self.rec.disconnect()
             self._closed = True
