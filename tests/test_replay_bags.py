@@ -1,0 +1,109 @@
+"""End to end: a MuJoCo run exported as a bag (real rosbags writer, all three formats) replays through
+the same planner with the same seed to the same first actions (the exported map window holds every
+cell the planner looks at, so the maps agree); the recording shows the run on its own clock."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun.chunk as rrc
+
+import vertiplan as vp
+from vertiplan.bag_writer import BagRecorder
+from vertiplan.bags import MapStream, read_run
+from vertiplan.replay import format_replay, predictions, replay_bag, replay_run
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+GOAL = vp.Goal(3.0, 1.5)
+START = (1.2, 1.5, 0.0)
+BUDGET = dict(K=16, H=8)
+
+
+def _terrain() -> vp.ElevationMap:
+    # the start lies > 1 m from every edge and the 3 m window covers everything an 8-step rollout
+    # reaches, so the exported maps and the simulator's map agree wherever the planner looks
+    return vp.terrain.generate("boulder_field", seed=1, length=4.0, width=3.0)
+
+
+def _export(path: Path, planner: str, max_time: float, cmd_type: str = "twist") -> vp.sim.EpisodeResult:
+    m = _terrain()
+    sim = vp.sim.Simulator(m, seed=0)
+    pl = vp.planners.make_planner(planner, map=m, seed=0, **BUDGET)
+    with BagRecorder(path, crop=(3.0, 3.0), cmd_type=cmd_type) as rec:
+        return vp.sim.run_episode(sim, pl, GOAL, max_time=max_time, start=START, logger=rec, seed=0)
+
+
+@pytest.mark.parametrize("ext", [".bag", ".db3", ".mcap"])
+def test_exported_run_replays_to_the_same_first_actions(tmp_path: Path, ext: str) -> None:
+    path = tmp_path / f"run{ext}"
+    res = _export(path, "kinematic-mppi", 1.5, cmd_type="ackermann" if ext == ".bag" else "twist")
+    T = len(res.actions)
+    rp = replay_bag(path, "kinematic-mppi", goal=GOAL, seed=0, **BUDGET)
+    assert rp.skipped == 0 and len(rp.steps) == T + 1  # every control step and the final pose
+    # ackermann commands travel as float32: the history differs by ~1e-8, the plans barely
+    tol = 1e-4 if ext == ".bag" else 1e-9
+    np.testing.assert_allclose(rp.planned[:T], res.actions, atol=tol)
+    np.testing.assert_allclose(rp.recorded[:T], res.actions, atol=1e-6)
+    assert [s.map_index for s in rp.steps[:6]] == [0, 0, 1, 1, 2, 2]  # 5 Hz maps, 10 Hz steps
+    # a different seed plans differently: the agreement above is not an accident of the terrain
+    other = replay_bag(path, "kinematic-mppi", goal=GOAL, seed=1, max_steps=3, **BUDGET)
+    assert np.abs(other.planned - res.actions[:3]).max() > 1e-3
+
+
+@pytest.mark.parametrize("planner", ["tal-mppi", "wmvct-mppi"])
+def test_learned_pipelines_replay_an_exported_run(tmp_path: Path, planner: str) -> None:
+    path = tmp_path / "run.mcap"
+    res = _export(path, planner, 0.8)
+    rp = replay_bag(path, planner, seed=0, goal=GOAL, **BUDGET)
+    T = len(res.actions)
+    # the same cells at a shifted origin round differently in float32 (~1e-6 in TAL's map encoder)
+    np.testing.assert_allclose(rp.planned[:T], res.actions, atol=1e-4)
+
+
+def test_every_goal_default_recording_and_table(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    res = _export(path, "kinematic-mppi", 1.2)
+    run = read_run(path)
+    maps = MapStream.read(path)
+    out = tmp_path / "replay.rrd"
+    rp = replay_run(run, maps, "kinematic-mppi", every=3, seed=0, out=out, top_n=4, **BUDGET)
+    assert [s.k for s in rp.steps] == list(range(0, len(run), 3))
+    np.testing.assert_allclose(rp.goal.xy, res.poses[-1, :2])  # default goal: the last recorded pose
+    table = format_replay(rp)
+    assert "first action vs recorded command" in table and "predicts" in table
+    # the .rrd: one map mesh per received map on the timeline, the recorded path, plans, rollouts,
+    # all on the recording's own clock
+    reader = rrc.RrdReader(out)
+    seen: dict[str, list] = {}
+    for chunk in reader.stream().to_chunks():
+        rb = chunk.to_record_batch()
+        if "ros_time" in rb.schema.names:
+            seen.setdefault(chunk.entity_path, []).extend(rb.column("ros_time").cast("int64").to_pylist())
+        else:
+            seen.setdefault(chunk.entity_path, [])
+    stamps = sorted(set(seen["/world/plan"]))
+    assert stamps == [run.stamp_ns(s.k) for s in rp.steps]
+    assert len(set(seen["/world/map"])) == len({s.map_index for s in rp.steps})
+    assert "/world/recorded_path" in seen and "/world/rollouts" in seen and "/world/robot" in seen
+
+
+def test_predictions_and_bad_input(tmp_path: Path) -> None:
+    poses = np.zeros((5, 6))
+    actions = np.full((5, 2), 0.5)
+    stuck = vp.Plan(actions=actions, poses=poses, cost=1.0)
+    assert predictions(stuck) == ["stuck"]
+    poses[3, 3] = 1.2  # 69 deg roll
+    assert "rollover" in predictions(vp.Plan(actions=actions, poses=poses, cost=1.0))
+    path = tmp_path / "run.mcap"
+    _export(path, "kinematic-mppi", 0.3)
+    with pytest.raises(ValueError, match="every"):
+        replay_bag(path, "kinematic-mppi", every=0)
+    with pytest.raises(ValueError, match="unknown planner"):
+        replay_bag(path, "fast-mppi")
+    with pytest.raises(ValueError, match="oracle"):
+        replay_bag(path, "oracle-mppi")
+    with pytest.raises(ValueError, match="no topic"):
+        replay_bag(path, "kinematic-mppi", map_topic="/map")
