@@ -29,6 +29,9 @@ __all__ = [
     "State",
     "load_map",
     "save_map",
+    "iter_maps",
+    "bags",
+    "replay",
     "terrain",
     "sim",
     "data",
@@ -39,8 +42,10 @@ __all__ = [
 
 # Submodules load on first use: `import vertiplan` stays light (no MuJoCo, no OMPL) and
 # vertiplan.planners / vertiplan.models can import vertiplan without a cycle.
-_SUBMODULES = {"terrain", "sim", "data", "planners", "models", "geometry", "costs", "viz", "io", "planning"}
-_LAZY_ATTRS = {"load_map": "vertiplan.io", "save_map": "vertiplan.io"}
+_SUBMODULES = {
+    "terrain", "sim", "data", "planners", "models", "geometry", "costs", "viz", "io", "planning", "bags", "replay"
+}
+_LAZY_ATTRS = {"load_map": "vertiplan.io", "save_map": "vertiplan.io", "iter_maps": "vertiplan.bags"}
 
 
 def __getattr__(name: str) -> Any:
