@@ -88,6 +88,16 @@ def test_every_goal_default_recording_and_table(tmp_path: Path) -> None:
     assert stamps == [run.stamp_ns(s.k) for s in rp.steps]
     assert len(set(seen["/world/map"])) == len({s.map_index for s in rp.steps})
     assert "/world/recorded_path" in seen and "/world/rollouts" in seen and "/world/robot" in seen
+    # the layout opens on the recording's clock, with planned vs recorded commands beside the costs
+    (bp,) = reader.blueprints()
+    names, timelines = set(), set()
+    for chunk in reader.stream(store=bp).to_chunks():
+        rb = chunk.to_record_batch()
+        for col, into in (("ViewBlueprint:display_name", names), ("TimePanelBlueprint:timeline", timelines)):
+            if col in rb.schema.names:
+                into.update(v for row in rb.column(col).to_pylist() if row for v in row)
+    assert {"throttle: planned vs recorded", "steering: planned vs recorded"} <= names
+    assert timelines == {"ros_time"}
 
 
 def test_predictions_and_bad_input(tmp_path: Path) -> None:

@@ -201,8 +201,22 @@ def replay_run(
             min(lo[1], goal.y) - 0.5,
             max(hi[1], goal.y) + 0.5,
         )
+        plots = {
+            "throttle: planned vs recorded": [
+                f"/metrics/action/{w}_throttle" for w in ("planned", "recorded")
+            ],
+            "steering: planned vs recorded": [
+                f"/metrics/action/{w}_steering" for w in ("planned", "recorded")
+            ],
+        }
         viz = RerunLogger(
-            out, top_n=top_n, follow=follow, route=route, recording_id=f"vertiplan-replay-{name}"
+            out,
+            top_n=top_n,
+            follow=follow,
+            route=route,
+            timeline="ros_time",
+            extra_plots=plots,
+            recording_id=f"vertiplan-replay-{name}",
         )
         log_path(viz.rec, run.poses, "world/recorded_path", RECORDED_RGBA, "recorded", static=True)
     steps: list[ReplayStep] = []

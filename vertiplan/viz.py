@@ -133,10 +133,9 @@ def cost_colors(costs: np.ndarray, alpha: int = 200) -> np.ndarray:
 
 
 LEGEND_MD = """\
-**plan** thick magenta, over the rollouts · **rollouts** by cost, cheapest to dearest (log scale):
-green → yellow → red; dark grey = infeasible · **driven path** orange trail · **recorded path**
-(bag replay) white · **robot** blue box, red arrow = heading (body x), green = left (y) · **goal**
-pink sphere (radius = tolerance)
+**plan** thick magenta · **rollouts** by cost (log scale): green cheap → yellow → red costly,
+grey infeasible · **trail** orange driven, white recorded · **robot** blue, red arrow = heading ·
+**goal** pink sphere
 """
 
 
@@ -159,11 +158,15 @@ def default_blueprint(
     z: tuple[float, float] = (0.0, 0.0),
     terms: list[str] | tuple[str, ...] = (),
     follow: bool = False,
+    timeline: str | None = None,
+    extra_plots: dict[str, list[str]] | None = None,
 ) -> rrb.Blueprint:
     """Viewer layout: the 3D world on the left, eye framed on ``box`` (x0, x1, y0, y1; see
     :func:`camera_eye`; None: the viewer's own default); ``follow`` tracks ``world/robot``. On the right:
     the legend, the total plan cost, one panel per cost term in ``terms`` (each readable on its own
-    scale), ESS, plan time, |roll|/|pitch| and the text log."""
+    scale), ESS, plan time, |roll|/|pitch| and the text log. ``extra_plots`` {panel name: entity paths}
+    adds panels (e.g. a replay's planned vs recorded commands) beside the total; ``timeline`` is the
+    one the viewer opens on (default: the viewer's choice)."""
     eye = None
     if box is not None:
         position, target = camera_eye(box, z)
@@ -184,6 +187,9 @@ def default_blueprint(
         rrb.TimeSeriesView(contents=["/metrics/cost/total"], name="plan cost: total", plot_legend=hidden),
     ]
     shares = [1.0, 1.2]
+    for name, paths in (extra_plots or {}).items():
+        right.append(rrb.TimeSeriesView(contents=list(paths), name=name))
+        shares.append(1.2)
     if term_views:
         right.append(rrb.Grid(*term_views, grid_columns=2, name="plan cost per term"))
         shares.append(1.0 * math.ceil(len(term_views) / 2))
@@ -201,14 +207,16 @@ def default_blueprint(
         rrb.TextLogView(origin="/log", name="log"),
     ]
     shares += [1.3, 0.8]
-    return rrb.Blueprint(
+    parts: list[Any] = [
         rrb.Horizontal(
             rrb.Spatial3DView(origin="/world", name="world", eye_controls=eye),
             rrb.Vertical(*right, row_shares=shares),
             column_shares=[2, 1],
-        ),
-        collapse_panels=True,
-    )
+        )
+    ]
+    if timeline is not None:
+        parts.append(rrb.TimePanel(state="collapsed", timeline=timeline))
+    return rrb.Blueprint(*parts, collapse_panels=True)
 
 
 def new_recording(
@@ -509,6 +517,7 @@ class RerunLogger:
         follow: the default 3D eye tracks the robot (else it stays framed on the map and the route).
         route: (x0, x1, y0, y1) box the default eye frames (default: the start pose and the goal of
             the first step, 0.5 m around them, within the map).
+        timeline, extra_plots: see :func:`default_blueprint`.
     """
 
     def __init__(
@@ -523,6 +532,8 @@ class RerunLogger:
         recording_id: str | None = None,
         follow: bool = False,
         route: tuple[float, float, float, float] | None = None,
+        timeline: str | None = None,
+        extra_plots: dict[str, list[str]] | None = None,
     ) -> None:
         self.path = None if path is None else Path(path)
         self.rec = new_recording(self.path, spawn=spawn, recording_id=recording_id, blueprint=False)
@@ -537,6 +548,8 @@ class RerunLogger:
         self._closed = False
         self.follow = bool(follow)
         self.route = route
+        self.timeline = timeline
+        self.extra_plots = extra_plots
         self._trail: list[np.ndarray] = []
         self._blueprint_sent = False
         self.rec.log("legend", rr.TextDocument(LEGEND_MD, media_type=rr.MediaType.MARKDOWN), static=True)
@@ -578,7 +591,10 @@ class RerunLogger:
                 if clipped[1] > clipped[0] and clipped[3] > clipped[2]:
                     box = clipped
         z = self.map.height_range() if self.map is not None else (float(state.pose[2]),) * 2
-        self.rec.send_blueprint(default_blueprint(box, z, terms, follow=self.follow))
+        bp = default_blueprint(
+            box, z, terms, follow=self.follow, timeline=self.timeline, extra_plots=self.extra_plots
+        )
+        self.rec.send_blueprint(bp)
         self._blueprint_sent = True
 
     def _log_trail(self, pose: np.ndarray) -> None:
