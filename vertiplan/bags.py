@@ -245,7 +245,7 @@ def iter_maps_ns(
     with _Bag(path) as bag:
         topic = bag.pick_topic(topic, (_io.GRIDMAP_TYPE,), "grid_map_msgs/GridMap")
         for k, (log_ns, _ty, msg) in enumerate(bag.messages(topic)):
-            m = _io._gridmap_msg_to_map(msg, layer, f"{bag.where} topic {topic!r} message {k}")
+            m = _io._gridmap_msg_to_map(msg, layer, f"{bag.where} topic {topic!r} message {k}", bag.is_ros1)
             yield _stamp_ns(msg, log_ns, clock), m
 
 

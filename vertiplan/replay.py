@@ -93,18 +93,10 @@ class ReplayResult:
         return [s for s in self.steps if s.predicts]
 
 
-def _info(plan: Plan, key: str, default: Any = None) -> Any:
-    try:
-        v = plan.info[key]
-    except (KeyError, TypeError):
-        return default
-    return default if v is None else v
-
-
 def predictions(plan: Plan) -> list[str]:
     """What the chosen plan predicts: "infeasible", "rollover", "stuck" (see the module docstring)."""
     out = []
-    if bool(_info(plan, "infeasible", False)):
+    if plan.info.infeasible:
         out.append("infeasible")
     P = np.asarray(plan.poses)
     if len(P) and float(np.abs(P[:, 3:5]).max()) > ROLLOVER_ANGLE:
@@ -114,26 +106,6 @@ def predictions(plan: Plan) -> list[str]:
         if float(np.hypot(*(P[-1, :2] - P[0, :2]))) < STUCK_DISTANCE:
             out.append("stuck")
     return out
-
-
-def _build(planner: Any, m: ElevationMap, seed: int, rollouts: bool, K: Any, H: Any, top_n: Any, device: str):
-    if not isinstance(planner, str):
-        planner.set_map(m)
-        return planner
-    from vertiplan.planners import list_planners, make_planner
-
-    names = [n for n, _ in list_planners()]
-    if planner not in names:
-        raise ValueError(f"unknown planner {planner!r}; choose one of {', '.join(names)}")
-    if planner == "oracle-mppi":
-        raise ValueError("oracle-mppi needs the simulator; a replay plans on recorded maps without one")
-    kw: dict[str, Any] = {}
-    if planner.endswith("-mppi"):
-        kw = dict(return_rollouts=rollouts, n_rollouts=top_n or 32)
-        kw.update({k: int(v) for k, v in (("K", K), ("H", H)) if v is not None})
-    elif K is not None or H is not None:
-        raise ValueError(f"{planner} is not an MPPI pipeline: it takes no K / H")
-    return make_planner(planner, map=m, seed=seed, device=device, **kw)
 
 
 def replay_run(
@@ -152,6 +124,7 @@ def replay_run(
     max_steps: int | None = None,
     follow: bool = False,
     on_step: Any = None,
+    dynamics: Any = None,
 ) -> ReplayResult:
     """Replay ``run`` with the map stream ``maps`` through ``planner`` (a pipeline name or a Planner).
 
@@ -164,85 +137,39 @@ def replay_run(
         max_steps: stop after this many planned steps.
         follow: the recording's 3D eye follows the robot.
         on_step: callable(step: ReplayStep, state, plan) after each plan.
+        dynamics: replaces a named pipeline's dynamics (e.g.
+            :func:`vertiplan.planners.pipelines.learned_dynamics` of your own checkpoint).
     """
     every = int(every)
-    if every < 1:
-        raise ValueError(f"every must be >= 1, got {every}")
-    if max_steps is not None and int(max_steps) < 1:
-        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     if out is not None and Path(out).suffix != ".rrd":
         raise ValueError(f"out must be an .rrd file, got {str(out)!r}")
-    if len(maps) == 0:
-        raise ValueError("the map stream is empty")
     if goal is None:
         goal = Goal(float(run.poses[-1, 0]), float(run.poses[-1, 1]))
-    ks = [k for k in range(0, len(run), every) if maps.at(run.stamp_ns(k)) >= 0]
-    skipped = len(range(0, len(run), every)) - len(ks)
-    if not ks:
-        raise ValueError(
-            "no map arrives before the end of the recorded run: the first map is stamped "
-            f"{(maps.stamps_ns[0] - run.start_ns) * 1e-9:.2f} s after the first pose, the run lasts "
-            f"{run.duration:.2f} s"
-        )
-    if max_steps is not None:
-        ks = ks[: int(max_steps)]
+    ks, skipped = _replay_steps(run, maps, every, max_steps)
     first = maps.at(run.stamp_ns(ks[0]))
-    pl = _build(planner, maps.maps[first], seed, out is not None, K, H, top_n, device)
-    name = getattr(pl, "name", type(pl).__name__)
-    pl.reset(seed=seed)
-    viz = None
-    if out is not None:
-        from vertiplan.viz import RECORDED_RGBA, RerunLogger, log_path
+    from vertiplan.replan import _build_planner
 
-        lo, hi = run.poses[:, :2].min(0), run.poses[:, :2].max(0)
-        route = (
-            min(lo[0], goal.x) - 0.5,
-            max(hi[0], goal.x) + 0.5,
-            min(lo[1], goal.y) - 0.5,
-            max(hi[1], goal.y) + 0.5,
-        )
-        plots = {
-            "throttle: planned vs recorded": [
-                f"/metrics/action/{w}_throttle" for w in ("planned", "recorded")
-            ],
-            "steering: planned vs recorded": [
-                f"/metrics/action/{w}_steering" for w in ("planned", "recorded")
-            ],
-        }
-        viz = RerunLogger(
-            out,
-            top_n=top_n,
-            follow=follow,
-            route=route,
-            timeline="ros_time",
-            extra_plots=plots,
-            recording_id=f"vertiplan-replay-{name}",
-        )
-        log_path(viz.rec, run.poses, "world/recorded_path", RECORDED_RGBA, "recorded", static=True)
+    pl = _build_planner(planner, maps.maps[first], seed, out is not None, K, H, top_n, device, dynamics)
+    pl.reset(seed=seed)
+    viz = None if out is None else _ReplayRecording(out, run, goal, top_n, follow, pl.name)
     steps: list[ReplayStep] = []
-    current = first
+    current = -1
     try:
-        for n, k in enumerate(ks):
+        for k in ks:
             stamp = run.stamp_ns(k)
             idx = maps.at(stamp)
-            if idx != current or n == 0:
-                if idx != current:
+            if idx != current:
+                if current >= 0:  # the first map went in when the planner was built
                     pl.set_map(maps.maps[idx])
-                    current = idx
+                current = idx
                 if viz is not None:
-                    viz.rec.set_time("ros_time", timestamp=np.datetime64(stamp, "ns"))
-                    viz.log_map_at(maps.maps[idx], float(run.t[k]))
+                    viz.log_map(stamp, maps.maps[idx], float(run.t[k]))
             state = run.state(k)
             t0 = time.perf_counter()
             plan = pl.plan(state, goal)
             secs = time.perf_counter() - t0
             if viz is not None:
-                viz.rec.set_time("ros_time", timestamp=np.datetime64(stamp, "ns"))
-                viz.log_plan_step(state, plan, goal)
-                viz.rec.log("metrics/action/recorded_throttle", _scalar(run.actions[k, 0]))
-                viz.rec.log("metrics/action/recorded_steering", _scalar(run.actions[k, 1]))
-                viz.rec.log("metrics/action/planned_throttle", _scalar(plan.actions[0, 0]))
-                viz.rec.log("metrics/action/planned_steering", _scalar(plan.actions[0, 1]))
+                viz.log_step(stamp, state, plan, goal, run.actions[k])
             step = ReplayStep(
                 k=k,
                 t=float(run.t[k]),
@@ -252,7 +179,7 @@ def replay_run(
                 planned=np.asarray(plan.actions[0], dtype=np.float64).copy(),
                 cost=float(plan.cost),
                 predicts=predictions(plan),
-                reason=str(_info(plan, "reason", "") or ""),
+                reason=plan.info.reason,
                 plan_seconds=secs,
             )
             steps.append(step)
@@ -265,10 +192,79 @@ def replay_run(
         steps=steps,
         run=run,
         goal=goal,
-        planner=name,
+        planner=pl.name,
         skipped=skipped,
         info={"rrd": None if out is None else str(out), "every": every, "seed": seed, "maps": len(maps)},
     )
+
+
+def _replay_steps(
+    run: RecordedRun, maps: MapStream, every: int, max_steps: int | None
+) -> tuple[list[int], int]:
+    """The grid steps to plan at (every ``every``-th that has a map by then, at most ``max_steps``)
+    and how many were skipped for want of a map."""
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    if max_steps is not None and int(max_steps) < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    if len(maps) == 0:
+        raise ValueError("the map stream is empty")
+    grid = range(0, len(run), every)
+    ks = [k for k in grid if maps.at(run.stamp_ns(k)) >= 0]
+    if not ks:
+        raise ValueError(
+            "no map arrives before the end of the recorded run: the first map is stamped "
+            f"{(maps.stamps_ns[0] - run.start_ns) * 1e-9:.2f} s after the first pose, the run lasts "
+            f"{run.duration:.2f} s"
+        )
+    return (ks if max_steps is None else ks[: int(max_steps)]), len(grid) - len(ks)
+
+
+class _ReplayRecording:
+    """The replay's .rrd: a RerunLogger on the recording's clock (``ros_time``) with the whole recorded
+    path, one map mesh per received map, and planned vs recorded commands."""
+
+    def __init__(self, out: Any, run: RecordedRun, goal: Goal, top_n: Any, follow: bool, name: str) -> None:
+        from vertiplan.viz import RECORDED_RGBA, RerunLogger, log_path
+
+        lo, hi = run.poses[:, :2].min(0), run.poses[:, :2].max(0)
+        route = (
+            min(lo[0], goal.x) - 0.5,
+            max(hi[0], goal.x) + 0.5,
+            min(lo[1], goal.y) - 0.5,
+            max(hi[1], goal.y) + 0.5,
+        )
+        plots = {
+            f"{a}: planned vs recorded": [f"/metrics/action/{w}_{a}" for w in ("planned", "recorded")]
+            for a in ("throttle", "steering")
+        }
+        self.viz = RerunLogger(
+            out,
+            top_n=top_n,
+            follow=follow,
+            route=route,
+            timeline="ros_time",
+            extra_plots=plots,
+            recording_id=f"vertiplan-replay-{name}",
+        )
+        log_path(self.viz.rec, run.poses, "world/recorded_path", RECORDED_RGBA, "recorded", static=True)
+
+    def _clock(self, stamp_ns: int) -> None:
+        self.viz.rec.set_time("ros_time", timestamp=np.datetime64(int(stamp_ns), "ns"))
+
+    def log_map(self, stamp_ns: int, m: ElevationMap, t: float) -> None:
+        self._clock(stamp_ns)
+        self.viz.log_map_at(m, t)
+
+    def log_step(self, stamp_ns: int, state: Any, plan: Plan, goal: Goal, recorded: np.ndarray) -> None:
+        self._clock(stamp_ns)
+        self.viz.log_plan_step(state, plan, goal)
+        for i, a in enumerate(("throttle", "steering")):
+            self.viz.rec.log(f"metrics/action/recorded_{a}", _scalar(recorded[i]))
+            self.viz.rec.log(f"metrics/action/planned_{a}", _scalar(plan.actions[0, i]))
+
+    def close(self) -> None:
+        self.viz.close()
 
 
 def _scalar(v: float) -> Any:

@@ -494,11 +494,7 @@ def log_path(
 
 def _cost_terms(plan: Plan) -> list[str]:
     """Names of the plan's per-term costs (the plots the layout gets one panel each for)."""
-    info = plan.info
-    costs = getattr(info, "costs", None)
-    if isinstance(info, dict):
-        costs = (info.get("costs") or {}).get("plan", {})
-    return [str(k) for k in (costs or {})]
+    return [str(k) for k in plan.info.costs]
 
 
 # --------------------------------------------------------------------------------------------- logger
