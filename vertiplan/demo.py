@@ -42,12 +42,14 @@ def demo_endpoints(m: Any, margin: float = 0.3) -> tuple[tuple[float, float, flo
 
 
 class _Progress:
-    """Episode logger: forwards to an optional RerunLogger and advances a tqdm bar over sim time."""
+    """Episode logger: forwards to an optional RerunLogger (and the loggers in ``also``, e.g. a
+    :class:`vertiplan.bag_writer.BagRecorder`) and advances a tqdm bar over sim time."""
 
-    def __init__(self, rerun_logger: Any, max_time: float, enabled: bool = True) -> None:
+    def __init__(self, rerun_logger: Any, max_time: float, enabled: bool = True, also: tuple = ()) -> None:
         from tqdm import tqdm
 
         self.viz = rerun_logger
+        self.also = tuple(also)
         self.bar = tqdm(
             total=round(max_time, 1),
             unit="s",
@@ -61,6 +63,8 @@ class _Progress:
     def log_step(self, sim: Any, state: Any, plan: Any, goal: Goal) -> None:
         if self.viz is not None:
             self.viz.log_step(sim, state, plan, goal)
+        for lg in self.also:
+            lg.log_step(sim, state, plan, goal)
         d = math.hypot(state.pose[0] - goal.x, state.pose[1] - goal.y)
         ms = 1e3 * plan.info.seconds.total
         self.bar.set_postfix_str(f"{d:.2f} m to goal, plan {ms:.0f} ms", refresh=False)
@@ -71,6 +75,8 @@ class _Progress:
     def log_result(self, result: Any) -> None:
         if self.viz is not None:
             self.viz.log_result(result)
+        for lg in self.also:
+            lg.log_result(result)
         self.bar.close()
 
 
@@ -96,6 +102,7 @@ def run_demo(
     device: str = "cpu",
     progress: bool = True,
     dynamics: Any = None,
+    bag: str | Path | None = None,
 ) -> Any:
     """Run the demo episode; returns the :class:`vertiplan.sim.EpisodeResult` (``info["rrd"]`` = path).
 
@@ -110,6 +117,8 @@ def run_demo(
         spawn: stream to a live rerun viewer as well.
         dynamics: replaces the pipeline's dynamics (e.g. your own trained model, see
             :func:`vertiplan.planners.pipelines.learned_dynamics`).
+        bag: also write the run as a robot's bag (.bag, .db3, .mcap;
+            :class:`vertiplan.bag_writer.BagRecorder`); ``info["bag_messages"]`` counts what it holds.
     Raises:
         ValueError (PipelineUnavailable for missing weights) on bad settings.
     """
@@ -144,13 +153,25 @@ def run_demo(
             robot=sim.robot,
             recording_id=f"vertiplan-demo-{planner}-{terrain}-seed{seed}",
         )
-    logger = _Progress(viz, max_time, enabled=progress)
+    recorder = None
+    if bag is not None:
+        from vertiplan.bag_writer import BagRecorder
+
+        recorder = BagRecorder(bag, robot=sim.robot)
+    logger = _Progress(viz, max_time, enabled=progress, also=() if recorder is None else (recorder,))
     try:
         result = run_episode(sim, pl, goal, max_time=max_time, seed=seed, logger=logger)
+    except BaseException:
+        if recorder is not None:
+            recorder.abort()  # no half-written bag
+        raise
     finally:
         logger.bar.close()
         if viz is not None:
             viz.close()
+    if recorder is not None:
+        recorder.close()
+        result.info.update(bag=str(bag), bag_messages=dict(recorder.counts))
     result.info.update(
         planner=planner,
         terrain=terrain,

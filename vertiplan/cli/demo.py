@@ -42,6 +42,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--out", default="demo.rrd", help="rerun recording to write, replaced if it exists (default demo.rrd)"
     )
     p.add_argument("--no-rrd", action="store_true", help="write no recording")
+    p.add_argument(
+        "--bag",
+        default=None,
+        metavar="PATH",
+        help="also record the run as a robot would, to PATH (.bag, .db3 or .mcap): a robot-centric "
+        "GridMap stream at 5 Hz, odometry at 10 Hz and the commands (replay: `vertiplan replan --bag`)",
+    )
     p.add_argument("--max-time", type=float, default=40.0, help="simulated seconds before timeout")
     p.add_argument("--terrain", default="rock_testbed", help="terrain generator (see `vertiplan map list`)")
     p.add_argument("--K", type=int, default=None, help="MPPI samples (default 64 learned, 128 kinematic)")
@@ -84,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
             device=args.device,
             progress=not args.no_progress,
             dynamics=dyn,
+            bag=args.bag,
         )
     except PipelineUnavailable as e:
         print(f"error: {e}", file=sys.stderr)
@@ -98,4 +106,10 @@ def run(args: argparse.Namespace) -> int:
         size = Path(out).stat().st_size / 1e6
         print(f"recording:     wrote {out} ({size:.1f} MB) in {time.perf_counter() - t0:.1f} s")
         print(f"open it with:  rerun {out}")
+    if args.bag is not None:
+        n = result.info["bag_messages"]
+        print(
+            f"bag:           wrote {args.bag} ({n['map']} maps, {n['odom']} odometry, {n['cmd']} commands); "
+            f"replay it with:  vertiplan replan --bag {args.bag}"
+        )
     return 0

@@ -1,4 +1,5 @@
-"""`vertiplan replan`: offline planning on a recorded elevation map (no simulator).
+"""`vertiplan replan`: offline planning on a recorded elevation map (no simulator), or ``--bag``: replay
+a recorded run (map stream + poses + commands) through a planner.
 
 See :mod:`vertiplan.replan` (:func:`~vertiplan.replan.replan` is the same as a function).
 """
@@ -26,9 +27,19 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="offline planning on a recorded map (.npz, .npy, grid_map bag), open loop, writes an .rrd",
         description=__doc__.splitlines()[0],
     )
-    p.add_argument("map", help="map file: .npz, .npy (needs --resolution), .bag, .db3, .mcap, ROS 2 bag dir")
-    p.add_argument("--start", type=float, nargs=3, required=True, metavar=("X", "Y", "YAW"), help="m, m, rad")
-    p.add_argument("--goal", type=float, nargs=2, required=True, metavar=("X", "Y"), help="m")
+    p.add_argument(
+        "map",
+        nargs="?",
+        help="map file: .npz, .npy (needs --resolution), .bag, .db3, .mcap, ROS 2 bag dir (not with --bag)",
+    )
+    p.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "YAW"), help="m, m, rad (static map)")
+    p.add_argument(
+        "--goal",
+        type=float,
+        nargs=2,
+        metavar=("X", "Y"),
+        help="m (with --bag: default the last recorded position)",
+    )
     p.add_argument("--tolerance", type=float, default=0.2, help="goal tolerance, m (default 0.2)")
     p.add_argument(
         "--planner", default="kinematic-mppi", help="any pipeline but oracle-mppi (default kinematic-mppi)"
@@ -45,13 +56,53 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--no-rrd", action="store_true", help="write no recording")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=100, help="plan steps (0.1 s each) at most (default 100)")
+    p.add_argument(
+        "--steps", type=int, default=None, help="plan steps (0.1 s each) at most (default 100; --bag: all)"
+    )
     p.add_argument("--K", type=int, default=None, help="MPPI samples")
     p.add_argument("--H", type=int, default=None, help="MPPI horizon steps")
     p.add_argument("--top-n", type=int, default=32, help="rollouts logged per step")
     p.add_argument("--device", default="cpu")
     add_threads_option(p)
     p.add_argument("--quiet", action="store_true", help="print only the summary, not every step")
+    b = p.add_argument_group("replay a recorded run (--bag)")
+    b.add_argument(
+        "--bag", default=None, metavar="PATH", help="recorded run: .bag, .db3, .mcap or ROS 2 bag dir"
+    )
+    b.add_argument("--map-topic", default=None, help="grid_map_msgs/GridMap topic (default: the only one)")
+    b.add_argument(
+        "--pose-topic",
+        default=None,
+        help="Odometry / PoseStamped / PoseWithCovarianceStamped topic (default: the only one)",
+    )
+    b.add_argument(
+        "--cmd-topic",
+        default=None,
+        help="Twist / TwistStamped / AckermannDriveStamped topic (default: the only one)",
+    )
+    b.add_argument(
+        "--every", type=int, default=1, metavar="N", help="plan at every N-th control step (default 1)"
+    )
+    b.add_argument(
+        "--twist",
+        choices=("direct", "velocity"),
+        default="direct",
+        help="Twist -> (throttle, steering): direct = linear.x, angular.z are the normalised commands "
+        "(default); velocity = m/s and rad/s through the robot's max speed, wheelbase and max steer",
+    )
+    b.add_argument(
+        "--throttle-scale", type=float, default=1.0, help="direct Twist: throttle = linear.x / this"
+    )
+    b.add_argument(
+        "--steering-scale", type=float, default=1.0, help="direct Twist: steering = angular.z / this"
+    )
+    b.add_argument(
+        "--clock",
+        choices=("header", "bag"),
+        default="header",
+        help="message stamps (default) or bag log times",
+    )
+    b.add_argument("--follow", action="store_true", help="the recording's 3D eye follows the robot")
     return p
 
 
@@ -65,6 +116,13 @@ def run(args: argparse.Namespace) -> int:
     out = None if args.no_rrd else args.out
     if not set_threads(args.threads):
         return 2
+    if args.bag is not None:
+        return _run_bag(args, out)
+    missing = [n for n, v in (("MAP", args.map), ("--start", args.start), ("--goal", args.goal)) if v is None]
+    if missing:
+        print(f"error: planning on a static map needs {', '.join(missing)} (or --bag RUN)", file=sys.stderr)
+        return 2
+    steps = 100 if args.steps is None else args.steps
 
     def show(k: int, state: State, plan: Plan) -> None:
         if args.quiet:
@@ -85,14 +143,14 @@ def run(args: argparse.Namespace) -> int:
         goal = Goal(args.goal[0], args.goal[1], tolerance=args.tolerance)
         dyn = weights_dynamics(args.planner, args.weights, args.device)
         print(f"replan: {args.planner} on {args.map}: {m!r}")
-        print(f"start {tuple(args.start)} -> goal ({goal.x}, {goal.y}), up to {args.steps} steps")
+        print(f"start {tuple(args.start)} -> goal ({goal.x}, {goal.y}), up to {steps} steps")
         res = replan(
             m,
             tuple(args.start),
             goal,
             planner=args.planner,
             seed=args.seed,
-            steps=args.steps,
+            steps=steps,
             out=out,
             K=args.K,
             H=args.H,
@@ -118,6 +176,64 @@ def run(args: argparse.Namespace) -> int:
     if idx[-1] != len(res.poses) - 1:
         idx.append(len(res.poses) - 1)
     print("path: " + " ".join(f"({res.poses[i, 0]:.2f},{res.poses[i, 1]:.2f})" for i in idx))
+    if out is not None:
+        print(f"wrote {out} ({Path(out).stat().st_size / 1e6:.1f} MB); open it with: rerun {out}")
+    return 0
+
+
+def _run_bag(args: argparse.Namespace, out: str | None) -> int:
+    """``vertiplan replan --bag``: replay the recorded run, print each step (unless --quiet) and the
+    summary table; 0 when it ran, 2 on bad input."""
+    from vertiplan.bags import TwistMapping
+    from vertiplan.replay import format_replay, replay_bag
+
+    if args.map is not None:
+        print("error: give either a MAP file or --bag RUN, not both", file=sys.stderr)
+        return 2
+
+    def show(step: Any, state: State, plan: Plan) -> None:
+        if args.quiet:
+            return
+        r, a = step.recorded, step.planned
+        print(
+            f"t={step.t:6.1f} x={state.pose[0]:6.3f} y={state.pose[1]:6.3f} | recorded thr={r[0]:+.2f} "
+            f"steer={r[1]:+.2f} | planned thr={a[0]:+.2f} steer={a[1]:+.2f} | cost={step.cost:.4g}"
+            + (f" | {', '.join(step.predicts).upper()}" if step.predicts else "")
+        )
+
+    try:
+        goal = None if args.goal is None else Goal(args.goal[0], args.goal[1], tolerance=args.tolerance)
+        mapping = TwistMapping(
+            mode=args.twist, throttle_scale=args.throttle_scale, steering_scale=args.steering_scale
+        )
+        dyn = weights_dynamics(args.planner, args.weights, args.device)
+        print(f"replan --bag {args.bag}: {args.planner}, every {args.every} step(s)")
+        res = replay_bag(
+            args.bag,
+            args.planner,
+            map_topic=args.map_topic,
+            pose_topic=args.pose_topic,
+            cmd_topic=args.cmd_topic,
+            layer=args.layer,
+            goal=goal,
+            mapping=mapping,
+            clock=args.clock,
+            every=args.every,
+            seed=args.seed,
+            out=out,
+            K=args.K,
+            H=args.H,
+            top_n=args.top_n,
+            device=args.device,
+            max_steps=args.steps,
+            follow=args.follow,
+            on_step=show,
+            dynamics=dyn,
+        )
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(format_replay(res))
     if out is not None:
         print(f"wrote {out} ({Path(out).stat().st_size / 1e6:.1f} MB); open it with: rerun {out}")
     return 0
