@@ -117,3 +117,69 @@ def test_predictions_and_bad_input(tmp_path: Path) -> None:
         replay_bag(path, "oracle-mppi")
     with pytest.raises(ValueError, match="no topic"):
         replay_bag(path, "kinematic-mppi", map_topic="/map")
+
+
+# ------------------------------------------------------------------------------------------ the CLI
+def _csv(path: Path) -> dict[str, np.ndarray]:
+    import csv
+
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    return {k: np.array([r[k] for r in rows]) for k in rows[0]}
+
+
+@pytest.mark.parametrize("planner", ["kinematic-mppi", "tal-mppi", "wmvct-mppi", "pure-pursuit"])
+def test_vertiplan_replan_bag_reproduces_the_exported_run(tmp_path: Path, planner: str, capsys) -> None:
+    from vertiplan.cli import main
+
+    path = tmp_path / "run.mcap"
+    m = _terrain()
+    sim = vp.sim.Simulator(m, seed=0)
+    budget = {} if planner == "pure-pursuit" else BUDGET
+    pl = vp.planners.make_planner(planner, map=m, seed=0, **budget)
+    with BagRecorder(path, crop=(3.0, 3.0)) as rec:
+        res = vp.sim.run_episode(sim, pl, GOAL, max_time=0.8, start=START, logger=rec, seed=0)
+    argv = ["replan", "--bag", str(path), "--planner", planner, "--goal", str(GOAL.x), str(GOAL.y)]
+    argv += ["--map-topic", "/elevation_mapping/elevation_map_raw", "--pose-topic", "/odom"]
+    argv += ["--cmd-topic", "/cmd_vel", "--csv", str(tmp_path / "steps.csv"), "--no-rrd", "--quiet"]
+    if budget:
+        argv += ["--K", "16", "--H", "8"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "first action vs recorded command" in out and "predicts" in out
+    steps = _csv(tmp_path / "steps.csv")
+    T = len(res.actions)
+    planned = np.stack([steps["planned_throttle"], steps["planned_steering"]], 1).astype(float)
+    recorded = np.stack([steps["recorded_throttle"], steps["recorded_steering"]], 1).astype(float)
+    np.testing.assert_allclose(recorded[:T], res.actions, atol=0)
+    np.testing.assert_allclose(planned[:T], res.actions, atol=1e-4)
+
+
+def test_vertiplan_demo_bag_then_replan_bag(tmp_path: Path, capsys) -> None:
+    from vertiplan.cli import main
+
+    bag = tmp_path / "demo.db3"
+    argv = ["demo", "--planner", "kinematic-mppi", "--K", "16", "--H", "8", "--max-time", "0.6"]
+    assert main(argv + ["--no-rrd", "--no-progress", "--bag", str(bag)]) == 0
+    assert "wrote" in capsys.readouterr().out and bag.is_file()
+    run = read_run(bag)
+    assert len(run) == 7 and run.info["n_commands"] == 6
+    rrd = tmp_path / "replay.rrd"
+    assert (
+        main(
+            ["replan", "--bag", str(bag), "--planner", "kinematic-mppi", "--K", "16", "--every", "3"]
+            + ["--out", str(rrd), "--quiet"]
+        )
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert "3 step(s) planned (every 3)" in out and rrd.is_file()
+    # bad input: a clear message and exit status 2
+    assert main(["replan", "--bag", str(bag), "map.npz"]) == 2
+    assert "not both" in capsys.readouterr().err
+    assert main(["replan", "--bag", str(tmp_path / "none.mcap")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["replan", "--bag", str(bag), "--pose-topic", "/cmd_vel"]) == 2
+    assert "not a pose" in capsys.readouterr().err
+    assert main(["replan", "map.npz"]) == 2
+    assert "--start" in capsys.readouterr().err

@@ -38,7 +38,15 @@ import numpy as np
 from vertiplan.bags import MapStream, RecordedRun, TwistMapping, read_run
 from vertiplan.types import ElevationMap, Goal, Plan, RobotSpec
 
-__all__ = ["ReplayStep", "ReplayResult", "replay_bag", "replay_run", "format_replay", "predictions"]
+__all__ = [
+    "ReplayStep",
+    "ReplayResult",
+    "replay_bag",
+    "replay_run",
+    "format_replay",
+    "steps_csv",
+    "predictions",
+]
 
 ROLLOVER_ANGLE = math.radians(60.0)
 """|roll| or |pitch| beyond which a predicted pose counts as a rollover (the simulator's threshold)."""
@@ -337,3 +345,19 @@ def format_replay(res: ReplayResult, rows: int = 20) -> str:
     else:
         lines.append("the planner predicts no rollover, stuck or infeasible moment")
     return "\n".join(lines)
+
+
+def steps_csv(res: ReplayResult) -> str:
+    """Every replayed step as CSV text: k, t (s from the start), stamp_ns, map index, recorded and
+    planned throttle / steering (full precision), plan cost, predictions ("|"-separated), plan ms."""
+    rows = [
+        "k,t,stamp_ns,map,recorded_throttle,recorded_steering,planned_throttle,planned_steering,cost,predicts,plan_ms"
+    ]
+    for s in res.steps:
+        nums = [s.t, *s.recorded, *s.planned, s.cost]
+        t, rt, rs, pt, ps, c = (repr(float(v)) for v in nums)  # repr: exact round trip
+        rows.append(
+            f"{s.k},{t},{s.stamp_ns},{s.map_index},{rt},{rs},{pt},{ps},{c},{'|'.join(s.predicts)},"
+            f"{1e3 * s.plan_seconds:.3f}"
+        )
+    return "\n".join(rows) + "\n"

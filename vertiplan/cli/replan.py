@@ -103,6 +103,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="message stamps (default) or bag log times",
     )
     b.add_argument("--follow", action="store_true", help="the recording's 3D eye follows the robot")
+    b.add_argument(
+        "--csv", default=None, metavar="PATH", help="write every replayed step (recorded vs planned) as CSV"
+    )
     return p
 
 
@@ -234,6 +237,12 @@ def _run_bag(args: argparse.Namespace, out: str | None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(format_replay(res))
+    if args.csv is not None:
+        from vertiplan.files import atomic_write_text
+        from vertiplan.replay import steps_csv
+
+        atomic_write_text(args.csv, steps_csv(res))
+        print(f"wrote {args.csv} ({len(res.steps)} steps)")
     if out is not None:
         print(f"wrote {out} ({Path(out).stat().st_size / 1e6:.1f} MB); open it with: rerun {out}")
     return 0
