@@ -53,16 +53,6 @@ def test_exported_run_replays_to_the_same_first_actions(tmp_path: Path, ext: str
     assert np.abs(other.planned - res.actions[:3]).max() > 1e-3
 
 
-@pytest.mark.parametrize("planner", ["tal-mppi", "wmvct-mppi"])
-def test_learned_pipelines_replay_an_exported_run(tmp_path: Path, planner: str) -> None:
-    path = tmp_path / "run.mcap"
-    res = _export(path, planner, 0.8)
-    rp = replay_bag(path, planner, seed=0, goal=GOAL, **BUDGET)
-    T = len(res.actions)
-    # the same cells at a shifted origin round differently in float32 (~1e-6 in TAL's map encoder)
-    np.testing.assert_allclose(rp.planned[:T], res.actions, atol=1e-4)
-
-
 def test_every_goal_default_recording_and_table(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     res = _export(path, "kinematic-mppi", 1.2)

@@ -308,11 +308,10 @@ def read_poses(
         topic = bag.pick_topic(topic, POSE_TYPES, "pose (Odometry / PoseStamped / PoseWithCovarianceStamped)")
         for k, (log_ns, ty, msg) in enumerate(bag.messages(topic)):
             p, q = _pose_of(ty, msg)
-            quat = np.array([q.w, q.x, q.y, q.z], dtype=np.float64)
-            n = float(np.linalg.norm(quat))
-            if not (math.isfinite(n) and n > 1e-9):
+            quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+            if not (np.isfinite(quat).all() and np.linalg.norm(quat) > 1e-9):
                 raise ValueError(f"{bag.where} topic {topic!r} message {k}: orientation quaternion is {quat}")
-            rows.append([p.x, p.y, p.z, *quat_to_euler(quat / n)])
+            rows.append([p.x, p.y, p.z, *quat_to_euler(quat, scalar_first=False, normalize=True)])
             ts.append(_stamp_ns(msg, log_ns, clock))
     if not rows:
         raise ValueError(f"{path}: pose topic {topic!r} has no message")
