@@ -35,10 +35,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from vertiplan import io as _io
 from vertiplan.bags import ACKERMANN, ODOMETRY, TWIST, bag_typestore
-from vertiplan.geometry import euler_to_quat
+from vertiplan.geometry import euler_to_matrix, euler_to_quat
 from vertiplan.types import ElevationMap, RobotSpec, State
 
 __all__ = ["BagRecorder", "crop_around", "DEFAULT_START_TIME"]
@@ -170,15 +171,11 @@ class BagRecorder:
         return T["std_msgs/msg/Header"](stamp=stamp, frame_id=frame)
 
     def _odometry(self, t_ns: int, pose: np.ndarray, velocity: np.ndarray | None) -> Any:
-        from vertiplan.geometry import euler_to_matrix
-
         T = self.store.types
         V3 = T["geometry_msgs/msg/Vector3"]
         w, qx, qy, qz = (float(v) for v in euler_to_quat(pose[3:6]))
         lin, ang = np.zeros(3), np.zeros(3)
         if velocity is not None:
-            import torch
-
             R = euler_to_matrix(torch.as_tensor(pose[3:6], dtype=torch.float64)).numpy()
             lin, ang = R.T @ velocity[:3], R.T @ velocity[3:6]  # ROS: twist in the child (body) frame
         return T[ODOMETRY](
