@@ -83,7 +83,8 @@ def test_replan_cli_prints_path_and_costs_and_writes_rrd(flat_npz, tmp_path, cap
     for chunk in rrc.RrdReader(out).stream().to_chunks():
         counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
     assert counts["/world/rollouts"] == steps and counts["/world/plan"] == steps and counts["/world/map"] == 1
-    assert counts["/world/path"] == 1 and counts["/metrics/cost/goal"] == steps
+    # the driven-path trail grows from the second step on, and the whole path lands at the end
+    assert counts["/world/path"] == steps and counts["/metrics/cost/goal"] == steps
 
 
 def test_replan_npy_with_resolution(tmp_path, capsys):
