@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun.chunk as rrc
-from vertiplan.planners import make_planner
 
 import vertiplan as vp
+from vertiplan.planners import make_planner
 from vertiplan.replan import advance, start_state
 from vertiplan.viz import PLAN_RGBA, RerunLogger, camera_eye
 

@@ -37,9 +37,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from vertiplan import io as _io
 from vertiplan.bags import ACKERMANN, ODOMETRY, TWIST, bag_typestore
 from vertiplan.geometry import euler_to_matrix, euler_to_quat
+from vertiplan.io import gridmap as _gm
 from vertiplan.types import ElevationMap, RobotSpec, State
 
 __all__ = ["BagRecorder", "crop_around", "DEFAULT_START_TIME"]
@@ -91,7 +91,7 @@ class BagRecorder:
         self,
         path: str | os.PathLike,
         *,
-        map_topic: str = _io.DEFAULT_TOPIC,
+        map_topic: str = _gm.DEFAULT_TOPIC,
         odom_topic: str = "/odom",
         cmd_topic: str = "/cmd_vel",
         cmd_type: str = "twist",
@@ -105,8 +105,8 @@ class BagRecorder:
     ) -> None:
         p = Path(path)
         suffix = p.suffix.lower()
-        if suffix not in _io.BAG_SUFFIXES:
-            raise ValueError(f"bag path must end in {', '.join(_io.BAG_SUFFIXES)}, got {str(p)!r}")
+        if suffix not in _gm.BAG_SUFFIXES:
+            raise ValueError(f"bag path must end in {', '.join(_gm.BAG_SUFFIXES)}, got {str(p)!r}")
         if p.exists() and not overwrite:
             raise FileExistsError(f"{str(p)!r} exists (pass overwrite=True to replace it)")
         if not p.parent.exists():
@@ -121,7 +121,7 @@ class BagRecorder:
         self.path = p
         self.ros_version = 1 if suffix == ".bag" else 2
         self.store = bag_typestore(self.ros_version)
-        self.map_store = _io.gridmap_typestore(self.ros_version)
+        self.map_store = _gm.gridmap_typestore(self.ros_version)
         self.cmd_type = cmd_type
         self.map_every = max(1, int(round(10.0 / map_rate)))
         self.crop = (float(crop[0]), float(crop[1]))
@@ -149,11 +149,11 @@ class BagRecorder:
         self._writer.open()
         cmd_msgtype = TWIST if cmd_type == "twist" else ACKERMANN
         self._conns = {
-            "map": self._writer.add_connection(map_topic, _io.GRIDMAP_TYPE, typestore=self.store),
+            "map": self._writer.add_connection(map_topic, _gm.GRIDMAP_TYPE, typestore=self.store),
             "odom": self._writer.add_connection(odom_topic, ODOMETRY, typestore=self.store),
             "cmd": self._writer.add_connection(cmd_topic, cmd_msgtype, typestore=self.store),
         }
-        self._msgtypes = {"map": _io.GRIDMAP_TYPE, "odom": ODOMETRY, "cmd": cmd_msgtype}
+        self._msgtypes = {"map": _gm.GRIDMAP_TYPE, "odom": ODOMETRY, "cmd": cmd_msgtype}
 
     # ----------------------------------------------------------------------------- messages
     def _write(self, kind: str, t_ns: int, msg: Any) -> None:
@@ -231,7 +231,7 @@ class BagRecorder:
                 crop = None  # the window left the map entirely: a robot would publish nothing either
             if crop is not None:
                 crop = crop.replace(frame_id=self.frame_id)
-                self._write("map", t_ns, _io._map_to_gridmap_msg(crop, self.ros_version, start, t_ns))
+                self._write("map", t_ns, _gm._map_to_gridmap_msg(crop, self.ros_version, start, t_ns))
         self._write("odom", t_ns, self._odometry(t_ns, pose, state.velocity))
         if action is not None:
             self._write("cmd", t_ns, self._command(t_ns, np.asarray(action, dtype=np.float64), robot))

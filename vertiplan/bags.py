@@ -47,8 +47,9 @@ from typing import Any
 
 import numpy as np
 
-from vertiplan import io as _io
 from vertiplan.geometry import quat_to_euler
+from vertiplan.io import gridmap as _gm
+from vertiplan.io.errors import MapFormatError
 from vertiplan.types import DT, HISTORY, ElevationMap, RobotSpec, State
 
 __all__ = [
@@ -101,13 +102,13 @@ def bag_typestore(ros_version: int) -> Any:
 
         store = get_typestore(Stores.ROS1_NOETIC if ros_version == 1 else Stores.ROS2_HUMBLE)
         info, msg = (
-            (_io.GRIDMAP_INFO_MSG_ROS1, _io.GRIDMAP_MSG_ROS1)
+            (_gm.GRIDMAP_INFO_MSG_ROS1, _gm.GRIDMAP_MSG_ROS1)
             if ros_version == 1
-            else (_io.GRIDMAP_INFO_MSG_ROS2, _io.GRIDMAP_MSG_ROS2)
+            else (_gm.GRIDMAP_INFO_MSG_ROS2, _gm.GRIDMAP_MSG_ROS2)
         )
         types: dict[str, Any] = {}
         types.update(get_types_from_msg(info, "grid_map_msgs/msg/GridMapInfo"))
-        types.update(get_types_from_msg(msg, _io.GRIDMAP_TYPE))
+        types.update(get_types_from_msg(msg, _gm.GRIDMAP_TYPE))
         types.update(get_types_from_msg(ACKERMANN_DRIVE_MSG, "ackermann_msgs/msg/AckermannDrive"))
         types.update(get_types_from_msg(ACKERMANN_STAMPED_MSG, ACKERMANN))
         store.register(types)
@@ -136,10 +137,10 @@ class _Bag:
         if not p.exists():
             raise FileNotFoundError(f"bag {str(p)!r} does not exist")
         if p.is_dir() and not (p / "metadata.yaml").exists():
-            raise _io.MapFormatError(f"{str(p)!r} is a directory but not a ROS 2 bag (no metadata.yaml)")
-        if not p.is_dir() and p.suffix.lower() not in _io.BAG_SUFFIXES:
-            raise _io.MapFormatError(
-                f"{str(p)!r} is not a bag: expected {', '.join(_io.BAG_SUFFIXES)} or a ROS 2 bag directory"
+            raise MapFormatError(f"{str(p)!r} is a directory but not a ROS 2 bag (no metadata.yaml)")
+        if not p.is_dir() and p.suffix.lower() not in _gm.BAG_SUFFIXES:
+            raise MapFormatError(
+                f"{str(p)!r} is not a bag: expected {', '.join(_gm.BAG_SUFFIXES)} or a ROS 2 bag directory"
             )
         self.path = p
         self.where = str(p)
@@ -149,7 +150,7 @@ class _Bag:
             self.reader = AnyReader([p], default_typestore=self.fallback)
             self.reader.open()
         except Exception as err:  # ReaderError, sqlite / mcap / struct errors on truncated or corrupt files
-            raise _io.MapFormatError(f"cannot open bag {self.where!r}: {type(err).__name__}: {err}") from None
+            raise MapFormatError(f"cannot open bag {self.where!r}: {type(err).__name__}: {err}") from None
 
     def __enter__(self) -> _Bag:
         return self
@@ -175,12 +176,12 @@ class _Bag:
         if topic is None:
             if len(matching) != 1:
                 why = f"no {what} topic" if not matching else f"several {what} topics {matching}"
-                raise _io.MapFormatError(f"{self.where}: {why}; pass the topic (topics: {listing})")
+                raise MapFormatError(f"{self.where}: {why}; pass the topic (topics: {listing})")
             return matching[0]
         if topic not in topics:
-            raise _io.MapFormatError(f"{self.where}: no topic {topic!r} (topics: {listing})")
+            raise MapFormatError(f"{self.where}: no topic {topic!r} (topics: {listing})")
         if topics[topic] not in accepted:
-            raise _io.MapFormatError(
+            raise MapFormatError(
                 f"{self.where}: topic {topic!r} carries {topics[topic]}, not a {what} message "
                 f"({', '.join(accepted)})"
             )
@@ -196,11 +197,11 @@ class _Bag:
             except StopIteration:
                 return
             except Exception as err:
-                raise _io.MapFormatError(
+                raise MapFormatError(
                     f"{self.where}: bag is truncated or corrupt while reading {topic!r} "
                     f"({type(err).__name__}: {err})"
                 ) from None
-            msg = _io._deserialize(self.reader, self.fallback, raw, conn.msgtype, self.is_ros1, self.where)
+            msg = _gm._deserialize(self.reader, self.fallback, raw, conn.msgtype, self.is_ros1, self.where)
             yield int(t), _canonical(conn.msgtype), msg
 
 
@@ -243,9 +244,9 @@ def iter_maps_ns(
     """:func:`iter_maps` with the stamps in integer nanoseconds."""
     _check_clock(clock)
     with _Bag(path) as bag:
-        topic = bag.pick_topic(topic, (_io.GRIDMAP_TYPE,), "grid_map_msgs/GridMap")
+        topic = bag.pick_topic(topic, (_gm.GRIDMAP_TYPE,), "grid_map_msgs/GridMap")
         for k, (log_ns, _ty, msg) in enumerate(bag.messages(topic)):
-            m = _io._gridmap_msg_to_map(msg, layer, f"{bag.where} topic {topic!r} message {k}", bag.is_ros1)
+            m = _gm._gridmap_msg_to_map(msg, layer, f"{bag.where} topic {topic!r} message {k}", bag.is_ros1)
             yield _stamp_ns(msg, log_ns, clock), m
 
 
@@ -277,7 +278,7 @@ class MapStream:
             times.append(t)
             maps.append(m)
         if not maps:
-            raise _io.MapFormatError(f"{path}: the map topic has no message")
+            raise MapFormatError(f"{path}: the map topic has no message")
         return cls(times, maps)
 
     def __len__(self) -> int:
