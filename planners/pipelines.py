@@ -38,7 +38,26 @@ _DESCRIPTIONS = {
     "kinematic-mppi": "MPPI with planar Ackermann kinematics, z/roll/pitch read off the map (non-learned)",
     "oracle-mppi": "MPPI with the MuJoCo simulator itself as dynamics (needs sim=; upper bound)",
     "pure-pursuit": "terrain-blind pure pursuit towards the goal (simulator baseline)",
+    "ompl-kinematic-mppi": "OMPL global path on the map-geometry traversability grid, tracked by kinematic MPPI",
+    "ompl-verticoder-mppi": "OMPL global path scored with VertiCoder rollouts (lazy), tracked by VertiCoder MPPI",
+    "ompl-tal-mppi": "OMPL global path scored with TAL rollouts (lazy), tracked by TAL MPPI",
+    "ompl-wmvct-mppi": "OMPL global path scored with WM-VCT rollouts (lazy), tracked by WM-VCT MPPI",
+    "ompl-e2e-mppi": "OMPL global path scored with E2E rollouts (lazy), tracked by E2E MPPI",
+    "ompl-nmpc": "OMPL global path (VertiCoder-scored), tracked by a CasADi/IPOPT bicycle NMPC",
+    "ompl-ikd": "OMPL global path (VertiCoder-scored), tracked by the VertiCoder IKD head (one-step deltas)",
 }
+
+_GLOBAL_MPPI = {
+    "ompl-kinematic-mppi": "kinematic-mppi",
+    "ompl-verticoder-mppi": "verticoder-mppi",
+    "ompl-tal-mppi": "tal-mppi",
+    "ompl-wmvct-mppi": "wmvct-mppi",
+    "ompl-e2e-mppi": "e2e-mppi",
+}
+"""ompl-<model>-mppi -> the local pipeline whose dynamics it uses."""
+GLOBAL_PIPELINES = (*_GLOBAL_MPPI, "ompl-nmpc", "ompl-ikd")
+"""Names of the global + local pipelines (an OMPL global path tracked locally)."""
+_TRACKER_KEYS = {"global_kwargs", "global_planner", "replan_distance", "lookahead"}
 
 MPPI_PIPELINES = frozenset(n for n in _DESCRIPTIONS if n.endswith("-mppi"))
 """Names of the pipelines that take MPPI settings (K, H, ...)."""
@@ -143,6 +162,8 @@ def make_planner(
     check_planner_name(name)
     if map is not None and not isinstance(map, ElevationMap):
         raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(map).__name__}")
+    if name in GLOBAL_PIPELINES:
+        return _make_global(name, map, seed, device, dynamics, weights, settings, overrides)
     if name == "pure-pursuit":
         if settings is not None or weights is not None:
             raise ValueError("pure-pursuit takes no MPPI settings= or cost weights=")
@@ -175,3 +196,52 @@ def make_planner(
         device=device,
         name=name,
     )
+
+
+def _make_global(
+    name: str,
+    m: ElevationMap | None,
+    seed: int,
+    device: str,
+    dynamics: Dynamics | None,
+    weights: dict[str, float] | None,
+    settings: MPPISettings | None,
+    overrides: dict[str, Any],
+) -> Planner:
+    """The ``ompl-*`` pipelines: a GlobalPlanner (the map-geometry grid for ompl-kinematic-mppi, the
+    model-scored lazy roadmap with the pipeline's own model for the learned ones and VertiCoder's for
+    ompl-nmpc / ompl-ikd, unless ``global_scoring="map"``) and a tracker. ``global_kwargs`` go to
+    :class:`~vertiplan.planners.global_planner.GlobalPlanner`; ``replan_distance`` / ``lookahead`` to
+    the tracker; the rest to the tracker (MPPI settings for ``ompl-*-mppi``)."""
+    from vertiplan.planners.global_planner import ModelEdgeScorer
+    from vertiplan.planners.trackers import IKDTracker, MPPITracker
+
+    scoring = overrides.pop("global_scoring", "map" if name == "ompl-kinematic-mppi" else "model")
+    if scoring not in ("map", "model"):
+        raise ValueError(f"global_scoring must be 'map' or 'model', got {scoring!r}")
+    robot = overrides.pop("robot", None)
+    local = _GLOBAL_MPPI.get(name, "verticoder-mppi")
+    if dynamics is None and (name in _GLOBAL_MPPI or scoring == "model"):
+        dynamics = _dynamics(local, device, robot, None)
+    gkw = dict(overrides.pop("global_kwargs", None) or {})
+    if scoring == "model" and "scorer" not in gkw:
+        gkw["scorer"] = ModelEdgeScorer(dynamics, robot=robot)
+    tracker_kw = {k: overrides.pop(k) for k in list(overrides) if k in _TRACKER_KEYS}
+    common = dict(robot=robot, seed=seed, global_kwargs=gkw, **tracker_kw)
+    if name == "ompl-nmpc":
+        from vertiplan.planners.nmpc import NMPCTracker
+
+        if weights or settings is not None:
+            raise ValueError("ompl-nmpc takes no cost weights= or MPPI settings=: pass w_track, w_terrain, ...")
+        planner: Planner = NMPCTracker(m, **common, **overrides)
+    elif name == "ompl-ikd":
+        if weights or settings is not None:
+            raise ValueError("ompl-ikd takes no cost weights= or MPPI settings=")
+        planner = IKDTracker(m, device=device, **common, **overrides)
+    else:
+        if "costs" in overrides:
+            raise ValueError(f"{name} builds its own cost set; pass weights= to re-weight terms")
+        mppi = (settings or MPPISettings()).replace(**overrides)
+        planner = MPPITracker(dynamics, m, weights=weights, settings=mppi, device=device, **common)
+    planner.name = name
+    return planner

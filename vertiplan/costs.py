@@ -18,6 +18,8 @@ Terms (names as they appear in ``Plan.info["costs"]``):
 | ``steep_face``| terrain ahead of the leading wheels steeper than the robot climbs        |
 | ``map``       | leaving the map or driving over unknown (NaN) cells                     |
 | ``control``   | action rate (smoothness), including the step from the previous command    |
+| ``path``      | distance from a global path (global+local pipelines only)                 |
+| ``cost_to_go``| global cost-to-go at the horizon's end (global+local pipelines only)      |
 
 :class:`CostFunction` sums a list of terms and reports each term, the infeasible mask and why.
 """
@@ -342,6 +344,62 @@ class ControlCost(CostTerm):
         prev = torch.cat([ctx.prev_action.expand(actions.shape[0], 1, 2), actions[:, :-1]], 1)
         d2 = (actions - prev) ** 2
         return (self.w[0] * d2[..., 0] + self.w[1] * d2[..., 1]).mean(-1), None
+
+
+class PathCost(CostTerm):
+    """Following a global path: mean over the horizon of the distance (m) from each predicted xy to
+    the nearest point of ``path`` (a (P, 2) polyline sampled densely, e.g. every 5 cm; set with
+    :meth:`set_path`). Zero within ``deadband`` m. No path set: 0."""
+
+    name = "path"
+
+    def __init__(self, weight: float = 1.0, deadband: float = 0.05) -> None:
+        super().__init__(weight)
+        self.deadband = float(deadband)
+        self.path: Tensor | None = None
+
+    def set_path(self, xy: Any) -> None:
+        """``xy`` (P, 2) metres, or None to switch the term off."""
+        self.path = None if xy is None else torch.as_tensor(xy, dtype=torch.float32).reshape(-1, 2)
+
+    def evaluate(self, poses, actions, ctx):
+        if self.path is None or self.path.shape[0] == 0:
+            return torch.zeros(poses.shape[0], device=poses.device), None
+        p = self.path.to(poses.device)
+        xy = poses[..., :2].reshape(-1, 2)
+        d = torch.cdist(xy, p).amin(-1).reshape(poses.shape[:2])
+        return (d - self.deadband).clamp_min(0.0).mean(-1), None
+
+
+class CostToGoCost(CostTerm):
+    """Terminal cost: the global cost-to-go (m-equivalent, from
+    :func:`vertiplan.traversability.cost_to_go`) at the last predicted pose, nearest cell of a grid
+    set with :meth:`set_field` (``values`` (nx, ny), ``origin``, ``resolution``); off the grid: the
+    grid's largest value. No field set: 0."""
+
+    name = "cost_to_go"
+
+    def __init__(self, weight: float = 0.5) -> None:
+        super().__init__(weight)
+        self.values: Tensor | None = None
+        self.origin = (0.0, 0.0)
+        self.resolution = 1.0
+
+    def set_field(self, values: Any, origin: Sequence[float], resolution: float) -> None:
+        self.values = None if values is None else torch.as_tensor(values, dtype=torch.float32)
+        self.origin = (float(origin[0]), float(origin[1]))
+        self.resolution = float(resolution)
+
+    def evaluate(self, poses, actions, ctx):
+        if self.values is None:
+            return torch.zeros(poses.shape[0], device=poses.device), None
+        v = self.values.to(poses.device)
+        nx, ny = v.shape
+        u = torch.floor((poses[:, -1, 0] - self.origin[0]) / self.resolution).long()
+        w = torch.floor((poses[:, -1, 1] - self.origin[1]) / self.resolution).long()
+        on = (u >= 0) & (u < nx) & (w >= 0) & (w < ny)
+        val = v[u.clamp(0, nx - 1), w.clamp(0, ny - 1)]
+        return torch.where(on, val, v.max()), None
 
 
 def default_costs(**weights: float) -> list[CostTerm]:

@@ -367,6 +367,44 @@ class _RockBed:
         return placed
 
 
+def cul_de_sac(
+    rock_height: float = 0.45,
+    rock_radius: float = 0.16,
+    opening: float = 1.4,
+    depth: float = 1.2,
+    bottom_x: float = 3.4,
+    length: float = 6.0,
+    width: float = 3.0,
+    resolution: float = 0.02,
+    seed: int = 0,
+) -> ElevationMap:
+    """A U-shaped wall of rounded rocks (``rock_height`` m, footprint radius ``rock_radius`` m, placed
+    every 1.2 radii so they touch) on flat ground, opening towards -x: the bottom of the U runs across y
+    at x = ``bottom_x``, its two arms ``opening`` m apart reach ``depth`` m back towards the start.
+    A robot starting at (0.5, width / 2) with the goal at (length - 0.5, width / 2) drives straight into
+    the U: a local minimum for any planner that looks only ~2 m ahead. ``seed`` jitters the rock
+    heights by +-5 %."""
+    x, y = _grid(length, width, resolution)
+    for name, v in (("rock_height", rock_height), ("rock_radius", rock_radius), ("opening", opening),
+                    ("depth", depth), ("bottom_x", bottom_x)):
+        _check_positive(name, v)
+    rng = np.random.default_rng(seed)
+    h = np.zeros((x.size, y.size))
+    lx, ly = x.size * resolution, y.size * resolution
+    if not (depth < bottom_x < lx and opening + 2 * rock_radius < ly):
+        raise ValueError("cul_de_sac: the U (bottom_x, depth, opening) must fit on the map")
+    step = 1.2 * rock_radius
+    yc = ly / 2
+    y_lo, y_hi = yc - opening / 2, yc + opening / 2
+    centres = [(bottom_x, yy) for yy in np.arange(y_lo, y_hi + 1e-9, step)]
+    for xx in np.arange(bottom_x - depth, bottom_x + 1e-9, step):
+        centres += [(xx, y_lo), (xx, y_hi)]
+    for cx, cy in centres:
+        hh = rock_height * rng.uniform(0.95, 1.05)
+        _dome(h, x, y, resolution, float(cx), float(cy), rock_radius, rock_radius, 0.0, hh, 1.0)
+    return _make(h, resolution)
+
+
 GENERATORS: dict[str, Callable[..., ElevationMap]] = {
     "rock_testbed": rock_testbed,
     "flat": flat,
@@ -374,6 +412,7 @@ GENERATORS: dict[str, Callable[..., ElevationMap]] = {
     "step": step,
     "side_slope": side_slope,
     "boulder_field": boulder_field,
+    "cul_de_sac": cul_de_sac,
 }
 """Generator name -> function(**params, seed) -> ElevationMap."""
 

@@ -1,0 +1,758 @@
+"""OMPL global planner over a heading-dependent traversability map.
+
+``GlobalPlanner(map, algorithm="prm-roadmap", seed=0).solve(pose, goal) -> GlobalPath``.
+
+Default, ``"prm-roadmap"`` (fast, deterministic): OMPL's PRM* grows a roadmap in C++ only
+(``growRoadmapPtc`` to a fixed number of milestones, with the all-valid checker so no Python runs
+per edge); its milestones come from a numpy generator seeded with ``seed`` (a Python
+``ValidStateSampler``, rejection-sampled on the passable cells), so the roadmap -- and the path --
+depend only on the map, the settings and the seed (OMPL's own RNG seeds once per process). The
+roadmap is exported with ``PlannerData`` and every directed edge is costed in one numpy call
+against the traversability map (:func:`vertiplan.traversability.segment_cost`, heading = the edge's
+direction); edges through hard cells are dropped. Start and goal join their nearest milestones;
+scipy's Dijkstra finds the cheapest path, which is then shortcut (a straight segment replaces a run
+of edges when it is traversable and no dearer). Roadmaps are cached per (map, settings, seed).
+
+Edge cost = length (m) + ``cost_weight`` x integral of the traversability cost along it (m).
+
+Other algorithms (``"bitstar"``, ``"rrtstar"``, ``"informed-rrtstar"``, ``"fmt"``) run OMPL's own
+``solve`` in R2, or in SE2 with ``space="dubins"`` / ``"reeds-shepp"`` (curvature-feasible paths,
+``turning_radius``), with a Python ``OptimizationObjective`` (``motionCost`` = the same edge cost,
+hard motions priced at ``HARD_EDGE_COST``) and a state validity checker on the hard cells. Each has an
+iteration budget (``iterations``: batches for BIT*, iterations for RRT*, samples for FMT) and a
+wall-clock cap (``time_limit``). Time-limited anytime runs are not reproducible; iteration-limited
+ones are as reproducible as OMPL's process-wide RNG allows.
+
+Never reported as a success: a path with a hard sample on it (every returned path is re-costed).
+Bad input (start or goal off the map or in a hard cell, no path, a boxed-in start) raises
+:class:`NoPathError` (a ValueError) saying why.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import weakref
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vertiplan.traversability import TraversabilityMap, segment_cost, traversability_map
+from vertiplan.types import ElevationMap, Goal, RobotSpec, State
+
+__all__ = ["ALGORITHMS", "SPACES", "GlobalPath", "GlobalPlanner", "ModelEdgeScorer", "NoPathError"]
+
+ALGORITHMS = ("prm-roadmap", "bitstar", "rrtstar", "informed-rrtstar", "fmt")
+SPACES = ("r2", "dubins", "reeds-shepp")
+HARD_EDGE_COST = 1.0e6
+"""Cost the OMPL objective gives a motion through a hard cell (finite: the planners compare costs)."""
+
+
+class NoPathError(ValueError):
+    """No traversable path: ``reason`` says why ("start_off_map", "goal_in_hard_cell", "no_path", ...)."""
+
+    def __init__(self, message: str, reason: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+@dataclass
+class GlobalPath:
+    """A global path. ``waypoints`` (N, 3) x, y (m), yaw (rad: the direction of travel); ``cost``
+    (edge-cost units, see module docstring); ``length`` (m); ``algorithm``; ``timings`` (s) by phase;
+    ``info`` (milestones, edges, shortcut count, ...)."""
+
+    waypoints: np.ndarray
+    cost: float
+    length: float
+    algorithm: str
+    timings: dict[str, float] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.waypoints = np.asarray(self.waypoints, dtype=np.float64).reshape(-1, 3)
+
+    @property
+    def xy(self) -> np.ndarray:
+        return self.waypoints[:, :2]
+
+    def cumulative(self) -> np.ndarray:
+        """(N,) arc length (m) at each waypoint."""
+        d = np.hypot(*np.diff(self.xy, axis=0).T) if len(self.xy) > 1 else np.zeros(0)
+        return np.concatenate([[0.0], np.cumsum(d)])
+
+    def resample(self, spacing: float = 0.05) -> np.ndarray:
+        """(M, 3) points every ``spacing`` m along the polyline (yaw of the segment each lies on)."""
+        s = self.cumulative()
+        if s[-1] <= 0:
+            return self.waypoints[:1].copy()
+        q = np.append(np.arange(0.0, s[-1], spacing), s[-1])
+        return self.point_at(q)
+
+    def point_at(self, s: np.ndarray | float) -> np.ndarray:
+        """(..., 3) points at arc length(s) ``s`` (m), clamped to the path."""
+        cum = self.cumulative()
+        q = np.clip(np.asarray(s, dtype=np.float64), 0.0, cum[-1])
+        if len(cum) == 1:
+            return np.broadcast_to(self.waypoints[0], (*q.shape, 3)).copy()
+        i = np.clip(np.searchsorted(cum, q, side="right") - 1, 0, len(cum) - 2)
+        seg = np.maximum(cum[i + 1] - cum[i], 1e-12)
+        t = ((q - cum[i]) / seg)[..., None]
+        xy = self.xy[i] * (1 - t) + self.xy[i + 1] * t
+        d = self.xy[i + 1] - self.xy[i]
+        yaw = np.arctan2(d[..., 1], d[..., 0])
+        return np.concatenate([xy, yaw[..., None]], -1)
+
+    def project(self, xy: np.ndarray) -> tuple[float, float]:
+        """(arc length s (m) of the closest point on the path, distance (m) from ``xy`` to it)."""
+        p = np.asarray(xy, dtype=np.float64)[:2]
+        if len(self.xy) == 1:
+            return 0.0, float(np.hypot(*(p - self.xy[0])))
+        a, b = self.xy[:-1], self.xy[1:]
+        d = b - a
+        L2 = np.maximum((d * d).sum(-1), 1e-12)
+        t = np.clip(((p - a) * d).sum(-1) / L2, 0.0, 1.0)
+        c = a + t[:, None] * d
+        dist = np.hypot(*(c - p).T)
+        i = int(np.argmin(dist))
+        return float(self.cumulative()[i] + t[i] * math.sqrt(L2[i])), float(dist[i])
+
+
+# (map object) -> {(settings, seed): (vertices (V, 2), edges (E, 2) int directed)}
+_ROADMAPS: weakref.WeakKeyDictionary[ElevationMap, dict[tuple, tuple[np.ndarray, np.ndarray]]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _ompl():
+    from ompl import base as ob
+    from ompl import geometric as og
+    from ompl import util as ou
+
+    if not getattr(_ompl, "_quiet", False):
+        ou.setLogLevel(ou.LOG_WARN)  # OMPL logs every solve at INFO
+        _ompl._quiet = True  # type: ignore[attr-defined]
+    return ob, og
+
+
+_OMPL_SEED: list[int] = []
+
+
+def _seed_ompl_once(seed: int) -> None:
+    """OMPL's RNG can be seeded once per process, before any planner: the first seed wins."""
+    if not _OMPL_SEED:
+        from ompl import util as ou
+
+        ou.RNG.setSeed(int(seed) + 1)  # OMPL reads 0 as "choose a random seed"
+        _OMPL_SEED.append(int(seed))
+
+
+def _pose_xy_yaw(state_or_pose: Any) -> tuple[float, float, float]:
+    if isinstance(state_or_pose, State):
+        p = state_or_pose.pose
+        return float(p[0]), float(p[1]), float(p[5])
+    p = np.asarray(state_or_pose, dtype=np.float64).reshape(-1)
+    if p.shape[0] == 6:
+        return float(p[0]), float(p[1]), float(p[5])
+    if p.shape[0] in (2, 3):
+        return float(p[0]), float(p[1]), float(p[2]) if p.shape[0] == 3 else 0.0
+    raise ValueError(f"start must be a State, (x, y), (x, y, yaw) or a 6-pose, got shape {p.shape}")
+
+
+class GlobalPlanner:
+    """Global path planner over the traversability map of ``map`` (module docstring).
+
+    Args:
+        map: the ElevationMap. robot: footprint (default V4W).
+        algorithm: one of :data:`ALGORITHMS`. space: "r2" (default), "dubins" or "reeds-shepp"
+            (the last two only for the OMPL ``solve`` algorithms).
+        seed: roadmap sampling seed (the default algorithm is deterministic per seed).
+        milestones: roadmap size (default: ~40 per m^2 of map, 400 to 4000).
+        cost_weight: weight of the traversability integral against length in the edge cost.
+        iterations: budget of the OMPL ``solve`` algorithms (None: 3 BIT* batches, 1500 RRT*
+            iterations, 1500 FMT samples). time_limit: wall-clock cap of any OMPL call, s.
+        turning_radius: for Dubins / Reeds-Shepp, m (default: the robot's minimum turning radius).
+        traversability: a prebuilt TraversabilityMap, or a dict of :func:`traversability_map` kwargs.
+        connect_k: milestones the start and goal try to join.
+        shortcut: shortcut the found roadmap path (map-scored mode only).
+        scorer: a :class:`ModelEdgeScorer` for the model-scored mode (prm-roadmap only): the edges of
+            the best path are rolled out with its Dynamics, lazily, up to ``lazy_iterations`` searches.
+    """
+
+    def __init__(
+        self,
+        map: ElevationMap,  # noqa: A002 - public name from the design
+        robot: RobotSpec | None = None,
+        algorithm: str = "prm-roadmap",
+        seed: int = 0,
+        *,
+        space: str = "r2",
+        milestones: int | None = None,
+        cost_weight: float = 2.0,
+        iterations: int | None = None,
+        time_limit: float = 10.0,
+        turning_radius: float | None = None,
+        traversability: TraversabilityMap | dict[str, Any] | None = None,
+        connect_k: int = 20,
+        shortcut: bool = True,
+        scorer: ModelEdgeScorer | None = None,
+        lazy_iterations: int = 40,
+    ) -> None:
+        if algorithm not in ALGORITHMS:
+            raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {', '.join(ALGORITHMS)}")
+        if space not in SPACES:
+            raise ValueError(f"unknown space {space!r}; choose one of {', '.join(SPACES)}")
+        if algorithm == "prm-roadmap" and space != "r2":
+            raise ValueError("prm-roadmap plans in r2; use bitstar/rrtstar/fmt for dubins or reeds-shepp")
+        if not (math.isfinite(cost_weight) and cost_weight >= 0):
+            raise ValueError(f"cost_weight must be finite and >= 0, got {cost_weight!r}")
+        if not (math.isfinite(time_limit) and time_limit > 0):
+            raise ValueError(f"time_limit must be a positive number of seconds, got {time_limit!r}")
+        self.robot = RobotSpec.v4w() if robot is None else robot
+        self.algorithm = algorithm
+        self.space = space
+        self.seed = int(seed)
+        self._milestones = None if milestones is None else int(milestones)
+        if self._milestones is not None and self._milestones < 10:
+            raise ValueError(f"milestones must be >= 10, got {milestones}")
+        self.cost_weight = float(cost_weight)
+        self.iterations = None if iterations is None else int(iterations)
+        self.time_limit = float(time_limit)
+        self.turning_radius = (
+            self.robot.wheelbase / math.tan(self.robot.max_steer)
+            if turning_radius is None
+            else float(turning_radius)
+        )
+        self.connect_k = int(connect_k)
+        self.shortcut = bool(shortcut)
+        self.scorer = scorer
+        self.lazy_iterations = int(lazy_iterations)
+        self._trav_arg = traversability
+        self.map: ElevationMap | None = None
+        self.set_map(map)
+
+    # --- map -------------------------------------------------------------------------------
+    def set_map(self, m: ElevationMap) -> None:
+        """Plan on ``m`` from now on (builds / fetches its traversability map)."""
+        if not isinstance(m, ElevationMap):
+            raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(m).__name__}")
+        t0 = time.perf_counter()
+        if isinstance(self._trav_arg, TraversabilityMap):
+            if self.map is not None and m is not self.map:
+                self._trav_arg = None  # a new map needs its own grid
+            tm = self._trav_arg
+        else:
+            tm = None
+        if tm is None:
+            kw = dict(self._trav_arg) if isinstance(self._trav_arg, dict) else {}
+            tm = traversability_map(m, self.robot, **kw)
+        self.map = m
+        self.trav = tm
+        self.trav_seconds = time.perf_counter() - t0
+
+    @property
+    def milestones(self) -> int:
+        if self._milestones is not None:
+            return self._milestones
+        lx, ly = self.map.size
+        return int(np.clip(round(40 * lx * ly), 400, 4000))
+
+    # --- solve -----------------------------------------------------------------------------
+    def solve(self, state_or_pose: Any, goal: Goal | Any) -> GlobalPath:
+        """Path from ``state_or_pose`` (State, (x, y), (x, y, yaw) or a 6-pose) to ``goal`` (Goal or
+        (x, y)). Raises :class:`NoPathError` when there is none (the message says why)."""
+        sx, sy, syaw = _pose_xy_yaw(state_or_pose)
+        g = goal if isinstance(goal, Goal) else Goal(*np.asarray(goal, dtype=np.float64).reshape(-1)[:2])
+        self._check_endpoint("start", sx, sy)
+        self._check_endpoint("goal", g.x, g.y)
+        t0 = time.perf_counter()
+        if self.algorithm == "prm-roadmap":
+            path = self._solve_roadmap(np.array([sx, sy]), np.array([g.x, g.y]))
+        else:
+            path = self._solve_ompl(np.array([sx, sy, syaw]), np.array([g.x, g.y]))
+        path.timings["total"] = time.perf_counter() - t0
+        path.timings.setdefault("traversability", 0.0)
+        path.info["start_yaw"] = syaw
+        return path
+
+    def _check_endpoint(self, which: str, x: float, y: float) -> None:
+        x0, x1, y0, y1 = self.map.bounds
+        if not (x0 <= x <= x1 and y0 <= y <= y1):
+            raise NoPathError(
+                f"{which} ({x:.3f}, {y:.3f}) is off the map (x in [{x0:.2f}, {x1:.2f}], y in [{y0:.2f}, {y1:.2f}])",
+                f"{which}_off_map",
+            )
+        _, hard = self.trav.query(np.array([x, y]))
+        if bool(hard):
+            raise NoPathError(
+                f"{which} ({x:.3f}, {y:.3f}) is in a hard cell: no heading is traversable there",
+                f"{which}_in_hard_cell",
+            )
+
+    def _edge_cost(
+        self, a: np.ndarray, b: np.ndarray, exempt: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Directed edge costs (E,) and hard flags (E,) of segments a -> b."""
+        length, integral, hard = segment_cost(self.trav, a, b)
+        return length + self.cost_weight * integral, hard
+
+    def roadmap(self) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+        """(vertices (V, 2), directed edges (E, 2), timings) of the cached PRM* roadmap."""
+        key = (self.milestones, self.seed, id(self.trav))
+        per_map = _ROADMAPS.setdefault(self.map, {})
+        if key in per_map:
+            v, e = per_map[key]
+            return v, e, {"roadmap": 0.0}
+        t0 = time.perf_counter()
+        v, e = self._grow_roadmap()
+        per_map[key] = (v, e)
+        return v, e, {"roadmap": time.perf_counter() - t0}
+
+    def _grow_roadmap(self) -> tuple[np.ndarray, np.ndarray]:
+        ob, og = _ompl()
+        _seed_ompl_once(self.seed)  # before any planner exists (the roadmap itself uses our sampler)
+        x0, x1, y0, y1 = self.map.bounds
+        space = ob.RealVectorStateSpace(2)
+        bounds = ob.RealVectorBounds(2)
+        bounds.setLow(0, x0)
+        bounds.setHigh(0, x1)
+        bounds.setLow(1, y0)
+        bounds.setHigh(1, y1)
+        space.setBounds(bounds)
+        si = ob.SpaceInformation(space)
+        si.setStateValidityChecker(ob.AllValidStateValidityChecker(si))  # C++: no Python per edge
+        rng = np.random.default_rng(self.seed)
+        passable = ~self.trav.hard_all()
+        xs, ys = self.trav.centres()
+        free = np.argwhere(passable)
+        if free.shape[0] == 0:
+            raise NoPathError("the whole map is hard: nothing to plan over", "map_all_hard")
+        res = self.trav.resolution
+        # pre-drawn milestones (uniform inside passable cells), so the sampler is a plain lookup
+        n = self.milestones
+        pick = free[rng.integers(0, free.shape[0], n)]
+        pts = np.stack([xs[pick[:, 0]], ys[pick[:, 1]]], -1) + rng.uniform(-0.5, 0.5, (n, 2)) * res
+        pts = np.clip(pts, [x0, y0], [x1, y1])
+        it = iter(pts.tolist())
+
+        class _Sampler(ob.ValidStateSampler):
+            def sample(self, st) -> bool:  # noqa: ANN001 - OMPL state
+                x, y = next(it, pts[0].tolist())
+                st[0], st[1] = x, y
+                return True
+
+            def sampleNear(self, st, near, d) -> bool:  # noqa: ANN001, N802 - OMPL API
+                return self.sample(st)
+
+        si.setValidStateSamplerAllocator(lambda si_: _Sampler(si_))
+        si.setup()
+        pdef = ob.ProblemDefinition(si)
+        a, b = space.allocState(), space.allocState()
+        a[0], a[1] = pts[0]
+        b[0], b[1] = pts[-1]
+        pdef.setStartAndGoalStates(a, b)
+        planner = og.PRMstar(si)
+        planner.setProblemDefinition(pdef)
+        planner.setup()
+        t_end = time.perf_counter() + self.time_limit
+        planner.growRoadmapPtc(
+            ob.PlannerTerminationCondition(
+                lambda: planner.milestoneCount() >= n or time.perf_counter() > t_end
+            )
+        )
+        pd = ob.PlannerData(si)
+        planner.getPlannerData(pd)
+        nv = pd.numVertices()
+        verts = np.empty((nv, 2))
+        src, dst = [], []
+        for i in range(nv):
+            s = pd.getVertex(i).getState()
+            verts[i] = s[0], s[1]
+            out = pd.getEdges(i)
+            src.extend([i] * len(out))
+            dst.extend(out)
+        edges = np.stack([np.asarray(src, dtype=np.int64), np.asarray(dst, dtype=np.int64)], -1)
+        return verts, edges
+
+    def _solve_roadmap(self, start: np.ndarray, goal: np.ndarray) -> GlobalPath:
+        from scipy.sparse import csr_matrix
+        from scipy.sparse.csgraph import dijkstra
+        from scipy.spatial import cKDTree
+
+        verts, edges, timings = self.roadmap()
+        t0 = time.perf_counter()
+        V = verts.shape[0]
+        cost, hard = self._edge_cost(verts[edges[:, 0]], verts[edges[:, 1]])
+        keep = ~hard
+        timings["edge_costs"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        tree = cKDTree(verts)
+        k = min(self.connect_k, V)
+        _, near_s = tree.query(start, k)
+        _, near_g = tree.query(goal, k)
+        near_s, near_g = np.atleast_1d(near_s), np.atleast_1d(near_g)
+        # the start is exempt from hard cells within a robot half-length (it is where the robot is)
+        cs, hs = self._start_edges(start, verts[near_s])
+        cg, hg = self._edge_cost(verts[near_g], np.repeat(goal[None], len(near_g), 0))
+        # direct start -> goal segment too (short problems)
+        cd, hd = self._start_edges(start, goal[None])
+        S, G = V, V + 1
+        rows = np.concatenate(
+            [edges[keep, 0], np.full(int((~hs).sum()), S), near_g[~hg], [S] if not hd[0] else []]
+        )
+        cols = np.concatenate(
+            [edges[keep, 1], near_s[~hs], np.full(int((~hg).sum()), G), [G] if not hd[0] else []]
+        )
+        vals = np.concatenate([cost[keep], cs[~hs], cg[~hg], cd[~hd]])
+        info: dict[str, Any] = {
+            "milestones": int(V),
+            "edges": int(edges.shape[0]),
+            "hard_edges": int(hard.sum()),
+            "seed": self.seed,
+        }
+        if (~hs).sum() == 0 and hd[0]:
+            raise NoPathError(
+                f"start ({start[0]:.3f}, {start[1]:.3f}) is boxed in: every edge leaving it crosses a hard cell",
+                "start_boxed_in",
+            )
+        if (~hg).sum() == 0 and hd[0]:
+            raise NoPathError(
+                f"goal ({goal[0]:.3f}, {goal[1]:.3f}) is boxed in: every edge reaching it crosses a hard cell",
+                "goal_boxed_in",
+            )
+        rows, cols = rows.astype(np.int64), cols.astype(np.int64)
+        alive = np.ones(len(vals), dtype=bool)
+        verified = np.zeros(len(vals), dtype=bool)
+        allv = np.concatenate([verts, start[None], goal[None]], 0)
+        lazy = {"iterations": 0, "edges_scored": 0, "edges_rejected": 0, "converged": self.scorer is None}
+        t_model = 0.0
+        while True:
+            graph = csr_matrix((vals[alive], (rows[alive], cols[alive])), shape=(V + 2, V + 2))
+            dist, pred = dijkstra(graph, indices=S, return_predecessors=True)
+            if not math.isfinite(dist[G]):
+                raise NoPathError(
+                    f"no traversable path from ({start[0]:.3f}, {start[1]:.3f}) to ({goal[0]:.3f}, "
+                    f"{goal[1]:.3f}) on the roadmap ({V} milestones, {int(hard.sum())} of "
+                    f"{edges.shape[0]} edges hard, {lazy['edges_rejected']} rejected by the model)",
+                    "no_path",
+                )
+            order = [G]
+            while order[-1] != S:
+                order.append(int(pred[order[-1]]))
+            order.reverse()
+            if self.scorer is None:
+                break
+            if lazy["iterations"] >= self.lazy_iterations:
+                break
+            # the path's edges (first matching alive edge index for each consecutive pair)
+            key = rows * (V + 2) + cols
+            want = np.array(order[:-1], dtype=np.int64) * (V + 2) + np.array(order[1:], dtype=np.int64)
+            idx = np.flatnonzero(np.isin(key, want) & alive)
+            todo = idx[~verified[idx]]
+            if todo.size == 0:
+                lazy["converged"] = True
+                break
+            tm0 = time.perf_counter()
+            c_m, h_m = self.scorer.score(self.map, allv[rows[todo]], allv[cols[todo]])
+            t_model += time.perf_counter() - tm0
+            vals[todo] = c_m
+            alive[todo] = ~h_m
+            verified[todo] = True
+            lazy["iterations"] += 1
+            lazy["edges_scored"] += int(todo.size)
+            lazy["edges_rejected"] += int(h_m.sum())
+        timings["search"] = time.perf_counter() - t1 - t_model
+        info["graph_cost"] = float(dist[G])
+        if self.scorer is not None:
+            timings["model"] = t_model
+            info["lazy"] = lazy
+        xy = allv[order]
+        t2 = time.perf_counter()
+        n_before = len(xy)
+        if self.shortcut and self.scorer is None and len(xy) > 2:
+            xy = self._shortcut(xy)
+        timings["shortcut"] = time.perf_counter() - t2
+        info["shortcut_removed"] = n_before - len(xy)
+        return self._finish(xy, "prm-roadmap", timings, info)
+
+    def _start_edges(self, start: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Edges start -> targets, hard cells within half a wheelbase of the start not counted."""
+        a = np.repeat(start[None], len(targets), 0)
+        d = targets - a
+        L = np.hypot(d[:, 0], d[:, 1])
+        r = 0.5 * self.robot.wheelbase
+        frac = np.clip(r / np.maximum(L, 1e-9), 0.0, 1.0)[:, None]
+        mid = a + frac * d
+        c1, _ = self._edge_cost(a, np.where(L[:, None] > 1e-9, mid, a + 1e-6))
+        c2, h2 = self._edge_cost(mid, targets)
+        h2 = np.where(L > r, h2, False)
+        return c1 + c2, h2
+
+    def _shortcut(self, xy: np.ndarray) -> np.ndarray:
+        """Greedy shortcutting: from each kept point jump to the farthest later point whose straight
+        segment is traversable and no dearer than the path between them."""
+        seg_c, _ = self._edge_cost(xy[:-1], xy[1:])
+        cum = np.concatenate([[0.0], np.cumsum(seg_c)])
+        out = [0]
+        i = 0
+        n = len(xy)
+        while i < n - 1:
+            js = np.arange(i + 1, n)
+            if i == 0:
+                c, h = self._start_edges(xy[0], xy[js])
+            else:
+                c, h = self._edge_cost(np.repeat(xy[i][None], len(js), 0), xy[js])
+            ok = (~h) & (c <= cum[js] - cum[i] + 1e-9)
+            ok[0] = True  # the next point is always reachable (it is on the found path)
+            i = int(js[np.nonzero(ok)[0].max()])
+            out.append(i)
+        return xy[out]
+
+    def _finish(
+        self, xy: np.ndarray, algorithm: str, timings: dict[str, float], info: dict[str, Any]
+    ) -> GlobalPath:
+        if len(xy) == 1:
+            xy = np.concatenate([xy, xy], 0)
+        d = np.diff(xy, axis=0)
+        yaw = np.arctan2(d[:, 1], d[:, 0])
+        yaw = np.append(yaw, yaw[-1])
+        cost_s, hard_s = self._start_edges(xy[0], xy[1:2])
+        cost_r, hard_r = (
+            self._edge_cost(xy[1:-1], xy[2:]) if len(xy) > 2 else (np.zeros(0), np.zeros(0, bool))
+        )
+        hard = bool(hard_s.any() or hard_r.any())
+        cost = float(cost_s.sum() + cost_r.sum())
+        length = float(np.hypot(d[:, 0], d[:, 1]).sum())
+        info.update(hard=hard, n_waypoints=len(xy))
+        if hard:
+            raise NoPathError(
+                f"{algorithm} returned a path through hard cells (cost {cost:.2f}): not a traversable path",
+                "path_through_hard_cells",
+            )
+        return GlobalPath(
+            waypoints=np.concatenate([xy, yaw[:, None]], -1),
+            cost=cost,
+            length=length,
+            algorithm=algorithm,
+            timings=timings,
+            info=info,
+        )
+
+    # --- OMPL solve() algorithms ---------------------------------------------------------------
+    def _solve_ompl(self, start: np.ndarray, goal: np.ndarray) -> GlobalPath:
+        ob, og = _ompl()
+        _seed_ompl_once(self.seed)
+        x0, x1, y0, y1 = self.map.bounds
+        se2 = self.space != "r2"
+        if self.space == "dubins":
+            space = ob.DubinsStateSpace(self.turning_radius)
+        elif self.space == "reeds-shepp":
+            space = ob.ReedsSheppStateSpace(self.turning_radius)
+        else:
+            space = ob.RealVectorStateSpace(2)
+        bounds = ob.RealVectorBounds(2)
+        bounds.setLow(0, x0)
+        bounds.setHigh(0, x1)
+        bounds.setLow(1, y0)
+        bounds.setHigh(1, y1)
+        space.setBounds(bounds)
+        si = ob.SpaceInformation(space)
+        tm = self.trav
+        hard_pos = tm.hard_all()
+        hard_k = tm.hard
+        cost_k = tm.cost
+        res, ox, oy = tm.resolution, tm.origin[0], tm.origin[1]
+        nx, ny = tm.shape
+        nyaw = tm.n_yaw
+        w = self.cost_weight
+        step = res  # Python per sample: one sample per cell keeps motionCost ~10-50 us
+
+        def get(s) -> tuple[float, float, float]:  # noqa: ANN001 - OMPL state
+            if se2:
+                return s.getX(), s.getY(), s.getYaw()
+            return s[0], s[1], 0.0
+
+        def valid(s) -> bool:  # noqa: ANN001
+            x, y, _ = get(s)
+            i, j = int((x - ox) / res), int((y - oy) / res)
+            if i < 0 or j < 0 or i >= nx or j >= ny:
+                return False
+            return not hard_pos[i, j]
+
+        si.setStateValidityChecker(valid)
+        # the default (discrete) motion validator follows space.interpolate, i.e. the exact Dubins /
+        # Reeds-Shepp curve; the bound ReedsSheppMotionValidator crashed the process here
+        si.setStateValidityCheckingResolution(max(1e-3, 2 * step / max(x1 - x0, y1 - y0)))
+        si.setup()
+        tmp = space.allocState()
+        two_pi = 2 * math.pi
+
+        def seg_cost(ax: float, ay: float, bx: float, by: float) -> float:
+            L = math.hypot(bx - ax, by - ay)
+            n = max(1, int(L / step) + 1)
+            k = int(round(math.atan2(by - ay, bx - ax) / two_pi * nyaw)) % nyaw
+            acc = 0.0
+            for q in range(n):
+                t = (q + 0.5) / n
+                i, j = int((ax + t * (bx - ax) - ox) / res), int((ay + t * (by - ay) - oy) / res)
+                if i < 0 or j < 0 or i >= nx or j >= ny or hard_k[k, i, j]:
+                    return HARD_EDGE_COST
+                acc += cost_k[k, i, j]
+            return L + w * acc * L / n
+
+        class _Objective(ob.OptimizationObjective):
+            def motionCost(self, s1, s2):  # noqa: ANN001, N802 - OMPL API
+                ax, ay, _ = get(s1)
+                bx, by, _ = get(s2)
+                if not se2:
+                    return ob.Cost(seg_cost(ax, ay, bx, by))
+                # follow the curve: cost of the chords between interpolated states
+                L = space.distance(s1, s2)
+                n = max(1, int(L / 0.1))
+                total, px, py = 0.0, ax, ay
+                for q in range(1, n + 1):
+                    space.interpolate(s1, s2, q / n, tmp)
+                    qx, qy = tmp.getX(), tmp.getY()
+                    total += seg_cost(px, py, qx, qy)
+                    px, py = qx, qy
+                return ob.Cost(total)
+
+            def stateCost(self, s):  # noqa: ANN001, N802
+                return ob.Cost(0.0)
+
+        pdef = ob.ProblemDefinition(si)
+        a, b = space.allocState(), space.allocState()
+        if se2:
+            a.setX(start[0])
+            a.setY(start[1])
+            a.setYaw(start[2])
+            b.setX(goal[0])
+            b.setY(goal[1])
+            b.setYaw(math.atan2(goal[1] - start[1], goal[0] - start[0]))
+        else:
+            a[0], a[1] = start[0], start[1]
+            b[0], b[1] = goal[0], goal[1]
+        pdef.setStartAndGoalStates(a, b, 0.05)
+        obj = _Objective(si)
+        pdef.setOptimizationObjective(obj)
+        t0 = time.perf_counter()
+        t_end = t0 + self.time_limit
+        name = self.algorithm
+        if name == "bitstar":
+            planner = og.BITstar(si)
+            budget = 3 if self.iterations is None else self.iterations
+            done = lambda: planner.numBatches() > budget  # noqa: E731 - the first batch is numBatches() == 1
+        elif name in ("rrtstar", "informed-rrtstar"):
+            planner = og.RRTstar(si) if name == "rrtstar" else og.InformedRRTstar(si)
+            budget = 1500 if self.iterations is None else self.iterations
+            done = lambda: planner.numIterations() >= budget  # noqa: E731
+        else:
+            planner = og.FMT(si)
+            budget = 1500 if self.iterations is None else self.iterations
+            planner.setNumSamples(budget)
+            done = lambda: False  # noqa: E731 - FMT stops by itself
+        planner.setProblemDefinition(pdef)
+        planner.setup()
+        status = planner.solve(ob.PlannerTerminationCondition(lambda: done() or time.perf_counter() > t_end))
+        timings = {"search": time.perf_counter() - t0}
+        info: dict[str, Any] = {
+            "status": str(status),
+            "budget": budget,
+            "space": self.space,
+            "seed": self.seed,
+        }
+        if not pdef.hasExactSolution():
+            raise NoPathError(
+                f"{name} found no exact solution within its budget ({budget}, {self.time_limit:g} s): {status}",
+                "no_path",
+            )
+        path = pdef.getSolutionPath()
+        if se2:
+            path.interpolate(max(2, int(path.length() / 0.05)))
+        xy = np.array([[s.getX(), s.getY()] if se2 else [s[0], s[1]] for s in path.getStates()])
+        info["ompl_cost"] = float(path.cost(obj).value())
+        if info["ompl_cost"] >= HARD_EDGE_COST:
+            raise NoPathError(
+                f"{name} returned a path through hard cells (OMPL cost {info['ompl_cost']:.3g})",
+                "path_through_hard_cells",
+            )
+        return self._finish(xy, f"{name}-{self.space}" if se2 else name, timings, info)
+
+
+class ModelEdgeScorer:
+    """Model-scored edges: each straight edge becomes a short action sequence (throttle
+    ``speed`` / max_speed, steering 0, enough steps to cover it plus the acceleration lag) rolled out
+    with a pipeline's own ``Dynamics`` from the robot at rest at the edge's start (set on the
+    terrain), and scored with the MPPI cost terms: rollover, stuck, high_centre, steep_face, map.
+    An edge is hard when a term declares it infeasible (rollover past 60 deg) or the stuck term
+    exceeds ``stuck_hard`` (the model predicts a stall); otherwise its cost is
+    length x (1 + ``cost_weight`` x the summed weighted terms).
+
+    Used lazily by :class:`GlobalPlanner` (LazySP): search on the cheap map cost, roll out only the
+    edges of the current best path, update, search again, until the best path's edges are all
+    model-verified (or the budget runs out: ``info["lazy"]`` says which)."""
+
+    def __init__(
+        self,
+        dynamics: Any,
+        robot: RobotSpec | None = None,
+        speed: float = 0.5,
+        stuck_hard: float = 0.5,
+        cost_weight: float = 2.0,
+    ) -> None:
+        if not callable(getattr(dynamics, "rollout", None)):
+            raise ValueError(f"dynamics must have rollout(state, actions, map), got {type(dynamics).__name__}")
+        from vertiplan.costs import (
+            CostFunction,
+            HighCentreCost,
+            MapCost,
+            RolloverCost,
+            SteepFaceCost,
+            StuckCost,
+        )
+
+        self.dynamics = dynamics
+        self.robot = robot or getattr(dynamics, "robot", None) or RobotSpec.v4w()
+        self.speed = float(speed)
+        self.stuck_hard = float(stuck_hard)
+        self.cost_weight = float(cost_weight)
+        self.costs = CostFunction([RolloverCost(), StuckCost(), HighCentreCost(), SteepFaceCost(), MapCost()])
+        self.calls = 0
+        self.seconds = 0.0
+
+    def score(self, m: ElevationMap, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Edges a -> b ((E, 2) each) -> (cost (E,), hard (E,))."""
+        import torch
+
+        from vertiplan.costs import CostContext
+        from vertiplan.terrain import MapGrid, rest_height_of, terrain_attitude
+
+        t0 = time.perf_counter()
+        dev = torch.device(getattr(self.dynamics, "device", "cpu"))
+        grid = MapGrid.from_map(m, device=dev)
+        cost = np.zeros(len(a))
+        hard = np.zeros(len(a), dtype=bool)
+        thr = min(1.0, self.speed / self.robot.max_speed)
+        for e in range(len(a)):
+            d = b[e] - a[e]
+            L = float(np.hypot(*d))
+            yaw = math.atan2(d[1], d[0])
+            n = max(2, int(math.ceil(L / (self.speed * 0.1))) + 3)  # + the acceleration lag
+            xy = torch.tensor([[a[e][0], a[e][1]]], dtype=torch.float32, device=dev)
+            z, roll, pitch = terrain_attitude(grid, xy, torch.tensor([yaw], device=dev), self.robot, rest_height_of(self.robot))
+            pose = np.array([a[e][0], a[e][1], float(z[0]), float(roll[0]), float(pitch[0]), yaw])
+            state = State.at_rest(pose)
+            acts = torch.zeros(1, n, 2, device=dev)
+            acts[..., 0] = thr
+            with torch.inference_mode():
+                poses = self.dynamics.rollout(state, acts, m).to(dev, torch.float32)
+                ctx = CostContext(goal=Goal(float(b[e][0]), float(b[e][1])), map=grid, state=state,
+                                  robot=self.robot, device=dev, bounds=m.bounds)
+                res = self.costs(poses, acts, ctx)
+            self.calls += 1
+            stuck = float(res.terms["stuck"][0]) / max(self.costs.terms[1].weight, 1e-9)
+            hard[e] = bool(res.infeasible[0]) or stuck > self.stuck_hard
+            cost[e] = L * (1.0 + self.cost_weight * float(res.total[0]))
+        self.seconds += time.perf_counter() - t0
+        return cost, hard

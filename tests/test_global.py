@@ -1,0 +1,137 @@
+"""Traversability map and the OMPL global planner (real OMPL, no mocks)."""
+
+import math
+
+import numpy as np
+import pytest
+
+import vertiplan as vp
+from vertiplan.planners.global_planner import GlobalPlanner, ModelEdgeScorer, NoPathError
+from vertiplan.traversability import cost_to_go, segment_cost, traversability_map
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def _flat(lx=3.0, ly=2.0, res=0.02):
+    return vp.ElevationMap(np.zeros((round(lx / res), round(ly / res))), res)
+
+
+def _with_wall(m, x0, x1, y0, y1, h=0.45):
+    hh = np.array(m.heights)
+    xs = (np.arange(hh.shape[0]) + 0.5) * m.resolution
+    ys = (np.arange(hh.shape[1]) + 0.5) * m.resolution
+    hh[np.ix_((xs >= x0) & (xs <= x1), (ys >= y0) & (ys <= y1))] = h
+    return vp.ElevationMap(hh, m.resolution)
+
+
+def test_traversability_flat_is_free_and_a_wall_is_hard():
+    m = _with_wall(_flat(), 1.4, 1.6, 0.0, 2.0)
+    tm = traversability_map(m)
+    assert tm.cost.shape[0] == 16 and np.isfinite(tm.cost).all() and (tm.cost >= 0).all()
+    c, h = tm.query(np.array([[0.5, 1.0], [1.5, 1.0]]))
+    assert not h[0] and c[0] == pytest.approx(0.0, abs=1e-6)
+    assert h[1]  # on top of a 0.45 m wall: no heading holds
+    # driving into the wall face: hard before reaching it (steep face / high centre), heading-dependent
+    _, h_in = tm.query(np.array([1.25, 1.0]), np.array(0.0))
+    _, h_along = tm.query(np.array([1.0, 1.0]), np.array(math.pi / 2))
+    assert h_in and not h_along
+    assert traversability_map(m) is tm  # cached per map
+
+
+def test_traversability_unknown_is_finite_not_hard():
+    hh = np.zeros((150, 100), dtype=np.float32)
+    hh[60:90, 30:70] = np.nan
+    tm = traversability_map(vp.ElevationMap(hh, 0.02))
+    c, h = tm.query(np.array([1.5, 1.0]))
+    assert not h and 0 < c <= tm.unknown_cost + 1e-6
+
+
+def test_default_planner_is_deterministic_per_seed():
+    a = GlobalPlanner(_with_wall(_flat(), 1.4, 1.6, 0.0, 1.3), seed=4)
+    b = GlobalPlanner(_with_wall(_flat(), 1.4, 1.6, 0.0, 1.3), seed=4)  # new map object: no cache
+    pa, pb = a.solve((0.3, 0.6, 0.0), vp.Goal(2.7, 0.6)), b.solve((0.3, 0.6, 0.0), vp.Goal(2.7, 0.6))
+    np.testing.assert_array_equal(pa.waypoints, pb.waypoints)
+    assert pa.cost == pb.cost
+    va, _, _ = a.roadmap()
+    vc, _, _ = GlobalPlanner(a.map, seed=5).roadmap()
+    assert not np.array_equal(va, vc)  # the seed does drive the roadmap
+
+
+def test_wall_forces_a_detour_without_hard_cells():
+    m = _with_wall(_flat(), 1.4, 1.6, 0.0, 1.3)
+    gp = GlobalPlanner(m, seed=0)
+    p = gp.solve((0.3, 0.6, 0.0), vp.Goal(2.7, 0.6))
+    assert p.algorithm == "prm-roadmap" and p.info["hard"] is False
+    # it goes round the end of the wall (y > 1.3 + clearance) and is longer than the straight line
+    pts = p.resample(0.02)
+    near = pts[np.abs(pts[:, 0] - 1.5) < 0.1]
+    assert near.size and near[:, 1].min() > 1.3
+    assert p.length > 2.4 + 0.5
+    _, _, hard = segment_cost(gp.trav, p.xy[:-1], p.xy[1:])
+    assert not hard[1:].any()
+    # the same map without the wall: a near-straight path
+    q = GlobalPlanner(_flat(), seed=0).solve((0.3, 0.6, 0.0), vp.Goal(2.7, 0.6))
+    assert q.length < 2.45
+
+
+def test_bad_input_gets_a_clear_error():
+    m = _with_wall(_flat(), 1.4, 1.6, 0.0, 2.0)  # a wall across the whole map
+    gp = GlobalPlanner(m, seed=0)
+    with pytest.raises(NoPathError, match="no traversable path") as e:
+        gp.solve((0.3, 1.0, 0.0), vp.Goal(2.7, 1.0))
+    assert e.value.reason == "no_path"
+    with pytest.raises(NoPathError, match="off the map"):
+        gp.solve((-1.0, 1.0), vp.Goal(2.7, 1.0))
+    with pytest.raises(NoPathError, match="hard cell") as e:
+        gp.solve((0.3, 1.0), vp.Goal(1.5, 1.0))
+    assert e.value.reason == "goal_in_hard_cell"
+    # boxed in: a ring of wall around the start
+    ring = np.array(_flat().heights)
+    xs, ys = np.meshgrid((np.arange(150) + 0.5) * 0.02, (np.arange(100) + 0.5) * 0.02, indexing="ij")
+    r = np.hypot(xs - 1.0, ys - 1.0)
+    ring[(r > 0.4) & (r < 0.55)] = 0.45
+    with pytest.raises(NoPathError) as e:
+        GlobalPlanner(vp.ElevationMap(ring, 0.02), seed=0).solve((1.0, 1.0), vp.Goal(2.7, 1.0))
+    assert e.value.reason in ("start_boxed_in", "no_path")
+    with pytest.raises(ValueError, match="unknown algorithm"):
+        GlobalPlanner(m, algorithm="astar")
+
+
+def test_bitstar_and_dubins_by_name():
+    m = _with_wall(_flat(), 1.4, 1.6, 0.0, 1.3)
+    p = GlobalPlanner(m, algorithm="bitstar", iterations=1, time_limit=10.0).solve(
+        (0.3, 0.6, 0.0), vp.Goal(2.7, 0.6)
+    )
+    assert p.info["hard"] is False and p.length > 2.9  # round the wall
+    # Dubins on open ground: start facing +y, goal straight ahead in +x -> a curvature-bounded turn
+    d = GlobalPlanner(_flat(), algorithm="bitstar", space="dubins", iterations=1, time_limit=10.0)
+    pd = d.solve((0.6, 0.6, math.pi / 2), vp.Goal(2.4, 0.6))
+    assert pd.algorithm == "bitstar-dubins" and pd.info["hard"] is False
+    assert pd.length > 1.8  # longer than the straight line: it has to turn first
+    dyaw = np.abs(np.angle(np.exp(1j * np.diff(pd.waypoints[:-1, 2]))))
+    ds = np.hypot(*np.diff(pd.xy[:-1], axis=0).T)
+    ok = ds > 1e-3
+    assert (dyaw[ok] / ds[ok]).max() < 1.3 / d.turning_radius
+
+
+def test_model_scored_mode_converges_lazily():
+    from vertiplan.models.kinematic import KinematicDynamics
+
+    m = _with_wall(_flat(), 1.4, 1.6, 0.0, 1.3)
+    scorer = ModelEdgeScorer(KinematicDynamics())
+    gp = GlobalPlanner(m, seed=0, scorer=scorer)
+    p = gp.solve((0.3, 0.6, 0.0), vp.Goal(2.7, 0.6))
+    lazy = p.info["lazy"]
+    assert lazy["converged"] and lazy["edges_scored"] >= p.waypoints.shape[0] - 1
+    # lazy: far fewer rollouts than roadmap edges
+    assert scorer.calls < p.info["edges"] / 10
+
+
+def test_cost_to_go_decreases_towards_the_goal():
+    m = _with_wall(_flat(), 1.4, 1.6, 0.0, 1.3)
+    tm = traversability_map(m)
+    ctg = cost_to_go(tm, (2.7, 0.6))
+    ix, iy, _ = tm.cell(np.array([[2.7, 0.6], [0.3, 0.6], [1.0, 1.6]]))
+    v = ctg[ix, iy]
+    assert v[0] < 0.05 and v[1] > 2.9  # behind the wall: the detour, not the straight line
+    assert np.isfinite(ctg).all()
