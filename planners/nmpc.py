@@ -27,7 +27,7 @@ import numpy as np
 from vertiplan.planners.global_planner import GlobalPlanner
 from vertiplan.planners.trackers import GlobalTracker
 
-from vertiplan.types import DT, ElevationMap, Goal, Plan, RobotSpec, State
+from vertiplan.types import DT, ElevationMap, Goal, Plan, PlanInfo, PlanTimings, RobotSpec, State
 
 __all__ = ["NMPCTracker"]
 
@@ -52,7 +52,7 @@ class NMPCTracker(GlobalTracker):
         speed: float = 0.5,
         w_track: float = 10.0,
         w_yaw: float = 1.0,
-        w_terrain: float = 2.0,
+        w_terrain: float = 0.3,
         w_rate: float = 2.0,
         w_steer: float = 0.05,
         w_terminal: float = 20.0,
@@ -222,14 +222,16 @@ class NMPCTracker(GlobalTracker):
         poses = np.zeros((H, 6))
         poses[:, 0], poses[:, 1], poses[:, 5] = X[1:, 0], X[1:, 1], X[1:, 2]
         poses[:, 2] = state.pose[2]
-        info = {
-            "infeasible": not (ok and finite),
-            "solver": str(stats.get("return_status")),
-            "iterations": int(stats.get("iter_count", -1)),
-            "reference": ref,
-            "seconds": {"nmpc": seconds},
-        }
+        info = PlanInfo(
+            dynamics="bicycle",
+            infeasible=not (ok and finite),
+            iterations=int(stats.get("iter_count", -1)),
+            seconds=PlanTimings(other=seconds),
+            extra={"solver": str(stats.get("return_status")), "reference": ref, "nmpc_seconds": seconds},
+        )
+        if not ok:
+            info.reason = f"IPOPT: {stats.get('return_status')}"
         if not finite:
             U = np.zeros((H, 2))
-            info["reason"] = "NMPC returned non-finite values; safe action (stop)"
+            info.reason = "NMPC returned non-finite values; safe action (stop)"
         return Plan(actions=U, poses=poses, cost=float(sol["f"]) if finite else 1e6, info=info)

@@ -4,11 +4,11 @@
 when there is none, when the goal changes, when the robot strays more than ``replan_distance`` m
 from it (cross-track error), when the local planner reported infeasible on the last call, and on
 ``set_map``; it computes the carrot (the point ``lookahead`` m ahead of the robot's projection on
-the path) and puts the path into ``Plan.info["global_path"]`` ((N, 3) x, y, yaw) with
-``Plan.info["global"]`` (cost, length, replans, why the last replan happened, errors) and
-``Plan.info["carrot"]`` (x, y). When the global solve fails (robot in a hard cell, no path) the
+the path) and fills :class:`vertiplan.PlanInfo`: ``global_path`` ((N, 3) x, y, yaw), ``target`` (the
+carrot's x, y), ``seconds.global_plan`` and ``extra["global"]`` (cost, length, algorithm, replans, why
+the last replan happened, error). When the global solve fails (robot in a hard cell, no path) the
 tracker keeps the previous path, or -- with none -- tracks the straight line to the goal, and says so
-in ``info["global"]["error"]``.
+in ``extra["global"]["error"]``.
 
 Trackers (subclasses implement :meth:`GlobalTracker._track`):
 
@@ -31,7 +31,8 @@ from vertiplan.planners.global_planner import GlobalPath, GlobalPlanner, NoPathE
 
 from vertiplan.costs import CostFunction, CostToGoCost, PathCost, default_costs
 from vertiplan.traversability import cost_to_go
-from vertiplan.types import DT, ElevationMap, Goal, Plan, RobotSpec, State
+from vertiplan.planning import MPPISettings
+from vertiplan.types import DT, ElevationMap, Goal, Plan, PlanInfo, PlanTimings, RobotSpec, State
 
 __all__ = ["GlobalTracker", "MPPITracker", "IKDTracker"]
 
@@ -122,21 +123,25 @@ class GlobalTracker:
         s0, _ = self.path.project(state.pose[:2])
         carrot = self.carrot(state, goal, s0)
         plan = self._track(state, goal, carrot, s0)
-        self._need_replan = "local planner infeasible" if plan.info.get("infeasible") else None
-        plan.info["global_path"] = self.path.waypoints.copy()
-        plan.info["carrot"] = carrot[:2].copy()
-        plan.info["global"] = {
+        info = plan.info
+        self._need_replan = "local planner infeasible" if info.infeasible else None
+        info.planner = self.name
+        info.global_path = self.path.waypoints.copy()
+        info.target = carrot[:2].copy()
+        info.extra["global"] = {
             "cost": self.path.cost,
             "length": self.path.length,
             "algorithm": self.path.algorithm,
             "replans": self.replans,
             "replanned": why,
-            "seconds": t_global,
             "error": self._last_error,
+            "timings": dict(self.path.timings),
         }
-        secs = plan.info.setdefault("seconds", {})
-        secs["global"] = t_global
-        secs["total"] = time.perf_counter() - t0
+        info.seconds.global_plan = t_global
+        info.seconds.total = time.perf_counter() - t0
+        info.seconds.other = max(
+            0.0, info.seconds.total - info.seconds.global_plan - info.seconds.dynamics - info.seconds.costs
+        )
         return plan
 
     # --- global layer ------------------------------------------------------------------------
@@ -203,8 +208,11 @@ class MPPITracker(GlobalTracker):
 
     Args:
         dynamics: any Dynamics. path_weight, cost_to_go_weight: weights of the two added terms.
-        weights: overrides of the shared cost terms by name; **mppi: MPPI settings (K, H, ...).
+        weights: overrides of the shared cost terms by name; settings: the
+            :class:`vertiplan.MPPISettings` (default ``MPPISettings()``), **mppi: single overrides.
     """
+
+    name = "ompl-mppi"
 
     def __init__(
         self,
@@ -214,8 +222,10 @@ class MPPITracker(GlobalTracker):
         path_weight: float = 1.0,
         cost_to_go_weight: float = 0.5,
         weights: dict[str, float] | None = None,
+        settings: MPPISettings | None = None,
         robot: RobotSpec | None = None,
         seed: int = 0,
+        device: str | torch.device | None = None,
         global_planner: GlobalPlanner | None = None,
         global_kwargs: dict[str, Any] | None = None,
         replan_distance: float = 0.35,
@@ -223,16 +233,16 @@ class MPPITracker(GlobalTracker):
         **mppi: Any,
     ) -> None:
         from vertiplan.planners.mppi import MPPIPlanner
-        from vertiplan.planners.pipelines import MPPI_DEFAULTS
 
         self.path_term = PathCost(path_weight)
         self.ctg_term = CostToGoCost(cost_to_go_weight)
         terms = [*default_costs(**(weights or {})), self.path_term, self.ctg_term]
-        settings = {**MPPI_DEFAULTS, **mppi}
-        self.local = MPPIPlanner(dynamics, CostFunction(terms), robot=robot, seed=seed, **settings)
+        self.local = MPPIPlanner(
+            dynamics, CostFunction(terms), settings=settings, robot=robot, seed=seed, device=device, **mppi
+        )
         super().__init__(
             map,
-            robot=robot or self.local.robot,
+            robot=robot,
             seed=seed,
             global_planner=global_planner,
             global_kwargs=global_kwargs,
@@ -245,6 +255,11 @@ class MPPITracker(GlobalTracker):
 
     def _reset_local(self, seed: int | None) -> None:
         self.local.reset(seed)
+
+    @property
+    def mppi(self) -> MPPISettings:
+        """The local MPPI's live settings (``tracker.mppi.K = 64`` applies at the next solve)."""
+        return self.local.mppi
 
     def _on_new_path(self, path: GlobalPath, goal: Goal) -> None:
         self.path_term.set_path(path.resample(0.05)[:, :2])
@@ -276,6 +291,8 @@ class IKDTracker(GlobalTracker):
         head: an IKD head module (default: ``vertiplan.models.load_default_head("ikd")``).
         speed: desired ground speed, m/s.
     """
+
+    name = "ompl-ikd"
 
     def __init__(
         self,
@@ -362,10 +379,9 @@ class IKDTracker(GlobalTracker):
             want = pose_delta(poses[-1:], torch.as_tensor(desired, **f32)[None])
             a = self.head(patches[None], deltas[None], window_acts[None], want)[0]
         action = a.float().cpu().numpy().astype(np.float64)
-        info = {
-            "infeasible": False,
-            "desired_pose": desired,
-            "desired_delta": want[0].cpu().numpy(),
-            "seconds": {"ikd": time.perf_counter() - t0},
-        }
+        info = PlanInfo(
+            dynamics="verticoder-ikd",
+            seconds=PlanTimings(dynamics=time.perf_counter() - t0),
+            extra={"desired_pose": desired, "desired_delta": want[0].cpu().numpy()},
+        )
         return Plan(actions=action[None], poses=desired[None], cost=0.0, info=info)

@@ -194,6 +194,7 @@ def traversability_map(
     hard_cost: float = DEFAULT_HARD_COST,
     unknown_cost: float = 1.0,
     margin: float = 0.05,
+    inflate: float = 0.06,
     device: str | torch.device = "cpu",
     chunk: int = 200_000,
 ) -> TraversabilityMap:
@@ -206,6 +207,9 @@ def traversability_map(
         hard_cost: terrain cost at or above which a pose is hard (calibrated, module docstring).
         unknown_cost: finite penalty for a footprint fully on unknown cells.
         margin: a pose whose centre is within ``margin`` of the map edge (or beyond) is hard.
+        inflate: hard poses grow by this radius (m) within each heading slice: the probes of the cost
+            terms (wheel contacts, chassis centre line, the leading wheels' face probes) do not see
+            a rock corner that touches a tyre's side between the axles; a few cm of clearance do.
         device: torch device the batched cost evaluation runs on; chunk: poses per batch.
     Returns:
         a :class:`TraversabilityMap` (numpy arrays on the CPU).
@@ -221,17 +225,19 @@ def traversability_map(
     res = max(float(m.resolution), 0.04) if resolution is None else float(resolution)
     if not (math.isfinite(res) and res > 0):
         raise ValueError(f"resolution must be a positive number of metres, got {resolution!r}")
-    for name, v in (("hard_cost", hard_cost), ("unknown_cost", unknown_cost), ("margin", margin)):
+    for name, v in (("hard_cost", hard_cost), ("unknown_cost", unknown_cost), ("margin", margin), ("inflate", inflate)):
         if not (math.isfinite(float(v)) and float(v) >= 0):
             raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
     if float(hard_cost) <= 0:
         raise ValueError(f"hard_cost must be > 0, got {hard_cost!r}")
     dev = torch.device(device)
-    key = (robot, n_yaw, round(res, 9), float(hard_cost), float(unknown_cost), float(margin), str(dev))
+    key = (robot, n_yaw, round(res, 9), float(hard_cost), float(unknown_cost), float(margin), float(inflate), str(dev))
     per_map = _CACHE.setdefault(m, {})
     if key in per_map:
         return per_map[key]
-    tm = _build(m, robot, n_yaw, res, float(hard_cost), float(unknown_cost), float(margin), dev, int(chunk))
+    tm = _build(
+        m, robot, n_yaw, res, float(hard_cost), float(unknown_cost), float(margin), float(inflate), dev, int(chunk)
+    )
     per_map[key] = tm
     return tm
 
@@ -244,6 +250,7 @@ def _build(
     hard_cost: float,
     unknown_cost: float,
     margin: float,
+    inflate: float,
     dev: torch.device,
     chunk: int,
 ) -> TraversabilityMap:
@@ -297,7 +304,13 @@ def _build(
         | (cy[None] < y0 + margin)
         | (cy[None] > y1 - margin)
     )
-    hard = (terrain >= hard_cost) | bad.reshape(shape).cpu().numpy() | off[None]
+    hard = (terrain >= hard_cost) | bad.reshape(shape).cpu().numpy()
+    r = int(round(inflate / res))
+    if r > 0:
+        ii, jj = np.mgrid[-r : r + 1, -r : r + 1]
+        disk = (ii * ii + jj * jj) <= (inflate / res) ** 2 + 1e-9
+        hard = ndimage.binary_dilation(hard, structure=disk[None])
+    hard = hard | off[None]
     terms["map"] = unknown_cost * terms["map"]
     cost = np.minimum(terrain, hard_cost) + terms["map"]
     return TraversabilityMap(
