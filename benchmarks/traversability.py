@@ -11,9 +11,9 @@ roll or pitch, or covered less than 35 % of the distance the command asks on fla
 Prediction: the largest terrain cost (rollover + high_centre + steep_face, MPPI weights) of the
 traversability map along the primitive's intended segment (``PRIMITIVE_LENGTH`` m ahead, heading =
 the primitive's). For each candidate ``hard_cost`` threshold it reports precision and recall of
-"hard" and F1; the threshold with the best F2 (recall weighted twice: a missed hard cell strands the
-robot, a false one costs a detour) is the pick, which ``vertiplan.traversability.DEFAULT_HARD_COST``
-should hold.
+"hard", F1 and F2 (recall weighted twice); the threshold with the best F1 is the pick, which
+``vertiplan.traversability.DEFAULT_HARD_COST`` should hold. (F2 picks the lowest threshold on rock
+beds, which marks nearly the whole bed hard and leaves the planner no path.)
 
     .venv/bin/python benchmarks/traversability.py            # ~2 min (240 placements)
     .venv/bin/python benchmarks/traversability.py --quick    # ~30 s
@@ -83,7 +83,8 @@ def drive(sim: Simulator, x: float, y: float, yaw: float) -> tuple[bool, dict]:
     expected = 0.7 * THROTTLE * sim.robot.max_speed * STEPS * vp.DT  # ~30 % lost to acceleration
     stalled = moved < STALL_FRACTION * expected
     hard = sim.failure is not None or stalled or tilt > math.radians(TILT_DEG)
-    return hard, {"moved": moved, "failure": sim.failure, "tilt_deg": math.degrees(tilt), "stalled": stalled}
+    details = {"moved": moved, "failure": sim.failure, "tilt_deg": math.degrees(tilt), "stalled": bool(stalled)}
+    return bool(hard), details
 
 
 def sample_placements(tm, rng: np.random.Generator, n: int) -> list[tuple[float, float, float]]:
@@ -182,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
                 "accuracy": round(float((pred == truth).mean()), 3),
             }
         )
-    best = max(rows, key=lambda r: (r["f2"], -r["hard_cost"]))
+    best = max(rows, key=lambda r: (r["f1"], -r["hard_cost"]))
     for r in rows:
         r["pick"] = "<-" if r is best else ""
         r["default"] = "*" if r["hard_cost"] == DEFAULT_HARD_COST else ""
@@ -200,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{len(samples)} placements on {len(maps)} rock testbeds; {int(truth.sum())} hard in the simulator "
         f"(rollover / off-map / tilt > {TILT_DEG:g} deg / moved < {STALL_FRACTION:.0%} of the expected "
         f"distance under throttle {THROTTLE} for {STEPS * vp.DT:g} s). Prediction: max terrain cost along "
-        f"{PRIMITIVE_LENGTH} m ahead >= hard_cost. Pick (best F2): hard_cost = {best['hard_cost']} "
+        f"{PRIMITIVE_LENGTH} m ahead >= hard_cost. Pick (best F1): hard_cost = {best['hard_cost']} "
         f"(precision {best['precision']}, recall {best['recall']}); default in vertiplan.traversability: "
         f"{DEFAULT_HARD_COST}. {seconds:.0f} s."
     )

@@ -424,6 +424,15 @@ class GlobalPlanner:
         rows, cols = rows.astype(np.int64), cols.astype(np.int64)
         alive = np.ones(len(vals), dtype=bool)
         verified = np.zeros(len(vals), dtype=bool)
+        rm = np.flatnonzero(keep)  # combined index i < len(rm) is roadmap edge rm[i]
+        n_rm = len(rm)
+        if self.scorer is not None:
+            # model scores of roadmap edges persist across solves on this map (replans are cheap)
+            mc = self._model_cache(edges.shape[0])
+            done = mc["done"][rm]
+            vals[:n_rm] = np.where(done, mc["cost"][rm], vals[:n_rm])
+            alive[:n_rm] = ~(done & mc["hard"][rm])
+            verified[:n_rm] = done
         allv = np.concatenate([verts, start[None], goal[None]], 0)
         lazy = {"iterations": 0, "edges_scored": 0, "edges_rejected": 0, "converged": self.scorer is None}
         t_model = 0.0
@@ -459,6 +468,10 @@ class GlobalPlanner:
             vals[todo] = c_m
             alive[todo] = ~h_m
             verified[todo] = True
+            in_rm = todo < n_rm
+            mc["cost"][rm[todo[in_rm]]] = c_m[in_rm]
+            mc["hard"][rm[todo[in_rm]]] = h_m[in_rm]
+            mc["done"][rm[todo[in_rm]]] = True
             lazy["iterations"] += 1
             lazy["edges_scored"] += int(todo.size)
             lazy["edges_rejected"] += int(h_m.sum())
@@ -475,6 +488,19 @@ class GlobalPlanner:
         timings["shortcut"] = time.perf_counter() - t2
         info["shortcut_removed"] = n_before - len(xy)
         return self._finish(xy, "prm-roadmap", timings, info)
+
+    def _model_cache(self, n_edges: int) -> dict[str, np.ndarray]:
+        """Per (map, roadmap, scorer) arrays of model-scored roadmap edges: cost, hard, done."""
+        key = (id(self.map), self.milestones, self.seed, id(self.trav), id(self.scorer))
+        cache = getattr(self, "_mcache", None)
+        if cache is None or cache[0] != key:
+            arrays = {
+                "cost": np.zeros(n_edges),
+                "hard": np.zeros(n_edges, dtype=bool),
+                "done": np.zeros(n_edges, dtype=bool),
+            }
+            self._mcache = (key, arrays)
+        return self._mcache[1]
 
     def _start_edges(self, start: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Edges start -> targets, hard cells within half a wheelbase of the start not counted."""
