@@ -83,7 +83,12 @@ def drive(sim: Simulator, x: float, y: float, yaw: float) -> tuple[bool, dict]:
     expected = 0.7 * THROTTLE * sim.robot.max_speed * STEPS * vp.DT  # ~30 % lost to acceleration
     stalled = moved < STALL_FRACTION * expected
     hard = sim.failure is not None or stalled or tilt > math.radians(TILT_DEG)
-    details = {"moved": moved, "failure": sim.failure, "tilt_deg": math.degrees(tilt), "stalled": bool(stalled)}
+    details = {
+        "moved": moved,
+        "failure": sim.failure,
+        "tilt_deg": math.degrees(tilt),
+        "stalled": bool(stalled),
+    }
     return bool(hard), details
 
 

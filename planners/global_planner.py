@@ -280,7 +280,8 @@ class GlobalPlanner:
         x0, x1, y0, y1 = self.map.bounds
         if not (x0 <= x <= x1 and y0 <= y <= y1):
             raise NoPathError(
-                f"{which} ({x:.3f}, {y:.3f}) is off the map (x in [{x0:.2f}, {x1:.2f}], y in [{y0:.2f}, {y1:.2f}])",
+                f"{which} ({x:.3f}, {y:.3f}) is off the map "
+                f"(x in [{x0:.2f}, {x1:.2f}], y in [{y0:.2f}, {y1:.2f}])",
                 f"{which}_off_map",
             )
         _, hard = self.trav.query(np.array([x, y]))
@@ -413,12 +414,14 @@ class GlobalPlanner:
         }
         if (~hs).sum() == 0 and hd[0]:
             raise NoPathError(
-                f"start ({start[0]:.3f}, {start[1]:.3f}) is boxed in: every edge leaving it crosses a hard cell",
+                f"start ({start[0]:.3f}, {start[1]:.3f}) is boxed in: "
+                "every edge leaving it crosses a hard cell",
                 "start_boxed_in",
             )
         if (~hg).sum() == 0 and hd[0]:
             raise NoPathError(
-                f"goal ({goal[0]:.3f}, {goal[1]:.3f}) is boxed in: every edge reaching it crosses a hard cell",
+                f"goal ({goal[0]:.3f}, {goal[1]:.3f}) is boxed in: "
+                "every edge reaching it crosses a hard cell",
                 "goal_boxed_in",
             )
         rows, cols = rows.astype(np.int64), cols.astype(np.int64)
@@ -566,11 +569,9 @@ class GlobalPlanner:
         )
 
     # --- OMPL solve() algorithms ---------------------------------------------------------------
-    def _solve_ompl(self, start: np.ndarray, goal: np.ndarray) -> GlobalPath:
-        ob, og = _ompl()
-        _seed_ompl_once(self.seed)
+    def _ompl_space(self, ob: Any) -> Any:
+        """The R2 / Dubins / Reeds-Shepp state space over the map's bounds."""
         x0, x1, y0, y1 = self.map.bounds
-        se2 = self.space != "r2"
         if self.space == "dubins":
             space = ob.DubinsStateSpace(self.turning_radius)
         elif self.space == "reeds-shepp":
@@ -583,16 +584,19 @@ class GlobalPlanner:
         bounds.setLow(1, y0)
         bounds.setHigh(1, y1)
         space.setBounds(bounds)
-        si = ob.SpaceInformation(space)
+        return space
+
+    def _python_cost(self, ob: Any, space: Any, se2: bool) -> tuple[Any, Any, Any]:
+        """(getter of (x, y, yaw) from a state, validity callable, OptimizationObjective class) over
+        the traversability map; motion cost = the edge cost, HARD_EDGE_COST through a hard cell."""
         tm = self.trav
-        hard_pos = tm.hard_all()
-        hard_k = tm.hard
-        cost_k = tm.cost
+        hard_pos, hard_k, cost_k = tm.hard_all(), tm.hard, tm.cost
         res, ox, oy = tm.resolution, tm.origin[0], tm.origin[1]
         nx, ny = tm.shape
-        nyaw = tm.n_yaw
-        w = self.cost_weight
+        nyaw, w = tm.n_yaw, self.cost_weight
         step = res  # Python per sample: one sample per cell keeps motionCost ~10-50 us
+        two_pi = 2 * math.pi
+        tmp = space.allocState()
 
         def get(s) -> tuple[float, float, float]:  # noqa: ANN001 - OMPL state
             if se2:
@@ -602,17 +606,7 @@ class GlobalPlanner:
         def valid(s) -> bool:  # noqa: ANN001
             x, y, _ = get(s)
             i, j = int((x - ox) / res), int((y - oy) / res)
-            if i < 0 or j < 0 or i >= nx or j >= ny:
-                return False
-            return not hard_pos[i, j]
-
-        si.setStateValidityChecker(valid)
-        # the default (discrete) motion validator follows space.interpolate, i.e. the exact Dubins /
-        # Reeds-Shepp curve; the bound ReedsSheppMotionValidator crashed the process here
-        si.setStateValidityCheckingResolution(max(1e-3, 2 * step / max(x1 - x0, y1 - y0)))
-        si.setup()
-        tmp = space.allocState()
-        two_pi = 2 * math.pi
+            return 0 <= i < nx and 0 <= j < ny and not hard_pos[i, j]
 
         def seg_cost(ax: float, ay: float, bx: float, by: float) -> float:
             L = math.hypot(bx - ax, by - ay)
@@ -634,8 +628,7 @@ class GlobalPlanner:
                 if not se2:
                     return ob.Cost(seg_cost(ax, ay, bx, by))
                 # follow the curve: cost of the chords between interpolated states
-                L = space.distance(s1, s2)
-                n = max(1, int(L / 0.1))
+                n = max(1, int(space.distance(s1, s2) / 0.1))
                 total, px, py = 0.0, ax, ay
                 for q in range(1, n + 1):
                     space.interpolate(s1, s2, q / n, tmp)
@@ -647,6 +640,37 @@ class GlobalPlanner:
             def stateCost(self, s):  # noqa: ANN001, N802
                 return ob.Cost(0.0)
 
+        return get, valid, _Objective
+
+    def _ompl_planner(self, og: Any, si: Any) -> tuple[Any, int, Any]:
+        """(planner, budget, done callable) for ``self.algorithm`` with its iteration budget."""
+        name = self.algorithm
+        if name == "bitstar":
+            planner = og.BITstar(si)
+            budget = 3 if self.iterations is None else self.iterations
+            return planner, budget, lambda: planner.numBatches() > budget  # the first batch is 1
+        if name in ("rrtstar", "informed-rrtstar"):
+            planner = og.RRTstar(si) if name == "rrtstar" else og.InformedRRTstar(si)
+            budget = 1500 if self.iterations is None else self.iterations
+            return planner, budget, lambda: planner.numIterations() >= budget
+        planner = og.FMT(si)
+        budget = 1500 if self.iterations is None else self.iterations
+        planner.setNumSamples(budget)
+        return planner, budget, lambda: False  # FMT stops by itself
+
+    def _solve_ompl(self, start: np.ndarray, goal: np.ndarray) -> GlobalPath:
+        ob, og = _ompl()
+        _seed_ompl_once(self.seed)
+        x0, x1, y0, y1 = self.map.bounds
+        se2 = self.space != "r2"
+        space = self._ompl_space(ob)
+        si = ob.SpaceInformation(space)
+        get, valid, objective = self._python_cost(ob, space, se2)
+        si.setStateValidityChecker(valid)
+        # the default (discrete) motion validator follows space.interpolate, i.e. the exact Dubins /
+        # Reeds-Shepp curve; the bound ReedsSheppMotionValidator crashed the process here
+        si.setStateValidityCheckingResolution(max(1e-3, 2 * self.trav.resolution / max(x1 - x0, y1 - y0)))
+        si.setup()
         pdef = ob.ProblemDefinition(si)
         a, b = space.allocState(), space.allocState()
         if se2:
@@ -660,24 +684,11 @@ class GlobalPlanner:
             a[0], a[1] = start[0], start[1]
             b[0], b[1] = goal[0], goal[1]
         pdef.setStartAndGoalStates(a, b, 0.05)
-        obj = _Objective(si)
+        obj = objective(si)
         pdef.setOptimizationObjective(obj)
         t0 = time.perf_counter()
         t_end = t0 + self.time_limit
-        name = self.algorithm
-        if name == "bitstar":
-            planner = og.BITstar(si)
-            budget = 3 if self.iterations is None else self.iterations
-            done = lambda: planner.numBatches() > budget  # noqa: E731 - the first batch is numBatches() == 1
-        elif name in ("rrtstar", "informed-rrtstar"):
-            planner = og.RRTstar(si) if name == "rrtstar" else og.InformedRRTstar(si)
-            budget = 1500 if self.iterations is None else self.iterations
-            done = lambda: planner.numIterations() >= budget  # noqa: E731
-        else:
-            planner = og.FMT(si)
-            budget = 1500 if self.iterations is None else self.iterations
-            planner.setNumSamples(budget)
-            done = lambda: False  # noqa: E731 - FMT stops by itself
+        planner, budget, done = self._ompl_planner(og, si)
         planner.setProblemDefinition(pdef)
         planner.setup()
         status = planner.solve(ob.PlannerTerminationCondition(lambda: done() or time.perf_counter() > t_end))
@@ -688,9 +699,11 @@ class GlobalPlanner:
             "space": self.space,
             "seed": self.seed,
         }
+        name = self.algorithm
         if not pdef.hasExactSolution():
             raise NoPathError(
-                f"{name} found no exact solution within its budget ({budget}, {self.time_limit:g} s): {status}",
+                f"{name} found no exact solution within its budget "
+                f"({budget}, {self.time_limit:g} s): {status}",
                 "no_path",
             )
         path = pdef.getSolutionPath()
@@ -728,7 +741,9 @@ class ModelEdgeScorer:
         cost_weight: float = 2.0,
     ) -> None:
         if not callable(getattr(dynamics, "rollout", None)):
-            raise ValueError(f"dynamics must have rollout(state, actions, map), got {type(dynamics).__name__}")
+            raise ValueError(
+                f"dynamics must have rollout(state, actions, map), got {type(dynamics).__name__}"
+            )
         from vertiplan.costs import (
             CostFunction,
             HighCentreCost,
@@ -766,15 +781,23 @@ class ModelEdgeScorer:
             yaw = math.atan2(d[1], d[0])
             n = max(2, int(math.ceil(L / (self.speed * 0.1))) + 3)  # + the acceleration lag
             xy = torch.tensor([[a[e][0], a[e][1]]], dtype=torch.float32, device=dev)
-            z, roll, pitch = terrain_attitude(grid, xy, torch.tensor([yaw], device=dev), self.robot, rest_height_of(self.robot))
+            z, roll, pitch = terrain_attitude(
+                grid, xy, torch.tensor([yaw], device=dev), self.robot, rest_height_of(self.robot)
+            )
             pose = np.array([a[e][0], a[e][1], float(z[0]), float(roll[0]), float(pitch[0]), yaw])
             state = State.at_rest(pose)
             acts = torch.zeros(1, n, 2, device=dev)
             acts[..., 0] = thr
             with torch.inference_mode():
                 poses = self.dynamics.rollout(state, acts, m).to(dev, torch.float32)
-                ctx = CostContext(goal=Goal(float(b[e][0]), float(b[e][1])), map=grid, state=state,
-                                  robot=self.robot, device=dev, bounds=m.bounds)
+                ctx = CostContext(
+                    goal=Goal(float(b[e][0]), float(b[e][1])),
+                    map=grid,
+                    state=state,
+                    robot=self.robot,
+                    device=dev,
+                    bounds=m.bounds,
+                )
                 res = self.costs(poses, acts, ctx)
             self.calls += 1
             stuck = float(res.terms["stuck"][0]) / max(self.costs.terms[1].weight, 1e-9)

@@ -24,9 +24,9 @@ import time
 from typing import Any
 
 import numpy as np
+
 from vertiplan.planners.global_planner import GlobalPlanner
 from vertiplan.planners.trackers import GlobalTracker
-
 from vertiplan.types import DT, ElevationMap, Goal, Plan, PlanInfo, PlanTimings, RobotSpec, State
 
 __all__ = ["NMPCTracker"]
@@ -164,7 +164,7 @@ class NMPCTracker(GlobalTracker):
             "ipopt.sb": "yes",
         }
         self._solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
-        nX, nU = 3 * (H + 1), 2 * H
+        nX = 3 * (H + 1)
         inf = np.inf
         self._lbx = np.concatenate([np.full(nX, -inf), np.tile(self.u_lo, H)])
         self._ubx = np.concatenate([np.full(nX, inf), np.tile(self.u_hi, H)])

@@ -38,8 +38,8 @@ _DESCRIPTIONS = {
     "kinematic-mppi": "MPPI with planar Ackermann kinematics, z/roll/pitch read off the map (non-learned)",
     "oracle-mppi": "MPPI with the MuJoCo simulator itself as dynamics (needs sim=; upper bound)",
     "pure-pursuit": "terrain-blind pure pursuit towards the goal (simulator baseline)",
-    "ompl-kinematic-mppi": "OMPL global path on the map-geometry traversability grid, tracked by kinematic MPPI",
-    "ompl-verticoder-mppi": "OMPL global path scored with VertiCoder rollouts (lazy), tracked by VertiCoder MPPI",
+    "ompl-kinematic-mppi": "OMPL path on the map-geometry traversability grid, tracked by kinematic MPPI",
+    "ompl-verticoder-mppi": "OMPL path scored with VertiCoder rollouts (lazy), tracked by VertiCoder MPPI",
     "ompl-tal-mppi": "OMPL global path scored with TAL rollouts (lazy), tracked by TAL MPPI",
     "ompl-wmvct-mppi": "OMPL global path scored with WM-VCT rollouts (lazy), tracked by WM-VCT MPPI",
     "ompl-e2e-mppi": "OMPL global path scored with E2E rollouts (lazy), tracked by E2E MPPI",
@@ -232,7 +232,9 @@ def _make_global(
         from vertiplan.planners.nmpc import NMPCTracker
 
         if weights or settings is not None:
-            raise ValueError("ompl-nmpc takes no cost weights= or MPPI settings=: pass w_track, w_terrain, ...")
+            raise ValueError(
+                "ompl-nmpc takes no cost weights= or MPPI settings=: pass w_track, w_terrain, ..."
+            )
         planner: Planner = NMPCTracker(m, **common, **overrides)
     elif name == "ompl-ikd":
         if weights or settings is not None:

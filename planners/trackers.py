@@ -27,11 +27,11 @@ from typing import Any
 
 import numpy as np
 import torch
-from vertiplan.planners.global_planner import GlobalPath, GlobalPlanner, NoPathError
 
 from vertiplan.costs import CostFunction, CostToGoCost, PathCost, default_costs
-from vertiplan.traversability import cost_to_go
+from vertiplan.planners.global_planner import GlobalPath, GlobalPlanner, NoPathError
 from vertiplan.planning import MPPISettings
+from vertiplan.traversability import cost_to_go
 from vertiplan.types import DT, ElevationMap, Goal, Plan, PlanInfo, PlanTimings, RobotSpec, State
 
 __all__ = ["GlobalTracker", "MPPITracker", "IKDTracker"]

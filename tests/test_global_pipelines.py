@@ -12,8 +12,15 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 def test_every_global_pipeline_is_listed():
     names = dict(vp.planners.list_planners())
-    for n in ("ompl-ikd", "ompl-nmpc", "ompl-kinematic-mppi", "ompl-verticoder-mppi", "ompl-tal-mppi",
-              "ompl-wmvct-mppi", "ompl-e2e-mppi"):
+    for n in (
+        "ompl-ikd",
+        "ompl-nmpc",
+        "ompl-kinematic-mppi",
+        "ompl-verticoder-mppi",
+        "ompl-tal-mppi",
+        "ompl-wmvct-mppi",
+        "ompl-e2e-mppi",
+    ):
         assert n in names and n in GLOBAL_PIPELINES
 
 
@@ -32,8 +39,9 @@ def test_ompl_kinematic_mppi_leaves_the_cul_de_sac():
 
 def test_model_scored_pipeline_plans_with_its_own_model():
     m = vp.terrain.generate("rock_testbed", seed=3)
-    planner = vp.planners.make_planner("ompl-wmvct-mppi", map=m, seed=0, K=16, H=8,
-                                       global_kwargs={"lazy_iterations": 5})
+    planner = vp.planners.make_planner(
+        "ompl-wmvct-mppi", map=m, seed=0, K=16, H=8, global_kwargs={"lazy_iterations": 5}
+    )
     state = vp.State.at_rest(np.array([0.3, 0.65, 0.11, 0.0, 0.0, 0.0]))
     plan = planner.plan(state, vp.Goal(2.8, 0.65))
     g = plan.info.extra["global"]

@@ -225,18 +225,41 @@ def traversability_map(
     res = max(float(m.resolution), 0.04) if resolution is None else float(resolution)
     if not (math.isfinite(res) and res > 0):
         raise ValueError(f"resolution must be a positive number of metres, got {resolution!r}")
-    for name, v in (("hard_cost", hard_cost), ("unknown_cost", unknown_cost), ("margin", margin), ("inflate", inflate)):
+    for name, v in (
+        ("hard_cost", hard_cost),
+        ("unknown_cost", unknown_cost),
+        ("margin", margin),
+        ("inflate", inflate),
+    ):
         if not (math.isfinite(float(v)) and float(v) >= 0):
             raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
     if float(hard_cost) <= 0:
         raise ValueError(f"hard_cost must be > 0, got {hard_cost!r}")
     dev = torch.device(device)
-    key = (robot, n_yaw, round(res, 9), float(hard_cost), float(unknown_cost), float(margin), float(inflate), str(dev))
+    key = (
+        robot,
+        n_yaw,
+        round(res, 9),
+        float(hard_cost),
+        float(unknown_cost),
+        float(margin),
+        float(inflate),
+        str(dev),
+    )
     per_map = _CACHE.setdefault(m, {})
     if key in per_map:
         return per_map[key]
     tm = _build(
-        m, robot, n_yaw, res, float(hard_cost), float(unknown_cost), float(margin), float(inflate), dev, int(chunk)
+        m,
+        robot,
+        n_yaw,
+        res,
+        float(hard_cost),
+        float(unknown_cost),
+        float(margin),
+        float(inflate),
+        dev,
+        int(chunk),
     )
     per_map[key] = tm
     return tm

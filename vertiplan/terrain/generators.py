@@ -385,8 +385,13 @@ def cul_de_sac(
     the U: a local minimum for any planner that looks only ~2 m ahead. ``seed`` jitters the rock
     heights by +-5 %."""
     x, y = _grid(length, width, resolution)
-    for name, v in (("rock_height", rock_height), ("rock_radius", rock_radius), ("opening", opening),
-                    ("depth", depth), ("bottom_x", bottom_x)):
+    for name, v in (
+        ("rock_height", rock_height),
+        ("rock_radius", rock_radius),
+        ("opening", opening),
+        ("depth", depth),
+        ("bottom_x", bottom_x),
+    ):
         _check_positive(name, v)
     rng = np.random.default_rng(seed)
     h = np.zeros((x.size, y.size))

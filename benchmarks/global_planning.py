@@ -1,0 +1,219 @@
+"""Global planning: solve time and path cost per algorithm, trackers' per-step time, and a cul-de-sac.
+
+Part 1 (solve): the 3.1 x 1.3 m rock testbed at 1 cm and a 10 x 10 m boulder field at 2 cm, one
+core. For each algorithm: the traversability map build (once per map, cached), the first solve (the
+PRM* roadmap grown and cached) and a repeated solve (median of 3; CPU seconds too), the path's cost
+(edge-cost units: length + 2 x integral of the traversability cost) and length, or the reason it
+failed. ``prm-roadmap`` is the deterministic default; BIT* / RRT* / FMT run OMPL's ``solve`` with a
+Python objective and an iteration budget. With ``--model verticoder`` also the model-scored (lazy)
+roadmap with the exact VertiCoder model on the rock testbed (issue target <= 10 s).
+
+Part 2 (trackers): time per control step of the NMPC (CasADi / IPOPT) and IKD trackers on the rock
+testbed while following the global path in MuJoCo (targets: NMPC <= 20 ms per solve, IKD <= 30 ms
+per step).
+
+Part 3 (cul-de-sac, closed loop in MuJoCo): a U of 0.45 m rocks opening towards the robot on a
+6 x 3 m map (``vertiplan.terrain.generate("cul_de_sac")``), start (0.5, 1.5), goal (5.5, 1.5), 40 s:
+``kinematic-mppi`` (K=64, H=15) against ``ompl-kinematic-mppi`` and ``ompl-nmpc`` (map-scored).
+
+    .venv/bin/python benchmarks/global_planning.py            # ~3 min
+    .venv/bin/python benchmarks/global_planning.py --quick    # part 1 on the rock testbed only + part 3
+
+Writes benchmarks/results/global_planning.json, .md and .png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import vertiplan as vp  # noqa: E402
+from benchmarks._common import time_call, write_results  # noqa: E402
+from vertiplan.planners.global_planner import GlobalPlanner, ModelEdgeScorer, NoPathError  # noqa: E402
+from vertiplan.sim import Simulator, run_episode  # noqa: E402
+from vertiplan.traversability import _CACHE, traversability_map  # noqa: E402
+
+ALGOS = [
+    ("prm-roadmap", {}),
+    ("bitstar", {"iterations": 1}),
+    ("bitstar", {"iterations": 3}),
+    ("rrtstar", {"iterations": 1500}),
+    ("fmt", {"iterations": 1500}),
+]
+
+
+def _nearest_free(tm, xy) -> tuple[float, float]:
+    xs, ys = tm.centres()
+    free = np.argwhere(~tm.hard_any())
+    pts = np.stack([xs[free[:, 0]], ys[free[:, 1]]], -1)
+    return tuple(pts[np.argmin(np.hypot(*(pts - np.asarray(xy)).T))])
+
+
+def part_solve(quick: bool, model: str | None) -> list[dict]:
+    rows = []
+    maps = [
+        (
+            "rock testbed 3.1x1.3 m @1 cm",
+            vp.terrain.generate("rock_testbed", seed=3),
+            (0.3, 0.65),
+            (2.8, 0.65),
+        )
+    ]
+    if not quick:
+        bf = vp.terrain.generate("boulder_field", seed=1, length=10.0, width=10.0, resolution=0.02)
+        maps.append(("boulder field 10x10 m @2 cm", bf, (5.0, 5.0), (9.3, 9.3)))
+    for label, m, start, goal in maps:
+        _CACHE.pop(m, None)
+        t0 = time.perf_counter()
+        tm = traversability_map(m)
+        t_trav = time.perf_counter() - t0
+        start, goal = _nearest_free(tm, start), _nearest_free(tm, goal)
+        for alg, kw in ALGOS:
+            row = {
+                "part": "solve",
+                "map": label,
+                "algorithm": alg,
+                "budget": kw.get("iterations", "-"),
+                "traversability_s": round(t_trav, 3),
+            }
+            gp = GlobalPlanner(m, algorithm=alg, seed=0, time_limit=20.0, **kw)
+            try:
+                t0 = time.perf_counter()
+                p = gp.solve(start, vp.Goal(*goal))
+                row["first_solve_s"] = round(time.perf_counter() - t0, 3)
+                t = time_call(lambda gp=gp, s=start, g=goal: gp.solve(s, vp.Goal(*g)), repeats=3, warmup=0)
+                row.update(
+                    solve_s=round(t["wall_s"], 3),
+                    solve_cpu_s=round(t["cpu_s"], 3),
+                    cost=round(p.cost, 3),
+                    length_m=round(p.length, 3),
+                    waypoints=len(p.waypoints),
+                    ok=True,
+                    reason="",
+                )
+            except NoPathError as e:
+                row.update(ok=False, reason=e.reason)
+            rows.append(row)
+            print(row, flush=True)
+        if model and label.startswith("rock"):
+            from vertiplan.models import load_default
+
+            sc = ModelEdgeScorer(load_default(model))
+            gp = GlobalPlanner(m, seed=0, scorer=sc)
+            t0 = time.perf_counter()
+            p = gp.solve(start, vp.Goal(*goal))
+            dt = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            gp.solve((start[0] + 0.2, start[1]), vp.Goal(*goal))
+            dt2 = time.perf_counter() - t0
+            rows.append(
+                {
+                    "part": "solve",
+                    "map": label,
+                    "algorithm": f"prm-roadmap, {model}-scored (lazy)",
+                    "budget": gp.lazy_iterations,
+                    "first_solve_s": round(dt, 2),
+                    "solve_s": round(dt2, 2),
+                    "cost": round(p.cost, 3),
+                    "length_m": round(p.length, 3),
+                    "ok": True,
+                    "reason": f"{p.info['lazy']}, {sc.calls} rollouts",
+                }
+            )
+            print(rows[-1], flush=True)
+    return rows
+
+
+def part_trackers() -> list[dict]:
+    rows = []
+    m = vp.terrain.generate("rock_testbed", seed=3)
+    for name in ("ompl-nmpc", "ompl-ikd"):
+        planner = vp.planners.make_planner(name, map=m, seed=0, global_scoring="map")
+        sim = Simulator(m, seed=0, n_threads=1)
+        r = run_episode(sim, planner, vp.Goal(2.8, 0.65), max_time=30.0, start=(0.3, 0.65, 0.0))
+        ps = np.asarray(r.plan_seconds[1:])  # the first call also solves the global path
+        rows.append(
+            {
+                "part": "tracker",
+                "map": "rock testbed",
+                "algorithm": name,
+                "ok": bool(r.success),
+                "reason": r.reason,
+                "step_ms_median": round(1000 * float(np.median(ps)), 1),
+                "step_ms_p90": round(1000 * float(np.percentile(ps, 90)), 1),
+                "sim_s": round(r.time, 1),
+            }
+        )
+        print(rows[-1], flush=True)
+    return rows
+
+
+def part_cul_de_sac() -> list[dict]:
+    rows = []
+    m = vp.terrain.generate("cul_de_sac")
+    for name, kw in (
+        ("kinematic-mppi", {"K": 64, "H": 15}),
+        ("ompl-kinematic-mppi", {"K": 64, "H": 15}),
+        ("ompl-nmpc", {"global_scoring": "map"}),
+    ):
+        planner = vp.planners.make_planner(name, map=m, seed=0, **kw)
+        sim = Simulator(m, seed=0, n_threads=1)
+        t0 = time.perf_counter()
+        r = run_episode(sim, planner, vp.Goal(5.5, 1.5), max_time=40.0, start=(0.5, 1.5, 0.0))
+        rows.append(
+            {
+                "part": "cul-de-sac",
+                "map": "U of 0.45 m rocks, 6x3 m @2 cm",
+                "algorithm": name,
+                "ok": bool(r.success),
+                "reason": r.reason,
+                "sim_s": round(r.time, 1),
+                "wall_s": round(time.perf_counter() - t0, 1),
+                "step_ms_median": round(1000 * float(np.median(r.plan_seconds)), 1),
+            }
+        )
+        print(rows[-1], flush=True)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--model", default=None, help="also time the model-scored roadmap with this model")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    rows = part_solve(a.quick, a.model)
+    if not a.quick:
+        rows += part_trackers()
+    rows += part_cul_de_sac()
+
+    def plot(ax, rows):
+        sol = [r for r in rows if r["part"] == "solve" and r.get("ok")]
+        labels = [f"{r['algorithm']}\n{r['map'].split(' ')[0]}" for r in sol]
+        ax.bar(range(len(sol)), [r.get("solve_s", 0) for r in sol])
+        ax.set_xticks(range(len(sol)))
+        ax.set_xticklabels(labels, rotation=60, fontsize=6)
+        ax.axhline(0.5, color="k", ls=":", label="0.5 s target")
+        ax.set_ylabel("solve time (s)")
+        ax.set_yscale("log")
+        ax.legend()
+
+    notes = (
+        "Global solve (one core; `solve_s` = repeated solve with the cached roadmap and traversability map, "
+        "`first_solve_s` includes growing the roadmap; `traversability_s` = building the grid once per map), "
+        "tracker step times in MuJoCo closed loop, and the cul-de-sac closed loop."
+    )
+    write_results("global_planning", rows, "Global planning", plot, notes=notes, out_dir=a.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
