@@ -1,8 +1,9 @@
 """Global planning: solve time and path cost per algorithm, trackers' per-step time, and a cul-de-sac.
 
 Part 1 (solve): the 3.1 x 1.3 m rock testbed at 1 cm and a 10 x 10 m boulder field at 2 cm, one
-core. For each algorithm: the traversability map build (once per map, cached), the first solve (the
-PRM* roadmap grown and cached) and a repeated solve (median of 3; CPU seconds too), the path's cost
+core. For each algorithm: the traversability map build (once per map, cached), three solves (the
+first also grows and caches the PRM* roadmap; ``solve_s`` / ``solve_cpu_s`` = median wall / process
+CPU seconds of the other two; ``successes``: how many returned a traversable path), the path's cost
 (edge-cost units: length + 2 x integral of the traversability cost) and length, or the reason it
 failed. ``prm-roadmap`` is the deterministic default; BIT* / RRT* / FMT run OMPL's ``solve`` with a
 Python objective and an iteration budget. With ``--model verticoder`` also the model-scored (lazy)
@@ -35,7 +36,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import vertiplan as vp  # noqa: E402
-from benchmarks._common import time_call, write_results  # noqa: E402
+from benchmarks._common import write_results  # noqa: E402
 from vertiplan.planners.global_planner import GlobalPlanner, ModelEdgeScorer, NoPathError  # noqa: E402
 from vertiplan.sim import Simulator, run_episode  # noqa: E402
 from vertiplan.traversability import _CACHE, traversability_map  # noqa: E402
@@ -84,22 +85,27 @@ def part_solve(quick: bool, model: str | None) -> list[dict]:
                 "traversability_s": round(t_trav, 3),
             }
             gp = GlobalPlanner(m, algorithm=alg, seed=0, time_limit=20.0, **kw)
-            try:
-                t0 = time.perf_counter()
-                p = gp.solve(start, vp.Goal(*goal))
-                row["first_solve_s"] = round(time.perf_counter() - t0, 3)
-                t = time_call(lambda gp=gp, s=start, g=goal: gp.solve(s, vp.Goal(*g)), repeats=3, warmup=0)
-                row.update(
-                    solve_s=round(t["wall_s"], 3),
-                    solve_cpu_s=round(t["cpu_s"], 3),
-                    cost=round(p.cost, 3),
-                    length_m=round(p.length, 3),
-                    waypoints=len(p.waypoints),
-                    ok=True,
-                    reason="",
-                )
-            except NoPathError as e:
-                row.update(ok=False, reason=e.reason)
+            walls, cpus, costs, lengths, reasons = [], [], [], [], []
+            for _ in range(3):  # the first prm-roadmap solve also grows (and caches) the roadmap
+                t0, c0 = time.perf_counter(), time.process_time()
+                try:
+                    p = gp.solve(start, vp.Goal(*goal))
+                    costs.append(p.cost)
+                    lengths.append(p.length)
+                except NoPathError as e:
+                    reasons.append(e.reason)
+                walls.append(time.perf_counter() - t0)
+                cpus.append(time.process_time() - c0)
+            row.update(
+                first_solve_s=round(walls[0], 3),
+                solve_s=round(float(np.median(walls[1:])), 3),
+                solve_cpu_s=round(float(np.median(cpus[1:])), 3),
+                successes=f"{len(costs)}/3",
+                cost=round(min(costs), 3) if costs else None,
+                length_m=round(lengths[int(np.argmin(costs))], 3) if costs else None,
+                ok=bool(costs),
+                reason=", ".join(sorted(set(reasons))),
+            )
             rows.append(row)
             print(row, flush=True)
         if model and label.startswith("rock"):

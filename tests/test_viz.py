@@ -183,3 +183,21 @@ def test_logged_entities_and_values_round_trip(tmp_path):
     rerun_cli = Path(sys.executable).parent / "rerun"
     proc = subprocess.run([str(rerun_cli), "rrd", "verify", str(path)], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_global_pipeline_logs_path_target_and_traversability(tmp_path):
+    m = vp.terrain.generate("cul_de_sac", length=3.0, width=2.0, bottom_x=2.0, depth=0.6, opening=1.0)
+    planner = make_planner("ompl-kinematic-mppi", map=m, seed=0, K=16, H=8)
+    state = start_state(m, 0.4, 1.0, 0.0)
+    path = tmp_path / "global.rrd"
+    with RerunLogger(path, map=m, traversability=planner.global_planner.trav, recording_id="g") as log:
+        plan = planner.plan(state, vp.Goal(2.6, 1.0))
+        log.log_plan_step(state, plan, vp.Goal(2.6, 1.0))
+    data = read_rrd(path)
+    for entity in ("/world/global_path", "/world/target", "/world/traversability"):
+        assert entity in data, f"{entity} missing; logged: {sorted(data)}"
+    tm = planner.global_planner.trav
+    pts = next(v for r in data["/world/traversability"] for k, v in r.items() if k.endswith("positions"))
+    assert len(pts) == tm.shape[0] * tm.shape[1]
+    strip = next(v for r in data["/world/global_path"] for k, v in r.items() if k.endswith("strips"))
+    np.testing.assert_allclose(np.asarray(strip[0])[:, :2], plan.info.global_path[:, :2], atol=1e-5)

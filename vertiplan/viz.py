@@ -21,6 +21,11 @@ Entity layout (all in the world frame, metres):
 - ``world/global_path``    LineStrips3D of the global path being followed (``Plan.info.global_path``);
 - ``world/recorded_path``  LineStrips3D of a recorded run's whole path (bag replay only, static);
 - ``legend``               TextDocument: what each colour means (cost ramp, plan, trail, robot axes);
+- ``world/target``         Points3D of the point the planner steers at (``Plan.info.target``: a
+                           tracker's carrot, pure pursuit's look-ahead point);
+- ``world/traversability`` Points3D (static) of a traversability map's cells, 2 cm above the terrain,
+                           coloured by the cheapest heading's cost (hard cells red), when the logger is
+                           given ``traversability=``;
 - ``metrics/cost/<term>``  Scalars: per-term cost of the chosen plan (``Plan.info.costs``),
                            ``metrics/cost/total`` its total;
 - ``metrics/ess``, ``metrics/plan_ms``, ``metrics/roll_deg``, ``metrics/pitch_deg``: Scalars;
@@ -74,6 +79,8 @@ __all__ = [
     "log_robot",
     "log_pose",
     "log_global_path",
+    "log_target",
+    "log_traversability",
     "log_goal",
     "log_rollouts",
     "log_plan",
@@ -479,6 +486,33 @@ def log_global_path(
     rec.log(path, rr.LineStrips3D([pts], colors=[(180, 60, 255, 255)], radii=0.005, labels=["global path"]))
 
 
+def log_target(rec: rr.RecordingStream, xy: np.ndarray, z: float, path: str = "world/target") -> None:
+    """Log the point (x, y) the planner steers at, ``z`` m high."""
+    pt = np.array([[float(xy[0]), float(xy[1]), z]], dtype=np.float32)
+    rec.log(path, rr.Points3D(pt, colors=[(255, 220, 0, 255)], radii=0.03, labels=["target"]))
+
+
+def log_traversability(
+    rec: rr.RecordingStream, tm: Any, m: ElevationMap | None, path: str = "world/traversability"
+) -> None:
+    """Log a :class:`vertiplan.traversability.TraversabilityMap` as static coloured points (one per
+    cell, cheapest heading; hard-at-every-heading cells red), 2 cm above the map surface."""
+    xs, ys = tm.centres()
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    xy = np.stack([X.ravel(), Y.ravel()], -1)
+    z = np.zeros(len(xy))
+    if m is not None:
+        from vertiplan.terrain import height_at
+
+        z = np.nan_to_num(np.asarray(height_at(m, xy), dtype=np.float64), nan=0.0)
+    cost = tm.min_cost().ravel()
+    colors = cost_colors(cost / max(float(tm.hard_cost), 1e-9), alpha=160)
+    hard = tm.hard_all().ravel()
+    colors[hard] = (220, 30, 30, 200)
+    pts = np.concatenate([xy, z[:, None] + 0.02], 1).astype(np.float32)
+    rec.log(path, rr.Points3D(pts, colors=colors, radii=0.4 * tm.resolution), static=True)
+
+
 def log_path(
     rec: rr.RecordingStream,
     poses: np.ndarray,
@@ -514,6 +548,8 @@ class RerunLogger:
         route: (x0, x1, y0, y1) box the default eye frames (default: the start pose and the goal of
             the first step, 0.5 m around them, within the map).
         timeline, extra_plots: see :func:`default_blueprint`.
+        traversability: a :class:`vertiplan.traversability.TraversabilityMap` to show as a layer
+            (e.g. ``planner.global_planner.trav`` of an ``ompl-*`` pipeline).
     """
 
     def __init__(
@@ -530,6 +566,7 @@ class RerunLogger:
         route: tuple[float, float, float, float] | None = None,
         timeline: str | None = None,
         extra_plots: dict[str, list[str]] | None = None,
+        traversability: Any = None,
     ) -> None:
         self.path = None if path is None else Path(path)
         self.rec = new_recording(self.path, spawn=spawn, recording_id=recording_id, blueprint=False)
@@ -549,6 +586,7 @@ class RerunLogger:
         self._trail: list[np.ndarray] = []
         self._blueprint_sent = False
         self.rec.log("legend", rr.TextDocument(LEGEND_MD, media_type=rr.MediaType.MARKDOWN), static=True)
+        self.traversability = traversability
         if map is not None:
             self._log_map(map)
 
@@ -556,6 +594,8 @@ class RerunLogger:
         log_map(self.rec, m, max_vertices=self.max_map_vertices)
         self.map = m
         self._map_logged = True
+        if self.traversability is not None:
+            log_traversability(self.rec, self.traversability, m)
 
     def log_map_at(self, m: ElevationMap, t: float) -> None:
         """Log ``m`` as the map from time ``t`` (s) on (a map stream: each received map replaces the
@@ -632,6 +672,8 @@ class RerunLogger:
             log_rollouts(self.rec, info.rollouts, info.rollout_costs, state.pose, self.top_n)
         if info.global_path is not None:
             log_global_path(self.rec, info.global_path, self.map)
+        if info.target is not None:
+            log_target(self.rec, info.target, self._ground(*info.target[:2]) + 0.05)
         log_plan(self.rec, plan, state.pose)
         log_metrics(self.rec, plan, state.pose)
         if info.infeasible or info.fallback:
