@@ -49,7 +49,7 @@ __all__ = [
     "cost_to_go",
 ]
 
-DEFAULT_HARD_COST = 1.5
+DEFAULT_HARD_COST = 1.0
 """Terrain cost (rollover + high_centre + steep_face, MPPI weights) at or above which a pose is hard.
 Picked by ``benchmarks/traversability.py`` (the README's "Global planning" section gives the
 precision / recall it measured)."""
