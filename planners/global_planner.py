@@ -45,6 +45,8 @@ __all__ = ["ALGORITHMS", "SPACES", "GlobalPath", "GlobalPlanner", "ModelEdgeScor
 
 ALGORITHMS = ("prm-roadmap", "bitstar", "rrtstar", "informed-rrtstar", "fmt")
 SPACES = ("r2", "dubins", "reeds-shepp")
+HARD_PENALTY = 20.0
+"""allow_hard mode: m-equivalent added per metre of a hard edge (a hard metre counts like 20 m)."""
 HARD_EDGE_COST = 1.0e6
 """Cost the OMPL objective gives a motion through a hard cell (finite: the planners compare costs)."""
 
@@ -259,16 +261,23 @@ class GlobalPlanner:
         return int(np.clip(round(40 * lx * ly), 400, 4000))
 
     # --- solve -----------------------------------------------------------------------------
-    def solve(self, state_or_pose: Any, goal: Goal | Any) -> GlobalPath:
+    def solve(self, state_or_pose: Any, goal: Goal | Any, *, allow_hard: bool = False) -> GlobalPath:
         """Path from ``state_or_pose`` (State, (x, y), (x, y, yaw) or a 6-pose) to ``goal`` (Goal or
-        (x, y)). Raises :class:`NoPathError` when there is none (the message says why)."""
+        (x, y)). Raises :class:`NoPathError` when there is none (the message says why).
+
+        ``allow_hard=True`` (prm-roadmap only) is the least-bad fallback for a tracker with no
+        traversable path: hard edges stay in the graph at ``HARD_PENALTY`` m-equivalent per metre, and
+        the result says so (``info["hard"]`` True, algorithm ``"prm-roadmap-through-hard"``); it is
+        never a traversable path."""
         sx, sy, syaw = _pose_xy_yaw(state_or_pose)
         g = goal if isinstance(goal, Goal) else Goal(*np.asarray(goal, dtype=np.float64).reshape(-1)[:2])
-        self._check_endpoint("start", sx, sy)
-        self._check_endpoint("goal", g.x, g.y)
+        if allow_hard and self.algorithm != "prm-roadmap":
+            raise ValueError("allow_hard is a prm-roadmap option")
+        self._check_endpoint("start", sx, sy, allow_hard)
+        self._check_endpoint("goal", g.x, g.y, allow_hard)
         t0 = time.perf_counter()
         if self.algorithm == "prm-roadmap":
-            path = self._solve_roadmap(np.array([sx, sy]), np.array([g.x, g.y]))
+            path = self._solve_roadmap(np.array([sx, sy]), np.array([g.x, g.y]), soft=allow_hard)
         else:
             path = self._solve_ompl(np.array([sx, sy, syaw]), np.array([g.x, g.y]))
         path.timings["total"] = time.perf_counter() - t0
@@ -276,7 +285,7 @@ class GlobalPlanner:
         path.info["start_yaw"] = syaw
         return path
 
-    def _check_endpoint(self, which: str, x: float, y: float) -> None:
+    def _check_endpoint(self, which: str, x: float, y: float, allow_hard: bool = False) -> None:
         x0, x1, y0, y1 = self.map.bounds
         if not (x0 <= x <= x1 and y0 <= y <= y1):
             raise NoPathError(
@@ -285,7 +294,7 @@ class GlobalPlanner:
                 f"{which}_off_map",
             )
         _, hard = self.trav.query(np.array([x, y]))
-        if bool(hard):
+        if bool(hard) and not allow_hard:
             raise NoPathError(
                 f"{which} ({x:.3f}, {y:.3f}) is in a hard cell: no heading is traversable there",
                 f"{which}_in_hard_cell",
@@ -376,7 +385,12 @@ class GlobalPlanner:
         edges = np.stack([np.asarray(src, dtype=np.int64), np.asarray(dst, dtype=np.int64)], -1)
         return verts, edges
 
-    def _solve_roadmap(self, start: np.ndarray, goal: np.ndarray) -> GlobalPath:
+    def _soften(self, cost: np.ndarray, hard: np.ndarray, a: np.ndarray, b: np.ndarray):
+        """allow_hard mode: hard edges priced at HARD_PENALTY per metre instead of removed."""
+        L = np.hypot(*(np.asarray(b) - np.asarray(a)).reshape(-1, 2).T)
+        return cost + HARD_PENALTY * L * hard, np.zeros_like(hard)
+
+    def _solve_roadmap(self, start: np.ndarray, goal: np.ndarray, soft: bool = False) -> GlobalPath:
         from scipy.sparse import csr_matrix
         from scipy.sparse.csgraph import dijkstra
         from scipy.spatial import cKDTree
@@ -398,6 +412,12 @@ class GlobalPlanner:
         cg, hg = self._edge_cost(verts[near_g], np.repeat(goal[None], len(near_g), 0))
         # direct start -> goal segment too (short problems)
         cd, hd = self._start_edges(start, goal[None])
+        if soft:
+            cost, hard = self._soften(cost, hard, verts[edges[:, 0]], verts[edges[:, 1]])
+            keep = ~hard
+            cs, hs = self._soften(cs, hs, start[None], verts[near_s])
+            cg, hg = self._soften(cg, hg, verts[near_g], goal[None])
+            cd, hd = self._soften(cd, hd, start[None], goal[None])
         S, G = V, V + 1
         rows = np.concatenate(
             [edges[keep, 0], np.full(int((~hs).sum()), S), near_g[~hg], [S] if not hd[0] else []]
@@ -486,10 +506,12 @@ class GlobalPlanner:
         xy = allv[order]
         t2 = time.perf_counter()
         n_before = len(xy)
-        if self.shortcut and self.scorer is None and len(xy) > 2:
+        if self.shortcut and self.scorer is None and not soft and len(xy) > 2:
             xy = self._shortcut(xy)
         timings["shortcut"] = time.perf_counter() - t2
         info["shortcut_removed"] = n_before - len(xy)
+        if soft:
+            return self._finish(xy, "prm-roadmap-through-hard", timings, info, allow_hard=True)
         return self._finish(xy, "prm-roadmap", timings, info)
 
     def _model_cache(self, n_edges: int) -> dict[str, np.ndarray]:
@@ -539,7 +561,12 @@ class GlobalPlanner:
         return xy[out]
 
     def _finish(
-        self, xy: np.ndarray, algorithm: str, timings: dict[str, float], info: dict[str, Any]
+        self,
+        xy: np.ndarray,
+        algorithm: str,
+        timings: dict[str, float],
+        info: dict[str, Any],
+        allow_hard: bool = False,
     ) -> GlobalPath:
         if len(xy) == 1:
             xy = np.concatenate([xy, xy], 0)
@@ -554,7 +581,7 @@ class GlobalPlanner:
         cost = float(cost_s.sum() + cost_r.sum())
         length = float(np.hypot(d[:, 0], d[:, 1]).sum())
         info.update(hard=hard, n_waypoints=len(xy))
-        if hard:
+        if hard and not allow_hard:
             raise NoPathError(
                 f"{algorithm} returned a path through hard cells (cost {cost:.2f}): not a traversable path",
                 "path_through_hard_cells",

@@ -166,6 +166,8 @@ class GlobalTracker:
             if self.path is not None and self._path_goal == (goal.x, goal.y):
                 self._need_replan = None
                 return  # keep tracking the previous path
+            path = self._least_bad(state, goal, e)
+        if path is None:
             # no path at all: the straight line to the goal (the local planner's costs still apply)
             xy = np.array([state.pose[:2], [goal.x, goal.y]])
             d = xy[1] - xy[0]
@@ -182,6 +184,16 @@ class GlobalTracker:
         self.replans += 1
         self._need_replan = None
         self._on_new_path(path, goal)
+
+    def _least_bad(self, state: State, goal: Goal, err: NoPathError) -> GlobalPath | None:
+        """No traversable path: the roadmap path that crosses the least hard terrain (the map is
+        conservative; the local planner's own costs decide what it actually drives), or None."""
+        if self.global_planner.algorithm != "prm-roadmap" or err.reason.endswith("off_map"):
+            return None
+        try:
+            return self.global_planner.solve(state, goal, allow_hard=True)
+        except NoPathError:
+            return None
 
     def carrot(self, state: State, goal: Goal, s0: float | None = None) -> np.ndarray:
         """(3,) x, y, yaw of the point ``lookahead`` m ahead of the robot's projection on the path."""

@@ -80,6 +80,9 @@ def test_bad_input_gets_a_clear_error():
     with pytest.raises(NoPathError, match="no traversable path") as e:
         gp.solve((0.3, 1.0, 0.0), vp.Goal(2.7, 1.0))
     assert e.value.reason == "no_path"
+    # the trackers' least-bad fallback: through the wall, and it says so
+    soft = gp.solve((0.3, 1.0, 0.0), vp.Goal(2.7, 1.0), allow_hard=True)
+    assert soft.info["hard"] is True and soft.algorithm == "prm-roadmap-through-hard"
     with pytest.raises(NoPathError, match="off the map"):
         gp.solve((-1.0, 1.0), vp.Goal(2.7, 1.0))
     with pytest.raises(NoPathError, match="hard cell") as e:
