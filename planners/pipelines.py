@@ -45,6 +45,7 @@ _DESCRIPTIONS = {
     "ompl-e2e-mppi": "OMPL global path scored with E2E rollouts (lazy), tracked by E2E MPPI",
     "ompl-nmpc": "OMPL global path (VertiCoder-scored), tracked by a CasADi/IPOPT bicycle NMPC",
     "ompl-ikd": "OMPL global path (VertiCoder-scored), tracked by the VertiCoder IKD head (one-step deltas)",
+    "verticoder-bc": "the VertiCoder BC head drives towards the goal (goal pulled in to ~2 s ahead)",
 }
 
 _GLOBAL_MPPI = {
@@ -164,6 +165,12 @@ def make_planner(
         raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(map).__name__}")
     if name in GLOBAL_PIPELINES:
         return _make_global(name, map, seed, device, dynamics, weights, settings, overrides)
+    if name == "verticoder-bc":
+        from vertiplan.planners.bc import BCPlanner
+
+        if dynamics is not None or weights or settings is not None:
+            raise ValueError("verticoder-bc takes no dynamics=, weights= or MPPI settings=")
+        return BCPlanner(map, seed=seed, device=device, **overrides)
     if name == "pure-pursuit":
         if settings is not None or weights is not None:
             raise ValueError("pure-pursuit takes no MPPI settings= or cost weights=")

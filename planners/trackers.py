@@ -34,7 +34,25 @@ from vertiplan.planning import MPPISettings
 from vertiplan.traversability import cost_to_go
 from vertiplan.types import DT, ElevationMap, Goal, Plan, PlanInfo, PlanTimings, RobotSpec, State
 
-__all__ = ["GlobalTracker", "MPPITracker", "IKDTracker"]
+__all__ = ["GlobalTracker", "MPPITracker", "IKDTracker", "head_window"]
+
+
+def head_window(
+    grid: Any, state: State, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The VertiCoder heads' input window from a State: patches (1, T, 40, 40) under the last T poses,
+    body-frame pose deltas (1, T, 6) (the first zero) and actions (1, T, 2) aligned with the poses
+    (a_i applied at p_i: ``state.actions[1:]`` then a zero slot for a_t, which IKD / BC mask)."""
+    from vertiplan.geometry import pose_delta
+    from vertiplan.terrain import extract_patches
+
+    f32 = dict(dtype=torch.float32, device=device)
+    poses = torch.as_tensor(state.poses, **f32)
+    acts = torch.as_tensor(state.actions, **f32)
+    patches, _ = extract_patches(grid, poses)
+    deltas = torch.cat([torch.zeros(1, 6, **f32), pose_delta(poses[:-1], poses[1:])], 0)
+    window_acts = torch.cat([acts[1:], torch.zeros(1, 2, **f32)], 0)
+    return patches[None], deltas[None], window_acts[None]
 
 
 class GlobalTracker:
@@ -372,7 +390,6 @@ class IKDTracker(GlobalTracker):
 
     def _track(self, state: State, goal: Goal, carrot: np.ndarray, s0: float) -> Plan:
         from vertiplan.geometry import pose_delta
-        from vertiplan.terrain import extract_patches
 
         t0 = time.perf_counter()
         remaining = math.hypot(goal.x - state.pose[0], goal.y - state.pose[1])
@@ -381,15 +398,11 @@ class IKDTracker(GlobalTracker):
         speed = self.speed * min(1.0, max(0.3, remaining / 0.5))
         desired = self.desired_pose(state, target, speed)
         f32 = dict(dtype=torch.float32, device=self.device)
-        poses = torch.as_tensor(state.poses, **f32)
-        acts = torch.as_tensor(state.actions, **f32)
         with torch.inference_mode():
-            patches, _ = extract_patches(self._grid, poses)
-            deltas = torch.cat([torch.zeros(1, 6, **f32), pose_delta(poses[:-1], poses[1:])], 0)
-            # window convention of the models: actions a_{t-18..t}; a_t (the one to choose) is masked
-            window_acts = torch.cat([acts[1:], torch.zeros(1, 2, **f32)], 0)
+            patches, deltas, window_acts = head_window(self._grid, state, self.device)
+            poses = torch.as_tensor(state.poses, **f32)
             want = pose_delta(poses[-1:], torch.as_tensor(desired, **f32)[None])
-            a = self.head(patches[None], deltas[None], window_acts[None], want)[0]
+            a = self.head(patches, deltas, window_acts, want)[0]
         action = a.float().cpu().numpy().astype(np.float64)
         info = PlanInfo(
             dynamics="verticoder-ikd",

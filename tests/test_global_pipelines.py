@@ -50,3 +50,16 @@ def test_model_scored_pipeline_plans_with_its_own_model():
     assert planner.global_planner.scorer.calls > 0
     with pytest.raises(ValueError, match="global_scoring"):
         vp.planners.make_planner("ompl-kinematic-mppi", map=m, global_scoring="exact")
+
+
+def test_verticoder_bc_drives_towards_the_goal():
+    m = vp.ElevationMap(np.zeros((150, 100), dtype=np.float32), 0.02)
+    planner = vp.planners.make_planner("verticoder-bc", map=m, seed=0)
+    assert isinstance(planner, vp.Planner)
+    sim = Simulator(m, seed=0, n_threads=1)
+    r = run_episode(sim, planner, vp.Goal(2.4, 1.0), max_time=3.0, start=(0.5, 1.0, 0.0))
+    # on flat ground with the goal straight ahead the BC head drives forward, roughly straight
+    assert r.poses[-1, 0] - r.poses[0, 0] > 0.4, r.poses[-1]
+    assert np.abs(r.actions).max() <= 1.0
+    with pytest.raises(ValueError, match="takes no"):
+        vp.planners.make_planner("verticoder-bc", map=m, weights={"goal": 2.0})
