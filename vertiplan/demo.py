@@ -152,6 +152,8 @@ def run_demo(
             top_n=None if all_rollouts else top_n,
             robot=sim.robot,
             recording_id=f"vertiplan-demo-{planner}-{terrain}-seed{seed}",
+            # ompl-* pipelines: their traversability map as a layer on the terrain
+            traversability=getattr(getattr(pl, "global_planner", None), "trav", None),
         )
     recorder = None
     if bag is not None:
