@@ -5,7 +5,7 @@ core. For each algorithm: the traversability map build (once per map, cached), t
 first also grows and caches the PRM* roadmap; ``solve_s`` / ``solve_cpu_s`` = median wall / process
 CPU seconds of the other two; ``successes``: how many returned a traversable path), the path's cost
 (edge-cost units: length + 2 x integral of the traversability cost) and length, or the reason it
-failed. ``prm-roadmap`` is the deterministic default; BIT* / RRT* / FMT run OMPL's ``solve`` with a
+failed. ``prm-roadmap`` is the deterministic default; BIT* / RRT* run OMPL's ``solve`` with a
 Python objective and an iteration budget. With ``--model verticoder`` also the model-scored (lazy)
 roadmap with the exact VertiCoder model on the rock testbed (issue target <= 10 s).
 
@@ -46,7 +46,6 @@ ALGOS = [
     ("bitstar", {"iterations": 1}),
     ("bitstar", {"iterations": 3}),
     ("rrtstar", {"iterations": 1500}),
-    ("fmt", {"iterations": 1500}),
 ]
 
 

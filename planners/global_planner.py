@@ -15,12 +15,13 @@ of edges when it is traversable and no dearer). Roadmaps are cached per (map, se
 
 Edge cost = length (m) + ``cost_weight`` x integral of the traversability cost along it (m).
 
-Other algorithms (``"bitstar"``, ``"rrtstar"``, ``"informed-rrtstar"``, ``"fmt"``) run OMPL's own
+Other algorithms (``"bitstar"``, ``"rrtstar"``, ``"informed-rrtstar"``) run OMPL's own
 ``solve`` in R2, or in SE2 with ``space="dubins"`` / ``"reeds-shepp"`` (curvature-feasible paths,
 ``turning_radius``), with a Python ``OptimizationObjective`` (``motionCost`` = the same edge cost,
 hard motions priced at ``HARD_EDGE_COST``) and a state validity checker on the hard cells. Each has an
-iteration budget (``iterations``: batches for BIT*, iterations for RRT*, samples for FMT) and a
-wall-clock cap (``time_limit``). Time-limited anytime runs are not reproducible; iteration-limited
+iteration budget (``iterations``: batches for BIT*, iterations for RRT*) and a wall-clock cap
+(``time_limit``). FMT* is not offered: with this objective OMPL 2.0.1's FMT segfaulted the process
+on the rock testbed (it ran on a flat map with a wall). Time-limited anytime runs are not reproducible; iteration-limited
 ones are as reproducible as OMPL's process-wide RNG allows.
 
 Never reported as a success: a path with a hard sample on it (every returned path is re-costed).
@@ -43,7 +44,7 @@ from vertiplan.types import ElevationMap, Goal, RobotSpec, State
 
 __all__ = ["ALGORITHMS", "SPACES", "GlobalPath", "GlobalPlanner", "ModelEdgeScorer", "NoPathError"]
 
-ALGORITHMS = ("prm-roadmap", "bitstar", "rrtstar", "informed-rrtstar", "fmt")
+ALGORITHMS = ("prm-roadmap", "bitstar", "rrtstar", "informed-rrtstar")
 SPACES = ("r2", "dubins", "reeds-shepp")
 HARD_PENALTY = 20.0
 """allow_hard mode: m-equivalent added per metre of a hard edge (a hard metre counts like 20 m)."""
@@ -173,7 +174,7 @@ class GlobalPlanner:
         milestones: roadmap size (default: ~40 per m^2 of map, 400 to 4000).
         cost_weight: weight of the traversability integral against length in the edge cost.
         iterations: budget of the OMPL ``solve`` algorithms (None: 3 BIT* batches, 1500 RRT*
-            iterations, 1500 FMT samples). time_limit: wall-clock cap of any OMPL call, s.
+            iterations). time_limit: wall-clock cap of any OMPL call, s.
         turning_radius: for Dubins / Reeds-Shepp, m (default: the robot's minimum turning radius).
         traversability: a prebuilt TraversabilityMap, or a dict of :func:`traversability_map` kwargs.
         connect_k: milestones the start and goal try to join.
@@ -206,7 +207,7 @@ class GlobalPlanner:
         if space not in SPACES:
             raise ValueError(f"unknown space {space!r}; choose one of {', '.join(SPACES)}")
         if algorithm == "prm-roadmap" and space != "r2":
-            raise ValueError("prm-roadmap plans in r2; use bitstar/rrtstar/fmt for dubins or reeds-shepp")
+            raise ValueError("prm-roadmap plans in r2; use bitstar or rrtstar for dubins or reeds-shepp")
         if not (math.isfinite(cost_weight) and cost_weight >= 0):
             raise ValueError(f"cost_weight must be finite and >= 0, got {cost_weight!r}")
         if not (math.isfinite(time_limit) and time_limit > 0):
@@ -680,10 +681,7 @@ class GlobalPlanner:
             planner = og.RRTstar(si) if name == "rrtstar" else og.InformedRRTstar(si)
             budget = 1500 if self.iterations is None else self.iterations
             return planner, budget, lambda: planner.numIterations() >= budget
-        planner = og.FMT(si)
-        budget = 1500 if self.iterations is None else self.iterations
-        planner.setNumSamples(budget)
-        return planner, budget, lambda: False  # FMT stops by itself
+        raise ValueError(f"unknown algorithm {name!r}")  # __init__ checked it; kept for safety
 
     def _solve_ompl(self, start: np.ndarray, goal: np.ndarray) -> GlobalPath:
         ob, og = _ompl()
