@@ -21,8 +21,8 @@ Other algorithms (``"bitstar"``, ``"rrtstar"``, ``"informed-rrtstar"``) run OMPL
 hard motions priced at ``HARD_EDGE_COST``) and a state validity checker on the hard cells. Each has an
 iteration budget (``iterations``: batches for BIT*, iterations for RRT*) and a wall-clock cap
 (``time_limit``). FMT* is not offered: with this objective OMPL 2.0.1's FMT segfaulted the process
-on the rock testbed (it ran on a flat map with a wall). Time-limited anytime runs are not reproducible; iteration-limited
-ones are as reproducible as OMPL's process-wide RNG allows.
+on the rock testbed (it ran on a flat map with a wall). Time-limited anytime runs are not
+reproducible; iteration-limited ones are as reproducible as OMPL's process-wide RNG allows.
 
 Never reported as a success: a path with a hard sample on it (every returned path is re-costed).
 Bad input (start or goal off the map or in a hard cell, no path, a boxed-in start) raises
