@@ -96,8 +96,9 @@ def sample_placements(tm, rng: np.random.Generator, n: int) -> list[tuple[float,
     """Starts on low-cost cells (``START_COST``); half with any heading, half where the segment ahead
     scores >= 0.5 (so both classes are represented)."""
     xs, ys = tm.centres()
-    stand = ~tm.hard_all()
-    idx = np.argwhere(stand)
+    # every cell is a candidate; START_COST below decides (independent of hard_cost, so the samples do
+    # not move when the default threshold does)
+    idx = np.argwhere(np.ones(tm.shape, dtype=bool))
     out: list[tuple[float, float, float]] = []
     tries = 0
     while len(out) < n and tries < 200 * n:
