@@ -252,6 +252,7 @@ class GlobalPlanner:
             tm = traversability_map(m, self.robot, **kw)
         self.map = m
         self.trav = tm
+        self._edge_cache = None
         self.trav_seconds = time.perf_counter() - t0
 
     @property
@@ -399,7 +400,13 @@ class GlobalPlanner:
         verts, edges, timings = self.roadmap()
         t0 = time.perf_counter()
         V = verts.shape[0]
-        cost, hard = self._edge_cost(verts[edges[:, 0]], verts[edges[:, 1]])
+        # roadmap edge costs depend only on the map, roadmap and weight: computed once, cached
+        ekey = (self.milestones, self.seed, id(self.trav), self.cost_weight)
+        cached = getattr(self, "_edge_cache", None)
+        if cached is None or cached[0] != ekey:
+            cached = (ekey, self._edge_cost(verts[edges[:, 0]], verts[edges[:, 1]]))
+            self._edge_cache = cached
+        cost, hard = (a.copy() for a in cached[1])
         keep = ~hard
         timings["edge_costs"] = time.perf_counter() - t0
         t1 = time.perf_counter()
