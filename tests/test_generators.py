@@ -15,7 +15,15 @@ ALL = sorted(GENERATORS)
 
 
 def test_registry_names() -> None:
-    assert set(GENERATORS) == {"rock_testbed", "flat", "ramp", "step", "side_slope", "boulder_field"}
+    assert set(GENERATORS) == {
+        "rock_testbed",
+        "flat",
+        "ramp",
+        "step",
+        "side_slope",
+        "boulder_field",
+        "cul_de_sac",
+    }
 
 
 @pytest.mark.parametrize("name", ALL)
@@ -142,6 +150,8 @@ def test_boulder_field() -> None:
         ("side_slope", {"max_deg": -5.0}, "max_deg"),
         ("boulder_field", {"min_height": 0.9, "max_height": 0.5}, "min_height"),
         ("rock_testbed", {"length": 0.8}, "start_zone"),
+        ("cul_de_sac", {"bottom_x": 7.0}, "must fit"),
+        ("cul_de_sac", {"rock_height": -0.1}, "rock_height"),
     ],
 )
 def test_bad_params(name: str, params: dict, match: str) -> None:
@@ -272,3 +282,18 @@ def test_rock_testbed_in_simulator(seed: int) -> None:
     assert not reached and failure in ("rollover", "stuck")
     reached, failure, tilt = _drive(m, _careful_path(m, (0.3, 0.65), (2.8, 0.65)))
     assert reached and failure is None and tilt < 30.0
+
+
+def test_cul_de_sac_u_opens_towards_the_start() -> None:
+    m = generate("cul_de_sac")
+    assert m.shape == (300, 150) and m.resolution == 0.02
+
+    def h(x, y):
+        return float(m.heights[int(x / 0.02), int(y / 0.02)])
+
+    assert h(3.4, 1.5) > 0.4  # the bottom of the U blocks the straight line at y = 1.5
+    assert h(2.8, 0.8) > 0.4 and h(2.8, 2.2) > 0.4  # the two arms
+    assert h(2.8, 1.5) == 0.0 and h(1.0, 1.5) == 0.0  # open inside and towards the start
+    assert h(3.4, 0.3) == 0.0 and h(4.5, 1.5) == 0.0  # a way round outside the U
+    # a disc the robot's size can get from the start to the goal (round an arm), not straight through
+    assert _passable(m, (0.5, 1.5), (5.5, 1.5))

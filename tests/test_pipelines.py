@@ -25,6 +25,14 @@ NAMES = [
     "kinematic-mppi",
     "oracle-mppi",
     "pure-pursuit",
+    "ompl-kinematic-mppi",
+    "ompl-verticoder-mppi",
+    "ompl-tal-mppi",
+    "ompl-wmvct-mppi",
+    "ompl-e2e-mppi",
+    "ompl-nmpc",
+    "ompl-ikd",
+    "verticoder-bc",
 ]
 REST_Z = 0.11
 
