@@ -97,6 +97,7 @@ def part_solve(quick: bool, model: str | None) -> list[dict]:
                 cpus.append(time.process_time() - c0)
             row.update(
                 first_solve_s=round(walls[0], 3),
+                first_solve_cpu_s=round(cpus[0], 3),
                 solve_s=round(float(np.median(walls[1:])), 3),
                 solve_cpu_s=round(float(np.median(cpus[1:])), 3),
                 successes=f"{len(costs)}/3",
@@ -141,9 +142,20 @@ def part_trackers() -> list[dict]:
     m = vp.terrain.generate("rock_testbed", seed=3)
     for name in ("ompl-nmpc", "ompl-ikd"):
         planner = vp.planners.make_planner(name, map=m, seed=0, global_scoring="map")
+        cpu: list[float] = []
+        plan = planner.plan
+
+        def timed(state, goal, plan=plan, cpu=cpu):  # process CPU per call: steady on a shared machine
+            c0 = time.process_time()
+            out = plan(state, goal)
+            cpu.append(time.process_time() - c0)
+            return out
+
+        planner.plan = timed
         sim = Simulator(m, seed=0, n_threads=1)
         r = run_episode(sim, planner, vp.Goal(2.8, 0.65), max_time=30.0, start=(0.3, 0.65, 0.0))
         ps = np.asarray(r.plan_seconds[1:])  # the first call also solves the global path
+        pc = np.asarray(cpu[1:])
         rows.append(
             {
                 "part": "tracker",
@@ -153,6 +165,8 @@ def part_trackers() -> list[dict]:
                 "reason": r.reason,
                 "step_ms_median": round(1000 * float(np.median(ps)), 1),
                 "step_ms_p90": round(1000 * float(np.percentile(ps, 90)), 1),
+                "step_cpu_ms_median": round(1000 * float(np.median(pc)), 1),
+                "step_cpu_ms_p90": round(1000 * float(np.percentile(pc, 90)), 1),
                 "sim_s": round(r.time, 1),
             }
         )
@@ -193,12 +207,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--model", default=None, help="also time the model-scored roadmap with this model")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--parts", default="solve,trackers,cul-de-sac", help="comma-separated subset")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
-    rows = part_solve(a.quick, a.model)
-    if not a.quick:
+    parts = set(a.parts.split(","))
+    rows = part_solve(a.quick, a.model) if "solve" in parts else []
+    if not a.quick and "trackers" in parts:
         rows += part_trackers()
-    rows += part_cul_de_sac()
+    if "cul-de-sac" in parts:
+        rows += part_cul_de_sac()
 
     def plot(ax, rows):
         sol = [r for r in rows if r["part"] == "solve" and r.get("ok")]
