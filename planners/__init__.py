@@ -1,6 +1,10 @@
-"""vertiplan.planners: MPPI, pure pursuit and the named planning pipelines (every one a
-:class:`vertiplan.Planner`)."""
+"""vertiplan.planners: MPPI, pure pursuit, the OMPL global planner and its trackers, and the named
+planning pipelines (every one a :class:`vertiplan.Planner`)."""
 
+from vertiplan.planners.global_planner import GlobalPath as GlobalPath
+from vertiplan.planners.global_planner import GlobalPlanner as GlobalPlanner
+from vertiplan.planners.global_planner import ModelEdgeScorer as ModelEdgeScorer
+from vertiplan.planners.global_planner import NoPathError as NoPathError
 from vertiplan.planners.mppi import MPPI as MPPI
 from vertiplan.planners.mppi import MPPIPlanner as MPPIPlanner
 from vertiplan.planners.pipelines import PipelineUnavailable as PipelineUnavailable

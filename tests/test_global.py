@@ -47,6 +47,7 @@ def test_traversability_unknown_is_finite_not_hard():
 
 
 def test_default_planner_is_deterministic_per_seed():
+    assert vp.planners.GlobalPlanner is GlobalPlanner
     a = GlobalPlanner(_with_wall(_flat(), 1.4, 1.6, 0.0, 1.3), seed=4)
     b = GlobalPlanner(_with_wall(_flat(), 1.4, 1.6, 0.0, 1.3), seed=4)  # new map object: no cache
     pa, pb = a.solve((0.3, 0.6, 0.0), vp.Goal(2.7, 0.6)), b.solve((0.3, 0.6, 0.0), vp.Goal(2.7, 0.6))
