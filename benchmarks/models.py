@@ -35,23 +35,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import torch  # noqa: E402
 
 from benchmarks._common import write_results  # noqa: E402
+from vertiplan.data.cache import CachedWindows, build_window_cache, episode_maps  # noqa: E402
+from vertiplan.models.common import psnr  # noqa: E402
 from vertiplan.models.evaluate import (  # noqa: E402
     ConstantVelocity,
     EpisodeData,
     multistep_errors,
-    psnr,
     start_points,
     task_mse,
 )
 from vertiplan.models.heads import HeadModel  # noqa: E402
-from vertiplan.models.stages import (  # noqa: E402
-    CachedWindows,
-    build_window_cache,
-    encode_patches,
-    episode_maps,
-    stage_args,
-    train_stage,
-)
+from vertiplan.models.registry import TrainOptions  # noqa: E402
+from vertiplan.models.stages import encode_patches, train_stage  # noqa: E402
 from vertiplan.models.train import count_parameters, data_fingerprint  # noqa: E402
 
 # The paper's Table I and ablations (VertiCoder, Nazeri et al.), shown beside our numbers.
@@ -289,10 +284,10 @@ def _train_runs(
         if only and name not in only:
             continue
         o = _resolve(opt, runs_dir)
-        args = stage_args(stage, seed=seed, no_progress=True, device="cpu", **o)
+        options = TrainOptions.from_dict({"seed": seed, "progress": False, "device": "cpu", **o})
         res = train_stage(
             stage,
-            args,
+            options,
             train_cache,
             runs_dir / name,
             stats=train_ds.stats,

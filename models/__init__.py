@@ -1,7 +1,9 @@
 """vertiplan.models: SWAE, VertiCoder and heads, E2E / TAL / WM-VCT baselines, training, checkpoints.
 
-Shipped default models: ``load_default(name)`` -> a :class:`~vertiplan.dynamics.Dynamics` built from
-``models/weights/<name>.safetensors`` + ``<name>.json``; ``list_defaults()`` lists the names.
+Shipped default models (``models/weights/``), all loaded here: ``load_default(name)`` -> a
+:class:`~vertiplan.dynamics.Dynamics` built from ``<name>.safetensors`` + ``<name>.json``;
+``list_defaults()`` lists the names; ``load_dynamics(name, stem)`` builds the same kind of Dynamics
+from your own checkpoint; ``load_default_head(kind)`` gives a shipped VertiCoder head as a module.
 """
 
 from __future__ import annotations
@@ -65,10 +67,16 @@ def load_default(name: str, device: Any = "cpu", **kwargs: Any):
     return load_dynamics(name, None, device=device, **kwargs)
 
 
-def load_default_head(kind: str, device: Any = "cpu"):
-    """A shipped VertiCoder head ("fkd", "ikd", "bc" or "pr") as a trained module (not a Dynamics):
-    IKD -> action from ctx and a desired next pose, BC -> action towards a robot-frame goal,
-    PR -> next patch. See :func:`vertiplan.models.stages.load_default_head`."""
-    from vertiplan.models.stages import load_default_head as _load
+HEAD_KINDS = ("fkd", "ikd", "bc", "pr")
 
-    return _load(kind, device=device)
+
+def load_default_head(kind: str, device: Any = "cpu"):
+    """A shipped VertiCoder head ("fkd", "ikd", "bc" or "pr") as a trained module in eval mode (not a
+    Dynamics): FKD -> next pose, IKD -> action from ctx and a desired next pose, BC -> action towards
+    a robot-frame goal, PR -> next patch. The FKD model ships as "verticoder", the others as
+    "verticoder_<kind>" (head only, on the backbone checkpoint named in its config)."""
+    from vertiplan.models.export import load_head
+
+    if kind not in HEAD_KINDS:
+        raise ValueError(f"kind must be one of {HEAD_KINDS}, got {kind!r}")
+    return load_head(weights_stem("verticoder" if kind == "fkd" else f"verticoder_{kind}"), device=device)

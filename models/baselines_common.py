@@ -1,4 +1,4 @@
-"""Pieces shared by the E2E, TAL and WM-VCT baselines: MLPs, normalisation stats, batch access, the
+"""Pieces shared by the E2E, TAL and WM-VCT baselines: normalisation stats, batch access, the
 common ``Dynamics`` wrapper (action checks, inference mode, device, the State's history) and the
 common module base (checkpoint ``arch()`` / ``stats()``, ``from_stats``, ``dynamics()``)."""
 
@@ -12,28 +12,13 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 from torch import Tensor, nn
+from vertiplan.models.common import DELTA_SCALE_MIN
 from vertiplan.models.config import ConfigDict
 
 from vertiplan.dynamics import check_actions
 from vertiplan.geometry import pose_delta
 from vertiplan.terrain import MapGrid
 from vertiplan.types import ElevationMap, State
-
-
-def mlp(sizes: Sequence[int], *, dropout: float = 0.0, norm: bool = True) -> nn.Sequential:
-    """Linear -> [LayerNorm] -> LeakyReLU -> [Dropout] between ``sizes``; plain Linear at the end."""
-    if len(sizes) < 2:
-        raise ValueError(f"an MLP needs at least input and output sizes, got {list(sizes)}")
-    layers: list[nn.Module] = []
-    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-        layers.append(nn.Linear(int(a), int(b)))
-        if i < len(sizes) - 2:
-            if norm:
-                layers.append(nn.LayerNorm(int(b)))
-            layers.append(nn.LeakyReLU(0.01))
-            if dropout > 0:
-                layers.append(nn.Dropout(dropout))
-    return nn.Sequential(*layers)
 
 
 def delta_scale_from(stats: Mapping[str, Any] | None) -> list[float]:
@@ -51,8 +36,7 @@ def delta_scale_from(stats: Mapping[str, Any] | None) -> list[float]:
     ).reshape(-1)
     if s.shape != (6,) or not np.isfinite(s).all():
         raise ValueError(f"stats['delta_scale'] must be 6 finite numbers, got {s.tolist()}")
-    # a dimension that never moved in the data (e.g. dz on flat ground) must not divide by zero
-    return [float(max(v, 1e-4)) for v in s]
+    return [float(max(v, DELTA_SCALE_MIN)) for v in s]
 
 
 def check_delta_scale(values: Sequence[float]) -> list[float]:

@@ -37,10 +37,10 @@ from vertiplan.models.baselines_common import (
     BaselineModule,
     ModelDynamics,
     check_delta_scale,
-    mlp,
     need,
     network_autocast,
 )
+from vertiplan.models.common import mlp
 from vertiplan.models.config import ConfigDict
 from vertiplan.models.resnet import ResNet
 

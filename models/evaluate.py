@@ -5,7 +5,6 @@
   (max |delta| on the train split); IKD / BC -- the action a_t (already in [-1, 1]); PR -- the next
   patch in patch units ([-1, 1]). Every model is scored from its physical predictions with the same
   formula and the same ``delta_scale``, so the numbers are comparable across model families.
-- :func:`psnr`: PR peak signal-to-noise ratio, 10 log10(range^2 / MSE) with range 2 (patches in [-1, 1]).
 - :func:`multistep_errors`: from real dataset states, roll a ``Dynamics`` out with the recorded actions
   and compare with the recorded poses after h steps: position error (3-D Euclidean, m) and orientation
   error (angle of the relative rotation, degrees).
@@ -14,7 +13,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -22,7 +20,8 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, Dataset, Subset
+from torch.utils.data import DataLoader, Dataset
+from vertiplan.models.common import DELTA_SCALE_MIN
 from vertiplan.models.train import collate
 
 from vertiplan.dynamics import check_actions
@@ -30,12 +29,6 @@ from vertiplan.geometry import compose_delta, euler_to_matrix, pose_delta
 from vertiplan.types import ElevationMap, State
 
 TASKS = ("fkd", "ikd", "bc", "pr")
-DELTA_SCALE_MIN = 1e-4
-
-
-def psnr(mse: float, value_range: float = 2.0) -> float:
-    """PSNR in dB of patches in [-1, 1] (range 2) for a mean squared error ``mse``."""
-    return 10.0 * math.log10(value_range**2 / max(float(mse), 1e-12))
 
 
 def _kind(model: nn.Module) -> str:
@@ -54,14 +47,7 @@ def predict(model: nn.Module, task: str, batch: Mapping[str, Tensor]) -> Tensor:
         return model.predict(*model._inputs(batch))
     if kind != task:
         raise ValueError(f"a {kind!r} model cannot be scored on task {task!r}")
-    p, d, a = batch["patches"], batch["deltas"], batch["actions"]
-    if task == "fkd":
-        return model.predict_delta(p, d, a)
-    if task == "ikd":
-        return model(p, d, a, batch["target_delta"])
-    if task == "bc":
-        return model(p, d, a, batch["goal"])
-    return model(p, d, a)
+    return model.predict_batch(dict(batch))
 
 
 def _target(task: str, batch: Mapping[str, Tensor]) -> Tensor:
@@ -72,14 +58,6 @@ def _target(task: str, batch: Mapping[str, Tensor]) -> Tensor:
     if task == "pr":
         return batch["next_patch"]
     raise ValueError(f"task must be one of {TASKS}, got {task!r}")
-
-
-def subsample(dataset: Dataset, n: int | None, seed: int = 0) -> Dataset:
-    """At most ``n`` samples of ``dataset`` chosen at random (fixed ``seed``); all when n is None."""
-    if n is None or len(dataset) <= n:
-        return dataset
-    idx = np.sort(np.random.default_rng(seed).choice(len(dataset), size=n, replace=False))
-    return Subset(dataset, idx.tolist())
 
 
 @torch.no_grad()
@@ -95,7 +73,7 @@ def task_mse(
     """Mean squared error on normalised targets over ``dataset`` (module docstring), eval mode.
 
     ``delta_scale`` (6,) (FKD only) is the dataset's train-split ``stats["delta_scale"]``. Samples may
-    carry precomputed SWAE latents ("patch_latents", as :class:`vertiplan.models.stages.CachedWindows`
+    carry precomputed SWAE latents ("patch_latents", as :class:`vertiplan.data.cache.CachedWindows`
     serves them) instead of patches for VertiCoder heads: the same numbers, much faster."""
     if task not in TASKS:
         raise ValueError(f"task must be one of {TASKS}, got {task!r}")
@@ -111,16 +89,7 @@ def task_mse(
     try:
         for batch in DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate):
             batch = {k: (v.to(device) if isinstance(v, Tensor) else v) for k, v in batch.items()}
-            if "patch_latents" in batch and hasattr(model, "backbone"):
-                # windows with precomputed SWAE latents (vertiplan.models.stages.CachedWindows)
-                from vertiplan.models.stages import _placeholder_patches, swae_latents
-
-                lat = batch["patch_latents"]
-                batch["patches"] = _placeholder_patches(lat, tuple(model.backbone.swae.config.patch_shape))
-                with swae_latents(model, lat, batch.get("next_latent")):
-                    pred = predict(model, task, batch).float()
-            else:
-                pred = predict(model, task, batch).float()
+            pred = predict(model, task, batch).float()
             err = pred - _target(task, batch).float()
             if task == "fkd":
                 err = err / scale.to(err.device)

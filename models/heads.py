@@ -16,13 +16,13 @@ losses (MSE on normalised targets, as in the paper):
 from __future__ import annotations
 
 import copy
-import math
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from vertiplan.models.verticoder import DELTA_SCALE_MIN, VertiCoder, VertiCoderConfig, stats_tensor
+from vertiplan.models.common import DELTA_SCALE_MIN, mlp, psnr
+from vertiplan.models.verticoder import VertiCoder, VertiCoderConfig, stats_tensor
 
 from vertiplan.geometry import compose_delta
 
@@ -36,13 +36,7 @@ class MLPHead(nn.Module):
         self, in_dim: int, out_dim: int, hidden: tuple[int, ...] = HEAD_HIDDEN, dropout: float = 0.1
     ) -> None:
         super().__init__()
-        layers: list[nn.Module] = []
-        prev = in_dim
-        for h in hidden:
-            layers += [nn.Linear(prev, h), nn.LayerNorm(h), nn.LeakyReLU(0.01), nn.Dropout(dropout)]
-            prev = h
-        layers.append(nn.Linear(prev, out_dim))
-        self.net = nn.Sequential(*layers)
+        self.net = mlp([in_dim, *hidden, out_dim], dropout=dropout, always_dropout=True)
         self.in_dim, self.out_dim, self.hidden, self.dropout = in_dim, out_dim, tuple(hidden), dropout
 
     def forward(self, x: Tensor) -> Tensor:
@@ -120,8 +114,35 @@ class HeadModel(nn.Module):
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
             return self.backbone.encode(patches, deltas, actions, mask_last_action=self.mask_last_action)
 
+    def batch_ctx(self, batch: dict[str, Tensor]) -> Tensor:
+        """ctx (B, d) of a WindowDataset batch, from what it carries: a precomputed ``"ctx"`` (B, d)
+        (valid only for a frozen backbone, whose eval-mode ctx is a fixed function of the window),
+        precomputed SWAE latents ``"patch_latents"`` (B, T, d), or the ``"patches"``."""
+        if "ctx" in batch:
+            if not self.frozen:
+                raise ValueError(f"{type(self).__name__}: a precomputed batch['ctx'] needs a frozen backbone")
+            return batch["ctx"]
+        for k in ("deltas", "actions"):
+            if k not in batch:
+                raise ValueError(f"{type(self).__name__} needs batch[{k!r}]")
+        if "patch_latents" not in batch:
+            if "patches" not in batch:
+                raise ValueError(f"{type(self).__name__} needs batch['patches'] (or 'patch_latents' / 'ctx')")
+            return self.ctx(batch["patches"], batch["deltas"], batch["actions"])
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
+            return self.backbone.encode_latents(
+                batch["patch_latents"],
+                batch["deltas"],
+                batch["actions"],
+                mask_last_action=self.mask_last_action,
+            )
+
     def _scale(self) -> Tensor:
         return self.backbone.delta_scale.clamp_min(DELTA_SCALE_MIN)
+
+    def predict_batch(self, batch: dict[str, Tensor]) -> Tensor:
+        """The physical prediction for a WindowDataset batch (see :meth:`batch_ctx` for its inputs)."""
+        raise NotImplementedError
 
 
 class FKD(HeadModel):
@@ -140,9 +161,13 @@ class FKD(HeadModel):
             raise ValueError(f"pose must have shape ({deltas.shape[0]}, 6), got {tuple(pose.shape)}")
         return compose_delta(pose, self.predict_delta(patches, deltas, actions))
 
+    def predict_batch(self, batch: dict[str, Tensor]) -> Tensor:
+        """Body-frame delta p_t -> p_{t+1} (B, 6)."""
+        return self.head(self.batch_ctx(batch)) * self._scale()
+
     def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
-        _need(batch, ("patches", "deltas", "actions", "target_delta"), "FKD")
-        pred = self.head(self.ctx(batch["patches"], batch["deltas"], batch["actions"]))
+        _need(batch, ("target_delta",), "FKD")
+        pred = self.head(self.batch_ctx(batch))
         loss = F.mse_loss(pred, batch["target_delta"] / self._scale())
         return loss, {"loss": float(loss.detach())}
 
@@ -153,40 +178,64 @@ class FKD(HeadModel):
         return VerticoderDynamics(self.backbone, self.head, device=device, dtype=dtype)
 
 
-class IKD(HeadModel):
-    """Inverse kinodynamics: (window without a_t, desired delta p_t -> p_{t+1}) -> a_t."""
+class _ActionHead(HeadModel):
+    """A head that maps (ctx with a_t masked, a normalised extra input (B, extra_dim)) to a_t."""
 
-    kind = "ikd"
     out_dim = 2
-    extra_dim = 6
     mask_last_action = True
+    extra_key = ""  # the batch key of the extra input
+    extra_arg = ""  # its name as an argument of forward
 
-    def _raw(self, patches: Tensor, deltas: Tensor, actions: Tensor, desired_delta: Tensor) -> Tensor:
-        if desired_delta.shape != (deltas.shape[0], 6):
+    def _extra_scale(self) -> Tensor:
+        raise NotImplementedError
+
+    def _raw(self, ctx: Tensor, extra: Tensor) -> Tensor:
+        if extra.shape != (ctx.shape[0], self.extra_dim):
             raise ValueError(
-                f"desired_delta must have shape ({deltas.shape[0]}, 6), got {tuple(desired_delta.shape)}"
+                f"{self.extra_arg} must have shape ({ctx.shape[0]}, {self.extra_dim}), "
+                f"got {tuple(extra.shape)}"
             )
-        c = self.ctx(patches, deltas, actions)
-        return self.head(torch.cat([c, desired_delta / self._scale()], -1))
+        return self.head(torch.cat([ctx, extra / self._extra_scale()], -1))
 
-    def forward(self, patches: Tensor, deltas: Tensor, actions: Tensor, desired_delta: Tensor) -> Tensor:
-        """-> action (B, 2) in [-1, 1]. ``actions[:, -1]`` is ignored (masked)."""
-        return self._raw(patches, deltas, actions, desired_delta).clamp(-1.0, 1.0)
+    def predict_batch(self, batch: dict[str, Tensor]) -> Tensor:
+        """Action a_t (B, 2) in [-1, 1]."""
+        _need(batch, (self.extra_key,), type(self).__name__)
+        return self._raw(self.batch_ctx(batch), batch[self.extra_key]).clamp(-1.0, 1.0)
 
     def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
-        _need(batch, ("patches", "deltas", "actions", "target_delta", "target_action"), "IKD")
-        pred = self._raw(batch["patches"], batch["deltas"], batch["actions"], batch["target_delta"])
+        _need(batch, (self.extra_key, "target_action"), type(self).__name__)
+        pred = self._raw(self.batch_ctx(batch), batch[self.extra_key])
         loss = F.mse_loss(pred, batch["target_action"])
         return loss, {"loss": float(loss.detach())}
 
 
-class BC(HeadModel):
+class IKD(_ActionHead):
+    """Inverse kinodynamics: (window without a_t, desired delta p_t -> p_{t+1}) -> a_t."""
+
+    kind = "ikd"
+    extra_dim = 6
+    extra_key, extra_arg = "target_delta", "desired_delta"
+
+    def forward(self, patches: Tensor, deltas: Tensor, actions: Tensor, desired_delta: Tensor) -> Tensor:
+        """-> action (B, 2) in [-1, 1] for a physical body-frame ``desired_delta`` (B, 6).
+        ``actions[:, -1]`` is ignored (masked)."""
+        return self._raw(self.ctx(patches, deltas, actions), desired_delta).clamp(-1.0, 1.0)
+
+    def _extra_scale(self) -> Tensor:
+        return self._scale()
+
+
+class BC(_ActionHead):
     """Behaviour cloning: (window without a_t, robot-frame goal (x, y) in metres) -> a_t."""
 
     kind = "bc"
-    out_dim = 2
     extra_dim = 2
-    mask_last_action = True
+    extra_key = extra_arg = "goal"
+
+    def forward(self, patches: Tensor, deltas: Tensor, actions: Tensor, goal: Tensor) -> Tensor:
+        """-> action (B, 2) in [-1, 1] for a robot-frame ``goal`` (B, 2) in metres.
+        ``actions[:, -1]`` is ignored (masked)."""
+        return self._raw(self.ctx(patches, deltas, actions), goal).clamp(-1.0, 1.0)
 
     def _init_stats(self, stats: dict[str, Any] | None) -> None:
         self.register_buffer("goal_scale", stats_tensor(stats, "goal_scale", 2))
@@ -194,21 +243,8 @@ class BC(HeadModel):
     def stats(self) -> dict[str, list[float]]:
         return {**self.backbone.stats(), "goal_scale": self.goal_scale.tolist()}
 
-    def _raw(self, patches: Tensor, deltas: Tensor, actions: Tensor, goal: Tensor) -> Tensor:
-        if goal.shape != (deltas.shape[0], 2):
-            raise ValueError(f"goal must have shape ({deltas.shape[0]}, 2), got {tuple(goal.shape)}")
-        c = self.ctx(patches, deltas, actions)
-        return self.head(torch.cat([c, goal / self.goal_scale.clamp_min(DELTA_SCALE_MIN)], -1))
-
-    def forward(self, patches: Tensor, deltas: Tensor, actions: Tensor, goal: Tensor) -> Tensor:
-        """-> action (B, 2) in [-1, 1]. ``actions[:, -1]`` is ignored (masked)."""
-        return self._raw(patches, deltas, actions, goal).clamp(-1.0, 1.0)
-
-    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
-        _need(batch, ("patches", "deltas", "actions", "goal", "target_action"), "BC")
-        pred = self._raw(batch["patches"], batch["deltas"], batch["actions"], batch["goal"])
-        loss = F.mse_loss(pred, batch["target_action"])
-        return loss, {"loss": float(loss.detach())}
+    def _extra_scale(self) -> Tensor:
+        return self.goal_scale.clamp_min(DELTA_SCALE_MIN)
 
 
 class PR(HeadModel):
@@ -224,19 +260,17 @@ class PR(HeadModel):
         super().__init__(backbone, frozen, hidden, dropout, stats)
 
     def forward(self, patches: Tensor, deltas: Tensor, actions: Tensor) -> Tensor:
-        z = self.head(self.ctx(patches, deltas, actions))
-        return self.backbone.swae.decode(z)
+        return self.backbone.swae.decode(self.head(self.ctx(patches, deltas, actions)))
+
+    def predict_batch(self, batch: dict[str, Tensor]) -> Tensor:
+        """Next patch (B, 40, 40)."""
+        return self.backbone.swae.decode(self.head(self.batch_ctx(batch)))
 
     def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
-        _need(batch, ("patches", "deltas", "actions", "next_patch"), "PR")
-        pred = self(batch["patches"], batch["deltas"], batch["actions"])
+        _need(batch, ("next_patch",), "PR")
+        pred = self.predict_batch(batch)
         loss = F.mse_loss(pred, batch["next_patch"])
         return loss, {"loss": float(loss.detach()), "psnr": psnr(float(loss.detach()))}
-
-
-def psnr(mse: float, value_range: float = 2.0) -> float:
-    """Peak signal-to-noise ratio (dB) of patches in [-1, 1] (range 2) for a given MSE."""
-    return 10.0 * math.log10(value_range**2 / max(mse, 1e-12))
 
 
 HEADS: dict[str, type[HeadModel]] = {"fkd": FKD, "ikd": IKD, "bc": BC, "pr": PR}

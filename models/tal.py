@@ -34,10 +34,10 @@ from torch import Tensor, nn
 from vertiplan.models.baselines_common import (
     BaselineModule,
     check_delta_scale,
-    mlp,
     need,
     network_autocast,
 )
+from vertiplan.models.common import mlp
 from vertiplan.models.config import ConfigDict
 
 from vertiplan.geometry import compose_delta, wrap_angle

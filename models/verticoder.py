@@ -32,14 +32,13 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from vertiplan.models.common import DELTA_SCALE_MIN
 from vertiplan.models.config import ConfigDict
 from vertiplan.models.swae import SWAE, SWAEConfig
 
 from vertiplan.types import HISTORY
 
 ORDERINGS = ("sequential", "interleaved")
-DELTA_SCALE_MIN = 1e-4
-"""delta_scale entries below this (a dimension that never moved in the data) are clamped to it."""
 
 
 @dataclass
@@ -238,24 +237,61 @@ class VertiCoder(nn.Module):
         """Windows -> ctx (B, d). ``patches`` (B, T, 40, 40) model units, ``deltas`` (B, T, 6)
         physical body-frame deltas, ``actions`` (B, T, 2). ``mask_last_action`` hides a_t (IKD/BC)."""
         self.check_window(patches, deltas, actions)
-        lat = self.swae.encode(patches)
+        return self._ctx(self.swae.encode(patches), deltas, actions, mask_last_action)
+
+    def encode_latents(
+        self, patch_latents: Tensor, deltas: Tensor, actions: Tensor, mask_last_action: bool = False
+    ) -> Tensor:
+        """:meth:`encode` from the SWAE latents (B, T, d) of the patches, e.g. precomputed once per
+        distinct patch for training (the SWAE is frozen and in eval mode: the same function)."""
+        b = self.check_window(None, deltas, actions)
+        self.check_latents(patch_latents, b)
+        return self._ctx(patch_latents, deltas, actions, mask_last_action)
+
+    def _ctx(self, lat: Tensor, deltas: Tensor, actions: Tensor, mask_last_action: bool) -> Tensor:
         x, _ = self.embed(lat, deltas, actions, mask_last_action=mask_last_action)
         return self.transformer(x)[:, 0]
 
     def forward(self, patches: Tensor, deltas: Tensor, actions: Tensor) -> Tensor:
         return self.encode(patches, deltas, actions)
 
+    def check_latents(self, patch_latents: Tensor, batch: int) -> None:
+        """ValueError unless ``patch_latents`` is (batch, T, d)."""
+        want = (batch, self.config.history, self.config.d_model)
+        if not isinstance(patch_latents, Tensor) or tuple(patch_latents.shape) != want:
+            shape = tuple(patch_latents.shape) if isinstance(patch_latents, Tensor) else type(patch_latents)
+            raise ValueError(f"patch_latents must have shape {want}, got {shape}")
+
+    def window_latents(self, batch: dict[str, Tensor]) -> tuple[Tensor, int]:
+        """(SWAE latents (B, T, d) of a batch's window patches, B): ``batch["patch_latents"]`` when the
+        batch carries them precomputed, else the frozen SWAE's encoding of ``batch["patches"]``."""
+        deltas, actions = batch.get("deltas"), batch.get("actions")
+        if "patch_latents" in batch:
+            b = self.check_window(None, deltas, actions)
+            self.check_latents(batch["patch_latents"], b)
+            return batch["patch_latents"], b
+        if "patches" not in batch:
+            raise ValueError("the batch needs 'patches' (or precomputed 'patch_latents')")
+        b = self.check_window(batch["patches"], deltas, actions)
+        with torch.no_grad():
+            return self.swae.encode(batch["patches"]), b
+
     # -- pretext ------------------------------------------------------------------------------
     def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
-        """Pretext loss on a WindowDataset batch (keys patches, deltas, actions, next_patch)."""
-        for k in ("patches", "deltas", "actions", "next_patch"):
+        """Pretext loss on a WindowDataset batch (keys patches, deltas, actions, next_patch; or
+        precomputed SWAE latents patch_latents (B, T, d) and next_latent (B, d) instead of patches)."""
+        for k in ("deltas", "actions"):
             if k not in batch:
                 raise ValueError(f"VertiCoder.loss needs batch[{k!r}]")
-        patches, deltas, actions = batch["patches"], batch["deltas"], batch["actions"]
-        b = self.check_window(patches, deltas, actions)
-        with torch.no_grad():
-            lat = self.swae.encode(patches)
-            target_next = self.swae.encode(batch["next_patch"])
+        if "next_latent" not in batch and "next_patch" not in batch:
+            raise ValueError("VertiCoder.loss needs batch['next_patch'] (or a precomputed 'next_latent')")
+        deltas, actions = batch["deltas"], batch["actions"]
+        lat, b = self.window_latents(batch)
+        if "next_latent" in batch:
+            target_next = batch["next_latent"]
+        else:
+            with torch.no_grad():
+                target_next = self.swae.encode(batch["next_patch"])
         mask = self.random_mask(b, device=deltas.device)
         x, clean = self.embed(lat, deltas, actions, obs_mask=mask)
         out = self.transformer(x)

@@ -41,8 +41,9 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from vertiplan.models.common import DELTA_SCALE_MIN
 from vertiplan.models.heads import MLPHead
-from vertiplan.models.verticoder import DELTA_SCALE_MIN, VertiCoder, stats_tensor
+from vertiplan.models.verticoder import VertiCoder, stats_tensor
 
 from vertiplan.dynamics import check_actions
 from vertiplan.geometry import compose_delta, pose_delta

@@ -25,10 +25,10 @@ from torch import Tensor
 from vertiplan.models.baselines_common import (
     BaselineModule,
     check_delta_scale,
-    mlp,
     need,
     network_autocast,
 )
+from vertiplan.models.common import mlp
 from vertiplan.models.config import ConfigDict
 from vertiplan.models.kinematic import planar_rollout
 

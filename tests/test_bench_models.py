@@ -79,8 +79,8 @@ def test_quick_benchmark_runs_end_to_end(heldout, tmp_path):
 
 def _heldout_episodes(root: Path):
     from vertiplan.data import WindowDataset
+    from vertiplan.data.cache import episode_maps
     from vertiplan.models.evaluate import EpisodeData
-    from vertiplan.models.stages import episode_maps
 
     episodes = []
     for split in ("train", "test"):  # every episode of this collect is held out for the shipped models
@@ -129,8 +129,8 @@ def test_shipped_models_follow_the_simulator_on_a_flat_straight_drive():
 
 def test_shipped_heads_load_and_answer_in_range(heldout):
     from vertiplan.data import WindowDataset
+    from vertiplan.models import load_default_head
     from vertiplan.models.evaluate import predict
-    from vertiplan.models.stages import load_default_head
     from vertiplan.models.train import collate
 
     ds = WindowDataset(heldout, "test")

@@ -233,23 +233,24 @@ def _tiny_vc_stack(tmp_path):
     """A tiny trained-for-a-few-steps SWAE -> VertiCoder on synthetic windows (+ the window cache)."""
     from _train_toy import SyntheticFullWindows
 
-    from vertiplan.models.stages import build_window_cache, stage_args, train_stage
+    from vertiplan.data.cache import build_window_cache
+    from vertiplan.models.registry import TrainOptions
+    from vertiplan.models.stages import train_stage
 
     data = SyntheticFullWindows(64)
     cache = build_window_cache(data, progress=False)
     stats = {"delta_scale": [0.1] * 6, "goal_scale": [2.0, 2.0]}
-    kw = dict(no_progress=True, amp="off", device="cpu", epochs=1)
+    kw = dict(progress=False, amp="off", device="cpu", epochs=1)
     train_stage(
         "swae",
-        stage_args("swae", **kw, batch_size=32, arch='{"latent_dim": 16, "channels": [4, 4, 4, 4, 4]}'),
+        TrainOptions(**kw, batch_size=32, arch='{"latent_dim": 16, "channels": [4, 4, 4, 4, 4]}'),
         cache,
         tmp_path / "swae",
         stats=stats,
     )
     train_stage(
         "verticoder",
-        stage_args(
-            "verticoder",
+        TrainOptions(
             **kw,
             batch_size=16,
             swae=str(tmp_path / "swae/model"),
@@ -265,7 +266,7 @@ def _tiny_vc_stack(tmp_path):
 def test_window_cache_dedupes_and_reconstructs_windows():
     from _train_toy import SyntheticFullWindows
 
-    from vertiplan.models.stages import CachedWindows, build_window_cache
+    from vertiplan.data.cache import CachedWindows, build_window_cache
 
     data = SyntheticFullWindows(40)
     cache = build_window_cache(data, progress=False)
@@ -282,47 +283,43 @@ def test_window_cache_dedupes_and_reconstructs_windows():
 
 
 def test_latent_and_ctx_caches_give_the_models_own_loss(tmp_path):
+    from vertiplan.data.cache import CachedWindows
     from vertiplan.models.heads import FKD, IKD, PR
-    from vertiplan.models.stages import (
-        CachedWindows,
-        FrozenCtxCache,
-        LatentInjected,
-        _load_vc_family,
-        encode_patches,
-    )
+    from vertiplan.models.registry import load_finished
+    from vertiplan.models.stages import encode_patches, window_ctx
 
     data, cache, stats, _ = _tiny_vc_stack(tmp_path)
-    vc = _load_vc_family(tmp_path / "vc/model", "verticoder").eval()
+    vc = load_finished(tmp_path / "vc/model", "verticoder").eval()
     lat = encode_patches(vc.swae, cache.patches, progress=False)
     idx = list(range(12))
     full = collate([data[i] for i in idx])
     cached = collate([CachedWindows(cache, latents=lat, next_patch=True)[i] for i in idx])
+    assert "patches" not in cached  # the models read the latents in place of the patches
     torch.manual_seed(3)  # the pretext's random masking must see the same RNG stream
     direct = vc.loss(full)[0]
     torch.manual_seed(3)
-    injected = LatentInjected(vc).loss(cached)[0]
-    torch.testing.assert_close(injected, direct, rtol=1e-5, atol=1e-6)
+    from_latents = vc.loss(cached)[0]
+    torch.testing.assert_close(from_latents, direct, rtol=1e-5, atol=1e-6)
     for cls in (FKD, IKD, PR):
         head = cls(vc, frozen=True, stats=stats).eval()
         ref = head.loss(full)[0]
-        torch.testing.assert_close(LatentInjected(head).loss(cached)[0], ref, rtol=1e-5, atol=1e-6)
-        ctx = LatentInjected(head).ctx(CachedWindows(cache, latents=lat), progress=False)[idx]
-        torch.testing.assert_close(
-            FrozenCtxCache(head).loss({**cached, "ctx": ctx})[0], ref, rtol=1e-5, atol=1e-6
-        )
+        torch.testing.assert_close(head.loss(cached)[0], ref, rtol=1e-5, atol=1e-6)
+        ctx = window_ctx(head, CachedWindows(cache, latents=lat), progress=False)[idx]
+        torch.testing.assert_close(head.loss({**cached, "ctx": ctx})[0], ref, rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="frozen"):
-        FrozenCtxCache(FKD(vc, frozen=False))
+        FKD(vc, frozen=False).loss({**cached, "ctx": ctx})
 
 
 def test_frozen_head_leaves_backbone_and_finetune_changes_it(tmp_path):
-    from vertiplan.models.stages import _load_vc_family, load_trained, stage_args, train_stage
+    from vertiplan.models.registry import TrainOptions, load_finished, load_trained
+    from vertiplan.models.stages import train_stage
 
     data, cache, stats, kw = _tiny_vc_stack(tmp_path)
-    vc = _load_vc_family(tmp_path / "vc/model", "verticoder")
+    vc = load_finished(tmp_path / "vc/model", "verticoder")
     bb = str(tmp_path / "vc/model")
-    frozen = train_stage("fkd", stage_args("fkd", **kw, backbone=bb), cache, tmp_path / "f", stats=stats)
+    frozen = train_stage("fkd", TrainOptions(**kw, backbone=bb), cache, tmp_path / "f", stats=stats)
     fine = train_stage(
-        "fkd", stage_args("fkd", **kw, backbone=bb, finetune=True), cache, tmp_path / "t", stats=stats
+        "fkd", TrainOptions(**kw, backbone=bb, finetune=True), cache, tmp_path / "t", stats=stats
     )
     ref = vc.state_dict()
     for name, t in frozen.module.backbone.state_dict().items():
@@ -344,8 +341,8 @@ def test_frozen_head_leaves_backbone_and_finetune_changes_it(tmp_path):
 def test_last_patch_view_gives_e2e_and_wmvct_their_full_window_loss():
     from _train_toy import SyntheticFullWindows
 
+    from vertiplan.data.cache import CachedWindows, build_window_cache
     from vertiplan.models.e2e import E2E
-    from vertiplan.models.stages import CachedWindows, build_window_cache
     from vertiplan.models.wmvct import WMVCT
 
     data = SyntheticFullWindows(16)
@@ -364,21 +361,22 @@ def test_last_patch_view_gives_e2e_and_wmvct_their_full_window_loss():
 def test_stage_errors_are_clear(tmp_path):
     from _train_toy import SyntheticFullWindows
 
-    from vertiplan.models.stages import stage_args, train_stage
+    from vertiplan.models.registry import TrainOptions
+    from vertiplan.models.stages import train_stage
 
     data = SyntheticFullWindows(40)
     with pytest.raises(ValueError, match="--swae"):
-        train_stage("verticoder", stage_args("verticoder", no_progress=True), data, tmp_path / "a")
+        train_stage("verticoder", TrainOptions(progress=False), data, tmp_path / "a")
     with pytest.raises(ValueError, match="--backbone"):
-        train_stage("ikd", stage_args("ikd", no_progress=True), data, tmp_path / "b")
+        train_stage("ikd", TrainOptions(progress=False), data, tmp_path / "b")
     with pytest.raises(ValueError, match="unknown stage"):
-        train_stage("gpt", stage_args("swae"), data, tmp_path / "c")
+        train_stage("gpt", TrainOptions(), data, tmp_path / "c")
     with pytest.raises(ValueError, match="--arch"):
-        train_stage("swae", stage_args("swae", arch="{nope"), data, tmp_path / "d")
+        train_stage("swae", TrainOptions(arch="{nope"), data, tmp_path / "d")
     tiny = '{"latent_dim": 16, "channels": [4, 4, 4, 4, 4]}'
     train_stage(
         "swae",
-        stage_args("swae", no_progress=True, arch=tiny, batch_size=8),
+        TrainOptions(progress=False, arch=tiny, batch_size=8),
         data,
         tmp_path / "s",
         stop_after=1,
@@ -386,11 +384,11 @@ def test_stage_errors_are_clear(tmp_path):
     with pytest.raises(ValueError, match="unfinished training run"):
         train_stage(
             "verticoder",
-            stage_args("verticoder", no_progress=True, swae=str(tmp_path / "s/model")),
+            TrainOptions(progress=False, swae=str(tmp_path / "s/model")),
             data,
             tmp_path / "v",
         )
     with pytest.raises(ValueError, match="--resume"):
-        train_stage("swae", stage_args("swae", resume=True), data, tmp_path / "e")
+        train_stage("swae", TrainOptions(resume=True), data, tmp_path / "e")
     with pytest.raises(ValueError, match="unknown training option"):
-        stage_args("swae", colour="red")
+        TrainOptions.from_dict({"colour": "red"})

@@ -7,7 +7,7 @@
 # 2. trains, in two parallel lanes of one torch thread each (sized for a shared 2-core CPU):
 #    lane A: SWAE -> VertiCoder pretext -> frozen FKD/IKD/BC/PR heads -> fine-tuned FKD
 #    lane B: E2E-18-slim FKD, TAL, WM-VCT
-# 3. exports them (fp16) into models/weights/ (python -m vertiplan.models.stages).
+# 3. exports them (fp16) into models/weights/ (vertiplan train export).
 # Every run is resumable: rerun the script after a kill and it continues where it stopped.
 # --amp is pinned to what `--amp auto` chose (by timing) for the shipped runs, so that a rerun does
 # the same arithmetic whatever the machine's load (auto may pick differently elsewhere).
@@ -18,7 +18,6 @@
 # with --runs $RUNS reuses these runs. Logs: $LOGS/train_<run>.log, with wall times.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-PY=${PY:-.venv/bin/python}
 VP=${VP:-.venv/bin/vertiplan}
 DATA=${DATA:-data/sim_v1}
 RUNS=${RUNS:-runs/sim_v1}
@@ -67,4 +66,4 @@ wait $B
 echo "[$(date -u +%H:%M:%S)] all runs done in $((SECONDS - T0)) s"
 
 # the FKD model that ships as "verticoder" (FKD=fkd_frozen to ship the frozen one)
-$PY -m vertiplan.models.stages export --runs "$RUNS" --weights models/weights --fkd "${FKD:-fkd_finetune}"
+$VP train export --runs "$RUNS" --weights models/weights --fkd "${FKD:-fkd_finetune}"

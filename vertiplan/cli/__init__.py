@@ -15,7 +15,7 @@ from vertiplan import __version__
 # subcommand -> module that provides add_parser(subparsers) and run(args) -> int
 COMMANDS = {
     "map": "vertiplan.cli.map",
-    "train": "vertiplan.models.train",
+    "train": "vertiplan.cli.train",
     "collect": "vertiplan.cli.collect",
     "demo": "vertiplan.cli.demo",
     "replan": "vertiplan.cli.replan",
