@@ -1,10 +1,12 @@
 """Planning benchmarks: rollout throughput per model, VertiCoder FLOP/s vs the measured matmul peak,
 optimised vs reference VertiCoder rollout, MPPI overhead, a pytorch_mppi peer, and closed loop.
+Section "knobs": the VertiCoder rollout's samples per transformer pass (``chunk``) and attention kernel,
+the measurements behind verticoder_dynamics.CHUNK and ATTENTION.
 
     .venv/bin/python benchmarks/planning.py --quick      # a few minutes on 2 shared cores
     .venv/bin/python benchmarks/planning.py              # more repeats and episodes
 
-Writes benchmarks/results/planning_{throughput,mppi,closed_loop}.{json,md,png}. Models without
+Writes benchmarks/results/planning_{throughput,mppi,closed_loop,knobs}.{json,md,png}. Models without
 shipped weights (models/weights/) are randomly initialised for the timing sections (said in the
 output); the closed-loop section runs only models with weights (a random model cannot plan).
 All timings on this machine with ``--threads`` torch threads (default 1: on a shared 2-core box one
@@ -350,6 +352,30 @@ def closed_loop(quick: bool, log, terrain_params: dict | None = None) -> tuple[l
     return rows, meta
 
 
+def rollout_knobs(K: int, H: int, quick: bool, log) -> list[dict]:
+    """VertiCoder rollout time for each ``chunk`` (samples per transformer pass) with both attention
+    kernels, bf16 where the CPU has native bf16 else fp32, as ratios to the module defaults."""
+    from vertiplan.models.verticoder_dynamics import ATTENTION, CHUNK, VerticoderDynamics
+
+    m, st = rock_state()
+    dyn, src = load_model("verticoder")
+    a = random_actions(K, H)
+    chunks = (32, 64, 128) if quick else (16, 32, 48, 64, 96, 128)
+    rows = []
+    for attention in ("matmul", "sdpa"):
+        for chunk in chunks:
+            d = VerticoderDynamics(dyn.backbone, dyn.head, dtype=dyn.dtype, attention=attention, chunk=chunk)
+            d.rollout(st, a[:, :2], m)  # warm-up (allocator, oneDNN kernels for this K)
+            t = time_call(lambda d=d: d.rollout(st, a, m), repeats=1 if quick else 3, warmup=0)
+            rows.append({"K": K, "H": H, "dtype": d.dtype, "weights": src, "attention": attention,
+                         "chunk": chunk, "rollout_s": t["wall_s"]})  # fmt: skip
+            log(f"  attention {attention}, chunk {chunk}: {t['wall_s']:.3f} s")
+    default = next(r["rollout_s"] for r in rows if r["attention"] == ATTENTION and r["chunk"] == CHUNK)
+    for r in rows:
+        r["vs_default"] = r["rollout_s"] / default
+    return rows
+
+
 # ------------------------------------------------------------------------------------------ main
 RANDOM_NOTE = (
     "Models marked random-init have no shipped weights yet: their timings are real, their plans are not."
@@ -474,11 +500,34 @@ def _section_closed_loop(args: argparse.Namespace, log) -> None:
     )
 
 
+def _section_knobs(args: argparse.Namespace, log) -> None:
+    log("== VertiCoder rollout knobs (chunk, attention)")
+    rows = rollout_knobs(256, 5 if args.quick else 20, args.quick, log)
+
+    def plot(ax, rows):
+        for att in ("matmul", "sdpa"):
+            r = [x for x in rows if x["attention"] == att]
+            ax.plot([x["chunk"] for x in r], [x["rollout_s"] for x in r], marker="o", label=att)
+        ax.set_xlabel("chunk (samples per transformer pass)")
+        ax.set_ylabel("rollout s")
+        ax.legend()
+
+    write_results(
+        "planning_knobs",
+        rows,
+        "VertiCoder rollout: chunk and attention kernel",
+        plot,
+        meta={"threads": args.threads},
+        notes="vs_default: time relative to the module defaults (CHUNK, ATTENTION), same run.",
+        out_dir=args.out_dir,
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one repeat, 2 episodes per pipeline")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    ap.add_argument("--sections", default="throughput,mppi,closed_loop", help="comma-separated subset")
+    ap.add_argument("--sections", default="throughput,mppi,closed_loop,knobs", help="comma-separated subset")
     ap.add_argument("--out-dir", default=None, help="results folder (default benchmarks/results)")
     ap.add_argument(
         "--terrain-params",
@@ -489,7 +538,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     sections = set(args.sections.split(","))
-    bad = sections - {"throughput", "mppi", "closed_loop"}
+    bad = sections - {"throughput", "mppi", "closed_loop", "knobs"}
     if bad:
         raise ValueError(f"unknown sections {sorted(bad)}")
 
@@ -502,6 +551,8 @@ def main(argv: list[str] | None = None) -> int:
         _section_mppi(args, log)
     if "closed_loop" in sections:
         _section_closed_loop(args, log)
+    if "knobs" in sections:
+        _section_knobs(args, log)
     return 0
 
 

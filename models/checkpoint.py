@@ -28,6 +28,8 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from vertiplan.files import atomic_path
+
 FORMAT_VERSION = 1
 STORAGE_DTYPES = {"fp32": torch.float32, "fp16": torch.float16}
 
@@ -104,13 +106,12 @@ def save_checkpoint(
         tensors={k: [list(v.shape), str(v.dtype).removeprefix("torch.")] for k, v in tensors.items()},
     )
     wpath.parent.mkdir(parents=True, exist_ok=True)
-    tmp_w = wpath.with_name(wpath.name + ".tmp")
-    save_file(tensors, str(tmp_w), metadata={"format_version": str(FORMAT_VERSION), "storage_dtype": dtype})
-    cfg["weights_sha256"] = _sha256(tmp_w)
-    tmp_c = cpath.with_name(cpath.name + ".tmp")
-    tmp_c.write_text(json.dumps(_jsonable(cfg), indent=1, sort_keys=True, allow_nan=False))
-    os.replace(tmp_w, wpath)
-    os.replace(tmp_c, cpath)
+    # the weights replace the old ones first, then the config naming their hash
+    with atomic_path(cpath) as tmp_c, atomic_path(wpath) as tmp_w:
+        meta = {"format_version": str(FORMAT_VERSION), "storage_dtype": dtype}
+        save_file(tensors, str(tmp_w), metadata=meta)
+        cfg["weights_sha256"] = _sha256(tmp_w)
+        tmp_c.write_text(json.dumps(_jsonable(cfg), indent=1, sort_keys=True, allow_nan=False))
     return wpath, cpath
 
 

@@ -1,4 +1,4 @@
-"""E2E baselines (REFERENCE.md section 1): ResNet patch encoder + MLP [512, 256, 512, 64, n], given the
+"""E2E baselines of the VertiCoder paper: ResNet patch encoder + MLP [512, 256, 512, 64, n], given the
 current pose and action explicitly, for the FKD, IKD, BC and PR tasks.
 
 Inputs (one window at time t, WindowDataset keys, physical units; normalised inside):

@@ -1,4 +1,4 @@
-"""Downstream heads on VertiCoder's ctx token: FKD, IKD, BC, PR (REFERENCE.md section 1).
+"""Downstream heads on VertiCoder's ctx token: FKD, IKD, BC, PR (the VertiCoder paper's four tasks).
 
 Each head model wraps a :class:`~vertiplan.models.verticoder.VertiCoder` backbone and an MLP
 [in, 64, 32, 16, n] (Linear, LayerNorm, LeakyReLU, dropout between layers, no activation at the end).

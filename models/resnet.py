@@ -1,6 +1,6 @@
 """A compact ResNet-18 / ResNet-50 in plain torch (torchvision is not a dependency).
 
-Used as the patch encoder of the E2E baselines (REFERENCE.md section 1: "ResNet-18 with one input
+Used as the patch encoder of the E2E baselines (the VertiCoder paper's "ResNet-18 with one input
 channel"). The architecture follows He et al. 2016 exactly (7x7/2 stem, 3x3/2 max-pool, four stages,
 global average pool, no classifier); ``width`` scales every stage's channels (64 = the paper size,
 11.17 M parameters for ResNet-18 with one input channel). The shipped E2E default uses ``width=16``

@@ -1,4 +1,4 @@
-"""Sliced-Wasserstein autoencoder (SWAE) for 40 x 40 terrain patches (REFERENCE.md section 1).
+"""Sliced-Wasserstein autoencoder (SWAE) for 40 x 40 terrain patches (VertiCoder's patch tokenizer).
 
 Encoder: 5 x [Conv 3x3 stride 2 pad 1, BatchNorm, LeakyReLU] with 32/64/128/256/512 channels
 (40 -> 20 -> 10 -> 5 -> 3 -> 2), flatten 2048 -> Linear -> latent (128). The decoder mirrors it with

@@ -1,4 +1,4 @@
-"""TAL: Terrain-Attentive Learning 6-DoF forward kinodynamics (Datar et al. 2024; REFERENCE.md s. 2).
+"""TAL: Terrain-Attentive Learning 6-DoF forward kinodynamics (Datar et al. 2024).
 
 The model sees a local elevation map around the robot the way the public TAL port does: a
 world-aligned window (``window`` m square, ``cells`` x ``cells`` samples, heights relative to the robot
@@ -19,12 +19,12 @@ Loss: MSE of the normalised (dx, dy, dz, dyaw) and (roll, pitch) targets.
 
 Training data: the WindowDataset holds patches only, so TAL needs its window and offset in the batch
 ("tal_window" (B, cells, cells), "tal_offset" (B, 4)): :func:`tal_inputs` computes them from a map and
-poses; :class:`TALWindows` wraps a dataset whose samples can be mapped to their terrain.
+poses (:func:`vertiplan.models.stages.tal_tensors` does so for a whole training set).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -149,7 +149,7 @@ class TAL(BaselineModule):
 
     def loss(self, batch: Mapping[str, Any]) -> tuple[Tensor, dict[str, float]]:
         """MSE of normalised (dx, dy, dz, dyaw) and next (roll, pitch); needs "tal_window" and
-        "tal_offset" in the batch (:func:`tal_inputs`, :class:`TALWindows`)."""
+        "tal_offset" in the batch (:func:`tal_inputs`)."""
         c = self.config.cells
         window = need(batch, "tal_window", (c, c))
         offset = need(batch, "tal_offset", (4,))
@@ -174,55 +174,3 @@ class TAL(BaselineModule):
             pose, delta = self.step(pose, delta, actions[:, h], grid)
             out[:, h] = pose
         return out
-
-
-class TALWindows(torch.utils.data.Dataset):
-    """Adds "tal_window" and "tal_offset" to each sample of ``base`` (a WindowDataset or any dataset
-    of dict samples with absolute "poses" (20, 6)).
-
-    ``map_of(index)`` returns sample ``index``'s terrain; when None, ``base`` must be a
-    :class:`vertiplan.data.WindowDataset` and the map comes from the sample's "episode"
-    (:func:`window_dataset_map_of`)."""
-
-    def __init__(
-        self, base: Any, map_of: Callable[[int], ElevationMap] | None = None, config: TALConfig | None = None
-    ) -> None:
-        self.base, self.config = base, config or TALConfig()
-        self.map_of = map_of
-        self._episode_map = window_dataset_map_of(base) if map_of is None else None
-
-    def __len__(self) -> int:
-        return len(self.base)
-
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        sample = dict(self.base[index])
-        pose = torch.as_tensor(sample["poses"], dtype=torch.float32)[-1]
-        if self.map_of is not None:
-            m = self.map_of(index)
-        else:
-            if "episode" not in sample:
-                raise ValueError("TALWindows without map_of needs samples with an 'episode' index")
-            m = self._episode_map(int(sample["episode"]))
-        window, offset = tal_inputs(m, pose, self.config)
-        sample["tal_window"], sample["tal_offset"] = window, offset
-        return sample
-
-
-def window_dataset_map_of(ds: Any) -> Callable[[int], ElevationMap]:
-    """``episode index -> ElevationMap`` for a :class:`vertiplan.data.WindowDataset` (maps regenerated
-    from each episode's terrain reference once, then kept)."""
-    from vertiplan.data.format import terrain_map
-
-    if not hasattr(ds, "episodes"):
-        raise ValueError(f"{type(ds).__name__} has no .episodes; pass map_of to TALWindows")
-    cache: dict[int, ElevationMap] = {}
-
-    def episode_map(e: int) -> ElevationMap:
-        if e not in cache:
-            m = terrain_map(ds.episodes[e])
-            if m is None:
-                raise ValueError(f"episode {e} of {ds!r} embeds only patches: TAL needs its map")
-            cache[e] = m
-        return cache[e]
-
-    return episode_map

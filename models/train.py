@@ -21,8 +21,8 @@ One loop trains anything with ``loss(batch: dict) -> (Tensor, dict[str, float])`
   ``DistributedSampler``; ``batch_size`` is the GLOBAL batch (split across processes), so results do
   not depend on the number of processes more than floating point does. Only rank 0 writes files.
 
-Run as ``python -m vertiplan.models.train STAGE ...`` (the same arguments as ``vertiplan train``) --
-that is the entry point for ``torchrun --nproc_per_node N -m vertiplan.models.train ...``.
+:class:`Trainer` holds one run (resume, step, epoch, checkpoint); :func:`fit` runs it. Under torchrun
+the entry point is ``torchrun --nproc_per_node N -m vertiplan.cli.train STAGE ...``.
 """
 
 from __future__ import annotations

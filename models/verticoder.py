@@ -1,8 +1,8 @@
-"""VertiCoder pretext model (REFERENCE.md section 1).
+"""VertiCoder: the self-supervised pretext transformer whose ctx token the heads read.
 
-Inputs per window of T = 20 control steps (oldest first, the CONTRACT's window alignment): terrain
-patches (T, 40, 40) under p_k, body-frame pose deltas (T, 6) p_{k-1} -> p_k in PHYSICAL units
-(metres, radians), actions (T, 2) a_k applied at p_k.
+Inputs per window of T = 20 control steps (oldest first, as :class:`vertiplan.data.WindowDataset`
+gives them): terrain patches (T, 40, 40) under p_k, body-frame pose deltas (T, 6) p_{k-1} -> p_k in
+PHYSICAL units (metres, radians), actions (T, 2) a_k applied at p_k.
 
 Tokens (width d = 128):
 - patch  -> frozen SWAE encoder latent (128);

@@ -3,8 +3,9 @@ rollout (the planner's hot path) and a plain reference implementation used by th
 
 Rollout from a :class:`~vertiplan.types.State` (20-step history) and K action sequences (K, H, 2):
 the window at step h holds, for its 20 steps, the patch under each pose, the body-frame delta into
-each pose and the action applied at each pose (CONTRACT window alignment: the actions are
-``concat(State.actions[1:], candidate[:h+1])``). The FKD head predicts the delta p -> p_next, which is
+each pose and the action applied at each pose (the actions of the window at step h are
+``concat(State.actions[1:], candidate[:h+1])``: ``State.actions[k]`` is the action that ended at
+``State.poses[k]``). The FKD head predicts the delta p -> p_next, which is
 composed onto the current pose; the patch under the new pose is cropped from the map and the window
 slides by one step.
 
@@ -52,8 +53,8 @@ from vertiplan.types import ElevationMap, State
 
 COMPUTE_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 DEFAULT_DTYPE = "bf16"
-"""Compute dtype of ``dtype="auto"`` on a CPU with native bf16 (AMX or AVX512-BF16; measured ~2x
-faster than fp32 here, see benchmark()); other CPUs get fp32. On CUDA, bf16 when supported."""
+"""Compute dtype of ``dtype="auto"`` on a CPU with native bf16 (AMX or AVX512-BF16, where bf16 GEMMs
+run in hardware; benchmarks/planning.py times both); other CPUs get fp32. On CUDA, bf16 when supported."""
 BF16_TOLERANCE_M = 0.02
 """Documented bound on |bf16 - fp32| predicted positions over H=20 steps that tests check (metres)."""
 
@@ -94,18 +95,17 @@ def _check_inputs(actions: Tensor, device: torch.device) -> Tensor:
 
 CHUNK = 64
 """Samples per transformer pass. A (64, 64, 512) bf16 feed-forward activation is 4 MB: the
-intermediates of a pass stay near the L2 (4 MB here) and below glibc's mmap threshold, so they are
-neither re-faulted from the OS on every call nor streamed from DRAM (K=256 in one pass spent ~25%
-of the rollout in page faults of fresh 16 MB buffers). Measured at K=256, bf16, 1 thread: chunk 16
-1.24 s, 32 1.09 s, 48 1.14 s, 64 1.02-1.08 s, 96 1.09 s, 128 1.29 s."""
+intermediates of a pass stay near a typical L2 cache and below glibc's mmap threshold, so they are
+neither re-faulted from the OS on every call nor streamed from DRAM (one pass over K=256 spends much
+of its time in page faults of fresh 16 MB buffers). benchmarks/planning.py (section "knobs") times
+the alternatives."""
 
 ATTENTION = "matmul"
 """Attention kernel of the fast path: "sdpa" (torch's fused CPU/CUDA kernel, no padding) or
 "matmul" (two bmm's with heads folded into the batch, token axis padded to a multiple of 8, -inf
-bias on the pad keys, softmax in the compute dtype with fp32 internals). Chosen by measurement:
-at seq 61, hd 32 torch's CPU flash kernel runs at ~30 GFLOP/s; with chunking and fused linears the
-rollout (K=256, bf16, 1 thread) takes 1.32 s with "sdpa", 1.09 s with "matmul". Both are tested
-against the reference."""
+bias on the pad keys, softmax in the compute dtype with fp32 internals). At 61 tokens and head
+width 32 torch's CPU flash kernel is slower than the two bmm's (benchmarks/planning.py, section
+"knobs", times both). Both are tested against the reference."""
 
 
 def _padded_heads(ws: dict[tuple[int, ...], Tensor], x: Tensor, n_pad: int) -> Tensor:
@@ -123,9 +123,9 @@ def _padded_heads(ws: dict[tuple[int, ...], Tensor], x: Tensor, n_pad: int) -> T
 
 def _softmax_attention(q: Tensor, k: Tensor, v: Tensor, n: int) -> Tensor:
     """softmax(q k^T) v over batched heads (B, Nq, hd) x (B, n_pad, hd), keys >= ``n`` masked; q
-    already scaled by 1/sqrt(hd). Padding the key axis to a multiple of 8 makes CPU bmm ~2x and
-    softmax ~4x faster than at 61; the pad columns are set to -inf (a fill over 3 of 64 columns,
-    cheaper than adding a bias over all of them)."""
+    already scaled by 1/sqrt(hd). The key axis is padded to a multiple of 8 because CPU bmm and
+    softmax kernels are much faster on aligned rows than at 61; the pad columns are set to -inf (a
+    fill over 3 of 64 columns, cheaper than adding a bias over all of them)."""
     s = torch.bmm(q, k.transpose(1, 2))
     if s.shape[-1] > n:
         s[:, :, n:] = -math.inf
@@ -190,8 +190,8 @@ class _FastEncoder:
     Fused path (CPU with oneDNN): every layer is one oneDNN call with bias and LeakyReLU fused and
     prepacked weights, channels-last throughout; the first conv (1 input channel, where oneDNN's conv
     is slowest) is an im2col GEMM; the last conv, whose 3x3 -> 2x2 output makes its dense matrix no
-    larger than the conv itself, is one dense GEMM (measured 14 ms -> 2 ms at K=256). Otherwise:
-    bf16 runs in channels-last layout (oneDNN's fast path for bf16 convolutions here: ~2x), fp32 in
+    larger than the conv itself, is one dense GEMM (several times faster than the small conv).
+    Otherwise: bf16 runs in channels-last layout (oneDNN's fast path for bf16 convolutions), fp32 in
     the default layout."""
 
     def __init__(self, fused: nn.Module, dtype: torch.dtype, use_mkldnn: bool = False) -> None:
@@ -355,7 +355,7 @@ class VerticoderDynamics:
         fkd_head: the FKD :class:`MLPHead` (ctx -> normalised body-frame delta, 6).
         stats: optional normalisation statistics overriding the backbone's ``delta_scale``.
         device: where rollouts run ("cpu", "cuda", ...).
-        dtype: "fp32", "bf16" or "auto" (bf16 on CPU: faster here with AMX, and within
+        dtype: "fp32", "bf16" or "auto" (bf16 on a CPU with native bf16 (``DEFAULT_DTYPE``), within
             ``BF16_TOLERANCE_M`` of fp32 over a 20-step horizon; bf16 on CUDA when supported).
         attention: "sdpa" or "matmul" (see ``ATTENTION``); None = the module default.
         fused: use oneDNN's fused prepacked ops (see :func:`mkldnn_fused_ops_available`); None =
@@ -584,80 +584,3 @@ def flops_per_step(backbone: VertiCoder, head: MLPHead, k: int, optimised: bool 
     else:
         per = cfg.history * swae + cfg.n_layers * full_layer + head_f + 3 * cfg.history * 2 * 6 * d
     return float(k * per)
-
-
-def benchmark(
-    ks: tuple[int, ...] = (64, 256, 1024),
-    horizon: int = 20,
-    reference_k: int = 256,
-    reps: int = 2,
-    seed: int = 0,
-    log: Any = None,
-) -> dict[str, Any]:
-    """Time the rollout (random weights of the default architecture, a generated rock testbed):
-    samples-steps/s per K and compute dtype, and optimised vs reference at ``reference_k``
-    (``reference_k=0`` skips the slow reference). Returns a JSON-able dict; best of ``reps``.
-    ``log(str)`` (optional) is called with each result as it is measured."""
-    from vertiplan.models.heads import FKD
-
-    from vertiplan.terrain import generate
-
-    torch.manual_seed(seed)
-    m = generate("rock_testbed", seed=seed)
-    fkd = FKD(VertiCoder(), stats={"delta_scale": [0.1, 0.03, 0.03, 0.05, 0.05, 0.1]}).eval()
-    state = State.at_rest([0.4, 0.65, 0.1, 0.0, 0.0, 0.0])
-    g = torch.Generator().manual_seed(seed)
-    res: dict[str, Any] = {"horizon": horizon, "threads": torch.get_num_threads(), "rollout": []}
-
-    def best(fn) -> float:
-        times = []
-        for _ in range(reps):
-            t = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t)
-        return min(times)
-
-    dyns = {dt: fkd.dynamics(dtype=dt) for dt in COMPUTE_DTYPES}
-    for k in ks:
-        a = torch.rand(k, horizon, 2, generator=g) * 2 - 1
-        for dt, dyn in dyns.items():
-            dyn.rollout(state, a[:, :2], m)  # warm-up (allocator, oneDNN kernels for this K)
-            sec = best(lambda dyn=dyn, a=a: dyn.rollout(state, a, m))
-            flops = dyn.flops_per_step(k) * horizon
-            res["rollout"].append(
-                {"K": k, "dtype": dt, "seconds": sec, "sample_steps_per_s": k * horizon / sec,
-                 "gflops_per_s": flops / sec / 1e9, "timing": dict(dyn.last_timing)}
-            )  # fmt: skip
-            if log:
-                log(str(res["rollout"][-1]))
-    if reference_k:
-        a = torch.rand(reference_k, horizon, 2, generator=g) * 2 - 1
-        dyn = dyns["fp32"]
-        dyn.reference_rollout(state, a[:, :1], m)  # warm-up
-        t = time.perf_counter()
-        ref = dyn.reference_rollout(state, a, m)
-        t_ref = time.perf_counter() - t
-        out = {dt: d.rollout(state, a, m) for dt, d in dyns.items()}
-        t_opt = {dt: best(lambda d=d: d.rollout(state, a, m)) for dt, d in dyns.items()}
-        res["reference"] = {
-            "K": reference_k,
-            "reference_fp32_s": t_ref,
-            **{f"optimised_{dt}_s": s for dt, s in t_opt.items()},
-            **{f"speedup_{dt}": t_ref / s for dt, s in t_opt.items()},
-            **{f"max_abs_diff_{dt}": float((o - ref).abs().max()) for dt, o in out.items()},
-        }
-    return res
-
-
-if __name__ == "__main__":
-    import json
-    import sys
-
-    ks = tuple(int(k) for k in sys.argv[1].split(",")) if len(sys.argv) > 1 else (64, 256, 1024)
-    ref_k = int(sys.argv[2]) if len(sys.argv) > 2 else 256
-    reps = int(sys.argv[3]) if len(sys.argv) > 3 else 2
-    print(
-        json.dumps(
-            benchmark(ks, reference_k=ref_k, reps=reps, log=lambda s: print(s, file=sys.stderr)), indent=1
-        )
-    )

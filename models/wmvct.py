@@ -1,4 +1,4 @@
-"""WM-VCT (Datar et al. 2023; REFERENCE.md s. 2): planar Ackermann kinematics for x, y, yaw plus a
+"""WM-VCT (Datar et al. 2023): planar Ackermann kinematics for x, y, yaw plus a
 learned model of how the chassis sits on the terrain (z, roll, pitch).
 
 Per control step from pose p_t with action a_t:

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from _tal_windows import TALWindows
 
 import vertiplan as vp
 from vertiplan.dynamics import Dynamics
@@ -16,7 +17,7 @@ from vertiplan.models.checkpoint import save_checkpoint
 from vertiplan.models.e2e import E2E, E2EConfig
 from vertiplan.models.kinematic import KinematicDynamics
 from vertiplan.models.resnet import ResNet
-from vertiplan.models.tal import TAL, TALWindows, tal_inputs
+from vertiplan.models.tal import TAL, tal_inputs
 from vertiplan.models.wmvct import WMVCT
 from vertiplan.terrain import extract_patches
 
