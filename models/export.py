@@ -13,6 +13,7 @@ from typing import Any
 import torch
 from torch import nn
 from vertiplan.models.checkpoint import CheckpointError, load_checkpoint, read_config, save_checkpoint
+from vertiplan.models.heads import BC, HEADS, HeadModel
 from vertiplan.models.registry import load_trained
 
 _WRITTEN_BY_SAVE = ("tensors", "weights_sha256", "format_version", "storage_dtype")
@@ -23,10 +24,10 @@ class _HeadPart(nn.Module):
     """The parameters of a head model that are not its backbone (the MLP head, BC's goal scale),
     sharing storage with the model: loading into it loads into the model."""
 
-    def __init__(self, model: nn.Module) -> None:
+    def __init__(self, model: HeadModel) -> None:
         super().__init__()
         self.head = model.head
-        if hasattr(model, "goal_scale"):
+        if isinstance(model, BC):
             self.register_buffer("goal_scale", model.goal_scale)
 
 
@@ -35,14 +36,16 @@ def _copied_config(stem: str | Path) -> dict[str, Any]:
 
 
 def save_head_only(
-    stem: str | Path, model: nn.Module, backbone_name: str, weights_dir: Path, **kw: Any
+    stem: str | Path, model: HeadModel, backbone_name: str, weights_dir: Path, **kw: Any
 ) -> None:
     """Write a frozen head model as its head alone (a few kB), referring to the full checkpoint
     ``weights_dir/backbone_name`` whose backbone it was trained on (checked by hash on load).
     ``kw`` goes to :func:`save_checkpoint` (e.g. ``dtype="fp16"``)."""
-    if not getattr(model, "frozen", False):
+    if not isinstance(model, HeadModel) or not model.frozen:
         raise ValueError("only a frozen head can be stored without its backbone")
-    cfg = {k: v for k, v in getattr(model, "checkpoint_config", {}).items() if k not in _WRITTEN_BY_SAVE}
+    # a head loaded from a checkpoint carries its config (data hash, training settings): keep it
+    loaded = getattr(model, "checkpoint_config", {})
+    cfg = {k: v for k, v in loaded.items() if k not in _WRITTEN_BY_SAVE}
     cfg.update(
         arch=model.arch(),
         stats=model.stats(),
@@ -53,11 +56,9 @@ def save_head_only(
     save_checkpoint(stem, _HeadPart(model), cfg, **kw)
 
 
-def load_head(stem: str | Path, device: str | torch.device = "cpu") -> nn.Module:
+def load_head(stem: str | Path, device: str | torch.device = "cpu") -> HeadModel:
     """Load a head model saved by :func:`save_head_only` (its backbone comes from the checkpoint
     named in its config, next to it) or a full head checkpoint. Returns the model in eval mode."""
-    from vertiplan.models.heads import HEADS
-
     stem = Path(stem)
     cfg = read_config(stem)
     if not cfg.get("head_only"):
@@ -66,11 +67,12 @@ def load_head(stem: str | Path, device: str | torch.device = "cpu") -> nn.Module
     if read_config(bstem).get("weights_sha256") != cfg.get("backbone_sha256"):
         raise CheckpointError(f"{stem}: its backbone checkpoint {bstem} has changed (weights hash differs)")
     backbone = load_trained(bstem)
-    backbone = backbone.backbone if hasattr(backbone, "backbone") else backbone
+    if isinstance(backbone, HeadModel):  # the backbone of a full head checkpoint (e.g. the FKD model)
+        backbone = backbone.backbone
     kind = cfg["arch"]["kind"]
     head_cfg = cfg["arch"].get("head", {})
     kw = {"hidden": tuple(head_cfg["hidden"])} if "hidden" in head_cfg else {}
-    built: list[nn.Module] = []
+    built: list[HeadModel] = []
 
     def build(c: dict[str, Any]) -> nn.Module:
         model = HEADS[kind](

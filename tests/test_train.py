@@ -392,3 +392,26 @@ def test_stage_errors_are_clear(tmp_path):
         train_stage("swae", TrainOptions(resume=True), data, tmp_path / "e")
     with pytest.raises(ValueError, match="unknown training option"):
         TrainOptions.from_dict({"colour": "red"})
+
+
+def test_resume_reads_states_written_through_a_wrapper_module(tmp_path):
+    """Training states written while the stages trained a wrapper (weights under one more "model."
+    prefix) still resume: a finished run of that kind is reused, not refused."""
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    data = SyntheticWindows(64)
+    done = fit(_model(), data, tmp_path, _cfg(epochs=1), stage="toy")
+    path = tmp_path / "train_state.safetensors"
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    wrapped = {("model." + k if k.startswith("model.") else k): v for k, v in tensors.items()}
+    save_file(wrapped, str(path), metadata=meta)
+    again = fit(_model(seed=4), data, tmp_path, _cfg(epochs=1), stage="toy")
+    assert again.resumed and again.steps == done.steps
+    _assert_same(_weights(done.module), _weights(again.module))
+    bad = {("model.x" + k[5:] if k.startswith("model.") else k): v for k, v in tensors.items()}
+    save_file(bad, str(path), metadata=meta)
+    with pytest.raises(ValueError, match="does not fit"):
+        fit(_model(), data, tmp_path, _cfg(epochs=1), stage="toy")
