@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(prog="python -m vertiplan.cli.train")
     sub = parser.add_subparsers(dest="command")
-    add_parser(sub)
+    add_parser(sub).prog = parser.prog  # its messages name this entry point
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(["train", *argv])
     try:
