@@ -190,7 +190,9 @@ def _init_from(module: nn.Module, stage: str, path: str) -> None:
         )
 
 
-def _ctx_cache_of(stage: str, module: nn.Module, options: TrainOptions, data_hash: str | None, n: int):
+def _ctx_cache_of(
+    stage: str, module: nn.Module, options: TrainOptions, data_hash: str | None, n: int
+) -> Path | None:
     """Where a frozen head's ctx is cached (None: not cached)."""
     if stage not in HEAD_STAGES or options.finetune or options.cache_dir is None:
         return None
