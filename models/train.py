@@ -9,10 +9,11 @@ One loop trains anything with ``loss(batch: dict) -> (Tensor, dict[str, float])`
   the module's weights go through ``vertiplan.models.checkpoint`` (``OUT/model.safetensors`` +
   ``OUT/model.json``) and the full training state (weights, AdamW moments, step counters, the torch /
   numpy / python RNG states, the AMP choice) goes to ``OUT/train_state.safetensors`` +
-  ``OUT/train_state.json`` -- tensors in safetensors, scalars in JSON, no pickle anywhere;
+  ``OUT/train_state.json`` (:mod:`vertiplan.models.train_state`) -- tensors in safetensors, scalars
+  in JSON, no pickle anywhere;
 - resume: if ``OUT`` holds a training state, training continues at the same epoch and step, with the
   same data order and RNG streams, so a run killed and resumed ends with the same weights as an
-  uninterrupted one (bit-exact on the same machine and thread count; tests/test_train.py checks);
+  uninterrupted one (bit-exact on the same machine and thread count);
 - ``amp="auto"``: on CPU, time a few steps with and without bf16 autocast on a copy of the module and
   keep the faster (the choice is logged and saved, so a resumed run keeps it); on CUDA, bf16 when the
   card supports it. Being a timing, the choice can differ between machines or loads: pass
@@ -46,17 +47,21 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from vertiplan.models.train_state import (
+    gather_rngs,
+    load_train_state,
+    optimizer_from_flat,
+    rng_state,
+    save_train_state,
+    set_rng_state,
+)
 
 from vertiplan.data.cache import collate
-from vertiplan.files import atomic_path, atomic_write_text
 
-STATE_STEM = "train_state"
 MODEL_STEM = "model"
 LOG_NAME = "log.jsonl"
-STATE_FORMAT = 1
 
 # Config fields that change the result of a run: resuming with different values would silently mix
 # two runs, so it is refused. (workers, device, progress and save_every do not change the numbers.)
@@ -270,141 +275,6 @@ def _autocast(device: torch.device, amp: str):
 
 
 # ----------------------------------------------------------------------------------------------
-# training state <-> safetensors + JSON (no pickle)
-
-
-def _rng_tensors() -> tuple[dict[str, Tensor], dict[str, Any]]:
-    tensors = {"rng.torch": torch.get_rng_state().clone()}
-    np_state = np.random.get_state()  # noqa: NPY002
-    tensors["rng.numpy.keys"] = torch.from_numpy(np.asarray(np_state[1], dtype=np.uint32).view(np.int32))
-    py_state = random.getstate()
-    tensors["rng.python"] = torch.tensor(py_state[1], dtype=torch.int64)
-    scalars = {
-        "numpy": [str(np_state[0]), int(np_state[2]), int(np_state[3]), float(np_state[4])],
-        "python": [int(py_state[0]), py_state[2]],
-    }
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        for i, s in enumerate(torch.cuda.get_rng_state_all()):
-            tensors[f"rng.cuda.{i}"] = s.clone()
-    return tensors, scalars
-
-
-def _set_rng(tensors: Mapping[str, Tensor], scalars: Mapping[str, Any], prefix: str = "rng.") -> None:
-    torch.set_rng_state(tensors[prefix + "torch"].to(torch.uint8).cpu())
-    name, pos, has_gauss, gauss = scalars["numpy"]
-    keys = tensors[prefix + "numpy.keys"].numpy().view(np.uint32)
-    np.random.set_state((name, keys, int(pos), int(has_gauss), float(gauss)))  # noqa: NPY002
-    version, gauss_next = scalars["python"]
-    random.setstate((int(version), tuple(int(v) for v in tensors[prefix + "python"].tolist()), gauss_next))
-    cuda = [k for k in tensors if k.startswith(prefix + "cuda.")]
-    if cuda and torch.cuda.is_available():
-        states = [tensors[f"{prefix}cuda.{i}"].to(torch.uint8).cpu() for i in range(len(cuda))]
-        torch.cuda.set_rng_state_all(states[: torch.cuda.device_count()])
-
-
-def _optimizer_to_flat(opt: torch.optim.Optimizer) -> tuple[dict[str, Tensor], dict[str, Any]]:
-    sd = opt.state_dict()
-    tensors: dict[str, Tensor] = {}
-    scalars: dict[str, Any] = {}
-    for pid, st in sd["state"].items():
-        for k, v in st.items():
-            if isinstance(v, Tensor):
-                tensors[f"optim.{pid}.{k}"] = v.detach().clone().contiguous().cpu()
-            else:
-                scalars[f"{pid}.{k}"] = v
-    groups = []
-    for g in sd["param_groups"]:
-        gg = {}
-        for k, v in g.items():
-            gg[k] = list(v) if isinstance(v, tuple) else v
-        groups.append(gg)
-    return tensors, {"param_groups": groups, "state_scalars": scalars}
-
-
-def _optimizer_from_flat(
-    opt: torch.optim.Optimizer, tensors: Mapping[str, Tensor], meta: Mapping[str, Any]
-) -> None:
-    state: dict[int, dict[str, Any]] = {}
-    for key, v in tensors.items():
-        if not key.startswith("optim."):
-            continue
-        _, pid, name = key.split(".", 2)
-        state.setdefault(int(pid), {})[name] = v
-    for key, v in meta["state_scalars"].items():
-        pid, name = key.split(".", 1)
-        state.setdefault(int(pid), {})[name] = v
-    groups = []
-    for g in meta["param_groups"]:
-        gg = dict(g)
-        if "betas" in gg:
-            gg["betas"] = tuple(gg["betas"])
-        groups.append(gg)
-    opt.load_state_dict({"state": state, "param_groups": groups})
-
-
-def save_train_state(
-    out: Path,
-    module: nn.Module,
-    opt: torch.optim.Optimizer,
-    info: dict[str, Any],
-    rank_rngs: list[tuple[dict[str, Tensor], dict[str, Any]]] | None = None,
-) -> None:
-    """Write ``out/train_state.safetensors`` (weights, optimiser moments, RNG states) and
-    ``out/train_state.json`` (counters, config, optimiser scalars). The JSON is written last and names
-    the global step stored in the safetensors metadata, so a kill between the two writes is detected."""
-    tensors = {f"model.{k}": v.detach().clone().contiguous().cpu() for k, v in module.state_dict().items()}
-    opt_t, opt_meta = _optimizer_to_flat(opt)
-    tensors.update(opt_t)
-    if rank_rngs is None:
-        rank_rngs = [_rng_tensors()]
-    rng_scalars = []
-    for r, (rt, rs) in enumerate(rank_rngs):
-        for k, v in rt.items():
-            tensors[f"rank{r}.{k}"] = v
-        rng_scalars.append(rs)
-    step = str(info["global_step"])
-    with atomic_path(out / f"{STATE_STEM}.safetensors") as tmp:
-        save_file(tensors, str(tmp), metadata={"global_step": step})
-    state = {**info, "format": STATE_FORMAT, "optimizer": opt_meta, "rng": rng_scalars}
-    atomic_write_text(out / f"{STATE_STEM}.json", json.dumps(state, indent=1, sort_keys=True))
-
-
-def load_train_state(out: Path) -> tuple[dict[str, Tensor], dict[str, Any]] | None:
-    """Read a training state written by :func:`save_train_state`; None when ``out`` has none.
-
-    Raises ValueError when the two files disagree (a write was interrupted) or the format is unknown.
-    """
-    jpath, spath = out / f"{STATE_STEM}.json", out / f"{STATE_STEM}.safetensors"
-    if not jpath.is_file() and not spath.is_file():
-        return None
-    if not (jpath.is_file() and spath.is_file()):
-        raise ValueError(f"incomplete training state in {out}: need both {jpath.name} and {spath.name}")
-    meta = json.loads(jpath.read_text())
-    if meta.get("format") != STATE_FORMAT:
-        raise ValueError(f"{jpath}: unknown training-state format {meta.get('format')!r}")
-    from safetensors import safe_open
-
-    with safe_open(str(spath), framework="pt") as f:
-        step = (f.metadata() or {}).get("global_step")
-    if step != str(meta["global_step"]):
-        raise ValueError(
-            f"{out}: {spath.name} is at step {step} but {jpath.name} at step {meta['global_step']} "
-            "(a checkpoint write was interrupted); delete both to start over"
-        )
-    return load_file(str(spath)), meta
-
-
-def _gather_rngs(world: int) -> list[tuple[dict[str, Tensor], dict[str, Any]]]:
-    """Every rank's RNG state, on every rank (in-memory object exchange, nothing written)."""
-    mine = _rng_tensors()
-    if world == 1:
-        return [mine]
-    gathered: list[Any] = [None] * world
-    dist.all_gather_object(gathered, mine)
-    return gathered
-
-
-# ----------------------------------------------------------------------------------------------
 # AMP choice
 
 
@@ -442,11 +312,11 @@ def choose_amp(
         return mode, {}
     if device.type == "cuda":
         return ("bf16" if torch.cuda.is_bf16_supported() else "off"), {}
-    rng_t, rng_s = _rng_tensors()
+    rng_t, rng_s = rng_state()
     try:
         timing = {a: _time_steps(module, batch, device, a, n) for a in ("off", "bf16")}
     finally:
-        _set_rng(rng_t, rng_s)
+        set_rng_state(rng_t, rng_s)
     choice = "bf16" if timing["bf16"] < 0.9 * timing["off"] else "off"
     return choice, timing
 
@@ -570,8 +440,8 @@ class Trainer:
                 f"{self.out}: training state does not fit the module (missing {missing}, "
                 f"unexpected {unexpected})"
             )
-        _optimizer_from_flat(self.opt, tensors, smeta["optimizer"])
-        _set_rng(tensors, smeta["rng"][self.rank], prefix=f"rank{self.rank}.rng.")
+        optimizer_from_flat(self.opt, tensors, smeta["optimizer"])
+        set_rng_state(tensors, smeta["rng"][self.rank], prefix=f"rank{self.rank}.rng.")
         self.epoch, self.step_in_epoch = int(smeta["epoch"]), int(smeta["step_in_epoch"])
         self.global_step, self.amp = int(smeta["global_step"]), smeta["amp"]
         self.history = list(smeta.get("history", []))
@@ -668,7 +538,7 @@ class Trainer:
     def checkpoint(self, final: bool = False) -> None:
         """Write the training state (and the module's own checkpoint through ``export``) at the
         current counters. Only rank 0 writes; under DDP every rank must call it."""
-        rngs = _gather_rngs(self.world) if self.distributed else None
+        rngs = gather_rngs(self.world) if self.distributed else None
         if not self.is_main:
             return
         mid = self.step_in_epoch > 0

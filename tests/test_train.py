@@ -18,8 +18,6 @@ from _train_toy import SyntheticWindows, ToyModel
 
 from vertiplan.models.train import (
     TrainConfig,
-    _optimizer_from_flat,
-    _optimizer_to_flat,
     choose_amp,
     collate,
     fit,
@@ -27,6 +25,7 @@ from vertiplan.models.train import (
     lr_at,
     make_optimizer,
 )
+from vertiplan.models.train_state import optimizer_from_flat, optimizer_to_flat
 
 torch.set_num_threads(1)
 
@@ -179,10 +178,10 @@ def test_optimizer_state_round_trip_without_pickle():
         opt.zero_grad()
         m.loss(batch)[0].backward()
         opt.step()
-    tensors, meta = _optimizer_to_flat(opt)
+    tensors, meta = optimizer_to_flat(opt)
     json.dumps(meta)  # the scalar part is plain JSON
     opt2 = make_optimizer(m, _cfg())
-    _optimizer_from_flat(opt2, tensors, json.loads(json.dumps(meta)))
+    optimizer_from_flat(opt2, tensors, json.loads(json.dumps(meta)))
     s1, s2 = opt.state_dict(), opt2.state_dict()
     assert s1["param_groups"] == s2["param_groups"]
     for pid in s1["state"]:
