@@ -12,11 +12,11 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 from torch import Tensor, nn
-from vertiplan.models.common import DELTA_SCALE_MIN
-from vertiplan.models.config import ConfigDict
 
 from vertiplan.dynamics import check_actions
 from vertiplan.geometry import pose_delta
+from vertiplan.models.common import DELTA_SCALE_MIN
+from vertiplan.models.config import ConfigDict
 from vertiplan.terrain import MapGrid
 from vertiplan.types import ElevationMap, State
 

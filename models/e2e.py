@@ -33,6 +33,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+from vertiplan.geometry import compose_delta
 from vertiplan.models.baselines_common import (
     BaselineModule,
     ModelDynamics,
@@ -43,8 +45,6 @@ from vertiplan.models.baselines_common import (
 from vertiplan.models.common import mlp
 from vertiplan.models.config import ConfigDict
 from vertiplan.models.resnet import ResNet
-
-from vertiplan.geometry import compose_delta
 from vertiplan.terrain import MapGrid, extract_patches
 
 TASKS = {"fkd": 6, "ikd": 2, "bc": 2, "pr": 1600}

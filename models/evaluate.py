@@ -21,11 +21,11 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
-from vertiplan.models.common import DELTA_SCALE_MIN
 
 from vertiplan.data.cache import collate
 from vertiplan.dynamics import check_actions
 from vertiplan.geometry import compose_delta, euler_to_matrix, pose_delta
+from vertiplan.models.common import DELTA_SCALE_MIN
 from vertiplan.types import ElevationMap, State
 
 TASKS = ("fkd", "ikd", "bc", "pr")

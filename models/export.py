@@ -12,6 +12,7 @@ from typing import Any
 
 import torch
 from torch import nn
+
 from vertiplan.models.checkpoint import CheckpointError, load_checkpoint, read_config, save_checkpoint
 from vertiplan.models.heads import BC, HEADS, HeadModel
 from vertiplan.models.registry import load_trained

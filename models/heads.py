@@ -21,10 +21,10 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from vertiplan.models.common import DELTA_SCALE_MIN, mlp, psnr
-from vertiplan.models.verticoder import VertiCoder, VertiCoderConfig, stats_tensor
 
 from vertiplan.geometry import compose_delta
+from vertiplan.models.common import DELTA_SCALE_MIN, mlp, psnr
+from vertiplan.models.verticoder import VertiCoder, VertiCoderConfig, stats_tensor
 
 HEAD_HIDDEN = (64, 32, 16)
 

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from torch import nn
+
 from vertiplan.models.verticoder import ORDERINGS
 
 HEAD_STAGES = ("fkd", "ikd", "bc", "pr")

@@ -26,6 +26,17 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 from torch.utils.data import Dataset
+
+from vertiplan.data.cache import (
+    CachedWindows,
+    PatchDataset,
+    ProgressBar,
+    WindowCache,
+    build_window_cache,
+    cached_rows,
+    ctx_cache_path,
+    iter_batches,
+)
 from vertiplan.models.registry import (
     HEAD_STAGES,
     STAGES,
@@ -42,17 +53,6 @@ from vertiplan.models.train import (
     fit,
     resolve_device,
     seed_everything,
-)
-
-from vertiplan.data.cache import (
-    CachedWindows,
-    PatchDataset,
-    ProgressBar,
-    WindowCache,
-    build_window_cache,
-    cached_rows,
-    ctx_cache_path,
-    iter_batches,
 )
 
 
@@ -277,10 +277,9 @@ def train_stage(
 def train_from_folder(stage: str, data: str | Path, out: str | Path, options: TrainOptions) -> TrainResult:
     """Train ``stage`` on the train split of the dataset folder ``data`` (``vertiplan collect``) into
     ``out`` (what ``vertiplan train`` runs)."""
-    from vertiplan.models.train import data_fingerprint
-
     from vertiplan.data import WindowDataset
     from vertiplan.data.cache import episode_maps
+    from vertiplan.models.train import data_fingerprint
 
     check_stage(stage)
     try:  # patches sampled once per episode and kept on disk for the next stage

@@ -18,6 +18,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
 from vertiplan.models.config import ConfigDict
 
 PATCH_SHAPE = (40, 40)

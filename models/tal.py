@@ -31,6 +31,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from vertiplan.geometry import compose_delta, wrap_angle
 from vertiplan.models.baselines_common import (
     BaselineModule,
     check_delta_scale,
@@ -39,8 +41,6 @@ from vertiplan.models.baselines_common import (
 )
 from vertiplan.models.common import mlp
 from vertiplan.models.config import ConfigDict
-
-from vertiplan.geometry import compose_delta, wrap_angle
 from vertiplan.terrain import MapGrid, extract_patches
 from vertiplan.types import ElevationMap
 

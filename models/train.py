@@ -49,6 +49,8 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
+
+from vertiplan.data.cache import collate
 from vertiplan.models.train_state import (
     gather_rngs,
     load_train_state,
@@ -57,8 +59,6 @@ from vertiplan.models.train_state import (
     save_train_state,
     set_rng_state,
 )
-
-from vertiplan.data.cache import collate
 
 MODEL_STEM = "model"
 LOG_NAME = "log.jsonl"

@@ -32,10 +32,10 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
 from vertiplan.models.common import DELTA_SCALE_MIN
 from vertiplan.models.config import ConfigDict
 from vertiplan.models.swae import SWAE, SWAEConfig
-
 from vertiplan.types import HISTORY
 
 ORDERINGS = ("sequential", "interleaved")

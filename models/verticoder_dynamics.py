@@ -42,12 +42,12 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from vertiplan.models.common import DELTA_SCALE_MIN
-from vertiplan.models.heads import MLPHead
-from vertiplan.models.verticoder import VertiCoder, stats_tensor
 
 from vertiplan.dynamics import check_actions
 from vertiplan.geometry import compose_delta, pose_delta
+from vertiplan.models.common import DELTA_SCALE_MIN
+from vertiplan.models.heads import MLPHead
+from vertiplan.models.verticoder import VertiCoder, stats_tensor
 from vertiplan.terrain import MapGrid, extract_patches
 from vertiplan.types import ElevationMap, State
 

@@ -22,6 +22,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
 from vertiplan.models.baselines_common import (
     BaselineModule,
     check_delta_scale,
@@ -31,7 +32,6 @@ from vertiplan.models.baselines_common import (
 from vertiplan.models.common import mlp
 from vertiplan.models.config import ConfigDict
 from vertiplan.models.kinematic import planar_rollout
-
 from vertiplan.terrain import MapGrid, extract_patches
 from vertiplan.terrain.patches import CLIP
 from vertiplan.types import DT, RobotSpec

@@ -1,4 +1,5 @@
-"""The CLI is one layer: argparse only under vertiplan/cli/, every command registered there."""
+"""The CLI is one layer: argparse only under vertiplan/cli/ (not in the core, planners or models),
+every command registered there."""
 
 from __future__ import annotations
 
@@ -24,16 +25,15 @@ def _imports(path: Path) -> set[str]:
 def test_only_the_cli_layer_imports_argparse():
     users = {
         str(p.relative_to(ROOT))
-        for d in ("vertiplan", "planners")
+        for d in ("vertiplan", "planners", "models")
         for p in (ROOT / d).rglob("*.py")
         if "argparse" in _imports(p)
     }
     assert users and all(u.startswith("vertiplan/cli/") for u in users), sorted(users)
 
 
-def test_every_command_but_train_lives_in_the_cli_package():
+def test_every_command_lives_in_the_cli_package():
     assert set(COMMANDS) == {"map", "train", "collect", "demo", "replan", "bench"}
     for name, module in COMMANDS.items():
-        if name != "train":  # repointed to vertiplan.cli.train with the models reorganisation
-            assert module == f"vertiplan.cli.{name}"
-            assert (ROOT / "vertiplan" / "cli" / f"{name}.py").is_file()
+        assert module == f"vertiplan.cli.{name}"
+        assert (ROOT / "vertiplan" / "cli" / f"{name}.py").is_file()

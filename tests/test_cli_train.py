@@ -6,10 +6,10 @@ from __future__ import annotations
 import pytest
 import torch
 from test_data import synthetic_episode
-from vertiplan.models.registry import TrainOptions, load_trained
 
 from vertiplan.cli import main
 from vertiplan.data import write_dataset
+from vertiplan.models.registry import TrainOptions, load_trained
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
