@@ -77,14 +77,14 @@ def state_history(state: State, K: int, device: torch.device) -> tuple[Tensor, T
     return rep(pose), rep(delta), rep(aprev)
 
 
-PRECISIONS = ("fp32", "bf16")
+DTYPES = ("fp32", "bf16")
 
 
 def network_autocast(module: nn.Module, device: torch.device) -> Any:
     """Autocast context for a baseline's NETWORK calls during a rollout: bf16 when the module's
-    ``rollout_precision`` is "bf16", else a no-op. Pose arithmetic (compose_delta, kinematics) always
+    ``rollout_dtype`` is "bf16", else a no-op. Pose arithmetic (compose_delta, kinematics) always
     stays outside it, in fp32: bf16 keeps ~3 significant digits, i.e. centimetres at x = 3 m."""
-    enabled = getattr(module, "rollout_precision", "fp32") == "bf16"
+    enabled = getattr(module, "rollout_dtype", "fp32") == "bf16"
     return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=enabled)
 
 
@@ -93,19 +93,19 @@ class ModelDynamics:
     checks the actions, runs under ``torch.inference_mode`` and hands the module's ``_rollout`` the
     State's history and the map as a :class:`MapGrid` on the same device.
 
-    ``precision``: "fp32" (default, exact batching) or "bf16" (networks under bf16 autocast, poses in
+    ``dtype``: "fp32" (default, exact batching) or "bf16" (networks under bf16 autocast, poses in
     fp32; ~2-3x faster convolutions on CPUs with AMX, ~0.5 % relative error in the network output).
     Conv weights are kept channels-last, which is faster for these small 2D convolutions on CPU."""
 
-    def __init__(self, module: nn.Module, name: str, device: Any = "cpu", precision: str = "fp32") -> None:
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    def __init__(self, module: nn.Module, name: str, device: Any = "cpu", dtype: str = "fp32") -> None:
+        if dtype not in DTYPES:
+            raise ValueError(f"dtype must be one of {DTYPES}, got {dtype!r}")
         self.name = name
         self.device = torch.device(device)
-        self.precision = precision
+        self.dtype = dtype
         self.module = copy.deepcopy(module).to(self.device).eval()
         self.module.to(memory_format=torch.channels_last)
-        self.module.rollout_precision = precision
+        self.module.rollout_dtype = dtype
         for p in self.module.parameters():
             p.requires_grad_(False)
 
@@ -122,7 +122,7 @@ class ModelDynamics:
     def __repr__(self) -> str:
         return (
             f"{type(self.module).__name__}Dynamics(name={self.name!r}, device={self.device}, "
-            f"precision={self.precision!r})"
+            f"dtype={self.dtype!r})"
         )
 
 
@@ -155,9 +155,9 @@ class BaselineModule(nn.Module):
         """Build with the dataset's normalisation ``stats`` (``delta_scale``) and config overrides."""
         return cls(cls.config_cls(**{**overrides, **cls.stats_config(stats)}))
 
-    def dynamics(self, device: Any = "cpu", precision: str = "fp32") -> ModelDynamics:
+    def dynamics(self, device: Any = "cpu", dtype: str = "fp32") -> ModelDynamics:
         """This model as a ``Dynamics`` (named ``kind``) on ``device``."""
-        return ModelDynamics(self, self.kind, device, precision)
+        return ModelDynamics(self, self.kind, device, dtype)
 
 
 def build_baseline(arch: Mapping[str, Any], stats: Mapping[str, Any] | None = None) -> nn.Module:
@@ -192,7 +192,7 @@ def load_baseline(path_stem: Any, device: Any = "cpu", kind: str | None = None) 
 
 
 def load_default_dynamics(
-    stem: Any, device: Any = "cpu", precision: str = "fp32", **kwargs: Any
+    stem: Any, device: Any = "cpu", dtype: str = "fp32", **kwargs: Any
 ) -> ModelDynamics:
     """``vertiplan.models.load_default`` builder for the shipped "e2e", "tal" and "wmvct" weights:
     the checkpoint at ``stem`` (whose file name is the kind) as a Dynamics on ``device``."""
@@ -200,4 +200,4 @@ def load_default_dynamics(
         raise ValueError(f"unexpected options for a baseline default: {sorted(kwargs)}")
     from pathlib import Path
 
-    return load_baseline(stem, "cpu", kind=Path(stem).name).dynamics(device, precision=precision)
+    return load_baseline(stem, "cpu", kind=Path(stem).name).dynamics(device, dtype=dtype)

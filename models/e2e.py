@@ -167,11 +167,11 @@ class E2E(BaselineModule):
         loss = F.mse_loss(out, target)
         return loss, {f"{self.task}_mse": float(loss.detach())}
 
-    def dynamics(self, device: Any = "cpu", precision: str = "fp32") -> ModelDynamics:
+    def dynamics(self, device: Any = "cpu", dtype: str = "fp32") -> ModelDynamics:
         """The FKD model as a ``Dynamics`` (name "e2e") on ``device``."""
         if self.task != "fkd":
             raise ValueError(f"only the FKD E2E model is a Dynamics, this one is {self.task!r}")
-        return super().dynamics(device, precision)
+        return super().dynamics(device, dtype)
 
     def _rollout(self, pose: Tensor, delta: Tensor, a_prev: Tensor, actions: Tensor, grid: MapGrid) -> Tensor:
         """Autoregressive FKD rollout: (K, 6) start, (K, H, 2) actions -> (K, H, 6) poses."""
