@@ -33,6 +33,8 @@ import vertiplan as vp  # noqa: E402
 from benchmarks._common import markdown_table, write_results  # noqa: E402
 from vertiplan.sim import Simulator  # noqa: E402
 
+TARGET_SPEEDUP = 3.0
+"""Issue 12 target: stepping >= 3x faster than the full-resolution collision hfield on the testbed."""
 TARGET_RTF = 10.0
 """Issue target: at least 10x real time on the rock testbed on one core."""
 
@@ -61,9 +63,19 @@ def _terrain(name: str, seed: int) -> tuple[vp.ElevationMap, str]:
     raise ValueError(f"unknown benchmark terrain {name!r}")
 
 
-def bench_stepping(m: vp.ElevationMap, seconds: float, seed: int) -> dict:
+VARIANTS = {
+    "before": {"collision_resolution": None},
+    "after": {},
+    "ellipsoid tyres (rejected)": {"tyre_shape": "ellipsoid"},
+}
+"""Simulator settings compared in one run: "before" collides against the map at its own resolution
+(the simulator up to 2026-12-16), "after" is the default (2 cm collision hfield); the ellipsoid-tyre
+variant is faster still but fails physical tests in tests/test_sim.py, so it is not the default."""
+
+
+def bench_stepping(m: vp.ElevationMap, seconds: float, seed: int, **sim_kwargs) -> dict:
     """Drive for ``seconds`` of simulated time; return timing numbers."""
-    sim = Simulator(m, seed=seed)
+    sim = Simulator(m, seed=seed, **sim_kwargs)
     x0, x1, y0, y1 = m.bounds
     start = (x0 + 0.4, 0.5 * (y0 + y1), 0.0)
     t_reset = time.perf_counter()
@@ -122,6 +134,24 @@ def bench_rollout(m: vp.ElevationMap, K: int, H: int, n_threads: int, seed: int)
     }
 
 
+def _stepping_row(m: vp.ElevationMap, desc: str, secs: float, seed: int, variant: str, kw: dict) -> dict:
+    r = bench_stepping(m, secs, seed, **kw)
+    rtf = f"RTF {r['rtf_cpu']:6.1f}x (CPU)  {r['rtf_wall']:6.1f}x (wall)"
+    print(f"{desc:36s} {variant:28s} {rtf}", flush=True)
+    return {
+        "terrain": desc,
+        "variant": variant,
+        "cells": r["cells"],
+        "sim_s": r["simulated_s"],
+        "rtf_cpu": round(r["rtf_cpu"], 2),
+        "rtf_wall": round(r["rtf_wall"], 2),
+        "ms_per_control_step_cpu": round(r["ms_per_control_step_cpu"], 3),
+        "mean_contacts": round(r["mean_contacts"], 1),
+        "resets": r["resets"],
+        "failures": ", ".join(f"{k} {v}" for k, v in sorted(r["failures"].items())) or "-",
+    }
+
+
 def run(quick: bool = False, seed: int = 0, out_dir: Path | str | None = None) -> dict:
     """Run the benchmark; write sim.json / sim.md / sim.png into ``out_dir`` (default
     benchmarks/results) with :func:`benchmarks._common.write_results`. Returns the JSON payload."""
@@ -131,30 +161,27 @@ def run(quick: bool = False, seed: int = 0, out_dir: Path | str | None = None) -
     if quick:
         seconds = {k: v / 4 for k, v in seconds.items()}
     rows = []
+    speedups = {}
     for name, secs in seconds.items():
         m, desc = _terrain(name, seed)
-        r = bench_stepping(m, secs, seed)
-        rows.append(
-            {
-                "terrain": desc,
-                "cells": r["cells"],
-                "sim_s": r["simulated_s"],
-                "rtf_cpu": round(r["rtf_cpu"], 2),
-                "rtf_wall": round(r["rtf_wall"], 2),
-                "ms_per_control_step_cpu": round(r["ms_per_control_step_cpu"], 3),
-                "mean_contacts": round(r["mean_contacts"], 1),
-                "resets": r["resets"],
-                "failures": ", ".join(f"{k} {v}" for k, v in sorted(r["failures"].items())) or "-",
-            }
-        )
-        print(f"{desc:36s} RTF {r['rtf_cpu']:6.1f}x (CPU)  {r['rtf_wall']:6.1f}x (wall)", flush=True)
+        for variant, kw in VARIANTS.items():
+            if variant.startswith("ellipsoid") and name != "rock_testbed":
+                continue
+            r = _stepping_row(m, desc, secs, seed, variant, kw)
+            rows.append(r)
+        base = next(r for r in rows if r["terrain"] == desc and r["variant"] == "before")
+        after = next(r for r in rows if r["terrain"] == desc and r["variant"] == "after")
+        speedups[desc] = round(base["ms_per_control_step_cpu"] / after["ms_per_control_step_cpu"], 2)
+        print(f"{desc:36s} speed-up after/before {speedups[desc]:.2f}x (CPU time)", flush=True)
     m, _ = _terrain("rock_testbed", seed)
     K, H = (32, 10) if quick else (64, 20)
     rollout = [bench_rollout(m, K, H, t, seed) for t in sorted({1, os.cpu_count() or 1})]
     for r in rollout:
         print(f"oracle rollout K={r['K']} H={r['H']} threads={r['threads']}: {r['wall_s']:.2f} s", flush=True)
-    rt = rows[0]["rtf_cpu"]
+    rt = next(r["rtf_cpu"] for r in rows if r["variant"] == "after")
     met = rt >= TARGET_RTF
+    rock = next(iter(speedups))
+    speed_ok = speedups[rock] >= TARGET_SPEEDUP
     notes = (
         "One robot, single-threaded stepping, smooth weaving drive (throttle 0.5), reset at the start "
         "after each failure (resets not counted). RTF = simulated seconds per second; CPU = per CPU "
@@ -162,6 +189,11 @@ def run(quick: bool = False, seed: int = 0, out_dir: Path | str | None = None) -
         f"wall-clock second. MuJoCo {mujoco.__version__}, physics dt 2 ms.\n\n"
         f"Target: >= {TARGET_RTF:g}x real time on the rock testbed on one core: "
         f"{'met' if met else 'NOT met'} ({rt:.1f}x CPU-time RTF).\n\n"
+        f"Speed-up of the default simulator over the full-resolution collision hfield (same run, same "
+        f"drive, CPU time per control step): "
+        + ", ".join(f"{k}: {v:.2f}x" for k, v in speedups.items())
+        + f". Issue target >= {TARGET_SPEEDUP:g}x on the rock testbed: "
+        + f"{'met' if speed_ok else 'NOT met'}.\n\n"
         "Oracle `Simulator.rollout` (mujoco.rollout, K sequences x H control steps from one state):\n\n"
         + markdown_table(
             [
@@ -183,12 +215,14 @@ def run(quick: bool = False, seed: int = 0, out_dir: Path | str | None = None) -
         ax.bar(x - 0.2, [r["rtf_cpu"] for r in rows], 0.4, label="per CPU second")
         ax.bar(x + 0.2, [r["rtf_wall"] for r in rows], 0.4, label="per wall second")
         ax.axhline(TARGET_RTF, color="k", ls="--", lw=1, label=f"target {TARGET_RTF:g}x")
-        ax.set_xticks(x, [r["terrain"].split(" @")[0] for r in rows])
+        ax.set_xticks(x, [r["terrain"].split(" @")[0] + "\n" + r["variant"] for r in rows], fontsize=7)
         ax.set_ylabel("simulated s / s")
         ax.legend()
 
     meta = {"seed": seed, "quick": quick, "target_rtf_rock_testbed": TARGET_RTF, "meets_target": met}
     meta["rollout"] = rollout
+    meta["speedup_after_over_before"] = speedups
+    meta["meets_speedup_target"] = speed_ok
     paths = write_results(
         "sim", rows, "Simulator speed (MuJoCo Verti-4-Wheeler)", plot, meta=meta, notes=notes, out_dir=out_dir
     )

@@ -412,3 +412,34 @@ def test_oracle_dynamics_implements_the_protocol():
         oracle.rollout(st, acts, _bumpy_map())
     with pytest.raises(ValueError, match="sim_state"):
         oracle.rollout(vp.State.at_rest(st.pose), acts, sim.map)
+
+
+def test_fine_map_collides_against_a_2cm_hfield_over_the_same_extent():
+    # A 1 cm map of a tilted plane: the collision hfield is resampled to <= 2 cm spacing, covers the
+    # same cell-centre box, and still matches the plane (bilinear resampling is exact on a plane).
+    x = (np.arange(151) + 0.5) * 0.01
+    y = (np.arange(81) + 0.5) * 0.01
+    X, Y = np.meshgrid(x, y, indexing="ij")
+    m = vp.ElevationMap(0.1 * X - 0.05 * Y + 0.1, 0.01, origin=(0.5, -0.2))
+    fine = Simulator(m, collision_resolution=None)
+    coarse = Simulator(m)
+    assert (fine.model.hfield_ncol[0], fine.model.hfield_nrow[0]) == (151, 81)
+    assert (coarse.model.hfield_ncol[0], coarse.model.hfield_nrow[0]) == (76, 41)
+    np.testing.assert_allclose(coarse.model.hfield_size[0][:2], fine.model.hfield_size[0][:2])
+    geomgroup, geomid = np.ones(6, dtype=np.uint8), np.zeros(1, dtype=np.int32)
+    for px, py in [(0.6, -0.1), (1.9, 0.5), (1.234, 0.217)]:
+        d = mujoco.mj_ray(
+            coarse.model,
+            coarse.data,
+            np.array([px, py, 5.0]),
+            np.array([0, 0, -1.0]),
+            geomgroup,
+            1,
+            -1,
+            geomid,
+        )
+        assert 5.0 - d == pytest.approx(0.1 * (px - 0.5) - 0.05 * (py + 0.2) + 0.1, abs=2e-3)
+    with pytest.raises(ValueError, match="collision_resolution"):
+        Simulator(m, collision_resolution=0.0)
+    with pytest.raises(ValueError, match="tyre_shape"):
+        Simulator(m, tyre_shape="box")

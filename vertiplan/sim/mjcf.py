@@ -33,6 +33,7 @@ from vertiplan.terrain.grid import fill_unknown
 from vertiplan.types import ElevationMap, RobotSpec
 
 CHASSIS_SHAPES = ("ellipsoid", "capsules")
+TYRE_SHAPES = ("cylinder", "ellipsoid")
 WHEEL_KV = 10.0
 """Velocity-servo gain of the wheel motors, N m per rad/s (~10 tracks commanded speeds on an hfield)."""
 STEER_KP = 20.0
@@ -73,22 +74,43 @@ class HfieldLayout:
     filled: np.ndarray  # (nx, ny) heights with NaN filled
 
 
-def hfield_layout(m: ElevationMap) -> HfieldLayout:
-    """Convert an ElevationMap to MuJoCo hfield parameters (see :class:`HfieldLayout`)."""
+def collision_grid(filled: np.ndarray, resolution: float, collision_resolution: float | None) -> np.ndarray:
+    """Heights (mx, my) of the collision hfield: ``filled`` (nx, ny) itself when the map is at least
+    as coarse as ``collision_resolution`` (or it is None), else the map resampled (bilinear) on the
+    coarsest uniform grid with spacing <= ``collision_resolution`` whose first and last samples sit on
+    the first and last cell centres (so the hfield covers exactly the same extent)."""
+    if collision_resolution is None or resolution >= collision_resolution - 1e-12:
+        return filled
+    from scipy.ndimage import map_coordinates
+
+    nx, ny = filled.shape
+    mx = max(2, int(math.ceil((nx - 1) * resolution / collision_resolution - 1e-9)) + 1)
+    my = max(2, int(math.ceil((ny - 1) * resolution / collision_resolution - 1e-9)) + 1)
+    fx, fy = np.meshgrid(np.linspace(0.0, nx - 1, mx), np.linspace(0.0, ny - 1, my), indexing="ij")
+    return map_coordinates(filled, [fx, fy], order=1, mode="nearest")
+
+
+def hfield_layout(m: ElevationMap, collision_resolution: float | None = None) -> HfieldLayout:
+    """Convert an ElevationMap to MuJoCo hfield parameters (see :class:`HfieldLayout`).
+
+    ``collision_resolution`` (m): maps finer than this collide against a resampled, coarser hfield
+    over the same extent (:func:`collision_grid`); ``filled`` stays the full-resolution map.
+    """
     # float64 from here on: the hfield scaling below is computed in double precision
     filled = fill_unknown(m.heights)[0].astype(np.float64)
+    coll = collision_grid(filled, m.resolution, collision_resolution)
     nx, ny = filled.shape
-    zmin = float(filled.min())
-    zrange = max(float(filled.max()) - zmin, 1e-3)
+    zmin = float(coll.min())
+    zrange = max(float(coll.max()) - zmin, 1e-3)
     res = m.resolution
     half_x = 0.5 * (nx - 1) * res
     half_y = 0.5 * (ny - 1) * res
     cx = m.origin[0] + 0.5 * nx * res
     cy = m.origin[1] + 0.5 * ny * res
-    data = ((filled - zmin) / zrange).T.astype(np.float32)  # (ny, nx): row = y index, col = x index
+    data = ((coll - zmin) / zrange).T.astype(np.float32)  # (my, mx): row = y index, col = x index
     return HfieldLayout(
-        nrow=ny,
-        ncol=nx,
+        nrow=coll.shape[1],
+        ncol=coll.shape[0],
         size=(half_x, half_y, zrange, HFIELD_BASE),
         pos=(cx, cy, zmin),
         data=np.ascontiguousarray(data).reshape(-1),
@@ -122,13 +144,19 @@ STEER_LIMIT = 1.45
 """Steering joint range, rad: the Ackermann inner angle for ``max_steer`` up to ~1.2 rad."""
 
 
-def _wheel_xml(robot: RobotSpec, g: dict, name: str, x: float, y: float, steer: bool) -> str:
+def _wheel_xml(
+    robot: RobotSpec, g: dict, name: str, x: float, y: float, steer: bool, tyre_shape: str = "cylinder"
+) -> str:
     """MJCF of one wheel: a sprung knuckle (steered at the front) carrying a tyre at (x, y)."""
     k, c, springref = suspension_params(robot)
     half_travel = 0.5 * robot.suspension_travel
     r, w = robot.wheel_radius, robot.wheel_width
     wi_axis = 0.5 * WHEEL_MASS * r**2
     wi_side = WHEEL_MASS * (3 * r**2 + w**2) / 12.0
+    if tyre_shape == "cylinder":
+        tyre_geom = f'type="cylinder" size="{r:.6f} {0.5 * w:.6f}"\n                zaxis="0 1 0"'
+    else:  # zaxis = the axle: semi-axes (r, r) in the rolling plane, w / 2 along the axle
+        tyre_geom = f'type="ellipsoid" size="{r:.6f} {r:.6f} {0.5 * w:.6f}"\n                zaxis="0 1 0"'
     steer_joint = (
         f'<joint name="steer_{name}" type="hinge" axis="0 0 1" range="-{STEER_LIMIT} {STEER_LIMIT}" '
         f'limited="true" damping="0.2" armature="0.005"/>'
@@ -145,8 +173,7 @@ def _wheel_xml(robot: RobotSpec, g: dict, name: str, x: float, y: float, steer: 
         <body name="wheel_{name}">
           <joint name="wheel_{name}" type="hinge" axis="0 1 0" damping="0.002" armature="0.0005"/>
           <inertial pos="0 0 0" mass="{WHEEL_MASS}" diaginertia="{wi_side:.3e} {wi_axis:.3e} {wi_side:.3e}"/>
-          <geom name="tyre_{name}" class="tyre" type="cylinder" size="{r:.6f} {0.5 * w:.6f}"
-                zaxis="0 1 0"/>
+          <geom name="tyre_{name}" class="tyre" {tyre_geom}/>
         </body>
       </body>"""
 
@@ -170,15 +197,24 @@ def _chassis_xml(robot: RobotSpec, chassis_shape: str) -> str:
 
 
 def build_mjcf(
-    m: ElevationMap, robot: RobotSpec, physics_dt: float = 0.002, chassis_shape: str = "ellipsoid"
+    m: ElevationMap,
+    robot: RobotSpec,
+    physics_dt: float = 0.002,
+    chassis_shape: str = "ellipsoid",
+    tyre_shape: str = "cylinder",
+    collision_resolution: float | None = None,
 ) -> tuple[str, HfieldLayout]:
     """MJCF text for ``robot`` on ``m``; the hfield data must be written into the compiled model.
 
-    ``chassis_shape``: "ellipsoid" (default) or "capsules" (see the module docstring).
+    ``chassis_shape``: "ellipsoid" (default) or "capsules"; ``tyre_shape``: "cylinder" (default) or
+    "ellipsoid" (semi-axes wheel radius, wheel radius, half width: round in the rolling plane,
+    cheaper to collide, rounded across the tread); ``collision_resolution``: see :func:`hfield_layout`.
     """
     if chassis_shape not in CHASSIS_SHAPES:
         raise ValueError(f"chassis_shape must be one of {CHASSIS_SHAPES}, got {chassis_shape!r}")
-    lay = hfield_layout(m)
+    if tyre_shape not in TYRE_SHAPES:
+        raise ValueError(f"tyre_shape must be one of {TYRE_SHAPES}, got {tyre_shape!r}")
+    lay = hfield_layout(m, collision_resolution)
     g = nominal_geometry(robot)
     mu = robot.friction
     L, T, r = robot.wheelbase, robot.track, robot.wheel_radius
@@ -194,10 +230,10 @@ def build_mjcf(
     tau = robot.wheel_torque
     wheels = "".join(
         [
-            _wheel_xml(robot, g, "fl", 0.5 * L, 0.5 * T, True),
-            _wheel_xml(robot, g, "fr", 0.5 * L, -0.5 * T, True),
-            _wheel_xml(robot, g, "rl", -0.5 * L, 0.5 * T, False),
-            _wheel_xml(robot, g, "rr", -0.5 * L, -0.5 * T, False),
+            _wheel_xml(robot, g, "fl", 0.5 * L, 0.5 * T, True, tyre_shape),
+            _wheel_xml(robot, g, "fr", 0.5 * L, -0.5 * T, True, tyre_shape),
+            _wheel_xml(robot, g, "rl", -0.5 * L, 0.5 * T, False, tyre_shape),
+            _wheel_xml(robot, g, "rr", -0.5 * L, -0.5 * T, False, tyre_shape),
         ]
     )
     caps = _chassis_xml(robot, chassis_shape)

@@ -53,6 +53,11 @@ DROP_CLEARANCE = 0.02
 """Gap (m) between the highest terrain under the footprint and the tyres when the robot is placed."""
 ROLLOUT_CHUNK_STEPS = 200_000
 """Physics steps (summed over sequences) per ``mujoco.rollout`` call in :meth:`Simulator.rollout`."""
+COLLISION_RESOLUTION = 0.02
+"""Default collision hfield spacing (m): a finer map (the 1 cm rock testbed) collides against its
+bilinear resampling at this spacing (:func:`vertiplan.sim.mjcf.collision_grid`). Narrow-phase
+hfield collision dominates the step cost and grows with the number of cells under each geom, so
+1 cm -> 2 cm makes stepping ~2x faster (benchmarks/sim.py); maps at 2 cm or coarser are unchanged."""
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 """What ``get_physics_state`` saves: everything the integrator needs, incl. ctrl and warm-start."""
 
@@ -124,6 +129,11 @@ class Simulator:
         n_threads: threads used by :meth:`rollout` (default: all CPUs, at most the batch size).
         chassis_shape: chassis collision shape, "ellipsoid" (default, faster) or "capsules"
             (:mod:`vertiplan.sim.mjcf`).
+        tyre_shape: tyre collision shape, "cylinder" (default) or "ellipsoid" (~1.3x faster on
+            rocks but rounder across the tread: it changes the physics, see benchmarks/sim.py).
+        collision_resolution: spacing (m) of the collision hfield for maps finer than it
+            (default ``COLLISION_RESOLUTION`` = 2 cm, the resolution the physical tests check);
+            None collides against the map at its own resolution (the pre-2026-12 behaviour).
     """
 
     def __init__(
@@ -136,6 +146,8 @@ class Simulator:
         friction_jitter: float = 0.0,
         n_threads: int | None = None,
         chassis_shape: str = "ellipsoid",
+        tyre_shape: str = "cylinder",
+        collision_resolution: float | None = COLLISION_RESOLUTION,
     ) -> None:
         if not isinstance(map, ElevationMap):
             raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(map).__name__}")
@@ -159,7 +171,22 @@ class Simulator:
         self.n_threads = max(1, int(n_threads if n_threads is not None else (os.cpu_count() or 1)))
         self._rng = np.random.default_rng(self.seed)
 
-        xml, lay = build_mjcf(map, robot, physics_dt, chassis_shape=chassis_shape)
+        if collision_resolution is not None:
+            collision_resolution = float(collision_resolution)
+            if not math.isfinite(collision_resolution) or collision_resolution <= 0.0:
+                raise ValueError(
+                    "collision_resolution must be a positive number of metres or None, "
+                    f"got {collision_resolution}"
+                )
+        self.collision_resolution = collision_resolution
+        xml, lay = build_mjcf(
+            map,
+            robot,
+            physics_dt,
+            chassis_shape=chassis_shape,
+            tyre_shape=tyre_shape,
+            collision_resolution=collision_resolution,
+        )
         self.mjcf = xml
         self.model = mujoco.MjModel.from_xml_string(xml)
         self.model.hfield_data[:] = lay.data
