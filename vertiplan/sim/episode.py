@@ -4,9 +4,17 @@
     result = vp.sim.run_episode(sim, planner, vp.Goal(2.8, 0.65), start=(0.3, 0.65, 0.0))
     result.success, result.reason, result.time
 
-Each control step: ``plan = planner.plan(state, goal)`` (its wall time is recorded), the logger sees
-(sim, state, plan, goal), then ``sim.step(plan.actions[0])``. The simulator waits for the planner, so
-a slow planner changes the wall time of an episode, never its outcome.
+``latency="lockstep"`` (default), each control step: ``plan = planner.plan(state, goal)`` (its wall
+time is recorded), the logger sees (sim, state, plan, goal), then ``sim.step(plan.actions[0])``. The
+simulator waits for the planner, so a slow planner changes the wall time of an episode, never its
+outcome.
+
+``latency="real"``: the world does not wait. A plan call that takes w wall seconds costs
+n = ceil(w / speedup / 0.1 s) control steps (at least 1), during which the robot executes the
+previous plan's next n actions (the robot brakes, throttle 0 with the last steering, before the
+first plan arrives and past the end of a plan). The new plan then takes over time-aligned: it was
+made for the state n steps ago, so its action n is the one for now. Then the planner is called
+again on the newest state. ``speedup`` emulates a machine that many times faster than this one.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ from vertiplan.sim.simulator import Simulator
 from vertiplan.types import DT, Goal, Plan, State
 
 REASONS = ("goal", "rollover", "stuck", "off_map", "timeout")
+LATENCY_MODES = ("lockstep", "real")
 
 
 @runtime_checkable
@@ -133,6 +142,8 @@ def run_episode(
     seed: int = 0,
     logger: EpisodeLogger | None = None,
     start: Any = None,
+    latency: str = "lockstep",
+    speedup: float = 1.0,
 ) -> EpisodeResult:
     """Drive ``sim`` with ``planner`` towards ``goal`` until the goal, a failure or ``max_time``.
 
@@ -145,10 +156,18 @@ def run_episode(
         logger: None or an :class:`EpisodeLogger` (``log_step(sim, state, plan, goal)`` every step,
             ``log_result(result)`` at the end), e.g. :class:`vertiplan.viz.RerunLogger`.
         start: optional (x, y, yaw): ``sim.reset(start)`` first.
+        latency: "lockstep" (the simulator waits for the planner) or "real" (it keeps executing the
+            previous plan while the planner thinks; see the module docstring).
+        speedup: "real" mode only: plan wall time is divided by this (emulates a faster machine).
     Returns:
         :class:`EpisodeResult`. A planner action outside [-1, 1] raises ValueError (never clipped).
     """
     max_time = _check_inputs(sim, planner, goal, max_time, logger)
+    if latency not in LATENCY_MODES:
+        raise ValueError(f"latency must be one of {LATENCY_MODES}, got {latency!r}")
+    speedup = float(speedup)
+    if not math.isfinite(speedup) or speedup <= 0:
+        raise ValueError(f"speedup must be a positive number, got {speedup}")
     if start is not None:
         sim.reset(start)
     if sim.state is None:
@@ -164,18 +183,13 @@ def run_episode(
     plan_s: list[float] = []
     max_steps = int(math.ceil(max_time / DT - 1e-9))
     reason = "goal" if goal.reached(state.pose) else None
-    while reason is None:
-        if len(actions) >= max_steps:
-            reason = "timeout"
-            break
-        t0 = _time.perf_counter()
-        plan = planner.plan(state, goal)
-        plan_s.append(_time.perf_counter() - t0)
-        if not isinstance(plan, Plan) or len(plan.actions) < 1:
-            raise ValueError(f"planner.plan must return a Plan with at least one action, got {plan!r}")
+    steps_per_plan: list[int] = []
+
+    def apply(a: np.ndarray, plan: Plan) -> str | None:
+        """One control step with action ``a``; returns the episode's end reason or None."""
+        nonlocal state
         if logger is not None:
             logger.log_step(sim, state, plan, goal)
-        a = np.asarray(plan.actions[0], dtype=np.float64)
         try:
             state = sim.step(a)
         except ValueError as exc:
@@ -183,10 +197,49 @@ def run_episode(
         actions.append(a.copy())
         poses.append(state.pose.copy())
         if sim.failure is not None:
-            reason = sim.failure
-        elif goal.reached(state.pose):
-            reason = "goal"
+            return sim.failure
+        if goal.reached(state.pose):
+            return "goal"
+        if len(actions) >= max_steps:
+            return "timeout"
+        return None
+
+    def call_planner() -> tuple[Plan, float]:
+        t0 = _time.perf_counter()
+        plan = planner.plan(state, goal)
+        wall = _time.perf_counter() - t0
+        plan_s.append(wall)
+        if not isinstance(plan, Plan) or len(plan.actions) < 1:
+            raise ValueError(f"planner.plan must return a Plan with at least one action, got {plan!r}")
+        return plan, wall
+
+    if reason is None and max_steps < 1:
+        reason = "timeout"
+    if latency == "lockstep":
+        while reason is None:
+            plan, _ = call_planner()
+            reason = apply(np.asarray(plan.actions[0], dtype=np.float64), plan)
+    else:
+        current: Plan | None = None  # the plan being executed; idx = its action for the next step
+        idx = 0
+        while reason is None:
+            plan, wall = call_planner()
+            n = max(1, math.ceil(wall / speedup / DT - 1e-9))
+            steps_per_plan.append(n)
+            for _ in range(n):
+                if current is not None and idx < len(current.actions):
+                    a = np.asarray(current.actions[idx], dtype=np.float64)
+                else:  # nothing planned for now: brake, keep the wheels where they point
+                    a = np.array([0.0, actions[-1][1] if actions else 0.0])
+                idx += 1
+                reason = apply(a, current if current is not None else plan)
+                if reason is not None:
+                    break
+            current, idx = plan, n
     result = _result(reason, goal, poses, actions, plan_s, _time.perf_counter() - t_wall)
+    result.info.update(latency=latency, speedup=speedup)
+    if latency == "real":
+        result.info["steps_per_plan"] = np.asarray(steps_per_plan, dtype=np.int64)
     if logger is not None:
         logger.log_result(result)
     return result
