@@ -4,6 +4,7 @@
     vertiplan bench --quick              # all of them, quick settings (what `make bench` runs)
     vertiplan bench planning sim         # the named ones, full settings
     vertiplan bench planning --quick --args "--sections throughput"   # extra options for the script(s)
+    vertiplan bench closed-loop --quick --workers 2   # closed-loop suite, its own options (--help)
 
 Each benchmark is ``benchmarks/<name>.py`` (files starting with ``_`` are helpers); it is run as its own
 process with this Python (``--quick`` passed on when given) from the repository root, and writes its
@@ -83,3 +84,13 @@ def run_benchmarks(
         verdict = "ok" if rc == 0 else f"FAILED (exit {rc})"
         print(f"== bench {name}: {verdict} in {time.perf_counter() - t0:.0f} s")
     return status
+
+
+PASS_THROUGH = {"closed-loop": "closed_loop"}
+"""``vertiplan bench <name> [options]`` for benchmarks with their own options: argv goes to the script."""
+
+
+def run_pass_through(name: str, argv: list[str]) -> int:
+    """Run ``benchmarks/<PASS_THROUGH[name]>.py`` with ``argv`` (its own options); its exit status."""
+    script = benchmarks_dir() / f"{PASS_THROUGH[name]}.py"
+    return subprocess.run([sys.executable, str(script), *argv], cwd=script.parent.parent).returncode

@@ -23,8 +23,16 @@ COMMANDS = {
 }
 
 
+def _bench_pass_through() -> tuple[str, ...]:
+    return ("closed-loop",)  # vertiplan.bench.PASS_THROUGH (not imported: keeps `vertiplan map` fast)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["bench"] and len(argv) > 1 and argv[1] in _bench_pass_through():
+        from vertiplan.bench import run_pass_through
+
+        return run_pass_through(argv[1], argv[2:])
     parser = argparse.ArgumentParser(prog="vertiplan", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"vertiplan {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

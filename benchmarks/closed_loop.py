@@ -1,0 +1,259 @@
+"""Closed-loop suite: every pipeline on the graded, certified terrain suite (success with intervals).
+
+    vertiplan bench closed-loop --quick                       # CI-sized: 3 levels x 1 task, 2 pipelines
+    vertiplan bench closed-loop --tasks-per-level 6 --budgets K64-H15 --workers 2
+    vertiplan bench closed-loop --executor ray --ray-address auto ...
+    .venv/bin/python benchmarks/closed_loop.py --certify --budget 300      # resumable certificates
+
+Episodes go to ``--out`` (JSON lines, one record per episode, appended atomically; re-running the
+same command resumes: recorded episodes are skipped). The report (``--report-only`` to rebuild it
+from the records) is benchmarks/results/closed_loop.{json,md,png} plus closed_loop_paths.png. Tasks
+without a certificate (benchmarks/suites/closed_loop_v1.certs.jsonl) are reported apart, never
+counted against a pipeline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks._common import write_results  # noqa: E402
+from vertiplan import bench_suite as bs  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+SUITE = HERE / "suites" / "closed_loop_v1.json"
+CERTS = HERE / "suites" / "closed_loop_v1.certs.jsonl"
+
+
+def parse_budgets(text: str) -> dict[str, dict]:
+    """ "K64-H15,K256-H30" -> {"K64-H15": {"K": 64, "H": 15}, ...}."""
+    out = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        try:
+            k, h = item.split("-")
+            if not (k.startswith("K") and h.startswith("H")):
+                raise ValueError
+            out[item] = {"K": int(k[1:]), "H": int(h[1:])}
+        except ValueError:
+            raise SystemExit(f"error: bad budget {item!r}; write e.g. K64-H15") from None
+    if not out:
+        raise SystemExit("error: --budgets is empty")
+    return out
+
+
+def select_tasks(suite: bs.Suite, levels: list[str] | None, per_level: int) -> list[bs.Task]:
+    """The first ``per_level`` tasks of each level, interleaved (task 0 of every level first)."""
+    levels = levels or suite.levels
+    unknown = sorted(set(levels) - set(suite.levels))
+    if unknown:
+        raise SystemExit(f"error: unknown level(s) {unknown}; the suite has {suite.levels}")
+    per = {lv: [t for t in suite.tasks if t.level == lv][:per_level] for lv in levels}
+    return [per[lv][i] for i in range(per_level) for lv in levels if i < len(per[lv])]
+
+
+def certify_all(tasks: list[bs.Task], budget: int, certs: Path) -> None:
+    have = bs.load_certificates(certs)
+    for t in tasks:
+        if t.id in have and (have[t.id]["certified"] or have[t.id]["budget"] >= budget):
+            continue
+        c = bs.certify(t, budget=budget)
+        bs.append_record(certs, {"task": t.id, "budget": budget, "suite": "closed-loop-v1", **c})
+        print(
+            f"certify {t.id}: {c['certified']} ({c['expansions']} expansions, {c['seconds']} s)", flush=True
+        )
+
+
+def report(records: list[dict], certs: dict, suite: bs.Suite, meta: dict, out_dir: Path | None) -> dict:
+    certified = {tid for tid, c in certs.items() if c["certified"]}
+    summary = bs.summarize(records, certified)
+    ran = sorted({r["task"] for r in records})
+    summary["tasks_run"] = len(ran)
+    summary["tasks_uncertified"] = sorted(set(ran) - certified)
+    rows = []
+    for level, lv in summary["levels"].items():
+        for name, m in sorted(lv.items()):
+            fm = m["failures"]
+            rows.append(
+                {
+                    "level": level,
+                    "pipeline": name,
+                    "success": f"{m['success']}/{m['n']}",
+                    "ci95": f"{m['wilson95'][0]:.2f}-{m['wilson95'][1]:.2f}",
+                    "roll/stuck/off/time": f"{fm['rollover']}/{fm['stuck']}/{fm['off_map']}/{fm['timeout']}",
+                    "time_s": None if m["time_s"] is None else round(m["time_s"], 1),
+                    "path_m": None if m["path_m"] is None else round(m["path_m"], 2),
+                    "roll_mean/max": _pair(m["mean_abs_roll_deg"], m["max_abs_roll_deg"]),
+                    "pitch_mean/max": _pair(m["mean_abs_pitch_deg"], m["max_abs_pitch_deg"]),
+                    "plan_p50/p95_ms": f"{m['plan_p50_ms']:.0f}/{m['plan_p95_ms']:.0f}",
+                }
+            )
+    levels = [lv for lv in suite.levels if lv in summary["levels"]]
+
+    def plot(ax, rows):
+        names = sorted({n for lv in summary["levels"].values() for n in lv})
+        x = np.arange(len(levels))
+        w = 0.8 / max(1, len(names))
+        for i, n in enumerate(names):
+            ms = [summary["levels"][lv].get(n) for lv in levels]
+            rate = np.array([m["rate"] if m else np.nan for m in ms])
+            lo = np.array([m["rate"] - m["wilson95"][0] if m else 0 for m in ms])
+            hi = np.array([m["wilson95"][1] - m["rate"] if m else 0 for m in ms])
+            ax.bar(x + (i - len(names) / 2 + 0.5) * w, rate, w, yerr=[lo, hi], capsize=2, label=n)
+        ax.set_xticks(x, levels, rotation=30, fontsize=7)
+        ax.set_ylabel("success rate (Wilson 95 % CI)")
+        ax.set_ylim(0, 1.05)
+        ax.legend(fontsize=6)
+
+    md = bs.markdown(summary)
+    notes = md[md.index("Paired comparisons") :] + (
+        f"\nTasks run: {len(ran)}; uncertified (reported apart, not counted): "
+        f"{len(summary['tasks_uncertified'])} ({summary['uncertified_episodes']} episodes)."
+    )
+    paths = write_results(
+        "closed_loop",
+        rows,
+        "Closed-loop suite",
+        plot,
+        meta={**meta, "summary": summary},
+        notes=notes,
+        out_dir=out_dir,
+    )
+    _plot_paths(records, suite, certified, (out_dir or HERE / "results") / "closed_loop_paths.png")
+    print("wrote", ", ".join(str(p) for p in paths.values()))
+    return summary
+
+
+def _pair(a, b) -> str:
+    return "-" if a is None else f"{a:.1f}/{b:.1f}"
+
+
+def _plot_paths(records: list[dict], suite: bs.Suite, certified: set, path: Path, per_level: int = 1) -> None:
+    """Per level, the first task: a top-down map with every pipeline's executed path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = []
+    for lv in suite.levels:
+        ids = [t for t in suite.tasks if t.level == lv and any(r["task"] == t.id for r in records)]
+        tasks += ids[:per_level]
+    if not tasks:
+        return
+    cols = min(3, len(tasks))
+    rows = -(-len(tasks) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.2 * rows), squeeze=False)
+    for ax, t in zip(axes.ravel(), tasks):
+        world, _, start, goal = bs.build_task(t)
+        x0, x1, y0, y1 = world.bounds
+        ax.imshow(np.nan_to_num(world.heights).T, origin="lower", extent=(x0, x1, y0, y1), cmap="terrain")
+        for r in records:
+            if r["task"] == t.id:
+                xy = np.asarray(r["path_xy"])
+                ax.plot(xy[:, 0], xy[:, 1], lw=1, label=f"{r['pipeline']} {r['config']}: {r['reason']}")
+        ax.plot(*start[:2], "go")
+        ax.plot(*goal.xy, "r*", ms=10)
+        ax.set_title(f"{t.id}{'' if t.id in certified else ' (uncertified)'}", fontsize=8)
+        ax.legend(fontsize=5)
+    for ax in axes.ravel()[len(tasks) :]:
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from vertiplan.planners import list_planners
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--suite", type=Path, default=SUITE)
+    p.add_argument("--certs", type=Path, default=CERTS)
+    p.add_argument("--quick", action="store_true", help="CI-sized: 3 levels x 1 task, K32-H10, 2 pipelines")
+    p.add_argument("--levels", default="", help="comma-separated levels (default: all)")
+    p.add_argument("--tasks-per-level", type=int, default=30)
+    p.add_argument("--pipelines", default="", help="comma-separated (default: every list_planners() name)")
+    p.add_argument("--oracle-tasks-per-level", type=int, default=2, help="oracle-mppi runs on this subset")
+    p.add_argument("--budgets", default="K64-H15,K256-H30", help="MPPI K and H rows, e.g. K64-H15,K256-H30")
+    p.add_argument("--seeds", type=int, default=1, help="episodes per task and row (planner seeds 0..n-1)")
+    p.add_argument("--latency", choices=("lockstep", "real"), default="lockstep")
+    p.add_argument("--speedup", type=float, default=1.0, help="real mode: emulate a machine this much faster")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--executor", choices=("process", "ray"), default="process")
+    p.add_argument("--ray-address", default=None, help="existing Ray cluster (default: a local instance)")
+    p.add_argument("--out", type=Path, default=None, help="episode records (JSON lines)")
+    p.add_argument("--results", type=Path, default=None, help="report folder (default benchmarks/results)")
+    p.add_argument("--report-only", action="store_true", help="rebuild the report from --out, run nothing")
+    p.add_argument(
+        "--certify", action="store_true", help="certify the selected tasks (resumable), run nothing"
+    )
+    p.add_argument("--budget", type=int, default=300, help="--certify: search expansions per task")
+    a = p.parse_args(argv)
+
+    suite = bs.load_suite(a.suite)
+    if a.quick:
+        levels = ["rock_h0.08", "slopes", "cul_de_sac"]
+        a.tasks_per_level, a.budgets, a.oracle_tasks_per_level = 1, "K32-H10", 0
+        pipelines = ["kinematic-mppi", "pure-pursuit"]
+    else:
+        levels = [s for s in a.levels.split(",") if s] or None
+        pipelines = [s for s in a.pipelines.split(",") if s] or [n for n, _ in list_planners()]
+    known = {n for n, _ in list_planners()}
+    bad = sorted(set(pipelines) - known)
+    if bad:
+        raise SystemExit(f"error: unknown pipeline(s) {bad}; available: {sorted(known)}")
+    tasks = select_tasks(suite, levels, a.tasks_per_level)
+    if a.certify:
+        certify_all(tasks, a.budget, a.certs)
+        return 0
+    budgets = parse_budgets(a.budgets)
+    out = a.out or (HERE / "results" / ("closed_loop_quick.jsonl" if a.quick else "closed_loop.jsonl"))
+    oracle_ids = (
+        {t.id for t in select_tasks(suite, levels, a.oracle_tasks_per_level)}
+        if a.oracle_tasks_per_level
+        else set()
+    )
+    specs = []
+    for t in tasks:
+        for name in pipelines:
+            rows = budgets.items() if name.endswith("-mppi") else [("", {})]
+            if name == "oracle-mppi" and t.id not in oracle_ids:
+                continue
+            for cfg, settings in rows:
+                for seed in range(a.seeds):
+                    specs.append(bs.EpisodeSpec(t, name, settings, seed, a.latency, a.speedup, config=cfg))
+    if a.quick:  # quick runs check the machinery: shorter episodes
+        specs = [replace(s, task=replace(s.task, max_time=min(s.task.max_time, 12.0))) for s in specs]
+    t0 = time.time()
+    if not a.report_only:
+        bs.run_suite(specs, out, workers=a.workers, executor=a.executor, ray_address=a.ray_address)
+    wanted = {s.key for s in specs}
+    records = [r for r in bs.read_records(out) if r["key"] in wanted]
+    from vertiplan.machine import cpu_info
+
+    meta = {
+        "suite": suite.version,
+        "suite_digest": suite.digest(),
+        "latency": a.latency,
+        "speedup": a.speedup,
+        "budgets": budgets,
+        "pipelines": pipelines,
+        "episodes": len(records),
+        "cpu": cpu_info(),
+        "executor": a.executor,
+        "workers": a.workers,
+        "wall_s": round(time.time() - t0, 1),
+        "records": str(out),
+    }
+    report(records, bs.load_certificates(a.certs), suite, meta, a.results)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
