@@ -87,8 +87,8 @@ def report(records: list[dict], certs: dict, suite: bs.Suite, meta: dict, out_di
                     "success": f"{m['success']}/{m['n']}",
                     "ci95": f"{m['wilson95'][0]:.2f}-{m['wilson95'][1]:.2f}",
                     "roll/stuck/off/time": f"{fm['rollover']}/{fm['stuck']}/{fm['off_map']}/{fm['timeout']}",
-                    "time_s": None if m["time_s"] is None else round(m["time_s"], 1),
-                    "path_m": None if m["path_m"] is None else round(m["path_m"], 2),
+                    "time_s": "-" if m["time_s"] is None else round(m["time_s"], 1),
+                    "path_m": "-" if m["path_m"] is None else round(m["path_m"], 2),
                     "roll_mean/max": _pair(m["mean_abs_roll_deg"], m["max_abs_roll_deg"]),
                     "pitch_mean/max": _pair(m["mean_abs_pitch_deg"], m["max_abs_pitch_deg"]),
                     "plan_p50/p95_ms": f"{m['plan_p50_ms']:.0f}/{m['plan_p95_ms']:.0f}",
@@ -184,12 +184,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=1, help="episodes per task and row (planner seeds 0..n-1)")
     p.add_argument("--latency", choices=("lockstep", "real"), default="lockstep")
     p.add_argument("--speedup", type=float, default=1.0, help="real mode: emulate a machine this much faster")
+    p.add_argument(
+        "--max-time",
+        type=float,
+        default=None,
+        help="cap each task's time limit (s); named in the row as -T<s>",
+    )
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--executor", choices=("process", "ray"), default="process")
     p.add_argument("--ray-address", default=None, help="existing Ray cluster (default: a local instance)")
     p.add_argument("--out", type=Path, default=None, help="episode records (JSON lines)")
     p.add_argument("--results", type=Path, default=None, help="report folder (default benchmarks/results)")
-    p.add_argument("--report-only", action="store_true", help="rebuild the report from --out, run nothing")
+    p.add_argument("--report-only", action="store_true", help="report every record in --out (run nothing)")
     p.add_argument(
         "--certify", action="store_true", help="certify the selected tasks (resumable), run nothing"
     )
@@ -229,12 +235,25 @@ def main(argv: list[str] | None = None) -> int:
                 for seed in range(a.seeds):
                     specs.append(bs.EpisodeSpec(t, name, settings, seed, a.latency, a.speedup, config=cfg))
     if a.quick:  # quick runs check the machinery: shorter episodes
-        specs = [replace(s, task=replace(s.task, max_time=min(s.task.max_time, 12.0))) for s in specs]
+        a.max_time = 12.0
+    if a.max_time is not None:
+        if not a.max_time > 0:
+            raise SystemExit(f"error: --max-time must be positive, got {a.max_time}")
+        tag = f"T{a.max_time:g}"
+        specs = [
+            replace(
+                s,
+                task=replace(s.task, max_time=min(s.task.max_time, a.max_time)),
+                config=f"{s.config}-{tag}" if s.config else tag,
+            )
+            for s in specs
+        ]
     t0 = time.time()
     if not a.report_only:
         bs.run_suite(specs, out, workers=a.workers, executor=a.executor, ray_address=a.ray_address)
     wanted = {s.key for s in specs}
-    records = [r for r in bs.read_records(out) if r["key"] in wanted]
+    # --report-only reports every record in --out (e.g. several runs concatenated)
+    records = [r for r in bs.read_records(out) if a.report_only or r["key"] in wanted]
     from vertiplan.machine import cpu_info
 
     meta = {
