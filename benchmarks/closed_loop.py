@@ -103,8 +103,8 @@ def report(records: list[dict], certs: dict, suite: bs.Suite, meta: dict, out_di
         for i, n in enumerate(names):
             ms = [summary["levels"][lv].get(n) for lv in levels]
             rate = np.array([m["rate"] if m else np.nan for m in ms])
-            lo = np.array([m["rate"] - m["wilson95"][0] if m else 0 for m in ms])
-            hi = np.array([m["wilson95"][1] - m["rate"] if m else 0 for m in ms])
+            lo = np.clip([m["rate"] - m["wilson95"][0] if m else 0 for m in ms], 0, 1)  # clip rounding
+            hi = np.clip([m["wilson95"][1] - m["rate"] if m else 0 for m in ms], 0, 1)
             ax.bar(x + (i - len(names) / 2 + 0.5) * w, rate, w, yerr=[lo, hi], capsize=2, label=n)
         ax.set_xticks(x, levels, rotation=30, fontsize=7)
         ax.set_ylabel("success rate (Wilson 95 % CI)")
@@ -112,9 +112,14 @@ def report(records: list[dict], certs: dict, suite: bs.Suite, meta: dict, out_di
         ax.legend(fontsize=6)
 
     md = bs.markdown(summary)
-    notes = md[md.index("Paired comparisons") :] + (
-        f"\nTasks run: {len(ran)}; uncertified (reported apart, not counted): "
-        f"{len(summary['tasks_uncertified'])} ({summary['uncertified_episodes']} episodes)."
+    notes = (
+        bs.pivot_markdown(summary, suite.levels)
+        + "\n"
+        + md[md.index("Paired comparisons") :]
+        + (
+            f"\nTasks run: {len(ran)}; uncertified (reported apart, not counted): "
+            f"{len(summary['tasks_uncertified'])} ({summary['uncertified_episodes']} episodes)."
+        )
     )
     paths = write_results(
         "closed_loop",
@@ -157,7 +162,7 @@ def _plot_paths(records: list[dict], suite: bs.Suite, certified: set, path: Path
         for r in records:
             if r["task"] == t.id:
                 xy = np.asarray(r["path_xy"])
-                ax.plot(xy[:, 0], xy[:, 1], lw=1, label=f"{r['pipeline']} {r['config']}: {r['reason']}")
+                ax.plot(xy[:, 0], xy[:, 1], lw=1, label=f"{r['pipeline']} {r['config']} {r['latency']}: {r['reason']}")
         ax.plot(*start[:2], "go")
         ax.plot(*goal.xy, "r*", ms=10)
         ax.set_title(f"{t.id}{'' if t.id in certified else ' (uncertified)'}", fontsize=8)

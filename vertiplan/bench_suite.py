@@ -765,6 +765,24 @@ def _deg2(x: float | None) -> float | None:
     return None if x is None else math.degrees(1.0) ** 2 * x
 
 
+def pivot_markdown(summary: dict[str, Any], levels: list[str]) -> str:
+    """Compact table: one row per pipeline row, one column per level, cells "k/n (lo-hi)"."""
+    levels = [lv for lv in levels if lv in summary["levels"]]
+    names = sorted({n for lv in summary["levels"].values() for n in lv})
+    out = ["| pipeline | " + " | ".join(levels) + " |", "|---" * (len(levels) + 1) + "|"]
+    for n in names:
+        cells = []
+        for lv in levels:
+            m = summary["levels"][lv].get(n)
+            cells.append(
+                ""
+                if m is None
+                else f"{m['success']}/{m['n']} ({m['wilson95'][0]:.2f}-{m['wilson95'][1]:.2f})"
+            )
+        out.append(f"| {n} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
 def markdown(summary: dict[str, Any]) -> str:
     """pipeline x level table: success k/n with Wilson interval, failure mix, time, roll/pitch."""
     lines = [
