@@ -162,7 +162,12 @@ def _plot_paths(records: list[dict], suite: bs.Suite, certified: set, path: Path
         for r in records:
             if r["task"] == t.id:
                 xy = np.asarray(r["path_xy"])
-                ax.plot(xy[:, 0], xy[:, 1], lw=1, label=f"{r['pipeline']} {r['config']} {r['latency']}: {r['reason']}")
+                ax.plot(
+                    xy[:, 0],
+                    xy[:, 1],
+                    lw=1,
+                    label=f"{r['pipeline']} {r['config']} {r['latency']}: {r['reason']}",
+                )
         ax.plot(*start[:2], "go")
         ax.plot(*goal.xy, "r*", ms=10)
         ax.set_title(f"{t.id}{'' if t.id in certified else ' (uncertified)'}", fontsize=8)
