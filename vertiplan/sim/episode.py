@@ -134,6 +134,74 @@ def _result(
     )
 
 
+class _Run:
+    """An episode in progress: its record so far and the two things a loop does (plan, step)."""
+
+    def __init__(self, sim: Simulator, planner: Planner, goal: Goal, logger: Any, max_steps: int) -> None:
+        self.sim, self.planner, self.goal, self.logger, self.max_steps = sim, planner, goal, logger, max_steps
+        self.state: State = sim.state
+        self.poses = [self.state.pose.copy()]
+        self.actions: list[np.ndarray] = []
+        self.plan_s: list[float] = []
+
+    def plan(self) -> tuple[Plan, float]:
+        """Call the planner on the current state; (plan, wall seconds)."""
+        t0 = _time.perf_counter()
+        plan = self.planner.plan(self.state, self.goal)
+        wall = _time.perf_counter() - t0
+        self.plan_s.append(wall)
+        if not isinstance(plan, Plan) or len(plan.actions) < 1:
+            raise ValueError(f"planner.plan must return a Plan with at least one action, got {plan!r}")
+        return plan, wall
+
+    def step(self, a: np.ndarray, plan: Plan) -> str | None:
+        """One control step with action ``a`` (from ``plan``); the episode's end reason or None."""
+        if self.logger is not None:
+            self.logger.log_step(self.sim, self.state, plan, self.goal)
+        try:
+            self.state = self.sim.step(a)
+        except ValueError as exc:
+            raise ValueError(f"planner returned an invalid action {a}: {exc}") from exc
+        self.actions.append(a.copy())
+        self.poses.append(self.state.pose.copy())
+        if self.sim.failure is not None:
+            return self.sim.failure
+        if self.goal.reached(self.state.pose):
+            return "goal"
+        return "timeout" if len(self.actions) >= self.max_steps else None
+
+
+def _lockstep(run: _Run) -> str:
+    """Plan, apply the plan's first action, repeat: the world waits for the planner."""
+    reason = None
+    while reason is None:
+        plan, _ = run.plan()
+        reason = run.step(np.asarray(plan.actions[0], dtype=np.float64), plan)
+    return reason
+
+
+def _real_time(run: _Run, speedup: float, steps_per_plan: list[int]) -> str:
+    """While a plan call of w s runs, ceil(w / speedup / DT) steps of the previous plan execute."""
+    reason = None
+    current: Plan | None = None  # the plan being executed; idx = its action for the next step
+    idx = 0
+    while reason is None:
+        plan, wall = run.plan()
+        n = max(1, math.ceil(wall / speedup / DT - 1e-9))
+        steps_per_plan.append(n)
+        for _ in range(n):
+            if current is not None and idx < len(current.actions):
+                a = np.asarray(current.actions[idx], dtype=np.float64)
+            else:  # nothing planned for now: brake, keep the wheels where they point
+                a = np.array([0.0, run.actions[-1][1] if run.actions else 0.0])
+            idx += 1
+            reason = run.step(a, current if current is not None else plan)
+            if reason is not None:
+                break
+        current, idx = plan, n
+    return reason
+
+
 def run_episode(
     sim: Simulator,
     planner: Planner,
@@ -177,65 +245,17 @@ def run_episode(
     planner.reset(seed=seed)
 
     t_wall = _time.perf_counter()
-    state = sim.state
-    poses = [state.pose.copy()]
-    actions: list[np.ndarray] = []
-    plan_s: list[float] = []
-    max_steps = int(math.ceil(max_time / DT - 1e-9))
-    reason = "goal" if goal.reached(state.pose) else None
+    run = _Run(sim, planner, goal, logger, int(math.ceil(max_time / DT - 1e-9)))
     steps_per_plan: list[int] = []
-
-    def apply(a: np.ndarray, plan: Plan) -> str | None:
-        """One control step with action ``a``; returns the episode's end reason or None."""
-        nonlocal state
-        if logger is not None:
-            logger.log_step(sim, state, plan, goal)
-        try:
-            state = sim.step(a)
-        except ValueError as exc:
-            raise ValueError(f"planner returned an invalid action {a}: {exc}") from exc
-        actions.append(a.copy())
-        poses.append(state.pose.copy())
-        if sim.failure is not None:
-            return sim.failure
-        if goal.reached(state.pose):
-            return "goal"
-        if len(actions) >= max_steps:
-            return "timeout"
-        return None
-
-    def call_planner() -> tuple[Plan, float]:
-        t0 = _time.perf_counter()
-        plan = planner.plan(state, goal)
-        wall = _time.perf_counter() - t0
-        plan_s.append(wall)
-        if not isinstance(plan, Plan) or len(plan.actions) < 1:
-            raise ValueError(f"planner.plan must return a Plan with at least one action, got {plan!r}")
-        return plan, wall
-
-    if reason is None and max_steps < 1:
+    if goal.reached(run.state.pose):
+        reason = "goal"
+    elif run.max_steps < 1:
         reason = "timeout"
-    if latency == "lockstep":
-        while reason is None:
-            plan, _ = call_planner()
-            reason = apply(np.asarray(plan.actions[0], dtype=np.float64), plan)
+    elif latency == "lockstep":
+        reason = _lockstep(run)
     else:
-        current: Plan | None = None  # the plan being executed; idx = its action for the next step
-        idx = 0
-        while reason is None:
-            plan, wall = call_planner()
-            n = max(1, math.ceil(wall / speedup / DT - 1e-9))
-            steps_per_plan.append(n)
-            for _ in range(n):
-                if current is not None and idx < len(current.actions):
-                    a = np.asarray(current.actions[idx], dtype=np.float64)
-                else:  # nothing planned for now: brake, keep the wheels where they point
-                    a = np.array([0.0, actions[-1][1] if actions else 0.0])
-                idx += 1
-                reason = apply(a, current if current is not None else plan)
-                if reason is not None:
-                    break
-            current, idx = plan, n
+        reason = _real_time(run, speedup, steps_per_plan)
+    poses, actions, plan_s = run.poses, run.actions, run.plan_s
     result = _result(reason, goal, poses, actions, plan_s, _time.perf_counter() - t_wall)
     result.info.update(latency=latency, speedup=speedup)
     if latency == "real":
