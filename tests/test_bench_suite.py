@@ -140,6 +140,7 @@ def test_summary_pairs_by_task_and_names_a_winner_only_when_significant():
     assert (pair["n"], pair["a_only"], pair["b_only"]) == (12, 10, 0)
     assert pair["p_mcnemar"] == pytest.approx(2 / 1024)
     assert s["winner"]["L"] == "a lockstep"
+    assert s["paired_pooled"]["a lockstep vs b lockstep"] == pair  # one level: pooled = per level
     assert s["levels"]["L"]["b lockstep"]["failures"]["stuck"] == 10
     s2 = bs.summarize(recs[:6])  # 3 tasks: 1 discordant pair is not evidence
     assert s2["winner"]["L"] == "none distinguishable"

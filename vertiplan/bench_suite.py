@@ -722,24 +722,34 @@ def summarize(records: list[dict[str, Any]], certified: set[str] | None = None) 
                 "plan_p95_ms": float(np.percentile([r["plan_p95_ms"] for r in rs], 95)),
             }
         out["levels"][level] = lv
-        # paired: same task and seed, every pair of rows
-        names = sorted(rows)
-        by = {nm: {(r["task"], r["seed"]): r["success"] for r in rows[nm]} for nm in names}
-        pairs = {}
-        for i, a in enumerate(names):
-            for bname in names[i + 1 :]:
-                common = sorted(set(by[a]) & set(by[bname]))
-                b_only = sum(by[a][t] and not by[bname][t] for t in common)
-                c_only = sum(by[bname][t] and not by[a][t] for t in common)
-                pairs[f"{a} vs {bname}"] = {
-                    "n": len(common),
-                    "a_only": b_only,
-                    "b_only": c_only,
-                    "p_mcnemar": mcnemar_exact(b_only, c_only),
-                }
+        pairs = _paired(rows)
         out["paired"][level] = pairs
         out.setdefault("winner", {})[level] = _winner(lv, pairs)
+    # pooled over every level: each row against each other on the tasks both ran
+    pooled: dict[str, list] = {}
+    for r in counted:
+        pooled.setdefault(row_of(r), []).append(r)
+    out["paired_pooled"] = _paired(pooled)
     return out
+
+
+def _paired(rows: dict[str, list[dict]]) -> dict[str, dict]:
+    """Exact McNemar for every pair of rows on their common (task, seed) episodes."""
+    names = sorted(rows)
+    by = {nm: {(r["task"], r["seed"]): r["success"] for r in rows[nm]} for nm in names}
+    pairs = {}
+    for i, a in enumerate(names):
+        for bname in names[i + 1 :]:
+            common = sorted(set(by[a]) & set(by[bname]))
+            a_only = sum(by[a][t] and not by[bname][t] for t in common)
+            b_only = sum(by[bname][t] and not by[a][t] for t in common)
+            pairs[f"{a} vs {bname}"] = {
+                "n": len(common),
+                "a_only": a_only,
+                "b_only": b_only,
+                "p_mcnemar": mcnemar_exact(a_only, b_only),
+            }
+    return pairs
 
 
 def _winner(lv: dict[str, dict], pairs: dict[str, dict], alpha: float = 0.05) -> str:
@@ -812,6 +822,11 @@ def markdown(summary: dict[str, Any]) -> str:
             lines.append(
                 f"| {level} | {name} | {p['n']} | {p['a_only']} | {p['b_only']} | {p['p_mcnemar']:.3f} |"
             )
+    lines += ["", "Pooled over all levels (pairs with p < 0.2 only):", ""]
+    lines += ["| A vs B | n | A only | B only | p |", "|---|---|---|---|---|"]
+    for name, p in sorted(summary.get("paired_pooled", {}).items(), key=lambda kv: kv[1]["p_mcnemar"]):
+        if p["p_mcnemar"] < 0.2:
+            lines.append(f"| {name} | {p['n']} | {p['a_only']} | {p['b_only']} | {p['p_mcnemar']:.4f} |")
     lines += ["", "Winner per level (best success rate AND p < 0.05 against every other row):", ""]
     for level, w in summary.get("winner", {}).items():
         lines.append(f"- {level}: {w}")
