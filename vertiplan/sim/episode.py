@@ -4,9 +4,17 @@
     result = vp.sim.run_episode(sim, planner, vp.Goal(2.8, 0.65), start=(0.3, 0.65, 0.0))
     result.success, result.reason, result.time
 
-Each control step: ``plan = planner.plan(state, goal)`` (its wall time is recorded), the logger sees
-(sim, state, plan, goal), then ``sim.step(plan.actions[0])``. The simulator waits for the planner, so
-a slow planner changes the wall time of an episode, never its outcome.
+``latency="lockstep"`` (default), each control step: ``plan = planner.plan(state, goal)`` (its wall
+time is recorded), the logger sees (sim, state, plan, goal), then ``sim.step(plan.actions[0])``. The
+simulator waits for the planner, so a slow planner changes the wall time of an episode, never its
+outcome.
+
+``latency="real"``: the world does not wait. A plan call that takes w wall seconds costs
+n = ceil(w / speedup / 0.1 s) control steps (at least 1), during which the robot executes the
+previous plan's next n actions (the robot brakes, throttle 0 with the last steering, before the
+first plan arrives and past the end of a plan). The new plan then takes over time-aligned: it was
+made for the state n steps ago, so its action n is the one for now. Then the planner is called
+again on the newest state. ``speedup`` emulates a machine that many times faster than this one.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ from vertiplan.sim.simulator import Simulator
 from vertiplan.types import DT, Goal, Plan, State
 
 REASONS = ("goal", "rollover", "stuck", "off_map", "timeout")
+LATENCY_MODES = ("lockstep", "real")
 
 
 @runtime_checkable
@@ -125,6 +134,74 @@ def _result(
     )
 
 
+class _Run:
+    """An episode in progress: its record so far and the two things a loop does (plan, step)."""
+
+    def __init__(self, sim: Simulator, planner: Planner, goal: Goal, logger: Any, max_steps: int) -> None:
+        self.sim, self.planner, self.goal, self.logger, self.max_steps = sim, planner, goal, logger, max_steps
+        self.state: State = sim.state
+        self.poses = [self.state.pose.copy()]
+        self.actions: list[np.ndarray] = []
+        self.plan_s: list[float] = []
+
+    def plan(self) -> tuple[Plan, float]:
+        """Call the planner on the current state; (plan, wall seconds)."""
+        t0 = _time.perf_counter()
+        plan = self.planner.plan(self.state, self.goal)
+        wall = _time.perf_counter() - t0
+        self.plan_s.append(wall)
+        if not isinstance(plan, Plan) or len(plan.actions) < 1:
+            raise ValueError(f"planner.plan must return a Plan with at least one action, got {plan!r}")
+        return plan, wall
+
+    def step(self, a: np.ndarray, plan: Plan) -> str | None:
+        """One control step with action ``a`` (from ``plan``); the episode's end reason or None."""
+        if self.logger is not None:
+            self.logger.log_step(self.sim, self.state, plan, self.goal)
+        try:
+            self.state = self.sim.step(a)
+        except ValueError as exc:
+            raise ValueError(f"planner returned an invalid action {a}: {exc}") from exc
+        self.actions.append(a.copy())
+        self.poses.append(self.state.pose.copy())
+        if self.sim.failure is not None:
+            return self.sim.failure
+        if self.goal.reached(self.state.pose):
+            return "goal"
+        return "timeout" if len(self.actions) >= self.max_steps else None
+
+
+def _lockstep(run: _Run) -> str:
+    """Plan, apply the plan's first action, repeat: the world waits for the planner."""
+    reason = None
+    while reason is None:
+        plan, _ = run.plan()
+        reason = run.step(np.asarray(plan.actions[0], dtype=np.float64), plan)
+    return reason
+
+
+def _real_time(run: _Run, speedup: float, steps_per_plan: list[int]) -> str:
+    """While a plan call of w s runs, ceil(w / speedup / DT) steps of the previous plan execute."""
+    reason = None
+    current: Plan | None = None  # the plan being executed; idx = its action for the next step
+    idx = 0
+    while reason is None:
+        plan, wall = run.plan()
+        n = max(1, math.ceil(wall / speedup / DT - 1e-9))
+        steps_per_plan.append(n)
+        for _ in range(n):
+            if current is not None and idx < len(current.actions):
+                a = np.asarray(current.actions[idx], dtype=np.float64)
+            else:  # nothing planned for now: brake, keep the wheels where they point
+                a = np.array([0.0, run.actions[-1][1] if run.actions else 0.0])
+            idx += 1
+            reason = run.step(a, current if current is not None else plan)
+            if reason is not None:
+                break
+        current, idx = plan, n
+    return reason
+
+
 def run_episode(
     sim: Simulator,
     planner: Planner,
@@ -133,6 +210,8 @@ def run_episode(
     seed: int = 0,
     logger: EpisodeLogger | None = None,
     start: Any = None,
+    latency: str = "lockstep",
+    speedup: float = 1.0,
 ) -> EpisodeResult:
     """Drive ``sim`` with ``planner`` towards ``goal`` until the goal, a failure or ``max_time``.
 
@@ -145,10 +224,18 @@ def run_episode(
         logger: None or an :class:`EpisodeLogger` (``log_step(sim, state, plan, goal)`` every step,
             ``log_result(result)`` at the end), e.g. :class:`vertiplan.viz.RerunLogger`.
         start: optional (x, y, yaw): ``sim.reset(start)`` first.
+        latency: "lockstep" (the simulator waits for the planner) or "real" (it keeps executing the
+            previous plan while the planner thinks; see the module docstring).
+        speedup: "real" mode only: plan wall time is divided by this (emulates a faster machine).
     Returns:
         :class:`EpisodeResult`. A planner action outside [-1, 1] raises ValueError (never clipped).
     """
     max_time = _check_inputs(sim, planner, goal, max_time, logger)
+    if latency not in LATENCY_MODES:
+        raise ValueError(f"latency must be one of {LATENCY_MODES}, got {latency!r}")
+    speedup = float(speedup)
+    if not math.isfinite(speedup) or speedup <= 0:
+        raise ValueError(f"speedup must be a positive number, got {speedup}")
     if start is not None:
         sim.reset(start)
     if sim.state is None:
@@ -158,35 +245,21 @@ def run_episode(
     planner.reset(seed=seed)
 
     t_wall = _time.perf_counter()
-    state = sim.state
-    poses = [state.pose.copy()]
-    actions: list[np.ndarray] = []
-    plan_s: list[float] = []
-    max_steps = int(math.ceil(max_time / DT - 1e-9))
-    reason = "goal" if goal.reached(state.pose) else None
-    while reason is None:
-        if len(actions) >= max_steps:
-            reason = "timeout"
-            break
-        t0 = _time.perf_counter()
-        plan = planner.plan(state, goal)
-        plan_s.append(_time.perf_counter() - t0)
-        if not isinstance(plan, Plan) or len(plan.actions) < 1:
-            raise ValueError(f"planner.plan must return a Plan with at least one action, got {plan!r}")
-        if logger is not None:
-            logger.log_step(sim, state, plan, goal)
-        a = np.asarray(plan.actions[0], dtype=np.float64)
-        try:
-            state = sim.step(a)
-        except ValueError as exc:
-            raise ValueError(f"planner returned an invalid action {a}: {exc}") from exc
-        actions.append(a.copy())
-        poses.append(state.pose.copy())
-        if sim.failure is not None:
-            reason = sim.failure
-        elif goal.reached(state.pose):
-            reason = "goal"
+    run = _Run(sim, planner, goal, logger, int(math.ceil(max_time / DT - 1e-9)))
+    steps_per_plan: list[int] = []
+    if goal.reached(run.state.pose):
+        reason = "goal"
+    elif run.max_steps < 1:
+        reason = "timeout"
+    elif latency == "lockstep":
+        reason = _lockstep(run)
+    else:
+        reason = _real_time(run, speedup, steps_per_plan)
+    poses, actions, plan_s = run.poses, run.actions, run.plan_s
     result = _result(reason, goal, poses, actions, plan_s, _time.perf_counter() - t_wall)
+    result.info.update(latency=latency, speedup=speedup)
+    if latency == "real":
+        result.info["steps_per_plan"] = np.asarray(steps_per_plan, dtype=np.int64)
     if logger is not None:
         logger.log_result(result)
     return result
