@@ -173,3 +173,24 @@ def test_vertiplan_demo_bag_then_replan_bag(tmp_path: Path, capsys) -> None:
     assert "not a pose" in capsys.readouterr().err
     assert main(["replan", "map.npz"]) == 2
     assert "--start" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("planner", ["ompl-kinematic-mppi", "ompl-nmpc"])
+def test_global_pipelines_replay_a_bag(tmp_path: Path, planner: str, capsys) -> None:
+    # a global pipeline replans its path on each moving map window; the windows differ from the
+    # simulator's whole map, so only sane, bounded commands at every replayed step are asserted
+    from vertiplan.cli import main
+
+    path = tmp_path / "run.db3"
+    res = _export(path, "kinematic-mppi", max_time=0.6)
+    argv = ["replan", "--bag", str(path), "--planner", planner, "--goal", str(GOAL.x), str(GOAL.y)]
+    argv += ["--csv", str(tmp_path / "steps.csv"), "--no-rrd", "--quiet"]
+    if planner.endswith("mppi"):
+        argv += ["--K", "16", "--H", "8"]
+    assert main(argv) == 0
+    assert "first action vs recorded command" in capsys.readouterr().out
+    steps = _csv(tmp_path / "steps.csv")
+    planned = np.stack([steps["planned_throttle"], steps["planned_steering"]], 1).astype(float)
+    assert len(planned) >= len(res.actions)
+    assert np.isfinite(planned).all() and (np.abs(planned) <= 1.0).all()
+    assert (planned[:, 0] > 0).any()  # it drives towards the goal, not a safe stop at every step
