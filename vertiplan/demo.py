@@ -122,6 +122,7 @@ def run_demo(
     Raises:
         ValueError (PipelineUnavailable for missing weights) on bad settings.
     """
+    from vertiplan.planners.trackers import GlobalTracker
     from vertiplan.sim import Simulator, run_episode
     from vertiplan.terrain import GENERATORS, generate
     from vertiplan.viz import RerunLogger
@@ -153,7 +154,7 @@ def run_demo(
             robot=sim.robot,
             recording_id=f"vertiplan-demo-{planner}-{terrain}-seed{seed}",
             # ompl-* pipelines: their traversability map as a layer on the terrain
-            traversability=getattr(getattr(pl, "global_planner", None), "trav", None),
+            traversability=pl.global_planner.trav if isinstance(pl, GlobalTracker) else None,
         )
     recorder = None
     if bag is not None:
