@@ -21,6 +21,7 @@ DEFAULTS: dict[str, str] = {
     "e2e": "vertiplan.models.baselines_common:load_default_dynamics",
     "tal": "vertiplan.models.baselines_common:load_default_dynamics",
     "wmvct": "vertiplan.models.baselines_common:load_default_dynamics",
+    "verticoder-latent": "vertiplan.models.verticoder_latent:load_default",
 }
 
 

@@ -29,9 +29,11 @@ MPPI_DEFAULTS: Mapping[str, Any] = MappingProxyType(MPPISettings().to_dict())
 """The MPPI settings every ``*-mppi`` pipeline starts from (read-only; override any per call)."""
 
 _LEARNED = {"verticoder-mppi": "verticoder", "tal-mppi": "tal", "wmvct-mppi": "wmvct", "e2e-mppi": "e2e"}
+_LEARNED["verticoder-latent-mppi"] = "verticoder-latent"
 
 _DESCRIPTIONS = {
     "verticoder-mppi": "MPPI with the VertiCoder FKD head (ctx of 2 s of patches/actions/poses) as dynamics",
+    "verticoder-latent-mppi": "MPPI with the VertiCoder latent rollout (ctx once per plan, a GRU cell unrolls)",
     "tal-mppi": "MPPI with TAL (terrain-attentive 6-DoF forward model) as dynamics",
     "wmvct-mppi": "MPPI with WM-VCT (learned roll/pitch on the footprint + planar kinematics) as dynamics",
     "e2e-mppi": "MPPI with the end-to-end ResNet-18 FKD as dynamics",

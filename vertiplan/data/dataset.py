@@ -320,6 +320,11 @@ class WindowDataset(Dataset):
         pt, valid = episode_patches(ep)
         return torch.from_numpy(pt), torch.from_numpy(valid)
 
+    def window_index(self) -> tuple[np.ndarray, np.ndarray]:
+        """(episode (N,), t (N,)) int64 of every window, in window order: window i is step
+        ``t[i]`` of ``self.episodes[episode[i]]`` (what ``self[i]["episode"]`` / ``["t"]`` hold)."""
+        return self._ep_idx.copy(), self._t.copy()
+
     def __len__(self) -> int:
         return int(self._t.size)
 

@@ -1,0 +1,347 @@
+"""VertiCoder latent rollout: the transformer runs ONCE per plan, a light recurrent cell unrolls H steps.
+
+Why: the exact VertiCoder rollout (:mod:`vertiplan.models.verticoder_dynamics`) re-runs the 4-layer
+transformer over 61 tokens and the SWAE on a new 40 x 40 patch at every step of every sample
+(~104 MFLOP per sample-step). Here the context token keeps VertiCoder's point -- a summary of the
+last 2 s of patches, actions and poses -- but is computed once from the REAL history, shared by all
+K samples, and a Dreamer / TD-MPC2-style latent cell carries it forward:
+
+    ctx    = VertiCoder(history patches, deltas, actions with a_t MASKED)    once per plan, (d,)
+    h_0    = tanh(W_g ctx + b_g)                                             (hidden,)
+    f_k    = PatchEncoder(coarse patch under pose_k)                         (feat,)
+    x_k    = [a_k, f_k, sin/cos(roll_k, pitch_k), nd_{k-1}]
+    h_k+1  = GRUCell(x_k, h_k)
+    nd_k   = Decoder(h_k+1)                   normalised body-frame delta pose_k -> pose_k+1
+    pose_k+1 = compose_delta(pose_k, nd_k * delta_scale)   (float64 at inference)
+
+- The last action of the window is masked (the pretext's mask token, as the IKD / BC heads do):
+  in the exact model the window's last action is the candidate's first action, which differs per
+  sample; masking it makes ctx the same for all K samples, and a_0 enters the cell instead.
+- The cell sees a coarse patch (``patch_shape`` = (20, 8) samples over the same 0.8 m x 0.32 m
+  footprint, ~4 cm spacing, 10x fewer samples than 40 x 40) cropped from the map under the predicted
+  pose in one batched :func:`~vertiplan.terrain.extract_patches` call per step, encoded by a 2-layer
+  MLP (~12 kFLOP; the SWAE costs 23 MFLOP per patch).
+- nd_{k-1} (the previous normalised delta; at k = 0 the last real one) and the attitude give the cell
+  the physical state explicitly, so the latent only has to carry what the history tells beyond it.
+- ~0.5 MFLOP per sample-step with ``hidden`` = 256: ~200x less than the exact rollout.
+
+Trained by :mod:`vertiplan.models.verticoder_latent_train` on an unrolled N-step (N up to 20) pose
+error with the recorded actions; the backbone is frozen there (its ctx is precomputed once).
+
+Checkpoint: the cell's weights alone (``<stem>.safetensors``, small); the JSON names the backbone
+checkpoint (relative to the checkpoint's folder, or absolute) and its sha256, so a shipped latent
+model is never silently paired with a different backbone.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from vertiplan.models.config import ConfigDict
+from vertiplan.models.verticoder import DELTA_SCALE_MIN, VertiCoder, stats_tensor
+
+from vertiplan.dynamics import check_actions
+from vertiplan.geometry import compose_delta, pose_delta
+from vertiplan.terrain import MapGrid, extract_patches
+from vertiplan.terrain.patches import PATCH_LENGTH, PATCH_WIDTH
+from vertiplan.types import ElevationMap, State
+
+KIND = "verticoder-latent"
+
+
+@dataclass
+class LatentConfig(ConfigDict):
+    """Architecture of :class:`LatentCell`."""
+
+    d_ctx: int = 128
+    hidden: int = 256
+    patch_shape: tuple[int, int] = (20, 8)
+    patch_hidden: int = 64
+    patch_feat: int = 32
+    decoder_hidden: int = 64
+
+    def __post_init__(self) -> None:
+        self.patch_shape = tuple(int(s) for s in self.patch_shape)  # type: ignore[assignment]
+        if len(self.patch_shape) != 2 or min(self.patch_shape) < 1:
+            raise ValueError(f"patch_shape must be two positive ints, got {self.patch_shape!r}")
+        for name in ("d_ctx", "hidden", "patch_hidden", "patch_feat", "decoder_hidden"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive int, got {v!r}")
+
+
+Cropper = Callable[[Tensor], Tensor]
+"""poses (B, 6) -> coarse patches (B, ni, nj) under them (model units)."""
+
+
+class LatentCell(nn.Module):
+    """The learned part: ctx -> h_0, and one step (h, pose, a, nd_prev, patch) -> (h', nd).
+
+    ``delta_scale`` (6,) buffer: the dataset's max |delta| per dim (the backbone's), saved with the
+    weights."""
+
+    def __init__(self, config: LatentConfig | None = None, stats: dict[str, Any] | None = None) -> None:
+        super().__init__()
+        self.config = cfg = config or LatentConfig()
+        n_patch = cfg.patch_shape[0] * cfg.patch_shape[1]
+        self.init = nn.Linear(cfg.d_ctx, cfg.hidden)
+        self.patch_enc = nn.Sequential(
+            nn.Linear(n_patch, cfg.patch_hidden),
+            nn.LeakyReLU(0.01),
+            nn.Linear(cfg.patch_hidden, cfg.patch_feat),
+            nn.LeakyReLU(0.01),
+        )
+        self.in_dim = 2 + cfg.patch_feat + 4 + 6
+        self.cell = nn.GRUCell(self.in_dim, cfg.hidden)
+        self.decoder = nn.Sequential(
+            nn.Linear(cfg.hidden, cfg.decoder_hidden), nn.LeakyReLU(0.01), nn.Linear(cfg.decoder_hidden, 6)
+        )
+        self.register_buffer("delta_scale", stats_tensor(stats, "delta_scale", 6))
+
+    def arch(self) -> dict[str, Any]:
+        return {"kind": KIND, "cell": self.config.to_dict()}
+
+    def stats(self) -> dict[str, list[float]]:
+        return {"delta_scale": self.delta_scale.tolist()}
+
+    def scale(self) -> Tensor:
+        return self.delta_scale.clamp_min(DELTA_SCALE_MIN)
+
+    def h0(self, ctx: Tensor) -> Tensor:
+        """(B, d_ctx) -> (B, hidden)."""
+        return torch.tanh(self.init(ctx))
+
+    def step(self, h: Tensor, pose: Tensor, action: Tensor, nd_prev: Tensor, patch: Tensor) -> tuple[Tensor, Tensor]:
+        """One step. h (B, hidden), pose (B, 6) (any float dtype), action (B, 2), nd_prev (B, 6),
+        patch (B, ni, nj) -> (h' (B, hidden), nd (B, 6) normalised delta pose -> next pose)."""
+        f = self.patch_enc(patch.reshape(patch.shape[0], -1).to(h.dtype))
+        rp = pose[:, 3:5].to(h.dtype)
+        x = torch.cat([action.to(h.dtype), f, torch.sin(rp), torch.cos(rp), nd_prev.to(h.dtype)], -1)
+        h = self.cell(x, h)
+        return h, self.decoder(h)
+
+    def unroll(
+        self, ctx: Tensor, pose: Tensor, nd_prev: Tensor, actions: Tensor, crop: Cropper
+    ) -> tuple[Tensor, Tensor]:
+        """Unroll ``actions`` (B, H, 2) from ``pose`` (B, 6) with the previous normalised delta
+        ``nd_prev`` (B, 6) and ctx (B, d_ctx); ``crop(poses)`` gives the coarse patches. Returns poses
+        (B, H, 6) in ``pose``'s dtype and normalised deltas (B, H, 6). Differentiable (training);
+        the cropper is not (patches are data, as in deployment)."""
+        h = self.h0(ctx)
+        scale = self.scale().to(pose.dtype)
+        poses, nds = [], []
+        for k in range(actions.shape[1]):
+            h, nd = self.step(h, pose, actions[:, k], nd_prev, crop(pose.detach()))
+            pose = compose_delta(pose, nd.to(pose.dtype) * scale)
+            poses.append(pose)
+            nds.append(nd)
+            nd_prev = nd
+        return torch.stack(poses, 1), torch.stack(nds, 1)
+
+
+def window_ctx(backbone: VertiCoder, patches: Tensor, deltas: Tensor, actions: Tensor) -> Tensor:
+    """ctx (B, d) of windows with the LAST action masked (it is the first action of the rollout)."""
+    return backbone.encode(patches, deltas, actions, mask_last_action=True)
+
+
+def state_window(state: State, grid: MapGrid, history: int, device: torch.device) -> tuple[Tensor, ...]:
+    """The real history of ``state`` as one window: patches (1, T, 40, 40), physical deltas
+    (1, T, 6) (oldest zero), actions (1, T, 2) (``State.actions[1:]`` then a zero placeholder for the
+    masked current action), the current pose (6,) float64, the last real delta (6,) float64."""
+    if not isinstance(state, State):
+        raise ValueError(f"state must be a vertiplan.State, got {type(state).__name__}")
+    if state.poses.shape[0] != history:
+        raise ValueError(f"state history has {state.poses.shape[0]} steps, the model needs exactly {history}")
+    p64 = torch.as_tensor(state.poses, dtype=torch.float64, device=device)
+    patches, _ = extract_patches(grid, p64)
+    d = torch.zeros_like(p64)
+    d[1:] = pose_delta(p64[:-1], p64[1:])
+    acts = torch.zeros(history, 2, dtype=torch.float32, device=device)
+    acts[:-1] = torch.as_tensor(state.actions[1:], dtype=torch.float32, device=device)
+    return patches[None].float(), d[None].float(), acts[None], p64[-1], d[-1]
+
+
+def _grid(map: ElevationMap | MapGrid, device: torch.device) -> MapGrid:
+    if isinstance(map, MapGrid):
+        return map if map.device == device else map.to(device)
+    if isinstance(map, ElevationMap):
+        return MapGrid.from_map(map, device)
+    raise ValueError(f"map must be an ElevationMap or MapGrid, got {type(map).__name__}")
+
+
+class LatentDynamics:
+    """VertiCoder latent rollout as a planner :class:`~vertiplan.dynamics.Dynamics`.
+
+    ``rollout(state, actions (K, H, 2), map) -> poses (K, H, 6)`` float32: the backbone runs once on
+    the real history (fp32), then the cell unrolls all K samples together; per step one batched
+    coarse-patch crop. Poses are composed in float64 (offsets of ~1 mm per step over metres stay
+    exact), the cell runs in ``dtype`` ("fp32" default; "bf16" for AMX / GPUs).
+    ``last_timing`` holds the split of the last call (ctx, patches, cell, total seconds).
+    """
+
+    name = KIND
+
+    def __init__(
+        self,
+        backbone: VertiCoder,
+        cell: LatentCell,
+        device: str | torch.device = "cpu",
+        dtype: str = "fp32",
+    ) -> None:
+        if not isinstance(backbone, VertiCoder):
+            raise ValueError(f"backbone must be a VertiCoder, got {type(backbone).__name__}")
+        if not isinstance(cell, LatentCell):
+            raise ValueError(f"cell must be a LatentCell, got {type(cell).__name__}")
+        if cell.config.d_ctx != backbone.config.d_model:
+            raise ValueError(f"cell takes a ctx of {cell.config.d_ctx}, the backbone gives {backbone.config.d_model}")
+        dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
+        if dtype not in dtypes:
+            raise ValueError(f"dtype must be 'fp32' or 'bf16', got {dtype!r}")
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self._cd = dtypes[dtype]
+        self.backbone = copy.deepcopy(backbone).to(self.device).eval()
+        self.cell = copy.deepcopy(cell).to(self.device).eval()
+        self._cell_cd = copy.deepcopy(self.cell).to(self._cd)
+        self.history = backbone.config.history
+        self.patch_shape = tuple(cell.config.patch_shape)
+        self._scale64 = self.cell.scale().double()
+        self.last_timing: dict[str, float] = {}
+
+    def context(self, state: State, map: ElevationMap | MapGrid) -> Tensor:
+        """ctx (d,) of ``state``'s real history (what one plan pays for the transformer)."""
+        grid = _grid(map, self.device)
+        p, d, a, _, _ = state_window(state, grid, self.history, self.device)
+        with torch.inference_mode():
+            return window_ctx(self.backbone, p, d, a)[0]
+
+    def rollout(self, state: State, actions: Tensor, map: ElevationMap | MapGrid) -> Tensor:
+        """``actions`` (K, H, 2) in [-1, 1] -> poses (K, H, 6) float32 on ``device``."""
+        check_actions(actions)
+        grid = _grid(map, self.device)
+        acts = actions.to(device=self.device, dtype=self._cd)
+        k, horizon = acts.shape[:2]
+        t0 = time.perf_counter()
+        t_patch = 0.0
+        with torch.inference_mode():
+            p, d, a, pose0, d_last = state_window(state, grid, self.history, self.device)
+            ctx = window_ctx(self.backbone, p, d, a)  # (1, d), fp32
+            cell = self._cell_cd
+            t_ctx = time.perf_counter() - t0
+            h = cell.h0(ctx.to(self._cd)).expand(k, -1)
+            nd = (d_last / self._scale64).to(self._cd)[None].expand(k, 6)
+            pose = pose0[None].expand(k, 6)
+            out = torch.empty(k, horizon, 6, dtype=torch.float64, device=self.device)
+            buf = (
+                torch.empty(k, *self.patch_shape, dtype=torch.float32, device=self.device),
+                torch.empty(k, dtype=torch.bool, device=self.device),
+            )
+            for s in range(horizon):
+                tp = time.perf_counter()
+                if s == 0:  # every sample starts at the same pose: crop once
+                    patch = extract_patches(grid, pose[:1], shape=self.patch_shape)[0].expand(k, *self.patch_shape)
+                else:
+                    patch = extract_patches(grid, pose, shape=self.patch_shape, out=buf)[0]
+                t_patch += time.perf_counter() - tp
+                h, nd = cell.step(h, pose, acts[:, s], nd, patch)
+                pose = compose_delta(pose, nd.double() * self._scale64)
+                out[:, s] = pose
+        total = time.perf_counter() - t0
+        self.last_timing = {"total_s": total, "ctx_s": t_ctx, "patches_s": t_patch, "cell_s": total - t_ctx - t_patch}
+        return out.float()
+
+    def flops_per_step(self, k: int) -> float:
+        """Matmul FLOPs (2 per multiply-add) of one horizon step for ``k`` samples: patch encoder,
+        GRU cell, decoder (h_0 and ctx are once per plan, not per step)."""
+        c = self.cell
+        macs = sum(m.weight.numel() for mod in (c.patch_enc, c.decoder) for m in mod.modules() if isinstance(m, nn.Linear))
+        macs += c.cell.weight_ih.numel() + c.cell.weight_hh.numel()
+        return float(2 * k * macs)
+
+
+def coarse_cropper(grid: MapGrid, shape: tuple[int, int]) -> Cropper:
+    """``crop(poses (B, 6)) -> (B, ni, nj)`` on one map (:func:`extract_patches` at ``shape``)."""
+
+    def crop(poses: Tensor) -> Tensor:
+        return extract_patches(grid, poses, length=PATCH_LENGTH, width=PATCH_WIDTH, shape=shape)[0]
+
+    return crop
+
+
+# ----------------------------------------------------------------------------------------------
+# checkpoints
+
+
+def backbone_of(stem: str | Path) -> VertiCoder:
+    """The VertiCoder backbone of a checkpoint: a pretext ("verticoder") or a head ("fkd", ...)
+    checkpoint (its backbone, with the head's fine-tuned weights)."""
+    from vertiplan.models.checkpoint import load_checkpoint
+    from vertiplan.models.heads import build_from_config
+
+    m = load_checkpoint(stem, build_from_config)
+    bb = m if isinstance(m, VertiCoder) else getattr(m, "backbone", None)
+    if not isinstance(bb, VertiCoder):
+        raise ValueError(f"checkpoint {stem} holds no VertiCoder backbone")
+    return bb.eval()
+
+
+def save_latent(stem: str | Path, cell: LatentCell, backbone_stem: str | Path, extra: dict[str, Any] | None = None,
+                dtype: str = "fp32") -> None:  # fmt: skip
+    """Write the cell's checkpoint; the JSON names ``backbone_stem`` (stored relative to the
+    checkpoint's folder when it lies inside it) and its weights' sha256."""
+    from vertiplan.models.checkpoint import _sha256, checkpoint_paths, save_checkpoint
+
+    stem, bstem = Path(stem), Path(backbone_stem)
+    wpath, _ = checkpoint_paths(bstem)
+    try:
+        ref = str(bstem.resolve().relative_to(stem.resolve().parent))
+    except ValueError:
+        ref = str(bstem.resolve())
+    cfg = {**(extra or {}), "backbone": {"stem": ref, "sha256": _sha256(wpath)}}
+    save_checkpoint(stem, cell, cfg, dtype=dtype)
+
+
+def load_latent(stem: str | Path, device: str | torch.device = "cpu") -> tuple[VertiCoder, LatentCell]:
+    """(backbone, cell) of a latent checkpoint; ValueError when the backbone it names is missing or
+    is not the one it was trained on (sha256)."""
+    from vertiplan.models.checkpoint import _sha256, checkpoint_paths, load_checkpoint, read_config
+
+    stem = Path(stem)
+    cfg = read_config(stem)
+    ref = cfg.get("backbone") or {}
+    if "stem" not in ref:
+        raise ValueError(f"{stem}.json names no backbone checkpoint ('backbone': {{'stem': ...}})")
+    bstem = Path(ref["stem"])
+    if not bstem.is_absolute():
+        bstem = stem.parent / bstem
+    wpath, _ = checkpoint_paths(bstem)
+    if not wpath.is_file():
+        raise ValueError(f"{stem}: its backbone checkpoint {wpath} does not exist")
+    if ref.get("sha256") and _sha256(wpath) != ref["sha256"]:
+        raise ValueError(
+            f"{stem}: backbone {wpath} is not the one this latent model was trained on (sha256 differs); "
+            "retrain it (vertiplan train verticoder-latent)"
+        )
+    cell = load_checkpoint(stem, build_cell, expect={"arch": {"kind": KIND}}, device=device)
+    return backbone_of(bstem).to(device), cell
+
+
+def build_cell(config: dict[str, Any]) -> LatentCell:
+    """``build_fn`` for :func:`vertiplan.models.checkpoint.load_checkpoint`."""
+    arch = config.get("arch") or {}
+    if arch.get("kind") != KIND:
+        raise ValueError(f"not a {KIND} checkpoint (arch kind {arch.get('kind')!r})")
+    return LatentCell(LatentConfig.from_dict(arch.get("cell", {})), stats=config.get("stats"))
+
+
+def load_default(stem: Any, device: str | torch.device = "cpu", dtype: str = "fp32") -> LatentDynamics:
+    """The latent checkpoint at ``stem`` as a :class:`LatentDynamics`."""
+    backbone, cell = load_latent(stem, device=device)
+    return LatentDynamics(backbone, cell, device=device, dtype=dtype)

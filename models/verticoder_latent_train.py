@@ -1,0 +1,383 @@
+"""Training of the VertiCoder latent rollout (:mod:`vertiplan.models.verticoder_latent`) on an unrolled
+multi-step error.
+
+For every training window at step t of an episode (the WindowDataset's windows):
+
+- ctx = backbone(window with a_t masked) -- the backbone is FROZEN, so ctx is computed once for all
+  windows (SWAE latents of each distinct patch once, then the transformer) and cached on disk;
+- the cell unrolls the N recorded actions a_t .. a_{t+N-1} (N = ``horizon``, up to 20) from the
+  recorded pose p_t, cropping the coarse patch under its OWN predicted pose at every step from the
+  episode's terrain (as in deployment: no teacher forcing of poses or patches);
+- loss = mean over the valid steps (those before the episode's end) of
+  Huber((pos_pred - pos_true) / 5 cm) + Huber(wrap(rpy_pred - rpy_true) / 0.05 rad)
+  + Huber(nd_pred - nd_true) (the normalised per-step delta, a short-range anchor).
+
+Training goes through :func:`vertiplan.models.train.fit` (resumable from ``OUT/train_state``; the
+exported checkpoint is ``OUT/model``). ``python -m vertiplan.models.verticoder_latent_train --help``
+or ``vertiplan train verticoder-latent``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from vertiplan.models.verticoder import DELTA_SCALE_MIN, VertiCoder
+from vertiplan.models.verticoder_latent import (
+    LatentCell,
+    LatentConfig,
+    backbone_of,
+    save_latent,
+)
+
+from vertiplan.geometry import pose_delta, wrap_angle
+from vertiplan.terrain import MapGrid
+from vertiplan.terrain.patches import CLIP, PATCH_LENGTH, PATCH_WIDTH
+
+POS_SCALE = 0.05
+"""Position errors are divided by this (metres) inside the Huber loss."""
+ANG_SCALE = 0.05
+"""Angle errors are divided by this (radians, ~3 deg) inside the Huber loss."""
+MAX_HORIZON = 20
+
+
+class MultiMapCropper:
+    """Coarse patches under poses on MANY maps in one batched call: ``crop(poses (B, 6), map_id (B,))``.
+
+    The same function as :func:`vertiplan.terrain.extract_patches` (bilinear on cell centres, border
+    clamp, heights relative to z, clipped to +-0.5 m / 0.5) -- tested against it -- but each pose
+    reads its own map from a zero-padded (M, NX, NY) stack, so a training batch drawn from many
+    episodes needs one gather per step instead of one call per terrain."""
+
+    def __init__(self, grids: Sequence[MapGrid], shape: tuple[int, int]) -> None:
+        if not grids:
+            raise ValueError("MultiMapCropper needs at least one map")
+        nx = max(g.shape[0] for g in grids)
+        ny = max(g.shape[1] for g in grids)
+        self.heights = torch.zeros(len(grids), nx, ny, dtype=torch.float32)
+        for i, g in enumerate(grids):
+            self.heights[i, : g.shape[0], : g.shape[1]] = g.heights.cpu()
+        self.flat = self.heights.reshape(-1)
+        self.nx = torch.tensor([g.shape[0] for g in grids], dtype=torch.float64)
+        self.ny = torch.tensor([g.shape[1] for g in grids], dtype=torch.float64)
+        self.res = torch.tensor([g.resolution for g in grids], dtype=torch.float64)
+        self.x0 = torch.tensor([g.origin[0] + 0.5 * g.resolution for g in grids], dtype=torch.float64)
+        self.y0 = torch.tensor([g.origin[1] + 0.5 * g.resolution for g in grids], dtype=torch.float64)
+        self.NX, self.NY = nx, ny
+        ni, nj = shape
+        self.shape = (ni, nj)
+        self.a = (torch.arange(ni, dtype=torch.float64) + 0.5) * (PATCH_LENGTH / ni) - 0.5 * PATCH_LENGTH
+        self.b = (torch.arange(nj, dtype=torch.float64) + 0.5) * (PATCH_WIDTH / nj) - 0.5 * PATCH_WIDTH
+
+    def __call__(self, poses: Tensor, map_id: Tensor) -> Tensor:
+        p = poses.detach().double()
+        m = map_id.long()
+        c, s = torch.cos(p[:, 5])[:, None, None], torch.sin(p[:, 5])[:, None, None]
+        a, b = self.a[None, :, None], self.b[None, None, :]
+        x = p[:, 0, None, None] + c * a - s * b  # (B, ni, nj)
+        y = p[:, 1, None, None] + s * a + c * b
+        nx, ny = self.nx[m][:, None, None], self.ny[m][:, None, None]
+        res = self.res[m][:, None, None]
+        u = ((x - self.x0[m][:, None, None]) / res).clamp(min=0.0).minimum(nx - 1)
+        v = ((y - self.y0[m][:, None, None]) / res).clamp(min=0.0).minimum(ny - 1)
+        i0 = u.floor().minimum(nx - 2).clamp(min=0)
+        j0 = v.floor().minimum(ny - 2).clamp(min=0)
+        fu, fv = (u - i0).float(), (v - j0).float()
+        base = m[:, None, None] * (self.NX * self.NY) + i0.long() * self.NY + j0.long()
+        f = self.flat
+        h00, h10 = f[base], f[base + self.NY]
+        h01, h11 = f[base + 1], f[base + self.NY + 1]
+        h = (1 - fu) * ((1 - fv) * h00 + fv * h01) + fu * ((1 - fv) * h10 + fv * h11)
+        return (h - p[:, 2, None, None].float()).clamp(-CLIP, CLIP) / CLIP
+
+
+class MultiStepTrainee(nn.Module):
+    """The cell plus what its loss needs (the cropper is data, not parameters)."""
+
+    def __init__(self, cell: LatentCell, cropper: MultiMapCropper, delta_weight: float = 1.0) -> None:
+        super().__init__()
+        self.cell = cell
+        self.cropper = cropper
+        self.delta_weight = float(delta_weight)
+
+    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        for k in ("ctx", "pose0", "nd_prev", "actions", "poses", "mask", "map_id"):
+            if k not in batch:
+                raise ValueError(f"MultiStepTrainee.loss needs batch[{k!r}]")
+        mid = batch["map_id"]
+        pred, nd = self.cell.unroll(
+            batch["ctx"], batch["pose0"], batch["nd_prev"], batch["actions"], lambda p: self.cropper(p, mid)
+        )
+        true, mask = batch["poses"], batch["mask"].float()
+        prev = torch.cat([batch["pose0"][:, None], true[:, :-1]], 1)
+        nd_true = pose_delta(prev, true) / self.cell.scale()
+        pos = (pred[..., :3] - true[..., :3]) / POS_SCALE
+        ang = wrap_angle(pred[..., 3:] - true[..., 3:]) / ANG_SCALE
+        w = mask[..., None]
+        denom = mask.sum().clamp_min(1.0) * 3
+
+        def huber(e: Tensor) -> Tensor:
+            return (F.huber_loss(e, torch.zeros_like(e), reduction="none", delta=1.0) * w).sum() / denom
+
+        lp, la = huber(pos), huber(ang)
+        ld = (F.huber_loss(nd, nd_true, reduction="none", delta=1.0) * w).sum() / (denom * 2)
+        total = lp + la + self.delta_weight * ld
+        with torch.no_grad():
+            perr = (pred[..., :3] - true[..., :3]).norm(dim=-1)
+            info = {"loss": float(total.detach()), "pos": float(lp), "ang": float(la), "delta": float(ld)}
+            for h in (10, 20):
+                if pred.shape[1] >= h and mask[:, h - 1].sum() > 0:
+                    sel = mask[:, h - 1] > 0
+                    info[f"pos{h}_m"] = float(perr[sel, h - 1].mean())
+        return total, info
+
+
+# ----------------------------------------------------------------------------------------------
+# data
+
+
+@torch.no_grad()
+def window_contexts(
+    backbone: VertiCoder, cache: Any, batch_size: int = 256, progress: bool = False
+) -> Tensor:
+    """ctx (N, d) of every window of a :class:`~vertiplan.models.stages.WindowCache`, a_t masked
+    (:func:`~vertiplan.models.verticoder_latent.window_ctx`), fp32, eval mode: each distinct patch
+    goes through the SWAE once."""
+    from vertiplan.models.stages import encode_patches
+
+    bb = backbone.eval()
+    lat = encode_patches(bb.swae, cache.patches, progress=progress)
+    t = cache.history
+    out = []
+    for i in range(0, len(cache), batch_size):
+        idx = cache.index[i : i + batch_size, :t]
+        acts = cache.small["actions"][i : i + batch_size]
+        x, _ = bb.embed(lat[idx], cache.small["deltas"][i : i + batch_size], acts, mask_last_action=True)
+        out.append(bb.transformer(x)[:, 0])
+    return torch.cat(out)
+
+
+def future_arrays(dataset: Any, horizon: int) -> dict[str, Tensor]:
+    """Per window of ``dataset`` (a WindowDataset): the recorded future -- ``pose0`` (N, 6) p_t,
+    ``actions`` (N, H, 2) a_t..a_{t+H-1}, ``poses`` (N, H, 6) p_{t+1}..p_{t+H}, ``mask`` (N, H) bool
+    (False past the episode's end; those steps hold copies of the last pose), ``episode`` (N,)."""
+    ep_idx, ts = dataset.window_index()
+    n = len(ts)
+    pose0 = np.zeros((n, 6))
+    acts = np.zeros((n, horizon, 2), np.float32)
+    poses = np.zeros((n, horizon, 6))
+    mask = np.zeros((n, horizon), bool)
+    for i, (e, t) in enumerate(zip(ep_idx, ts)):
+        ep = dataset.episodes[int(e)]
+        steps = ep.actions.shape[0]
+        k = min(horizon, steps - int(t))
+        pose0[i] = ep.poses[t]
+        acts[i, :k] = ep.actions[t : t + k]
+        poses[i, :k] = ep.poses[t + 1 : t + 1 + k]
+        poses[i, k:] = ep.poses[t + k]
+        mask[i, :k] = True
+    return {
+        "pose0": torch.as_tensor(pose0, dtype=torch.float32),
+        "actions": torch.as_tensor(acts).clamp(-1.0, 1.0),
+        "poses": torch.as_tensor(poses, dtype=torch.float32),
+        "mask": torch.as_tensor(mask),
+        "episode": torch.as_tensor(ep_idx, dtype=torch.int64),
+    }
+
+
+def map_ids(dataset: Any) -> tuple[list[MapGrid], Tensor]:
+    """Distinct terrain grids of ``dataset``'s episodes and each episode's index into them."""
+    from vertiplan.models.stages import episode_maps
+
+    maps = episode_maps(dataset)
+    grids: list[MapGrid] = []
+    seen: dict[int, int] = {}
+    ids = []
+    for m in maps:
+        if id(m) not in seen:
+            seen[id(m)] = len(grids)
+            grids.append(MapGrid.from_map(m))
+        ids.append(seen[id(m)])
+    return grids, torch.as_tensor(ids, dtype=torch.int64)
+
+
+def _sha_of(stem: str | Path) -> str:
+    from vertiplan.models.checkpoint import _sha256, checkpoint_paths
+
+    return _sha256(checkpoint_paths(stem)[0])
+
+
+def prepare(dataset: Any, backbone_stem: str | Path, out: Path, horizon: int, progress: bool = False) -> dict[str, Tensor]:
+    """All per-window training tensors (ctx cached in ``out/ctx_cache.safetensors``, keyed by the
+    backbone's sha256 and the window count)."""
+    from safetensors.torch import load_file, save_file
+
+    from vertiplan.models.stages import build_window_cache
+
+    fut = future_arrays(dataset, horizon)
+    n = fut["pose0"].shape[0]
+    key = f"{_sha_of(backbone_stem)}:{n}"
+    path = out / "ctx_cache.safetensors"
+    ctx = None
+    if path.is_file():
+        from safetensors import safe_open
+
+        with safe_open(str(path), "pt") as f:
+            if (f.metadata() or {}).get("key") == key:
+                ctx = load_file(str(path))["ctx"]
+    cache = None
+    if ctx is None:
+        t0 = time.perf_counter()
+        cache = build_window_cache(dataset, progress=progress)
+        ctx = window_contexts(backbone_of(backbone_stem), cache, progress=progress)
+        out.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        save_file({"ctx": ctx.contiguous()}, str(tmp), metadata={"key": key})
+        tmp.replace(path)
+        print(f"[latent] ctx of {n} windows in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+    # the last real delta of each window (p_{t-1} -> p_t; zero at an at-rest start), normalised later
+    deltas = cache.small["deltas"][:, -1] if cache is not None else _last_deltas(dataset)
+    _, ep_map = map_ids(dataset)
+    return {**fut, "ctx": ctx.float(), "last_delta": deltas.float(), "map_id": ep_map[fut["episode"]]}
+
+
+def _last_deltas(dataset: Any) -> Tensor:
+    ep_idx, ts = dataset.window_index()
+    out = torch.zeros(len(ts), 6)
+    for i, (e, t) in enumerate(zip(ep_idx, ts)):
+        ep = dataset.episodes[int(e)]
+        if t >= 1:
+            p = torch.as_tensor(ep.poses[t - 1 : t + 1], dtype=torch.float64)
+            out[i] = pose_delta(p[0], p[1]).float()
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# entry point
+
+
+def train_latent(
+    data: str | Path,
+    out: str | Path,
+    backbone: str | Path,
+    *,
+    horizon: int = MAX_HORIZON,
+    epochs: int = 12,
+    batch_size: int = 128,
+    lr: float = 2e-3,
+    weight_decay: float = 1e-4,
+    seed: int = 0,
+    max_steps: int | None = None,
+    threads: int | None = None,
+    arch: dict[str, Any] | None = None,
+    delta_weight: float = 1.0,
+    progress: bool = False,
+    stop_after: int | None = None,
+) -> Any:
+    """Train a latent rollout cell on the dataset folder ``data`` (train split) into ``out``
+    (resumable); ``backbone``: a VertiCoder checkpoint stem (pretext or fine-tuned FKD), kept frozen.
+    Returns :class:`vertiplan.models.train.TrainResult`; the checkpoint is ``out/model``."""
+    from vertiplan.models.stages import DictTensorDataset
+    from vertiplan.models.train import TrainConfig, data_fingerprint, fit, seed_everything
+
+    from vertiplan.data import WindowDataset
+
+    if not 1 <= int(horizon) <= MAX_HORIZON:
+        raise ValueError(f"horizon must be in 1..{MAX_HORIZON}, got {horizon!r}")
+    if threads:
+        torch.set_num_threads(int(threads))
+    out = Path(out)
+    try:
+        ds = WindowDataset(data, split="train", cache="disk")
+    except OSError:  # read-only dataset folder
+        ds = WindowDataset(data, split="train")
+    t = prepare(ds, backbone, out, int(horizon), progress=progress)
+    bb = backbone_of(backbone)
+    seed_everything(seed)
+    cfg_arch = LatentConfig.from_dict({"d_ctx": bb.config.d_model, **(arch or {})})
+    cell = LatentCell(cfg_arch, stats={"delta_scale": bb.delta_scale.tolist()})
+    scale = bb.delta_scale.clamp_min(DELTA_SCALE_MIN)
+    grids, _ = map_ids(ds)
+    trainee = MultiStepTrainee(cell, MultiMapCropper(grids, cfg_arch.patch_shape), delta_weight)
+    tensors = {k: t[k] for k in ("ctx", "pose0", "actions", "poses", "mask", "map_id")}
+    tensors["nd_prev"] = t["last_delta"] / scale
+    dataset = DictTensorDataset(tensors)
+    cfg = TrainConfig(
+        epochs=epochs,
+        batch_size=batch_size,
+        lr=lr,
+        weight_decay=weight_decay,
+        seed=seed,
+        max_steps=max_steps,
+        device="cpu",
+        amp="off",
+        progress=progress,
+    )
+    dhash = data_fingerprint(data)
+    extra = {
+        "stage": "verticoder-latent",
+        "data_hash": dhash,
+        "robot": ds.meta.get("robot"),
+        "train": {**cfg.to_dict(), "horizon": int(horizon), "delta_weight": float(delta_weight), "frozen": True},
+    }
+
+    def export(m: nn.Module, stem: Path) -> None:
+        inner = m.cell if hasattr(m, "cell") else m
+        save_latent(stem, inner, backbone, extra)
+
+    res = fit(
+        trainee,
+        dataset,
+        out,
+        cfg,
+        stage=f"verticoder-latent-h{int(horizon)}",
+        export=export,
+        meta={"data_hash": dhash},
+        stop_after=stop_after,
+    )
+    res.module = trainee.cell
+    return res
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="dataset folder (vertiplan collect)")
+    p.add_argument("--out", required=True, help="output folder: model.safetensors/json + training state")
+    p.add_argument("--backbone", required=True, help="VertiCoder checkpoint (pretext or fine-tuned FKD), frozen")
+    p.add_argument("--horizon", type=int, default=MAX_HORIZON, help="unrolled steps of the loss (1..20)")
+    p.add_argument("--epochs", type=int, default=12)
+    p.add_argument("--batch-size", type=int, default=128)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--delta-weight", type=float, default=1.0, help="weight of the per-step delta term")
+    p.add_argument("--arch", help="LatentConfig fields as JSON, e.g. '{\"hidden\": 128}'")
+    p.add_argument("--max-steps", type=int, help="cap on the optimiser steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def main(argv: list[str] | None = None) -> int:
+    import json
+
+    p = argparse.ArgumentParser(description="train the VertiCoder latent rollout on multi-step error")
+    add_arguments(p)
+    a = p.parse_args(argv)
+    res = train_latent(
+        a.data, a.out, a.backbone, horizon=a.horizon, epochs=a.epochs, batch_size=a.batch_size, lr=a.lr,
+        weight_decay=a.weight_decay, seed=a.seed, max_steps=a.max_steps, threads=a.threads,
+        arch=json.loads(a.arch) if a.arch else None, delta_weight=a.delta_weight, progress=not a.no_progress,
+    )  # fmt: skip
+    print(f"verticoder-latent: {res.steps} steps, {res.seconds:.1f} s; checkpoint {Path(a.out) / 'model'}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,210 @@
+"""VertiCoder latent rollout (models/verticoder_latent.py) and its multi-step training."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import vertiplan as vp
+from vertiplan.models.checkpoint import save_checkpoint
+from vertiplan.models.swae import SWAEConfig
+from vertiplan.models.verticoder import VertiCoder, VertiCoderConfig
+from vertiplan.models.verticoder_latent import (
+    LatentCell,
+    LatentConfig,
+    LatentDynamics,
+    coarse_cropper,
+    load_default,
+    save_latent,
+    state_window,
+    window_ctx,
+)
+from vertiplan.terrain import MapGrid, extract_patches
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+STATS = {"delta_scale": [0.1, 0.03, 0.03, 0.05, 0.05, 0.1]}
+
+
+def _tiny_backbone(seed: int = 0) -> VertiCoder:
+    torch.manual_seed(seed)
+    cfg = VertiCoderConfig(
+        d_model=32, n_heads=2, d_ff=64, n_layers=1, swae=SWAEConfig(latent_dim=32, channels=(8, 8, 16, 16, 32))
+    )
+    return VertiCoder(cfg, stats=STATS).eval()
+
+
+def _tiny_cell(seed: int = 1) -> LatentCell:
+    torch.manual_seed(seed)
+    return LatentCell(LatentConfig(d_ctx=32, hidden=48), stats=STATS).eval()
+
+
+@pytest.fixture(scope="module")
+def world():
+    m = vp.terrain.generate("rock_testbed", seed=5)
+    poses = np.array([[0.3 + 0.02 * i, 0.65, 0.05, 0.0, 0.02, 0.01 * i] for i in range(20)])
+    acts = np.tile([[0.5, 0.1]], (20, 1))
+    state = vp.State(pose=poses[-1], poses=poses, actions=acts)
+    g = torch.Generator().manual_seed(3)
+    actions = torch.rand(6, 7, 2, generator=g) * 2 - 1
+    return m, state, actions
+
+
+def test_rollout_shapes_finite_deterministic(world):
+    m, state, actions = world
+    dyn = LatentDynamics(_tiny_backbone(), _tiny_cell())
+    a = dyn.rollout(state, actions, m)
+    b = dyn.rollout(state, actions, m)
+    assert a.shape == (6, 7, 6) and a.dtype == torch.float32
+    assert torch.isfinite(a).all()
+    assert torch.equal(a, b)
+    assert set(dyn.last_timing) >= {"total_s", "ctx_s", "patches_s", "cell_s"}
+    # samples do not interact: sample 2 alone gives the same poses as inside the batch
+    one = dyn.rollout(state, actions[2:3], m)
+    torch.testing.assert_close(one[0], a[2], atol=1e-5, rtol=0)
+    # different actions, different poses (the actions reach the cell)
+    assert not torch.allclose(a[0], a[1])
+
+
+def test_rollout_is_the_trained_function(world):
+    """The planner's rollout == the training path (window_ctx + LatentCell.unroll on extract_patches
+    crops), so what the multi-step loss optimises is what the planner gets."""
+    m, state, actions = world
+    bb, cell = _tiny_backbone(), _tiny_cell()
+    dyn = LatentDynamics(bb, cell)
+    grid = MapGrid.from_map(m)
+    with torch.no_grad():
+        p, d, a, pose0, d_last = state_window(state, grid, 20, torch.device("cpu"))
+        ctx = window_ctx(bb, p, d, a).expand(6, -1)
+        nd0 = (d_last / cell.scale().double()).float()[None].expand(6, 6)
+        ref, _ = cell.unroll(ctx, pose0[None].expand(6, 6), nd0, actions, coarse_cropper(grid, (20, 8)))
+    torch.testing.assert_close(dyn.rollout(state, actions, m), ref.float(), atol=1e-5, rtol=0)
+
+
+def test_ctx_ignores_the_current_action_and_uses_history(world):
+    m, state, _ = world
+    dyn = LatentDynamics(_tiny_backbone(), _tiny_cell())
+    c1 = dyn.context(state, m)
+    other = vp.State(pose=state.pose, poses=state.poses, actions=state.actions * 0.0)
+    assert c1.shape == (32,)
+    assert not torch.allclose(c1, dyn.context(other, m))  # history actions matter
+
+
+def test_bf16_close_to_fp32(world):
+    m, state, actions = world
+    bb, cell = _tiny_backbone(), _tiny_cell()
+    a = LatentDynamics(bb, cell, dtype="fp32").rollout(state, actions, m)
+    b = LatentDynamics(bb, cell, dtype="bf16").rollout(state, actions, m)
+    assert torch.isfinite(b).all()
+    assert (a[..., :3] - b[..., :3]).abs().max() < 0.05
+
+
+def test_bad_input_errors(world):
+    m, state, actions = world
+    dyn = LatentDynamics(_tiny_backbone(), _tiny_cell())
+    with pytest.raises(ValueError, match="shape"):
+        dyn.rollout(state, actions[0], m)
+    with pytest.raises(ValueError, match=r"\[-1, 1\]"):
+        dyn.rollout(state, actions * 3, m)
+    with pytest.raises(ValueError, match="non-finite"):
+        dyn.rollout(state, torch.full((2, 3, 2), float("nan")), m)
+    short = vp.State(pose=state.pose, poses=state.poses[-5:], actions=state.actions[-5:])
+    with pytest.raises(ValueError, match="exactly 20"):
+        dyn.rollout(short, actions, m)
+    with pytest.raises(ValueError, match="map must be"):
+        dyn.rollout(state, actions, m.heights)
+    with pytest.raises(ValueError, match="State"):
+        dyn.rollout(state.poses, actions, m)
+    with pytest.raises(ValueError, match="ctx"):
+        LatentDynamics(_tiny_backbone(), LatentCell(LatentConfig(d_ctx=64)))
+    with pytest.raises(ValueError, match="dtype"):
+        LatentDynamics(_tiny_backbone(), _tiny_cell(), dtype="fp8")
+    with pytest.raises(ValueError, match="patch_shape"):
+        LatentConfig(patch_shape=(0, 4))
+
+
+def test_checkpoint_round_trip_and_backbone_check(world, tmp_path):
+    m, state, actions = world
+    bb, cell = _tiny_backbone(), _tiny_cell()
+    save_checkpoint(tmp_path / "bb", bb, dtype="fp16")
+    save_latent(tmp_path / "lat", cell, tmp_path / "bb", dtype="fp16")
+    cfg = json.loads((tmp_path / "lat.json").read_text())
+    assert cfg["backbone"]["stem"] == "bb"  # relative: the folder can move as a whole
+    dyn = load_default(tmp_path / "lat")
+    # fp16 storage of both parts: the loaded model is the saved one up to fp16 rounding
+    ref = LatentDynamics(bb, cell).rollout(state, actions, m)
+    got = dyn.rollout(state, actions, m)
+    assert (got - ref)[..., :3].abs().max() < 5e-3
+    assert torch.equal(got, load_default(tmp_path / "lat").rollout(state, actions, m))
+    # a different backbone under the same name is refused, naming the problem
+    save_checkpoint(tmp_path / "bb", _tiny_backbone(seed=7), dtype="fp16")
+    with pytest.raises(ValueError, match="sha256"):
+        load_default(tmp_path / "lat")
+    (tmp_path / "bb.safetensors").unlink()
+    with pytest.raises(ValueError, match="does not exist"):
+        load_default(tmp_path / "lat")
+
+
+def test_multimap_cropper_matches_extract_patches():
+    from vertiplan.models.verticoder_latent_train import MultiMapCropper
+
+    maps = [vp.terrain.generate("rock_testbed", seed=3), vp.terrain.generate("flat", seed=0)]
+    grids = [MapGrid.from_map(x) for x in maps]
+    crop = MultiMapCropper(grids, (20, 8))
+    g = torch.Generator().manual_seed(0)
+    lo = torch.tensor([-0.2, -0.1, 0.0, -0.2, -0.2, -3.1], dtype=torch.float64)
+    span = torch.tensor([3.6, 1.6, 0.2, 0.4, 0.4, 6.2], dtype=torch.float64)
+    poses = lo + span * torch.rand(40, 6, generator=g, dtype=torch.float64)  # some off the map
+    ids = torch.arange(40) % 2
+    got = crop(poses, ids)
+    for i, grid in enumerate(grids):
+        ref = extract_patches(grid, poses[ids == i], shape=(20, 8))[0]
+        torch.testing.assert_close(got[ids == i], ref, atol=1e-5, rtol=0)
+
+
+def test_shipped_latent_model_drives_forward():
+    """The shipped weights: full throttle straight on flat ground moves forward (x grows by a
+    plausible distance), steering left turns left, the rollout stays finite."""
+    dyn = vp.models.load_default("verticoder-latent")
+    m = vp.terrain.generate("flat", seed=0)
+    state = vp.State.at_rest([1.0, 1.0, 0.0, 0.0, 0.0, 0.0])
+    acts = torch.zeros(3, 20, 2)
+    acts[0, :, 0] = 1.0
+    acts[1, :, 0], acts[1, :, 1] = 1.0, 1.0
+    poses = dyn.rollout(state, acts, m)
+    assert torch.isfinite(poses).all()
+    assert 0.3 < float(poses[0, -1, 0] - 1.0) < 3.0
+    assert abs(float(poses[2, -1, 0] - 1.0)) < 0.1  # zero throttle: stays near the start
+    assert float(poses[1, -1, 5]) > float(poses[0, -1, 5]) + 0.2  # steering > 0 turns left
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    from vertiplan.data.collect import collect
+
+    root = tmp_path_factory.mktemp("lat") / "data"
+    collect(root, minutes_rock=0.2, minutes_flat=0.1, episode_seconds=6.0, workers=1, seed=99,
+            test_fraction=0.25, progress=False)  # fmt: skip
+    return root
+
+
+def test_train_latent_resumes_and_learns(tiny_data, tmp_path):
+    from vertiplan.models.verticoder_latent_train import train_latent
+
+    save_checkpoint(tmp_path / "bb", _tiny_backbone())
+    arch = {"hidden": 32}
+    kw = dict(horizon=8, epochs=30, batch_size=32, lr=3e-3, arch=arch, seed=0)
+    full = train_latent(tiny_data, tmp_path / "full", tmp_path / "bb", **kw)
+    part = train_latent(tiny_data, tmp_path / "part", tmp_path / "bb", **kw, stop_after=5)
+    assert part.steps == 5
+    resumed = train_latent(tiny_data, tmp_path / "part", tmp_path / "bb", **kw)
+    assert resumed.resumed and resumed.steps == full.steps
+    sd_a, sd_b = full.module.state_dict(), resumed.module.state_dict()
+    assert all(torch.equal(sd_a[k], sd_b[k]) for k in sd_a)
+    losses = full.epoch_losses
+    assert losses[-1] < 0.7 * losses[0], losses  # the multi-step loss goes down
+    dyn = load_default(tmp_path / "full" / "model")
+    assert isinstance(dyn, LatentDynamics)
