@@ -118,7 +118,9 @@ class LatentCell(nn.Module):
         """(B, d_ctx) -> (B, hidden)."""
         return torch.tanh(self.init(ctx))
 
-    def step(self, h: Tensor, pose: Tensor, action: Tensor, nd_prev: Tensor, patch: Tensor) -> tuple[Tensor, Tensor]:
+    def step(
+        self, h: Tensor, pose: Tensor, action: Tensor, nd_prev: Tensor, patch: Tensor
+    ) -> tuple[Tensor, Tensor]:
         """One step. h (B, hidden), pose (B, 6) (any float dtype), action (B, 2), nd_prev (B, 6),
         patch (B, ni, nj) -> (h' (B, hidden), nd (B, 6) normalised delta pose -> next pose)."""
         f = self.patch_enc(patch.reshape(patch.shape[0], -1).to(h.dtype))
@@ -200,7 +202,9 @@ class LatentDynamics:
         if not isinstance(cell, LatentCell):
             raise ValueError(f"cell must be a LatentCell, got {type(cell).__name__}")
         if cell.config.d_ctx != backbone.config.d_model:
-            raise ValueError(f"cell takes a ctx of {cell.config.d_ctx}, the backbone gives {backbone.config.d_model}")
+            raise ValueError(
+                f"cell takes a ctx of {cell.config.d_ctx}, the backbone gives {backbone.config.d_model}"
+            )
         dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
         if dtype not in dtypes:
             raise ValueError(f"dtype must be 'fp32' or 'bf16', got {dtype!r}")
@@ -213,14 +217,28 @@ class LatentDynamics:
         self.history = backbone.config.history
         self.patch_shape = tuple(cell.config.patch_shape)
         self._scale64 = self.cell.scale().double()
+        # the SWAE encoder of the exact rollout's fast path (BN folded, oneDNN-fused on CPU): the 20
+        # history patches are ~460 MFLOP, most of a plan's backbone cost (~5x faster than eager)
+        from vertiplan.models.verticoder_dynamics import _FastEncoder, mkldnn_fused_ops_available
+
+        with torch.no_grad():
+            self._enc = _FastEncoder(
+                self.backbone.swae.fused_encoder(), torch.float32, mkldnn_fused_ops_available(self.device)
+            )
         self.last_timing: dict[str, float] = {}
+
+    def _window_ctx(self, patches: Tensor, deltas: Tensor, actions: Tensor) -> Tensor:
+        """:func:`window_ctx` with the fast SWAE encoder (same function within fp32 rounding)."""
+        lat = self._enc(patches[0])[None]  # (1, T, d)
+        x, _ = self.backbone.embed(lat, deltas, actions, mask_last_action=True)
+        return self.backbone.transformer(x)[:, 0]
 
     def context(self, state: State, map: ElevationMap | MapGrid) -> Tensor:
         """ctx (d,) of ``state``'s real history (what one plan pays for the transformer)."""
         grid = _grid(map, self.device)
         p, d, a, _, _ = state_window(state, grid, self.history, self.device)
         with torch.inference_mode():
-            return window_ctx(self.backbone, p, d, a)[0]
+            return self._window_ctx(p, d, a)[0]
 
     def rollout(self, state: State, actions: Tensor, map: ElevationMap | MapGrid) -> Tensor:
         """``actions`` (K, H, 2) in [-1, 1] -> poses (K, H, 6) float32 on ``device``."""
@@ -232,7 +250,7 @@ class LatentDynamics:
         t_patch = 0.0
         with torch.inference_mode():
             p, d, a, pose0, d_last = state_window(state, grid, self.history, self.device)
-            ctx = window_ctx(self.backbone, p, d, a)  # (1, d), fp32
+            ctx = self._window_ctx(p, d, a)  # (1, d), fp32
             cell = self._cell_cd
             t_ctx = time.perf_counter() - t0
             h = cell.h0(ctx.to(self._cd)).expand(k, -1)
@@ -246,7 +264,9 @@ class LatentDynamics:
             for s in range(horizon):
                 tp = time.perf_counter()
                 if s == 0:  # every sample starts at the same pose: crop once
-                    patch = extract_patches(grid, pose[:1], shape=self.patch_shape)[0].expand(k, *self.patch_shape)
+                    patch = extract_patches(grid, pose[:1], shape=self.patch_shape)[0].expand(
+                        k, *self.patch_shape
+                    )
                 else:
                     patch = extract_patches(grid, pose, shape=self.patch_shape, out=buf)[0]
                 t_patch += time.perf_counter() - tp
@@ -254,14 +274,24 @@ class LatentDynamics:
                 pose = compose_delta(pose, nd.double() * self._scale64)
                 out[:, s] = pose
         total = time.perf_counter() - t0
-        self.last_timing = {"total_s": total, "ctx_s": t_ctx, "patches_s": t_patch, "cell_s": total - t_ctx - t_patch}
+        self.last_timing = {
+            "total_s": total,
+            "ctx_s": t_ctx,
+            "patches_s": t_patch,
+            "cell_s": total - t_ctx - t_patch,
+        }
         return out.float()
 
     def flops_per_step(self, k: int) -> float:
         """Matmul FLOPs (2 per multiply-add) of one horizon step for ``k`` samples: patch encoder,
         GRU cell, decoder (h_0 and ctx are once per plan, not per step)."""
         c = self.cell
-        macs = sum(m.weight.numel() for mod in (c.patch_enc, c.decoder) for m in mod.modules() if isinstance(m, nn.Linear))
+        macs = sum(
+            m.weight.numel()
+            for mod in (c.patch_enc, c.decoder)
+            for m in mod.modules()
+            if isinstance(m, nn.Linear)
+        )
         macs += c.cell.weight_ih.numel() + c.cell.weight_hh.numel()
         return float(2 * k * macs)
 

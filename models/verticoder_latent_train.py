@@ -144,6 +144,22 @@ class MultiStepTrainee(nn.Module):
 # data
 
 
+class TensorRows(torch.utils.data.Dataset):
+    """Sample i = {k: v[i]} over a dict of equally long tensors."""
+
+    def __init__(self, tensors: dict[str, Tensor]) -> None:
+        lens = {k: int(v.shape[0]) for k, v in tensors.items()}
+        if not lens or len(set(lens.values())) != 1:
+            raise ValueError(f"need equally long tensors, got lengths {lens}")
+        self.tensors, self.n = tensors, next(iter(lens.values()))
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> dict[str, Tensor]:
+        return {k: v[i] for k, v in self.tensors.items()}
+
+
 @torch.no_grad()
 def window_contexts(
     backbone: VertiCoder, cache: Any, batch_size: int = 256, progress: bool = False
@@ -215,7 +231,9 @@ def _sha_of(stem: str | Path) -> str:
     return _sha256(checkpoint_paths(stem)[0])
 
 
-def prepare(dataset: Any, backbone_stem: str | Path, out: Path, horizon: int, progress: bool = False) -> dict[str, Tensor]:
+def prepare(
+    dataset: Any, backbone_stem: str | Path, out: Path, horizon: int, progress: bool = False
+) -> dict[str, Tensor]:
     """All per-window training tensors (ctx cached in ``out/ctx_cache.safetensors``, keyed by the
     backbone's sha256 and the window count)."""
     from safetensors.torch import load_file, save_file
@@ -285,7 +303,6 @@ def train_latent(
     """Train a latent rollout cell on the dataset folder ``data`` (train split) into ``out``
     (resumable); ``backbone``: a VertiCoder checkpoint stem (pretext or fine-tuned FKD), kept frozen.
     Returns :class:`vertiplan.models.train.TrainResult`; the checkpoint is ``out/model``."""
-    from vertiplan.models.stages import DictTensorDataset
     from vertiplan.models.train import TrainConfig, data_fingerprint, fit, seed_everything
 
     from vertiplan.data import WindowDataset
@@ -309,7 +326,7 @@ def train_latent(
     trainee = MultiStepTrainee(cell, MultiMapCropper(grids, cfg_arch.patch_shape), delta_weight)
     tensors = {k: t[k] for k in ("ctx", "pose0", "actions", "poses", "mask", "map_id")}
     tensors["nd_prev"] = t["last_delta"] / scale
-    dataset = DictTensorDataset(tensors)
+    dataset = TensorRows(tensors)
     cfg = TrainConfig(
         epochs=epochs,
         batch_size=batch_size,
@@ -326,7 +343,12 @@ def train_latent(
         "stage": "verticoder-latent",
         "data_hash": dhash,
         "robot": ds.meta.get("robot"),
-        "train": {**cfg.to_dict(), "horizon": int(horizon), "delta_weight": float(delta_weight), "frozen": True},
+        "train": {
+            **cfg.to_dict(),
+            "horizon": int(horizon),
+            "delta_weight": float(delta_weight),
+            "frozen": True,
+        },
     }
 
     def export(m: nn.Module, stem: Path) -> None:
@@ -350,7 +372,9 @@ def train_latent(
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="dataset folder (vertiplan collect)")
     p.add_argument("--out", required=True, help="output folder: model.safetensors/json + training state")
-    p.add_argument("--backbone", required=True, help="VertiCoder checkpoint (pretext or fine-tuned FKD), frozen")
+    p.add_argument(
+        "--backbone", required=True, help="VertiCoder checkpoint (pretext or fine-tuned FKD), frozen"
+    )
     p.add_argument("--horizon", type=int, default=MAX_HORIZON, help="unrolled steps of the loss (1..20)")
     p.add_argument("--epochs", type=int, default=12)
     p.add_argument("--batch-size", type=int, default=128)
@@ -364,9 +388,69 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true")
 
 
+def run_from_args(args: argparse.Namespace) -> Any:
+    """``vertiplan train verticoder-latent ...``: the stage options (models/stages.py) -> :func:`train_latent`."""
+    import json
+
+    from vertiplan.models.stages import STAGES
+
+    spec = STAGES["verticoder-latent"]
+    if not getattr(args, "backbone", None):
+        raise ValueError("verticoder-latent needs --backbone (a VertiCoder or fine-tuned FKD checkpoint)")
+    if getattr(args, "finetune", False):
+        raise ValueError("verticoder-latent trains with the backbone frozen; --finetune is not supported")
+
+    def pick(name: str, default: Any) -> Any:
+        v = getattr(args, name, None)
+        return default if v is None else v
+
+    res = train_latent(
+        args.data, args.out, args.backbone, horizon=pick("horizon", MAX_HORIZON), epochs=pick("epochs", spec.epochs),
+        batch_size=pick("batch_size", spec.batch_size), lr=pick("lr", spec.lr),
+        weight_decay=pick("weight_decay", spec.weight_decay), seed=pick("seed", 0), max_steps=pick("max_steps", None),
+        threads=pick("threads", None), arch=json.loads(args.arch) if getattr(args, "arch", None) else None,
+        progress=not getattr(args, "no_progress", False),
+    )  # fmt: skip
+    print(f"verticoder-latent: {res.steps} steps, {res.seconds:.1f} s; checkpoint {Path(args.out) / 'model'}.safetensors",
+          file=sys.stderr)  # fmt: skip
+    return res
+
+
+def export_latent(
+    run_stem: str | Path, dest_stem: str | Path, backbone_stem: str | Path | None = None
+) -> None:
+    """Copy a trained latent checkpoint to ``dest_stem`` in fp16 (for models/weights/), pointing at
+    ``backbone_stem`` (default: the backbone it was trained with), which must be the SAME weights
+    (sha256 checked: a latent cell is only valid on the backbone whose ctx it was trained on)."""
+    from vertiplan.models.checkpoint import load_checkpoint, read_config
+    from vertiplan.models.verticoder_latent import build_cell, load_latent
+
+    cfg = read_config(run_stem)
+    load_latent(run_stem)  # checks that the backbone it names is there and unchanged
+    trained_with = Path(cfg["backbone"]["stem"])
+    if not trained_with.is_absolute():
+        trained_with = Path(run_stem).parent / trained_with
+    target = Path(backbone_stem) if backbone_stem is not None else trained_with
+    if _sha_of(target) != cfg["backbone"]["sha256"]:
+        raise ValueError(f"{target} is not the backbone {run_stem} was trained on (sha256 differs)")
+    cell = load_checkpoint(run_stem, build_cell)
+    keep = {k: v for k, v in cfg.items() if k in ("stage", "data_hash", "robot", "train")}
+    save_latent(dest_stem, cell, target, {**keep, "exported_from": str(run_stem)}, dtype="fp16")
+
+
 def main(argv: list[str] | None = None) -> int:
     import json
 
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["export"]:
+        e = argparse.ArgumentParser(prog="python -m vertiplan.models.verticoder_latent_train export")
+        e.add_argument("--run", required=True, help="trained checkpoint stem, e.g. runs/latent/model")
+        e.add_argument("--to", required=True, help="destination stem, e.g. models/weights/verticoder-latent")
+        e.add_argument("--backbone", help="backbone stem to point at (same weights as trained with)")
+        ea = e.parse_args(argv[1:])
+        export_latent(ea.run, ea.to, ea.backbone)
+        print(f"exported {ea.run} -> {ea.to}.safetensors", file=sys.stderr)
+        return 0
     p = argparse.ArgumentParser(description="train the VertiCoder latent rollout on multi-step error")
     add_arguments(p)
     a = p.parse_args(argv)
@@ -375,7 +459,10 @@ def main(argv: list[str] | None = None) -> int:
         weight_decay=a.weight_decay, seed=a.seed, max_steps=a.max_steps, threads=a.threads,
         arch=json.loads(a.arch) if a.arch else None, delta_weight=a.delta_weight, progress=not a.no_progress,
     )  # fmt: skip
-    print(f"verticoder-latent: {res.steps} steps, {res.seconds:.1f} s; checkpoint {Path(a.out) / 'model'}", file=sys.stderr)
+    print(
+        f"verticoder-latent: {res.steps} steps, {res.seconds:.1f} s; checkpoint {Path(a.out) / 'model'}",
+        file=sys.stderr,
+    )
     return 0
 
 

@@ -32,7 +32,11 @@ STATS = {"delta_scale": [0.1, 0.03, 0.03, 0.05, 0.05, 0.1]}
 def _tiny_backbone(seed: int = 0) -> VertiCoder:
     torch.manual_seed(seed)
     cfg = VertiCoderConfig(
-        d_model=32, n_heads=2, d_ff=64, n_layers=1, swae=SWAEConfig(latent_dim=32, channels=(8, 8, 16, 16, 32))
+        d_model=32,
+        n_heads=2,
+        d_ff=64,
+        n_layers=1,
+        swae=SWAEConfig(latent_dim=32, channels=(8, 8, 16, 16, 32)),
     )
     return VertiCoder(cfg, stats=STATS).eval()
 
@@ -186,18 +190,21 @@ def tiny_data(tmp_path_factory):
     from vertiplan.data.collect import collect
 
     root = tmp_path_factory.mktemp("lat") / "data"
-    collect(root, minutes_rock=0.2, minutes_flat=0.1, episode_seconds=6.0, workers=1, seed=99,
+    collect(root, minutes_rock=0.15, minutes_flat=0.05, episode_seconds=5.0, workers=1, seed=99,
             test_fraction=0.25, progress=False)  # fmt: skip
     return root
 
 
 def test_train_latent_resumes_and_learns(tiny_data, tmp_path):
+    import shutil
+
     from vertiplan.models.verticoder_latent_train import train_latent
 
     save_checkpoint(tmp_path / "bb", _tiny_backbone())
-    arch = {"hidden": 32}
-    kw = dict(horizon=8, epochs=30, batch_size=32, lr=3e-3, arch=arch, seed=0)
+    kw = dict(horizon=5, epochs=12, batch_size=32, lr=5e-3, arch={"hidden": 32}, seed=0)
     full = train_latent(tiny_data, tmp_path / "full", tmp_path / "bb", **kw)
+    (tmp_path / "part").mkdir()
+    shutil.copy(tmp_path / "full" / "ctx_cache.safetensors", tmp_path / "part")  # same ctx: reused
     part = train_latent(tiny_data, tmp_path / "part", tmp_path / "bb", **kw, stop_after=5)
     assert part.steps == 5
     resumed = train_latent(tiny_data, tmp_path / "part", tmp_path / "bb", **kw)

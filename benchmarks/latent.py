@@ -1,0 +1,310 @@
+"""VertiCoder latent rollout vs the exact VertiCoder rollout: throughput, plan time, multi-step
+accuracy on held-out terrains, closed loop. Every comparison is measured in ONE run of this script.
+
+    .venv/bin/python benchmarks/latent.py --data /work/data/sim_v1 \
+        --single-step runs/latent_h1/model          # optional: the 1-step-trained cell, for its row
+    .venv/bin/python benchmarks/latent.py --quick   # a smoke run of every section (tests the script)
+
+Sections (``--sections``):
+- ``throughput``: sample-steps/s of ``Dynamics.rollout`` at K = 256 and 1024, H = 20 for the exact
+  VertiCoder (fp32 and the auto dtype), the latent rollout (fp32, bf16) and TAL; ratios to the exact
+  rollout and to TAL from the same run.
+- ``plan``: wall time per ``plan()`` of ``verticoder-latent-mppi`` at K = 256, H = 20 (one torch
+  thread), beside ``tal-mppi`` and ``verticoder-mppi`` at the same settings.
+- ``multistep``: the multi-step FKD protocol of benchmarks/models.py (150 random starts on the
+  dataset's held-out test episodes, recorded actions, mean 3-D position / orientation error after
+  1, 5, 10, 20 steps) for the shipped exact fine-tuned VertiCoder, the latent model (multi-step
+  trained), the single-step-trained latent model (``--single-step``), TAL and the kinematic model.
+- ``closed``: ``verticoder-latent-mppi`` vs ``verticoder-mppi`` on held-out rock testbeds
+  (seeds 100+), from one end to the other, lockstep.
+
+Writes benchmarks/results/latent_{throughput,plan,multistep,closed_loop}.{json,md,png}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import vertiplan as vp  # noqa: E402
+from benchmarks._common import time_call, write_results  # noqa: E402
+from benchmarks.planning import GOAL, START, random_actions, rock_state  # noqa: E402
+
+SECTIONS = ("throughput", "plan", "multistep", "closed")
+
+
+def _latent(stem: str | None, dtype: str = "fp32") -> Any:
+    from vertiplan.models.verticoder_latent import load_default
+
+    if stem is None:
+        return vp.models.load_default("verticoder-latent", dtype=dtype)
+    return load_default(stem, dtype=dtype)
+
+
+def throughput(latent: str | None, quick: bool, log) -> tuple[list[dict], dict]:
+    m, st = rock_state()
+    ks = (64,) if quick else (256, 1024)
+    horizon = 20
+    models: dict[str, Any] = {
+        "verticoder exact (fp32)": vp.models.load_default("verticoder", dtype="fp32"),
+        "verticoder exact (auto)": vp.models.load_default("verticoder"),
+        "verticoder-latent (fp32)": _latent(latent, "fp32"),
+        "verticoder-latent (bf16)": _latent(latent, "bf16"),
+        "tal": vp.models.load_default("tal"),
+    }
+    rows = []
+    for name, dyn in models.items():
+        dyn.rollout(st, random_actions(4, 2), m)  # warm-up
+        for k in ks:
+            a = random_actions(k, horizon)
+            slow = name.startswith("verticoder exact")
+            reps = 1 if (quick or slow) else 5
+            t = time_call(lambda d=dyn, a=a: d.rollout(st, a, m), repeats=reps, warmup=0 if slow else 1)
+            rows.append(
+                {
+                    "model": name,
+                    "dtype": getattr(dyn, "dtype", "fp32"),
+                    "K": k,
+                    "H": horizon,
+                    "wall_s": t["wall_s"],
+                    "sample_steps_per_s": k * horizon / t["wall_s"],
+                }
+            )
+            log(f"  {name:26s} K={k:4d}: {rows[-1]['sample_steps_per_s']:10.0f} sample-steps/s")
+    by = {(r["model"], r["K"]): r["sample_steps_per_s"] for r in rows}
+    for r in rows:
+        k = r["K"]
+        r["x_exact_auto"] = r["sample_steps_per_s"] / by[("verticoder exact (auto)", k)]
+        r["x_exact_fp32"] = r["sample_steps_per_s"] / by[("verticoder exact (fp32)", k)]
+        r["x_tal"] = r["sample_steps_per_s"] / by[("tal", k)]
+    return rows, {"horizon": horizon}
+
+
+def plan_time(latent: str | None, quick: bool, log) -> tuple[list[dict], dict]:
+    from vertiplan.planners.pipelines import make_planner
+
+    m, st = rock_state()
+    k, horizon = (64, 10) if quick else (256, 20)
+    rows = []
+    for name, dyn, reps in (
+        ("verticoder-latent-mppi", _latent(latent, "fp32"), 10),
+        ("verticoder-latent-mppi (bf16)", _latent(latent, "bf16"), 10),
+        ("tal-mppi", None, 5),
+        ("verticoder-mppi", None, 2),
+    ):
+        base = name.split(" ")[0]
+        pl = make_planner(base, map=m, seed=0, K=k, H=horizon, dynamics=dyn)
+        goal = GOAL
+        t = time_call(lambda pl=pl: pl.plan(st, goal), repeats=1 if quick else reps, warmup=1)
+        rows.append(
+            {
+                "pipeline": name,
+                "K": k,
+                "H": horizon,
+                "plan_ms": t["wall_s"] * 1e3,
+                "plan_cpu_ms": t["cpu_s"] * 1e3,
+            }
+        )
+        log(f"  {name:30s} K={k} H={horizon}: {rows[-1]['plan_ms']:.1f} ms per plan")
+    return rows, {"K": k, "H": horizon}
+
+
+def multistep(
+    data: Path, latent: str | None, single: str | None, n_starts: int, seed: int, log
+) -> tuple[list[dict], dict]:
+    from vertiplan.models.evaluate import EpisodeData, multistep_errors, start_points
+    from vertiplan.models.kinematic import KinematicDynamics
+    from vertiplan.models.stages import episode_maps
+
+    from vertiplan.data import WindowDataset
+    from vertiplan.types import RobotSpec
+
+    test = WindowDataset(data, "test", patches=False)
+    maps = episode_maps(test)
+    eps = [
+        EpisodeData(ep.poses, ep.actions, mm, n, ep.kind)
+        for ep, mm, n in zip(test.episodes, maps, test.names)
+    ]
+    horizons = (1, 5, 10, 20)
+    starts = start_points(eps, max(horizons), n_starts, seed=seed)
+    robot = test.meta.get("robot")
+    forward: dict[str, Any] = {
+        "VertiCoder FKD fine-tuned, exact rollout (shipped)": vp.models.load_default(
+            "verticoder", dtype="fp32"
+        ),
+        "VertiCoder latent, 20-step loss": _latent(latent),
+    }
+    if single:
+        forward["VertiCoder latent, 1-step loss"] = _latent(single)
+    forward["TAL (1-step loss, shipped)"] = vp.models.load_default("tal")
+    forward["kinematic"] = KinematicDynamics(RobotSpec.from_dict(robot) if robot else RobotSpec.v4w())
+    rows = []
+    for label, dyn in forward.items():
+        t0 = time.perf_counter()
+        err = multistep_errors(dyn, eps, starts, horizons)
+        row: dict[str, Any] = {"model": label}
+        for h in horizons:
+            row[f"pos_{h}_m"] = err["pos_m"][h]
+        for h in horizons:
+            row[f"rot_{h}_deg"] = err["rot_deg"][h]
+        row["n_starts"] = err["n"]
+        row["eval_s"] = round(time.perf_counter() - t0, 1)
+        rows.append(row)
+        log(
+            f"  {label:50s} pos10 {row['pos_10_m']:.3f} m, pos20 {row['pos_20_m']:.3f} m, rot20 {row['rot_20_deg']:.1f} deg"
+        )
+    return rows, {"data": str(data), "n_starts": len(starts), "episodes": len(eps), "seed": seed}
+
+
+def closed_loop(
+    latent: str | None, quick: bool, log, terrain_params: dict, seeds: list[int], max_time: float
+) -> tuple[list[dict], dict]:
+    from vertiplan.planners.pipelines import make_planner
+    from vertiplan.sim.episode import run_episode
+
+    if quick:
+        seeds, max_time = seeds[:1], 3.0
+    configs = [
+        ("verticoder-latent-mppi", dict(K=256, H=20)),
+        ("verticoder-latent-mppi", dict(K=128, H=20)),
+        ("verticoder-mppi", dict(K=128, H=20)),
+    ]
+    rows = []
+    for name, kw in configs:
+        for s in seeds:
+            m = vp.terrain.generate("rock_testbed", seed=s, **terrain_params)
+            sim = vp.sim.Simulator(m, seed=s)
+            dyn = _latent(latent) if name.startswith("verticoder-latent") else None
+            pl = make_planner(name, map=m, seed=s, dynamics=dyn, **kw)
+            t0 = time.perf_counter()
+            r = run_episode(sim, pl, GOAL, max_time=max_time, seed=s, start=START)
+            rows.append(
+                {
+                    "pipeline": name,
+                    "K": kw["K"],
+                    "H": kw["H"],
+                    "seed": s,
+                    "success": bool(r.success),
+                    "reason": r.reason,
+                    "time_s": float(r.time),
+                    "final_x_m": float(r.poses[-1][0]),
+                    "mean_abs_roll_rad": float(r.mean_abs_roll),
+                    "mean_abs_pitch_rad": float(r.mean_abs_pitch),
+                    "mean_plan_ms": float(np.mean(r.plan_seconds)) * 1e3
+                    if len(r.plan_seconds)
+                    else float("nan"),
+                    "wall_s": round(time.perf_counter() - t0, 1),
+                }
+            )
+            log(f"  {name} K={kw['K']} seed {s}: {r.reason} in {r.time:.1f} s (x={r.poses[-1][0]:.2f}), "
+                f"{rows[-1]['mean_plan_ms']:.0f} ms/plan")  # fmt: skip
+    return rows, {"seeds": seeds, "max_time": max_time, "terrain_params": terrain_params}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, help="dataset folder (its test split) for the multistep section")
+    ap.add_argument("--latent", help="latent checkpoint stem (default: the shipped verticoder-latent)")
+    ap.add_argument("--single-step", help="a latent checkpoint trained with --horizon 1, for its row")
+    ap.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS))
+    ap.add_argument("--n-starts", type=int, default=150)
+    ap.add_argument("--seeds", default="100,101,102,103", help="closed loop: rock testbed seeds")
+    ap.add_argument("--max-time", type=float, default=20.0, help="closed loop: simulated seconds")
+    ap.add_argument("--terrain-params", default="{}", help="closed loop: rock_testbed options (JSON)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", type=Path, help="results folder (default benchmarks/results)")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+
+    def log(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    base = {"latent": a.latent or "shipped", "torch_threads": torch.get_num_threads(), "quick": a.quick}
+    if "throughput" in a.sections:
+        rows, meta = throughput(a.latent, a.quick, log)
+
+        def plot(ax, rows):
+            ks = sorted({r["K"] for r in rows})
+            names = list(dict.fromkeys(r["model"] for r in rows))
+            w = 0.8 / len(names)
+            for i, n in enumerate(names):
+                ax.bar(
+                    [j + i * w for j in range(len(ks))],
+                    [
+                        next(r["sample_steps_per_s"] for r in rows if r["model"] == n and r["K"] == k)
+                        for k in ks
+                    ],
+                    w,
+                    label=n,
+                )
+            ax.set_xticks([j + 0.4 - w / 2 for j in range(len(ks))], [f"K={k}" for k in ks])
+            ax.set_yscale("log")
+            ax.set_ylabel("sample-steps/s (H=20)")
+            ax.legend(fontsize=7)
+
+        p = write_results("latent_throughput", rows, "Rollout throughput, latent vs exact VertiCoder vs TAL",
+                          plot, meta={**base, **meta}, out_dir=a.out,
+                          notes="One run, same machine, 1 torch thread; x_* = ratio to that row's K in this run.")  # fmt: skip
+        log(f"throughput: {p['md']}")
+    if "plan" in a.sections:
+        rows, meta = plan_time(a.latent, a.quick, log)
+
+        def plot(ax, rows):
+            ax.barh([r["pipeline"] for r in rows], [r["plan_ms"] for r in rows])
+            ax.set_xscale("log")
+            ax.set_xlabel("ms per plan")
+
+        p = write_results("latent_plan", rows, "Plan time per call (median wall, 1 torch thread)", plot,
+                          meta={**base, **meta}, out_dir=a.out)  # fmt: skip
+        log(f"plan: {p['md']}")
+    if "multistep" in a.sections:
+        if a.data is None:
+            ap.error("--data is required for the multistep section")
+        rows, meta = multistep(a.data, a.latent, a.single_step, 8 if a.quick else a.n_starts, a.seed, log)
+
+        def plot(ax, rows):
+            hs = (1, 5, 10, 20)
+            for r in rows:
+                ax.plot(hs, [max(r[f"pos_{h}_m"], 1e-5) for h in hs], "o-", label=r["model"])
+            ax.set_yscale("log")
+            ax.set_xlabel("steps (0.1 s)")
+            ax.set_ylabel("mean position error (m)")
+            ax.legend(fontsize=7)
+
+        p = write_results("latent_multistep", rows, "Multi-step FKD error on held-out episodes (recorded actions)",
+                          plot, meta={**base, **meta}, out_dir=a.out,
+                          notes="Protocol of benchmarks/models.py (same start points for every row).")  # fmt: skip
+        log(f"multistep: {p['md']}")
+    if "closed" in a.sections:
+        seeds = [int(s) for s in a.seeds.split(",")]
+        rows, meta = closed_loop(a.latent, a.quick, log, json.loads(a.terrain_params), seeds, a.max_time)
+
+        def plot(ax, rows):
+            names = list(dict.fromkeys(f"{r['pipeline']} K={r['K']}" for r in rows))
+            ax.bar(
+                names,
+                [np.mean([r["success"] for r in rows if f"{r['pipeline']} K={r['K']}" == n]) for n in names],
+            )
+            ax.set_ylabel("success rate")
+            ax.tick_params(axis="x", labelsize=6)
+
+        p = write_results("latent_closed_loop", rows, "Closed loop on held-out rock testbeds (lockstep)", plot,
+                          meta={**base, **meta}, out_dir=a.out)  # fmt: skip
+        log(f"closed loop: {p['md']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
