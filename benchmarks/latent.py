@@ -104,8 +104,7 @@ def plan_time(latent: str | None, quick: bool, log) -> tuple[list[dict], dict]:
     ):
         base = name.split(" ")[0]
         pl = make_planner(base, map=m, seed=0, K=k, H=horizon, dynamics=dyn)
-        goal = GOAL
-        t = time_call(lambda pl=pl: pl.plan(st, goal), repeats=1 if quick else reps, warmup=1)
+        t = time_call(lambda pl=pl: pl.plan(st, GOAL), repeats=1 if quick else reps, warmup=1)
         rows.append(
             {
                 "pipeline": name,
@@ -161,7 +160,8 @@ def multistep(
         row["eval_s"] = round(time.perf_counter() - t0, 1)
         rows.append(row)
         log(
-            f"  {label:50s} pos10 {row['pos_10_m']:.3f} m, pos20 {row['pos_20_m']:.3f} m, rot20 {row['rot_20_deg']:.1f} deg"
+            f"  {label:50s} pos10 {row['pos_10_m']:.3f} m, pos20 {row['pos_20_m']:.3f} m, "
+            f"rot20 {row['rot_20_deg']:.1f} deg"
         )
     return rows, {"data": str(data), "n_starts": len(starts), "episodes": len(eps), "seed": seed}
 
@@ -170,6 +170,7 @@ def closed_loop(
     latent: str | None, quick: bool, log, terrain_params: dict, seeds: list[int], max_time: float
 ) -> tuple[list[dict], dict]:
     from vertiplan.planners.pipelines import make_planner
+
     from vertiplan.sim.episode import run_episode
 
     if quick:
@@ -206,8 +207,10 @@ def closed_loop(
                     "wall_s": round(time.perf_counter() - t0, 1),
                 }
             )
-            log(f"  {name} K={kw['K']} seed {s}: {r.reason} in {r.time:.1f} s (x={r.poses[-1][0]:.2f}), "
-                f"{rows[-1]['mean_plan_ms']:.0f} ms/plan")  # fmt: skip
+            log(
+                f"  {name} K={kw['K']} seed {s}: {r.reason} in {r.time:.1f} s (x={r.poses[-1][0]:.2f}), "
+                f"{rows[-1]['mean_plan_ms']:.0f} ms/plan"
+            )
     return rows, {"seeds": seeds, "max_time": max_time, "terrain_params": terrain_params}
 
 
@@ -254,9 +257,15 @@ def main(argv: list[str] | None = None) -> int:
             ax.set_ylabel("sample-steps/s (H=20)")
             ax.legend(fontsize=7)
 
-        p = write_results("latent_throughput", rows, "Rollout throughput, latent vs exact VertiCoder vs TAL",
-                          plot, meta={**base, **meta}, out_dir=a.out,
-                          notes="One run, same machine, 1 torch thread; x_* = ratio to that row's K in this run.")  # fmt: skip
+        p = write_results(
+            "latent_throughput",
+            rows,
+            "Rollout throughput, latent vs exact VertiCoder vs TAL",
+            plot,
+            meta={**base, **meta},
+            out_dir=a.out,
+            notes="One run, same machine, 1 torch thread; x_* = ratio to that row's K in this run.",
+        )
         log(f"throughput: {p['md']}")
     if "plan" in a.sections:
         rows, meta = plan_time(a.latent, a.quick, log)
@@ -266,8 +275,14 @@ def main(argv: list[str] | None = None) -> int:
             ax.set_xscale("log")
             ax.set_xlabel("ms per plan")
 
-        p = write_results("latent_plan", rows, "Plan time per call (median wall, 1 torch thread)", plot,
-                          meta={**base, **meta}, out_dir=a.out)  # fmt: skip
+        p = write_results(
+            "latent_plan",
+            rows,
+            "Plan time per call (median wall, 1 torch thread)",
+            plot,
+            meta={**base, **meta},
+            out_dir=a.out,
+        )
         log(f"plan: {p['md']}")
     if "multistep" in a.sections:
         if a.data is None:
@@ -283,9 +298,15 @@ def main(argv: list[str] | None = None) -> int:
             ax.set_ylabel("mean position error (m)")
             ax.legend(fontsize=7)
 
-        p = write_results("latent_multistep", rows, "Multi-step FKD error on held-out episodes (recorded actions)",
-                          plot, meta={**base, **meta}, out_dir=a.out,
-                          notes="Protocol of benchmarks/models.py (same start points for every row).")  # fmt: skip
+        p = write_results(
+            "latent_multistep",
+            rows,
+            "Multi-step FKD error on held-out episodes (recorded actions)",
+            plot,
+            meta={**base, **meta},
+            out_dir=a.out,
+            notes="Protocol of benchmarks/models.py (same start points for every row).",
+        )
         log(f"multistep: {p['md']}")
     if "closed" in a.sections:
         seeds = [int(s) for s in a.seeds.split(",")]
@@ -300,8 +321,14 @@ def main(argv: list[str] | None = None) -> int:
             ax.set_ylabel("success rate")
             ax.tick_params(axis="x", labelsize=6)
 
-        p = write_results("latent_closed_loop", rows, "Closed loop on held-out rock testbeds (lockstep)", plot,
-                          meta={**base, **meta}, out_dir=a.out)  # fmt: skip
+        p = write_results(
+            "latent_closed_loop",
+            rows,
+            "Closed loop on held-out rock testbeds (lockstep)",
+            plot,
+            meta={**base, **meta},
+            out_dir=a.out,
+        )
         log(f"closed loop: {p['md']}")
     return 0
 

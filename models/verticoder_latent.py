@@ -322,8 +322,13 @@ def backbone_of(stem: str | Path) -> VertiCoder:
     return bb.eval()
 
 
-def save_latent(stem: str | Path, cell: LatentCell, backbone_stem: str | Path, extra: dict[str, Any] | None = None,
-                dtype: str = "fp32") -> None:  # fmt: skip
+def save_latent(
+    stem: str | Path,
+    cell: LatentCell,
+    backbone_stem: str | Path,
+    extra: dict[str, Any] | None = None,
+    dtype: str = "fp32",
+) -> None:
     """Write the cell's checkpoint; the JSON names ``backbone_stem`` (stored relative to the
     checkpoint's folder when it lies inside it) and its weights' sha256."""
     from vertiplan.models.checkpoint import _sha256, checkpoint_paths, save_checkpoint

@@ -237,7 +237,6 @@ def prepare(
     """All per-window training tensors (ctx cached in ``out/ctx_cache.safetensors``, keyed by the
     backbone's sha256 and the window count)."""
     from safetensors.torch import load_file, save_file
-
     from vertiplan.models.stages import build_window_cache
 
     fut = future_arrays(dataset, horizon)
@@ -389,7 +388,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_from_args(args: argparse.Namespace) -> Any:
-    """``vertiplan train verticoder-latent ...``: the stage options (models/stages.py) -> :func:`train_latent`."""
+    """``vertiplan train verticoder-latent ...``: stage options (models/stages.py) -> :func:`train_latent`."""
     import json
 
     from vertiplan.models.stages import STAGES
@@ -405,14 +404,24 @@ def run_from_args(args: argparse.Namespace) -> Any:
         return default if v is None else v
 
     res = train_latent(
-        args.data, args.out, args.backbone, horizon=pick("horizon", MAX_HORIZON), epochs=pick("epochs", spec.epochs),
-        batch_size=pick("batch_size", spec.batch_size), lr=pick("lr", spec.lr),
-        weight_decay=pick("weight_decay", spec.weight_decay), seed=pick("seed", 0), max_steps=pick("max_steps", None),
-        threads=pick("threads", None), arch=json.loads(args.arch) if getattr(args, "arch", None) else None,
+        args.data,
+        args.out,
+        args.backbone,
+        horizon=pick("horizon", MAX_HORIZON),
+        epochs=pick("epochs", spec.epochs),
+        batch_size=pick("batch_size", spec.batch_size),
+        lr=pick("lr", spec.lr),
+        weight_decay=pick("weight_decay", spec.weight_decay),
+        seed=pick("seed", 0),
+        max_steps=pick("max_steps", None),
+        threads=pick("threads", None),
+        arch=json.loads(args.arch) if getattr(args, "arch", None) else None,
         progress=not getattr(args, "no_progress", False),
-    )  # fmt: skip
-    print(f"verticoder-latent: {res.steps} steps, {res.seconds:.1f} s; checkpoint {Path(args.out) / 'model'}.safetensors",
-          file=sys.stderr)  # fmt: skip
+    )
+    print(
+        f"verticoder-latent: {res.steps} steps, {res.seconds:.1f} s; checkpoint {Path(args.out) / 'model'}",
+        file=sys.stderr,
+    )
     return res
 
 
@@ -455,10 +464,21 @@ def main(argv: list[str] | None = None) -> int:
     add_arguments(p)
     a = p.parse_args(argv)
     res = train_latent(
-        a.data, a.out, a.backbone, horizon=a.horizon, epochs=a.epochs, batch_size=a.batch_size, lr=a.lr,
-        weight_decay=a.weight_decay, seed=a.seed, max_steps=a.max_steps, threads=a.threads,
-        arch=json.loads(a.arch) if a.arch else None, delta_weight=a.delta_weight, progress=not a.no_progress,
-    )  # fmt: skip
+        a.data,
+        a.out,
+        a.backbone,
+        horizon=a.horizon,
+        epochs=a.epochs,
+        batch_size=a.batch_size,
+        lr=a.lr,
+        weight_decay=a.weight_decay,
+        seed=a.seed,
+        max_steps=a.max_steps,
+        threads=a.threads,
+        arch=json.loads(a.arch) if a.arch else None,
+        delta_weight=a.delta_weight,
+        progress=not a.no_progress,
+    )
     print(
         f"verticoder-latent: {res.steps} steps, {res.seconds:.1f} s; checkpoint {Path(a.out) / 'model'}",
         file=sys.stderr,

@@ -33,7 +33,7 @@ _LEARNED["verticoder-latent-mppi"] = "verticoder-latent"
 
 _DESCRIPTIONS = {
     "verticoder-mppi": "MPPI with the VertiCoder FKD head (ctx of 2 s of patches/actions/poses) as dynamics",
-    "verticoder-latent-mppi": "MPPI with the VertiCoder latent rollout (ctx once per plan, a GRU cell unrolls)",
+    "verticoder-latent-mppi": "MPPI with the VertiCoder latent rollout (ctx once per plan, a GRU unrolls)",
     "tal-mppi": "MPPI with TAL (terrain-attentive 6-DoF forward model) as dynamics",
     "wmvct-mppi": "MPPI with WM-VCT (learned roll/pitch on the footprint + planar kinematics) as dynamics",
     "e2e-mppi": "MPPI with the end-to-end ResNet-18 FKD as dynamics",
