@@ -166,8 +166,23 @@ def multistep(
     return rows, {"data": str(data), "n_starts": len(starts), "episodes": len(eps), "seed": seed}
 
 
+CLOSED_CONFIGS = {
+    "latent256": ("verticoder-latent-mppi", dict(K=256, H=20)),
+    "latent128": ("verticoder-latent-mppi", dict(K=128, H=20)),
+    "exact128": ("verticoder-mppi", dict(K=128, H=20)),
+}
+"""Closed-loop configurations (``--closed``): the latent pipeline at its real-time K = 256 and at the
+exact pipeline's K = 128 (the non-quick setting of benchmarks/planning.py), and the exact one."""
+
+
 def closed_loop(
-    latent: str | None, quick: bool, log, terrain_params: dict, seeds: list[int], max_time: float
+    latent: str | None,
+    quick: bool,
+    log,
+    terrain_params: dict,
+    seeds: list[int],
+    max_time: float,
+    which: list[str] | tuple[str, ...] = tuple(CLOSED_CONFIGS),
 ) -> tuple[list[dict], dict]:
     from vertiplan.planners.pipelines import make_planner
 
@@ -175,11 +190,7 @@ def closed_loop(
 
     if quick:
         seeds, max_time = seeds[:1], 3.0
-    configs = [
-        ("verticoder-latent-mppi", dict(K=256, H=20)),
-        ("verticoder-latent-mppi", dict(K=128, H=20)),
-        ("verticoder-mppi", dict(K=128, H=20)),
-    ]
+    configs = [CLOSED_CONFIGS[c] for c in which]
     rows = []
     for name, kw in configs:
         for s in seeds:
@@ -211,7 +222,12 @@ def closed_loop(
                 f"  {name} K={kw['K']} seed {s}: {r.reason} in {r.time:.1f} s (x={r.poses[-1][0]:.2f}), "
                 f"{rows[-1]['mean_plan_ms']:.0f} ms/plan"
             )
-    return rows, {"seeds": seeds, "max_time": max_time, "terrain_params": terrain_params}
+    return rows, {
+        "seeds": seeds,
+        "max_time": max_time,
+        "terrain_params": terrain_params,
+        "configs": list(which),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -224,6 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default="100,101,102,103", help="closed loop: rock testbed seeds")
     ap.add_argument("--max-time", type=float, default=20.0, help="closed loop: simulated seconds")
     ap.add_argument("--terrain-params", default="{}", help="closed loop: rock_testbed options (JSON)")
+    ap.add_argument("--closed", nargs="+", choices=list(CLOSED_CONFIGS), default=list(CLOSED_CONFIGS))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--quick", action="store_true")
@@ -310,7 +327,9 @@ def main(argv: list[str] | None = None) -> int:
         log(f"multistep: {p['md']}")
     if "closed" in a.sections:
         seeds = [int(s) for s in a.seeds.split(",")]
-        rows, meta = closed_loop(a.latent, a.quick, log, json.loads(a.terrain_params), seeds, a.max_time)
+        rows, meta = closed_loop(
+            a.latent, a.quick, log, json.loads(a.terrain_params), seeds, a.max_time, a.closed
+        )
 
         def plot(ax, rows):
             names = list(dict.fromkeys(f"{r['pipeline']} K={r['K']}" for r in rows))

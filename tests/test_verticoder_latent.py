@@ -215,3 +215,20 @@ def test_train_latent_resumes_and_learns(tiny_data, tmp_path):
     assert losses[-1] < 0.7 * losses[0], losses  # the multi-step loss goes down
     dyn = load_default(tmp_path / "full" / "model")
     assert isinstance(dyn, LatentDynamics)
+
+
+def test_train_stage_cli_checks_its_options(tmp_path):
+    """`vertiplan train verticoder-latent` is a registered stage; it names a missing backbone and
+    refuses --finetune (the backbone is frozen: its ctx is precomputed)."""
+    import argparse
+
+    from vertiplan.models.stages import add_stage_arguments, run_stage
+
+    p = argparse.ArgumentParser()
+    add_stage_arguments(p)
+    base = ["verticoder-latent", "--data", str(tmp_path), "--out", str(tmp_path / "o")]
+    with pytest.raises(ValueError, match="--backbone"):
+        run_stage(p.parse_args(base))
+    with pytest.raises(ValueError, match="frozen"):
+        run_stage(p.parse_args([*base, "--backbone", "x", "--finetune"]))
+    assert p.parse_args([*base, "--horizon", "5"]).horizon == 5

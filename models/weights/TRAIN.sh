@@ -7,7 +7,8 @@
 # 2. trains, in two parallel lanes of one torch thread each (sized for a shared 2-core CPU):
 #    lane A: SWAE -> VertiCoder pretext -> frozen FKD/IKD/BC/PR heads -> fine-tuned FKD
 #    lane B: E2E-18-slim FKD, TAL, WM-VCT
-# 3. exports them (fp16) into models/weights/ (vertiplan train export).
+# 3. exports them (fp16) into models/weights/ (vertiplan train export);
+# 4. trains the latent rollout on the exported VertiCoder and exports it too (verticoder-latent).
 # Every run is resumable: rerun the script after a kill and it continues where it stopped.
 # --amp is pinned to what `--amp auto` chose (by timing) for the shipped runs, so that a rerun does
 # the same arithmetic whatever the machine's load (auto may pick differently elsewhere).
@@ -67,3 +68,12 @@ echo "[$(date -u +%H:%M:%S)] all runs done in $((SECONDS - T0)) s"
 
 # the FKD model that ships as "verticoder" (FKD=fkd_frozen to ship the frozen one)
 $VP train export --runs "$RUNS" --weights models/weights --fkd "${FKD:-fkd_finetune}"
+
+# 4. the latent rollout ("verticoder-latent"): a GRU cell on the ctx of the SHIPPED (fp16) fine-tuned
+# backbone, trained on the 20-step unrolled pose error with that backbone frozen; it is only valid on
+# the backbone whose ctx it learnt (its JSON names models/weights/verticoder and its sha256), so it
+# trains after the export. Shipped run (2026-12-16, one torch thread on a 2-core CPU shared by ~6
+# jobs, load 6-15): 1,717 s in all (ctx of the 16,642 windows 105 s, then 15 epochs).
+train latent_h20 verticoder-latent --epochs 15 --horizon 20 --backbone models/weights/verticoder
+$PY -c "from vertiplan.models.verticoder_latent_train import export_latent as e; \
+e('$RUNS/latent_h20/model', 'models/weights/verticoder-latent', 'models/weights/verticoder')"
