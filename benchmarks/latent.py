@@ -66,6 +66,8 @@ def throughput(latent: str | None, quick: bool, log) -> tuple[list[dict], dict]:
     for name, dyn in models.items():
         dyn.rollout(st, random_actions(4, 2), m)  # warm-up
         for k in ks:
+            if name.startswith("verticoder exact") and k > 256:
+                continue  # ~100 MFLOP per sample-step: K = 256 is the comparison the targets name
             a = random_actions(k, horizon)
             slow = name.startswith("verticoder exact")
             reps = 1 if (quick or slow) else 5
@@ -76,17 +78,20 @@ def throughput(latent: str | None, quick: bool, log) -> tuple[list[dict], dict]:
                     "dtype": getattr(dyn, "dtype", "fp32"),
                     "K": k,
                     "H": horizon,
+                    "cpu_s": t["cpu_s"],
                     "wall_s": t["wall_s"],
-                    "sample_steps_per_s": k * horizon / t["wall_s"],
+                    # per CPU-second: on a shared machine the process's CPU time is the steady figure
+                    "sample_steps_per_cpu_s": k * horizon / t["cpu_s"],
+                    "sample_steps_per_wall_s": k * horizon / t["wall_s"],
                 }
             )
-            log(f"  {name:26s} K={k:4d}: {rows[-1]['sample_steps_per_s']:10.0f} sample-steps/s")
-    by = {(r["model"], r["K"]): r["sample_steps_per_s"] for r in rows}
+            log(f"  {name:26s} K={k:4d}: {rows[-1]['sample_steps_per_cpu_s']:10.0f} sample-steps per CPU-s")
+    # ratios to the exact rollout at K = 256 and to TAL at the same K, per CPU-second
+    by = {(r["model"], r["K"]): r["sample_steps_per_cpu_s"] for r in rows}
     for r in rows:
-        k = r["K"]
-        r["x_exact_auto"] = r["sample_steps_per_s"] / by[("verticoder exact (auto)", k)]
-        r["x_exact_fp32"] = r["sample_steps_per_s"] / by[("verticoder exact (fp32)", k)]
-        r["x_tal"] = r["sample_steps_per_s"] / by[("tal", k)]
+        r["x_exact_auto_K256"] = r["sample_steps_per_cpu_s"] / by[("verticoder exact (auto)", ks[0])]
+        r["x_exact_fp32_K256"] = r["sample_steps_per_cpu_s"] / by[("verticoder exact (fp32)", ks[0])]
+        r["x_tal"] = r["sample_steps_per_cpu_s"] / by[("tal", r["K"])]
     return rows, {"horizon": horizon}
 
 
@@ -110,11 +115,11 @@ def plan_time(latent: str | None, quick: bool, log) -> tuple[list[dict], dict]:
                 "pipeline": name,
                 "K": k,
                 "H": horizon,
-                "plan_ms": t["wall_s"] * 1e3,
                 "plan_cpu_ms": t["cpu_s"] * 1e3,
+                "plan_wall_ms": t["wall_s"] * 1e3,
             }
         )
-        log(f"  {name:30s} K={k} H={horizon}: {rows[-1]['plan_ms']:.1f} ms per plan")
+        log(f"  {name:30s} K={k} H={horizon}: {rows[-1]['plan_cpu_ms']:.1f} CPU-ms per plan")
     return rows, {"K": k, "H": horizon}
 
 
@@ -263,7 +268,9 @@ def main(argv: list[str] | None = None) -> int:
                 ax.bar(
                     [j + i * w for j in range(len(ks))],
                     [
-                        next(r["sample_steps_per_s"] for r in rows if r["model"] == n and r["K"] == k)
+                        next(
+                            (r["sample_steps_per_cpu_s"] for r in rows if r["model"] == n and r["K"] == k), 0
+                        )
                         for k in ks
                     ],
                     w,
@@ -271,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
             ax.set_xticks([j + 0.4 - w / 2 for j in range(len(ks))], [f"K={k}" for k in ks])
             ax.set_yscale("log")
-            ax.set_ylabel("sample-steps/s (H=20)")
+            ax.set_ylabel("sample-steps per CPU-second (H=20)")
             ax.legend(fontsize=7)
 
         p = write_results(
@@ -281,21 +288,23 @@ def main(argv: list[str] | None = None) -> int:
             plot,
             meta={**base, **meta},
             out_dir=a.out,
-            notes="One run, same machine, 1 torch thread; x_* = ratio to that row's K in this run.",
+            notes="One run, same machine, 1 torch thread; throughput per process CPU-second (the machine "
+            "is shared: wall time is also given); x_exact_* = ratio to the exact rollout at K=256, "
+            "x_tal = ratio to TAL at the same K, all in this run.",
         )
         log(f"throughput: {p['md']}")
     if "plan" in a.sections:
         rows, meta = plan_time(a.latent, a.quick, log)
 
         def plot(ax, rows):
-            ax.barh([r["pipeline"] for r in rows], [r["plan_ms"] for r in rows])
+            ax.barh([r["pipeline"] for r in rows], [r["plan_cpu_ms"] for r in rows])
             ax.set_xscale("log")
-            ax.set_xlabel("ms per plan")
+            ax.set_xlabel("CPU-ms per plan")
 
         p = write_results(
             "latent_plan",
             rows,
-            "Plan time per call (median wall, 1 torch thread)",
+            "Plan time per call (median process CPU time and wall, 1 torch thread)",
             plot,
             meta={**base, **meta},
             out_dir=a.out,
