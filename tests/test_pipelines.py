@@ -19,6 +19,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 NAMES = [
     "verticoder-mppi",
+    "verticoder-latent-mppi",
     "tal-mppi",
     "wmvct-mppi",
     "e2e-mppi",
@@ -176,7 +177,9 @@ def test_non_learned_pipelines_plan_finite_on_a_rock_testbed(name):
         assert plan.actions[0, 0] > 0  # heads towards the goal (ahead, +x)
 
 
-@pytest.mark.parametrize("name", ["verticoder-mppi", "tal-mppi", "wmvct-mppi", "e2e-mppi"])
+@pytest.mark.parametrize(
+    "name", ["verticoder-mppi", "verticoder-latent-mppi", "tal-mppi", "wmvct-mppi", "e2e-mppi"]
+)
 def test_learned_pipelines_with_shipped_weights_plan_finite_on_a_rock_testbed(name):
     r = _rock()
     pl = make_planner(name, map=r["map"], seed=0, K=16, H=6)  # load_default: the shipped weights
@@ -192,6 +195,17 @@ def test_verticoder_mppi_with_shipped_weights_reaches_a_goal_closed_loop():
     sim = vp.sim.Simulator(m, seed=0)
     x0, y0 = 0.5, m.size[1] / 2
     pl = make_planner("verticoder-mppi", map=m, seed=0, K=32, H=10)
+    res = run_episode(sim, pl, vp.Goal(x0 + 1.2, y0), max_time=8.0, start=(x0, y0, 0.0))
+    assert res.success and res.reason == "goal", res.summary()
+    assert res.time < 5.0
+
+
+def test_verticoder_latent_mppi_with_shipped_weights_reaches_a_goal_closed_loop():
+    """The shipped latent rollout as MPPI dynamics, judged by MuJoCo."""
+    m = vp.terrain.generate("flat", seed=0)
+    sim = vp.sim.Simulator(m, seed=0)
+    x0, y0 = 0.5, m.size[1] / 2
+    pl = make_planner("verticoder-latent-mppi", map=m, seed=0, K=128, H=15)
     res = run_episode(sim, pl, vp.Goal(x0 + 1.2, y0), max_time=8.0, start=(x0, y0, 0.0))
     assert res.success and res.reason == "goal", res.summary()
     assert res.time < 5.0
