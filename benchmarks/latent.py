@@ -196,6 +196,8 @@ def closed_loop(
     if quick:
         seeds, max_time = seeds[:1], 3.0
     configs = [CLOSED_CONFIGS[c] for c in which]
+    if quick:  # a smoke run of the section: small K and H for every pipeline
+        configs = [(name, dict(K=32, H=10)) for name in dict.fromkeys(n for n, _ in configs)]
     rows = []
     for name, kw in configs:
         for s in seeds:
@@ -310,7 +312,9 @@ def main(argv: list[str] | None = None) -> int:
             out_dir=a.out,
         )
         log(f"plan: {p['md']}")
-    if "multistep" in a.sections:
+    if "multistep" in a.sections and a.data is None and a.quick:
+        log("multistep: skipped (needs --data, a dataset folder with a test split)")
+    elif "multistep" in a.sections:
         if a.data is None:
             ap.error("--data is required for the multistep section")
         rows, meta = multistep(a.data, a.latent, a.single_step, 8 if a.quick else a.n_starts, a.seed, log)
