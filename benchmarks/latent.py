@@ -14,7 +14,8 @@ Sections (``--sections``):
 - ``multistep``: the multi-step FKD protocol of benchmarks/models.py (150 random starts on the
   dataset's held-out test episodes, recorded actions, mean 3-D position / orientation error after
   1, 5, 10, 20 steps) for the shipped exact fine-tuned VertiCoder, the latent model (multi-step
-  trained), the single-step-trained latent model (``--single-step``), TAL and the kinematic model.
+  trained), the single-step-trained latent model (``--single-step``), the shipped TAL, E2E and
+  WM-VCT (trained on one-step error), the kinematic model and constant velocity.
 - ``closed``: ``verticoder-latent-mppi`` vs ``verticoder-mppi`` on held-out rock testbeds
   (seeds 100+), from one end to the other, lockstep.
 
@@ -126,7 +127,7 @@ def plan_time(latent: str | None, quick: bool, log) -> tuple[list[dict], dict]:
 def multistep(
     data: Path, latent: str | None, single: str | None, n_starts: int, seed: int, log
 ) -> tuple[list[dict], dict]:
-    from vertiplan.models.evaluate import EpisodeData, multistep_errors, start_points
+    from vertiplan.models.evaluate import ConstantVelocity, EpisodeData, multistep_errors, start_points
     from vertiplan.models.kinematic import KinematicDynamics
     from vertiplan.models.stages import episode_maps
 
@@ -151,7 +152,10 @@ def multistep(
     if single:
         forward["VertiCoder latent, 1-step loss"] = _latent(single)
     forward["TAL (1-step loss, shipped)"] = vp.models.load_default("tal")
+    forward["E2E-18 slim FKD (1-step loss, shipped)"] = vp.models.load_default("e2e")
+    forward["WM-VCT (1-step loss, shipped)"] = vp.models.load_default("wmvct")
     forward["kinematic"] = KinematicDynamics(RobotSpec.from_dict(robot) if robot else RobotSpec.v4w())
+    forward["constant velocity"] = ConstantVelocity()
     rows = []
     for label, dyn in forward.items():
         t0 = time.perf_counter()

@@ -13,13 +13,12 @@ For every training window at step t of an episode (the WindowDataset's windows):
   + Huber(nd_pred - nd_true) (the normalised per-step delta, a short-range anchor).
 
 Training goes through :func:`vertiplan.models.train.fit` (resumable from ``OUT/train_state``; the
-exported checkpoint is ``OUT/model``). ``python -m vertiplan.models.verticoder_latent_train --help``
-or ``vertiplan train verticoder-latent``.
+exported checkpoint is ``OUT/model``); the command is ``vertiplan train verticoder-latent``, and
+:func:`export_latent` copies a run into models/weights/ (models/weights/TRAIN.sh).
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from collections.abc import Sequence
@@ -368,26 +367,7 @@ def train_latent(
     return res
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, help="dataset folder (vertiplan collect)")
-    p.add_argument("--out", required=True, help="output folder: model.safetensors/json + training state")
-    p.add_argument(
-        "--backbone", required=True, help="VertiCoder checkpoint (pretext or fine-tuned FKD), frozen"
-    )
-    p.add_argument("--horizon", type=int, default=MAX_HORIZON, help="unrolled steps of the loss (1..20)")
-    p.add_argument("--epochs", type=int, default=12)
-    p.add_argument("--batch-size", type=int, default=128)
-    p.add_argument("--lr", type=float, default=2e-3)
-    p.add_argument("--weight-decay", type=float, default=1e-4)
-    p.add_argument("--delta-weight", type=float, default=1.0, help="weight of the per-step delta term")
-    p.add_argument("--arch", help="LatentConfig fields as JSON, e.g. '{\"hidden\": 128}'")
-    p.add_argument("--max-steps", type=int, help="cap on the optimiser steps")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, help="torch CPU threads")
-    p.add_argument("--no-progress", action="store_true")
-
-
-def run_from_args(args: argparse.Namespace) -> Any:
+def run_from_args(args: Any) -> Any:
     """``vertiplan train verticoder-latent ...``: stage options (models/stages.py) -> :func:`train_latent`."""
     import json
 
@@ -445,46 +425,3 @@ def export_latent(
     cell = load_checkpoint(run_stem, build_cell)
     keep = {k: v for k, v in cfg.items() if k in ("stage", "data_hash", "robot", "train")}
     save_latent(dest_stem, cell, target, {**keep, "exported_from": str(run_stem)}, dtype="fp16")
-
-
-def main(argv: list[str] | None = None) -> int:
-    import json
-
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["export"]:
-        e = argparse.ArgumentParser(prog="python -m vertiplan.models.verticoder_latent_train export")
-        e.add_argument("--run", required=True, help="trained checkpoint stem, e.g. runs/latent/model")
-        e.add_argument("--to", required=True, help="destination stem, e.g. models/weights/verticoder-latent")
-        e.add_argument("--backbone", help="backbone stem to point at (same weights as trained with)")
-        ea = e.parse_args(argv[1:])
-        export_latent(ea.run, ea.to, ea.backbone)
-        print(f"exported {ea.run} -> {ea.to}.safetensors", file=sys.stderr)
-        return 0
-    p = argparse.ArgumentParser(description="train the VertiCoder latent rollout on multi-step error")
-    add_arguments(p)
-    a = p.parse_args(argv)
-    res = train_latent(
-        a.data,
-        a.out,
-        a.backbone,
-        horizon=a.horizon,
-        epochs=a.epochs,
-        batch_size=a.batch_size,
-        lr=a.lr,
-        weight_decay=a.weight_decay,
-        seed=a.seed,
-        max_steps=a.max_steps,
-        threads=a.threads,
-        arch=json.loads(a.arch) if a.arch else None,
-        delta_weight=a.delta_weight,
-        progress=not a.no_progress,
-    )
-    print(
-        f"verticoder-latent: {res.steps} steps, {res.seconds:.1f} s; checkpoint {Path(a.out) / 'model'}",
-        file=sys.stderr,
-    )
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
