@@ -127,11 +127,10 @@ def plan_time(latent: str | None, quick: bool, log) -> tuple[list[dict], dict]:
 def multistep(
     data: Path, latent: str | None, single: str | None, n_starts: int, seed: int, log
 ) -> tuple[list[dict], dict]:
+    from vertiplan.data import WindowDataset
     from vertiplan.models.evaluate import ConstantVelocity, EpisodeData, multistep_errors, start_points
     from vertiplan.models.kinematic import KinematicDynamics
     from vertiplan.models.stages import episode_maps
-
-    from vertiplan.data import WindowDataset
     from vertiplan.types import RobotSpec
 
     test = WindowDataset(data, "test", patches=False)
@@ -194,7 +193,6 @@ def closed_loop(
     which: list[str] | tuple[str, ...] = tuple(CLOSED_CONFIGS),
 ) -> tuple[list[dict], dict]:
     from vertiplan.planners.pipelines import make_planner
-
     from vertiplan.sim.episode import run_episode
 
     if quick:

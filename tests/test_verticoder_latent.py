@@ -7,6 +7,8 @@ import json
 import numpy as np
 import pytest
 import torch
+
+import vertiplan as vp
 from vertiplan.models.checkpoint import save_checkpoint
 from vertiplan.models.swae import SWAEConfig
 from vertiplan.models.verticoder import VertiCoder, VertiCoderConfig
@@ -20,8 +22,6 @@ from vertiplan.models.verticoder_latent import (
     state_window,
     window_ctx,
 )
-
-import vertiplan as vp
 from vertiplan.terrain import MapGrid, extract_patches
 
 pytestmark = pytest.mark.usefixtures("one_thread")
