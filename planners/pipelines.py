@@ -42,6 +42,7 @@ _DESCRIPTIONS = {
     "pure-pursuit": "terrain-blind pure pursuit towards the goal (simulator baseline)",
     "ompl-kinematic-mppi": "OMPL path on the map-geometry traversability grid, tracked by kinematic MPPI",
     "ompl-verticoder-mppi": "OMPL path scored with VertiCoder rollouts (lazy), tracked by VertiCoder MPPI",
+    "ompl-verticoder-latent-mppi": "OMPL path scored with VertiCoder latent rollouts, tracked by its MPPI",
     "ompl-tal-mppi": "OMPL global path scored with TAL rollouts (lazy), tracked by TAL MPPI",
     "ompl-wmvct-mppi": "OMPL global path scored with WM-VCT rollouts (lazy), tracked by WM-VCT MPPI",
     "ompl-e2e-mppi": "OMPL global path scored with E2E rollouts (lazy), tracked by E2E MPPI",
@@ -53,6 +54,7 @@ _DESCRIPTIONS = {
 _GLOBAL_MPPI = {
     "ompl-kinematic-mppi": "kinematic-mppi",
     "ompl-verticoder-mppi": "verticoder-mppi",
+    "ompl-verticoder-latent-mppi": "verticoder-latent-mppi",
     "ompl-tal-mppi": "tal-mppi",
     "ompl-wmvct-mppi": "wmvct-mppi",
     "ompl-e2e-mppi": "e2e-mppi",

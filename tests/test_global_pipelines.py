@@ -63,3 +63,15 @@ def test_verticoder_bc_drives_towards_the_goal():
     assert np.abs(r.actions).max() <= 1.0
     with pytest.raises(ValueError, match="takes no"):
         vp.planners.make_planner("verticoder-bc", map=m, weights={"goal": 2.0})
+
+
+def test_ompl_verticoder_latent_mppi_plans_with_the_latent_model():
+    m = vp.terrain.generate("rock_testbed", seed=3)
+    planner = vp.planners.make_planner(
+        "ompl-verticoder-latent-mppi", map=m, seed=0, K=16, H=8, global_kwargs={"lazy_iterations": 5}
+    )
+    state = vp.State.at_rest(np.array([0.3, 0.65, 0.11, 0.0, 0.0, 0.0]))
+    plan = planner.plan(state, vp.Goal(2.8, 0.65))
+    assert plan.info.extra["global"]["error"] is None and np.isfinite(plan.actions).all()
+    assert planner.global_planner.scorer.dynamics.name == "verticoder-latent"
+    assert planner.global_planner.scorer.calls > 0

@@ -28,6 +28,7 @@ NAMES = [
     "pure-pursuit",
     "ompl-kinematic-mppi",
     "ompl-verticoder-mppi",
+    "ompl-verticoder-latent-mppi",
     "ompl-tal-mppi",
     "ompl-wmvct-mppi",
     "ompl-e2e-mppi",
