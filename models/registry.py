@@ -62,6 +62,10 @@ STAGES: dict[str, StageSpec] = {
     "e2e": StageSpec("e2e", "ResNet + MLP end-to-end baseline (--task)", 6, 32, 1e-3, 0.01),
     "tal": StageSpec("tal", "TAL terrain-attentive 6-DoF FKD", 10, 64, 1e-3, 0.01),
     "wmvct": StageSpec("wmvct", "WM-VCT footprint model on planar kinematics", 10, 64, 1e-3, 0.01),
+    # trained by vertiplan.models.verticoder_latent_train (its own loop on precomputed ctx)
+    "verticoder-latent": StageSpec(
+        "verticoder-latent", "VertiCoder latent rollout, N-step loss (--backbone)", 12, 128, 2e-3, 1e-4
+    ),
 }
 
 
@@ -83,6 +87,7 @@ class TrainOptions:
     processes), ``threads`` (torch CPU threads), ``cache_dir`` (frozen heads: where the backbone's
     ctx is cached), ``save_every`` (also checkpoint every N steps), ``resume`` (require a training
     state to continue from), ``progress`` (progress bars).
+    Latent rollout (verticoder-latent): ``horizon`` (unrolled steps of the multi-step loss, 1-20).
     """
 
     epochs: int | None = None
@@ -112,6 +117,7 @@ class TrainOptions:
     save_every: int = 0
     resume: bool = False
     progress: bool = True
+    horizon: int | None = None
 
     def __post_init__(self) -> None:
         if self.task not in E2E_TASKS:

@@ -282,6 +282,10 @@ def train_from_folder(stage: str, data: str | Path, out: str | Path, options: Tr
     from vertiplan.models.train import data_fingerprint
 
     check_stage(stage)
+    if stage == "verticoder-latent":  # its own loop (vertiplan.models.verticoder_latent_train)
+        from vertiplan.models.verticoder_latent_train import train_from_options
+
+        return train_from_options(data, out, options)
     try:  # patches sampled once per episode and kept on disk for the next stage
         windows = WindowDataset(data, split="train", cache="disk")
     except OSError:  # read-only dataset folder

@@ -44,11 +44,11 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
-from vertiplan.models.config import ConfigDict
-from vertiplan.models.verticoder import DELTA_SCALE_MIN, VertiCoder, stats_tensor
 
 from vertiplan.dynamics import check_actions
 from vertiplan.geometry import compose_delta, pose_delta
+from vertiplan.models.config import ConfigDict
+from vertiplan.models.verticoder import DELTA_SCALE_MIN, VertiCoder, stats_tensor
 from vertiplan.terrain import MapGrid, extract_patches
 from vertiplan.terrain.patches import PATCH_LENGTH, PATCH_WIDTH
 from vertiplan.types import ElevationMap, State

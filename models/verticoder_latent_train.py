@@ -29,6 +29,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from vertiplan.geometry import pose_delta, wrap_angle
 from vertiplan.models.verticoder import DELTA_SCALE_MIN, VertiCoder
 from vertiplan.models.verticoder_latent import (
     LatentCell,
@@ -36,8 +38,6 @@ from vertiplan.models.verticoder_latent import (
     backbone_of,
     save_latent,
 )
-
-from vertiplan.geometry import pose_delta, wrap_angle
 from vertiplan.terrain import MapGrid
 from vertiplan.terrain.patches import CLIP, PATCH_LENGTH, PATCH_WIDTH
 
@@ -210,7 +210,7 @@ def future_arrays(dataset: Any, horizon: int) -> dict[str, Tensor]:
 
 def map_ids(dataset: Any) -> tuple[list[MapGrid], Tensor]:
     """Distinct terrain grids of ``dataset``'s episodes and each episode's index into them."""
-    from vertiplan.models.stages import episode_maps
+    from vertiplan.data.cache import episode_maps
 
     maps = episode_maps(dataset)
     grids: list[MapGrid] = []
@@ -236,7 +236,8 @@ def prepare(
     """All per-window training tensors (ctx cached in ``out/ctx_cache.safetensors``, keyed by the
     backbone's sha256 and the window count)."""
     from safetensors.torch import load_file, save_file
-    from vertiplan.models.stages import build_window_cache
+
+    from vertiplan.data.cache import build_window_cache
 
     fut = future_arrays(dataset, horizon)
     n = fut["pose0"].shape[0]
@@ -301,9 +302,8 @@ def train_latent(
     """Train a latent rollout cell on the dataset folder ``data`` (train split) into ``out``
     (resumable); ``backbone``: a VertiCoder checkpoint stem (pretext or fine-tuned FKD), kept frozen.
     Returns :class:`vertiplan.models.train.TrainResult`; the checkpoint is ``out/model``."""
-    from vertiplan.models.train import TrainConfig, data_fingerprint, fit, seed_everything
-
     from vertiplan.data import WindowDataset
+    from vertiplan.models.train import TrainConfig, data_fingerprint, fit, seed_everything
 
     if not 1 <= int(horizon) <= MAX_HORIZON:
         raise ValueError(f"horizon must be in 1..{MAX_HORIZON}, got {horizon!r}")
@@ -367,42 +367,35 @@ def train_latent(
     return res
 
 
-def run_from_args(args: Any) -> Any:
-    """``vertiplan train verticoder-latent ...``: stage options (models/stages.py) -> :func:`train_latent`."""
-    import json
-
-    from vertiplan.models.stages import STAGES
+def train_from_options(data: str | Path, out: str | Path, options: Any) -> Any:
+    """``vertiplan train verticoder-latent``: a :class:`~vertiplan.models.registry.TrainOptions` ->
+    :func:`train_latent` (the stage's defaults where an option is None)."""
+    from vertiplan.models.registry import STAGES
 
     spec = STAGES["verticoder-latent"]
-    if not getattr(args, "backbone", None):
+    if not options.backbone:
         raise ValueError("verticoder-latent needs --backbone (a VertiCoder or fine-tuned FKD checkpoint)")
-    if getattr(args, "finetune", False):
+    if options.finetune:
         raise ValueError("verticoder-latent trains with the backbone frozen; --finetune is not supported")
 
-    def pick(name: str, default: Any) -> Any:
-        v = getattr(args, name, None)
+    def pick(v: Any, default: Any) -> Any:
         return default if v is None else v
 
-    res = train_latent(
-        args.data,
-        args.out,
-        args.backbone,
-        horizon=pick("horizon", MAX_HORIZON),
-        epochs=pick("epochs", spec.epochs),
-        batch_size=pick("batch_size", spec.batch_size),
-        lr=pick("lr", spec.lr),
-        weight_decay=pick("weight_decay", spec.weight_decay),
-        seed=pick("seed", 0),
-        max_steps=pick("max_steps", None),
-        threads=pick("threads", None),
-        arch=json.loads(args.arch) if getattr(args, "arch", None) else None,
-        progress=not getattr(args, "no_progress", False),
+    return train_latent(
+        data,
+        out,
+        options.backbone,
+        horizon=pick(options.horizon, MAX_HORIZON),
+        epochs=pick(options.epochs, spec.epochs),
+        batch_size=pick(options.batch_size, spec.batch_size),
+        lr=pick(options.lr, spec.lr),
+        weight_decay=pick(options.weight_decay, spec.weight_decay),
+        seed=options.seed,
+        max_steps=options.max_steps,
+        threads=options.threads,
+        arch=options.arch_kw() or None,
+        progress=options.progress,
     )
-    print(
-        f"verticoder-latent: {res.steps} steps, {res.seconds:.1f} s; checkpoint {Path(args.out) / 'model'}",
-        file=sys.stderr,
-    )
-    return res
 
 
 def export_latent(

@@ -222,13 +222,17 @@ def test_train_stage_cli_checks_its_options(tmp_path):
     refuses --finetune (the backbone is frozen: its ctx is precomputed)."""
     import argparse
 
-    from vertiplan.models.stages import add_stage_arguments, run_stage
+    from vertiplan.cli.train import add_arguments, options_from_args
+    from vertiplan.models.stages import train_from_folder
 
     p = argparse.ArgumentParser()
-    add_stage_arguments(p)
+    add_arguments(p)
     base = ["verticoder-latent", "--data", str(tmp_path), "--out", str(tmp_path / "o")]
     with pytest.raises(ValueError, match="--backbone"):
-        run_stage(p.parse_args(base))
+        train_from_folder(
+            "verticoder-latent", tmp_path, tmp_path / "o", options_from_args(p.parse_args(base))
+        )
+    opts = options_from_args(p.parse_args([*base, "--backbone", "x", "--finetune", "--horizon", "5"]))
+    assert opts.horizon == 5
     with pytest.raises(ValueError, match="frozen"):
-        run_stage(p.parse_args([*base, "--backbone", "x", "--finetune"]))
-    assert p.parse_args([*base, "--horizon", "5"]).horizon == 5
+        train_from_folder("verticoder-latent", tmp_path, tmp_path / "o", opts)
