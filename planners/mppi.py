@@ -50,7 +50,9 @@ from torch import Tensor
 
 from vertiplan.costs import INFEASIBLE_COST, CostContext, CostFunction, CostResult, CostTerm, summarize
 from vertiplan.dynamics import Dynamics
+from vertiplan.frames import LocalFrame
 from vertiplan.planning import MPPISettings
+from vertiplan.safety import safe_stop, unactionable
 from vertiplan.terrain import MapGrid
 from vertiplan.types import DT, ElevationMap, Goal, Plan, PlanInfo, PlanTimings, RobotSpec, State
 
@@ -270,11 +272,16 @@ class MPPIPlanner:
 
     # --- Planner protocol ----------------------------------------------------------------------
     def set_map(self, m: ElevationMap) -> None:
-        """Plan on ``m`` from now on (the map grid for the costs is built once here)."""
+        """Plan on ``m`` from now on (the map grid for the costs is built once here).
+
+        Planning runs in the map's local frame (:mod:`vertiplan.frames`: offsets from the map origin,
+        taken in float64), so plans do not depend on where the map sits (UTM / odometry frames)."""
         if not isinstance(m, ElevationMap):
             raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(m).__name__}")
         self.map = m
-        self._grid = MapGrid.from_map(m, device=self.device)
+        self._frame = LocalFrame.of_map(m)
+        self._local_map = self._frame.map(m)
+        self._grid = MapGrid.from_map(self._local_map, device=self.device)
 
     def reset(self, seed: int | None = None) -> None:
         """Start a new episode: forget the warm start, re-seed (with ``seed`` if given)."""
@@ -290,9 +297,15 @@ class MPPIPlanner:
             raise ValueError(f"state must be a vertiplan.State, got {type(state).__name__}")
         if not isinstance(goal, Goal):
             raise ValueError(f"goal must be a vertiplan.Goal, got {type(goal).__name__}")
-        t0 = time.perf_counter()
-        evaluate = _Evaluator(self, state, goal)
         opt = self.optimizer
+        bad = unactionable(state, self.map)
+        if bad is not None:  # off the map / rolled over / beyond float32: the shared safety rule
+            opt.U = torch.zeros(opt.settings.H, 2, device=self.device)  # restart from standing still
+            return safe_stop(state, opt.settings.H, *bad, planner=self.name, dynamics=self.dynamics.name)
+        t0 = time.perf_counter()
+        frame = self._frame
+        state, goal = frame.state(state), frame.goal(goal)  # everything below is in the local frame
+        evaluate = _Evaluator(self, state, goal)
         with torch.inference_mode():
             if opt.solves > 0:
                 opt.shift()
@@ -307,7 +320,7 @@ class MPPIPlanner:
         info.n_infeasible = int(last_res.infeasible.sum())
         info.ess, info.iterations, info.settings = r.ess, r.iterations, opt.settings.replace()
         if opt.settings.return_rollouts:
-            self._attach_rollouts(info, r, last_poses, last_res)
+            self._attach_rollouts(info, r, last_poses, last_res, frame)
         total = time.perf_counter() - t0
         dyn_s, cost_s = evaluate.seconds["dynamics"], evaluate.seconds["costs"]
         info.seconds = PlanTimings(
@@ -319,6 +332,7 @@ class MPPIPlanner:
             a = np.zeros_like(a)
             p = np.repeat(state.pose[None], a.shape[0], 0)
             info.infeasible, info.reason = True, "non-finite plan replaced by the safe action (stop)"
+        p = frame.poses_to_world(p)
         return Plan(actions=a, poses=p, cost=min(chosen.cost, 10 * INFEASIBLE_COST), info=info)
 
     # --- helpers ---------------------------------------------------------------------------------
@@ -351,11 +365,14 @@ class MPPIPlanner:
         # the rejected plan's terms stay in info.costs: they say why it was rejected
         return _Chosen(actions=stop, poses=pose, cost=rejected.cost, res=rejected.res)
 
-    def _attach_rollouts(self, info: PlanInfo, r: MPPIResult, poses: Tensor, res: CostResult) -> None:
+    def _attach_rollouts(
+        self, info: PlanInfo, r: MPPIResult, poses: Tensor, res: CostResult, frame: LocalFrame
+    ) -> None:
         k_all = res.total.shape[0]
         n = self.mppi.n_rollouts
         order = torch.argsort(res.total)[: k_all if n is None else min(n, k_all)]
-        info.rollouts = poses[order].float().cpu().numpy()
+        # back to the world frame; float64 there, float32 in a frame far from 0 would round them
+        info.rollouts = frame.poses_to_world(poses[order].float().cpu().numpy())
         info.rollout_costs = res.total[order].float().cpu().numpy()
         info.rollout_actions = r.samples[order].float().cpu().numpy()
 
@@ -388,14 +405,14 @@ class _Evaluator:
             robot=planner.robot,
             dt=DT,
             device=planner.device,
-            bounds=planner.map.bounds,
+            bounds=planner._local_map.bounds,
         )
         self.seconds = {"dynamics": 0.0, "costs": 0.0}
 
     def _rollout(self, actions: Tensor) -> Tensor:
         pl = self.planner
         with torch.inference_mode():
-            poses = pl.dynamics.rollout(self.state, actions.to(pl.dynamics.device), pl.map)
+            poses = pl.dynamics.rollout(self.state, actions.to(pl.dynamics.device), pl._local_map)
         if not isinstance(poses, Tensor) or tuple(poses.shape) != (*actions.shape[:2], 6):
             got = tuple(poses.shape) if isinstance(poses, Tensor) else type(poses).__name__
             raise ValueError(f"dynamics {pl.dynamics.name} returned {got}, expected (K, H, 6)")

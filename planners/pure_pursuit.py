@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 
+from vertiplan.safety import safe_stop, unactionable
 from vertiplan.types import DT, ElevationMap, Goal, Plan, PlanInfo, PlanTimings, RobotSpec, State
 
 PURE_PURSUIT_SETTINGS = ("robot", "lookahead", "speed", "H")
@@ -131,6 +132,9 @@ class PurePursuit:
 
     def plan(self, state: State, goal: Goal) -> Plan:
         """One pure-pursuit action, repeated ``H`` times, and its kinematic prediction."""
+        bad = unactionable(state, getattr(self, "map", None))
+        if bad is not None:  # the safety rule every pipeline shares (vertiplan.safety)
+            return safe_stop(state, self.H, *bad, planner=self.name)
         t0 = time.perf_counter()
         pose = state.pose
         xy = pose[:2]

@@ -255,3 +255,14 @@ def test_meta_records_mujoco_and_resume_with_another_version_warns(base, tmp_pat
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the same version resumes silently
         collect(root, workers=1, **SMALL)
+
+
+def test_changed_test_fraction_is_refused_and_meta_kept(base, tmp_path):
+    root, _ = base
+    work = tmp_path / "split"
+    shutil.copytree(root, work)
+    before = (work / "meta.json").read_bytes()
+    with pytest.raises(ValueError, match="--test-fraction 0.1, not 0.5"):
+        collect(work, workers=1, **dict(SMALL, test_fraction=0.5))
+    assert (work / "meta.json").read_bytes() == before  # not re-split, not rewritten
+    collect(work, workers=1, **SMALL)  # the same fraction resumes as before

@@ -25,18 +25,40 @@ HISTORY = 20
 
 
 def _finite_positive(name: str, value: float) -> float:
-    value = float(value)
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a finite positive number, got {value!r}") from None
     if not math.isfinite(value) or value <= 0.0:
         raise ValueError(f"{name} must be a finite positive number, got {value!r}")
     return value
 
 
 def _as_array(name: str, value: Any, shape: tuple[int | None, ...], dtype=np.float64) -> np.ndarray:
-    arr = np.asarray(value, dtype=dtype)
+    arr = _real_array(name, value, dtype)
     if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
         want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
     return arr
+
+
+def _real_array(name: str, value: Any, dtype: Any, copy: bool = False) -> np.ndarray:
+    """``value`` as a real array of ``dtype``; complex, boolean-free non-numeric input is refused
+    (numpy would silently drop an imaginary part or raise a bare TypeError)."""
+    raw = np.asarray(value)
+    if raw.dtype.kind == "c":
+        raise ValueError(f"{name} must be real numbers, got complex values ({raw.dtype})")
+    if raw.dtype.kind not in "fiub":
+        raise ValueError(f"{name} must be numbers, got dtype {raw.dtype}")
+    with np.errstate(over="ignore"):  # values beyond float32 become inf, refused by the caller
+        return np.array(raw, dtype=dtype, copy=copy) if copy else np.asarray(raw, dtype=dtype)
+
+
+MAX_COORDINATE_CELLS = 1e11
+"""A map's coordinates (origin and far edge) may be at most this many cells from 0: beyond it float64
+cannot tell points a ten-thousandth of a cell apart (its spacing at 1e11 cells is ~2e-5 cells), so
+queries there would silently land on the wrong cell. 1e11 cells of 1 cm is 1e9 m, far beyond any
+UTM / odometry frame."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,24 +79,51 @@ class ElevationMap:
 
     def __post_init__(self) -> None:
         # A private copy: the map is immutable, and freezing the caller's own array would surprise them.
-        h = np.array(self.heights, dtype=np.float32, copy=True)
+        h = _real_array("heights", self.heights, np.float32, copy=True)
         if h.ndim != 2:
             raise ValueError(f"heights must be a 2D (nx, ny) array, got shape {h.shape}")
         if h.shape[0] < 2 or h.shape[1] < 2:
             raise ValueError(f"heights must be at least 2 x 2 cells, got shape {h.shape}")
         if np.isinf(h).any():
-            raise ValueError("heights contains +-inf; use NaN for unknown cells")
+            raise ValueError(
+                "heights contains +-inf (or values beyond float32's 3.4e38); use NaN for unknown cells"
+            )
         if np.isnan(h).all():
             raise ValueError("heights is all NaN: the map has no known cell")
         res = _finite_positive("resolution", self.resolution)
-        origin = tuple(float(o) for o in np.asarray(self.origin, dtype=np.float64).reshape(-1))
+        try:
+            origin = tuple(float(o) for o in _real_array("origin", self.origin, np.float64).reshape(-1))
+        except (TypeError, ValueError):
+            origin = ()
         if len(origin) != 2 or not all(math.isfinite(o) for o in origin):
             raise ValueError(f"origin must be two finite numbers (x, y), got {self.origin!r}")
+        # The far edge must be finite and every coordinate resolvable to a small part of a cell.
+        limit = MAX_COORDINATE_CELLS * res
+        for axis, o, n in (("x", origin[0], h.shape[0]), ("y", origin[1], h.shape[1])):
+            far = o + n * res
+            if not math.isfinite(far):
+                raise ValueError(
+                    f"map {axis} range overflows: origin {o:g} + {n} cells x {res:g} m is not finite"
+                )
+            if max(abs(o), abs(far)) > limit:
+                raise ValueError(
+                    f"map {axis} range [{o:g}, {far:g}] m is too far from 0 for resolution {res:g} m "
+                    f"(at most {limit:g} m, {MAX_COORDINATE_CELLS:g} cells): float64 cannot resolve "
+                    "cells there; shift the origin into a nearer frame"
+                )
+        if not isinstance(self.layers, Mapping):
+            raise ValueError(
+                f"layers must be a mapping name -> (nx, ny) array, got {type(self.layers).__name__}"
+            )
         layers = {}
         for name, layer in dict(self.layers).items():
-            arr = np.asarray(layer, dtype=np.float32)
+            # copied like heights: editing the caller's array must not change the map
+            arr = _real_array(f"layer {name!r}", layer, np.float32, copy=True)
             if arr.shape != h.shape:
                 raise ValueError(f"layer {name!r} has shape {arr.shape}, heights has {h.shape}")
+            if np.isinf(arr).any():
+                raise ValueError(f"layer {name!r} contains +-inf; use NaN for unknown cells")
+            arr.setflags(write=False)
             layers[str(name)] = arr
         h.setflags(write=False)
         object.__setattr__(self, "heights", h)
@@ -258,11 +307,14 @@ class PlanInfo:
     Per-term costs: ``costs`` {term: weighted cost} of the returned plan (when the plan is infeasible,
     the rejected optimised plan's terms, which say why) and ``mean_costs`` {term: mean over the last
     iteration's samples}. ``infeasible`` is True when no feasible plan was found (the plan is then the
-    safe action, stop) and ``reason`` says why; ``fallback`` names a fallback taken (e.g.
+    safe action, stop) and ``reason`` says why; ``safety`` names the shared safety rule that stopped the
+    robot ("off_map", "rolled_over", "non_finite"; :mod:`vertiplan.safety`), None otherwise;
+    ``fallback`` names a fallback taken (e.g.
     ``"best_sample"``, with ``reason``). Sampling planners fill ``ess`` (effective sample size, 1..K),
     ``iterations``, ``n_infeasible`` (infeasible samples in the last iteration), ``settings`` (a copy
-    of the :class:`vertiplan.planning.MPPISettings` used) and, when asked for, ``rollouts`` (N, H, 6),
-    ``rollout_costs`` (N,) and ``rollout_actions`` (N, H, 2) as float32, lowest cost first.
+    of the :class:`vertiplan.planning.MPPISettings` used) and, when asked for, ``rollouts`` (N, H, 6)
+    (world poses, float64: float32 would round them on a map far from 0), ``rollout_costs`` (N,) and
+    ``rollout_actions`` (N, H, 2) as float32, lowest cost first.
     ``global_path`` (N, 3): the (x, y, yaw) waypoints (m, rad) of a global path being followed;
     ``target`` (2,): the world xy point (m) the planner steers at (pure pursuit's look-ahead point, a
     tracker's local goal). ``seconds``: :class:`PlanTimings`. ``extra``: planner-specific diagnostics
@@ -279,6 +331,7 @@ class PlanInfo:
     infeasible: bool = False
     reason: str = ""
     fallback: str | None = None
+    safety: str | None = None
     ess: float | None = None
     iterations: int = 0
     n_infeasible: int = 0
@@ -311,6 +364,7 @@ class PlanInfo:
             "infeasible": self.infeasible,
             "reason": self.reason,
             "fallback": self.fallback,
+            "safety": self.safety,
             "ess": self.ess,
             "iterations": self.iterations,
             "n_infeasible": self.n_infeasible,

@@ -104,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
             if Path(args.output).exists() and not args.force:
                 raise FileExistsError(f"{args.output!r} exists; pass --force to replace it")
             m = generate(args.name, seed=args.seed, **_parse_params(args.param))
-            if args.holes > 0 or args.noise > 0:
+            if args.holes != 0 or args.noise != 0:  # a negative value is refused there, not skipped
                 m = add_sensor_artifacts(m, seed=args.seed, hole_fraction=args.holes, noise_std=args.noise)
             out = save_map(m, args.output)
             print(f"wrote {out}: {m!r}")
@@ -114,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
             print(describe_generators())
         else:  # argparse enforces the choices; kept for direct callers
             raise ValueError(f"unknown map command {args.map_command!r}")
-    except (ValueError, FileNotFoundError, FileExistsError) as err:
+    except (ValueError, OSError) as err:  # OSError: FileNotFoundError, FileExistsError, failed saves
         print(f"vertiplan map: error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -316,6 +316,14 @@ def _check_out_dir(out: Path, cfg: CollectConfig) -> None:
                 f"{out} holds a collection made with other settings ({', '.join(diff)} differ); "
                 "rerun with the same settings to resume it, or choose another --out"
             )
+        old_tf = src.get("config", {}).get("test_fraction")
+        if old_tf is not None and float(old_tf) != cfg.test_fraction:
+            # the split is part of the dataset: resuming with another fraction would re-split it
+            raise ValueError(
+                f"{out} was collected with --test-fraction {old_tf}, not {cfg.test_fraction}: a "
+                "different fraction would re-split the existing episodes; rerun with "
+                f"--test-fraction {old_tf} or choose another --out"
+            )
         _warn_on_version_change(out, old)
         if old.get("complete"):
             oc = src.get("config", {})

@@ -119,7 +119,10 @@ def save_map(
             f"unknown map file extension {p.suffix!r} for {str(p)!r}; supported: .npz, "
             + ", ".join(BAG_SUFFIXES)
         )
-    p.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:  # name the target (atomic_path names it for the write itself)
+        raise OSError(err.errno, f"cannot save the map to {str(p)!r}: {err.strerror or err}") from err
     with atomic_path(p, keep_suffix=True) as tmp:
         if suffix == ".npz":
             _save_npz(m, tmp)
@@ -146,6 +149,16 @@ def _save_npz(m: ElevationMap, path: Path) -> None:
         np.savez_compressed(f, **arrays)
 
 
+def _npz_version(path: Path, raw: np.ndarray) -> int:
+    """The .npz ``format_version``: a scalar integer >= 1, else MapFormatError naming the file."""
+    if raw.shape != () or raw.dtype.kind not in "iu" or int(raw) < 1:
+        raise MapFormatError(
+            f"{str(path)!r}: format_version must be a positive integer scalar, got {raw.tolist()!r} "
+            f"(dtype {raw.dtype})"
+        )
+    return int(raw)
+
+
 def _load_npz(path: Path, layer: str) -> ElevationMap:
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -162,7 +175,7 @@ def _load_npz(path: Path, layer: str) -> ElevationMap:
             f"{str(path)!r} is missing key(s) {missing} (a vertiplan .npz map has heights, resolution, "
             f"origin, frame_id, format_version; found {sorted(data)})"
         )
-    version = int(data["format_version"]) if "format_version" in data else NPZ_FORMAT_VERSION
+    version = _npz_version(path, data["format_version"]) if "format_version" in data else NPZ_FORMAT_VERSION
     if version > NPZ_FORMAT_VERSION:
         raise MapFormatError(
             f"{str(path)!r} has format_version {version}; this vertiplan reads up to {NPZ_FORMAT_VERSION}"
@@ -171,11 +184,18 @@ def _load_npz(path: Path, layer: str) -> ElevationMap:
     if heights.dtype.kind not in "fiu":
         raise MapFormatError(f"{str(path)!r}: heights has non-numeric dtype {heights.dtype}")
     try:
+        if data["resolution"].shape != () or data["resolution"].dtype.kind not in "fiu":
+            raise ValueError(f"resolution must be one number, got {data['resolution'].tolist()!r}")
         resolution = float(data["resolution"])
+        if data["origin"].dtype.kind not in "fiu":
+            raise ValueError(f"origin must be numbers, got dtype {data['origin'].dtype}")
         origin = tuple(float(v) for v in np.asarray(data["origin"], dtype=np.float64).reshape(-1))
     except (TypeError, ValueError) as err:
         raise MapFormatError(f"{str(path)!r}: bad resolution/origin ({err})") from None
-    frame_id = str(data["frame_id"]) if "frame_id" in data else "map"
+    frame_id = data["frame_id"] if "frame_id" in data else np.asarray("map")
+    if frame_id.shape != () or frame_id.dtype.kind != "U":
+        raise MapFormatError(f"{str(path)!r}: frame_id must be one string, got {frame_id.tolist()!r}")
+    frame_id = str(frame_id)
     layers = {k[len(_LAYER_PREFIX) :]: v for k, v in data.items() if k.startswith(_LAYER_PREFIX)}
     if layer != "elevation":
         if layer not in layers:

@@ -84,6 +84,25 @@ def _bilinear(filled: np.ndarray, m: ElevationMap, xy: np.ndarray) -> np.ndarray
     return (h00 * (1 - tx) + h10 * tx) * (1 - ty) + (h01 * (1 - tx) + h11 * tx) * ty
 
 
+MJ_MAXVAL = 1e10
+"""MuJoCo's mjMAXVAL: a position, velocity or acceleration beyond it makes MuJoCo warn and silently
+reset the robot to its initial pose, so such a physics state is refused up front."""
+
+
+def _check_physics_state(s: np.ndarray, what: str) -> None:
+    """Raise ValueError unless every entry of the physics state ``s`` is finite and within MJ_MAXVAL."""
+    bad = ~np.isfinite(s)
+    if bad.any():
+        raise ValueError(f"{what} contains non-finite values (at {np.flatnonzero(bad)[:5].tolist()})")
+    big = np.abs(s) > MJ_MAXVAL
+    if big.any():
+        i = int(np.flatnonzero(big)[0])
+        raise ValueError(
+            f"{what} has |value| {abs(s[i]):.3g} at index {i}, beyond MuJoCo's limit {MJ_MAXVAL:g} "
+            "(MuJoCo would reset the robot and return poses of a different state)"
+        )
+
+
 def validate_action(action: object) -> np.ndarray:
     """Return ``action`` as a float64 (2,) array, or raise ValueError (never clips)."""
     try:
@@ -257,8 +276,7 @@ class Simulator:
         n = mujoco.mj_stateSize(self.model, STATE_SPEC)
         if s.shape != (n,):
             raise ValueError(f"physics state must have shape ({n},), got {s.shape}")
-        if not np.isfinite(s).all():
-            raise ValueError("physics state contains non-finite values")
+        _check_physics_state(s, "physics state")
         mujoco.mj_setState(self.model, self.data, s, STATE_SPEC)
         mujoco.mj_forward(self.model, self.data)
 
@@ -440,6 +458,7 @@ class Simulator:
         n = mujoco.mj_stateSize(self.model, STATE_SPEC)
         if s.shape != (n,):
             raise ValueError(f"physics_state must have shape ({n},), got {s.shape}")
+        _check_physics_state(s, "physics_state")
         from mujoco import rollout as mj_rollout
 
         scratch = mujoco.MjData(self.model)
@@ -491,11 +510,16 @@ class OracleDynamics:
         import torch
 
         from vertiplan.dynamics import check_actions
+        from vertiplan.frames import world_map
 
         check_actions(actions)
-        if map is not self.sim.map:
+        # the simulator's map itself, or its copy in a planner's local frame (vertiplan.frames)
+        if world_map(map) is not self.sim.map:
             raise ValueError("OracleDynamics can only roll out on its simulator's own map")
         if state.sim_state is None:
             raise ValueError("OracleDynamics needs State.sim_state (a State produced by the Simulator)")
         poses = self.sim.rollout(actions.detach().cpu().double().numpy(), state.sim_state)
+        # simulated in the world frame (float64); answered in the frame of the map given
+        poses[..., 0] -= self.sim.map.origin[0] - map.origin[0]
+        poses[..., 1] -= self.sim.map.origin[1] - map.origin[1]
         return torch.as_tensor(poses, dtype=torch.float32, device=self.device)

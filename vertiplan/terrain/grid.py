@@ -189,7 +189,30 @@ def _points(m: ElevationMap | MapGrid, xy: Any, name: str = "xy") -> tuple[MapGr
         raise ValueError(f"{name} must have shape (..., 2), got {tuple(pts.shape)}")
     if not bool(torch.isfinite(pts).all()):
         raise ValueError(f"{name} contains non-finite values")
-    return grid, pts, not is_tensor
+    return grid, _local(grid, pts), not is_tensor
+
+
+def _local(grid: MapGrid, pts: Tensor) -> Tensor:
+    """World points -> offsets from the map origin (metres), in ``pts``' dtype.
+
+    Every query works on these offsets, so a map far from 0 (UTM / odometry frames: 5e5, 4e6) is
+    queried as precisely as one at 0. The subtraction runs in float64 unless the origin is exactly
+    representable in ``pts``' dtype (then it is exact there already, e.g. the planner's local frame
+    with origin 0)."""
+    ox, oy = grid.origin
+    if ox == 0.0 and oy == 0.0:
+        return pts
+    exact = all(float(torch.tensor(o, dtype=pts.dtype)) == o for o in (ox, oy))
+    if exact or pts.device.type == "mps":  # MPS has no float64
+        return pts - torch.tensor([ox, oy], dtype=pts.dtype, device=pts.device)
+    off = torch.tensor([ox, oy], dtype=torch.float64, device=pts.device)
+    return (pts.to(torch.float64) - off).to(pts.dtype)
+
+
+def _local_bounds(grid: MapGrid) -> tuple[float, float, float, float]:
+    """The map's outer cell edges as offsets from its origin."""
+    nx, ny = grid.shape
+    return 0.0, nx * grid.resolution, 0.0, ny * grid.resolution
 
 
 def _out(t: Tensor, as_numpy: bool) -> Tensor | np.ndarray:
@@ -197,16 +220,18 @@ def _out(t: Tensor, as_numpy: bool) -> Tensor | np.ndarray:
 
 
 def _centre_index(grid: MapGrid, pts: Tensor) -> tuple[Tensor, Tensor]:
-    """Continuous cell-centre indices (u along x, v along y), clamped to [0, n - 1]."""
+    """Continuous cell-centre indices (u along x, v along y), clamped to [0, n - 1], of points given
+    as offsets from the map origin (:func:`_local`)."""
     nx, ny = grid.shape
     res = grid.resolution
-    u = ((pts[..., 0] - grid.origin[0]) / res - 0.5).clamp(0.0, nx - 1)
-    v = ((pts[..., 1] - grid.origin[1]) / res - 0.5).clamp(0.0, ny - 1)
+    u = (pts[..., 0] / res - 0.5).clamp(0.0, nx - 1)
+    v = (pts[..., 1] / res - 0.5).clamp(0.0, ny - 1)
     return u, v
 
 
 def _bilinear(grid: MapGrid, pts: Tensor) -> Tensor:
-    """Bilinear height over cell centres, edge-clamped; result in ``pts``' dtype."""
+    """Bilinear height over cell centres, edge-clamped; result in ``pts``' dtype. ``pts`` are offsets
+    from the map origin (:func:`_local`)."""
     nx, ny = grid.shape
     u, v = _centre_index(grid, pts)
     i0 = u.floor().clamp(max=nx - 2)
@@ -238,7 +263,7 @@ def _gradient(grid: MapGrid, pts: Tensor) -> tuple[Tensor, Tensor]:
     gradient of a plane is exact everywhere."""
     nx, ny = grid.shape
     res = grid.resolution
-    lo_x, lo_y = grid.origin[0] + 0.5 * res, grid.origin[1] + 0.5 * res
+    lo_x, lo_y = 0.5 * res, 0.5 * res  # pts are offsets from the origin (_local)
     hi_x, hi_y = lo_x + (nx - 1) * res, lo_y + (ny - 1) * res
     x = pts[..., 0].clamp(lo_x, hi_x)
     y = pts[..., 1].clamp(lo_y, hi_y)
@@ -283,7 +308,7 @@ def inside(m: ElevationMap | MapGrid, xy: Any, margin: float = 0.0) -> Tensor | 
     if not math.isfinite(margin):
         raise ValueError(f"margin must be finite, got {margin!r}")
     grid, pts, np_out = _points(m, xy)
-    x0, x1, y0, y1 = grid.bounds
+    x0, x1, y0, y1 = _local_bounds(grid)
     x, y = pts[..., 0], pts[..., 1]
     ok = (x >= x0 + margin) & (x <= x1 - margin) & (y >= y0 + margin) & (y <= y1 - margin)
     return _out(ok, np_out)
@@ -294,7 +319,7 @@ def known_at(m: ElevationMap | MapGrid, xy: Any) -> Tensor | np.ndarray:
     cells whose centres surround it, clamped at the edges) was measured, i.e. :func:`height_at` there
     uses no filled value."""
     grid, pts, np_out = _points(m, xy)
-    x0, x1, y0, y1 = grid.bounds
+    x0, x1, y0, y1 = _local_bounds(grid)
     x, y = pts[..., 0], pts[..., 1]
     ok = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
     if not grid.all_known:

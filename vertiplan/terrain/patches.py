@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from vertiplan.terrain.grid import MapGrid
+from vertiplan.terrain.grid import MapGrid, _local, _local_bounds
 from vertiplan.types import ElevationMap
 
 __all__ = ["extract_patches", "PATCH_LENGTH", "PATCH_WIDTH", "PATCH_SHAPE", "CLIP"]
@@ -183,10 +183,12 @@ def _pose_terms(
     # columns = coefficients of a, b and 1. Computed in the poses' dtype, then float32.
     kx = 2.0 / (res * (nx - 1))
     ky = 2.0 / (res * (ny - 1))
+    # offsets from the map origin (float64 where needed), so a map far from 0 crops as precisely
+    xy = _local(grid, p[:, :2])
     theta = torch.stack(
         [
-            torch.stack([ky * s, ky * c, ky * (p[:, 1] - (grid.origin[1] + 0.5 * res)) - 1.0], -1),
-            torch.stack([kx * c, -kx * s, kx * (p[:, 0] - (grid.origin[0] + 0.5 * res)) - 1.0], -1),
+            torch.stack([ky * s, ky * c, ky * (xy[:, 1] - 0.5 * res) - 1.0], -1),
+            torch.stack([kx * c, -kx * s, kx * (xy[:, 0] - 0.5 * res) - 1.0], -1),
         ],
         -2,
     )
@@ -198,9 +200,9 @@ def _pose_terms(
     # axis-aligned box, so checking those 4 (in the poses' dtype) is exact.
     ca = a[[0, -1, 0, -1]]
     cb = b[[0, 0, -1, -1]]
-    cx = p[:, 0:1] + c[:, None] * ca - s[:, None] * cb
-    cy = p[:, 1:2] + s[:, None] * ca + c[:, None] * cb
-    x0, x1, y0, y1 = grid.bounds
+    cx = xy[:, 0:1] + c[:, None] * ca - s[:, None] * cb
+    cy = xy[:, 1:2] + s[:, None] * ca + c[:, None] * cb
+    x0, x1, y0, y1 = _local_bounds(grid)
     valid.copy_(((cx >= x0) & (cx <= x1) & (cy >= y0) & (cy <= y1)).all(-1))
     return rows, cols, z
 

@@ -1,0 +1,66 @@
+"""Plans do not depend on where the map sits (issue 13): planners work in the map's local frame,
+offsets taken in float64 before anything becomes float32 (vertiplan.frames)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import vertiplan as vp
+from vertiplan.frames import LocalFrame, world_map
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+SHIFT = np.array([5e5, 4e6])
+
+
+@pytest.fixture(scope="module")
+def rocks():
+    return vp.terrain.generate("rock_testbed", seed=3)
+
+
+def _plan(name, m, shift, **kw):
+    planner = vp.planners.make_planner(name, map=m, seed=0, K=48, H=12, return_rollouts=True, **kw)
+    state = vp.State.at_rest([0.3 + shift[0], 0.65 + shift[1], 0.1, 0.0, 0.0, 0.1])
+    goal = vp.Goal(2.8 + shift[0], 0.65 + shift[1])
+    return [planner.plan(state, goal) for _ in range(2)]  # the second one warm-started
+
+
+@pytest.mark.parametrize("name", ["kinematic-mppi", "tal-mppi", "wmvct-mppi", "verticoder-mppi"])
+def test_same_plan_wherever_the_map_sits(rocks, name):
+    at_zero = _plan(name, rocks, (0.0, 0.0))
+    far = _plan(name, rocks.replace(origin=tuple(SHIFT)), SHIFT)
+    off = np.array([*SHIFT, 0, 0, 0, 0])
+    for a, b in zip(at_zero, far):
+        np.testing.assert_allclose(b.actions, a.actions, atol=1e-6)
+        np.testing.assert_allclose(b.poses - off, a.poses, atol=1e-6)
+        np.testing.assert_allclose(b.info["rollouts"] - off, a.info["rollouts"], atol=1e-5)
+        assert b.info["costs"]["plan"] == pytest.approx(a.info["costs"]["plan"], abs=1e-6)
+        # the plan moves smoothly, not in float32's 0.25 m steps at y = 4e6
+        dy = np.diff(b.poses[:, 1])
+        assert np.abs(dy).max() < 0.2 and len(np.unique(np.round(b.poses[:, 1], 6))) > 3
+
+
+def test_oracle_plans_in_the_local_frame_too():
+    m = vp.ElevationMap(np.zeros((150, 80)), 0.02, origin=(1000.0, -2000.0))
+    sim = vp.sim.Simulator(m, seed=0)
+    state = sim.reset((1001.0, -1999.2, 0.0))
+    planner = vp.planners.make_planner("oracle-mppi", sim=sim, seed=0, K=8, H=5)
+    plan = planner.plan(state, vp.Goal(1002.5, -1999.2))
+    assert plan.info["dynamics"] == "oracle" and not plan.info["infeasible"]
+    # its predicted poses are world poses beside the robot
+    assert np.hypot(*(plan.poses[0, :2] - state.pose[:2])) < 0.2
+
+
+def test_local_frame_round_trip():
+    m = vp.ElevationMap(np.zeros((4, 4)), 0.5, origin=tuple(SHIFT))
+    f = LocalFrame.of_map(m)
+    local = f.map(m)
+    assert local.origin == (0.0, 0.0) and f.map(m) is local and world_map(local) is m
+    s = vp.State.at_rest([SHIFT[0] + 0.25, SHIFT[1] + 1.5, 0.1, 0.0, 0.0, 0.2])
+    ls = f.state(s)
+    np.testing.assert_allclose(ls.pose, [0.25, 1.5, 0.1, 0.0, 0.0, 0.2], atol=1e-9)
+    np.testing.assert_allclose(f.poses_to_world(ls.poses), s.poses, atol=1e-9)
+    g = f.goal(vp.Goal(SHIFT[0] + 1, SHIFT[1] + 2, tolerance=0.3))
+    assert (g.x, g.y, g.tolerance) == (1.0, 2.0, 0.3)
+    ident = LocalFrame.of_map(vp.ElevationMap(np.zeros((4, 4)), 0.5))
+    assert ident.is_identity and ident.state(s) is s
