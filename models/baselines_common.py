@@ -171,6 +171,12 @@ def build_baseline(arch: Mapping[str, Any], stats: Mapping[str, Any] | None = No
     if not isinstance(arch, Mapping) or arch.get("kind") not in kinds or "config" not in arch:
         raise ValueError(f"arch must be a dict with kind in {sorted(kinds)} and a 'config', got {arch!r}")
     cls = kinds[arch["kind"]]
+    if not isinstance(arch["config"], Mapping):
+        raise ValueError(
+            f"arch.config: {cls.config_cls.__name__} must be a JSON object, got {arch['config']!r}"
+        )
+    if stats is not None and not isinstance(stats, Mapping):
+        raise ValueError(f"stats must be an object, got {stats!r}")
     cfg = dict(arch["config"])
     if stats is not None and "delta_scale" in stats:
         cfg["delta_scale"] = delta_scale_from(stats)

@@ -7,8 +7,10 @@ so a corrupt or swapped weights file is caught) and ``tensors`` (name -> [shape,
 ``arch`` and ``stats`` default to ``module.arch()`` / ``module.stats()`` when the module has them.
 
 :func:`load_checkpoint` checks, in order: both files exist, the JSON parses, the format version,
-the weights hash, an optional ``expect`` dict against the config, then builds the module with
-``build_fn(config)`` and compares keys, shapes and dtypes one by one. Every failure raises
+that no config value is NaN / inf, the ``robot`` block (a valid RobotSpec), the weights hash, an
+optional ``expect`` dict against the config, that every stored tensor is finite, then builds the
+module with ``build_fn(config)`` (any failure there, e.g. a field of the wrong type, becomes a
+CheckpointError) and compares keys, shapes and dtypes one by one. Every failure raises
 :class:`CheckpointError` (a ``ValueError``) whose message names the file and the mismatch.
 """
 
@@ -134,7 +136,38 @@ def read_config(path_stem: str | os.PathLike) -> dict[str, Any]:
         )
     if cfg.get("storage_dtype") not in STORAGE_DTYPES:
         raise CheckpointError(f"checkpoint {cpath} has unknown storage_dtype {cfg.get('storage_dtype')!r}")
+    bad = _non_finite(cfg, "config")
+    if bad:  # json.loads accepts NaN / Infinity; a config value must never be one
+        raise CheckpointError(
+            f"checkpoint config {cpath}: {bad[0]} is {bad[1]!r}; config values must be finite"
+        )
+    if "robot" in cfg:
+        from vertiplan.types import RobotSpec
+
+        if not isinstance(cfg["robot"], dict):
+            raise CheckpointError(f"checkpoint config {cpath}: robot must be an object, got {cfg['robot']!r}")
+        try:
+            RobotSpec.from_dict(cfg["robot"])
+        except ValueError as e:
+            raise CheckpointError(f"checkpoint config {cpath}: robot: {e}") from None
     return cfg
+
+
+def _non_finite(x: Any, path: str) -> tuple[str, float] | None:
+    """(path, value) of the first NaN / inf float in a parsed JSON value, else None."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return path, x
+    if isinstance(x, dict):
+        items = ((f"{path}.{k}", v) for k, v in x.items())
+    elif isinstance(x, list):
+        items = ((f"{path}[{i}]", v) for i, v in enumerate(x))
+    else:
+        return None
+    for p, v in items:
+        bad = _non_finite(v, p)
+        if bad:
+            return bad
+    return None
 
 
 def _compare(expect: Any, got: Any, path: str) -> str | None:
@@ -185,10 +218,19 @@ def load_checkpoint(
         stored = load_file(str(wpath))
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(f"checkpoint weights {wpath} cannot be read as safetensors: {e}") from e
+    for k, t in stored.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            n_bad = int((~torch.isfinite(t)).sum())
+            raise CheckpointError(
+                f"checkpoint weights {wpath}: tensor {k!r} holds {n_bad} non-finite value(s) (NaN / inf); "
+                "a model with them would only ever predict NaN"
+            )
     try:
         module = build_fn(cfg)
-    except (KeyError, TypeError) as e:
-        raise CheckpointError(f"checkpoint config {cpath} cannot build the model: {e!r}") from e
+    except CheckpointError:
+        raise
+    except Exception as e:  # any config the model cannot be built from: say which file, and why
+        raise CheckpointError(f"checkpoint config {cpath} cannot build the model: {e}") from e
     if not isinstance(module, nn.Module):
         raise CheckpointError(f"build_fn returned {type(module).__name__}, not a torch.nn.Module")
     want = module.state_dict()

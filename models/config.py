@@ -8,6 +8,8 @@ and rebuilds itself from such a dict, rejecting field names it does not know (:m
 from __future__ import annotations
 
 import dataclasses
+import math
+import typing
 from collections.abc import Mapping
 from typing import Any, TypeVar
 
@@ -31,10 +33,16 @@ class ConfigDict:
 
     @classmethod
     def known_fields(cls, d: Mapping[str, Any]) -> dict[str, Any]:
-        """A copy of ``d``; ValueError naming the fields ``cls`` does not have."""
+        """A copy of ``d``; ValueError naming the fields ``cls`` does not have, or the first field
+        whose value does not fit its annotation (:func:`check_field`)."""
+        if not isinstance(d, Mapping):
+            raise ValueError(f"{cls.__name__} must be a JSON object of fields, got {type(d).__name__}")
         unknown = set(d) - {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
         if unknown:
             raise ValueError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
+        hints = typing.get_type_hints(cls)
+        for name, value in d.items():
+            check_field(f"{cls.__name__}.{name}", hints[name], value)
         return dict(d)
 
     @classmethod
@@ -42,3 +50,61 @@ class ConfigDict:
         """The config whose fields are ``d`` (missing ones take their defaults); the dataclass's
         ``__post_init__`` converts and validates the values."""
         return cls(**cls.known_fields(d))
+
+
+def check_field(name: str, hint: Any, value: Any) -> None:
+    """ValueError naming ``name`` unless ``value`` (from JSON) fits the annotation ``hint``.
+
+    Every int in a model config is a size or a count, so ints must be >= 1; every float is a scale,
+    weight or rate, so floats must be finite and >= 0 (the config's ``__post_init__`` checks tighter
+    ranges); sequences are checked element by element; a nested config by its own fields."""
+    origin = typing.get_origin(hint)
+    if hint is Any:
+        return
+    if isinstance(hint, type) and issubclass(hint, ConfigDict):
+        if isinstance(value, hint):
+            return
+        if not isinstance(value, Mapping):
+            raise ValueError(f"{name} must be an object of {hint.__name__} fields, got {value!r}")
+        hint.known_fields(value)
+        return
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{name} must be true or false, got {value!r}")
+    elif hint is int:
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    elif hint is float:
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float))
+            or not math.isfinite(value)
+            or value < 0
+        ):
+            raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    elif hint is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{name} must be a string, got {value!r}")
+    elif origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{name} must be a list, got {value!r}")
+        args = typing.get_args(hint)
+        if origin is tuple and args and args[-1] is not Ellipsis and len(value) != len(args):
+            raise ValueError(f"{name} must hold {len(args)} values, got {value!r}")
+        for i, v in enumerate(value):
+            elem = args[0] if (origin is list or args[-1] is Ellipsis) else args[i]
+            if elem is float:  # a list of floats may hold signed values (e.g. offsets)
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                    raise ValueError(f"{name}[{i}] must be a finite number, got {v!r}")
+            else:
+                check_field(f"{name}[{i}]", elem, v)
+    elif origin is dict:
+        if not isinstance(value, Mapping):
+            raise ValueError(f"{name} must be an object, got {value!r}")
+        _, vt = typing.get_args(hint) or (Any, Any)
+        for k, v in value.items():
+            if vt is float:
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                    raise ValueError(f"{name}.{k} must be a finite number, got {v!r}")
+            else:
+                check_field(f"{name}.{k}", vt, v)

@@ -24,6 +24,7 @@ from torch import Tensor, nn
 
 from vertiplan.geometry import compose_delta
 from vertiplan.models.common import DELTA_SCALE_MIN, mlp, psnr
+from vertiplan.models.config import check_field
 from vertiplan.models.verticoder import VertiCoder, VertiCoderConfig, stats_tensor
 
 HEAD_HIDDEN = (64, 32, 16)
@@ -294,6 +295,18 @@ def build_model(arch: dict[str, Any], stats: dict[str, Any] | None = None) -> nn
     if kind not in HEADS:
         raise ValueError(f"unknown model kind {kind!r}; expected swae, verticoder or one of {sorted(HEADS)}")
     head = arch.get("head", {})
+    if not isinstance(head, dict):
+        raise ValueError(f"arch.head must be an object, got {head!r}")
+    unknown = set(head) - {"hidden", "dropout"}
+    if unknown:
+        raise ValueError(f"unknown arch.head fields: {sorted(unknown)}")
+    check_field("arch.head.hidden", tuple[int, ...], head.get("hidden", [1]))
+    dropout = head.get("dropout", 0.1)
+    check_field("arch.head.dropout", float, dropout)
+    if not dropout < 1.0:
+        raise ValueError(f"arch.head.dropout must be in [0, 1), got {dropout!r}")
+    if not isinstance(arch.get("frozen", True), bool):
+        raise ValueError(f"arch.frozen must be true or false, got {arch.get('frozen')!r}")
     kw = {}
     if "hidden" in head:
         kw["hidden"] = tuple(head["hidden"])

@@ -199,7 +199,7 @@ class RobotSpec:
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            _finite_positive(f.name, getattr(self, f.name))
+            _finite_positive(f"RobotSpec.{f.name}", getattr(self, f.name))
 
     @classmethod
     def v4w(cls) -> RobotSpec:
@@ -215,6 +215,9 @@ class RobotSpec:
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"unknown RobotSpec fields: {sorted(unknown)}")
+        for k, v in d.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise ValueError(f"RobotSpec.{k} must be a finite positive number, got {v!r}")
         return cls(**{k: float(v) for k, v in d.items()})
 
 
