@@ -120,6 +120,7 @@ class MPPI:
         self.U = torch.zeros(self.settings.H, 2, device=self.device)
         self.generator.manual_seed(self.seed)
         self.solves = 0
+        self.rejected_updates = 0
 
     def shift(self) -> None:
         """Warm start: drop the executed first action, repeat the last one."""
@@ -154,6 +155,8 @@ class MPPI:
         """Run the iterations on the current nominal plan ``self.U`` and update it in place."""
         s = self.settings
         self._fit_horizon()
+        if not bool(torch.isfinite(self.U).all()):  # e.g. assigned by hand: start over from standing still
+            self.U = torch.zeros(s.H, 2, device=self.device)
         t_start = time.perf_counter()
         t_eval = 0.0
         lam = s.temperature
@@ -189,7 +192,12 @@ class MPPI:
             control = s.control_cost * lam * (eps_c * (self.U * inv_var)).sum((1, 2))
             total = S + control
             weights = torch.softmax(-(total - total.min()) / lam, 0)  # log-sum-exp stable
-            self.U = (self.U + (weights[:, None, None] * eps_c).sum(0)).clamp(-1.0, 1.0)
+            U_new = (self.U + (weights[:, None, None] * eps_c).sum(0)).clamp(-1.0, 1.0)
+            if bool(torch.isfinite(U_new).all()):
+                self.U = U_new
+            else:  # never keep a non-finite nominal plan: the next solve must start from a usable one
+                weights = torch.full_like(S, 1.0 / S.shape[0])
+                self.rejected_updates += 1
             last, samples, last_w = ev, V, weights
             it += 1
         self.solves += 1

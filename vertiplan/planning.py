@@ -75,7 +75,28 @@ def _check_sigma(value: Any) -> tuple[float, float]:
         raise ValueError(f"sigma must be 2 positive numbers (throttle, steering), got {value!r}") from None
     if len(vals) != 2 or not all(math.isfinite(v) and v > 0 for v in vals):
         raise ValueError(f"sigma must be 2 positive numbers (throttle, steering), got {value!r}")
+    # ... usable in float32, the dtype the solve runs in: 1 / sigma^2 overflows below ~1e-19
+    if not all(_F32_SIGMA_MIN <= v <= 1e6 for v in vals):
+        raise ValueError(
+            f"sigma {vals} is outside float32's usable range [{_F32_SIGMA_MIN:g}, 1e6] (the solve's dtype: "
+            "1 / sigma^2 must be finite; actions live in [-1, 1], so sigma ~0.05-1 is useful)"
+        )
     return vals  # type: ignore[return-value]
+
+
+_F32_SIGMA_MIN = 1e-18
+"""Smallest sigma whose 1 / sigma^2 (1e36) is finite in float32 (max 3.4e38), with room to spare."""
+
+
+def _check_temperature(value: Any) -> float:
+    v = _check_positive("temperature (lambda)", value)
+    # 1e-50 passes in float64 but is 0 in float32; 1e300 is inf there
+    if not 1e-30 <= v <= 1e30:
+        raise ValueError(
+            f"temperature (lambda) {v:g} is 0 or infinite in float32 (the solve's dtype); use a value in "
+            "[1e-30, 1e30]"
+        )
+    return v
 
 
 def _check_noise(value: Any) -> str:
@@ -114,7 +135,7 @@ def _check_n_rollouts(value: Any) -> int | None:
 _CHECKS = {
     "K": lambda v: _int("K (samples)", v, 2),
     "H": lambda v: _int("H (horizon)", v, 1),
-    "temperature": lambda v: _check_positive("temperature (lambda)", v),
+    "temperature": _check_temperature,
     "sigma": _check_sigma,
     "iterations": lambda v: _int("iterations", v, 1),
     "noise": _check_noise,
