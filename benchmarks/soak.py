@@ -59,14 +59,16 @@ def soak(name: str, plans: int, replace_every: int, window: int, seed: int, K: i
     planner = vp.planners.make_planner(name, map=maps(0), seed=seed, **kw)
     state = vp.State.at_rest(START)
     times = np.empty(plans)
+    cpu = np.empty(plans)  # process CPU time per plan: steadier than wall time on a shared machine
     rss = []
     restarts = safe_stops = 0
     for i in range(plans):
         if i and i % replace_every == 0:
             planner.set_map(maps(i // replace_every))
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         plan = planner.plan(state, GOAL)
         times[i] = time.perf_counter() - t0
+        cpu[i] = time.process_time() - c0
         safe_stops += bool(plan.info.get("safety"))
         state = next_state(state, plan)
         x0, x1, y0, y1 = planner.map.bounds
@@ -88,6 +90,9 @@ def soak(name: str, plans: int, replace_every: int, window: int, seed: int, K: i
         "plan_ms_start": 1e3 * float(np.median(times[start])),
         "plan_ms_end": 1e3 * float(np.median(times[-window:])),
         "plan_time_end_over_start": float(np.median(times[-window:]) / np.median(times[start])),
+        "plan_cpu_ms_start": 1e3 * float(np.median(cpu[start])),
+        "plan_cpu_ms_end": 1e3 * float(np.median(cpu[-window:])),
+        "plan_cpu_end_over_start": float(np.median(cpu[-window:]) / np.median(cpu[start])),
         "rss_mb_start": rss[1][1] if len(rss) > 2 else rss[0][1],
         "rss_mb_end": rss[-1][1],
         "rss_growth_mb": rss[-1][1] - (rss[1][1] if len(rss) > 2 else rss[0][1]),
@@ -115,7 +120,9 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
         print(
             f"{name}: {row['plans']} plans on {row['maps']} maps: plan {row['plan_ms_start']:.2f} -> "
-            f"{row['plan_ms_end']:.2f} ms (x{row['plan_time_end_over_start']:.2f}), RSS "
+            f"{row['plan_ms_end']:.2f} ms wall (x{row['plan_time_end_over_start']:.2f}), "
+            f"{row['plan_cpu_ms_start']:.2f} -> {row['plan_cpu_ms_end']:.2f} ms CPU "
+            f"(x{row['plan_cpu_end_over_start']:.2f}), RSS "
             f"{row['rss_mb_start']:.1f} -> {row['rss_mb_end']:.1f} MB ({row['rss_growth_mb']:+.1f} MB)",
             flush=True,
         )
