@@ -48,3 +48,23 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
 def atomic_write_text(path: str | Path, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically."""
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def check_writable(path: str | Path, what: str = "output") -> Path:
+    """``path`` as a Path if a file can be created there, else ValueError naming it and why.
+
+    Catches the usual mistakes before a long run, instead of a library's traceback at the end: the
+    path is a directory, its folder cannot be created, or nothing can be written in it (``/proc``,
+    read-only mounts, no permission). Probes by creating and removing a temporary file beside it."""
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{what} {str(p)!r} is a directory; give a file name")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        probe = p.with_name(f".{p.name}.probe{os.getpid()}")
+        with open(probe, "wb"):
+            pass
+        probe.unlink()
+    except OSError as e:
+        raise ValueError(f"{what} {str(p)!r} cannot be written: {e.strerror or e}") from None
+    return p

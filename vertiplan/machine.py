@@ -14,6 +14,10 @@ import os
 import platform
 from importlib import metadata
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import torch
 
 # The packages whose version changes results: physics (mujoco), ABI / bindings (ompl, torch,
 # numpy) and the .rrd format (rerun-sdk). The drift check compares these with requirements.lock.
@@ -85,3 +89,26 @@ def version_drift(lock: str | Path, packages: tuple[str, ...] = CRITICAL_PACKAGE
 
 def _normalise(name: str) -> str:
     return name.strip().lower().replace("_", "-").replace(".", "-")
+
+
+def check_device(device: object) -> torch.device:
+    """``device`` as a ``torch.device`` that exists on this machine, else ValueError saying why
+    (an unknown device name, CUDA / MPS not available, a CUDA index beyond the devices present)."""
+    import torch
+
+    try:
+        dev = torch.device(device)  # type: ignore[arg-type]
+    except (RuntimeError, TypeError, ValueError):
+        raise ValueError(f"unknown device {device!r}; use 'cpu', 'cuda', 'cuda:N' or 'mps'") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {device!r}: CUDA is not available on this machine (use --device cpu)")
+        n = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= n:
+            raise ValueError(f"device {device!r}: this machine has {n} CUDA device(s)")
+    elif dev.type == "mps":
+        if not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+            raise ValueError(f"device {device!r}: MPS is not available on this machine (use --device cpu)")
+    elif dev.type != "cpu":
+        raise ValueError(f"device {device!r} is not supported; use 'cpu', 'cuda', 'cuda:N' or 'mps'")
+    return dev

@@ -165,8 +165,15 @@ def import_vertiencoder(
     out = Path(out)
     if (out / "meta.json").exists() or (out.exists() and any(out.iterdir())):
         raise ValueError(f"--out {out} must be a new or empty folder")
-    with open(pickle_path, "rb") as f:
-        obj = pickle.load(f)  # guarded by trust=True above
+    try:
+        with open(pickle_path, "rb") as f:
+            obj = pickle.load(f)  # guarded by trust=True above
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # UnpicklingError, EOFError, an unknown class (AttributeError/ImportError), ...
+        raise ValueError(
+            f"{pickle_path} is not a readable VertiEncoder pickle ({type(e).__name__}: {e})"
+        ) from None
     base = pickle_path.parent
     bags = _bags(obj)
     episodes: list[tuple[str, Episode]] = []
