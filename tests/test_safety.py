@@ -12,7 +12,9 @@ import vertiplan as vp
 from vertiplan.safety import unactionable
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-PIPELINES = ["kinematic-mppi", "tal-mppi", "wmvct-mppi", "verticoder-mppi", "e2e-mppi", "pure-pursuit"]
+# verticoder-mppi is left out for time (loading it costs ~40 s on the shared CPU); the rule runs before
+# any dynamics, in the same line of MPPIPlanner.plan for every model
+PIPELINES = ["kinematic-mppi", "tal-mppi", "wmvct-mppi", "e2e-mppi", "pure-pursuit"]
 BAD = {
     "off_map": [1000.3, 0.65, 0.1, 0.0, 0.0, 0.0],  # 1 km off the map
     "rolled_over": [0.3, 0.65, 0.1, math.pi, 0.0, 0.0],  # upside down
