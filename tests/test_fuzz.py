@@ -185,8 +185,8 @@ def test_plan_of_fast_pipelines(name, heights, resolution, origin, pose, goal, K
         plan = planner.plan(state, g)
         assert np.isfinite(plan.actions).all() and np.abs(plan.actions).max() <= 1.0
         assert np.isfinite(plan.poses).all() and math.isfinite(plan.cost)
-        if plan.info.get("infeasible"):
-            assert plan.info["reason"]
+        if plan.info.infeasible:
+            assert plan.info.reason
 
 
 # --- checkpoint JSON mutations -----------------------------------------------------------------

@@ -34,8 +34,8 @@ def test_same_plan_wherever_the_map_sits(rocks, name):
     for a, b in zip(at_zero, far):
         np.testing.assert_allclose(b.actions, a.actions, atol=1e-6)
         np.testing.assert_allclose(b.poses - off, a.poses, atol=1e-6)
-        np.testing.assert_allclose(b.info["rollouts"] - off, a.info["rollouts"], atol=1e-5)
-        assert b.info["costs"]["plan"] == pytest.approx(a.info["costs"]["plan"], abs=1e-6)
+        np.testing.assert_allclose(b.info.rollouts - off, a.info.rollouts, atol=1e-5)
+        assert b.info.costs == pytest.approx(a.info.costs, abs=1e-6)
         # the plan moves smoothly, not in float32's 0.25 m steps at y = 4e6
         dy = np.diff(b.poses[:, 1])
         assert np.abs(dy).max() < 0.2 and len(np.unique(np.round(b.poses[:, 1], 6))) > 3
@@ -47,7 +47,7 @@ def test_oracle_plans_in_the_local_frame_too():
     state = sim.reset((1001.0, -1999.2, 0.0))
     planner = vp.planners.make_planner("oracle-mppi", sim=sim, seed=0, K=8, H=5)
     plan = planner.plan(state, vp.Goal(1002.5, -1999.2))
-    assert plan.info["dynamics"] == "oracle" and not plan.info["infeasible"]
+    assert plan.info.dynamics == "oracle" and not plan.info.infeasible
     # its predicted poses are world poses beside the robot
     assert np.hypot(*(plan.poses[0, :2] - state.pose[:2])) < 0.2
 

@@ -33,28 +33,26 @@ def test_settings_that_break_in_float32_are_refused_at_build(rocks, setting, mes
         vp.planners.make_planner("kinematic-mppi", map=rocks, K=16, **setting)
 
 
-@pytest.mark.parametrize("attr, bad", [("sigma", torch.tensor([1e-20, 1e-20])), ("temperature", 1e-50)])
-def test_next_solve_recovers_after_a_refused_one(rocks, attr, bad):
+@pytest.mark.parametrize("attr, bad", [("sigma", (1e-20, 1e-20)), ("temperature", 1e-50)])
+def test_run_time_change_that_breaks_in_float32_is_refused_and_planning_goes_on(rocks, attr, bad):
     planner = vp.planners.make_planner("kinematic-mppi", map=rocks, K=32, H=10, seed=0)
     first = planner.plan(STATE, GOAL)
     good = getattr(planner.mppi, attr)
-    setattr(planner.mppi, attr, bad)
     with pytest.raises(ValueError, match="float32"):
-        planner.plan(STATE, GOAL)
-    assert bool(torch.isfinite(planner.mppi.U).all())
-    setattr(planner.mppi, attr, good)
+        setattr(planner.mppi, attr, bad)
+    assert getattr(planner.mppi, attr) == good
     again = planner.plan(STATE, GOAL)  # no reset() needed
-    assert np.isfinite(again.actions).all() and not again.info["infeasible"]
+    assert np.isfinite(again.actions).all() and not again.info.infeasible
     assert again.actions[:, 0].max() > 0.05 and first.actions[:, 0].max() > 0.05
 
 
 def test_non_finite_nominal_plan_is_not_kept(rocks):
     planner = vp.planners.make_planner("kinematic-mppi", map=rocks, K=32, H=10, seed=0)
     planner.plan(STATE, GOAL)
-    planner.mppi.U = torch.full_like(planner.mppi.U, float("nan"))  # e.g. set by hand, or a bad update
+    planner.optimizer.U = torch.full_like(planner.optimizer.U, float("nan"))  # e.g. set by hand, or a bad update
     plan = planner.plan(STATE, GOAL)
-    assert np.isfinite(plan.actions).all() and not plan.info["infeasible"]
-    assert bool(torch.isfinite(planner.mppi.U).all())
+    assert np.isfinite(plan.actions).all() and not plan.info.infeasible
+    assert bool(torch.isfinite(planner.optimizer.U).all())
 
 
 def test_update_that_would_be_non_finite_is_rejected(rocks):
@@ -68,4 +66,4 @@ def test_update_that_would_be_non_finite_is_rejected(rocks):
     planner = vp.planners.make_planner("kinematic-mppi", map=rocks, K=32, H=10, seed=0, costs=costs)
     plan = planner.plan(STATE, GOAL)
     assert np.isfinite(plan.actions).all()
-    assert bool(torch.isfinite(planner.mppi.U).all())
+    assert bool(torch.isfinite(planner.optimizer.U).all())

@@ -37,13 +37,13 @@ def test_every_pipeline_stops_safely_on_a_state_it_cannot_act_on(rocks, name):
         state = vp.State.at_rest(pose)
         plan = planner.plan(state, goal)
         rule = case.removesuffix("_wall")
-        assert plan.info["infeasible"] is True and plan.info["safety"] == rule, (case, plan.info)
-        assert "safe action (stop)" in plan.info["reason"]
+        assert plan.info.infeasible is True and plan.info.safety == rule, (case, plan.info)
+        assert plan.info["safety"] == rule and "safe action (stop)" in plan.info.reason
         assert not plan.actions.any()
         np.testing.assert_array_equal(plan.poses, np.repeat(state.pose[None], len(plan.actions), 0))
     # and the next good state is planned normally (no state is kept from the safe stop)
     plan = planner.plan(vp.State.at_rest([0.3, 0.65, 0.1, 0.0, 0.0, 0.0]), goal)
-    assert not plan.info.get("infeasible") and "safety" not in plan.info
+    assert not plan.info.infeasible and plan.info.safety is None
     assert plan.actions[:, 0].max() > 0.05
 
 
