@@ -52,6 +52,39 @@ class ConfigDict:
         return cls(**cls.known_fields(d))
 
 
+def _number(name: str, value: Any, non_negative: bool) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number{' >= 0' if non_negative else ''}, got {value!r}")
+    if non_negative and value < 0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+
+
+def _scalar(name: str, hint: Any, value: Any) -> None:
+    if hint is bool and not isinstance(value, bool):
+        raise ValueError(f"{name} must be true or false, got {value!r}")
+    if hint is int and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if hint is float:
+        _number(name, value, non_negative=True)
+    if hint is str and not isinstance(value, str):
+        raise ValueError(f"{name} must be a string, got {value!r}")
+
+
+def _sequence(name: str, hint: Any, value: Any) -> None:
+    if not isinstance(value, (list, tuple)):
+        raise ValueError(f"{name} must be a list, got {value!r}")
+    args = typing.get_args(hint)
+    variadic = typing.get_origin(hint) is list or not args or args[-1] is Ellipsis
+    if not variadic and len(value) != len(args):
+        raise ValueError(f"{name} must hold {len(args)} values, got {value!r}")
+    for i, v in enumerate(value):
+        elem = (args[0] if args else Any) if variadic else args[i]
+        if elem is float:  # a list of floats may hold signed values (e.g. offsets)
+            _number(f"{name}[{i}]", v, non_negative=False)
+        else:
+            check_field(f"{name}[{i}]", elem, v)
+
+
 def check_field(name: str, hint: Any, value: Any) -> None:
     """ValueError naming ``name`` unless ``value`` (from JSON) fits the annotation ``hint``.
 
@@ -62,49 +95,20 @@ def check_field(name: str, hint: Any, value: Any) -> None:
     if hint is Any:
         return
     if isinstance(hint, type) and issubclass(hint, ConfigDict):
-        if isinstance(value, hint):
-            return
-        if not isinstance(value, Mapping):
-            raise ValueError(f"{name} must be an object of {hint.__name__} fields, got {value!r}")
-        hint.known_fields(value)
-        return
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise ValueError(f"{name} must be true or false, got {value!r}")
-    elif hint is int:
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    elif hint is float:
-        if (
-            isinstance(value, bool)
-            or not isinstance(value, (int, float))
-            or not math.isfinite(value)
-            or value < 0
-        ):
-            raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-    elif hint is str:
-        if not isinstance(value, str):
-            raise ValueError(f"{name} must be a string, got {value!r}")
+        if not isinstance(value, hint):
+            if not isinstance(value, Mapping):
+                raise ValueError(f"{name} must be an object of {hint.__name__} fields, got {value!r}")
+            hint.known_fields(value)
     elif origin in (tuple, list):
-        if not isinstance(value, (list, tuple)):
-            raise ValueError(f"{name} must be a list, got {value!r}")
-        args = typing.get_args(hint)
-        if origin is tuple and args and args[-1] is not Ellipsis and len(value) != len(args):
-            raise ValueError(f"{name} must hold {len(args)} values, got {value!r}")
-        for i, v in enumerate(value):
-            elem = args[0] if (origin is list or args[-1] is Ellipsis) else args[i]
-            if elem is float:  # a list of floats may hold signed values (e.g. offsets)
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                    raise ValueError(f"{name}[{i}] must be a finite number, got {v!r}")
-            else:
-                check_field(f"{name}[{i}]", elem, v)
+        _sequence(name, hint, value)
     elif origin is dict:
         if not isinstance(value, Mapping):
             raise ValueError(f"{name} must be an object, got {value!r}")
-        _, vt = typing.get_args(hint) or (Any, Any)
+        vt = (typing.get_args(hint) or (Any, Any))[1]
         for k, v in value.items():
             if vt is float:
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                    raise ValueError(f"{name}.{k} must be a finite number, got {v!r}")
+                _number(f"{name}.{k}", v, non_negative=False)
             else:
                 check_field(f"{name}.{k}", vt, v)
+    else:
+        _scalar(name, hint, value)

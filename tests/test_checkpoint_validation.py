@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
+
 from vertiplan.models.checkpoint import CheckpointError, _sha256
 from vertiplan.models.stages import load_trained
 

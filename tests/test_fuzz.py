@@ -17,11 +17,11 @@ import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from vertiplan.models.checkpoint import CheckpointError
-from vertiplan.models.stages import load_trained
 
 import vertiplan as vp
 from vertiplan.io import MapFormatError, load_map, save_map
+from vertiplan.models.checkpoint import CheckpointError
+from vertiplan.models.stages import load_trained
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 FUZZ = settings(

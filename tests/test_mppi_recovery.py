@@ -49,7 +49,9 @@ def test_run_time_change_that_breaks_in_float32_is_refused_and_planning_goes_on(
 def test_non_finite_nominal_plan_is_not_kept(rocks):
     planner = vp.planners.make_planner("kinematic-mppi", map=rocks, K=32, H=10, seed=0)
     planner.plan(STATE, GOAL)
-    planner.optimizer.U = torch.full_like(planner.optimizer.U, float("nan"))  # e.g. set by hand, or a bad update
+    planner.optimizer.U = torch.full_like(
+        planner.optimizer.U, float("nan")
+    )  # e.g. set by hand, or a bad update
     plan = planner.plan(STATE, GOAL)
     assert np.isfinite(plan.actions).all() and not plan.info.infeasible
     assert bool(torch.isfinite(planner.optimizer.U).all())
