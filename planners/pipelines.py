@@ -165,6 +165,9 @@ def make_planner(
         a :class:`vertiplan.Planner` named ``name``.
     """
     check_planner_name(name)
+    from vertiplan.machine import check_device
+
+    check_device(device)  # an unknown device or no CUDA here: a ValueError now, not torch's error later
     if map is not None and not isinstance(map, ElevationMap):
         raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(map).__name__}")
     if name in GLOBAL_PIPELINES:

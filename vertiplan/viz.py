@@ -251,6 +251,9 @@ def new_recording(
             raise ValueError(f"rerun recordings are .rrd files, got {str(path)!r}")
         if not path.parent.exists():
             raise ValueError(f"folder {str(path.parent)!r} for the recording does not exist")
+        from vertiplan.files import check_writable
+
+        check_writable(path, "recording")  # a directory or an unwritable place: say so before rerun does
     # headless: batch rows into few large chunks (per-chunk overhead dominates small per-step logs);
     # live: the default low-latency batching so the viewer updates every step
     batcher = None if spawn else rr.ChunkBatcherConfig(flush_tick=5.0, flush_num_bytes=8 << 20)

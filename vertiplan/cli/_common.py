@@ -37,3 +37,14 @@ def weights_dynamics(planner: str, stem: str | Path | None, device: str) -> Any:
     if planner not in LEARNED_PIPELINES:
         raise ValueError(f"--weights is for the learned pipelines ({', '.join(LEARNED_PIPELINES)})")
     return learned_dynamics(planner, stem, device)
+
+
+def check_run_options(device: str, out: str | Path | None) -> None:
+    """ValueError (one line for the CLI) for a ``--device`` this machine does not have and an ``--out``
+    that cannot be written (a directory, ``/proc``, no permission): checked before any work starts."""
+    from vertiplan.files import check_writable
+    from vertiplan.machine import check_device
+
+    check_device(device)
+    if out is not None:
+        check_writable(out, "--out")

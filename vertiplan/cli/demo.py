@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from vertiplan.cli._common import add_threads_option, set_threads, weights_dynamics
+from vertiplan.cli._common import add_threads_option, check_run_options, set_threads, weights_dynamics
 from vertiplan.demo import DEFAULT_PLANNER
 
 WEIGHTS_HINT = (
@@ -76,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     )
     t0 = time.perf_counter()
     try:
+        check_run_options(args.device, out)
         dyn = weights_dynamics(args.planner, args.weights, args.device)
         result = run_demo(
             planner=args.planner,

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from vertiplan.cli._common import add_threads_option, set_threads, weights_dynamics
+from vertiplan.cli._common import add_threads_option, check_run_options, set_threads, weights_dynamics
 from vertiplan.types import DT, Goal, Plan, State
 
 
@@ -144,6 +144,7 @@ def run(args: argparse.Namespace) -> int:
             args.map, topic=args.topic, layer=args.layer, index=args.index, resolution=args.resolution
         )
         goal = Goal(args.goal[0], args.goal[1], tolerance=args.tolerance)
+        check_run_options(args.device, out)
         dyn = weights_dynamics(args.planner, args.weights, args.device)
         print(f"replan: {args.planner} on {args.map}: {m!r}")
         print(f"start {tuple(args.start)} -> goal ({goal.x}, {goal.y}), up to {steps} steps")
