@@ -69,3 +69,14 @@ def test_update_that_would_be_non_finite_is_rejected(rocks):
     plan = planner.plan(STATE, GOAL)
     assert np.isfinite(plan.actions).all()
     assert bool(torch.isfinite(planner.optimizer.U).all())
+
+
+def test_readme_run_time_changes_on_a_live_planner(rocks):
+    """The issue's two run-time changes: ``sigma = [.3, .3]`` applies, ``K = 32.7`` is refused clearly."""
+    planner = vp.planners.make_planner("kinematic-mppi", map=rocks, K=32, H=10, seed=0)
+    planner.mppi.sigma = [0.3, 0.3]
+    with pytest.raises(ValueError, match="K"):
+        planner.mppi.K = 32.7
+    assert planner.mppi.K == 32 and planner.mppi.sigma == (0.3, 0.3)
+    plan = planner.plan(STATE, GOAL)
+    assert np.isfinite(plan.actions).all() and plan.info.settings.sigma == (0.3, 0.3)
