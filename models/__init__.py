@@ -57,9 +57,31 @@ def load_dynamics(name: str, stem: str | Path | None = None, device: Any = "cpu"
         for ext in (".safetensors", ".json"):
             if not stem.with_name(stem.name + ext).is_file():
                 raise ValueError(f"checkpoint file {stem}{ext} does not exist")
+    _check_kind(name, stem)
     modname, fn = DEFAULTS[name].split(":")
     builder = getattr(importlib.import_module(modname), fn)
     return builder(stem, device=device, **kwargs)
+
+
+KINDS: dict[str, str] = {"verticoder": "fkd", "e2e": "e2e", "tal": "tal", "wmvct": "wmvct"}
+"""Model name -> the ``arch.kind`` its checkpoints carry (a VertiCoder dynamics is its FKD head)."""
+
+
+def _check_kind(name: str, stem: Path) -> None:
+    """ValueError unless the checkpoint at ``stem`` is a ``name`` model by its own ``arch.kind``: the
+    checkpoint decides what it is, whatever its file is called, and a wrong one is never run as
+    another (TAL weights under ``tal-mppi``, not WM-VCT labelled as TAL)."""
+    from vertiplan.models.checkpoint import read_config
+
+    arch = read_config(stem).get("arch")
+    kind = arch.get("kind") if isinstance(arch, dict) else None
+    want = KINDS[name]
+    if kind != want:
+        fits = [n for n, k in KINDS.items() if k == kind]
+        hint = f"; it is a {fits[0]!r} model (use it with {fits[0]}-mppi)" if fits else ""
+        raise ValueError(
+            f"checkpoint {stem} holds arch.kind {kind!r}, but the {name!r} model needs {want!r}{hint}"
+        )
 
 
 def load_default(name: str, device: Any = "cpu", **kwargs: Any):

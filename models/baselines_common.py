@@ -200,10 +200,17 @@ def load_baseline(path_stem: Any, device: Any = "cpu", kind: str | None = None) 
 def load_default_dynamics(
     stem: Any, device: Any = "cpu", dtype: str = "fp32", **kwargs: Any
 ) -> ModelDynamics:
-    """``vertiplan.models.load_default`` builder for the shipped "e2e", "tal" and "wmvct" weights:
-    the checkpoint at ``stem`` (whose file name is the kind) as a Dynamics on ``device``."""
+    """``vertiplan.models.load_dynamics`` builder for the "e2e", "tal" and "wmvct" models: the
+    checkpoint at ``stem`` as a Dynamics on ``device``. The checkpoint's own ``arch.kind`` says which
+    model it is (not its file name: a user's ``vertiplan train tal --out RUN`` writes ``RUN/model``)."""
     if kwargs:
         raise ValueError(f"unexpected options for a baseline default: {sorted(kwargs)}")
-    from pathlib import Path
+    from vertiplan.models.checkpoint import read_config
 
-    return load_baseline(stem, "cpu", kind=Path(stem).name).dynamics(device, dtype=dtype)
+    arch = read_config(stem).get("arch")
+    kind = arch.get("kind") if isinstance(arch, dict) else None
+    if kind not in ("e2e", "tal", "wmvct"):
+        raise ValueError(
+            f"checkpoint {stem} holds a {kind!r} model (arch.kind), not an E2E / TAL / WM-VCT one"
+        )
+    return load_baseline(stem, "cpu", kind=kind).dynamics(device, dtype=dtype)
