@@ -65,3 +65,23 @@ def test_local_frame_round_trip():
     assert (g.x, g.y, g.tolerance) == (1.0, 2.0, 0.3)
     ident = LocalFrame.of_map(vp.ElevationMap(np.zeros((4, 4)), 0.5))
     assert ident.is_identity and ident.state(s) is s
+
+
+def test_dropped_far_maps_are_freed():
+    """A planner replacing maps far from 0 keeps no old map (or its local copy) alive."""
+    import gc
+    import weakref
+
+    planner = vp.planners.make_planner("kinematic-mppi", K=8, H=4)
+    refs = []
+    for i in range(3):
+        m = vp.ElevationMap(np.zeros((20, 20)), 0.1, origin=(5e5 + i, 4e6))
+        planner.set_map(m)
+        refs.append((weakref.ref(m), weakref.ref(planner._local_map)))
+        planner.plan(
+            vp.State.at_rest([5e5 + i + 1.0, 4e6 + 1.0, 0.1, 0, 0, 0]), vp.Goal(5e5 + i + 1.5, 4e6 + 1.0)
+        )
+        del m
+    gc.collect()
+    assert all(w() is None and loc() is None for w, loc in refs[:-1])
+    assert refs[-1][0]() is planner.map and world_map(planner._local_map) is planner.map

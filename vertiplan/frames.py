@@ -27,15 +27,18 @@ from vertiplan.types import ElevationMap, Goal, State
 
 __all__ = ["LocalFrame", "world_map"]
 
-# local map -> the world map it was made from; world map -> its local copy (both weak, so a dropped
-# map frees its copy and the copy's cached torch grids)
-_WORLD_OF: weakref.WeakKeyDictionary[ElevationMap, ElevationMap] = weakref.WeakKeyDictionary()
+# local map -> (a weak reference to) the world map it was made from; world map -> its local copy.
+# Weak both ways, so a dropped map frees its copy and the copy's cached torch grids (a strong value in
+# _WORLD_OF would close a cycle through the two dictionaries that no collector can break).
+_WORLD_OF: weakref.WeakKeyDictionary[ElevationMap, weakref.ref[ElevationMap]] = weakref.WeakKeyDictionary()
 _LOCAL_OF: weakref.WeakKeyDictionary[ElevationMap, ElevationMap] = weakref.WeakKeyDictionary()
 
 
 def world_map(m: ElevationMap) -> ElevationMap:
     """The world map a local map (from :meth:`LocalFrame.map`) was made from; ``m`` itself otherwise."""
-    return _WORLD_OF.get(m, m)
+    ref = _WORLD_OF.get(m)
+    world = ref() if ref is not None else None
+    return m if world is None else world
 
 
 @dataclass(frozen=True)
@@ -62,7 +65,7 @@ class LocalFrame:
         if local is None or local.origin != want:
             local = m.replace(origin=want)
             _LOCAL_OF[m] = local
-            _WORLD_OF[local] = m
+            _WORLD_OF[local] = weakref.ref(m)
         return local
 
     def state(self, s: State) -> State:
