@@ -52,12 +52,26 @@ def next_state(state: vp.State, plan: vp.Plan) -> vp.State:
     return vp.State(pose=pose, poses=poses, actions=actions, time=state.time + vp.DT)
 
 
-def soak(name: str, plans: int, replace_every: int, window: int, seed: int, K: int | None) -> dict[str, Any]:
-    """Run ``plans`` consecutive plans of pipeline ``name``; returns one result row."""
-    maps = lambda i: vp.terrain.generate("rock_testbed", seed=seed + i)  # noqa: E731
+def soak(
+    name: str,
+    plans: int,
+    replace_every: int,
+    window: int,
+    seed: int,
+    K: int | None,
+    origin: tuple[float, float] = (0.0, 0.0),
+) -> dict[str, Any]:
+    """Run ``plans`` consecutive plans of pipeline ``name`` on maps placed at ``origin``; one result row."""
+
+    def maps(i: int) -> vp.ElevationMap:
+        m = vp.terrain.generate("rock_testbed", seed=seed + i)
+        return m.replace(origin=origin) if origin != (0.0, 0.0) else m
+
+    start_pose = (START[0] + origin[0], START[1] + origin[1], *START[2:])
+    goal = vp.Goal(GOAL.x + origin[0], GOAL.y + origin[1])
     kw = {} if K is None else {"K": K}
     planner = vp.planners.make_planner(name, map=maps(0), seed=seed, **kw)
-    state = vp.State.at_rest(START)
+    state = vp.State.at_rest(start_pose)
     times = np.empty(plans)
     cpu = np.empty(plans)  # process CPU time per plan: steadier than wall time on a shared machine
     rss = []
@@ -66,15 +80,15 @@ def soak(name: str, plans: int, replace_every: int, window: int, seed: int, K: i
         if i and i % replace_every == 0:
             planner.set_map(maps(i // replace_every))
         t0, c0 = time.perf_counter(), time.process_time()
-        plan = planner.plan(state, GOAL)
+        plan = planner.plan(state, goal)
         times[i] = time.perf_counter() - t0
         cpu[i] = time.process_time() - c0
-        safe_stops += bool(plan.info.get("safety"))
+        safe_stops += plan.info.safety is not None
         state = next_state(state, plan)
         x0, x1, y0, y1 = planner.map.bounds
         x, y = state.pose[:2]
-        if GOAL.reached(state.pose) or not (x0 + 0.2 < x < x1 - 0.2 and y0 + 0.2 < y < y1 - 0.2):
-            state = vp.State.at_rest(START, time=state.time)
+        if goal.reached(state.pose) or not (x0 + 0.2 < x < x1 - 0.2 and y0 + 0.2 < y < y1 - 0.2):
+            state = vp.State.at_rest(start_pose, time=state.time)
             planner.reset()
             restarts += 1
         if (i + 1) % window == 0:
@@ -83,6 +97,7 @@ def soak(name: str, plans: int, replace_every: int, window: int, seed: int, K: i
     start = slice(window, 2 * window) if plans >= 3 * window else slice(0, window)
     return {
         "planner": name,
+        "origin": f"({origin[0]:g}, {origin[1]:g})",
         "plans": plans,
         "maps": 1 + (plans - 1) // replace_every,
         "restarts": restarts,
@@ -108,6 +123,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--planners", nargs="+", default=["kinematic-mppi"])
     ap.add_argument("--K", type=int, default=None, help="MPPI samples (default: the pipeline's)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--origin", type=float, nargs=2, default=(0.0, 0.0), metavar=("X", "Y"),
+        help="place every map (and the robot) here, e.g. 5e5 4e6 for a UTM-sized frame",
+    )  # fmt: skip
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out-dir", default=None)
     args = ap.parse_args(argv)
@@ -116,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     rows = []
     for name in args.planners:
-        row = soak(name, args.plans, args.replace_every, args.window, args.seed, args.K)
+        row = soak(name, args.plans, args.replace_every, args.window, args.seed, args.K, tuple(args.origin))
         rows.append(row)
         print(
             f"{name}: {row['plans']} plans on {row['maps']} maps: plan {row['plan_ms_start']:.2f} -> "
