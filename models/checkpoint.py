@@ -141,7 +141,7 @@ def read_config(path_stem: str | os.PathLike) -> dict[str, Any]:
         raise CheckpointError(
             f"checkpoint config {cpath}: {bad[0]} is {bad[1]!r}; config values must be finite"
         )
-    if "robot" in cfg:
+    if cfg.get("robot") is not None:  # null: a model that carries no robot (e.g. the SWAE)
         from vertiplan.types import RobotSpec
 
         if not isinstance(cfg["robot"], dict):

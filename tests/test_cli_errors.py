@@ -68,3 +68,15 @@ def test_collect_import_of_a_garbage_pickle(tmp_path, capsys):
     rc = main(["collect", "--import-vertiencoder", str(garbage), "--trust", "--out", str(tmp_path / "ds")])
     assert rc == 2
     _one_line_error(capsys, "garbage.pkl", "not a readable VertiEncoder pickle")
+
+
+def test_train_with_missing_data_is_one_line(tmp_path, capsys):
+    rc = main(["train", "swae", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "run")])
+    assert rc == 2
+    _one_line_error(capsys, "missing", "not a vertiplan dataset")
+
+
+def test_train_with_a_device_this_machine_lacks(tmp_path, capsys):
+    rc = main(["train", "swae", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--device", "bogus"])
+    assert rc == 2
+    _one_line_error(capsys, "unknown device 'bogus'")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gc
 import math
+import weakref
 
 import numpy as np
 import pytest
@@ -58,9 +59,11 @@ def test_cache_same_object_and_weak():
     other = m.replace(heights=m.heights + 1.0)
     assert MapGrid.from_map(other) is not g1
     n_before = len(grid_mod._CACHE)
+    gone = weakref.ref(other)
     del other
     gc.collect()
-    assert len(grid_mod._CACHE) == n_before - 1
+    # other maps of earlier tests in this process may be collected here too: at least this one went
+    assert gone() is None and len(grid_mod._CACHE) <= n_before - 1
 
 
 def test_from_map_rejects_other_types():

@@ -117,9 +117,17 @@ def run(args: argparse.Namespace) -> int:
     from vertiplan.models.stages import stage_id, train_from_folder
 
     _require(args, ("data", "out"))
-    options = options_from_args(args)
     t0 = time.perf_counter()
-    res = train_from_folder(args.stage, args.data, args.out, options)
+    try:
+        if args.device not in (None, "auto"):
+            from vertiplan.machine import check_device
+
+            check_device(args.device)
+        options = options_from_args(args)
+        res = train_from_folder(args.stage, args.data, args.out, options)
+    except (ValueError, OSError) as e:  # bad input (missing data, a device this machine lacks, ...)
+        print(f"vertiplan train: error: {e}", file=sys.stderr)
+        return 2
     dist = torch.distributed
     if dist.is_available() and dist.is_initialized() and dist.get_rank() != 0:
         return 0  # only rank 0 reports
