@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from vertiplan.planners.trackers import head_window
+from vertiplan.safety import safe_stop, unactionable
 from vertiplan.types import ElevationMap, Goal, Plan, PlanInfo, PlanTimings, State
 
 __all__ = ["BCPlanner"]
@@ -71,6 +72,9 @@ class BCPlanner:
             raise ValueError("BCPlanner has no map: pass map= or call set_map(m) first")
         if not isinstance(state, State) or not isinstance(goal, Goal):
             raise ValueError("plan takes a vertiplan.State and a vertiplan.Goal")
+        bad = unactionable(state, self.map)
+        if bad is not None:  # the safety rule every pipeline shares (vertiplan.safety)
+            return safe_stop(state, 1, *bad, planner=self.name, dynamics="verticoder-bc")
         t0 = time.perf_counter()
         x, y, yaw = state.pose[0], state.pose[1], state.pose[5]
         dx, dy = goal.x - x, goal.y - y

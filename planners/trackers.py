@@ -31,6 +31,7 @@ import torch
 from vertiplan.costs import CostFunction, CostToGoCost, PathCost, default_costs
 from vertiplan.planners.global_planner import GlobalPath, GlobalPlanner, NoPathError
 from vertiplan.planning import MPPISettings
+from vertiplan.safety import safe_stop, unactionable
 from vertiplan.traversability import cost_to_go
 from vertiplan.types import DT, ElevationMap, Goal, Plan, PlanInfo, PlanTimings, RobotSpec, State
 
@@ -131,6 +132,9 @@ class GlobalTracker:
             raise ValueError(f"state must be a vertiplan.State, got {type(state).__name__}")
         if not isinstance(goal, Goal):
             raise ValueError(f"goal must be a vertiplan.Goal, got {type(goal).__name__}")
+        bad = unactionable(state, self.map)
+        if bad is not None:  # the safety rule every pipeline shares (vertiplan.safety)
+            return safe_stop(state, 20, *bad, planner=self.name)
         t0 = time.perf_counter()
         why = self._replan_reason(state, goal)
         t_global = 0.0

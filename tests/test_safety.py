@@ -14,7 +14,15 @@ from vertiplan.safety import unactionable
 pytestmark = pytest.mark.usefixtures("one_thread")
 # verticoder-mppi is left out for time (loading it costs ~40 s on the shared CPU); the rule runs before
 # any dynamics, in the same line of MPPIPlanner.plan for every model
-PIPELINES = ["kinematic-mppi", "tal-mppi", "wmvct-mppi", "e2e-mppi", "pure-pursuit"]
+PIPELINES = [
+    "kinematic-mppi",
+    "tal-mppi",
+    "wmvct-mppi",
+    "e2e-mppi",
+    "pure-pursuit",
+    "ompl-kinematic-mppi",
+    "ompl-ikd",
+]
 BAD = {
     "off_map": [1000.3, 0.65, 0.1, 0.0, 0.0, 0.0],  # 1 km off the map
     "rolled_over": [0.3, 0.65, 0.1, math.pi, 0.0, 0.0],  # upside down
@@ -30,7 +38,7 @@ def rocks():
 
 @pytest.mark.parametrize("name", PIPELINES)
 def test_every_pipeline_stops_safely_on_a_state_it_cannot_act_on(rocks, name):
-    kw = {} if name == "pure-pursuit" else dict(K=16, H=8)
+    kw = dict(K=16, H=8) if name.endswith("mppi") else {}
     planner = vp.planners.make_planner(name, map=rocks, seed=0, **kw)
     goal = vp.Goal(2.8, 0.65)
     for case, pose in BAD.items():
