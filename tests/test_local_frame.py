@@ -32,10 +32,11 @@ def test_same_plan_wherever_the_map_sits(rocks, name):
     far = _plan(name, rocks.replace(origin=tuple(SHIFT)), SHIFT)
     off = np.array([*SHIFT, 0, 0, 0, 0])
     for a, b in zip(at_zero, far):
-        np.testing.assert_allclose(b.actions, a.actions, atol=1e-6)
-        np.testing.assert_allclose(b.poses - off, a.poses, atol=1e-6)
-        np.testing.assert_allclose(b.info.rollouts - off, a.info.rollouts, atol=1e-5)
-        assert b.info.costs == pytest.approx(a.info.costs, abs=1e-6)
+        # the local frames differ by 32 m (offsets are multiples of 64 m): float32 rounding only
+        np.testing.assert_allclose(b.actions, a.actions, atol=1e-4)
+        np.testing.assert_allclose(b.poses - off, a.poses, atol=1e-4)
+        np.testing.assert_allclose(b.info.rollouts - off, a.info.rollouts, atol=1e-4)
+        assert b.info.costs == pytest.approx(a.info.costs, abs=1e-4)
         # the plan moves smoothly, not in float32's 0.25 m steps at y = 4e6
         dy = np.diff(b.poses[:, 1])
         assert np.abs(dy).max() < 0.2 and len(np.unique(np.round(b.poses[:, 1], 6))) > 3
@@ -56,13 +57,14 @@ def test_local_frame_round_trip():
     m = vp.ElevationMap(np.zeros((4, 4)), 0.5, origin=tuple(SHIFT))
     f = LocalFrame.of_map(m)
     local = f.map(m)
-    assert local.origin == (0.0, 0.0) and f.map(m) is local and world_map(local) is m
+    assert f.offset == (499968.0, 4000000.0)  # multiples of 64 m
+    assert local.origin == (32.0, 0.0) and f.map(m) is local and world_map(local) is m
     s = vp.State.at_rest([SHIFT[0] + 0.25, SHIFT[1] + 1.5, 0.1, 0.0, 0.0, 0.2])
     ls = f.state(s)
-    np.testing.assert_allclose(ls.pose, [0.25, 1.5, 0.1, 0.0, 0.0, 0.2], atol=1e-9)
+    np.testing.assert_allclose(ls.pose, [32.25, 1.5, 0.1, 0.0, 0.0, 0.2], atol=1e-9)
     np.testing.assert_allclose(f.poses_to_world(ls.poses), s.poses, atol=1e-9)
     g = f.goal(vp.Goal(SHIFT[0] + 1, SHIFT[1] + 2, tolerance=0.3))
-    assert (g.x, g.y, g.tolerance) == (1.0, 2.0, 0.3)
+    assert (g.x, g.y, g.tolerance) == (33.0, 2.0, 0.3)
     ident = LocalFrame.of_map(vp.ElevationMap(np.zeros((4, 4)), 0.5))
     assert ident.is_identity and ident.state(s) is s
 

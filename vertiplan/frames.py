@@ -25,7 +25,11 @@ import numpy as np
 
 from vertiplan.types import ElevationMap, Goal, State
 
-__all__ = ["LocalFrame", "world_map"]
+__all__ = ["LocalFrame", "world_map", "QUANTUM"]
+
+QUANTUM = 64.0
+"""Frame offsets are multiples of this (m): a power of two, so offsets are exact, and a multiple of
+TAL's 0.32 m snap. Local coordinates stay within 32 m + the map size, where float32 resolves ~4 um."""
 
 # local map -> (a weak reference to) the world map it was made from; world map -> its local copy.
 # Weak both ways, so a dropped map frees its copy and the copy's cached torch grids (a strong value in
@@ -49,8 +53,11 @@ class LocalFrame:
 
     @classmethod
     def of_map(cls, m: ElevationMap) -> LocalFrame:
-        """The frame whose origin is ``m``'s lower outer corner."""
-        return cls((float(m.origin[0]), float(m.origin[1])))
+        """The frame at ``m``'s lower outer corner rounded to a multiple of :data:`QUANTUM` m: a map
+        within 32 m of 0 keeps the world frame (plans exactly as before), and the frame stays aligned
+        with world grids that models snap to (TAL's 0.32 m), so a moving map window (a replayed
+        grid_map stream) gives the same inputs as the whole map."""
+        return cls(tuple(float(round(o / QUANTUM) * QUANTUM) for o in m.origin))  # type: ignore[arg-type]
 
     @property
     def is_identity(self) -> bool:
