@@ -75,7 +75,9 @@ def _check_kind(name: str, stem: Path) -> None:
 
     arch = read_config(stem).get("arch")
     kind = arch.get("kind") if isinstance(arch, dict) else None
-    want = KINDS[name]
+    want = KINDS.get(name)
+    if want is None:  # a model whose loader checks its own checkpoint (e.g. verticoder-latent)
+        return
     if kind != want:
         fits = [n for n, k in KINDS.items() if k == kind]
         hint = f"; it is a {fits[0]!r} model (use it with {fits[0]}-mppi)" if fits else ""
