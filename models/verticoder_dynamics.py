@@ -80,14 +80,6 @@ def _state_tensors(state: State, history: int, device: torch.device) -> tuple[Te
     return poses, acts
 
 
-def _grid(map: ElevationMap | MapGrid, device: torch.device) -> MapGrid:
-    if isinstance(map, MapGrid):
-        return map if map.device == device else map.to(device)
-    if isinstance(map, ElevationMap):
-        return MapGrid.from_map(map, device)
-    raise ValueError(f"map must be an ElevationMap or MapGrid, got {type(map).__name__}")
-
-
 def _check_inputs(actions: Tensor, device: torch.device) -> Tensor:
     check_actions(actions)
     return actions.to(device=device, dtype=torch.float32)
@@ -442,7 +434,7 @@ class VerticoderDynamics:
         t_hist = self.history
         hist_poses, hist_acts = _state_tensors(state, t_hist, self.device)
         acts = _check_inputs(actions, self.device)
-        grid = _grid(map, self.device)
+        grid = MapGrid.from_map(map, self.device)
         k, horizon = acts.shape[:2]
         cd, d = self._cd, self.config.d_model
         bb = self.backbone
@@ -543,7 +535,7 @@ def reference_rollout(
     t_hist = backbone.config.history
     hist_poses, hist_acts = _state_tensors(state, t_hist, device)
     acts = _check_inputs(actions, device)
-    grid = _grid(map, device)
+    grid = MapGrid.from_map(map, device)
     k, horizon = acts.shape[:2]
     scale = backbone.delta_scale.clamp_min(DELTA_SCALE_MIN)
     with torch.inference_mode():

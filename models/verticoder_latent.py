@@ -170,14 +170,6 @@ def state_window(state: State, grid: MapGrid, history: int, device: torch.device
     return patches[None].float(), d[None].float(), acts[None], p64[-1], d[-1]
 
 
-def _grid(map: ElevationMap | MapGrid, device: torch.device) -> MapGrid:
-    if isinstance(map, MapGrid):
-        return map if map.device == device else map.to(device)
-    if isinstance(map, ElevationMap):
-        return MapGrid.from_map(map, device)
-    raise ValueError(f"map must be an ElevationMap or MapGrid, got {type(map).__name__}")
-
-
 class LatentDynamics:
     """VertiCoder latent rollout as a planner :class:`~vertiplan.dynamics.Dynamics`.
 
@@ -235,7 +227,7 @@ class LatentDynamics:
 
     def context(self, state: State, map: ElevationMap | MapGrid) -> Tensor:
         """ctx (d,) of ``state``'s real history (what one plan pays for the transformer)."""
-        grid = _grid(map, self.device)
+        grid = MapGrid.from_map(map, self.device)
         p, d, a, _, _ = state_window(state, grid, self.history, self.device)
         with torch.inference_mode():
             return self._window_ctx(p, d, a)[0]
@@ -243,7 +235,7 @@ class LatentDynamics:
     def rollout(self, state: State, actions: Tensor, map: ElevationMap | MapGrid) -> Tensor:
         """``actions`` (K, H, 2) in [-1, 1] -> poses (K, H, 6) float32 on ``device``."""
         check_actions(actions)
-        grid = _grid(map, self.device)
+        grid = MapGrid.from_map(map, self.device)
         acts = actions.to(device=self.device, dtype=self._cd)
         k, horizon = acts.shape[:2]
         t0 = time.perf_counter()

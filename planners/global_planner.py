@@ -324,14 +324,7 @@ class GlobalPlanner:
     def _grow_roadmap(self) -> tuple[np.ndarray, np.ndarray]:
         ob, og = _ompl()
         _seed_ompl_once(self.seed)  # before any planner exists (the roadmap itself uses our sampler)
-        x0, x1, y0, y1 = self.map.bounds
-        space = ob.RealVectorStateSpace(2)
-        bounds = ob.RealVectorBounds(2)
-        bounds.setLow(0, x0)
-        bounds.setHigh(0, x1)
-        bounds.setLow(1, y0)
-        bounds.setHigh(1, y1)
-        space.setBounds(bounds)
+        space = self._ompl_space(ob, "r2")  # the roadmap lives in R2 whatever the solve space
         si = ob.SpaceInformation(space)
         si.setStateValidityChecker(ob.AllValidStateValidityChecker(si))  # C++: no Python per edge
         rng = np.random.default_rng(self.seed)
@@ -345,6 +338,7 @@ class GlobalPlanner:
         n = self.milestones
         pick = free[rng.integers(0, free.shape[0], n)]
         pts = np.stack([xs[pick[:, 0]], ys[pick[:, 1]]], -1) + rng.uniform(-0.5, 0.5, (n, 2)) * res
+        x0, x1, y0, y1 = self.map.bounds
         pts = np.clip(pts, [x0, y0], [x1, y1])
         it = iter(pts.tolist())
 
@@ -604,12 +598,14 @@ class GlobalPlanner:
         )
 
     # --- OMPL solve() algorithms ---------------------------------------------------------------
-    def _ompl_space(self, ob: Any) -> Any:
-        """The R2 / Dubins / Reeds-Shepp state space over the map's bounds."""
+    def _ompl_space(self, ob: Any, kind: str | None = None) -> Any:
+        """The R2 / Dubins / Reeds-Shepp state space (``kind``, default this planner's) over the
+        map's bounds."""
+        kind = self.space if kind is None else kind
         x0, x1, y0, y1 = self.map.bounds
-        if self.space == "dubins":
+        if kind == "dubins":
             space = ob.DubinsStateSpace(self.turning_radius)
-        elif self.space == "reeds-shepp":
+        elif kind == "reeds-shepp":
             space = ob.ReedsSheppStateSpace(self.turning_radius)
         else:
             space = ob.RealVectorStateSpace(2)

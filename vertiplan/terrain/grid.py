@@ -100,7 +100,7 @@ class MapGrid:
         if isinstance(m, MapGrid):
             return m.to(dev)
         if not isinstance(m, ElevationMap):
-            raise ValueError(f"expected an ElevationMap or MapGrid, got {type(m).__name__}")
+            raise ValueError(f"map must be an ElevationMap or MapGrid, got {type(m).__name__}")
         per_map = _CACHE.get(m)
         if per_map is None:
             per_map = {}
