@@ -32,7 +32,8 @@ from torch import Tensor
 
 from vertiplan.dynamics import check_actions
 from vertiplan.geometry import wrap_angle
-from vertiplan.terrain import MapGrid, rest_height_of, terrain_attitude
+from vertiplan.terrain import MapGrid, rest_height_of
+from vertiplan.terrain.attitude import attitude_xy
 from vertiplan.types import DT, ElevationMap, RobotSpec, State
 
 __all__ = ["KinematicDynamics", "planar_rollout"]
@@ -49,19 +50,29 @@ def planar_rollout(
     Returns:
         xy (K, H, 2) positions after each step, yaw (K, H) headings after each step (wrapped).
     """
-    v = actions[..., 0] * robot.max_speed
-    tan_d = torch.tan(actions[..., 1] * robot.max_steer)
+    thr, steer = actions.movedim(-1, 0)
+    x, y, yaw = _planar(xy0[..., 0:1], xy0[..., 1:2], yaw0.unsqueeze(-1), thr, steer, robot, dt)
+    return torch.stack([x, y], -1), yaw
+
+
+def _planar(
+    x0: Tensor, y0: Tensor, yaw0: Tensor, thr: Tensor, steer: Tensor, robot: RobotSpec, dt: float
+) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`planar_rollout` on separate (K, H) throttle / steering (contiguous is fastest) and
+    (K, 1) start x, y, yaw -> x, y, yaw (K, H) contiguous."""
+    v = thr * robot.max_speed
+    tan_d = torch.tan(steer * robot.max_steer)
     omega = v * tan_d / robot.wheelbase
     beta = torch.atan(0.5 * tan_d)  # the chassis centre sits half a wheelbase ahead of the rear axle
     dyaw = omega * dt
-    yaw_after = yaw0.unsqueeze(-1) + torch.cumsum(dyaw, dim=-1)  # unwrapped, keeps the cumsum exact
+    yaw_after = yaw0 + torch.cumsum(dyaw, dim=-1)  # unwrapped, keeps the cumsum exact
     yaw_mid = yaw_after - 0.5 * dyaw + beta
     # chord of a constant-curvature arc: speed dt * sin(a) / a with a = omega dt / 2 (torch.sinc is
     # normalised: sinc(x) = sin(pi x) / (pi x)), so it is exact for turns and for straight lines.
     chord = v / torch.cos(beta) * dt * torch.sinc(dyaw / (2.0 * math.pi))
-    step = torch.stack([chord * torch.cos(yaw_mid), chord * torch.sin(yaw_mid)], -1)
-    xy = xy0.unsqueeze(-2) + torch.cumsum(step, dim=-2)
-    return xy, wrap_angle(yaw_after)
+    x = torch.cumsum(chord * torch.cos(yaw_mid), dim=-1).add_(x0)  # x0 + cumsum: commutative
+    y = torch.cumsum(chord.mul_(torch.sin(yaw_mid)), dim=-1).add_(y0)
+    return x, y, wrap_angle(yaw_after)
 
 
 class KinematicDynamics:
@@ -105,10 +116,13 @@ class KinematicDynamics:
             a = actions.to(self.device, torch.float32)
             K = a.shape[0]
             pose = torch.as_tensor(state.pose, dtype=torch.float32, device=self.device)
-            xy, yaw = planar_rollout(pose[:2].expand(K, 2), pose[5].expand(K), a, self.robot, self.dt)
+            # throttle / steering as contiguous (K, H) rows: kernels on strided slices are slower
+            thr, steer = a.permute(2, 0, 1).contiguous()
+            start = pose[[0, 1, 5]].view(3, 1, 1).expand(3, K, 1)
+            x, y, yaw = _planar(start[0], start[1], start[2], thr, steer, self.robot, self.dt)
             grid = MapGrid.from_map(map, self.device)
-            z, roll, pitch = terrain_attitude(grid, xy, yaw, self.robot, self.rest_height)
-            return torch.stack([xy[..., 0], xy[..., 1], z, roll, pitch, yaw], -1)
+            z, roll, pitch = attitude_xy(grid, x, y, yaw, self.robot, self.rest_height)
+            return torch.stack([x, y, z, roll, pitch, yaw], -1)
 
     def __repr__(self) -> str:
         return f"KinematicDynamics(device={self.device}, rest_height={self.rest_height:.4f})"

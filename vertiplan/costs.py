@@ -29,13 +29,12 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor
 
-from vertiplan.geometry import up_vector
-from vertiplan.terrain.grid import MapGrid
+from vertiplan.terrain.grid import MapGrid, bilinear_local, local_xy
 from vertiplan.types import DT, ElevationMap, Goal, RobotSpec, State
 
 INFEASIBLE_COST = 1.0e6
@@ -120,6 +119,184 @@ class CostTerm:
         return f"{type(self).__name__}(weight={self.weight:g})"
 
 
+@dataclass(frozen=True)
+class ProbeSpec:
+    """Where a term reads the map: body-frame points (x forward, y left, metres) under every pose.
+
+    ``lead[i]``: point i follows the driving direction (its x is mirrored, -x, on steps whose
+    throttle is negative). ``known``: the term also needs whether each point lies on measured cells."""
+
+    offsets: tuple[tuple[float, float], ...]
+    lead: tuple[bool, ...]
+    known: bool = False
+
+
+@dataclass
+class TermProbes:
+    """One term's probe points of a :class:`TrajectoryBatch`, in its :class:`ProbeSpec` order, each
+    (P, K, H): ``height`` (m, unknown cells filled), ``x`` / ``y`` (offsets from the map origin, m)
+    and, when the spec asked for it, ``known`` (bool: every cell of the point's bilinear stencil was
+    measured; None when the map has no unknown cell)."""
+
+    height: Tensor
+    x: Tensor
+    y: Tensor
+    known: Tensor | None
+
+
+class TrajectoryBatch:
+    """A batch of trajectories split once into what the cost terms read, plus one shared map query.
+
+    ``poses`` (K, H, 6) and ``actions`` (K, H, 2) float32; ``x``, ``y``, ``roll``, ``pitch``, ``yaw``,
+    ``throttle``, ``steering`` (K, H) contiguous (elementwise kernels on strided slices of poses are
+    several times slower); ``cos_yaw`` / ``sin_yaw`` (K, H). ``probes(term)`` -> :class:`TermProbes`:
+    the probe points of every :class:`ProbedTerm` given are gathered into one (P, K, H) set (shared
+    points once), rotated into the world and looked up in one bilinear pass (heights and, for the
+    terms that ask, the unknown-cell mask), and each term reads its rows."""
+
+    def __init__(
+        self, poses: Tensor, actions: Tensor, ctx: CostContext, probed: Sequence[ProbedTerm] = ()
+    ) -> None:
+        self.poses, self.actions = poses, actions
+        cols = poses.permute(2, 0, 1).contiguous()
+        self.x, self.y, self.z, self.roll, self.pitch, self.yaw = cols.unbind(0)
+        self.throttle, self.steering = actions.permute(2, 0, 1).contiguous().unbind(0)
+        self._probes: dict[int, TermProbes] = {}
+        if probed:
+            self._query(ctx, probed)
+
+    @property
+    def cos_yaw(self) -> Tensor:
+        if not hasattr(self, "_cos"):
+            self._cos, self._sin = torch.cos(self.yaw), torch.sin(self.yaw)
+        return self._cos
+
+    @property
+    def sin_yaw(self) -> Tensor:
+        self.cos_yaw  # noqa: B018 (computes both)
+        return self._sin
+
+    def probes(self, term: ProbedTerm) -> TermProbes:
+        """``term``'s probe points (it must have been among ``probed``)."""
+        try:
+            return self._probes[id(term)]
+        except KeyError:
+            raise ValueError(f"{term!r} was not probed in this batch") from None
+
+    def _query(self, ctx: CostContext, probed: Sequence[ProbedTerm]) -> None:
+        specs = [t.probe_spec(ctx.robot) for t in probed]
+        layout = _ProbeLayout.of(specs)
+        grid: MapGrid = ctx.map  # type: ignore[assignment]
+        dev = self.poses.device
+        ox = layout.ox.to(dev)[:, None, None]
+        oy = layout.oy.to(dev)[:, None, None]
+        c, s = self.cos_yaw, self.sin_yaw
+        # x = x0 + c ox - s oy, y = y0 + s ox + c oy, in the order _body_points computes them; a
+        # driving-direction point has ox = lead * ax, and (c ax) * lead == c (lead ax) exactly (lead = +-1)
+        cox, sox = c * ox, s * ox
+        lead_rows = layout.lead_rows
+        if lead_rows.stop > lead_rows.start:
+            lead = torch.where(self.throttle >= 0, 1.0, -1.0).to(self.poses.dtype)
+            cox[lead_rows] *= lead
+            sox[lead_rows] *= lead
+        tmp = s * oy
+        wx = cox.add_(self.x).sub_(tmp)  # (c ox + x0) - s oy: the same sum, x0 + c ox is commutative
+        wy = sox.add_(self.y).add_(torch.mul(c, oy, out=tmp))
+        lx, ly = local_xy(grid, wx, wy)
+        h, known = bilinear_local(grid, lx, ly, known_rows=layout.known_rows)
+        for term, spec, rows in zip(probed, specs, layout.rows):
+            # the known block starts at row 0, so a term's rows index it directly
+            k = known[rows] if known is not None and spec.known else None
+            self._probes[id(term)] = TermProbes(height=h[rows], x=lx[rows], y=ly[rows], known=k)
+
+
+@dataclass
+class _ProbeLayout:
+    """The union of several terms' probe points: ``ox``, ``oy`` (P,) float32 body offsets, points
+    that follow the driving direction last (``lead_rows``), points some term needs the known mask
+    of in one contiguous block (``known_rows``), and each term's rows (a slice when contiguous)."""
+
+    ox: Tensor
+    oy: Tensor
+    lead_rows: slice
+    known_rows: slice | None
+    rows: list[slice | Tensor]
+
+    _cache: ClassVar[dict[tuple, _ProbeLayout]] = {}
+
+    @classmethod
+    def of(cls, specs: list[ProbeSpec]) -> _ProbeLayout:
+        key = tuple(specs)
+        hit = cls._cache.get(key)
+        if hit is None:
+            hit = cls._cache[key] = cls._build(specs)
+            if len(cls._cache) > 64:  # robots / term sets seen by one process are few; stay bounded
+                cls._cache.pop(next(iter(cls._cache)))
+        return hit
+
+    @classmethod
+    def _build(cls, specs: list[ProbeSpec]) -> _ProbeLayout:
+        def keys(spec: ProbeSpec) -> list[tuple[float, float, bool]]:
+            return [(float(px), float(py), bool(lead)) for (px, py), lead in zip(spec.offsets, spec.lead)]
+
+        needs_known = {k for spec in specs if spec.known for k in keys(spec)}
+        # order: fixed points with the known mask, fixed without, driving-direction points with, then
+        # without; first appearance within each group. The known block starts at row 0 and the
+        # driving-direction block ends the set, and the default terms get contiguous rows.
+        groups: dict[tuple[bool, bool], list[tuple[float, float, bool]]] = {
+            (False, True): [],
+            (False, False): [],
+            (True, True): [],
+            (True, False): [],
+        }
+        for spec in specs:
+            for k in keys(spec):
+                g = groups[(k[2], k in needs_known)]
+                if k not in g:
+                    g.append(k)
+        points = [k for g in groups.values() for k in g]
+        index = {k: i for i, k in enumerate(points)}
+        rows: list[slice | Tensor] = []
+        for spec in specs:
+            ids = [index[k] for k in keys(spec)]
+            contiguous = bool(ids) and ids == list(range(ids[0], ids[0] + len(ids)))
+            rows.append(
+                slice(ids[0], ids[0] + len(ids)) if contiguous else torch.tensor(ids, dtype=torch.long)
+            )
+        n_fixed = len(groups[(False, True)]) + len(groups[(False, False)])
+        n_known = (
+            len(groups[(False, True)]) if not groups[(True, True)] else n_fixed + len(groups[(True, True)])
+        )
+        return cls(
+            ox=torch.tensor([k[0] for k in points], dtype=torch.float32),
+            oy=torch.tensor([k[1] for k in points], dtype=torch.float32),
+            lead_rows=slice(n_fixed, len(points)),
+            known_rows=slice(0, n_known) if needs_known else None,
+            rows=rows,
+        )
+
+
+class BatchTerm(CostTerm):
+    """A term scored on a :class:`TrajectoryBatch` (:meth:`score`): inside a :class:`CostFunction`
+    the batch (contiguous pose columns, one shared map query) is built once for all such terms;
+    called on its own (:meth:`evaluate`) the term builds its own."""
+
+    def score(self, batch: TrajectoryBatch, ctx: CostContext) -> tuple[Tensor, Tensor | None]:
+        """-> (raw (K,) >= 0, infeasible (K,) bool or None)."""
+        raise NotImplementedError
+
+    def evaluate(self, poses: Tensor, actions: Tensor, ctx: CostContext) -> tuple[Tensor, Tensor | None]:
+        probed = [self] if isinstance(self, ProbedTerm) else []
+        return self.score(TrajectoryBatch(poses.float(), actions.float(), ctx, probed), ctx)
+
+
+class ProbedTerm(BatchTerm):
+    """A batch term that reads the map at body-frame points (:meth:`probe_spec`)."""
+
+    def probe_spec(self, robot: RobotSpec) -> ProbeSpec:
+        raise NotImplementedError
+
+
 def _body_points(poses: Tensor, offsets: Tensor) -> Tensor:
     """World xy (K, H, P, 2) of body-frame points ``offsets`` (P, 2) or (K, H, P, 2) under poses (K, H, 6).
 
@@ -132,14 +309,7 @@ def _body_points(poses: Tensor, offsets: Tensor) -> Tensor:
     return torch.stack([x, y], -1)
 
 
-def _height(ctx: CostContext, xy: Tensor) -> Tensor:
-    from vertiplan.terrain import height_at
-
-    h = torch.as_tensor(height_at(ctx.map, xy), device=xy.device, dtype=torch.float32)
-    return torch.nan_to_num(h, nan=0.0)
-
-
-class GoalCost(CostTerm):
+class GoalCost(BatchTerm):
     """Distance (m) from the predicted xy to the goal: mean over the horizon + ``terminal`` x the last.
 
     Zero inside ``goal.tolerance`` / 2 so the planner settles instead of dithering at the goal."""
@@ -150,13 +320,14 @@ class GoalCost(CostTerm):
         super().__init__(weight)
         self.terminal = float(terminal)
 
-    def evaluate(self, poses, actions, ctx):
-        d = torch.linalg.vector_norm(poses[..., :2] - ctx.goal_xy, dim=-1)
+    def score(self, batch, ctx):
+        # vector_norm over the (x, y) pair, not sqrt(dx^2 + dy^2): the same rounding as before
+        d = torch.linalg.vector_norm(batch.poses[..., :2] - ctx.goal_xy, dim=-1)
         d = (d - 0.5 * ctx.goal.tolerance).clamp_min(0.0)
         return d.mean(-1) + self.terminal * d[:, -1], None
 
 
-class RolloverCost(CostTerm):
+class RolloverCost(BatchTerm):
     """|roll| and |pitch| against soft limits, rising steeply towards ``limit`` (default 60 deg).
 
     Per step and angle: x = max(|a| - soft, 0) / (limit - soft); cost = x^2 / (1 - x) (a barrier,
@@ -180,20 +351,22 @@ class RolloverCost(CostTerm):
         self.soft_pitch = math.radians(soft_pitch_deg)
         self.limit = math.radians(limit_deg)
 
-    def _barrier(self, angle: Tensor, soft: float) -> Tensor:
-        x = ((angle.abs() - soft) / (self.limit - soft)).clamp(0.0, 1.0 - 1e-3)
+    def _barrier(self, abs_angle: Tensor, soft: float) -> Tensor:
+        x = ((abs_angle - soft) / (self.limit - soft)).clamp(0.0, 1.0 - 1e-3)
         return x * x / (1.0 - x)
 
-    def evaluate(self, poses, actions, ctx):
-        roll, pitch = poses[..., 3], poses[..., 4]
-        raw = (self._barrier(roll, self.soft_roll) + self._barrier(pitch, self.soft_pitch)).mean(-1)
-        past = (
-            (roll.abs() > self.limit) | (pitch.abs() > self.limit) | (up_vector(poses[..., 3:])[..., 2] < 0)
-        )
+    def score(self, batch, ctx):
+        ar, ap = batch.roll.abs(), batch.pitch.abs()
+        raw = (self._barrier(ar, self.soft_roll) + self._barrier(ap, self.soft_pitch)).mean(-1)
+        past = (ar > self.limit) | (ap > self.limit)
+        if self.limit > 1.5707:
+            # the up axis (z = cos(pitch) cos(roll)) can point down with both angles within the
+            # limit only when the limit reaches 90 deg; below it the check can never fire
+            past = past | (torch.cos(batch.pitch) * torch.cos(batch.roll) < 0)
         return raw, past.any(-1)
 
 
-class StuckCost(CostTerm):
+class StuckCost(BatchTerm):
     """Little predicted progress under a commanded |throttle| >= ``min_throttle``.
 
     expected = sum over commanded steps of ``fraction`` * |throttle| * max_speed * dt (m);
@@ -209,10 +382,11 @@ class StuckCost(CostTerm):
         self.min_throttle = float(min_throttle)
         self.fraction = float(fraction)
 
-    def evaluate(self, poses, actions, ctx):
+    def score(self, batch, ctx):
+        poses = batch.poses
         prev = torch.cat([ctx.pose0[:2].expand(poses.shape[0], 1, 2), poses[:, :-1, :2]], 1)
         step = torch.linalg.vector_norm(poses[..., :2] - prev, dim=-1)
-        thr = actions[..., 0].abs()
+        thr = batch.throttle.abs()
         cmd = (thr >= self.min_throttle).to(poses.dtype)
         expected = (cmd * thr).sum(-1) * (self.fraction * ctx.robot.max_speed * ctx.dt)
         travelled = (cmd * step).sum(-1)
@@ -220,7 +394,7 @@ class StuckCost(CostTerm):
         return cmd.mean(-1) * short, None
 
 
-class HighCentreCost(CostTerm):
+class HighCentreCost(ProbedTerm):
     """Terrain under the chassis too high relative to the wheel contact points (from the map).
 
     For each pose, the wheel contacts (+-wheelbase/2, +-track/2) span a bilinear ground surface; the
@@ -237,27 +411,37 @@ class HighCentreCost(CostTerm):
             raise ValueError(f"HighCentreCost.soft must be in [0, 1), got {soft!r}")
         self.soft = float(soft)
 
-    def evaluate(self, poses, actions, ctx):
-        r = ctx.robot
+    @staticmethod
+    def _geometry(r: RobotSpec) -> tuple[float, float, list[tuple[float, float]], list[tuple[float, float]]]:
         hx, hy = r.wheelbase / 2, r.track / 2
         px = hx - r.wheel_radius  # stay clear of the tyres themselves
         py = hy - r.wheel_width
-        f32 = dict(dtype=poses.dtype, device=poses.device)
-        wheels = torch.tensor([[hx, hy], [hx, -hy], [-hx, hy], [-hx, -hy]], **f32)
-        # the centre line (a narrow rock between the tyre tracks) and across the middle
-        probes = torch.tensor([[-px, 0.0], [0.0, 0.0], [px, 0.0], [0.0, py], [0.0, -py]], **f32)
-        h = _height(ctx, _body_points(poses, torch.cat([wheels, probes], 0)))
-        hfl, hfr, hrl, hrr = h[..., 0:1], h[..., 1:2], h[..., 2:3], h[..., 3:4]
-        u = (probes[:, 0] + hx) / (2 * hx)  # 0 at the rear axle, 1 at the front
-        v = (probes[:, 1] + hy) / (2 * hy)  # 0 on the right, 1 on the left
+        wheels = [(hx, hy), (hx, -hy), (-hx, hy), (-hx, -hy)]
+        # the chassis centre first (MapCost reads it too), then the centre line (a narrow rock
+        # between the tyre tracks) and across the middle
+        probes = [(0.0, 0.0), (-px, 0.0), (px, 0.0), (0.0, py), (0.0, -py)]
+        return hx, hy, wheels, probes
+
+    def probe_spec(self, robot):
+        _, _, wheels, probes = self._geometry(robot)
+        return ProbeSpec(offsets=tuple(wheels + probes), lead=(False,) * 9)
+
+    def score(self, batch, ctx):
+        r = ctx.robot
+        hx, hy, _, probes = self._geometry(r)
+        h = batch.probes(self).height  # (9, K, H): fl, fr, rl, rr, then the probes
+        pr = torch.tensor(probes, dtype=h.dtype, device=h.device)
+        u = ((pr[:, 0] + hx) / (2 * hx))[:, None, None]  # 0 at the rear axle, 1 at the front
+        v = ((pr[:, 1] + hy) / (2 * hy))[:, None, None]  # 0 on the right, 1 on the left
+        hfl, hfr, hrl, hrr = h[0], h[1], h[2], h[3]
         ground = (1 - u) * ((1 - v) * hrr + v * hrl) + u * ((1 - v) * hfr + v * hfl)
-        gap = (h[..., 4:] - ground).amax(-1)
+        gap = (h[4:] - ground).amax(0)
         clear = r.ground_clearance
         x = ((gap - self.soft * clear) / ((1 - self.soft) * clear)).clamp(0.0, 30.0)
         return (x * x).mean(-1), None
 
 
-class SteepFaceCost(CostTerm):
+class SteepFaceCost(ProbedTerm):
     """Climbing faces too steep: terrain rising ahead of the leading wheels faster than the robot climbs.
 
     For each pose the leading wheels (front when throttle >= 0, rear when reversing) probe the terrain
@@ -274,25 +458,28 @@ class SteepFaceCost(CostTerm):
         self.t_soft = math.tan(math.radians(soft_deg))
         self.t_hard = math.tan(math.radians(hard_deg))
 
-    def evaluate(self, poses, actions, ctx):
+    def probe_spec(self, robot):
+        hx, hy = robot.wheelbase / 2, robot.track / 2
+        d0, d1 = robot.wheel_radius, 2 * robot.wheel_radius
+        # the leading pair only: front wheels when driving forward, rear (x mirrored) when reversing;
+        # per side: the contact, then the probes 1 and 2 wheel radii ahead of it
+        pts = tuple((ax, ay) for ay in (hy, -hy) for ax in (hx, hx + d0, hx + d1))
+        return ProbeSpec(offsets=pts, lead=(True,) * 6)
+
+    def score(self, batch, ctx):
         r = ctx.robot
-        hx, hy = r.wheelbase / 2, r.track / 2
-        dists = (r.wheel_radius, 2 * r.wheel_radius)
-        # only the leading pair is probed: front wheels when driving forward, rear when reversing
-        lead = torch.where(actions[..., 0] >= 0, 1.0, -1.0).to(poses.dtype)[..., None]  # (K, H, 1)
-        f32 = dict(dtype=poses.dtype, device=poses.device)
-        ax = torch.tensor([hx, hx + dists[0], hx + dists[1]] * 2, **f32)  # contact, probe, probe per side
-        ay = torch.tensor([hy] * 3 + [-hy] * 3, **f32)
-        offsets = torch.stack([lead * ax, ay.expand_as(lead * ax)], -1)  # (K, H, 6, 2)
-        h = _height(ctx, _body_points(poses, offsets)).unflatten(-1, (2, 3))  # (K, H, side, point)
-        rise = h[..., 1:] - h[..., :1]
-        slope = (rise / torch.tensor(dists, **f32)).amax(-1).amax(-1)  # (K, H)
-        moving = (actions[..., 0].abs() > 0.05).to(poses.dtype)
+        h = batch.probes(self).height  # (6, K, H): left contact, probe, probe, right ...
+        K, H = h.shape[1:]
+        h = h.view(2, 3, K, H)
+        rise = h[:, 1:] - h[:, :1]  # (side, probe, K, H)
+        dists = torch.tensor((r.wheel_radius, 2 * r.wheel_radius), dtype=h.dtype, device=h.device)
+        slope = (rise / dists[:, None, None]).amax((0, 1))  # (K, H)
+        moving = (batch.throttle.abs() > 0.05).to(h.dtype)
         x = ((slope - self.t_soft) / (self.t_hard - self.t_soft)).clamp(0.0, 30.0)
         return (moving * x * x).mean(-1), None
 
 
-class MapCost(CostTerm):
+class MapCost(ProbedTerm):
     """Leaving the map or driving over unknown cells.
 
     Probed at the centre and the 4 wheel contacts of every pose. raw = mean over the horizon of
@@ -307,31 +494,44 @@ class MapCost(CostTerm):
         self.margin = float(margin)
         self.unknown_weight = float(unknown_weight)
 
-    def evaluate(self, poses, actions, ctx):
-        from vertiplan.terrain import inside, known_at
+    def probe_spec(self, robot):
+        hx, hy = robot.wheelbase / 2, robot.track / 2
+        # the wheel contacts and the centre (shares over the 5 points: their order does not matter)
+        return ProbeSpec(
+            offsets=((hx, hy), (hx, -hy), (-hx, hy), (-hx, -hy), (0.0, 0.0)), lead=(False,) * 5, known=True
+        )
 
-        r = ctx.robot
-        hx, hy = r.wheelbase / 2, r.track / 2
-        f32 = dict(dtype=poses.dtype, device=poses.device)
-        pts = torch.tensor([[0.0, 0.0], [hx, hy], [hx, -hy], [-hx, hy], [-hx, -hy]], **f32)
-        xy = _body_points(poses, pts)
-        ins = torch.as_tensor(inside(ctx.map, xy, margin=self.margin), device=poses.device)
-        known = torch.as_tensor(known_at(ctx.map, xy), device=poses.device)
-        off = (~ins).to(poses.dtype).mean(-1)
-        unknown = (ins & ~known).to(poses.dtype).mean(-1)
-        x0, x1, y0, y1 = ctx.bounds
+    def score(self, batch, ctx):
+        p = batch.probes(self)
+        grid: MapGrid = ctx.map  # type: ignore[assignment]
+        nx, ny = grid.shape
+        x1, y1 = nx * grid.resolution, ny * grid.resolution  # local bounds (origin at 0)
         m = self.margin
-        cx, cy = poses[..., 0], poses[..., 1]
+        x, y = p.x, p.y
+        ins = (x >= 0.0 + m) & (x <= x1 - m) & (y >= 0.0 + m) & (y <= y1 - m)
+        dtype = batch.poses.dtype
+        off = (~ins).to(dtype).mean(0)
+        if p.known is not None or m < 0:
+            # known_at = inside the map & a measured stencil; with margin >= 0, ins implies inside
+            known = p.known if p.known is not None else torch.ones_like(ins)
+            if m < 0:
+                known = known & (x >= 0.0) & (x <= x1) & (y >= 0.0) & (y <= y1)
+            unknown = (ins & ~known).to(dtype).mean(0)
+            share = off + self.unknown_weight * unknown
+        else:  # no unknown cell, margin >= 0: the unknown share is 0 (off + 0 == off exactly)
+            share = off
+        x0, x1w, y0, y1w = ctx.bounds
+        cx, cy = batch.x, batch.y
         beyond = (
             (x0 + m - cx).clamp_min(0)
-            + (cx - x1 + m).clamp_min(0)
+            + (cx - x1w + m).clamp_min(0)
             + (y0 + m - cy).clamp_min(0)
-            + (cy - y1 + m).clamp_min(0)
+            + (cy - y1w + m).clamp_min(0)
         )
-        return (off + self.unknown_weight * unknown + beyond / 0.1).mean(-1), None
+        return (share + beyond / 0.1).mean(-1), None
 
 
-class ControlCost(CostTerm):
+class ControlCost(BatchTerm):
     """Action smoothness: mean over the horizon of sum_d w_d (a_h,d - a_h-1,d)^2, the first step
     measured from the previous command (``state.actions[-1]``). Units: (action units per step)^2."""
 
@@ -341,7 +541,8 @@ class ControlCost(CostTerm):
         super().__init__(weight)
         self.w = (float(throttle), float(steering))
 
-    def evaluate(self, poses, actions, ctx):
+    def score(self, batch, ctx):
+        actions = batch.actions
         prev = torch.cat([ctx.prev_action.expand(actions.shape[0], 1, 2), actions[:, :-1]], 1)
         d2 = (actions - prev) ** 2
         return (self.w[0] * d2[..., 0] + self.w[1] * d2[..., 1]).mean(-1), None
@@ -472,8 +673,13 @@ class CostFunction:
             reasons["non_finite"] = ~finite
         total = torch.zeros(poses.shape[0], dtype=torch.float32, device=poses.device)
         terms: dict[str, Tensor] = {}
-        for t in self.terms:
-            raw, bad = t.evaluate(poses, actions, ctx)
+        # one batch for the terms that score on it: pose columns split once, one map query for all
+        # their probe points; other terms (user-defined) get the plain tensors
+        on_batch = [_on_batch(t) for t in self.terms]
+        probed = [t for t, b in zip(self.terms, on_batch) if b and isinstance(t, ProbedTerm)]
+        batch = TrajectoryBatch(poses, actions, ctx, probed) if any(on_batch) else None
+        for t, b in zip(self.terms, on_batch):
+            raw, bad = t.score(batch, ctx) if b else t.evaluate(poses, actions, ctx)
             c = t._combine(raw, bad)
             terms[t.name] = c
             total = total + c
@@ -484,6 +690,12 @@ class CostFunction:
             infeasible = infeasible | bad
         total = total + INFEASIBLE_COST * (~finite).to(total.dtype)
         return CostResult(total=total, terms=terms, infeasible=infeasible, reasons=reasons)
+
+
+def _on_batch(t: CostTerm) -> bool:
+    """Whether ``t`` scores on the shared batch: a BatchTerm whose ``evaluate`` is not overridden
+    (a subclass that overrides ``evaluate`` keeps its own)."""
+    return isinstance(t, BatchTerm) and type(t).evaluate is BatchTerm.evaluate
 
 
 def summarize(result: CostResult, index: int | Sequence[int] | None = None) -> dict[str, float]:

@@ -6,6 +6,7 @@ implements it, so any model plugs into any planner.
 
 from __future__ import annotations
 
+import math
 from typing import Protocol, runtime_checkable
 
 import torch
@@ -35,7 +36,8 @@ def check_actions(actions: torch.Tensor) -> None:
         raise ValueError(f"actions must be a torch.Tensor (K, H, 2), got {type(actions).__name__}")
     if actions.ndim != 3 or actions.shape[-1] != 2 or actions.shape[0] < 1 or actions.shape[1] < 1:
         raise ValueError(f"actions must have shape (K, H, 2), got {tuple(actions.shape)}")
-    if not torch.isfinite(actions).all():
+    peak = float(actions.abs().amax())  # NaN and inf propagate: one pass checks both
+    if not math.isfinite(peak):
         raise ValueError("actions contain non-finite values")
-    if actions.abs().max() > 1.0 + 1e-6:
-        raise ValueError(f"actions must lie in [-1, 1], got max |a| = {actions.abs().max().item():.3f}")
+    if peak > 1.0 + 1e-6:
+        raise ValueError(f"actions must lie in [-1, 1], got max |a| = {peak:.3f}")

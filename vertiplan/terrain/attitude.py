@@ -15,10 +15,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from vertiplan.terrain.grid import MapGrid, height_at
+from vertiplan.terrain.grid import MapGrid, bilinear_local, local_xy
 from vertiplan.types import ElevationMap, RobotSpec
 
-__all__ = ["rest_height_of", "terrain_attitude"]
+__all__ = ["rest_height_of", "terrain_attitude", "attitude_xy"]
 
 
 def rest_height_of(robot: RobotSpec) -> float:
@@ -31,19 +31,37 @@ def terrain_attitude(
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Chassis z, roll, pitch (each (...)) for a robot at ``xy`` (..., 2) heading ``yaw`` (...),
     resting on the plane through the terrain heights under its four wheel contact points."""
+    if not bool(torch.isfinite(xy).all()):
+        raise ValueError("xy contains non-finite values")
+    # the grid's device, as height_at does (an ElevationMap's grid goes where the points are)
+    g = MapGrid.from_map(grid, xy.device) if isinstance(grid, ElevationMap) else grid
+    pts = xy.to(g.device)
+    if not pts.is_floating_point():
+        pts = pts.to(torch.float64)
+    return attitude_xy(g, pts[..., 0], pts[..., 1], yaw.to(g.device), robot, rest_height)
+
+
+def attitude_xy(
+    grid: MapGrid, x: Tensor, y: Tensor, yaw: Tensor, robot: RobotSpec, rest_height: float
+) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`terrain_attitude` for world ``x``, ``y``, ``yaw`` (same shape, finite, on the grid's
+    device), the four wheel points in one (4, ...) batch and one bilinear pass."""
     c, s = torch.cos(yaw), torch.sin(yaw)
     hl, ht = 0.5 * robot.wheelbase, 0.5 * robot.track
     # body-frame contact points: front-left, front-right, rear-left, rear-right
-    bx = torch.tensor([hl, hl, -hl, -hl], dtype=xy.dtype, device=xy.device)
-    by = torch.tensor([ht, -ht, ht, -ht], dtype=xy.dtype, device=xy.device)
-    wx = xy[..., 0:1] + c.unsqueeze(-1) * bx - s.unsqueeze(-1) * by
-    wy = xy[..., 1:2] + s.unsqueeze(-1) * bx + c.unsqueeze(-1) * by
-    h = height_at(grid, torch.stack([wx, wy], -1))  # (..., 4)
-    fl, fr, rl, rr = h.unbind(-1)
+    shape = (4,) + (1,) * x.dim()
+    bx = torch.tensor([hl, hl, -hl, -hl], dtype=x.dtype, device=x.device).view(shape)
+    by = torch.tensor([ht, -ht, ht, -ht], dtype=x.dtype, device=x.device).view(shape)
+    tmp = s * by
+    wx = (c * bx).add_(x).sub_(tmp)  # x + c bx - s by, in that order (the addition commutes)
+    wy = (s * bx).add_(y).add_(torch.mul(c, by, out=tmp))
+    h, _ = bilinear_local(grid, *local_xy(grid, wx, wy))  # (4, ...)
+    fl, fr, rl, rr = h
     s_x = ((fl + fr) - (rl + rr)) / (2.0 * robot.wheelbase)  # rise per metre along the heading
     s_y = ((fl + rl) - (fr + rr)) / (2.0 * robot.track)  # rise per metre towards the left
-    norm = torch.sqrt(1.0 + s_x * s_x + s_y * s_y)
+    sx2 = s_x * s_x
+    norm = torch.sqrt(1.0 + sx2 + s_y * s_y)
     pitch = -torch.atan(s_x)  # nose up is negative pitch with R = Rz Ry Rx
-    roll = torch.atan2(s_y, torch.sqrt(1.0 + s_x * s_x))  # left side up is positive roll
-    z = h.mean(-1) + rest_height * norm
+    roll = torch.atan2(s_y, torch.sqrt(1.0 + sx2))  # left side up is positive roll
+    z = h.mean(0) + rest_height * norm
     return z, roll, pitch

@@ -32,6 +32,8 @@ from vertiplan.types import ElevationMap
 
 __all__ = [
     "MapGrid",
+    "bilinear_local",
+    "local_xy",
     "as_grid",
     "height_at",
     "surface_normal",
@@ -209,6 +211,18 @@ def _local(grid: MapGrid, pts: Tensor) -> Tensor:
     return (pts.to(torch.float64) - off).to(pts.dtype)
 
 
+def local_xy(grid: MapGrid, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    """World coordinates ``x``, ``y`` (same shape) -> offsets from the map origin, each as :func:`_local`
+    computes them (the same values; for callers that keep x and y in separate contiguous tensors)."""
+    ox, oy = grid.origin
+    if ox == 0.0 and oy == 0.0:
+        return x, y
+    exact = all(float(torch.tensor(o, dtype=x.dtype)) == o for o in (ox, oy))
+    if exact or x.device.type == "mps":  # MPS has no float64
+        return x - ox, y - oy
+    return (x.to(torch.float64) - ox).to(x.dtype), (y.to(torch.float64) - oy).to(y.dtype)
+
+
 def _local_bounds(grid: MapGrid) -> tuple[float, float, float, float]:
     """The map's outer cell edges as offsets from its origin."""
     nx, ny = grid.shape
@@ -232,17 +246,61 @@ def _centre_index(grid: MapGrid, pts: Tensor) -> tuple[Tensor, Tensor]:
 def _bilinear(grid: MapGrid, pts: Tensor) -> Tensor:
     """Bilinear height over cell centres, edge-clamped; result in ``pts``' dtype. ``pts`` are offsets
     from the map origin (:func:`_local`)."""
+    return bilinear_local(grid, pts[..., 0], pts[..., 1])[0]
+
+
+def _stencil(grid: MapGrid, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(fu, fv, i0, j0): the lower stencil cell (float, integer-valued) of local points ``x``, ``y``
+    and the fractions towards the next cell centre, edge-clamped as :func:`_centre_index` (the same
+    operations, in place where a temporary would only be thrown away)."""
     nx, ny = grid.shape
-    u, v = _centre_index(grid, pts)
-    i0 = u.floor().clamp(max=nx - 2)
-    j0 = v.floor().clamp(max=ny - 2)
-    fu = u - i0
-    fv = v - j0
+    res = grid.resolution
+    u = (x / res).sub_(0.5).clamp_(0.0, nx - 1)
+    v = (y / res).sub_(0.5).clamp_(0.0, ny - 1)
+    i0 = u.floor().clamp_(max=nx - 2)
+    j0 = v.floor().clamp_(max=ny - 2)
+    return u.sub_(i0), v.sub_(j0), i0, j0
+
+
+def _flat_index(i0: Tensor, j0: Tensor, stride: int, cells: int) -> Tensor:
+    """Flat index ``i0 * stride + j0`` (1-D, int32 or int64) of integer-valued float cell indices
+    into a grid of ``cells`` cells. Exact either way: computed in the float dtype while every index
+    fits its mantissa (one cast instead of two casts and two int64 ops), in int64 otherwise."""
+    if (i0.dtype == torch.float32 and cells <= 2**24) or (i0.dtype == torch.float64 and cells <= 2**31):
+        return (i0 * stride).add_(j0).reshape(-1).to(torch.int32)
+    return (i0.long() * stride + j0.long()).reshape(-1)
+
+
+def bilinear_local(
+    grid: MapGrid, x: Tensor, y: Tensor, known_rows: slice | None = None
+) -> tuple[Tensor, Tensor | None]:
+    """Bilinear heights (m) at local points (offsets from the map origin, metres) ``x``, ``y`` (same
+    shape) -> (heights of that shape in ``x``'s dtype, stencil_known). The arithmetic of
+    :func:`height_at` without its input conversion and checks: the caller's points are finite and on
+    the grid's device.
+
+    ``known_rows`` (a slice of the first dimension): also return, for ``x[known_rows]``, whether all
+    four cells of each point's bilinear stencil were measured (bool), from the same stencil index;
+    None when not asked or when the map has no unknown cell. (:func:`known_at` is this and the
+    point lying inside the map.) Gathers with ``index_select``, one contiguous pass per stencil
+    corner: several times faster than advanced indexing on CPU."""
+    nx, ny = grid.shape
+    fu, fv, i0, j0 = _stencil(grid, x, y)
     flat = grid.heights.reshape(-1)
-    idx = i0.long() * ny + j0.long()
-    h00, h01 = flat[idx].to(pts.dtype), flat[idx + 1].to(pts.dtype)
-    h10, h11 = flat[idx + ny].to(pts.dtype), flat[idx + ny + 1].to(pts.dtype)
-    return torch.lerp(torch.lerp(h00, h01, fv), torch.lerp(h10, h11, fv), fu)
+    idx = _flat_index(i0, j0, ny, flat.numel())
+    shape = x.shape
+
+    def corner(offset: int) -> Tensor:
+        return flat.index_select(0, idx if offset == 0 else idx + offset).view(shape).to(x.dtype)
+
+    h00, h01, h10, h11 = corner(0), corner(1), corner(ny), corner(ny + 1)
+    # lerp(lerp(h00, h01, fv), lerp(h10, h11, fv), fu), in place (the gathered corners are ours)
+    h = h00.lerp_(h01, fv).lerp_(h10.lerp_(h11, fv), fu)
+    if known_rows is None or grid.all_known:
+        return h, None
+    i0k, j0k = i0[known_rows], j0[known_rows]
+    quad = grid.quad_known.reshape(-1).index_select(0, _flat_index(i0k, j0k, ny - 1, flat.numel()))
+    return h, quad.view(i0k.shape) > 0.5
 
 
 def height_at(m: ElevationMap | MapGrid, xy: Any) -> Tensor | np.ndarray:
