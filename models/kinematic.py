@@ -34,6 +34,7 @@ from vertiplan.dynamics import check_actions
 from vertiplan.geometry import wrap_angle
 from vertiplan.terrain import MapGrid, rest_height_of
 from vertiplan.terrain.attitude import attitude_xy
+from vertiplan.terrain.grid import Workspace
 from vertiplan.types import DT, ElevationMap, RobotSpec, State
 
 __all__ = ["KinematicDynamics", "planar_rollout"]
@@ -105,6 +106,7 @@ class KinematicDynamics:
         if not math.isfinite(dt) or dt <= 0:
             raise ValueError(f"dt must be finite and positive, got {dt!r}")
         self.dt = float(dt)
+        self._work = Workspace()  # the wheel query's scratch buffers, reused by every rollout
 
     def rollout(self, state: State, actions: Tensor, map: ElevationMap | MapGrid) -> Tensor:
         """(K, H, 2) actions from ``state.pose`` on ``map`` -> (K, H, 6) float32 poses (physical units).
@@ -121,7 +123,7 @@ class KinematicDynamics:
             start = pose[[0, 1, 5]].view(3, 1, 1).expand(3, K, 1)
             x, y, yaw = _planar(start[0], start[1], start[2], thr, steer, self.robot, self.dt)
             grid = MapGrid.from_map(map, self.device)
-            z, roll, pitch = attitude_xy(grid, x, y, yaw, self.robot, self.rest_height)
+            z, roll, pitch = attitude_xy(grid, x, y, yaw, self.robot, self.rest_height, self._work)
             return torch.stack([x, y, z, roll, pitch, yaw], -1)
 
     def __repr__(self) -> str:

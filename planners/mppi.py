@@ -144,12 +144,14 @@ class MPPI:
         if s.noise == "smooth" and s.smoothing > 0 and s.H > 1:
             a = s.smoothing
             b = math.sqrt(1.0 - a * a)
-            out = torch.empty_like(w)
-            out[:, 0] = w[:, 0]
+            # the recursion runs along H on (H, K, 2) rows, each a contiguous block (two kernels a
+            # step on strided slices cost several times more); same operations, same rounding
+            bw = w.transpose(0, 1).mul(b)  # (H, K, 2) contiguous: b * w_h for every step at once
+            bw[0] = w[:, 0]
             for h in range(1, s.H):  # H is short (10-50); K is vectorised
-                out[:, h] = a * out[:, h - 1] + b * w[:, h]
-            w = out
-        return w * self._sigma()
+                bw[h].add_(bw[h - 1] * a)  # b w_h + a out_{h-1} == a out_{h-1} + b w_h
+            w = bw.transpose(0, 1)
+        return (w * self._sigma()).contiguous()
 
     def optimize(self, evaluate: Callable[[Tensor], Evaluation]) -> MPPIResult:
         """Run the iterations on the current nominal plan ``self.U`` and update it in place."""

@@ -34,7 +34,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from vertiplan.terrain.grid import MapGrid, bilinear_local, local_xy
+from vertiplan.terrain.grid import MapGrid, Workspace, bilinear_local, local_xy
 from vertiplan.types import DT, ElevationMap, Goal, RobotSpec, State
 
 INFEASIBLE_COST = 1.0e6
@@ -152,10 +152,17 @@ class TrajectoryBatch:
     several times slower); ``cos_yaw`` / ``sin_yaw`` (K, H). ``probes(term)`` -> :class:`TermProbes`:
     the probe points of every :class:`ProbedTerm` given are gathered into one (P, K, H) set (shared
     points once), rotated into the world and looked up in one bilinear pass (heights and, for the
-    terms that ask, the unknown-cell mask), and each term reads its rows."""
+    terms that ask, the unknown-cell mask), and each term reads its rows. With a ``work``
+    :class:`~vertiplan.terrain.grid.Workspace` the query's (P, K, H) tensors live in its reused
+    buffers: valid until the next batch built with the same workspace."""
 
     def __init__(
-        self, poses: Tensor, actions: Tensor, ctx: CostContext, probed: Sequence[ProbedTerm] = ()
+        self,
+        poses: Tensor,
+        actions: Tensor,
+        ctx: CostContext,
+        probed: Sequence[ProbedTerm] = (),
+        work: Workspace | None = None,
     ) -> None:
         self.poses, self.actions = poses, actions
         cols = poses.permute(2, 0, 1).contiguous()
@@ -163,7 +170,7 @@ class TrajectoryBatch:
         self.throttle, self.steering = actions.permute(2, 0, 1).contiguous().unbind(0)
         self._probes: dict[int, TermProbes] = {}
         if probed:
-            self._query(ctx, probed)
+            self._query(ctx, probed, work)
 
     @property
     def cos_yaw(self) -> Tensor:
@@ -183,27 +190,31 @@ class TrajectoryBatch:
         except KeyError:
             raise ValueError(f"{term!r} was not probed in this batch") from None
 
-    def _query(self, ctx: CostContext, probed: Sequence[ProbedTerm]) -> None:
+    def _query(self, ctx: CostContext, probed: Sequence[ProbedTerm], work: Workspace | None) -> None:
         specs = [t.probe_spec(ctx.robot) for t in probed]
         layout = _ProbeLayout.of(specs)
         grid: MapGrid = ctx.map  # type: ignore[assignment]
         dev = self.poses.device
-        ox = layout.ox.to(dev)[:, None, None]
-        oy = layout.oy.to(dev)[:, None, None]
+        ox, oy = layout.offsets(dev)  # (P, 1, 1) each
         c, s = self.cos_yaw, self.sin_yaw
+        shape = (ox.shape[0], *c.shape)
+
+        def buf(name: str) -> Tensor:
+            return torch.empty(shape, device=dev) if work is None else work.get(name, shape, c.dtype, dev)
+
         # x = x0 + c ox - s oy, y = y0 + s ox + c oy, in the order _body_points computes them; a
         # driving-direction point has ox = lead * ax, and (c ax) * lead == c (lead ax) exactly (lead = +-1)
-        cox, sox = c * ox, s * ox
+        cox, sox = torch.mul(c, ox, out=buf("cox")), torch.mul(s, ox, out=buf("sox"))
         lead_rows = layout.lead_rows
         if lead_rows.stop > lead_rows.start:
             lead = torch.where(self.throttle >= 0, 1.0, -1.0).to(self.poses.dtype)
             cox[lead_rows] *= lead
             sox[lead_rows] *= lead
-        tmp = s * oy
+        tmp = torch.mul(s, oy, out=buf("tmp"))
         wx = cox.add_(self.x).sub_(tmp)  # (c ox + x0) - s oy: the same sum, x0 + c ox is commutative
         wy = sox.add_(self.y).add_(torch.mul(c, oy, out=tmp))
         lx, ly = local_xy(grid, wx, wy)
-        h, known = bilinear_local(grid, lx, ly, known_rows=layout.known_rows)
+        h, known = bilinear_local(grid, lx, ly, known_rows=layout.known_rows, work=work)
         for term, spec, rows in zip(probed, specs, layout.rows):
             # the known block starts at row 0, so a term's rows index it directly
             k = known[rows] if known is not None and spec.known else None
@@ -221,8 +232,16 @@ class _ProbeLayout:
     lead_rows: slice
     known_rows: slice | None
     rows: list[slice | Tensor]
+    _on: dict[torch.device, tuple[Tensor, Tensor]] = field(default_factory=dict)
 
     _cache: ClassVar[dict[tuple, _ProbeLayout]] = {}
+
+    def offsets(self, device: torch.device) -> tuple[Tensor, Tensor]:
+        """(ox, oy) as (P, 1, 1) tensors on ``device`` (copied there once)."""
+        on = self._on.get(device)
+        if on is None:
+            on = self._on[device] = (self.ox.to(device)[:, None, None], self.oy.to(device)[:, None, None])
+        return on
 
     @classmethod
     def of(cls, specs: list[ProbeSpec]) -> _ProbeLayout:
@@ -652,6 +671,8 @@ class CostFunction:
         for t in self.terms:
             if not isinstance(t, CostTerm):
                 raise ValueError(f"{t!r} is not a vertiplan.costs.CostTerm")
+        # the shared map query's scratch buffers, reused by every call (one CostFunction per planner)
+        self._work = Workspace()
 
     @property
     def names(self) -> list[str]:
@@ -677,10 +698,12 @@ class CostFunction:
         # their probe points; other terms (user-defined) get the plain tensors
         on_batch = [_on_batch(t) for t in self.terms]
         probed = [t for t, b in zip(self.terms, on_batch) if b and isinstance(t, ProbedTerm)]
-        batch = TrajectoryBatch(poses, actions, ctx, probed) if any(on_batch) else None
-        for t, b in zip(self.terms, on_batch):
-            raw, bad = t.score(batch, ctx) if b else t.evaluate(poses, actions, ctx)
-            c = t._combine(raw, bad)
+        batch = TrajectoryBatch(poses, actions, ctx, probed, self._work) if any(on_batch) else None
+        scored = [
+            t.score(batch, ctx) if b else t.evaluate(poses, actions, ctx)
+            for t, b in zip(self.terms, on_batch)
+        ]
+        for t, c, (_, bad) in zip(self.terms, self._combine(scored, total), scored):
             terms[t.name] = c
             total = total + c
             if bad is not None and bool(bad.any()):
@@ -690,6 +713,26 @@ class CostFunction:
             infeasible = infeasible | bad
         total = total + INFEASIBLE_COST * (~finite).to(total.dtype)
         return CostResult(total=total, terms=terms, infeasible=infeasible, reasons=reasons)
+
+    def _combine(self, scored: list[tuple[Tensor, Tensor | None]], like: Tensor) -> list[Tensor]:
+        """Each term's ``weight * clamp(raw) + INFEASIBLE_COST * infeasible`` (CostTerm._combine),
+        for all terms in one stacked pass when every raw is a (K,) tensor like ``like``."""
+        raws = [raw for raw, _ in scored]
+        same = all(
+            isinstance(r, Tensor)
+            and r.shape == like.shape
+            and r.dtype == like.dtype
+            and r.device == like.device
+            for r in raws
+        )
+        if not same:
+            return [t._combine(raw, bad) for t, (raw, bad) in zip(self.terms, scored)]
+        w = torch.tensor([t.weight for t in self.terms], dtype=like.dtype, device=like.device)[:, None]
+        out = w * torch.nan_to_num(torch.stack(raws), nan=_MAX_RAW, posinf=_MAX_RAW).clamp_(0.0, _MAX_RAW)
+        for i, (_, bad) in enumerate(scored):
+            if bad is not None:
+                out[i] += INFEASIBLE_COST * bad.to(out.dtype)
+        return list(out.unbind(0))
 
 
 def _on_batch(t: CostTerm) -> bool:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from vertiplan.terrain.grid import MapGrid, bilinear_local, local_xy
+from vertiplan.terrain.grid import MapGrid, Workspace, bilinear_local, local_xy
 from vertiplan.types import ElevationMap, RobotSpec
 
 __all__ = ["rest_height_of", "terrain_attitude", "attitude_xy"]
@@ -42,20 +42,34 @@ def terrain_attitude(
 
 
 def attitude_xy(
-    grid: MapGrid, x: Tensor, y: Tensor, yaw: Tensor, robot: RobotSpec, rest_height: float
+    grid: MapGrid,
+    x: Tensor,
+    y: Tensor,
+    yaw: Tensor,
+    robot: RobotSpec,
+    rest_height: float,
+    work: Workspace | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """:func:`terrain_attitude` for world ``x``, ``y``, ``yaw`` (same shape, finite, on the grid's
-    device), the four wheel points in one (4, ...) batch and one bilinear pass."""
+    device), the four wheel points in one (4, ...) batch and one bilinear pass; ``work``: scratch
+    buffers to reuse (:class:`~vertiplan.terrain.grid.Workspace`; the results are fresh tensors)."""
     c, s = torch.cos(yaw), torch.sin(yaw)
     hl, ht = 0.5 * robot.wheelbase, 0.5 * robot.track
     # body-frame contact points: front-left, front-right, rear-left, rear-right
     shape = (4,) + (1,) * x.dim()
     bx = torch.tensor([hl, hl, -hl, -hl], dtype=x.dtype, device=x.device).view(shape)
     by = torch.tensor([ht, -ht, ht, -ht], dtype=x.dtype, device=x.device).view(shape)
-    tmp = s * by
-    wx = (c * bx).add_(x).sub_(tmp)  # x + c bx - s by, in that order (the addition commutes)
-    wy = (s * bx).add_(y).add_(torch.mul(c, by, out=tmp))
-    h, _ = bilinear_local(grid, *local_xy(grid, wx, wy))  # (4, ...)
+    shape4 = (4, *x.shape)
+
+    def buf(name: str) -> Tensor:
+        if work is None:
+            return torch.empty(shape4, dtype=c.dtype, device=c.device)
+        return work.get(name, shape4, c.dtype, c.device)
+
+    tmp = torch.mul(s, by, out=buf("tmp"))
+    wx = torch.mul(c, bx, out=buf("wx")).add_(x).sub_(tmp)  # x + c bx - s by (the addition commutes)
+    wy = torch.mul(s, bx, out=buf("wy")).add_(y).add_(torch.mul(c, by, out=tmp))
+    h, _ = bilinear_local(grid, *local_xy(grid, wx, wy), work=work)  # (4, ...)
     fl, fr, rl, rr = h
     s_x = ((fl + fr) - (rl + rr)) / (2.0 * robot.wheelbase)  # rise per metre along the heading
     s_y = ((fl + rl) - (fr + rr)) / (2.0 * robot.track)  # rise per metre towards the left

@@ -32,6 +32,7 @@ from vertiplan.types import ElevationMap
 
 __all__ = [
     "MapGrid",
+    "Workspace",
     "bilinear_local",
     "local_xy",
     "as_grid",
@@ -249,57 +250,103 @@ def _bilinear(grid: MapGrid, pts: Tensor) -> Tensor:
     return bilinear_local(grid, pts[..., 0], pts[..., 1])[0]
 
 
-def _stencil(grid: MapGrid, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+class Workspace:
+    """Named scratch tensors kept between calls, so a hot loop (a planner's every solve) allocates
+    nothing: ``work.get(name, shape, dtype, device)`` returns the same tensor each time it is asked
+    for the same name, shape, dtype and device (uninitialised the first time).
+
+    A buffer is overwritten by the next call that asks for it: results living in one must be used
+    (or copied) before the next query. Not thread-safe: one workspace per planner / model."""
+
+    _MAX = 256  # buffers kept; beyond that (many shapes) the pool starts over
+
+    def __init__(self) -> None:
+        self._bufs: dict[tuple, Tensor] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device) -> Tensor:
+        key = (name, tuple(shape), dtype, device)
+        buf = self._bufs.get(key)
+        if buf is None:
+            if len(self._bufs) >= self._MAX:
+                self._bufs.clear()
+            buf = self._bufs[key] = torch.empty(shape, dtype=dtype, device=device)
+        return buf
+
+
+def _scratch(work: Workspace | None, ref: Tensor) -> Any:
+    """``buf(name, dtype=ref.dtype, shape=ref.shape)``: a workspace buffer, or a fresh tensor."""
+
+    def buf(name: str, dtype: torch.dtype | None = None, shape: tuple[int, ...] | None = None) -> Tensor:
+        shape = tuple(ref.shape) if shape is None else shape
+        dtype = ref.dtype if dtype is None else dtype
+        if work is None:
+            return torch.empty(shape, dtype=dtype, device=ref.device)
+        return work.get(name, shape, dtype, ref.device)
+
+    return buf
+
+
+def _stencil(
+    grid: MapGrid, x: Tensor, y: Tensor, work: Workspace | None = None
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """(fu, fv, i0, j0): the lower stencil cell (float, integer-valued) of local points ``x``, ``y``
     and the fractions towards the next cell centre, edge-clamped as :func:`_centre_index` (the same
-    operations, in place where a temporary would only be thrown away)."""
+    operations, into scratch buffers and in place)."""
     nx, ny = grid.shape
     res = grid.resolution
-    u = (x / res).sub_(0.5).clamp_(0.0, nx - 1)
-    v = (y / res).sub_(0.5).clamp_(0.0, ny - 1)
-    i0 = u.floor().clamp_(max=nx - 2)
-    j0 = v.floor().clamp_(max=ny - 2)
+    buf = _scratch(work, x)
+    u = torch.div(x, res, out=buf("u")).sub_(0.5).clamp_(0.0, nx - 1)
+    v = torch.div(y, res, out=buf("v")).sub_(0.5).clamp_(0.0, ny - 1)
+    i0 = torch.floor(u, out=buf("i0")).clamp_(max=nx - 2)
+    j0 = torch.floor(v, out=buf("j0")).clamp_(max=ny - 2)
     return u.sub_(i0), v.sub_(j0), i0, j0
 
 
-def _flat_index(i0: Tensor, j0: Tensor, stride: int, cells: int) -> Tensor:
+def _flat_index(i0: Tensor, j0: Tensor, stride: int, cells: int, work: Workspace | None = None) -> Tensor:
     """Flat index ``i0 * stride + j0`` (1-D, int32 or int64) of integer-valued float cell indices
     into a grid of ``cells`` cells. Exact either way: computed in the float dtype while every index
     fits its mantissa (one cast instead of two casts and two int64 ops), in int64 otherwise."""
     if (i0.dtype == torch.float32 and cells <= 2**24) or (i0.dtype == torch.float64 and cells <= 2**31):
-        return (i0 * stride).add_(j0).reshape(-1).to(torch.int32)
+        buf = _scratch(work, i0)
+        f = torch.mul(i0, stride, out=buf(f"fidx{stride}")).add_(j0)
+        return buf(f"idx{stride}", torch.int32).copy_(f).view(-1)
     return (i0.long() * stride + j0.long()).reshape(-1)
 
 
 def bilinear_local(
-    grid: MapGrid, x: Tensor, y: Tensor, known_rows: slice | None = None
+    grid: MapGrid, x: Tensor, y: Tensor, known_rows: slice | None = None, work: Workspace | None = None
 ) -> tuple[Tensor, Tensor | None]:
     """Bilinear heights (m) at local points (offsets from the map origin, metres) ``x``, ``y`` (same
-    shape) -> (heights of that shape in ``x``'s dtype, stencil_known). The arithmetic of
-    :func:`height_at` without its input conversion and checks: the caller's points are finite and on
-    the grid's device.
+    shape, contiguous) -> (heights of that shape in ``x``'s dtype, stencil_known). The arithmetic
+    of :func:`height_at` without its input conversion and checks: the caller's points are finite
+    and on the grid's device.
 
     ``known_rows`` (a slice of the first dimension): also return, for ``x[known_rows]``, whether all
     four cells of each point's bilinear stencil were measured (bool), from the same stencil index;
     None when not asked or when the map has no unknown cell. (:func:`known_at` is this and the
-    point lying inside the map.) Gathers with ``index_select``, one contiguous pass per stencil
-    corner: several times faster than advanced indexing on CPU."""
+    point lying inside the map.) ``work``: scratch buffers to reuse (the results then live in them
+    until the next query with the same workspace). Gathers with ``index_select``, one contiguous
+    pass per stencil corner: several times faster than advanced indexing on CPU."""
     nx, ny = grid.shape
-    fu, fv, i0, j0 = _stencil(grid, x, y)
+    fu, fv, i0, j0 = _stencil(grid, x, y, work)
     flat = grid.heights.reshape(-1)
-    idx = _flat_index(i0, j0, ny, flat.numel())
-    shape = x.shape
+    idx = _flat_index(i0, j0, ny, flat.numel(), work)
+    buf = _scratch(work, x)
 
-    def corner(offset: int) -> Tensor:
-        return flat.index_select(0, idx if offset == 0 else idx + offset).view(shape).to(x.dtype)
+    def corner(offset: int, name: str) -> Tensor:
+        at = idx if offset == 0 else torch.add(idx, offset, out=buf(f"i{name}", idx.dtype, tuple(idx.shape)))
+        if flat.dtype != x.dtype:
+            return flat.index_select(0, at).view(x.shape).to(x.dtype)
+        return torch.index_select(flat, 0, at, out=buf(name, shape=tuple(idx.shape))).view(x.shape)
 
-    h00, h01, h10, h11 = corner(0), corner(1), corner(ny), corner(ny + 1)
+    h00, h01, h10, h11 = corner(0, "h00"), corner(1, "h01"), corner(ny, "h10"), corner(ny + 1, "h11")
     # lerp(lerp(h00, h01, fv), lerp(h10, h11, fv), fu), in place (the gathered corners are ours)
     h = h00.lerp_(h01, fv).lerp_(h10.lerp_(h11, fv), fu)
     if known_rows is None or grid.all_known:
         return h, None
     i0k, j0k = i0[known_rows], j0[known_rows]
-    quad = grid.quad_known.reshape(-1).index_select(0, _flat_index(i0k, j0k, ny - 1, flat.numel()))
+    kidx = _flat_index(i0k, j0k, ny - 1, flat.numel(), work)
+    quad = grid.quad_known.reshape(-1).index_select(0, kidx)
     return h, quad.view(i0k.shape) > 0.5
 
 
