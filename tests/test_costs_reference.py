@@ -261,3 +261,29 @@ def test_a_kinematic_mppi_plan_sequence_matches_the_reference(origin):
             # move along the plan (the next solve warm-starts from the shifted one)
             p = a.poses[0]
             state = vp.State.at_rest(np.array([p[0], p[1], 0.11, 0.0, 0.0, p[5]]))
+
+
+def test_reused_buffers_work_in_and_out_of_inference_mode_and_under_autograd():
+    """The shared query keeps scratch buffers between calls: inference-mode buffers cannot be written
+    outside it, and out= kernels do not differentiate; both cases fall back correctly."""
+    m = _random_map(50, (0.37, -0.11))
+    state = _state(m, 50)
+    cn, cr = _contexts(m, state, vp.Goal(*m.bounds[::2]))
+    poses, actions = _random_batch(m, 32, 8, 50)
+    want = costs_v0.CostFunction()(poses, actions, cr).total
+    fn = costs.CostFunction()
+    with torch.inference_mode():
+        _close(fn(poses, actions, cn).total, want, "inference mode")
+    _close(fn(poses, actions, cn).total, want, "then outside it")
+    with torch.inference_mode():
+        _close(fn(poses, actions, cn).total, want, "and inside again")
+    p = poses.clone().requires_grad_(True)
+    got = fn(p, actions, cn).total
+    _close(got.detach(), want, "under autograd")
+    got[~fn(p, actions, cn).infeasible].sum().backward()  # the terrain terms differentiate through x, y
+    assert p.grad is not None and bool(torch.isfinite(p.grad).all()) and bool((p.grad[..., :2] != 0).any())
+    dyn, grid = KinematicDynamics(), MapGrid.from_map(m)
+    xy = torch.rand(5, 2) + torch.tensor([0.5, 0.2])
+    for _ in range(2):
+        z, roll, pitch = terrain_attitude(grid, xy, torch.zeros(5), dyn.robot, 0.11)
+        _close(z, grid_v0.terrain_attitude(grid, xy, torch.zeros(5), dyn.robot, 0.11)[0], "attitude")

@@ -34,7 +34,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from vertiplan.terrain.grid import MapGrid, Workspace, bilinear_local, local_xy
+from vertiplan.terrain.grid import MapGrid, Workspace, bilinear_local, into, local_xy, scratch
 from vertiplan.types import DT, ElevationMap, Goal, RobotSpec, State
 
 INFEASIBLE_COST = 1.0e6
@@ -131,17 +131,38 @@ class ProbeSpec:
     known: bool = False
 
 
-@dataclass
 class TermProbes:
     """One term's probe points of a :class:`TrajectoryBatch`, in its :class:`ProbeSpec` order, each
     (P, K, H): ``height`` (m, unknown cells filled), ``x`` / ``y`` (offsets from the map origin, m)
     and, when the spec asked for it, ``known`` (bool: every cell of the point's bilinear stencil was
-    measured; None when the map has no unknown cell)."""
+    measured; None when the map has no unknown cell). Views of the shared query when the term's
+    points are contiguous rows of it, gathered on first use otherwise."""
 
-    height: Tensor
-    x: Tensor
-    y: Tensor
-    known: Tensor | None
+    def __init__(self, rows: slice | Tensor, h: Tensor, x: Tensor, y: Tensor, known: Tensor | None) -> None:
+        self._rows, self._all = rows, {"height": h, "x": x, "y": y, "known": known}
+        self._got: dict[str, Tensor | None] = {}
+
+    def _pick(self, name: str) -> Tensor | None:
+        if name not in self._got:
+            t, r = self._all[name], self._rows
+            self._got[name] = None if t is None else (t[r] if isinstance(r, slice) else t.index_select(0, r))
+        return self._got[name]
+
+    @property
+    def height(self) -> Tensor:
+        return self._pick("height")  # type: ignore[return-value]
+
+    @property
+    def x(self) -> Tensor:
+        return self._pick("x")  # type: ignore[return-value]
+
+    @property
+    def y(self) -> Tensor:
+        return self._pick("y")  # type: ignore[return-value]
+
+    @property
+    def known(self) -> Tensor | None:
+        return self._pick("known")
 
 
 class TrajectoryBatch:
@@ -198,27 +219,25 @@ class TrajectoryBatch:
         ox, oy = layout.offsets(dev)  # (P, 1, 1) each
         c, s = self.cos_yaw, self.sin_yaw
         shape = (ox.shape[0], *c.shape)
-
-        def buf(name: str) -> Tensor:
-            return torch.empty(shape, device=dev) if work is None else work.get(name, shape, c.dtype, dev)
-
+        buf = scratch(work, c, self.x, self.y)
         # x = x0 + c ox - s oy, y = y0 + s ox + c oy, in the order _body_points computes them; a
         # driving-direction point has ox = lead * ax, and (c ax) * lead == c (lead ax) exactly (lead = +-1)
-        cox, sox = torch.mul(c, ox, out=buf("cox")), torch.mul(s, ox, out=buf("sox"))
+        cox = into(torch.mul, c, ox, out=buf("cox", shape=shape))
+        sox = into(torch.mul, s, ox, out=buf("sox", shape=shape))
         lead_rows = layout.lead_rows
         if lead_rows.stop > lead_rows.start:
             lead = torch.where(self.throttle >= 0, 1.0, -1.0).to(self.poses.dtype)
             cox[lead_rows] *= lead
             sox[lead_rows] *= lead
-        tmp = torch.mul(s, oy, out=buf("tmp"))
+        tmp = into(torch.mul, s, oy, out=buf("tmp", shape=shape))
         wx = cox.add_(self.x).sub_(tmp)  # (c ox + x0) - s oy: the same sum, x0 + c ox is commutative
-        wy = sox.add_(self.y).add_(torch.mul(c, oy, out=tmp))
+        wy = sox.add_(self.y).add_(into(torch.mul, c, oy, out=buf("tmp", shape=shape)))  # tmp is spent
         lx, ly = local_xy(grid, wx, wy)
         h, known = bilinear_local(grid, lx, ly, known_rows=layout.known_rows, work=work)
         for term, spec, rows in zip(probed, specs, layout.rows):
             # the known block starts at row 0, so a term's rows index it directly
-            k = known[rows] if known is not None and spec.known else None
-            self._probes[id(term)] = TermProbes(height=h[rows], x=lx[rows], y=ly[rows], known=k)
+            rows = rows if isinstance(rows, slice) else layout.rows_on(rows, dev)
+            self._probes[id(term)] = TermProbes(rows, h, lx, ly, known if spec.known else None)
 
 
 @dataclass
@@ -232,15 +251,25 @@ class _ProbeLayout:
     lead_rows: slice
     known_rows: slice | None
     rows: list[slice | Tensor]
-    _on: dict[torch.device, tuple[Tensor, Tensor]] = field(default_factory=dict)
+    _on: dict[Any, Any] = field(default_factory=dict)
 
     _cache: ClassVar[dict[tuple, _ProbeLayout]] = {}
+
+    def rows_on(self, rows: Tensor, device: torch.device) -> Tensor:
+        """A term's row index tensor on ``device`` (copied there once)."""
+        key = (id(rows), device)
+        on = self._on.get(key)
+        if on is None:
+            with _normal_tensors():
+                on = self._on[key] = rows.to(device)
+        return on
 
     def offsets(self, device: torch.device) -> tuple[Tensor, Tensor]:
         """(ox, oy) as (P, 1, 1) tensors on ``device`` (copied there once)."""
         on = self._on.get(device)
         if on is None:
-            on = self._on[device] = (self.ox.to(device)[:, None, None], self.oy.to(device)[:, None, None])
+            with _normal_tensors():
+                on = self._on[device] = (self.ox.to(device)[:, None, None], self.oy.to(device)[:, None, None])
         return on
 
     @classmethod
@@ -248,7 +277,8 @@ class _ProbeLayout:
         key = tuple(specs)
         hit = cls._cache.get(key)
         if hit is None:
-            hit = cls._cache[key] = cls._build(specs)
+            with _normal_tensors():
+                hit = cls._cache[key] = cls._build(specs)
             if len(cls._cache) > 64:  # robots / term sets seen by one process are few; stay bounded
                 cls._cache.pop(next(iter(cls._cache)))
         return hit
@@ -314,6 +344,12 @@ class ProbedTerm(BatchTerm):
 
     def probe_spec(self, robot: RobotSpec) -> ProbeSpec:
         raise NotImplementedError
+
+
+def _normal_tensors() -> torch.inference_mode:
+    """For constants cached across calls: built as normal tensors even inside inference mode (an
+    inference tensor cannot be used by a later call that autograd records)."""
+    return torch.inference_mode(False)
 
 
 def _body_points(poses: Tensor, offsets: Tensor) -> Tensor:
@@ -441,6 +477,14 @@ class HighCentreCost(ProbedTerm):
         probes = [(0.0, 0.0), (-px, 0.0), (px, 0.0), (0.0, py), (0.0, -py)]
         return hx, hy, wheels, probes
 
+    @staticmethod
+    def _weights(probes: list[tuple[float, float]], hx: float, hy: float, like: Tensor) -> tuple[Tensor, ...]:
+        """(u, v, 1 - u, 1 - v), (5, 1, 1) each: the probes' bilinear weights between the wheels."""
+        pr = torch.tensor(probes, dtype=like.dtype, device=like.device)
+        u = ((pr[:, 0] + hx) / (2 * hx))[:, None, None]  # 0 at the rear axle, 1 at the front
+        v = ((pr[:, 1] + hy) / (2 * hy))[:, None, None]  # 0 on the right, 1 on the left
+        return u, v, 1 - u, 1 - v
+
     def probe_spec(self, robot):
         _, _, wheels, probes = self._geometry(robot)
         return ProbeSpec(offsets=tuple(wheels + probes), lead=(False,) * 9)
@@ -449,11 +493,14 @@ class HighCentreCost(ProbedTerm):
         r = ctx.robot
         hx, hy, _, probes = self._geometry(r)
         h = batch.probes(self).height  # (9, K, H): fl, fr, rl, rr, then the probes
-        pr = torch.tensor(probes, dtype=h.dtype, device=h.device)
-        u = ((pr[:, 0] + hx) / (2 * hx))[:, None, None]  # 0 at the rear axle, 1 at the front
-        v = ((pr[:, 1] + hy) / (2 * hy))[:, None, None]  # 0 on the right, 1 on the left
+        key = (r, h.dtype, h.device)
+        cache = self.__dict__.setdefault("_cache", {})
+        if key not in cache:  # the probes' bilinear weights, (5, 1, 1) each
+            with _normal_tensors():
+                cache[key] = self._weights(probes, hx, hy, h)
+        u, v, u1, v1 = cache[key]
         hfl, hfr, hrl, hrr = h[0], h[1], h[2], h[3]
-        ground = (1 - u) * ((1 - v) * hrr + v * hrl) + u * ((1 - v) * hfr + v * hfl)
+        ground = u1 * (v1 * hrr + v * hrl) + u * (v1 * hfr + v * hfl)  # (1-u)((1-v) rr + v rl) + u (...)
         gap = (h[4:] - ground).amax(0)
         clear = r.ground_clearance
         x = ((gap - self.soft * clear) / ((1 - self.soft) * clear)).clamp(0.0, 30.0)
@@ -480,22 +527,36 @@ class SteepFaceCost(ProbedTerm):
     def probe_spec(self, robot):
         hx, hy = robot.wheelbase / 2, robot.track / 2
         d0, d1 = robot.wheel_radius, 2 * robot.wheel_radius
-        # the leading pair only: front wheels when driving forward, rear (x mirrored) when reversing;
-        # per side: the contact, then the probes 1 and 2 wheel radii ahead of it
-        pts = tuple((ax, ay) for ay in (hy, -hy) for ax in (hx, hx + d0, hx + d1))
-        return ProbeSpec(offsets=pts, lead=(True,) * 6)
+        # the four wheel contacts (shared with the other terms: the leading pair is the front one
+        # when driving forward, the rear one when reversing), then per side the probes 1 and 2 wheel
+        # radii ahead of the leading contact (x mirrored when reversing)
+        wheels = ((hx, hy), (hx, -hy), (-hx, hy), (-hx, -hy))
+        ahead = tuple((ax, ay) for ay in (hy, -hy) for ax in (hx + d0, hx + d1))
+        return ProbeSpec(offsets=wheels + ahead, lead=(False,) * 4 + (True,) * 4)
 
     def score(self, batch, ctx):
         r = ctx.robot
-        h = batch.probes(self).height  # (6, K, H): left contact, probe, probe, right ...
+        h = batch.probes(self).height  # (8, K, H): fl, fr, rl, rr, left probes, right probes
         K, H = h.shape[1:]
-        h = h.view(2, 3, K, H)
-        rise = h[:, 1:] - h[:, :1]  # (side, probe, K, H)
-        dists = torch.tensor((r.wheel_radius, 2 * r.wheel_radius), dtype=h.dtype, device=h.device)
-        slope = (rise / dists[:, None, None]).amax((0, 1))  # (K, H)
+        # the leading contact: a mirrored front contact (-hx, y) is the rear wheel's point exactly
+        fwd = batch.throttle >= 0
+        contact = torch.stack([torch.where(fwd, h[0], h[2]), torch.where(fwd, h[1], h[3])])[:, None]
+        rise = h[4:].view(2, 2, K, H) - contact  # (side, probe, K, H)
+        dists = self._dists(r, h)
+        slope = (rise / dists).amax((0, 1))  # (K, H)
         moving = (batch.throttle.abs() > 0.05).to(h.dtype)
         x = ((slope - self.t_soft) / (self.t_hard - self.t_soft)).clamp(0.0, 30.0)
         return (moving * x * x).mean(-1), None
+
+    def _dists(self, r: RobotSpec, like: Tensor) -> Tensor:
+        """(2, 1, 1): the probes' distances ahead of the contact (m), cached per robot and device."""
+        key = (r, like.dtype, like.device)
+        cache = self.__dict__.setdefault("_cache", {})
+        if key not in cache:
+            with _normal_tensors():
+                d = torch.tensor((r.wheel_radius, 2 * r.wheel_radius), dtype=like.dtype, device=like.device)
+                cache[key] = d[:, None, None]
+        return cache[key]
 
 
 class MapCost(ProbedTerm):

@@ -15,10 +15,14 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from vertiplan.terrain.grid import MapGrid, Workspace, bilinear_local, local_xy
+from vertiplan.terrain.grid import MapGrid, Workspace, bilinear_local, into, local_xy, scratch
 from vertiplan.types import ElevationMap, RobotSpec
 
 __all__ = ["rest_height_of", "terrain_attitude", "attitude_xy"]
+
+
+_OFFSETS: dict[tuple, tuple[Tensor, Tensor]] = {}
+"""(wheel x offsets, wheel y offsets) tensors per robot geometry, shape, dtype and device."""
 
 
 def rest_height_of(robot: RobotSpec) -> float:
@@ -57,18 +61,25 @@ def attitude_xy(
     hl, ht = 0.5 * robot.wheelbase, 0.5 * robot.track
     # body-frame contact points: front-left, front-right, rear-left, rear-right
     shape = (4,) + (1,) * x.dim()
-    bx = torch.tensor([hl, hl, -hl, -hl], dtype=x.dtype, device=x.device).view(shape)
-    by = torch.tensor([ht, -ht, ht, -ht], dtype=x.dtype, device=x.device).view(shape)
+    key = (hl, ht, shape, x.dtype, x.device)
+    if key not in _OFFSETS:
+        if len(_OFFSETS) > 64:
+            _OFFSETS.clear()
+        with torch.inference_mode(False):  # normal tensors: later calls may run under autograd
+            _OFFSETS[key] = (
+                torch.tensor([hl, hl, -hl, -hl], dtype=x.dtype, device=x.device).view(shape),
+                torch.tensor([ht, -ht, ht, -ht], dtype=x.dtype, device=x.device).view(shape),
+            )
+    bx, by = _OFFSETS[key]
+    buf = scratch(work, x, y, yaw)
     shape4 = (4, *x.shape)
-
-    def buf(name: str) -> Tensor:
-        if work is None:
-            return torch.empty(shape4, dtype=c.dtype, device=c.device)
-        return work.get(name, shape4, c.dtype, c.device)
-
-    tmp = torch.mul(s, by, out=buf("tmp"))
-    wx = torch.mul(c, bx, out=buf("wx")).add_(x).sub_(tmp)  # x + c bx - s by (the addition commutes)
-    wy = torch.mul(s, bx, out=buf("wy")).add_(y).add_(torch.mul(c, by, out=tmp))
+    tmp = into(torch.mul, s, by, out=buf("tmp", shape=shape4))
+    wx = into(torch.mul, c, bx, out=buf("wx", shape=shape4)).add_(x).sub_(tmp)  # x + c bx - s by (commutes)
+    wy = (
+        into(torch.mul, s, bx, out=buf("wy", shape=shape4))
+        .add_(y)
+        .add_(into(torch.mul, c, by, out=buf("tmp", shape=shape4)))
+    )
     h, _ = bilinear_local(grid, *local_xy(grid, wx, wy), work=work)  # (4, ...)
     fl, fr, rl, rr = h
     s_x = ((fl + fr) - (rl + rr)) / (2.0 * robot.wheelbase)  # rise per metre along the heading

@@ -35,6 +35,8 @@ __all__ = [
     "Workspace",
     "bilinear_local",
     "local_xy",
+    "scratch",
+    "into",
     "as_grid",
     "height_at",
     "surface_normal",
@@ -264,7 +266,8 @@ class Workspace:
         self._bufs: dict[tuple, Tensor] = {}
 
     def get(self, name: str, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device) -> Tensor:
-        key = (name, tuple(shape), dtype, device)
+        # inference-mode tensors cannot be written outside inference mode: one set per mode
+        key = (name, tuple(shape), dtype, device, torch.is_inference_mode_enabled())
         buf = self._bufs.get(key)
         if buf is None:
             if len(self._bufs) >= self._MAX:
@@ -273,17 +276,23 @@ class Workspace:
         return buf
 
 
-def _scratch(work: Workspace | None, ref: Tensor) -> Any:
-    """``buf(name, dtype=ref.dtype, shape=ref.shape)``: a workspace buffer, or a fresh tensor."""
+def scratch(work: Workspace | None, *refs: Tensor) -> Any:
+    """``buf(name, dtype=None, shape=None) -> Tensor | None``: a ``work`` buffer shaped / typed like
+    ``refs[0]`` (unless given), or None (compute into a fresh tensor) when there is no workspace or
+    autograd is recording through ``refs`` (out= ops do not differentiate). Use with :func:`into`."""
+    ref = refs[0]
+    if work is None or (torch.is_grad_enabled() and any(r.requires_grad for r in refs)):
+        return lambda name, dtype=None, shape=None: None
 
     def buf(name: str, dtype: torch.dtype | None = None, shape: tuple[int, ...] | None = None) -> Tensor:
-        shape = tuple(ref.shape) if shape is None else shape
-        dtype = ref.dtype if dtype is None else dtype
-        if work is None:
-            return torch.empty(shape, dtype=dtype, device=ref.device)
-        return work.get(name, shape, dtype, ref.device)
+        return work.get(name, tuple(ref.shape) if shape is None else shape, dtype or ref.dtype, ref.device)
 
     return buf
+
+
+def into(fn: Any, *args: Any, out: Tensor | None = None) -> Tensor:
+    """``fn(*args, out=out)``, or ``fn(*args)`` when ``out`` is None (see :func:`scratch`)."""
+    return fn(*args) if out is None else fn(*args, out=out)
 
 
 def _stencil(
@@ -294,11 +303,11 @@ def _stencil(
     operations, into scratch buffers and in place)."""
     nx, ny = grid.shape
     res = grid.resolution
-    buf = _scratch(work, x)
-    u = torch.div(x, res, out=buf("u")).sub_(0.5).clamp_(0.0, nx - 1)
-    v = torch.div(y, res, out=buf("v")).sub_(0.5).clamp_(0.0, ny - 1)
-    i0 = torch.floor(u, out=buf("i0")).clamp_(max=nx - 2)
-    j0 = torch.floor(v, out=buf("j0")).clamp_(max=ny - 2)
+    buf = scratch(work, x, y)
+    u = into(torch.div, x, res, out=buf("u")).sub_(0.5).clamp_(0.0, nx - 1)
+    v = into(torch.div, y, res, out=buf("v")).sub_(0.5).clamp_(0.0, ny - 1)
+    i0 = into(torch.floor, u, out=buf("i0")).clamp_(max=nx - 2)
+    j0 = into(torch.floor, v, out=buf("j0")).clamp_(max=ny - 2)
     return u.sub_(i0), v.sub_(j0), i0, j0
 
 
@@ -307,9 +316,10 @@ def _flat_index(i0: Tensor, j0: Tensor, stride: int, cells: int, work: Workspace
     into a grid of ``cells`` cells. Exact either way: computed in the float dtype while every index
     fits its mantissa (one cast instead of two casts and two int64 ops), in int64 otherwise."""
     if (i0.dtype == torch.float32 and cells <= 2**24) or (i0.dtype == torch.float64 and cells <= 2**31):
-        buf = _scratch(work, i0)
-        f = torch.mul(i0, stride, out=buf(f"fidx{stride}")).add_(j0)
-        return buf(f"idx{stride}", torch.int32).copy_(f).view(-1)
+        buf = scratch(work, i0)
+        f = into(torch.mul, i0, stride, out=buf(f"fidx{stride}")).add_(j0)
+        out = buf(f"idx{stride}", torch.int32)
+        return (f.to(torch.int32) if out is None else out.copy_(f)).view(-1)
     return (i0.long() * stride + j0.long()).reshape(-1)
 
 
@@ -331,13 +341,17 @@ def bilinear_local(
     fu, fv, i0, j0 = _stencil(grid, x, y, work)
     flat = grid.heights.reshape(-1)
     idx = _flat_index(i0, j0, ny, flat.numel(), work)
-    buf = _scratch(work, x)
+    buf = scratch(work, x, y)
 
     def corner(offset: int, name: str) -> Tensor:
-        at = idx if offset == 0 else torch.add(idx, offset, out=buf(f"i{name}", idx.dtype, tuple(idx.shape)))
+        at = (
+            idx
+            if offset == 0
+            else into(torch.add, idx, offset, out=buf(f"i{name}", idx.dtype, tuple(idx.shape)))
+        )
         if flat.dtype != x.dtype:
             return flat.index_select(0, at).view(x.shape).to(x.dtype)
-        return torch.index_select(flat, 0, at, out=buf(name, shape=tuple(idx.shape))).view(x.shape)
+        return into(torch.index_select, flat, 0, at, out=buf(name, shape=tuple(idx.shape))).view(x.shape)
 
     h00, h01, h10, h11 = corner(0, "h00"), corner(1, "h01"), corner(ny, "h10"), corner(ny + 1, "h11")
     # lerp(lerp(h00, h01, fv), lerp(h10, h11, fv), fu), in place (the gathered corners are ours)
