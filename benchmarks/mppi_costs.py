@@ -14,8 +14,10 @@ Sections (``--sections``):
   its parts: ``dynamics`` (KinematicDynamics.rollout of the K samples), ``costs`` (the default
   CostFunction on them), ``sampling`` (MPPI.sample_noise), ``weights`` (the rest of one MPPI
   iteration: perturbation, importance-sampling term, softmax, update), each before / after.
-- ``learned``: CPU ms per ``plan()`` of the learned ``*-mppi`` pipelines (shipped weights) at
-  K = 256, H = 20, before / after (only MPPI and the costs changed; the models did not).
+- ``learned``: the learned ``*-mppi`` pipelines (shipped weights) at K = 256, H = 20: CPU ms per
+  ``plan()`` of everything but the model (its rollouts recorded once and replayed: the model did
+  not change, and its 100+ ms would drown the difference), before / after, plus the model's own
+  rollouts (K = 256 and the K = 1 of the chosen plan) measured alone; plan = the two summed.
 
 Writes benchmarks/results/mppi_costs_{parts,learned}.{json,md,png}.
 """
@@ -131,6 +133,24 @@ def parts(K: int, H: int, repeats: int, log) -> list[dict]:
     return rows
 
 
+class _Replay:
+    """A Dynamics that hands back recorded rollouts in call order: the planner's own work can then be
+    timed without the model (its rollouts cost the same before and after)."""
+
+    def __init__(self, dyn: Any) -> None:
+        self.name, self.device, self.dyn = dyn.name, dyn.device, dyn
+        self.recorded: list[torch.Tensor] = []
+        self.i = 0
+
+    def rollout(self, state, actions, map):  # noqa: A002
+        if self.dyn is not None:  # recording
+            self.recorded.append(self.dyn.rollout(state, actions, map))
+            return self.recorded[-1]
+        out = self.recorded[self.i % len(self.recorded)]
+        self.i += 1
+        return out
+
+
 def learned(names: tuple[str, ...], repeats: int, log) -> list[dict]:
     from vertiplan.models import load_default
 
@@ -142,24 +162,49 @@ def learned(names: tuple[str, ...], repeats: int, log) -> list[dict]:
         except (ValueError, FileNotFoundError, OSError) as e:
             log(f"  {name}: no shipped weights ({e}); skipped")
             continue
-        new = MPPIPlanner(dyn, CostFunction(), map=m, seed=0, K=256, H=20)
-        ref = mppi_v0.MPPIPlanner(dyn, costs_v0.CostFunction(), map=m, seed=0, K=256, H=20)
-        fns = {"after": lambda new=new: new.plan(st, GOAL), "before": lambda ref=ref: ref.plan(st, GOAL)}
+        planners = {}
+        for when, mppi, cf in (
+            ("after", MPPIPlanner, CostFunction),
+            ("before", mppi_v0.MPPIPlanner, costs_v0.CostFunction),
+        ):
+            rep = _Replay(dyn)
+            pl = mppi(rep, cf(), map=m, seed=0, K=256, H=20)
+            pl.plan(st, GOAL)  # records this plan's rollouts (the same samples every time: reset below)
+            rep.dyn = None
+            planners[when] = pl
+
+        def solve(pl=None):
+            pl.reset()
+            pl.plan(st, GOAL)
+
+        V = planners["after"].optimizer.sample_noise().clamp(-1.0, 1.0)
+        fns = {
+            "after": lambda p=planners["after"]: solve(p),
+            "before": lambda p=planners["before"]: solve(p),
+            "model": lambda d=dyn, V=V: (d.rollout(st, V, m), d.rollout(st, V[:1], m)),
+        }
         t = cpu_times(fns, repeats, 1)
+        model = 1e3 * t["model"]["median_s"]
         b, a = 1e3 * t["before"]["median_s"], 1e3 * t["after"]["median_s"]
         row = {
             "section": "learned pipelines",
             "pipeline": f"{name}-mppi",
             "K": 256,
             "H": 20,
-            "plan_before_ms": b,
-            "plan_after_ms": a,
-            "saved_ms": b - a,
-            "speedup": b / a,
+            "model_rollouts_ms": model,
+            "mppi_costs_before_ms": b,
+            "mppi_costs_after_ms": a,
+            "mppi_costs_speedup": b / a,
+            "plan_before_ms": model + b,
+            "plan_after_ms": model + a,
+            "plan_speedup": (model + b) / (model + a),
             "repeats": repeats,
         }
         rows.append(row)
-        log(f"  {name}-mppi: before {b:.1f} ms, after {a:.1f} ms per plan (x{b / a:.2f})")
+        log(
+            f"  {name}-mppi: model {model:.1f} ms + MPPI/costs {b:.2f} -> {a:.2f} ms per plan "
+            f"(x{b / a:.2f}); plan {model + b:.1f} -> {model + a:.1f} ms"
+        )
     return rows
 
 
@@ -214,22 +259,22 @@ def main(argv: list[str] | None = None) -> int:
         log(f"wrote {paths['md']}")
     if "learned" in a.sections:
         names = tuple(a.learned or (["tal"] if a.quick else [n for n in LEARNED if n != "verticoder"]))
-        reps = a.repeats or (2 if a.quick else 6)
+        reps = a.repeats or (3 if a.quick else 20)
         log(f"== learned pipelines ({reps} repeats): {', '.join(names)}")
         rows = learned(names, reps, log)
 
         def plot(ax, rows):
             x = range(len(rows))
-            ax.bar([i - 0.2 for i in x], [r["plan_before_ms"] for r in rows], 0.4, label="before")
-            ax.bar([i + 0.2 for i in x], [r["plan_after_ms"] for r in rows], 0.4, label="after")
+            ax.bar([i - 0.2 for i in x], [r["mppi_costs_before_ms"] for r in rows], 0.4, label="before")
+            ax.bar([i + 0.2 for i in x], [r["mppi_costs_after_ms"] for r in rows], 0.4, label="after")
             ax.set_xticks(list(x), [r["pipeline"] for r in rows], fontsize=8)
-            ax.set_ylabel("CPU ms per plan (K=256, H=20)")
+            ax.set_ylabel("CPU ms per plan outside the model (K=256, H=20)")
             ax.legend()
 
         paths = write_results(
             "mppi_costs_learned",
             rows,
-            "Learned pipelines: CPU ms per plan before / after (K=256, H=20)",
+            "Learned pipelines: CPU ms per plan outside the model, before / after (K=256, H=20)",
             plot,
             meta={"quick": a.quick, "repeats": reps},
             notes=notes,
