@@ -287,3 +287,15 @@ def test_reused_buffers_work_in_and_out_of_inference_mode_and_under_autograd():
     for _ in range(2):
         z, roll, pitch = terrain_attitude(grid, xy, torch.zeros(5), dyn.robot, 0.11)
         _close(z, grid_v0.terrain_attitude(grid, xy, torch.zeros(5), dyn.robot, 0.11)[0], "attitude")
+
+
+def test_a_probing_term_on_its_own_refuses_non_finite_poses_as_before():
+    m = _random_map(60)
+    cn, cr = _contexts(m, _state(m, 60), vp.Goal(*m.bounds[::2]))
+    poses, actions = _random_batch(m, 4, 5, 60)
+    poses[1, 2, 0] = float("nan")
+    for new, ref in _term_pairs()[3:6]:  # high_centre, steep_face, map: they read the map
+        with pytest.raises(ValueError, match="non-finite"):
+            ref.evaluate(poses, actions, cr)
+        with pytest.raises(ValueError, match="non-finite"):
+            new.evaluate(poses, actions, cn)

@@ -336,6 +336,11 @@ class BatchTerm(CostTerm):
 
     def evaluate(self, poses: Tensor, actions: Tensor, ctx: CostContext) -> tuple[Tensor, Tensor | None]:
         probed = [self] if isinstance(self, ProbedTerm) else []
+        if probed and not bool(torch.isfinite(poses[..., [0, 1, 5]]).all()):
+            raise ValueError(
+                f"{self.name}: poses contain non-finite x, y or yaw (a CostFunction scores such samples "
+                "on the current pose and marks them infeasible)"
+            )
         return self.score(TrajectoryBatch(poses.float(), actions.float(), ctx, probed), ctx)
 
 
