@@ -269,7 +269,7 @@ def test_reused_buffers_work_in_and_out_of_inference_mode_and_under_autograd():
     m = _random_map(50, (0.37, -0.11))
     state = _state(m, 50)
     cn, cr = _contexts(m, state, vp.Goal(*m.bounds[::2]))
-    poses, actions = _random_batch(m, 32, 8, 50)
+    poses, actions = _random_batch(m, 64, 10, 50)  # K * H >= 512: the buffers are used
     want = costs_v0.CostFunction()(poses, actions, cr).total
     fn = costs.CostFunction()
     with torch.inference_mode():
@@ -277,6 +277,7 @@ def test_reused_buffers_work_in_and_out_of_inference_mode_and_under_autograd():
     _close(fn(poses, actions, cn).total, want, "then outside it")
     with torch.inference_mode():
         _close(fn(poses, actions, cn).total, want, "and inside again")
+    assert len(fn._work._bufs) > 0  # the buffers were in use (one set per mode)
     p = poses.clone().requires_grad_(True)
     got = fn(p, actions, cn).total
     _close(got.detach(), want, "under autograd")

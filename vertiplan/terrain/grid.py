@@ -278,10 +278,13 @@ class Workspace:
 
 def scratch(work: Workspace | None, *refs: Tensor) -> Any:
     """``buf(name, dtype=None, shape=None) -> Tensor | None``: a ``work`` buffer shaped / typed like
-    ``refs[0]`` (unless given), or None (compute into a fresh tensor) when there is no workspace or
-    autograd is recording through ``refs`` (out= ops do not differentiate). Use with :func:`into`."""
+    ``refs[0]`` (unless given), or None (compute into a fresh tensor) when there is no workspace,
+    ``refs[0]`` is small, or autograd is recording through ``refs`` (out= ops do not differentiate).
+    Use with :func:`into`."""
     ref = refs[0]
-    if work is None or (torch.is_grad_enabled() and any(r.requires_grad for r in refs)):
+    # small batches (e.g. the one plan MPPI scores after its update) allocate from malloc's small
+    # bins for less than a buffer lookup costs in Python
+    if work is None or ref.numel() < 512 or (torch.is_grad_enabled() and any(r.requires_grad for r in refs)):
         return lambda name, dtype=None, shape=None: None
 
     def buf(name: str, dtype: torch.dtype | None = None, shape: tuple[int, ...] | None = None) -> Tensor:
@@ -344,14 +347,11 @@ def bilinear_local(
     buf = scratch(work, x, y)
 
     def corner(offset: int, name: str) -> Tensor:
-        at = (
-            idx
-            if offset == 0
-            else into(torch.add, idx, offset, out=buf(f"i{name}", idx.dtype, tuple(idx.shape)))
-        )
+        # flat[idx + offset] as a gather from the view flat[offset:]: no index arithmetic pass
+        src = flat[offset:]
         if flat.dtype != x.dtype:
-            return flat.index_select(0, at).view(x.shape).to(x.dtype)
-        return into(torch.index_select, flat, 0, at, out=buf(name, shape=tuple(idx.shape))).view(x.shape)
+            return src.index_select(0, idx).view(x.shape).to(x.dtype)
+        return into(torch.index_select, src, 0, idx, out=buf(name, shape=tuple(idx.shape))).view(x.shape)
 
     h00, h01, h10, h11 = corner(0, "h00"), corner(1, "h01"), corner(ny, "h10"), corner(ny + 1, "h11")
     # lerp(lerp(h00, h01, fv), lerp(h10, h11, fv), fu), in place (the gathered corners are ours)
