@@ -212,7 +212,7 @@ class TrajectoryBatch:
             raise ValueError(f"{term!r} was not probed in this batch") from None
 
     def _query(self, ctx: CostContext, probed: Sequence[ProbedTerm], work: Workspace | None) -> None:
-        specs = [t.probe_spec(ctx.robot) for t in probed]
+        specs = [t.spec_for(ctx.robot) for t in probed]
         layout = _ProbeLayout.of(specs)
         grid: MapGrid = ctx.map  # type: ignore[assignment]
         dev = self.poses.device
@@ -254,6 +254,7 @@ class _ProbeLayout:
     _on: dict[Any, Any] = field(default_factory=dict)
 
     _cache: ClassVar[dict[tuple, _ProbeLayout]] = {}
+    _by_id: ClassVar[dict[tuple, tuple[tuple[ProbeSpec, ...], _ProbeLayout]]] = {}
 
     def rows_on(self, rows: Tensor, device: torch.device) -> Tensor:
         """A term's row index tensor on ``device`` (copied there once)."""
@@ -274,14 +275,21 @@ class _ProbeLayout:
 
     @classmethod
     def of(cls, specs: list[ProbeSpec]) -> _ProbeLayout:
-        key = tuple(specs)
-        hit = cls._cache.get(key)
-        if hit is None:
+        # keyed by the specs' identity (terms hand out one spec object per robot, and the entry holds
+        # them, so an id is not reused while cached), with their content as the fallback key
+        key = tuple(map(id, specs))
+        hit = cls._by_id.get(key)
+        if hit is not None and all(a is b for a, b in zip(hit[0], specs)):
+            return hit[1]
+        layout = cls._cache.get(tuple(specs))
+        if layout is None:
             with _normal_tensors():
-                hit = cls._cache[key] = cls._build(specs)
-            if len(cls._cache) > 64:  # robots / term sets seen by one process are few; stay bounded
-                cls._cache.pop(next(iter(cls._cache)))
-        return hit
+                layout = cls._cache[tuple(specs)] = cls._build(specs)
+        if len(cls._cache) > 64 or len(cls._by_id) > 64:  # term sets seen by one process are few
+            cls._cache.clear()
+            cls._by_id.clear()
+        cls._by_id[key] = (tuple(specs), layout)
+        return layout
 
     @classmethod
     def _build(cls, specs: list[ProbeSpec]) -> _ProbeLayout:
@@ -349,6 +357,14 @@ class ProbedTerm(BatchTerm):
 
     def probe_spec(self, robot: RobotSpec) -> ProbeSpec:
         raise NotImplementedError
+
+    def spec_for(self, robot: RobotSpec) -> ProbeSpec:
+        """:meth:`probe_spec` of ``robot``, built once per robot (the same object each time)."""
+        cache = self.__dict__.setdefault("_specs", {})
+        spec = cache.get(robot)
+        if spec is None:
+            spec = cache[robot] = self.probe_spec(robot)
+        return spec
 
 
 def _normal_tensors() -> torch.inference_mode:
