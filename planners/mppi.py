@@ -150,8 +150,9 @@ class MPPI:
             bw[0] = w[:, 0]
             for h in range(1, s.H):  # H is short (10-50); K is vectorised
                 bw[h].add_(bw[h - 1] * a)  # b w_h + a out_{h-1} == a out_{h-1} + b w_h
-            w = bw.transpose(0, 1)
-        return (w * self._sigma()).contiguous()
+            # back to (K, H, 2), written contiguously by the sigma product itself (no extra copy)
+            return torch.mul(bw.transpose(0, 1), self._sigma(), out=torch.empty_like(w))
+        return w * self._sigma()
 
     def optimize(self, evaluate: Callable[[Tensor], Evaluation]) -> MPPIResult:
         """Run the iterations on the current nominal plan ``self.U`` and update it in place."""
