@@ -37,8 +37,16 @@ import numpy as np
 import torch
 from scipy import ndimage
 
-from vertiplan.costs import CostContext, HighCentreCost, RolloverCost, SteepFaceCost, _body_points
+from vertiplan.costs import (
+    CostContext,
+    HighCentreCost,
+    RolloverCost,
+    SteepFaceCost,
+    TrajectoryBatch,
+    _body_points,
+)
 from vertiplan.terrain import MapGrid, known_at, rest_height_of, terrain_attitude
+from vertiplan.terrain.grid import Workspace
 from vertiplan.types import ElevationMap, Goal, RobotSpec, State
 
 __all__ = [
@@ -301,6 +309,7 @@ def _build(
     out = {t: torch.empty(n, dtype=torch.float32, device=dev) for t in TERMS}
     bad = torch.empty(n, dtype=torch.bool, device=dev)
     rest = rest_height_of(robot)
+    work = Workspace()  # the chunks' query buffers, reused
     with torch.inference_mode():
         for s in range(0, n, chunk):
             e = min(n, s + chunk)
@@ -310,10 +319,12 @@ def _build(
             poses = torch.stack([xy[:, 0], xy[:, 1], z, roll, pitch, yaw], -1)[:, None]  # (B, 1, 6)
             actions = torch.zeros(e - s, 1, 2, device=dev)
             actions[..., 0] = 0.5  # driving forward: the steep-face probes look ahead
-            r_raw, r_bad = rollover.evaluate(poses, actions, ctx)
+            # one batch and one map query for the two terrain terms (shared wheel points once)
+            batch = TrajectoryBatch(poses, actions, ctx, (high, steep), work)
+            r_raw, r_bad = rollover.score(batch, ctx)
             out["rollover"][s:e] = rollover._combine(r_raw, None)
-            out["high_centre"][s:e] = high._combine(high.evaluate(poses, actions, ctx)[0], None)
-            out["steep_face"][s:e] = steep._combine(steep.evaluate(poses, actions, ctx)[0], None)
+            out["high_centre"][s:e] = high._combine(high.score(batch, ctx)[0], None)
+            out["steep_face"][s:e] = steep._combine(steep.score(batch, ctx)[0], None)
             out["map"][s:e] = _unknown_share(poses, ctx)
             bad[s:e] = r_bad
     shape = (n_yaw, nx, ny)
