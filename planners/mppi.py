@@ -148,8 +148,9 @@ class MPPI:
             # step on strided slices cost several times more); same operations, same rounding
             bw = w.transpose(0, 1).mul(b)  # (H, K, 2) contiguous: b * w_h for every step at once
             bw[0] = w[:, 0]
+            rows = bw.unbind(0)  # views, taken once
             for h in range(1, s.H):  # H is short (10-50); K is vectorised
-                bw[h].add_(bw[h - 1] * a)  # b w_h + a out_{h-1} == a out_{h-1} + b w_h
+                rows[h].add_(rows[h - 1] * a)  # b w_h + a out_{h-1} == a out_{h-1} + b w_h
             # back to (K, H, 2), written contiguously by the sigma product itself (no extra copy)
             return torch.mul(bw.transpose(0, 1), self._sigma(), out=torch.empty_like(w))
         return w * self._sigma()

@@ -793,7 +793,8 @@ class CostFunction:
         infeasible = torch.zeros_like(finite)
         for bad in reasons.values():
             infeasible = infeasible | bad
-        total = total + INFEASIBLE_COST * (~finite).to(total.dtype)
+        if "non_finite" in reasons:  # else every sample is finite: the penalty would add 0
+            total = total + INFEASIBLE_COST * (~finite).to(total.dtype)
         return CostResult(total=total, terms=terms, infeasible=infeasible, reasons=reasons)
 
     def _combine(self, scored: list[tuple[Tensor, Tensor | None]], like: Tensor) -> list[Tensor]:
