@@ -92,16 +92,42 @@ def load_default(name: str, device: Any = "cpu", **kwargs: Any):
     return load_dynamics(name, None, device=device, **kwargs)
 
 
-HEAD_KINDS = ("fkd", "ikd", "bc", "pr")
+HEAD_KINDS = ("fkd", "ikd", "bc", "pr", "ikd-frozen")
 
 
 def load_default_head(kind: str, device: Any = "cpu"):
-    """A shipped VertiCoder head ("fkd", "ikd", "bc" or "pr") as a trained module in eval mode (not a
-    Dynamics): FKD -> next pose, IKD -> action from ctx and a desired next pose, BC -> action towards
-    a robot-frame goal, PR -> next patch. The FKD model ships as "verticoder", the others as
-    "verticoder_<kind>" (head only, on the backbone checkpoint named in its config)."""
+    """A shipped VertiCoder head ("fkd", "ikd", "bc", "pr" or "ikd-frozen") as a trained module in
+    eval mode (not a Dynamics): FKD -> next pose, IKD -> action from ctx and a desired next pose, BC ->
+    action towards a robot-frame goal, PR -> next patch. The FKD model ships as "verticoder" (fine-tuned
+    backbone + head), IKD as "verticoder_ikd" (fine-tuned: its own backbone + head, the frozen SWAE
+    from "swae"), the frozen-backbone IKD as "verticoder_ikd_frozen" and BC / PR as
+    "verticoder_<kind>" (head only, on the backbone checkpoint named in its config). Every head runs on
+    the backbone it was trained with; a changed one is refused (hash check)."""
     from vertiplan.models.export import load_head
 
     if kind not in HEAD_KINDS:
         raise ValueError(f"kind must be one of {HEAD_KINDS}, got {kind!r}")
-    return load_head(weights_stem("verticoder" if kind == "fkd" else f"verticoder_{kind}"), device=device)
+    name = "verticoder" if kind == "fkd" else "verticoder_" + kind.replace("-", "_")
+    return load_head(weights_stem(name), device=device)
+
+
+POLICIES: dict[str, str] = {"e2e-bc": "e2e_bc"}
+"""Shipped non-VertiCoder policies (not Dynamics) -> their weights file in models/weights/."""
+
+
+def load_default_policy(name: str, device: Any = "cpu"):
+    """A shipped policy model by name ("e2e-bc": the E2E ResNet BC model, robot-frame goal -> action)
+    as a trained module in eval mode. ValueError for an unknown name, missing weights or weights of
+    another model."""
+    from vertiplan.models.baselines_common import load_baseline
+    from vertiplan.models.checkpoint import read_config
+
+    if name not in POLICIES:
+        raise ValueError(f"unknown policy {name!r}; available: {sorted(POLICIES)}")
+    stem = weights_stem(POLICIES[name])
+    if not stem.with_name(stem.name + ".json").is_file():
+        raise ValueError(f"no shipped weights for {name!r} at {stem}.json (see models/weights/TRAIN.sh)")
+    task = ((read_config(stem).get("arch") or {}).get("config") or {}).get("task")
+    if task != "bc":
+        raise ValueError(f"{stem} holds an E2E model of task {task!r}, not the BC policy {name!r} needs")
+    return load_baseline(stem, device=device, kind="e2e")

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -19,6 +19,11 @@ from vertiplan.models.common import DELTA_SCALE_MIN
 from vertiplan.models.config import ConfigDict
 from vertiplan.terrain import MapGrid
 from vertiplan.types import ElevationMap, State
+
+Crop = Callable[..., Tensor]
+"""``crop(poses (B, 6), **extract_patches keywords) -> (B, n_i, n_j)`` height patches under the poses:
+a rollout crops from its one map (:func:`vertiplan.terrain.extract_patches`), multi-step training from
+each sample's own episode map (:class:`vertiplan.models.verticoder_latent_train.MultiMapCropper`)."""
 
 
 def delta_scale_from(stats: Mapping[str, Any] | None) -> list[float]:

@@ -37,6 +37,7 @@ from torch import Tensor
 from vertiplan.geometry import compose_delta
 from vertiplan.models.baselines_common import (
     BaselineModule,
+    Crop,
     ModelDynamics,
     check_delta_scale,
     need,
@@ -175,15 +176,20 @@ class E2E(BaselineModule):
 
     def _rollout(self, pose: Tensor, delta: Tensor, a_prev: Tensor, actions: Tensor, grid: MapGrid) -> Tensor:
         """Autoregressive FKD rollout: (K, 6) start, (K, H, 2) actions -> (K, H, 6) poses."""
-        K, H, _ = actions.shape
-        out = torch.empty((K, H, 6), dtype=torch.float32, device=actions.device)
-        for h in range(H):  # one batched network call per horizon step, all K samples at once
-            patch, _ = extract_patches(grid, pose)
+        return self.unroll(pose, delta, a_prev, actions, lambda p, **kw: extract_patches(grid, p, **kw)[0])
+
+    def unroll(self, pose: Tensor, delta: Tensor, a_prev: Tensor, actions: Tensor, crop: Crop) -> Tensor:
+        """The rollout with the patches from ``crop(poses (B, 6), **extract_patches keywords) ->
+        (B, 40, 40)`` (a map, or one map per sample when training on many episodes); differentiable
+        (the multi-step loss, :mod:`vertiplan.models.multistep_train`). start pose / last delta (B, 6),
+        a_{t-1} (B, 2), actions (B, H, 2) -> poses (B, H, 6)."""
+        out = []
+        for h in range(actions.shape[1]):  # one batched network call per horizon step, all samples at once
             a_t = actions[:, h]
             with network_autocast(self, actions.device):
-                raw = self.forward(patch, delta, pose[:, 3:5], a_prev, a_t)
+                raw = self.forward(crop(pose), delta, pose[:, 3:5], a_prev, a_t)
             delta = raw.float() * self.delta_scale
             pose = compose_delta(pose, delta)
-            out[:, h] = pose
+            out.append(pose)
             a_prev = a_t
-        return out
+        return torch.stack(out, 1)

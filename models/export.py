@@ -7,6 +7,7 @@ form of a frozen head (the head alone, a few kB, referring to the backbone check
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +31,85 @@ class _HeadPart(nn.Module):
         self.head = model.head
         if isinstance(model, BC):
             self.register_buffer("goal_scale", model.goal_scale)
+
+
+class _WithoutSWAE(nn.Module):
+    """The parameters of a fine-tuned head model except its frozen SWAE (the backbone's transformer,
+    tokens, stats and the head), sharing storage with the model: loading into it loads into the model.
+    The SWAE stays frozen while a head fine-tunes (:meth:`HeadModel.set_frozen`), so it is bit for bit
+    the shipped ``swae`` checkpoint and need not be stored again (7.3 of 9 MB in fp16)."""
+
+    def __init__(self, model: HeadModel) -> None:
+        super().__init__()
+        backbone = copy.copy(model.backbone)  # shallow: same parameters, its own submodule table
+        backbone._modules = {k: v for k, v in model.backbone._modules.items() if k != "swae"}
+        self.backbone = backbone
+        self.head = model.head
+        if isinstance(model, BC):
+            self.register_buffer("goal_scale", model.goal_scale)
+
+
+def save_finetuned_head(
+    stem: str | Path, model: HeadModel, swae_name: str, weights_dir: Path, **kw: Any
+) -> None:
+    """Write a fine-tuned head model (its own fine-tuned backbone + head) without its frozen SWAE,
+    which it takes from the SWAE checkpoint ``weights_dir/swae_name`` (checked by hash on load, and
+    against the model's own SWAE now). ``kw`` goes to :func:`save_checkpoint` (e.g. ``dtype="fp16"``)."""
+    if not isinstance(model, HeadModel) or model.frozen:
+        raise ValueError("save_finetuned_head stores a fine-tuned head (frozen=False); use save_head_only")
+    swae = load_trained(Path(weights_dir) / swae_name)
+    ref, own = swae.state_dict(), model.backbone.swae.state_dict()
+    if set(ref) != set(own) or any(
+        not torch.equal(ref[k].float(), own[k].float().to(ref[k].dtype).float()) for k in ref
+    ):
+        raise ValueError(f"{weights_dir}/{swae_name} is not the SWAE inside this model (weights differ)")
+    loaded = getattr(model, "checkpoint_config", {})
+    cfg = {k: v for k, v in loaded.items() if k not in _WRITTEN_BY_SAVE}
+    cfg.update(
+        arch=model.arch(),
+        stats=model.stats(),
+        without_swae=True,
+        swae_weights=swae_name,
+        swae_sha256=read_config(Path(weights_dir) / swae_name)["weights_sha256"],
+    )
+    save_checkpoint(stem, _WithoutSWAE(model), cfg, **kw)
+
+
+def _same_up_to_fp16(ref: dict[str, torch.Tensor], own: dict[str, torch.Tensor]) -> bool:
+    """The same tensors, ``own``'s floats rounded to fp16 (how shipped checkpoints store them)."""
+    if set(ref) != set(own):
+        return False
+    for k, r in ref.items():
+        o = own[k].to(torch.float16).to(r.dtype) if own[k].is_floating_point() else own[k]
+        if not torch.equal(r.to(torch.float16).to(r.dtype) if r.is_floating_point() else r, o):
+            return False
+    return True
+
+
+def _load_without_swae(stem: Path, cfg: dict[str, Any], device: str | torch.device) -> HeadModel:
+    from vertiplan.models.heads import build_from_config
+
+    sstem = stem.parent / cfg["swae_weights"]
+    if read_config(sstem).get("weights_sha256") != cfg.get("swae_sha256"):
+        raise CheckpointError(f"{stem}: its SWAE checkpoint {sstem} has changed (weights hash differs)")
+    swae = load_trained(sstem)
+    built: list[HeadModel] = []
+
+    def build(c: dict[str, Any]) -> nn.Module:
+        model = build_from_config(c)
+        if not isinstance(model, HeadModel) or model.frozen:
+            raise CheckpointError(f"{stem}: without_swae holds a fine-tuned head model, not {c['arch']}")
+        try:
+            model.backbone.swae.load_state_dict(swae.state_dict(), strict=True)
+        except RuntimeError as e:
+            raise CheckpointError(f"{stem}: the SWAE {sstem} does not fit its backbone: {e}") from e
+        built.append(model)
+        return _WithoutSWAE(model)
+
+    load_checkpoint(stem, build)
+    model = built[0].to(device).eval()
+    model.checkpoint_config = cfg
+    return model
 
 
 def _copied_config(stem: str | Path) -> dict[str, Any]:
@@ -59,11 +139,16 @@ def save_head_only(
 
 def load_head(stem: str | Path, device: str | torch.device = "cpu") -> HeadModel:
     """Load a head model saved by :func:`save_head_only` (its backbone comes from the checkpoint
-    named in its config, next to it) or a full head checkpoint. Returns the model in eval mode."""
+    named in its config, next to it), by :func:`save_finetuned_head` (its own fine-tuned backbone, the
+    SWAE from the checkpoint named in its config) or a full head checkpoint. Returns the model in eval
+    mode. A referenced checkpoint whose hash differs from the one recorded is refused
+    (:class:`CheckpointError`): a head is only valid on the backbone it was trained with."""
     stem = Path(stem)
     cfg = read_config(stem)
+    if cfg.get("without_swae"):
+        return _load_without_swae(stem, cfg, device)
     if not cfg.get("head_only"):
-        return load_trained(stem, device=device).eval()
+        return load_trained(stem, device=device).eval()  # a full checkpoint
     bstem = stem.parent / cfg["backbone_weights"]
     if read_config(bstem).get("weights_sha256") != cfg.get("backbone_sha256"):
         raise CheckpointError(f"{stem}: its backbone checkpoint {bstem} has changed (weights hash differs)")
@@ -93,8 +178,9 @@ def export_weights(
 ) -> dict[str, int]:
     """Copy the shipped defaults from a training-runs folder (benchmarks/models.py layout) into
     ``weights_dir`` in fp16: swae, verticoder (the FKD model ``fkd_run``), verticoder_pretext (when
-    the FKD model was fine-tuned, the backbone the frozen heads sit on), verticoder_ikd/_bc/_pr (head
-    only), e2e (FKD), tal, wmvct. Returns file sizes in bytes."""
+    the FKD model was fine-tuned, the backbone the frozen heads sit on), verticoder_ikd_frozen /
+    verticoder_bc / verticoder_pr (head only), e2e (FKD), tal, wmvct. Returns file sizes in bytes.
+    The fine-tuned IKD (``verticoder_ikd``) is exported by :func:`export_finetuned_head`."""
     runs, wd = Path(runs_dir), Path(weights_dir)
     wd.mkdir(parents=True, exist_ok=True)
 
@@ -111,8 +197,27 @@ def export_weights(
         base = "verticoder_pretext"
     for h in ("ikd", "bc", "pr"):
         head = load_trained(runs / f"{h}_frozen" / "model")
-        save_head_only(wd / f"verticoder_{h}", head, base, wd, dtype="fp16")
+        # the frozen IKD head ships as verticoder_ikd_frozen: the default IKD is the fine-tuned one
+        # (export_finetuned_head, TRAIN.sh step 5)
+        name = "verticoder_ikd_frozen" if h == "ikd" else f"verticoder_{h}"
+        save_head_only(wd / name, head, base, wd, dtype="fp16")
     full("e2e_fkd", "e2e")
     full("tal", "tal")
     full("wmvct", "wmvct")
     return {p.name: p.stat().st_size for p in sorted(wd.iterdir()) if p.suffix in (".safetensors", ".json")}
+
+
+def export_finetuned_head(run_stem: str | Path, dest_stem: str | Path, swae_name: str = "swae") -> int:
+    """Copy the fine-tuned head run ``run_stem`` (e.g. ``RUNS/ikd_finetune/model``) to ``dest_stem``
+    (e.g. ``models/weights/verticoder_ikd``) in fp16 without its SWAE (:func:`save_finetuned_head`;
+    the SWAE is ``swae_name`` beside ``dest_stem``). Returns the weights file's size in bytes."""
+    from vertiplan.models.registry import check_finished
+
+    check_finished(run_stem)
+    dest = Path(dest_stem)
+    model = load_trained(run_stem)
+    if not isinstance(model, HeadModel):
+        raise ValueError(f"{run_stem} is not a VertiCoder head model")
+    model.checkpoint_config = {**_copied_config(run_stem), "exported_from": str(run_stem)}
+    save_finetuned_head(dest, model, swae_name, dest.parent, dtype="fp16")
+    return dest.with_name(dest.name + ".safetensors").stat().st_size

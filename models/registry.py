@@ -87,7 +87,9 @@ class TrainOptions:
     processes), ``threads`` (torch CPU threads), ``cache_dir`` (frozen heads: where the backbone's
     ctx is cached), ``save_every`` (also checkpoint every N steps), ``resume`` (require a training
     state to continue from), ``progress`` (progress bars).
-    Latent rollout (verticoder-latent): ``horizon`` (unrolled steps of the multi-step loss, 1-20).
+    Multi-step loss: ``horizon`` (unrolled steps, 1-20): verticoder-latent (default 20); e2e (task
+    fkd), tal, wmvct train on the N-step unrolled pose error when it is given
+    (:mod:`vertiplan.models.multistep_train`), else on their 1-step loss.
     """
 
     epochs: int | None = None
@@ -185,6 +187,10 @@ def load_trained(path: str | Path, device: str = "cpu") -> nn.Module:
     from vertiplan.models.checkpoint import load_checkpoint, read_config
 
     cfg = read_config(path)
+    if cfg.get("head_only") or cfg.get("without_swae"):  # a shipped head stored without its backbone /
+        from vertiplan.models.export import load_head  # SWAE: they come from the checkpoint it names
+
+        return load_head(path, device=device)
     arch = cfg.get("arch")
     kind = arch.get("kind") if isinstance(arch, dict) else None
     if kind is None:

@@ -179,9 +179,22 @@ def prepare_dataset(
 # training a stage
 
 
-def _init_from(module: nn.Module, stage: str, path: str) -> None:
-    """Copy the weights of the finished checkpoint ``path`` into ``module`` (same architecture)."""
+def _init_from(module: nn.Module, stage: str, path: str, backbone: str | None = None) -> None:
+    """Copy the weights of the finished checkpoint ``path`` into ``module`` (same architecture).
+    ``backbone``: the stage's ``--backbone``; a head stored without its backbone must have been
+    trained on that one (its backbone weights are copied too, so another would be silently replaced)."""
+    from vertiplan.models.checkpoint import read_config
+
     check_finished(path)
+    cfg = read_config(path)
+    if cfg.get("head_only") and backbone is not None:
+        if read_config(backbone).get("weights_sha256") != cfg.get("backbone_sha256"):
+            raise ValueError(
+                f"--init {path} is a head trained on the backbone {cfg['backbone_weights']!r}, "
+                f"not on --backbone {backbone}; pass that backbone"
+            )
+    # a shipped head-only checkpoint (models/weights/verticoder_<kind>) loads with the backbone it
+    # names beside it (load_trained -> load_head), so a fine-tune can start from the shipped weights
     missing, unexpected = module.load_state_dict(load_trained(path).state_dict(), strict=False)
     if missing or unexpected:
         raise ValueError(
@@ -255,7 +268,7 @@ def train_stage(
     seed_everything(cfg.seed)
     module = build_stage_module(stage, options, stats)
     if options.init:
-        _init_from(module, stage, options.init)
+        _init_from(module, stage, options.init, options.backbone)
     ctx_path = _ctx_cache_of(stage, module, options, data_hash, len(cache))
     dataset = prepare_dataset(stage, module, cache, maps=maps, progress=cfg.progress, ctx_cache=ctx_path)
     provenance = {"data_hash": data_hash, "robot": dict(robot) if robot is not None else None}
@@ -286,6 +299,10 @@ def train_from_folder(stage: str, data: str | Path, out: str | Path, options: Tr
         from vertiplan.models.verticoder_latent_train import train_from_options
 
         return train_from_options(data, out, options)
+    if options.horizon is not None:  # the multi-step (unrolled) loss of the forward models
+        from vertiplan.models.multistep_train import train_multistep
+
+        return train_multistep(stage, data, out, options)
     try:  # patches sampled once per episode and kept on disk for the next stage
         windows = WindowDataset(data, split="train", cache="disk")
     except OSError:  # read-only dataset folder

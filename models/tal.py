@@ -35,6 +35,7 @@ from torch import Tensor, nn
 from vertiplan.geometry import compose_delta, wrap_angle
 from vertiplan.models.baselines_common import (
     BaselineModule,
+    Crop,
     check_delta_scale,
     need,
     network_autocast,
@@ -82,11 +83,17 @@ def tal_inputs(
     Returns window (..., cells, cells) (``window[..., i, j]``: i along world +x, j along world +y)
     and offset (..., 4) = ((x - cx) / (snap/2), (y - cy) / (snap/2), sin yaw, cos yaw), where
     (cx, cy) = the pose's xy rounded to the ``snap`` grid."""
+    return tal_inputs_from(lambda p, **kw: extract_patches(map, p, **kw)[0], poses, config)
+
+
+def tal_inputs_from(crop: Crop, poses: Tensor, config: TALConfig | None = None) -> tuple[Tensor, Tensor]:
+    """:func:`tal_inputs` with the window cut by ``crop`` (:data:`~vertiplan.models.baselines_common.Crop`;
+    e.g. one map per sample in multi-step training)."""
     cfg = config or TALConfig()
     xy = poses[..., :2]
     centre = torch.round(xy / cfg.snap) * cfg.snap
     wpose = torch.cat([centre, poses[..., 2:3], torch.zeros_like(poses[..., 3:6])], -1)
-    window, _ = extract_patches(map, wpose, length=cfg.window, width=cfg.window, shape=(cfg.cells, cfg.cells))
+    window = crop(wpose, length=cfg.window, width=cfg.window, shape=(cfg.cells, cfg.cells))
     rel = (xy - centre) / (0.5 * cfg.snap)
     yaw = poses[..., 5:6]
     offset = torch.cat([rel, torch.sin(yaw), torch.cos(yaw)], -1).to(window.dtype)
@@ -138,7 +145,11 @@ class TAL(BaselineModule):
         self, pose: Tensor, delta: Tensor, action: Tensor, grid: MapGrid | ElevationMap
     ) -> tuple[Tensor, Tensor]:
         """One physical step: poses (B, 6), last deltas (B, 6), actions (B, 2) -> (next pose, delta)."""
-        window, offset = tal_inputs(grid, pose, self.config)
+        return self._advance(pose, delta, action, *tal_inputs(grid, pose, self.config))
+
+    def _advance(
+        self, pose: Tensor, delta: Tensor, action: Tensor, window: Tensor, offset: Tensor
+    ) -> tuple[Tensor, Tensor]:
         with network_autocast(self, pose.device):
             d4, att = self.forward(window, offset, pose[:, 3:5], delta, action)
         d4 = d4.float() * self.delta_scale[_PLANAR]
@@ -168,9 +179,14 @@ class TAL(BaselineModule):
         }
 
     def _rollout(self, pose: Tensor, delta: Tensor, a_prev: Tensor, actions: Tensor, grid: MapGrid) -> Tensor:
-        K, H, _ = actions.shape
-        out = torch.empty((K, H, 6), dtype=torch.float32, device=actions.device)
-        for h in range(H):  # one batched call per step for all K samples
-            pose, delta = self.step(pose, delta, actions[:, h], grid)
-            out[:, h] = pose
-        return out
+        return self.unroll(pose, delta, a_prev, actions, lambda p, **kw: extract_patches(grid, p, **kw)[0])
+
+    def unroll(self, pose: Tensor, delta: Tensor, a_prev: Tensor, actions: Tensor, crop: Crop) -> Tensor:
+        """The rollout with the map windows cut by ``crop`` (see :meth:`E2E.unroll
+        <vertiplan.models.e2e.E2E.unroll>`); differentiable. -> poses (B, H, 6)."""
+        out = []
+        for h in range(actions.shape[1]):  # one batched call per step for all samples
+            window, offset = tal_inputs_from(crop, pose, self.config)
+            pose, delta = self._advance(pose, delta, actions[:, h], window, offset)
+            out.append(pose)
+        return torch.stack(out, 1)

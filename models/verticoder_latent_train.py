@@ -56,7 +56,13 @@ class MultiMapCropper:
     reads its own map from a zero-padded (M, NX, NY) stack, so a training batch drawn from many
     episodes needs one gather per step instead of one call per terrain."""
 
-    def __init__(self, grids: Sequence[MapGrid], shape: tuple[int, int]) -> None:
+    def __init__(
+        self,
+        grids: Sequence[MapGrid],
+        shape: tuple[int, int],
+        length: float = PATCH_LENGTH,
+        width: float = PATCH_WIDTH,
+    ) -> None:
         if not grids:
             raise ValueError("MultiMapCropper needs at least one map")
         nx = max(g.shape[0] for g in grids)
@@ -71,16 +77,42 @@ class MultiMapCropper:
         self.x0 = torch.tensor([g.origin[0] + 0.5 * g.resolution for g in grids], dtype=torch.float64)
         self.y0 = torch.tensor([g.origin[1] + 0.5 * g.resolution for g in grids], dtype=torch.float64)
         self.NX, self.NY = nx, ny
-        ni, nj = shape
-        self.shape = (ni, nj)
-        self.a = (torch.arange(ni, dtype=torch.float64) + 0.5) * (PATCH_LENGTH / ni) - 0.5 * PATCH_LENGTH
-        self.b = (torch.arange(nj, dtype=torch.float64) + 0.5) * (PATCH_WIDTH / nj) - 0.5 * PATCH_WIDTH
+        self.shape = (int(shape[0]), int(shape[1]))
+        self.length, self.width = float(length), float(width)
+        self.a, self.b = self._offsets(self.shape, self.length, self.width)
 
-    def __call__(self, poses: Tensor, map_id: Tensor) -> Tensor:
+    @staticmethod
+    def _offsets(shape: tuple[int, int], length: float, width: float) -> tuple[Tensor, Tensor]:
+        """Body-frame sample offsets (n_i,), (n_j,) along / across the heading (cell centres)."""
+        ni, nj = shape
+        a = (torch.arange(ni, dtype=torch.float64) + 0.5) * (length / ni) - 0.5 * length
+        b = (torch.arange(nj, dtype=torch.float64) + 0.5) * (width / nj) - 0.5 * width
+        return a, b
+
+    def __call__(
+        self,
+        poses: Tensor,
+        map_id: Tensor,
+        *,
+        length: float | None = None,
+        width: float | None = None,
+        shape: tuple[int, int] | None = None,
+    ) -> Tensor:
+        """(B, n_i, n_j) patches under ``poses`` (B, 6), pose b on map ``map_id[b]``. ``length`` /
+        ``width`` (m) / ``shape`` override the cropper's own (as :func:`extract_patches`' keywords,
+        e.g. TAL's world-aligned map window)."""
         p = poses.detach().double()
         m = map_id.long()
         c, s = torch.cos(p[:, 5])[:, None, None], torch.sin(p[:, 5])[:, None, None]
-        a, b = self.a[None, :, None], self.b[None, None, :]
+        if length is None and width is None and shape is None:
+            a, b = self.a, self.b
+        else:
+            a, b = self._offsets(
+                self.shape if shape is None else (int(shape[0]), int(shape[1])),
+                self.length if length is None else float(length),
+                self.width if width is None else float(width),
+            )
+        a, b = a[None, :, None], b[None, None, :]
         x = p[:, 0, None, None] + c * a - s * b  # (B, ni, nj)
         y = p[:, 1, None, None] + s * a + c * b
         nx, ny = self.nx[m][:, None, None], self.ny[m][:, None, None]
@@ -115,28 +147,47 @@ class MultiStepTrainee(nn.Module):
         pred, nd = self.cell.unroll(
             batch["ctx"], batch["pose0"], batch["nd_prev"], batch["actions"], lambda p: self.cropper(p, mid)
         )
-        true, mask = batch["poses"], batch["mask"].float()
-        prev = torch.cat([batch["pose0"][:, None], true[:, :-1]], 1)
-        nd_true = pose_delta(prev, true) / self.cell.scale()
-        pos = (pred[..., :3] - true[..., :3]) / POS_SCALE
-        ang = wrap_angle(pred[..., 3:] - true[..., 3:]) / ANG_SCALE
-        w = mask[..., None]
-        denom = mask.sum().clamp_min(1.0) * 3
+        return unrolled_pose_loss(
+            pred, nd, batch["pose0"], batch["poses"], batch["mask"], self.cell.scale(), self.delta_weight
+        )
 
-        def huber(e: Tensor) -> Tensor:
-            return (F.huber_loss(e, torch.zeros_like(e), reduction="none", delta=1.0) * w).sum() / denom
 
-        lp, la = huber(pos), huber(ang)
-        ld = (F.huber_loss(nd, nd_true, reduction="none", delta=1.0) * w).sum() / (denom * 2)
-        total = lp + la + self.delta_weight * ld
-        with torch.no_grad():
-            perr = (pred[..., :3] - true[..., :3]).norm(dim=-1)
-            info = {"loss": float(total.detach()), "pos": float(lp), "ang": float(la), "delta": float(ld)}
-            for h in (10, 20):
-                if pred.shape[1] >= h and mask[:, h - 1].sum() > 0:
-                    sel = mask[:, h - 1] > 0
-                    info[f"pos{h}_m"] = float(perr[sel, h - 1].mean())
-        return total, info
+def unrolled_pose_loss(
+    pred: Tensor,
+    nd: Tensor,
+    pose0: Tensor,
+    true: Tensor,
+    mask: Tensor,
+    scale: Tensor,
+    delta_weight: float = 1.0,
+) -> tuple[Tensor, dict[str, float]]:
+    """The multi-step loss of an N-step unroll (module docstring), shared by every forward model
+    trained on it: ``pred`` (B, N, 6) predicted poses, ``nd`` (B, N, 6) the predicted per-step
+    body-frame deltas divided by ``scale`` (6,), ``pose0`` (B, 6) the recorded start p_t, ``true``
+    (B, N, 6) the recorded p_{t+1}..p_{t+N}, ``mask`` (B, N) the steps before the episode's end.
+    Returns (loss, metrics incl. the mean position error at steps 10 and 20, m)."""
+    mask = mask.float()
+    prev = torch.cat([pose0[:, None], true[:, :-1]], 1)
+    nd_true = pose_delta(prev, true) / scale
+    pos = (pred[..., :3] - true[..., :3]) / POS_SCALE
+    ang = wrap_angle(pred[..., 3:] - true[..., 3:]) / ANG_SCALE
+    w = mask[..., None]
+    denom = mask.sum().clamp_min(1.0) * 3
+
+    def huber(e: Tensor) -> Tensor:
+        return (F.huber_loss(e, torch.zeros_like(e), reduction="none", delta=1.0) * w).sum() / denom
+
+    lp, la = huber(pos), huber(ang)
+    ld = (F.huber_loss(nd, nd_true, reduction="none", delta=1.0) * w).sum() / (denom * 2)
+    total = lp + la + delta_weight * ld
+    with torch.no_grad():
+        perr = (pred[..., :3] - true[..., :3]).norm(dim=-1)
+        info = {"loss": float(total.detach()), "pos": float(lp), "ang": float(la), "delta": float(ld)}
+        for h in (10, 20):
+            if pred.shape[1] >= h and mask[:, h - 1].sum() > 0:
+                sel = mask[:, h - 1] > 0
+                info[f"pos{h}_m"] = float(perr[sel, h - 1].mean())
+    return total, info
 
 
 # ----------------------------------------------------------------------------------------------

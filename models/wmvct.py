@@ -25,6 +25,7 @@ from torch import Tensor
 
 from vertiplan.models.baselines_common import (
     BaselineModule,
+    Crop,
     check_delta_scale,
     need,
     network_autocast,
@@ -100,21 +101,25 @@ class WMVCT(BaselineModule):
         return loss, {"fkd_mse": float(loss.detach())}
 
     def _rollout(self, pose: Tensor, delta: Tensor, a_prev: Tensor, actions: Tensor, grid: MapGrid) -> Tensor:
-        K, H, _ = actions.shape
+        return self.unroll(pose, delta, a_prev, actions, lambda p, **kw: extract_patches(grid, p, **kw)[0])
+
+    def unroll(self, pose: Tensor, delta: Tensor, a_prev: Tensor, actions: Tensor, crop: Crop) -> Tensor:
+        """The rollout with the footprints cut by ``crop`` (see :meth:`E2E.unroll
+        <vertiplan.models.e2e.E2E.unroll>`); differentiable. -> poses (B, H, 6)."""
         xy, yaw = planar_rollout(pose[:, :2], pose[:, 5], actions, self.robot, DT)  # all steps at once
         scale = self._scale(actions.device)
-        out = torch.empty((K, H, 6), dtype=torch.float32, device=actions.device)
+        out = []
         z = pose[:, 2]
-        prev_patch, _ = extract_patches(grid, pose)
-        for h in range(H):  # z depends on the previous step's z; one batched MLP call per step
+        prev_patch = crop(pose)
+        for h in range(actions.shape[1]):  # z depends on the previous step's z; one batched MLP call per step
             planar = torch.stack([xy[:, h, 0], xy[:, h, 1], z, pose[:, 3], pose[:, 4], yaw[:, h]], -1)
-            new_patch, _ = extract_patches(grid, planar)
+            new_patch = crop(planar)
             with network_autocast(self, actions.device):
                 pred = self.forward(prev_patch, new_patch).float() * scale
             z = z + pred[:, 0]
-            out[:, h] = torch.stack([xy[:, h, 0], xy[:, h, 1], z, pred[:, 1], pred[:, 2], yaw[:, h]], -1)
+            out.append(torch.stack([xy[:, h, 0], xy[:, h, 1], z, pred[:, 1], pred[:, 2], yaw[:, h]], -1))
             # the next step's previous footprint is this new one re-referenced to the new z (the same
             # re-referencing the loss applies to next_patch): identical to cropping it again except
             # at cells clipped at +-0.5 m, and it saves one patch extraction per step
             prev_patch = (new_patch - (pred[:, 0] / CLIP)[:, None, None]).clamp(-1.0, 1.0)
-        return out
+        return torch.stack(out, 1)

@@ -49,7 +49,10 @@ _DESCRIPTIONS = {
     "ompl-nmpc": "OMPL global path (VertiCoder-scored), tracked by a CasADi/IPOPT bicycle NMPC",
     "ompl-ikd": "OMPL global path (VertiCoder-scored), tracked by the VertiCoder IKD head (one-step deltas)",
     "verticoder-bc": "the VertiCoder BC head drives towards the goal (goal pulled in to ~2 s ahead)",
+    "e2e-bc": "the E2E ResNet-18 BC model drives towards the goal (goal pulled in to ~2 s ahead)",
 }
+BC_PIPELINES = {"verticoder-bc": "verticoder", "e2e-bc": "e2e"}
+"""Behaviour-cloning pipelines -> the BC model each drives with (planners/bc.py BCPlanner)."""
 
 _GLOBAL_MPPI = {
     "ompl-kinematic-mppi": "kinematic-mppi",
@@ -172,12 +175,12 @@ def make_planner(
         raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(map).__name__}")
     if name in GLOBAL_PIPELINES:
         return _make_global(name, map, seed, device, dynamics, weights, settings, overrides)
-    if name == "verticoder-bc":
+    if name in BC_PIPELINES:
         from vertiplan.planners.bc import BCPlanner
 
         if dynamics is not None or weights or settings is not None:
-            raise ValueError("verticoder-bc takes no dynamics=, weights= or MPPI settings=")
-        return BCPlanner(map, seed=seed, device=device, **overrides)
+            raise ValueError(f"{name} takes no dynamics=, weights= or MPPI settings=")
+        return BCPlanner(map, seed=seed, device=device, model=BC_PIPELINES[name], **overrides)
     if name == "pure-pursuit":
         if settings is not None or weights is not None:
             raise ValueError("pure-pursuit takes no MPPI settings= or cost weights=")

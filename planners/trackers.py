@@ -322,7 +322,10 @@ class IKDTracker(GlobalTracker):
     patches, pose deltas and actions, a_t masked) -> action. ``speed`` m/s slows to reach the goal.
 
     Args:
-        head: an IKD head module (default: ``vertiplan.models.load_default_head("ikd")``).
+        head: an IKD head module, or the name of a shipped one: "ikd" (default, the fine-tuned head on
+            its own fine-tuned backbone) or "ikd-frozen" (the head on the frozen pretext backbone);
+            see ``vertiplan.models.load_default_head``. The head module carries the backbone its
+            ctx comes from, so a head always runs on the backbone it was trained with.
         speed: desired ground speed, m/s.
     """
 
@@ -342,10 +345,15 @@ class IKDTracker(GlobalTracker):
         replan_distance: float = 0.35,
         lookahead: float = 0.45,
     ) -> None:
-        if head is None:
+        if head is None or isinstance(head, str):
             from vertiplan.models import load_default_head
 
-            head = load_default_head("ikd", device=device)
+            kind = "ikd" if head is None else head
+            if kind not in ("ikd", "ikd-frozen"):
+                raise ValueError(f"head must be an IKD head module, 'ikd' or 'ikd-frozen', got {head!r}")
+            head = load_default_head(kind, device=device)
+        if getattr(head, "kind", None) != "ikd":
+            raise ValueError(f"head must be a VertiCoder IKD head, got {type(head).__name__}")
         self.head = head.eval()
         self.device = torch.device(device)
         if not (math.isfinite(speed) and speed > 0):

@@ -35,6 +35,7 @@ NAMES = [
     "ompl-nmpc",
     "ompl-ikd",
     "verticoder-bc",
+    "e2e-bc",
 ]
 REST_Z = 0.11
 

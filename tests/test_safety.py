@@ -22,6 +22,8 @@ PIPELINES = [
     "pure-pursuit",
     "ompl-kinematic-mppi",
     "ompl-ikd",
+    "verticoder-bc",
+    "e2e-bc",
 ]
 BAD = {
     "off_map": [1000.3, 0.65, 0.1, 0.0, 0.0, 0.0],  # 1 km off the map

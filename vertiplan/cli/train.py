@@ -67,7 +67,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-windows", type=int, help="train on a seeded random subset of this many windows")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--threads", type=int, help="torch CPU threads (1 is fastest on a busy machine)")
-    p.add_argument("--horizon", type=int, help="verticoder-latent: unrolled steps of the loss (1-20, 20)")
+    p.add_argument(
+        "--horizon",
+        type=int,
+        help="verticoder-latent (default 20), e2e / tal / wmvct (default: the 1-step loss): "
+        "train on the N-step unrolled pose error (1-20), e.g. a fine-tune with --init",
+    )
     p.add_argument("--cache-dir", help="frozen heads: cache the backbone's ctx here (shared by stages)")
     p.add_argument("--save-every", type=int, default=0, help="also checkpoint every N steps")
     p.add_argument(
