@@ -15,7 +15,9 @@ Sections (``--sections``):
   dataset's held-out test episodes, recorded actions, mean 3-D position / orientation error after
   1, 5, 10, 20 steps) for the shipped exact fine-tuned VertiCoder, the latent model (multi-step
   trained), the single-step-trained latent model (``--single-step``), the shipped TAL, E2E and
-  WM-VCT (trained on one-step error), the kinematic model and constant velocity.
+  WM-VCT (trained on one-step error), the same fine-tuned on the N-step unrolled loss
+  (``--multistep-run``, e.g. ``tal=runs/tal_h20/model`` or ``tal-ms``), the kinematic model and
+  constant velocity.
 - ``closed``: ``verticoder-latent-mppi`` vs ``verticoder-mppi`` on held-out rock testbeds
   (seeds 100+), from one end to the other, lockstep.
 
@@ -124,8 +126,36 @@ def plan_time(latent: str | None, quick: bool, log) -> tuple[list[dict], dict]:
     return rows, {"K": k, "H": horizon}
 
 
+MULTISTEP_LABELS = {"tal": "TAL", "e2e": "E2E-18 slim FKD", "wmvct": "WM-VCT"}
+
+
+def _multistep_trained(spec: str) -> tuple[str, Any]:
+    """``KIND=STEM`` (``--multistep-run``) or a shipped name (``tal-ms``) -> (row label, Dynamics) of
+    a forward model trained on the unrolled loss (vertiplan.models.multistep_train)."""
+    from vertiplan.models.checkpoint import read_config
+
+    if "=" in spec:
+        kind, stem = spec.split("=", 1)
+        dyn, where = vp.models.load_dynamics(kind, stem), "run"
+    else:
+        kind, stem = spec.removesuffix("-ms"), vp.models.weights_stem(spec)
+        dyn, where = vp.models.load_default(spec), "shipped"
+    if kind not in MULTISTEP_LABELS:
+        raise ValueError(f"--multistep-run: {kind!r} is not one of {sorted(MULTISTEP_LABELS)}")
+    h = (read_config(stem).get("train") or {}).get("horizon")
+    if h is None:
+        raise ValueError(f"{stem} was not trained on a multi-step loss (no train.horizon in its config)")
+    return f"{MULTISTEP_LABELS[kind]} ({h}-step loss, fine-tuned, {where})", dyn
+
+
 def multistep(
-    data: Path, latent: str | None, single: str | None, n_starts: int, seed: int, log
+    data: Path,
+    latent: str | None,
+    single: str | None,
+    n_starts: int,
+    seed: int,
+    log,
+    multistep_runs: list[str] | None = None,
 ) -> tuple[list[dict], dict]:
     from vertiplan.data import WindowDataset
     from vertiplan.models.evaluate import ConstantVelocity, EpisodeData, multistep_errors, start_points
@@ -153,6 +183,9 @@ def multistep(
     forward["TAL (1-step loss, shipped)"] = vp.models.load_default("tal")
     forward["E2E-18 slim FKD (1-step loss, shipped)"] = vp.models.load_default("e2e")
     forward["WM-VCT (1-step loss, shipped)"] = vp.models.load_default("wmvct")
+    for spec in multistep_runs or []:  # the same models fine-tuned on the unrolled loss, same starts
+        label, dyn = _multistep_trained(spec)
+        forward[label] = dyn
     forward["kinematic"] = KinematicDynamics(RobotSpec.from_dict(robot) if robot else RobotSpec.v4w())
     forward["constant velocity"] = ConstantVelocity()
     rows = []
@@ -244,6 +277,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, help="dataset folder (its test split) for the multistep section")
     ap.add_argument("--latent", help="latent checkpoint stem (default: the shipped verticoder-latent)")
     ap.add_argument("--single-step", help="a latent checkpoint trained with --horizon 1, for its row")
+    ap.add_argument(
+        "--multistep-run",
+        action="append",
+        help="multistep: a forward model trained with --horizon, for its row: KIND=STEM (a run, e.g. "
+        "tal=runs/tal_h20/model) or a shipped name (tal-ms); repeatable",
+    )
     ap.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS))
     ap.add_argument("--n-starts", type=int, default=150)
     ap.add_argument("--seeds", default="100,101,102,103", help="closed loop: rock testbed seeds")
@@ -319,7 +358,9 @@ def main(argv: list[str] | None = None) -> int:
     elif "multistep" in a.sections:
         if a.data is None:
             ap.error("--data is required for the multistep section")
-        rows, meta = multistep(a.data, a.latent, a.single_step, 8 if a.quick else a.n_starts, a.seed, log)
+        rows, meta = multistep(
+            a.data, a.latent, a.single_step, 8 if a.quick else a.n_starts, a.seed, log, a.multistep_run
+        )
 
         def plot(ax, rows):
             hs = (1, 5, 10, 20)

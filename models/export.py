@@ -179,7 +179,8 @@ def export_weights(
     """Copy the shipped defaults from a training-runs folder (benchmarks/models.py layout) into
     ``weights_dir`` in fp16: swae, verticoder (the FKD model ``fkd_run``), verticoder_pretext (when
     the FKD model was fine-tuned, the backbone the frozen heads sit on), verticoder_ikd_frozen /
-    verticoder_bc / verticoder_pr (head only), e2e (FKD), tal, wmvct. Returns file sizes in bytes.
+    verticoder_bc / verticoder_pr (head only), e2e (FKD), e2e_bc (when the run exists), tal, wmvct.
+    Returns file sizes in bytes.
     The fine-tuned IKD (``verticoder_ikd``) is exported by :func:`export_finetuned_head`."""
     runs, wd = Path(runs_dir), Path(weights_dir)
     wd.mkdir(parents=True, exist_ok=True)
@@ -202,6 +203,8 @@ def export_weights(
         name = "verticoder_ikd_frozen" if h == "ikd" else f"verticoder_{h}"
         save_head_only(wd / name, head, base, wd, dtype="fp16")
     full("e2e_fkd", "e2e")
+    if (runs / "e2e_bc" / "model.json").is_file():  # the e2e-bc pipeline's policy (TRAIN.sh lane B)
+        full("e2e_bc", "e2e_bc")
     full("tal", "tal")
     full("wmvct", "wmvct")
     return {p.name: p.stat().st_size for p in sorted(wd.iterdir()) if p.suffix in (".safetensors", ".json")}
@@ -220,4 +223,17 @@ def export_finetuned_head(run_stem: str | Path, dest_stem: str | Path, swae_name
         raise ValueError(f"{run_stem} is not a VertiCoder head model")
     model.checkpoint_config = {**_copied_config(run_stem), "exported_from": str(run_stem)}
     save_finetuned_head(dest, model, swae_name, dest.parent, dtype="fp16")
+    return dest.with_name(dest.name + ".safetensors").stat().st_size
+
+
+def export_checkpoint(run_stem: str | Path, dest_stem: str | Path) -> int:
+    """Copy a finished run's checkpoint (any stage's ``RUN/model``) to ``dest_stem`` in fp16, its config
+    kept and ``exported_from`` added (e.g. a multi-step-trained TAL as ``models/weights/tal-ms``).
+    Returns the weights file's size in bytes."""
+    from vertiplan.models.registry import check_finished
+
+    check_finished(run_stem)
+    cfg = {**_copied_config(run_stem), "exported_from": str(run_stem)}
+    save_checkpoint(dest_stem, load_trained(run_stem), cfg, dtype="fp16")
+    dest = Path(dest_stem)
     return dest.with_name(dest.name + ".safetensors").stat().st_size

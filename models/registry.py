@@ -187,10 +187,6 @@ def load_trained(path: str | Path, device: str = "cpu") -> nn.Module:
     from vertiplan.models.checkpoint import load_checkpoint, read_config
 
     cfg = read_config(path)
-    if cfg.get("head_only") or cfg.get("without_swae"):  # a shipped head stored without its backbone /
-        from vertiplan.models.export import load_head  # SWAE: they come from the checkpoint it names
-
-        return load_head(path, device=device)
     arch = cfg.get("arch")
     kind = arch.get("kind") if isinstance(arch, dict) else None
     if kind is None:

@@ -193,9 +193,15 @@ def _init_from(module: nn.Module, stage: str, path: str, backbone: str | None = 
                 f"--init {path} is a head trained on the backbone {cfg['backbone_weights']!r}, "
                 f"not on --backbone {backbone}; pass that backbone"
             )
-    # a shipped head-only checkpoint (models/weights/verticoder_<kind>) loads with the backbone it
-    # names beside it (load_trained -> load_head), so a fine-tune can start from the shipped weights
-    missing, unexpected = module.load_state_dict(load_trained(path).state_dict(), strict=False)
+    if cfg.get("head_only") or cfg.get("without_swae"):
+        # a shipped head stored without its backbone / SWAE (models/weights/verticoder_<kind>) loads
+        # with the checkpoint it names beside it, so a fine-tune can start from the shipped weights
+        from vertiplan.models.export import load_head
+
+        source = load_head(path)
+    else:
+        source = load_trained(path)
+    missing, unexpected = module.load_state_dict(source.state_dict(), strict=False)
     if missing or unexpected:
         raise ValueError(
             f"--init {path} does not fit the {stage} model (missing {missing[:5]}, "

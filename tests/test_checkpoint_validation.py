@@ -71,15 +71,15 @@ def test_bad_tal_config_field_is_a_checkpoint_error_naming_file_and_field(tmp_pa
     ],
 )
 def test_bad_verticoder_config_field_names_it(tmp_path, field, value, message):
-    stem = _copy(tmp_path, "verticoder_ikd")
+    stem = _copy(tmp_path, "verticoder_ikd_frozen")
     _edit(stem, field, value)
     with pytest.raises(CheckpointError, match=message) as e:
         load_trained(stem)
-    assert "verticoder_ikd.json" in str(e.value)
+    assert "verticoder_ikd_frozen.json" in str(e.value)
 
 
 def test_head_block_is_checked(tmp_path):
-    stem = _copy(tmp_path, "verticoder_ikd")
+    stem = _copy(tmp_path, "verticoder_ikd_frozen")
     cfg = json.loads(stem.with_suffix(".json").read_text())
     assert "head" in cfg["arch"]
     for value, message in (

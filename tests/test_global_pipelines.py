@@ -65,6 +65,29 @@ def test_verticoder_bc_drives_towards_the_goal():
         vp.planners.make_planner("verticoder-bc", map=m, weights={"goal": 2.0})
 
 
+def test_e2e_bc_drives_towards_the_goal_in_mujoco():
+    """The shipped E2E BC policy, closed loop in MuJoCo: forward towards a goal straight ahead, and
+    towards one to the left it turns left (as verticoder-bc's test, plus the turn)."""
+    m = vp.ElevationMap(np.zeros((150, 100), dtype=np.float32), 0.02)
+    planner = vp.planners.make_planner("e2e-bc", map=m, seed=0)
+    assert isinstance(planner, vp.Planner) and planner.name == "e2e-bc"
+    sim = Simulator(m, seed=0, n_threads=1)
+    r = run_episode(sim, planner, vp.Goal(2.4, 1.0), max_time=3.0, start=(0.5, 1.0, 0.0))
+    assert r.poses[-1, 0] - r.poses[0, 0] > 0.4, r.poses[-1]
+    assert abs(r.poses[-1, 1] - 1.0) < 0.3 and np.abs(r.actions).max() <= 1.0
+    r = run_episode(sim, planner, vp.Goal(1.2, 1.8), max_time=3.0, start=(0.5, 1.0, 0.0))
+    assert r.poses[-1, 1] - 1.0 > 0.15 and r.poses[-1, 5] > 0.2, r.poses[-1]
+    assert r.actions[:, 1].mean() > 0.1
+    with pytest.raises(ValueError, match="takes no"):
+        vp.planners.make_planner("e2e-bc", map=m, weights={"goal": 2.0})
+    from vertiplan.models import WEIGHTS_DIR
+    from vertiplan.models.baselines_common import load_baseline
+    from vertiplan.planners.bc import BCPlanner
+
+    with pytest.raises(ValueError, match="only with task 'bc'"):  # the FKD model is not a policy
+        BCPlanner(m, head=load_baseline(WEIGHTS_DIR / "e2e"))
+
+
 def test_ompl_verticoder_latent_mppi_plans_with_the_latent_model():
     m = vp.terrain.generate("rock_testbed", seed=3)
     planner = vp.planners.make_planner(

@@ -8,7 +8,11 @@
 #    lane A: SWAE -> VertiCoder pretext -> frozen FKD/IKD/BC/PR heads -> fine-tuned FKD
 #    lane B: E2E-18-slim FKD, TAL, WM-VCT
 # 3. exports them (fp16) into models/weights/ (vertiplan train export);
-# 4. trains the latent rollout on the exported VertiCoder and exports it too (verticoder-latent).
+# 4. trains the latent rollout on the exported VertiCoder and exports it too (verticoder-latent);
+# 5. fine-tunes the IKD head with its backbone from the exported frozen head and pretext backbone, and
+#    exports it as the default IKD (verticoder_ikd; the frozen one stays as verticoder_ikd_frozen);
+# 6. fine-tunes the shipped TAL / WM-VCT / E2E on the multi-step (unrolled) loss (--horizon) into
+#    extra weights loadable by their own names (tal-ms, ...), next to the 1-step defaults.
 # Every run is resumable: rerun the script after a kill and it continues where it stopped.
 # --amp is pinned to what `--amp auto` chose (by timing) for the shipped runs, so that a rerun does
 # the same arithmetic whatever the machine's load (auto may pick differently elsewhere).
@@ -20,6 +24,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 VP=${VP:-.venv/bin/vertiplan}
+PY=${PY:-.venv/bin/python}
 DATA=${DATA:-data/sim_v1}
 RUNS=${RUNS:-runs/sim_v1}
 LOGS=${LOGS:-$RUNS/logs}
@@ -53,6 +58,7 @@ lane_a() {
 
 lane_b() {
   train e2e_fkd e2e --epochs 4 --task fkd --amp off
+  train e2e_bc e2e --epochs 4 --task bc --amp off  # the e2e-bc pipeline's policy
   train tal tal --epochs 10 --amp off
   train wmvct wmvct --epochs 10 --amp off
 }
@@ -77,3 +83,14 @@ $VP train export --runs "$RUNS" --weights models/weights --fkd "${FKD:-fkd_finet
 train latent_h20 verticoder-latent --epochs 15 --horizon 20 --backbone models/weights/verticoder
 $PY -c "from vertiplan.models.verticoder_latent_train import export_latent as e; \
 e('$RUNS/latent_h20/model', 'models/weights/verticoder-latent', 'models/weights/verticoder')"
+
+# 5. the fine-tuned IKD ("ikd", the default of the ompl-ikd tracker): backbone + IKD head fine-tuned
+# together (as the fine-tuned FKD), starting from the SHIPPED (fp16) frozen IKD head and the pretext
+# backbone it sits on (the run refuses a head trained on another backbone). Its export holds its own
+# fine-tuned backbone and head without the frozen SWAE (taken from models/weights/swae by hash):
+# 1.7 MB. (Its own run name: benchmarks/models.py's ikd_finetune starts from the fp32 runs instead.)
+# Shipped run (2026-12-16, one torch thread on the shared 2-core CPU, load 2-5): 4 epochs.
+train ikd_ft_shipped ikd --epochs 4 --lr 3e-4 --finetune --backbone models/weights/verticoder_pretext \
+  --init models/weights/verticoder_ikd_frozen --amp off
+$PY -c "from vertiplan.models.export import export_finetuned_head as e; \
+e('$RUNS/ikd_ft_shipped/model', 'models/weights/verticoder_ikd')"
