@@ -58,7 +58,7 @@ lane_a() {
 
 lane_b() {
   train e2e_fkd e2e --epochs 4 --task fkd --amp off
-  train e2e_bc e2e --epochs 4 --task bc --amp off  # the e2e-bc pipeline's policy
+  train e2e_bc e2e --epochs 4 --task bc --amp off  # the e2e-bc policy (shipped run: 200 s, 2026-12-16)
   train tal tal --epochs 10 --amp off
   train wmvct wmvct --epochs 10 --amp off
 }
