@@ -22,6 +22,10 @@ DEFAULTS: dict[str, str] = {
     "tal": "vertiplan.models.baselines_common:load_default_dynamics",
     "wmvct": "vertiplan.models.baselines_common:load_default_dynamics",
     "verticoder-latent": "vertiplan.models.verticoder_latent:load_default",
+    # the same baselines fine-tuned on the multi-step (unrolled) loss (vertiplan.models.multistep_train)
+    "tal-ms": "vertiplan.models.baselines_common:load_default_dynamics",
+    "wmvct-ms": "vertiplan.models.baselines_common:load_default_dynamics",
+    "e2e-ms": "vertiplan.models.baselines_common:load_default_dynamics",
 }
 
 
@@ -63,7 +67,15 @@ def load_dynamics(name: str, stem: str | Path | None = None, device: Any = "cpu"
     return builder(stem, device=device, **kwargs)
 
 
-KINDS: dict[str, str] = {"verticoder": "fkd", "e2e": "e2e", "tal": "tal", "wmvct": "wmvct"}
+KINDS: dict[str, str] = {
+    "verticoder": "fkd",
+    "e2e": "e2e",
+    "tal": "tal",
+    "wmvct": "wmvct",
+    "e2e-ms": "e2e",
+    "tal-ms": "tal",
+    "wmvct-ms": "wmvct",
+}
 """Model name -> the ``arch.kind`` its checkpoints carry (a VertiCoder dynamics is its FKD head)."""
 
 
