@@ -24,8 +24,6 @@ DEFAULTS: dict[str, str] = {
     "verticoder-latent": "vertiplan.models.verticoder_latent:load_default",
     # the same baselines fine-tuned on the multi-step (unrolled) loss (vertiplan.models.multistep_train)
     "tal-ms": "vertiplan.models.baselines_common:load_default_dynamics",
-    "wmvct-ms": "vertiplan.models.baselines_common:load_default_dynamics",
-    "e2e-ms": "vertiplan.models.baselines_common:load_default_dynamics",
 }
 
 
@@ -72,9 +70,7 @@ KINDS: dict[str, str] = {
     "e2e": "e2e",
     "tal": "tal",
     "wmvct": "wmvct",
-    "e2e-ms": "e2e",
     "tal-ms": "tal",
-    "wmvct-ms": "wmvct",
 }
 """Model name -> the ``arch.kind`` its checkpoints carry (a VertiCoder dynamics is its FKD head)."""
 

@@ -113,3 +113,23 @@ def test_bad_multistep_options_are_named(tiny_data, tmp_path, capsys, extra, mes
     args = extra if "--horizon" in extra else [*extra, "--horizon", "3"]
     assert _train(tiny_data, tmp_path / "x", *args) == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", [n for n in vp.models.list_defaults() if n.endswith("-ms")])
+def test_shipped_multistep_variants_load_by_their_own_name(name):
+    """Each shipped multi-step variant loads by its name, is its base model's kind, was trained on a
+    10-20 step unrolled loss, and the default 1-step weights stay what they were (no train.horizon)."""
+    from vertiplan.models.checkpoint import read_config
+
+    base = name.removesuffix("-ms")
+    cfg = read_config(WEIGHTS_DIR / name)
+    assert cfg["arch"]["kind"] == base and 10 <= cfg["train"]["horizon"] <= 20
+    assert "horizon" not in read_config(WEIGHTS_DIR / base).get("train", {})
+    dyn = vp.models.load_default(name)
+    assert dyn.name == base
+    m = vp.terrain.generate("flat", seed=0)
+    acts = torch.zeros(2, 10, 2)
+    acts[0, :, 0] = 1.0  # full throttle straight vs standing still
+    poses = dyn.rollout(vp.State.at_rest([1.0, 1.0, 0.11, 0, 0, 0]), acts, m)
+    assert torch.isfinite(poses).all()
+    assert float(poses[0, -1, 0]) - 1.0 > 0.2 and abs(float(poses[1, -1, 0]) - 1.0) < 0.1
