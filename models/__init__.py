@@ -24,6 +24,7 @@ DEFAULTS: dict[str, str] = {
     "verticoder-latent": "vertiplan.models.verticoder_latent:load_default",
     # the same baselines fine-tuned on the multi-step (unrolled) loss (vertiplan.models.multistep_train)
     "tal-ms": "vertiplan.models.baselines_common:load_default_dynamics",
+    "wmvct-ms": "vertiplan.models.baselines_common:load_default_dynamics",
 }
 
 
@@ -71,6 +72,7 @@ KINDS: dict[str, str] = {
     "tal": "tal",
     "wmvct": "wmvct",
     "tal-ms": "tal",
+    "wmvct-ms": "wmvct",
 }
 """Model name -> the ``arch.kind`` its checkpoints carry (a VertiCoder dynamics is its FKD head)."""
 
