@@ -33,7 +33,7 @@ def _as_run(tmp_path: Path, name: str) -> Path:
         ("tal-mppi", "wmvct", "arch.kind 'wmvct', but the 'tal' model needs 'tal'; it is a 'wmvct' model"),
         ("e2e-mppi", "tal", "arch.kind 'tal', but the 'e2e' model needs 'e2e'"),
         ("wmvct-mppi", "e2e", "arch.kind 'e2e', but the 'wmvct' model needs 'wmvct'"),
-        ("verticoder-mppi", "verticoder_ikd_frozen", "arch.kind 'ikd', but the 'verticoder' model needs 'fkd'"),
+        ("verticoder-mppi", "verticoder_ikd", "arch.kind 'ikd', but the 'verticoder' model needs 'fkd'"),
         ("tal-mppi", "verticoder", "arch.kind 'fkd'"),
     ],
 )
