@@ -160,7 +160,7 @@ def multistep(
     from vertiplan.data import WindowDataset
     from vertiplan.models.evaluate import ConstantVelocity, EpisodeData, multistep_errors, start_points
     from vertiplan.models.kinematic import KinematicDynamics
-    from vertiplan.models.stages import episode_maps
+    from vertiplan.data.cache import episode_maps
     from vertiplan.types import RobotSpec
 
     test = WindowDataset(data, "test", patches=False)

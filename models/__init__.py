@@ -25,6 +25,7 @@ DEFAULTS: dict[str, str] = {
     # the same baselines fine-tuned on the multi-step (unrolled) loss (vertiplan.models.multistep_train)
     "tal-ms": "vertiplan.models.baselines_common:load_default_dynamics",
     "wmvct-ms": "vertiplan.models.baselines_common:load_default_dynamics",
+    "e2e-ms": "vertiplan.models.baselines_common:load_default_dynamics",
 }
 
 
@@ -73,6 +74,7 @@ KINDS: dict[str, str] = {
     "wmvct": "wmvct",
     "tal-ms": "tal",
     "wmvct-ms": "wmvct",
+    "e2e-ms": "e2e",
 }
 """Model name -> the ``arch.kind`` its checkpoints carry (a VertiCoder dynamics is its FKD head)."""
 

@@ -98,8 +98,11 @@ e('$RUNS/ikd_ft_shipped/model', 'models/weights/verticoder_ikd')"
 # 6. multi-step variants, fine-tuned from the SHIPPED 1-step weights on the N-step unrolled loss
 # (vertiplan.models.multistep_train) and shipped as extra weights loadable by their own names
 # (vp.models.load_default("tal-ms")); the 1-step defaults stay. Shipped runs (2026-12-16, one torch
-# thread on the shared 2-core CPU, load 2-5): tal-ms 494 s, wmvct-ms 440 s.
+# thread on the shared 2-core CPU, load 2-5): tal-ms 494 s, wmvct-ms 440 s, e2e-ms 706 s (E2E on a
+# 10-step loss: its ResNet per step costs ~5x TAL's).
 train tal_h20 tal --horizon 20 --init models/weights/tal --epochs 3 --batch-size 64 --lr 3e-4 --amp off
 $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/tal_h20/model', 'models/weights/tal-ms')"
 train wmvct_h20 wmvct --horizon 20 --init models/weights/wmvct --epochs 3 --batch-size 64 --lr 3e-4 --amp off
 $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/wmvct_h20/model', 'models/weights/wmvct-ms')"
+train e2e_h10 e2e --task fkd --horizon 10 --init models/weights/e2e --epochs 2 --batch-size 32 --lr 3e-4 --amp off
+$PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/e2e_h10/model', 'models/weights/e2e-ms')"
