@@ -14,8 +14,8 @@ next patch (40, 40) through tanh (patch units are in [-1, 1]).
 
 Size: ``depth=18, width=64`` is the paper's E2E-18 (11.7 M parameters with the MLP; ``depth=50`` gives
 E2E-50). The shipped default is the slim ``width=16`` (1.1 M parameters, about 2 MB in fp16), because
-the paper-size encoder alone (22 MB fp16) would not fit the repository's 30 MB weight budget next to
-VertiCoder, TAL and WM-VCT, and because it trains on 2 CPU cores in minutes.
+the paper-size encoder alone (22 MB fp16) would nearly double the shipped weights (36.5 MB with every
+model), and because it trains on 2 CPU cores in minutes.
 
 The FKD model is a ``Dynamics`` through :meth:`E2E.dynamics`: the rollout is autoregressive; each
 step crops the K patches under the K predicted poses from the map, runs the network once for all K

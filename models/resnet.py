@@ -4,7 +4,8 @@ Used as the patch encoder of the E2E baselines (the VertiCoder paper's "ResNet-1
 channel"). The architecture follows He et al. 2016 exactly (7x7/2 stem, 3x3/2 max-pool, four stages,
 global average pool, no classifier); ``width`` scales every stage's channels (64 = the paper size,
 11.17 M parameters for ResNet-18 with one input channel). The shipped E2E default uses ``width=16``
-(0.70 M parameters) so that everything shipped stays under the 30 MB budget and trains on 2 CPU cores.
+(0.70 M parameters) so that the shipped weights stay small (2.2 MB per E2E model in fp16) and train
+on 2 CPU cores.
 
 On a 40 x 40 patch the spatial sizes are 40 -> 20 (stem) -> 10 (pool) -> 10 -> 5 -> 3 -> 2 -> 1.
 """
