@@ -135,9 +135,10 @@ def test_shipped_heads_load_and_answer_in_range(heldout):
 
     ds = WindowDataset(heldout, "test")
     batch = collate([ds[i] for i in range(0, len(ds), max(len(ds) // 16, 1))][:16])
-    for kind in ("ikd", "bc", "pr"):
+    for kind in ("ikd", "ikd-frozen", "bc", "pr"):
         model = load_default_head(kind)
-        assert model.frozen
+        assert model.frozen == (kind != "ikd")  # the default IKD is the fine-tuned one
+        kind = kind.removesuffix("-frozen")
         out = predict(model, kind, batch)
         assert torch.isfinite(out).all(), kind
         assert out.abs().max() <= 1.0 + 1e-6, kind  # actions in [-1, 1]; patches in patch units
