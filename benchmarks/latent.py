@@ -158,9 +158,9 @@ def multistep(
     multistep_runs: list[str] | None = None,
 ) -> tuple[list[dict], dict]:
     from vertiplan.data import WindowDataset
+    from vertiplan.data.cache import episode_maps
     from vertiplan.models.evaluate import ConstantVelocity, EpisodeData, multistep_errors, start_points
     from vertiplan.models.kinematic import KinematicDynamics
-    from vertiplan.data.cache import episode_maps
     from vertiplan.types import RobotSpec
 
     test = WindowDataset(data, "test", patches=False)
