@@ -58,10 +58,7 @@ def save_finetuned_head(
     if not isinstance(model, HeadModel) or model.frozen:
         raise ValueError("save_finetuned_head stores a fine-tuned head (frozen=False); use save_head_only")
     swae = load_trained(Path(weights_dir) / swae_name)
-    ref, own = swae.state_dict(), model.backbone.swae.state_dict()
-    if set(ref) != set(own) or any(
-        not torch.equal(ref[k].float(), own[k].float().to(ref[k].dtype).float()) for k in ref
-    ):
+    if not _same_up_to_fp16(swae.state_dict(), model.backbone.swae.state_dict()):
         raise ValueError(f"{weights_dir}/{swae_name} is not the SWAE inside this model (weights differ)")
     loaded = getattr(model, "checkpoint_config", {})
     cfg = {k: v for k, v in loaded.items() if k not in _WRITTEN_BY_SAVE}

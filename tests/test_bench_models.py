@@ -72,6 +72,18 @@ def test_quick_benchmark_runs_end_to_end(heldout, tmp_path):
     saved = json.loads((tmp_path / "out" / "models_table1.json").read_text())
     assert saved["meta"]["quick"] is True and saved["rows"][0]["model"] == ours[0]["model"]
 
+    # the same runs exported as the shipped set (`vertiplan train export`, TRAIN.sh steps 3 and 5)
+    from vertiplan.models.export import export_finetuned_head, export_weights, load_head
+
+    w = tmp_path / "weights"
+    sizes = export_weights(tmp_path / "runs", w)
+    assert {"verticoder_ikd_frozen.safetensors", "e2e_bc.safetensors", "swae.safetensors"} <= set(sizes)
+    assert "verticoder_ikd.safetensors" not in sizes  # the default IKD is the fine-tuned export below
+    assert load_head(w / "verticoder_ikd_frozen").frozen
+    export_finetuned_head(tmp_path / "runs" / "ikd_finetune" / "model", w / "verticoder_ikd")
+    ikd = load_head(w / "verticoder_ikd")
+    assert not ikd.frozen and json.loads((w / "verticoder_ikd.json").read_text())["swae_weights"] == "swae"
+
 
 # ----------------------------------------------------------------------------------------------
 # shipped weights
