@@ -7,11 +7,15 @@ Default, ``"prm-roadmap"`` (fast, deterministic): OMPL's PRM* grows a roadmap in
 per edge); its milestones come from a numpy generator seeded with ``seed`` (a Python
 ``ValidStateSampler``, rejection-sampled on the passable cells), so the roadmap -- and the path --
 depend only on the map, the settings and the seed (OMPL's own RNG seeds once per process). The
-roadmap is exported with ``PlannerData`` and every directed edge is costed in one numpy call
+roadmap is exported with ``PlannerData``; its directed edges are costed in vectorised numpy calls
 against the traversability map (:func:`vertiplan.traversability.segment_cost`, heading = the edge's
-direction); edges through hard cells are dropped. Start and goal join their nearest milestones;
-scipy's Dijkstra finds the cheapest path, which is then shortcut (a straight segment replaces a run
-of edges when it is traversable and no dearer). Roadmaps are cached per (map, settings, seed).
+direction), lazily: only the edges inside the informed ellipse of the current cost bound (an edge
+costs at least its length), the bound growing until the best path found lies within it, so the
+result is the optimum over the whole roadmap while a first solve costs only the edges it can use;
+edges through hard cells are dropped. Start and goal join their nearest milestones; scipy's
+Dijkstra finds the cheapest path, which is then shortcut (a straight segment replaces a run of
+edges when it is traversable and no dearer). Roadmaps and costed edges are cached per (map,
+settings, seed).
 
 Edge cost = length (m) + ``cost_weight`` x integral of the traversability cost along it (m).
 
@@ -171,7 +175,7 @@ class GlobalPlanner:
         algorithm: one of :data:`ALGORITHMS`. space: "r2" (default), "dubins" or "reeds-shepp"
             (the last two only for the OMPL ``solve`` algorithms).
         seed: roadmap sampling seed (the default algorithm is deterministic per seed).
-        milestones: roadmap size (default: ~40 per m^2 of map, 400 to 4000).
+        milestones: roadmap size (default: ~40 per m^2 of map, 400 to 3000).
         cost_weight: weight of the traversability integral against length in the edge cost.
         iterations: budget of the OMPL ``solve`` algorithms (None: 3 BIT* batches, 1500 RRT*
             iterations). time_limit: wall-clock cap of any OMPL call, s.
@@ -260,7 +264,9 @@ class GlobalPlanner:
         if self._milestones is not None:
             return self._milestones
         lx, ly = self.map.size
-        return int(np.clip(round(40 * lx * ly), 400, 4000))
+        # capped at 3000: on 10 x 10 m boulder fields 3000 and 4000 milestones give the same path
+        # costs after shortcutting (within 0.01 %) and the roadmap takes 0.15 s instead of 0.25 s
+        return int(np.clip(round(40 * lx * ly), 400, 3000))
 
     # --- solve -----------------------------------------------------------------------------
     def solve(self, state_or_pose: Any, goal: Goal | Any, *, allow_hard: bool = False) -> GlobalPath:
@@ -387,21 +393,21 @@ class GlobalPlanner:
         return cost + HARD_PENALTY * L * hard, np.zeros_like(hard)
 
     def _solve_roadmap(self, start: np.ndarray, goal: np.ndarray, soft: bool = False) -> GlobalPath:
-        from scipy.sparse import csr_matrix
-        from scipy.sparse.csgraph import dijkstra
         from scipy.spatial import cKDTree
 
         verts, edges, timings = self.roadmap()
         t0 = time.perf_counter()
-        V = verts.shape[0]
-        # roadmap edge costs depend only on the map, roadmap and weight: computed once, cached
-        ekey = (self.milestones, self.seed, id(self.trav), self.cost_weight)
-        cached = getattr(self, "_edge_cache", None)
-        if cached is None or cached[0] != ekey:
-            cached = (ekey, self._edge_cost(verts[edges[:, 0]], verts[edges[:, 1]]))
-            self._edge_cache = cached
-        cost, hard = (a.copy() for a in cached[1])
-        keep = ~hard
+        V, E = verts.shape[0], edges.shape[0]
+        # Informed edge set: an edge costs at least its length, so every vertex p of a path of cost
+        # <= C lies in the ellipse |s - p| + |p - g| <= C. Only the roadmap edges with both ends in
+        # the ellipse of the current bound are costed and searched; when the best path found costs
+        # more than the bound, the bound grows to that cost and the search repeats -- the result is
+        # the optimum over the whole roadmap, but a first solve costs only the edges near the
+        # straight line (roadmap edge costs are cached per map and roadmap as they are computed).
+        dv = np.hypot(*(verts - start).T) + np.hypot(*(verts - goal).T)
+        de = np.maximum(dv[edges[:, 0]], dv[edges[:, 1]])
+        direct = float(np.hypot(*(goal - start)))
+        ec = self._map_edge_cache(E)
         timings["edge_costs"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         tree = cKDTree(verts)
@@ -415,25 +421,9 @@ class GlobalPlanner:
         # direct start -> goal segment too (short problems)
         cd, hd = self._start_edges(start, goal[None])
         if soft:
-            cost, hard = self._soften(cost, hard, verts[edges[:, 0]], verts[edges[:, 1]])
-            keep = ~hard
             cs, hs = self._soften(cs, hs, start[None], verts[near_s])
             cg, hg = self._soften(cg, hg, verts[near_g], goal[None])
             cd, hd = self._soften(cd, hd, start[None], goal[None])
-        S, G = V, V + 1
-        rows = np.concatenate(
-            [edges[keep, 0], np.full(int((~hs).sum()), S), near_g[~hg], [S] if not hd[0] else []]
-        )
-        cols = np.concatenate(
-            [edges[keep, 1], near_s[~hs], np.full(int((~hg).sum()), G), [G] if not hd[0] else []]
-        )
-        vals = np.concatenate([cost[keep], cs[~hs], cg[~hg], cd[~hd]])
-        info: dict[str, Any] = {
-            "milestones": int(V),
-            "edges": int(edges.shape[0]),
-            "hard_edges": int(hard.sum()),
-            "seed": self.seed,
-        }
         if (~hs).sum() == 0 and hd[0]:
             raise NoPathError(
                 f"start ({start[0]:.3f}, {start[1]:.3f}) is boxed in: "
@@ -446,62 +436,72 @@ class GlobalPlanner:
                 "every edge reaching it crosses a hard cell",
                 "goal_boxed_in",
             )
-        rows, cols = rows.astype(np.int64), cols.astype(np.int64)
-        alive = np.ones(len(vals), dtype=bool)
-        verified = np.zeros(len(vals), dtype=bool)
-        rm = np.flatnonzero(keep)  # combined index i < len(rm) is roadmap edge rm[i]
-        n_rm = len(rm)
-        if self.scorer is not None:
-            # model scores of roadmap edges persist across solves on this map (replans are cheap)
-            mc = self._model_cache(edges.shape[0])
-            done = mc["done"][rm]
-            vals[:n_rm] = np.where(done, mc["cost"][rm], vals[:n_rm])
-            alive[:n_rm] = ~(done & mc["hard"][rm])
-            verified[:n_rm] = done
+        S, G = V, V + 1
         allv = np.concatenate([verts, start[None], goal[None]], 0)
+        mc = self._model_cache(E) if self.scorer is not None else None
         lazy = {"iterations": 0, "edges_scored": 0, "edges_rejected": 0, "converged": self.scorer is None}
-        t_model = 0.0
+        t_model = t_cost = 0.0
+        bound = 1.25 * direct + 4.0 * self.trav.resolution + 0.25  # m; first guess, grows as needed
+        rounds = 0
         while True:
-            graph = csr_matrix((vals[alive], (rows[alive], cols[alive])), shape=(V + 2, V + 2))
-            dist, pred = dijkstra(graph, indices=S, return_predecessors=True)
-            if not math.isfinite(dist[G]):
+            rounds += 1
+            everything = bound >= float(de.max(initial=0.0))
+            sel = np.flatnonzero(de <= bound) if not everything else np.arange(E)
+            todo = sel[~ec["done"][sel]]
+            if todo.size:
+                tc = time.perf_counter()
+                c_new, h_new = self._edge_cost(verts[edges[todo, 0]], verts[edges[todo, 1]])
+                ec["cost"][todo], ec["hard"][todo], ec["done"][todo] = c_new, h_new, True
+                t_cost += time.perf_counter() - tc
+            cost, hard = ec["cost"][sel], ec["hard"][sel]
+            if soft:
+                cost, hard = self._soften(cost, hard, verts[edges[sel, 0]], verts[edges[sel, 1]])
+            rm = sel[~hard]  # combined index i < len(rm) is roadmap edge rm[i]
+            n_rm = len(rm)
+            rows = np.concatenate(
+                [edges[rm, 0], np.full(int((~hs).sum()), S), near_g[~hg], [S] if not hd[0] else []]
+            ).astype(np.int64)
+            cols = np.concatenate(
+                [edges[rm, 1], near_s[~hs], np.full(int((~hg).sum()), G), [G] if not hd[0] else []]
+            ).astype(np.int64)
+            vals = np.concatenate([cost[~hard], cs[~hs], cg[~hg], cd[~hd]])
+            alive = np.ones(len(vals), dtype=bool)
+            verified = np.zeros(len(vals), dtype=bool)
+            if mc is not None:
+                # model scores of roadmap edges persist across solves on this map (replans are cheap)
+                done = mc["done"][rm]
+                vals[:n_rm] = np.where(done, mc["cost"][rm], vals[:n_rm])
+                alive[:n_rm] = ~(done & mc["hard"][rm])
+                verified[:n_rm] = done
+            found, tm_used = self._lazy_search(
+                rows, cols, vals, alive, verified, allv, S, G, rm, n_rm, mc, lazy
+            )
+            t_model += tm_used
+            if found is not None:
+                dist_g, order = found
+                if everything or dist_g <= bound + 1e-9:
+                    break
+                bound = dist_g  # a cheaper path, if any, lies inside the ellipse of this cost
+            elif everything:
                 raise NoPathError(
                     f"no traversable path from ({start[0]:.3f}, {start[1]:.3f}) to ({goal[0]:.3f}, "
-                    f"{goal[1]:.3f}) on the roadmap ({V} milestones, {int(hard.sum())} of "
-                    f"{edges.shape[0]} edges hard, {lazy['edges_rejected']} rejected by the model)",
+                    f"{goal[1]:.3f}) on the roadmap ({V} milestones, {int(ec['hard'].sum())} of "
+                    f"{E} edges hard, {lazy['edges_rejected']} rejected by the model)",
                     "no_path",
                 )
-            order = [G]
-            while order[-1] != S:
-                order.append(int(pred[order[-1]]))
-            order.reverse()
-            if self.scorer is None:
-                break
-            if lazy["iterations"] >= self.lazy_iterations:
-                break
-            # the path's edges (first matching alive edge index for each consecutive pair)
-            key = rows * (V + 2) + cols
-            want = np.array(order[:-1], dtype=np.int64) * (V + 2) + np.array(order[1:], dtype=np.int64)
-            idx = np.flatnonzero(np.isin(key, want) & alive)
-            todo = idx[~verified[idx]]
-            if todo.size == 0:
-                lazy["converged"] = True
-                break
-            tm0 = time.perf_counter()
-            c_m, h_m = self.scorer.score(self.map, allv[rows[todo]], allv[cols[todo]])
-            t_model += time.perf_counter() - tm0
-            vals[todo] = c_m
-            alive[todo] = ~h_m
-            verified[todo] = True
-            in_rm = todo < n_rm
-            mc["cost"][rm[todo[in_rm]]] = c_m[in_rm]
-            mc["hard"][rm[todo[in_rm]]] = h_m[in_rm]
-            mc["done"][rm[todo[in_rm]]] = True
-            lazy["iterations"] += 1
-            lazy["edges_scored"] += int(todo.size)
-            lazy["edges_rejected"] += int(h_m.sum())
-        timings["search"] = time.perf_counter() - t1 - t_model
-        info["graph_cost"] = float(dist[G])
+            else:
+                bound = direct + 2.0 * (bound - direct)  # nothing inside: widen the ellipse
+        timings["edge_costs"] += t_cost
+        timings["search"] = time.perf_counter() - t1 - t_model - t_cost
+        info: dict[str, Any] = {
+            "milestones": int(V),
+            "edges": int(E),
+            "edges_costed": int(ec["done"].sum()),
+            "hard_edges": int(ec["hard"].sum()),
+            "informed_rounds": rounds,
+            "seed": self.seed,
+            "graph_cost": float(dist_g),
+        }
         if self.scorer is not None:
             timings["model"] = t_model
             info["lazy"] = lazy
@@ -515,6 +515,76 @@ class GlobalPlanner:
         if soft:
             return self._finish(xy, "prm-roadmap-through-hard", timings, info, allow_hard=True)
         return self._finish(xy, "prm-roadmap", timings, info)
+
+    def _lazy_search(
+        self,
+        rows: np.ndarray,
+        cols: np.ndarray,
+        vals: np.ndarray,
+        alive: np.ndarray,
+        verified: np.ndarray,
+        allv: np.ndarray,
+        S: int,
+        G: int,
+        rm: np.ndarray,
+        n_rm: int,
+        mc: dict[str, np.ndarray] | None,
+        lazy: dict[str, Any],
+    ) -> tuple[tuple[float, list[int]] | None, float]:
+        """Dijkstra S -> G over the given edges; with a scorer, LazySP: roll out the best path's
+        unverified edges, update, search again, until its edges are all verified (or the budget is
+        spent). -> ((cost, vertex order) or None when G is unreachable, seconds in the model)."""
+        from scipy.sparse import csr_matrix
+        from scipy.sparse.csgraph import dijkstra
+
+        n_nodes = allv.shape[0]
+        t_model = 0.0
+        while True:
+            graph = csr_matrix((vals[alive], (rows[alive], cols[alive])), shape=(n_nodes, n_nodes))
+            dist, pred = dijkstra(graph, indices=S, return_predecessors=True)
+            if not math.isfinite(dist[G]):
+                return None, t_model
+            order = [G]
+            while order[-1] != S:
+                order.append(int(pred[order[-1]]))
+            order.reverse()
+            if mc is None or lazy["iterations"] >= self.lazy_iterations:
+                return (float(dist[G]), order), t_model
+            # the path's edges (first matching alive edge index for each consecutive pair)
+            key = rows * n_nodes + cols
+            want = np.array(order[:-1], dtype=np.int64) * n_nodes + np.array(order[1:], dtype=np.int64)
+            idx = np.flatnonzero(np.isin(key, want) & alive)
+            todo = idx[~verified[idx]]
+            if todo.size == 0:
+                lazy["converged"] = True
+                return (float(dist[G]), order), t_model
+            tm0 = time.perf_counter()
+            c_m, h_m = self.scorer.score(self.map, allv[rows[todo]], allv[cols[todo]])
+            t_model += time.perf_counter() - tm0
+            vals[todo] = c_m
+            alive[todo] = ~h_m
+            verified[todo] = True
+            in_rm = todo < n_rm
+            mc["cost"][rm[todo[in_rm]]] = c_m[in_rm]
+            mc["hard"][rm[todo[in_rm]]] = h_m[in_rm]
+            mc["done"][rm[todo[in_rm]]] = True
+            lazy["iterations"] += 1
+            lazy["edges_scored"] += int(todo.size)
+            lazy["edges_rejected"] += int(h_m.sum())
+
+    def _map_edge_cache(self, n_edges: int) -> dict[str, np.ndarray]:
+        """Per (map, roadmap, weight) map-scored roadmap edges, filled as solves need them: cost,
+        hard, done."""
+        key = (self.milestones, self.seed, id(self.trav), self.cost_weight, n_edges)
+        cached = getattr(self, "_edge_cache", None)
+        if cached is None or cached[0] != key:
+            arrays = {
+                "cost": np.zeros(n_edges),
+                "hard": np.zeros(n_edges, dtype=bool),
+                "done": np.zeros(n_edges, dtype=bool),
+            }
+            self._edge_cache = (key, arrays)
+        return self._edge_cache[1]
 
     def _model_cache(self, n_edges: int) -> dict[str, np.ndarray]:
         """Per (map, roadmap, scorer) arrays of model-scored roadmap edges: cost, hard, done."""

@@ -139,3 +139,98 @@ def test_cost_to_go_decreases_towards_the_goal():
     v = ctg[ix, iy]
     assert v[0] < 0.05 and v[1] > 2.9  # behind the wall: the detour, not the straight line
     assert np.isfinite(ctg).all()
+
+
+def test_lattice_grid_equals_the_cost_terms_pose_by_pose():
+    """The separable lattice build gives what MPPI's own terms give at each pose (with a NaN hole)."""
+    import torch
+
+    from vertiplan.costs import CostContext, HighCentreCost, RolloverCost, SteepFaceCost
+    from vertiplan.terrain import MapGrid, known_at, rest_height_of, terrain_attitude
+
+    base = vp.terrain.generate("rock_testbed", seed=2)
+    hh = np.array(base.heights)
+    hh[100:130, 40:60] = np.nan
+    m = vp.ElevationMap(hh, base.resolution, origin=base.origin)
+    tm = traversability_map(m)
+    rng = np.random.default_rng(0)
+    xs, ys = tm.centres()
+    k = rng.integers(0, tm.n_yaw, 3000)
+    # cells whose probes all lie inside the map (on its very edge the in/out test is a float tie)
+    ii = np.flatnonzero((xs > 0.25) & (xs < xs[-1] - 0.25))
+    jj = np.flatnonzero((ys > 0.25) & (ys < ys[-1] - 0.25))
+    i, j = rng.choice(ii, 3000), rng.choice(jj, 3000)
+    robot = vp.RobotSpec.v4w()
+    grid = MapGrid.from_map(m)
+    xy = torch.tensor(np.stack([xs[i], ys[j]], -1), dtype=torch.float32)
+    yaw = torch.tensor(tm.yaws[k], dtype=torch.float32)
+    z, roll, pitch = terrain_attitude(grid, xy, yaw, robot, rest_height_of(robot))
+    poses = torch.stack([xy[:, 0], xy[:, 1], z, roll, pitch, yaw], -1)[:, None]
+    acts = torch.tensor([[[0.5, 0.0]]]).expand(len(k), 1, 2)
+    ctx = CostContext(goal=vp.Goal(1.0, 0.5), map=grid, state=vp.State.at_rest(np.zeros(6)), robot=robot)
+    for name, term in (
+        ("rollover", RolloverCost()),
+        ("high_centre", HighCentreCost()),
+        ("steep_face", SteepFaceCost()),
+    ):
+        want = (
+            term(poses, acts, ctx).numpy()
+            if name != "rollover"
+            else term._combine(term.evaluate(poses, acts, ctx)[0], None).numpy()
+        )
+        np.testing.assert_allclose(tm.terms[name][k, i, j], want, atol=2e-3, err_msg=name)
+    pts = torch.tensor(np.stack([xs[i], ys[j]], -1))
+    hx, hy = robot.wheelbase / 2, robot.track / 2
+    c, s = np.cos(tm.yaws[k]), np.sin(tm.yaws[k])
+    share = np.zeros(len(k))
+    for bx, by in ((0, 0), (hx, hy), (hx, -hy), (-hx, hy), (-hx, -hy)):
+        q = pts + torch.tensor(np.stack([c * bx - s * by, s * bx + c * by], -1))
+        share += ~known_at(m, q.numpy())
+    np.testing.assert_allclose(tm.terms["map"][k, i, j], share / 5, atol=1e-6)
+    assert tm.terms["map"].max() > 0.5  # the hole is seen
+
+
+def test_segment_cost_fast_path_matches_per_sample_costing():
+    from vertiplan.traversability import _segment_cost_slow
+
+    tm = traversability_map(vp.terrain.generate("rock_testbed", seed=3))
+    rng = np.random.default_rng(1)
+    x0, x1, y0, y1 = tm.bounds
+    a = rng.uniform([x0 - 0.2, y0 - 0.2], [x1 + 0.2, y1 + 0.2], (4000, 2))
+    b = a + rng.normal(0, 0.4, (4000, 2))
+    length, integral, hard = segment_cost(tm, a, b)
+    n = np.maximum(1, np.ceil(length / (0.5 * tm.resolution)).astype(np.int64))
+    i2, h2 = _segment_cost_slow(tm, a, b - a, n, length)
+    assert hard.any() and (~hard).any()
+    np.testing.assert_array_equal(hard, h2)
+    np.testing.assert_allclose(integral, i2, atol=1e-9)
+
+
+def test_informed_roadmap_search_finds_the_whole_roadmap_optimum():
+    """Costing only the edges inside the growing ellipse gives the optimum over every roadmap edge."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    m = _with_wall(_flat(4.0, 3.0), 1.9, 2.1, 0.0, 2.4)  # a long detour: the ellipse must grow
+    gp = GlobalPlanner(m, seed=2, shortcut=False)
+    start, goal = np.array([0.4, 0.5]), np.array([3.6, 0.5])
+    p = gp.solve(start, vp.Goal(*goal))
+    assert p.info["informed_rounds"] > 1 and p.info["edges_costed"] < p.info["edges"]
+    v, e, _ = gp.roadmap()
+    cost, hard = gp._edge_cost(v[e[:, 0]], v[e[:, 1]])
+    near_s = np.atleast_1d(gp_tree_query(v, start, gp.connect_k))
+    near_g = np.atleast_1d(gp_tree_query(v, goal, gp.connect_k))
+    cs, hs = gp._start_edges(start, v[near_s])
+    cg, hg = gp._edge_cost(v[near_g], np.repeat(goal[None], len(near_g), 0))
+    V = len(v)
+    rows = np.concatenate([e[~hard, 0], np.full((~hs).sum(), V), near_g[~hg]])
+    cols = np.concatenate([e[~hard, 1], near_s[~hs], np.full((~hg).sum(), V + 1)])
+    g = csr_matrix((np.concatenate([cost[~hard], cs[~hs], cg[~hg]]), (rows, cols)), shape=(V + 2, V + 2))
+    best = dijkstra(g, indices=V)[V + 1]
+    assert p.info["graph_cost"] == pytest.approx(best, rel=1e-9)
+
+
+def gp_tree_query(v, x, k):
+    from scipy.spatial import cKDTree
+
+    return cKDTree(v).query(x, min(k, len(v)))[1]

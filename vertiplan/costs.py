@@ -204,6 +204,12 @@ class TrajectoryBatch:
         self.cos_yaw  # noqa: B018 (computes both)
         return self._sin
 
+    def set_probes(self, term: ProbedTerm, height: Tensor) -> None:
+        """Give ``term`` its probe heights (P, K, H) (m, in its :class:`ProbeSpec` order) computed
+        elsewhere instead of by the shared query: the traversability grid interpolates them for a
+        whole lattice of poses at once (:mod:`vertiplan.traversability`). Only ``height`` is set."""
+        self._probes[id(term)] = TermProbes(slice(None), height, height, height, None)
+
     def probes(self, term: ProbedTerm) -> TermProbes:
         """``term``'s probe points (it must have been among ``probed``)."""
         try:

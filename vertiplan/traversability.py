@@ -37,16 +37,8 @@ import numpy as np
 import torch
 from scipy import ndimage
 
-from vertiplan.costs import (
-    CostContext,
-    HighCentreCost,
-    RolloverCost,
-    SteepFaceCost,
-    TrajectoryBatch,
-    _body_points,
-)
-from vertiplan.terrain import MapGrid, known_at, rest_height_of, terrain_attitude
-from vertiplan.terrain.grid import Workspace
+from vertiplan.costs import CostContext, HighCentreCost, RolloverCost, SteepFaceCost, TrajectoryBatch
+from vertiplan.terrain import MapGrid, attitude_from_heights, rest_height_of
 from vertiplan.types import ElevationMap, Goal, RobotSpec, State
 
 __all__ = [
@@ -89,7 +81,7 @@ class TraversabilityMap:
     unknown_cost: float
     margin: float
     bounds: tuple[float, float, float, float]
-    _blur: dict[float, np.ndarray] = field(default_factory=dict, repr=False)
+    _memo: dict[Any, np.ndarray] = field(default_factory=dict, repr=False)  # derived arrays, by key
 
     @property
     def n_yaw(self) -> int:
@@ -129,17 +121,24 @@ class TraversabilityMap:
             h = self.hard[k, ix, iy]
         return np.where(on, c, self.hard_cost).astype(np.float32), h | ~on
 
+    def _derived(self, key: str, fn: Any) -> np.ndarray:
+        """``fn()`` computed once per map (the arrays are read-only by convention)."""
+        out = self._memo.get(key)
+        if out is None:
+            out = self._memo[key] = fn()
+        return out
+
     def min_cost(self) -> np.ndarray:
         """(nx, ny) cost of the cheapest heading."""
-        return self.cost.min(0)
+        return self._derived("min_cost", lambda: self.cost.min(0))
 
     def hard_all(self) -> np.ndarray:
         """(nx, ny) True where every heading is hard (a position no heading can hold)."""
-        return self.hard.all(0)
+        return self._derived("hard_all", lambda: self.hard.all(0))
 
     def hard_any(self) -> np.ndarray:
         """(nx, ny) True where some heading is hard."""
-        return self.hard.any(0)
+        return self._derived("hard_any", lambda: self.hard.any(0))
 
     def smooth_cost(self, sigma: float = 0.06, hard_value: float | None = None) -> np.ndarray:
         """(nx, ny) finite, Gaussian-blurred (``sigma`` m) cost of the cheapest heading, hard cells set
@@ -147,11 +146,11 @@ class TraversabilityMap:
         tracker) can see. Cached per (sigma, hard_value)."""
         hv = 2.0 * self.hard_cost if hard_value is None else float(hard_value)
         key = (round(float(sigma), 6), hv)
-        out = self._blur.get(key)
+        out = self._memo.get(key)
         if out is None:
             c = np.where(self.hard_all() | self.hard_any(), hv, self.min_cost()).astype(np.float64)
             out = ndimage.gaussian_filter(c, sigma / self.resolution, mode="nearest").astype(np.float32)
-            self._blur[key] = out
+            self._memo[key] = out
         return out
 
     def centres(self) -> tuple[np.ndarray, np.ndarray]:
@@ -168,15 +167,64 @@ def segment_cost(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cost of straight segments a -> b ((E, 2) each, driven forward along their direction).
 
-    Each segment is sampled every ``step`` m (default half a cell); returns ``length`` (E,) m,
-    ``integral`` (E,) = sum of (sample cost x sample spacing), i.e. the mean cost times the length,
-    and ``hard`` (E,) True when any sample is hard. Vectorised over all segments at once."""
+    Each segment is sampled every ``step`` m (default half a cell), at the midpoints of n equal
+    pieces; each sample reads the heading slice nearest the segment's direction at its nearest cell.
+    Returns ``length`` (E,) m, ``integral`` (E,) = sum of (sample cost x sample spacing), i.e. the
+    mean cost times the length, and ``hard`` (E,) True when any sample is hard or off the grid.
+    Vectorised: segments with the same sample count are done as one (E_n, n) array."""
     a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
     b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
     d = b - a
     length = np.hypot(d[:, 0], d[:, 1])
     step = 0.5 * tm.resolution if step is None else float(step)
     n = np.maximum(1, np.ceil(length / step).astype(np.int64))
+    k = tm.yaw_index(np.arctan2(d[:, 1], d[:, 0]))
+    nx, ny = tm.shape
+    res = tm.resolution
+    # grid coordinates (cells) of the ends; a segment whose ends both lie on the grid has every
+    # sample on it (convexity), so only the rare others need the per-sample on-grid test
+    ua, va = (a[:, 0] - tm.origin[0]) / res, (a[:, 1] - tm.origin[1]) / res
+    ub, vb = (b[:, 0] - tm.origin[0]) / res, (b[:, 1] - tm.origin[1]) / res
+    inside = (
+        (np.minimum(ua, ub) >= 0)
+        & (np.maximum(ua, ub) < nx)
+        & (np.minimum(va, vb) >= 0)
+        & (np.maximum(va, vb) < ny)
+    )
+    integral = np.zeros(a.shape[0])
+    hard = np.zeros(a.shape[0], dtype=bool)
+    out = np.flatnonzero(~inside)
+    if out.size:
+        integral[out], hard[out] = _segment_cost_slow(tm, a[out], d[out], n[out], length[out])
+    # one table: cost + HARD_MARK per hard pose, so one gather gives both (costs are small and finite)
+    table = _mark_table(tm)
+    base = k * (nx * ny)
+    ins = np.flatnonzero(inside)
+    for q in np.unique(n[ins]):
+        e = ins[n[ins] == q]
+        t = (np.arange(q) + 0.5) / q
+        u = ua[e, None] + t * (ub[e] - ua[e])[:, None]
+        v = va[e, None] + t * (vb[e] - va[e])[:, None]
+        idx = base[e, None] + u.astype(np.int64) * ny + v.astype(np.int64)
+        tot = table[idx].sum(1)
+        marks = np.floor(tot / _HARD_MARK + 0.5)
+        hard[e] = marks > 0
+        integral[e] = (tot - marks * _HARD_MARK) * (length[e] / q)
+    return length, integral, hard
+
+
+_HARD_MARK = 1.0e6
+
+
+def _mark_table(tm: TraversabilityMap) -> np.ndarray:
+    """Flat float64 (n_yaw * nx * ny,) cost + _HARD_MARK x hard, built once per map."""
+    return tm._derived("mark", lambda: (tm.cost.astype(np.float64) + _HARD_MARK * tm.hard).reshape(-1))
+
+
+def _segment_cost_slow(
+    tm: TraversabilityMap, a: np.ndarray, d: np.ndarray, n: np.ndarray, length: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """segment_cost's per-sample path for segments that leave the grid (off the grid = hard)."""
     yaw = np.arctan2(d[:, 1], d[:, 0])
     seg = np.repeat(np.arange(a.shape[0]), n)
     start = np.cumsum(n) - n
@@ -186,7 +234,7 @@ def segment_cost(
     ds = (length / n)[seg]
     integral = np.bincount(seg, weights=c * ds, minlength=a.shape[0])
     hard = np.bincount(seg, weights=h.astype(np.float64), minlength=a.shape[0]) > 0
-    return length, integral, hard
+    return integral, hard
 
 
 # per map object: settings key -> TraversabilityMap
@@ -204,7 +252,6 @@ def traversability_map(
     margin: float = 0.05,
     inflate: float = 0.06,
     device: str | torch.device = "cpu",
-    chunk: int = 200_000,
 ) -> TraversabilityMap:
     """Build (or fetch from the per-map cache) the traversability map of ``m``.
 
@@ -218,7 +265,8 @@ def traversability_map(
         inflate: hard poses grow by this radius (m) within each heading slice: the probes of the cost
             terms (wheel contacts, chassis centre line, the leading wheels' face probes) do not see
             a rock corner that touches a tyre's side between the axles; a few cm of clearance do.
-        device: torch device the batched cost evaluation runs on; chunk: poses per batch.
+        device: torch device the batched cost evaluation runs on (one heading slice at a time:
+            ~15 x nx x ny floats of probe heights).
     Returns:
         a :class:`TraversabilityMap` (numpy arrays on the CPU).
     """
@@ -267,7 +315,6 @@ def traversability_map(
         float(margin),
         float(inflate),
         dev,
-        int(chunk),
     )
     per_map[key] = tm
     return tm
@@ -283,7 +330,6 @@ def _build(
     margin: float,
     inflate: float,
     dev: torch.device,
-    chunk: int,
 ) -> TraversabilityMap:
     x0, x1, y0, y1 = m.bounds
     nx = max(1, int(math.ceil((x1 - x0) / res - 1e-9)))
@@ -303,32 +349,72 @@ def _build(
         device=dev,
         bounds=m.bounds,
     )
-    YAW, X, Y = torch.meshgrid(yaws, xs, ys, indexing="ij")
-    flat_x, flat_y, flat_yaw = X.reshape(-1), Y.reshape(-1), YAW.reshape(-1)
-    n = flat_x.numel()
-    out = {t: torch.empty(n, dtype=torch.float32, device=dev) for t in TERMS}
-    bad = torch.empty(n, dtype=torch.bool, device=dev)
+    # The poses form a lattice (cell centres x headings), so every probe of every term -- a fixed
+    # body-frame point -- lands, for one heading, on a shifted copy of that lattice: its bilinear
+    # heights over all cells are one separable interpolation (gather + lerp along y, then along x),
+    # identical to height_at's, instead of one gather per pose and probe. Headings that share a
+    # probe's world offset (k and k + n_yaw / 2 for the symmetric wheel set) share its lattice.
+    # Each term's own probe spec (body-frame points) and its own score(): the lattice heights are
+    # handed to the terms through TrajectoryBatch.set_probes instead of the per-pose shared query.
+    hc_spec, sf_spec = high.spec_for(robot), steep.spec_for(robot)
+    if hc_spec.offsets[:4] != sf_spec.offsets[:4]:
+        raise AssertionError("high-centre and steep-face probe specs no longer share the wheel contacts")
+    # rows: the 9 high-centre points (4 wheels, chassis centre, 4 chassis probes), then steep face's
+    # 4 points ahead (its lead points as given: driving forward)
+    body = list(hc_spec.offsets) + list(sf_spec.offsets[4:])
+    n_hc = len(hc_spec.offsets)
+    sf_rows = list(range(4)) + list(range(n_hc, len(body)))
+    unknown_idx = [4, 0, 1, 2, 3]  # MapCost's probes: the chassis centre and the 4 wheel contacts
+    if body[4] != (0.0, 0.0):
+        raise AssertionError("the high-centre spec no longer starts its chassis probes at the centre")
+    ox, oy = grid.origin
+    lx = (x0 - ox) + (torch.arange(nx, dtype=torch.float64, device=dev) + 0.5) * res  # local, m
+    ly = (y0 - oy) + (torch.arange(ny, dtype=torch.float64, device=dev) + 0.5) * res
+    lattice: dict[tuple[float, float], tuple[torch.Tensor, torch.Tensor | None]] = {}
+    out = {t: torch.empty((n_yaw, nx, ny), dtype=torch.float32, device=dev) for t in TERMS}
+    bad = torch.empty((n_yaw, nx, ny), dtype=torch.bool, device=dev)
     rest = rest_height_of(robot)
-    work = Workspace()  # the chunks' query buffers, reused
+    ones = torch.ones(nx * ny, 1, 2, device=dev)
+    actions = ones * torch.tensor([0.5, 0.0], device=dev)  # driving forward: the face probes look ahead
+    px, py = torch.meshgrid(xs, ys, indexing="ij")
+    still = torch.zeros(nx * ny, 1, 6, device=dev)  # poses for a slice scored on its face probes only
     with torch.inference_mode():
-        for s in range(0, n, chunk):
-            e = min(n, s + chunk)
-            xy = torch.stack([flat_x[s:e], flat_y[s:e]], -1)
-            yaw = flat_yaw[s:e]
-            z, roll, pitch = terrain_attitude(grid, xy, yaw, robot, rest)
-            poses = torch.stack([xy[:, 0], xy[:, 1], z, roll, pitch, yaw], -1)[:, None]  # (B, 1, 6)
-            actions = torch.zeros(e - s, 1, 2, device=dev)
-            actions[..., 0] = 0.5  # driving forward: the steep-face probes look ahead
-            # one batch and one map query for the two terrain terms (shared wheel points once)
-            batch = TrajectoryBatch(poses, actions, ctx, (high, steep), work)
+        for k in range(n_yaw):
+            yaw = 2 * math.pi * k / n_yaw
+            c, sn = math.cos(yaw), math.sin(yaw)
+            hs, ks = [], []
+            for bx, by in body:
+                key = (round(c * bx - sn * by, 9), round(sn * bx + c * by, 9))
+                if key not in lattice:
+                    lattice[key] = _lattice_sample(grid, lx + key[0], ly + key[1])
+                h, known = lattice[key]
+                hs.append(h)
+                ks.append(known)
+            hh = torch.stack(hs, 0).reshape(len(body), nx * ny, 1)  # (P, cells, 1 step)
+            out["map"][k] = sum((~ks[q]).to(torch.float32) for q in unknown_idx) / len(unknown_idx)
+            mirrored = n_yaw % 2 == 0 and k >= n_yaw // 2
+            if mirrored:
+                poses = still
+            else:
+                z, roll, pitch = attitude_from_heights(hh[:4, :, 0], robot, rest)
+                yawt = torch.full_like(z, yaw)
+                poses = torch.stack([px.reshape(-1), py.reshape(-1), z, roll, pitch, yawt], -1)[:, None]
+            batch = TrajectoryBatch(poses, actions, ctx)
+            batch.set_probes(steep, hh[sf_rows])
+            out["steep_face"][k] = steep._combine(steep.score(batch, ctx)[0], None).reshape(nx, ny)
+            if mirrored:
+                # turned by 180 deg the wheel and chassis probes map onto themselves: roll and pitch
+                # change sign only, so the rollover (|angles|) and high-centre terms are the same
+                for t in ("rollover", "high_centre"):
+                    out[t][k] = out[t][k - n_yaw // 2]
+                bad[k] = bad[k - n_yaw // 2]
+                continue
+            batch.set_probes(high, hh[:n_hc])
             r_raw, r_bad = rollover.score(batch, ctx)
-            out["rollover"][s:e] = rollover._combine(r_raw, None)
-            out["high_centre"][s:e] = high._combine(high.score(batch, ctx)[0], None)
-            out["steep_face"][s:e] = steep._combine(steep.score(batch, ctx)[0], None)
-            out["map"][s:e] = _unknown_share(poses, ctx)
-            bad[s:e] = r_bad
-    shape = (n_yaw, nx, ny)
-    terms = {t: v.reshape(shape).cpu().numpy() for t, v in out.items()}
+            out["rollover"][k] = rollover._combine(r_raw, None).reshape(nx, ny)
+            out["high_centre"][k] = high._combine(high.score(batch, ctx)[0], None).reshape(nx, ny)
+            bad[k] = r_bad.reshape(nx, ny)
+    terms = {t: v.cpu().numpy() for t, v in out.items()}
     terrain = terms["rollover"] + terms["high_centre"] + terms["steep_face"]
     cx = (np.arange(nx) + 0.5) * res + x0
     cy = (np.arange(ny) + 0.5) * res + y0
@@ -338,7 +424,7 @@ def _build(
         | (cy[None] < y0 + margin)
         | (cy[None] > y1 - margin)
     )
-    hard = (terrain >= hard_cost) | bad.reshape(shape).cpu().numpy()
+    hard = (terrain >= hard_cost) | bad.cpu().numpy()
     r = int(round(inflate / res))
     if r > 0:
         ii, jj = np.mgrid[-r : r + 1, -r : r + 1]
@@ -361,16 +447,28 @@ def _build(
     )
 
 
-def _unknown_share(poses: torch.Tensor, ctx: CostContext) -> torch.Tensor:
-    """Share (0..1) of the centre + wheel probes (MapCost's) on unknown cells; off-map probes count as
-    unknown here (being off the map itself is handled by the hard margin)."""
-
-    r = ctx.robot
-    hx, hy = r.wheelbase / 2, r.track / 2
-    pts = torch.tensor([[0.0, 0.0], [hx, hy], [hx, -hy], [-hx, hy], [-hx, -hy]], device=poses.device)
-    xy = _body_points(poses, pts)
-    known = torch.as_tensor(known_at(ctx.map, xy), device=poses.device)
-    return (~known).to(torch.float32).mean(-1)[:, 0]
+def _lattice_sample(grid: MapGrid, lx: torch.Tensor, ly: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Heights (nx, ny) float32 (m) at the lattice ``lx`` (nx,) x ``ly`` (ny,) (offsets from the map
+    origin, m), exactly :func:`vertiplan.terrain.height_at`'s bilinear surface (edge-clamped, unknown
+    cells at their filled value), and (nx, ny) bool: the point is
+    known (:func:`vertiplan.terrain.known_at`: on the map and its 2 x 2 stencil measured)."""
+    gx, gy = grid.shape
+    res = grid.resolution
+    u = (lx / res - 0.5).clamp(0.0, gx - 1)
+    v = (ly / res - 0.5).clamp(0.0, gy - 1)
+    i0 = u.floor().clamp(max=gx - 2)
+    j0 = v.floor().clamp(max=gy - 2)
+    fu = (u - i0).to(torch.float32)[:, None]
+    fv = (v - j0).to(torch.float32)
+    i0, j0 = i0.long(), j0.long()
+    hh = grid.heights
+    # along x first (contiguous row gathers; height_at lerps along y first: same surface, ~1e-7 m)
+    b = torch.lerp(hh.index_select(0, i0), hh.index_select(0, i0 + 1), fu)  # (nx, gy)
+    h = torch.lerp(b.index_select(1, j0), b.index_select(1, j0 + 1), fv)  # MapGrid heights: NaN-free
+    inside = ((lx >= 0) & (lx <= gx * res))[:, None] & ((ly >= 0) & (ly <= gy * res))[None]
+    if not grid.all_known:
+        inside = inside & (grid.quad_known[i0][:, j0] > 0.5)
+    return h, inside
 
 
 def describe(tm: TraversabilityMap) -> dict[str, Any]:

@@ -1,5 +1,6 @@
 """Terrain: generators, map queries (height, normal, slope, inside, known), patches, chassis attitude."""
 
+from vertiplan.terrain.attitude import attitude_from_heights as attitude_from_heights
 from vertiplan.terrain.attitude import rest_height_of as rest_height_of
 from vertiplan.terrain.attitude import terrain_attitude as terrain_attitude
 from vertiplan.terrain.generators import GENERATORS as GENERATORS

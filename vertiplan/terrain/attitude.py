@@ -18,7 +18,7 @@ from torch import Tensor
 from vertiplan.terrain.grid import MapGrid, Workspace, bilinear_local, into, local_xy, scratch
 from vertiplan.types import ElevationMap, RobotSpec
 
-__all__ = ["rest_height_of", "terrain_attitude", "attitude_xy"]
+__all__ = ["rest_height_of", "terrain_attitude", "attitude_xy", "attitude_from_heights"]
 
 
 _OFFSETS: dict[tuple, tuple[Tensor, Tensor]] = {}
@@ -81,6 +81,12 @@ def attitude_xy(
         .add_(into(torch.mul, c, by, out=buf("tmp", shape=shape4)))
     )
     h, _ = bilinear_local(grid, *local_xy(grid, wx, wy), work=work)  # (4, ...)
+    return attitude_from_heights(h, robot, rest_height)
+
+
+def attitude_from_heights(h: Tensor, robot: RobotSpec, rest_height: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Chassis z, roll, pitch (each (...)) from the terrain heights ``h`` (4, ...) (m) under the wheel
+    contacts, front-left, front-right, rear-left, rear-right (module docstring)."""
     fl, fr, rl, rr = h
     s_x = ((fl + fr) - (rl + rr)) / (2.0 * robot.wheelbase)  # rise per metre along the heading
     s_y = ((fl + rl) - (fr + rr)) / (2.0 * robot.track)  # rise per metre towards the left
