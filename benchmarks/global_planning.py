@@ -137,6 +137,119 @@ def part_solve(quick: bool, model: str | None) -> list[dict]:
     return rows
 
 
+def _grid_pose_by_pose(m: vp.ElevationMap, n_yaw: int = 16, chunk: int = 200_000) -> float:
+    """Baseline for the same run: the traversability terms evaluated pose by pose with MPPI's own
+    terms (one terrain_attitude + one call per term on every (heading, cell) pose, as the grid was
+    built before the lattice build). Returns process CPU seconds."""
+    from vertiplan.costs import CostContext, HighCentreCost, RolloverCost, SteepFaceCost
+    from vertiplan.terrain import MapGrid, rest_height_of, terrain_attitude
+
+    c0 = time.process_time()
+    robot = vp.RobotSpec.v4w()
+    res = max(float(m.resolution), 0.04)
+    x0, x1, y0, y1 = m.bounds
+    nx, ny = int(np.ceil((x1 - x0) / res - 1e-9)), int(np.ceil((y1 - y0) / res - 1e-9))
+    grid = MapGrid.from_map(m)
+    xs = x0 + (torch.arange(nx, dtype=torch.float32) + 0.5) * res
+    ys = y0 + (torch.arange(ny, dtype=torch.float32) + 0.5) * res
+    yaws = torch.arange(n_yaw, dtype=torch.float32) * (2 * np.pi / n_yaw)
+    ctx = CostContext(goal=vp.Goal(x0, y0), map=grid, state=vp.State.at_rest(np.zeros(6)), robot=robot)
+    terms = (RolloverCost(), HighCentreCost(), SteepFaceCost())
+    YAW, X, Y = torch.meshgrid(yaws, xs, ys, indexing="ij")
+    fx, fy, fyaw = X.reshape(-1), Y.reshape(-1), YAW.reshape(-1)
+    total = torch.empty(fx.numel())
+    with torch.inference_mode():
+        for s in range(0, fx.numel(), chunk):
+            e = min(fx.numel(), s + chunk)
+            xy = torch.stack([fx[s:e], fy[s:e]], -1)
+            z, roll, pitch = terrain_attitude(grid, xy, fyaw[s:e], robot, rest_height_of(robot))
+            poses = torch.stack([xy[:, 0], xy[:, 1], z, roll, pitch, fyaw[s:e]], -1)[:, None]
+            acts = torch.zeros(e - s, 1, 2)
+            acts[..., 0] = 0.5
+            total[s:e] = sum(t(poses, acts, ctx) for t in terms)
+    return time.process_time() - c0
+
+
+def part_first_solve(quick: bool) -> list[dict]:
+    """First solve on a map the process has not seen (fresh map object: no cached grid, roadmap or
+    edge costs): process CPU of building the traversability map + the first solve (target <= 0.5 s on
+    the 10 x 10 m map at 2 cm), with same-run baselines: the pose-by-pose grid build and costing
+    every roadmap edge up front (what the first solve did before)."""
+    from vertiplan.planners.global_planner import GlobalPlanner as GP
+    from vertiplan.traversability import segment_cost
+
+    rows = []
+    # warm the imports (scipy.sparse.csgraph, cKDTree, OMPL): a one-time process cost, not a map's
+    warm = vp.terrain.generate("rock_testbed", seed=1)
+    GP(warm, seed=0).solve((0.3, 0.65), vp.Goal(2.8, 0.65))
+    cases = [
+        (
+            "rock testbed 3.1x1.3 m @1 cm",
+            lambda s: vp.terrain.generate("rock_testbed", seed=s),
+            (0.3, 0.65),
+            (2.8, 0.65),
+        )
+    ]
+    if not quick:
+        cases.append(
+            (
+                "boulder field 10x10 m @2 cm",
+                lambda s: vp.terrain.generate(
+                    "boulder_field", seed=s, length=10.0, width=10.0, resolution=0.02
+                ),
+                (5.0, 5.0),
+                (9.3, 9.3),
+            )
+        )
+    for label, make, s0, g0 in cases:
+        for seed in (1, 2, 3):
+            m = make(seed)
+            vp.terrain.MapGrid.from_map(m)  # the map's torch copy: part of loading a map, not planning
+            c0 = time.process_time()
+            gp = GP(m, seed=0)
+            c_grid = time.process_time() - c0
+            start, goal = _nearest_free(gp.trav, s0), _nearest_free(gp.trav, g0)
+            c1 = time.process_time()
+            try:
+                p = gp.solve(start, vp.Goal(*goal))
+            except NoPathError as err:  # a hard testbed may have no soft path: timed all the same
+                p = err
+            c_solve = time.process_time() - c1
+            c2 = time.process_time()
+            try:
+                gp.solve(start, vp.Goal(*goal))
+            except NoPathError:
+                pass
+            c_repeat = time.process_time() - c2
+            base_grid = _grid_pose_by_pose(m)
+            v, e, _ = gp.roadmap()
+            c3 = time.process_time()
+            segment_cost(gp.trav, v[e[:, 0]], v[e[:, 1]])
+            base_edges = time.process_time() - c3
+            total = c_grid + c_solve
+            row = {
+                "part": "first-solve",
+                "map": label,
+                "algorithm": "prm-roadmap",
+                "seed": seed,
+                "grid_cpu_s": round(c_grid, 3),
+                "first_solve_cpu_s": round(c_solve, 3),
+                "first_total_cpu_s": round(total, 3),
+                "repeat_solve_cpu_s": round(c_repeat, 4),
+                "edges_costed": f"{int(gp._edge_cache[1]['done'].sum())}/{len(e)}",
+                "baseline_grid_cpu_s": round(base_grid, 3),
+                "grid_speedup": round(base_grid / max(c_grid, 1e-9), 1),
+                "baseline_all_edges_cpu_s": round(base_edges, 3),
+                "cost": round(p.cost, 3) if not isinstance(p, NoPathError) else None,
+                "ok": bool(total <= 0.5),
+                "reason": ("<= 0.5 s" if total <= 0.5 else "> 0.5 s")
+                + (f", {p.reason}" if isinstance(p, NoPathError) else ""),
+            }
+            rows.append(row)
+            print(row, flush=True)
+    return rows
+
+
 def part_trackers() -> list[dict]:
     rows = []
     m = vp.terrain.generate("rock_testbed", seed=3)
@@ -207,20 +320,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--model", default=None, help="also time the model-scored roadmap with this model")
     ap.add_argument("--out", default=None)
-    ap.add_argument("--parts", default="solve,trackers,cul-de-sac", help="comma-separated subset")
+    ap.add_argument("--parts", default="first-solve,solve,trackers,cul-de-sac", help="comma-separated subset")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     parts = set(a.parts.split(","))
-    rows = part_solve(a.quick, a.model) if "solve" in parts else []
+    rows = part_first_solve(a.quick) if "first-solve" in parts else []
+    rows += part_solve(a.quick, a.model) if "solve" in parts else []
     if not a.quick and "trackers" in parts:
         rows += part_trackers()
     if "cul-de-sac" in parts:
         rows += part_cul_de_sac()
 
     def plot(ax, rows):
+        first = [r for r in rows if r["part"] == "first-solve"]
         sol = [r for r in rows if r["part"] == "solve" and r.get("ok")]
-        labels = [f"{r['algorithm']}\n{r['map'].split(' ')[0]}" for r in sol]
-        ax.bar(range(len(sol)), [r.get("solve_s", 0) for r in sol])
+        labels = [f"first solve (CPU)\n{r['map'].split(' ')[0]} {r['seed']}" for r in first]
+        labels += [f"{r['algorithm']}\n{r['map'].split(' ')[0]}" for r in sol]
+        vals = [r["first_total_cpu_s"] for r in first] + [r.get("solve_s", 0) for r in sol]
+        sol = first + sol
+        ax.bar(range(len(sol)), vals)
         ax.set_xticks(range(len(sol)))
         ax.set_xticklabels(labels, rotation=60, fontsize=6)
         ax.axhline(0.5, color="k", ls=":", label="0.5 s target")
@@ -229,7 +347,9 @@ def main(argv: list[str] | None = None) -> int:
         ax.legend()
 
     notes = (
-        "Global solve (one core; `solve_s` = repeated solve with the cached roadmap and traversability map, "
+        "First solve on a new map (`first_total_cpu_s` = process CPU of the traversability map + the "
+        "first solve, roadmap included; baselines from the same run: the pose-by-pose grid build and "
+        "costing every roadmap edge). Global solve (one core; `solve_s` = repeated solve with the cached roadmap and traversability map, "
         "`first_solve_s` includes growing the roadmap; `traversability_s` = building the grid once per map), "
         "tracker step times in MuJoCo closed loop, and the cul-de-sac closed loop."
     )

@@ -441,7 +441,7 @@ class GlobalPlanner:
         mc = self._model_cache(E) if self.scorer is not None else None
         lazy = {"iterations": 0, "edges_scored": 0, "edges_rejected": 0, "converged": self.scorer is None}
         t_model = t_cost = 0.0
-        bound = 1.25 * direct + 4.0 * self.trav.resolution + 0.25  # m; first guess, grows as needed
+        bound = 1.02 * direct + 0.2  # m; a first guess (a near-straight path), grown as needed
         rounds = 0
         while True:
             rounds += 1
