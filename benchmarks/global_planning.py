@@ -111,29 +111,37 @@ def part_solve(quick: bool, model: str | None) -> list[dict]:
         if model and label.startswith("rock"):
             from vertiplan.models import load_default
 
-            sc = ModelEdgeScorer(load_default(model))
-            gp = GlobalPlanner(m, seed=0, scorer=sc)
-            t0 = time.perf_counter()
-            p = gp.solve(start, vp.Goal(*goal))
-            dt = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            gp.solve((start[0] + 0.2, start[1]), vp.Goal(*goal))
-            dt2 = time.perf_counter() - t0
-            rows.append(
-                {
-                    "part": "solve",
-                    "map": label,
-                    "algorithm": f"prm-roadmap, {model}-scored (lazy)",
-                    "budget": gp.lazy_iterations,
-                    "first_solve_s": round(dt, 2),
-                    "solve_s": round(dt2, 2),
-                    "cost": round(p.cost, 3),
-                    "length_m": round(p.length, 3),
-                    "ok": True,
-                    "reason": f"{p.info['lazy']}, {sc.calls} rollouts",
-                }
-            )
-            print(rows[-1], flush=True)
+            for name in model.split(","):
+                dyn = load_default(name)
+                # batch=1: one rollout call per edge (before); default: every edge of a lazy
+                # iteration in one call, each sample from its own start state
+                for batch in (1, 256):
+                    sc = ModelEdgeScorer(dyn, batch=batch)
+                    gp = GlobalPlanner(m, seed=0, scorer=sc)  # fresh planner: no model scores cached
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    p = gp.solve(start, vp.Goal(*goal))
+                    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+                    t0 = time.perf_counter()
+                    gp.solve((start[0] + 0.2, start[1]), vp.Goal(*goal))
+                    dt2 = time.perf_counter() - t0
+                    rows.append(
+                        {
+                            "part": "solve",
+                            "map": label,
+                            "algorithm": f"prm-roadmap, {name}-scored (lazy), "
+                            + ("one rollout per edge" if batch == 1 else "edges batched"),
+                            "budget": gp.lazy_iterations,
+                            "first_solve_s": round(dt, 2),
+                            "first_solve_cpu_s": round(dc, 2),
+                            "solve_s": round(dt2, 2),
+                            "model_s": round(p.timings.get("model", 0.0), 2),
+                            "cost": round(p.cost, 3),
+                            "length_m": round(p.length, 3),
+                            "ok": True,
+                            "reason": f"{p.info['lazy']}, {sc.edges} edges in {sc.calls} rollout calls",
+                        }
+                    )
+                    print(rows[-1], flush=True)
     return rows
 
 
@@ -318,7 +326,9 @@ def part_cul_de_sac() -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--model", default=None, help="also time the model-scored roadmap with this model")
+    ap.add_argument(
+        "--model", default=None, help="also time the model-scored roadmap with these models (comma-separated)"
+    )
     ap.add_argument("--out", default=None)
     ap.add_argument("--parts", default="first-solve,solve,trackers,cul-de-sac", help="comma-separated subset")
     a = ap.parse_args(argv)
@@ -349,7 +359,8 @@ def main(argv: list[str] | None = None) -> int:
     notes = (
         "First solve on a new map (`first_total_cpu_s` = process CPU of the traversability map + the "
         "first solve, roadmap included; baselines from the same run: the pose-by-pose grid build and "
-        "costing every roadmap edge). Global solve (one core; `solve_s` = repeated solve with the cached roadmap and traversability map, "
+        "costing every roadmap edge). Global solve (one core; `solve_s` = repeated solve with the "
+        "cached roadmap and traversability map, "
         "`first_solve_s` includes growing the roadmap; `traversability_s` = building the grid once per map), "
         "tracker step times in MuJoCo closed loop, and the cul-de-sac closed loop."
     )

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from vertiplan.dynamics import check_actions
+from vertiplan.dynamics import check_actions, per_sample_states
 from vertiplan.geometry import pose_delta
 from vertiplan.models.common import DELTA_SCALE_MIN
 from vertiplan.models.config import ConfigDict
@@ -65,9 +65,14 @@ def need(batch: Mapping[str, Any], key: str, shape_tail: tuple[int, ...]) -> Ten
     return t.float()
 
 
-def state_history(state: State, K: int, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+def state_history(state: State | list[State], K: int, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
     """From a State: current pose (K, 6), last body-frame delta p_{t-1} -> p_t (K, 6) and the previous
-    action a_{t-1} = ``state.actions[-1]`` (K, 2), float32 on ``device``, repeated over K."""
+    action a_{t-1} = ``state.actions[-1]`` (K, 2), float32 on ``device``, repeated over K. From a list
+    of K States (one start per sample): row k from ``state[k]``."""
+    states = per_sample_states(state, K)
+    if states is not None:
+        rows = [state_history(s, 1, device) for s in states]
+        return tuple(torch.cat(parts, 0) for parts in zip(*rows, strict=True))  # type: ignore[return-value]
     if not isinstance(state, State):
         raise ValueError(f"state must be a vertiplan.State, got {type(state).__name__}")
     poses = torch.as_tensor(state.poses, dtype=torch.float64)
@@ -114,8 +119,9 @@ class ModelDynamics:
         for p in self.module.parameters():
             p.requires_grad_(False)
 
-    def rollout(self, state: State, actions: Tensor, map: ElevationMap | MapGrid) -> Tensor:
-        """(K, H, 2) actions -> (K, H, 6) float32 poses in physical units (see the module's docs)."""
+    def rollout(self, state: State | list[State], actions: Tensor, map: ElevationMap | MapGrid) -> Tensor:
+        """(K, H, 2) actions -> (K, H, 6) float32 poses in physical units (see the module's docs);
+        ``state``: one State, or K States (one start per sample: the module's per-sample history)."""
         check_actions(actions)
         with torch.inference_mode():
             a = actions.to(self.device, torch.float32)

@@ -23,7 +23,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
 from vertiplan.data.cache import collate
-from vertiplan.dynamics import check_actions
+from vertiplan.dynamics import check_actions, per_sample_states, rollout_each
 from vertiplan.geometry import compose_delta, euler_to_matrix, pose_delta
 from vertiplan.models.common import DELTA_SCALE_MIN
 from vertiplan.types import ElevationMap, State
@@ -114,8 +114,11 @@ class ConstantVelocity:
     def __init__(self, device: str | torch.device = "cpu") -> None:
         self.device = torch.device(device)
 
-    def rollout(self, state: State, actions: Tensor, map: Any = None) -> Tensor:
+    def rollout(self, state: State | list[State], actions: Tensor, map: Any = None) -> Tensor:
         check_actions(actions)
+        states = per_sample_states(state, actions.shape[0])
+        if states is not None:  # one start per sample
+            return rollout_each(self.rollout, states, actions, map)
         K, H, _ = actions.shape
         poses = torch.as_tensor(state.poses, dtype=torch.float64)
         pose = poses[-1].expand(K, 6)

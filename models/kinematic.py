@@ -27,10 +27,11 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from vertiplan.dynamics import check_actions
+from vertiplan.dynamics import check_actions, per_sample_states
 from vertiplan.geometry import wrap_angle
 from vertiplan.terrain import MapGrid, rest_height_of
 from vertiplan.terrain.attitude import attitude_xy
@@ -108,19 +109,27 @@ class KinematicDynamics:
         self.dt = float(dt)
         self._work = Workspace()  # the wheel query's scratch buffers, reused by every rollout
 
-    def rollout(self, state: State, actions: Tensor, map: ElevationMap | MapGrid) -> Tensor:
+    def rollout(self, state: State | list[State], actions: Tensor, map: ElevationMap | MapGrid) -> Tensor:
         """(K, H, 2) actions from ``state.pose`` on ``map`` -> (K, H, 6) float32 poses (physical units).
 
         x, y, yaw follow :func:`planar_rollout`; z, roll, pitch :func:`terrain_attitude`. Only
-        ``state.pose``'s x, y, yaw are used (the model has no memory)."""
+        ``state.pose``'s x, y, yaw are used (the model has no memory); ``state`` may be a list of K
+        States (one start per sample, :class:`vertiplan.dynamics.Dynamics`)."""
         check_actions(actions)
         with torch.inference_mode():
             a = actions.to(self.device, torch.float32)
             K = a.shape[0]
-            pose = torch.as_tensor(state.pose, dtype=torch.float32, device=self.device)
+            states = per_sample_states(state, K)
+            if states is None:
+                pose = torch.as_tensor(state.pose, dtype=torch.float32, device=self.device)
+                start = pose[[0, 1, 5]].view(3, 1, 1).expand(3, K, 1)
+            else:  # one start per sample
+                pose = torch.as_tensor(
+                    np.stack([s.pose for s in states]), dtype=torch.float32, device=self.device
+                )
+                start = pose[:, [0, 1, 5]].T.contiguous().view(3, K, 1)
             # throttle / steering as contiguous (K, H) rows: kernels on strided slices are slower
             thr, steer = a.permute(2, 0, 1).contiguous()
-            start = pose[[0, 1, 5]].view(3, 1, 1).expand(3, K, 1)
             x, y, yaw = _planar(start[0], start[1], start[2], thr, steer, self.robot, self.dt)
             grid = MapGrid.from_map(map, self.device)
             z, roll, pitch = attitude_xy(grid, x, y, yaw, self.robot, self.rest_height, self._work)

@@ -39,11 +39,12 @@ import math
 import time
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vertiplan.dynamics import check_actions
+from vertiplan.dynamics import check_actions, per_sample_states
 from vertiplan.geometry import compose_delta, pose_delta
 from vertiplan.models.common import DELTA_SCALE_MIN
 from vertiplan.models.heads import MLPHead
@@ -70,13 +71,18 @@ def cpu_has_fast_bf16() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
-def _state_tensors(state: State, history: int, device: torch.device) -> tuple[Tensor, Tensor]:
-    if not isinstance(state, State):
-        raise ValueError(f"state must be a vertiplan.State, got {type(state).__name__}")
-    if state.poses.shape[0] != history:
-        raise ValueError(f"state history has {state.poses.shape[0]} steps, the model needs exactly {history}")
-    poses = torch.as_tensor(state.poses, dtype=torch.float32, device=device)
-    acts = torch.as_tensor(state.actions, dtype=torch.float32, device=device)
+def _state_tensors(
+    state: State | list[State], history: int, device: torch.device, k: int
+) -> tuple[Tensor, Tensor]:
+    """History poses (B, T, 6) and actions (B, T, 2), float32 on ``device``: B = 1 for one State
+    (shared by the K samples), B = K for a list of K States (one start per sample)."""
+    states = per_sample_states(state, k)
+    for s in [state] if states is None else states:
+        if s.poses.shape[0] != history:
+            raise ValueError(f"state history has {s.poses.shape[0]} steps, the model needs exactly {history}")
+    states = [state] if states is None else states
+    poses = torch.as_tensor(np.stack([s.poses for s in states]), dtype=torch.float32, device=device)
+    acts = torch.as_tensor(np.stack([s.actions for s in states]), dtype=torch.float32, device=device)
     return poses, acts
 
 
@@ -429,11 +435,13 @@ class VerticoderDynamics:
             self._pose0_row = (bb.pose_tok.bias.detach() + bb.pos_embed.detach()[ds.start]).to(cd)
 
     # -- protocol -----------------------------------------------------------------------------
-    def rollout(self, state: State, actions: Tensor, map: ElevationMap | MapGrid) -> Tensor:
-        """Optimised batched rollout: ``actions`` (K, H, 2) -> poses (K, H, 6) float32 on ``device``."""
+    def rollout(self, state: State | list[State], actions: Tensor, map: ElevationMap | MapGrid) -> Tensor:
+        """Optimised batched rollout: ``actions`` (K, H, 2) -> poses (K, H, 6) float32 on ``device``.
+        ``state``: one State (its history encoded once for all K samples) or K States (one start per
+        sample: K histories encoded in one batch)."""
         t_hist = self.history
-        hist_poses, hist_acts = _state_tensors(state, t_hist, self.device)
         acts = _check_inputs(actions, self.device)
+        hist_poses, hist_acts = _state_tensors(state, t_hist, self.device, acts.shape[0])  # (B, T, .)
         grid = MapGrid.from_map(map, self.device)
         k, horizon = acts.shape[:2]
         cd, d = self._cd, self.config.d_model
@@ -442,21 +450,22 @@ class VerticoderDynamics:
         t_patch = t_model = 0.0
         with torch.inference_mode():
             # -- tokens shared by all K samples: the history's patches and deltas, encoded once
-            patches, _ = extract_patches(grid, hist_poses)  # (T, 40, 40)
-            lat_hist = self._enc(patches.to(cd))  # (T, d)
-            hist_nd = pose_delta(hist_poses[:-1], hist_poses[1:]) / self._scale  # (T-1, 6)
+            # (B = 1: one start shared by the K samples, or B = K starts)
+            patches, _ = extract_patches(grid, hist_poses)  # (B, T, 40, 40)
+            lat_hist = self._enc(patches.flatten(0, 1).to(cd)).unflatten(0, patches.shape[:2])  # (B, T, d)
+            hist_nd = pose_delta(hist_poses[:, :-1], hist_poses[:, 1:]) / self._scale  # (B, T-1, 6)
             lat_buf = torch.empty(k, t_hist + horizon, d, dtype=cd, device=self.device)
             lat_buf[:, :t_hist] = lat_hist
             pose_buf = torch.empty(k, t_hist + horizon, d, dtype=cd, device=self.device)
             pose_buf[:, 1:t_hist] = bb.pose_tok(hist_nd).to(cd)
-            act_full = torch.cat([hist_acts[1:].expand(k, t_hist - 1, 2), acts], 1)  # (K, T-1+H, 2)
+            act_full = torch.cat([hist_acts[:, 1:].expand(k, t_hist - 1, 2), acts], 1)  # (K, T-1+H, 2)
             act_tok = bb.action_tok(act_full).to(cd)
             seq = torch.empty(k, self.config.n_tokens, d, dtype=cd, device=self.device)
             seq[:, 0] = self._ctx_row
             seq[:, self._ds_first] = self._pose0_row
             ps, as_, _ = self._slots
             out = torch.empty(k, horizon, 6, dtype=torch.float32, device=self.device)
-            pose = hist_poses[-1].expand(k, 6)
+            pose = hist_poses[:, -1].expand(k, 6)
             t_setup = time.perf_counter() - t0
             for h in range(horizon):
                 tm = time.perf_counter()
@@ -533,14 +542,14 @@ def reference_rollout(
     backbone = backbone.to(device).eval()
     head = head.to(device).eval()
     t_hist = backbone.config.history
-    hist_poses, hist_acts = _state_tensors(state, t_hist, device)
     acts = _check_inputs(actions, device)
+    hist_poses, hist_acts = _state_tensors(state, t_hist, device, acts.shape[0])  # (B, T, .)
     grid = MapGrid.from_map(map, device)
     k, horizon = acts.shape[:2]
     scale = backbone.delta_scale.clamp_min(DELTA_SCALE_MIN)
     with torch.inference_mode():
         window = hist_poses.expand(k, t_hist, 6).clone()
-        act_full = torch.cat([hist_acts[1:].expand(k, t_hist - 1, 2), acts], 1)
+        act_full = torch.cat([hist_acts[:, 1:].expand(k, t_hist - 1, 2), acts], 1)
         out = []
         for h in range(horizon):
             deltas = torch.cat(

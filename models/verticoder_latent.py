@@ -45,7 +45,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from vertiplan.dynamics import check_actions
+from vertiplan.dynamics import check_actions, per_sample_states, rollout_each
 from vertiplan.geometry import compose_delta, pose_delta
 from vertiplan.models.config import ConfigDict
 from vertiplan.models.verticoder import DELTA_SCALE_MIN, VertiCoder, stats_tensor
@@ -232,9 +232,13 @@ class LatentDynamics:
         with torch.inference_mode():
             return self._window_ctx(p, d, a)[0]
 
-    def rollout(self, state: State, actions: Tensor, map: ElevationMap | MapGrid) -> Tensor:
-        """``actions`` (K, H, 2) in [-1, 1] -> poses (K, H, 6) float32 on ``device``."""
+    def rollout(self, state: State | list[State], actions: Tensor, map: ElevationMap | MapGrid) -> Tensor:
+        """``actions`` (K, H, 2) in [-1, 1] -> poses (K, H, 6) float32 on ``device``; a list of K
+        States (one start per sample) is one context + rollout per distinct start."""
         check_actions(actions)
+        states = per_sample_states(state, actions.shape[0])
+        if states is not None:
+            return rollout_each(self.rollout, states, actions, map)
         grid = MapGrid.from_map(map, self.device)
         acts = actions.to(device=self.device, dtype=self._cd)
         k, horizon = acts.shape[:2]

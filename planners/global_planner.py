@@ -837,6 +837,7 @@ class ModelEdgeScorer:
         speed: float = 0.5,
         stuck_hard: float = 0.5,
         cost_weight: float = 2.0,
+        batch: int = 256,
     ) -> None:
         if not callable(getattr(dynamics, "rollout", None)):
             raise ValueError(
@@ -857,49 +858,72 @@ class ModelEdgeScorer:
         self.stuck_hard = float(stuck_hard)
         self.cost_weight = float(cost_weight)
         self.costs = CostFunction([RolloverCost(), StuckCost(), HighCentreCost(), SteepFaceCost(), MapCost()])
-        self.calls = 0
+        if int(batch) < 1:
+            raise ValueError(f"batch must be >= 1 edges per rollout call, got {batch!r}")
+        self.batch = int(batch)
+        self.calls = 0  # Dynamics.rollout calls
+        self.edges = 0  # edges rolled out
         self.seconds = 0.0
 
     def score(self, m: ElevationMap, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Edges a -> b ((E, 2) each) -> (cost (E,), hard (E,))."""
+        """Edges a -> b ((E, 2) each) -> (cost (E,), hard (E,)).
+
+        All E edges are rolled out in one ``Dynamics.rollout`` call per ``batch`` edges, each sample
+        from its own start state (the Dynamics protocol's list-of-States form), padded to the
+        longest edge's step count: models are causal, so an edge's first n steps are what n steps
+        alone would give; each edge is then scored on its own n steps."""
         import torch
 
         from vertiplan.costs import CostContext
         from vertiplan.terrain import MapGrid, rest_height_of, terrain_attitude
 
         t0 = time.perf_counter()
+        a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
+        b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
+        E = len(a)
+        cost = np.zeros(E)
+        hard = np.zeros(E, dtype=bool)
+        if E == 0:
+            return cost, hard
         dev = torch.device(getattr(self.dynamics, "device", "cpu"))
         grid = MapGrid.from_map(m, device=dev)
-        cost = np.zeros(len(a))
-        hard = np.zeros(len(a), dtype=bool)
         thr = min(1.0, self.speed / self.robot.max_speed)
-        for e in range(len(a)):
-            d = b[e] - a[e]
-            L = float(np.hypot(*d))
-            yaw = math.atan2(d[1], d[0])
-            n = max(2, int(math.ceil(L / (self.speed * 0.1))) + 3)  # + the acceleration lag
-            xy = torch.tensor([[a[e][0], a[e][1]]], dtype=torch.float32, device=dev)
-            z, roll, pitch = terrain_attitude(
-                grid, xy, torch.tensor([yaw], device=dev), self.robot, rest_height_of(self.robot)
-            )
-            pose = np.array([a[e][0], a[e][1], float(z[0]), float(roll[0]), float(pitch[0]), yaw])
-            state = State.at_rest(pose)
-            acts = torch.zeros(1, n, 2, device=dev)
+        d = b - a
+        L = np.hypot(d[:, 0], d[:, 1])
+        yaw = np.arctan2(d[:, 1], d[:, 0])
+        n = np.maximum(2, np.ceil(L / (self.speed * 0.1)).astype(np.int64)) + 3  # + the acceleration lag
+        z, roll, pitch = terrain_attitude(
+            grid,
+            torch.tensor(a, dtype=torch.float32, device=dev),
+            torch.tensor(yaw, dtype=torch.float32, device=dev),
+            self.robot,
+            rest_height_of(self.robot),
+        )
+        starts = np.stack(
+            [a[:, 0], a[:, 1], z.cpu().numpy(), roll.cpu().numpy(), pitch.cpu().numpy(), yaw], -1
+        )
+        states = [State.at_rest(p) for p in starts]
+        stuck_w = max(self.costs.terms[1].weight, 1e-9)
+        for s0 in range(0, E, self.batch):
+            idx = np.arange(s0, min(E, s0 + self.batch))
+            acts = torch.zeros(len(idx), int(n[idx].max()), 2, device=dev)
             acts[..., 0] = thr
             with torch.inference_mode():
-                poses = self.dynamics.rollout(state, acts, m).to(dev, torch.float32)
-                ctx = CostContext(
-                    goal=Goal(float(b[e][0]), float(b[e][1])),
-                    map=grid,
-                    state=state,
-                    robot=self.robot,
-                    device=dev,
-                    bounds=m.bounds,
-                )
-                res = self.costs(poses, acts, ctx)
-            self.calls += 1
-            stuck = float(res.terms["stuck"][0]) / max(self.costs.terms[1].weight, 1e-9)
-            hard[e] = bool(res.infeasible[0]) or stuck > self.stuck_hard
-            cost[e] = L * (1.0 + self.cost_weight * float(res.total[0]))
+                poses = self.dynamics.rollout([states[e] for e in idx], acts, m).to(dev, torch.float32)
+                self.calls += 1
+                for r, e in enumerate(idx):
+                    ctx = CostContext(
+                        goal=Goal(float(b[e][0]), float(b[e][1])),
+                        map=grid,
+                        state=states[e],
+                        robot=self.robot,
+                        device=dev,
+                        bounds=m.bounds,
+                    )
+                    res = self.costs(poses[r : r + 1, : n[e]], acts[r : r + 1, : n[e]], ctx)
+                    stuck = float(res.terms["stuck"][0]) / stuck_w
+                    hard[e] = bool(res.infeasible[0]) or stuck > self.stuck_hard
+                    cost[e] = L[e] * (1.0 + self.cost_weight * float(res.total[0]))
+        self.edges += E
         self.seconds += time.perf_counter() - t0
         return cost, hard

@@ -128,7 +128,8 @@ def test_model_scored_mode_converges_lazily():
     lazy = p.info["lazy"]
     assert lazy["converged"] and lazy["edges_scored"] >= p.waypoints.shape[0] - 1
     # lazy: far fewer rollouts than roadmap edges
-    assert scorer.calls < p.info["edges"] / 10
+    assert scorer.edges < p.info["edges"] / 10  # lazy: a small share of the roadmap rolled out
+    assert scorer.calls <= p.info["lazy"]["iterations"]  # one batched rollout per lazy iteration
 
 
 def test_cost_to_go_decreases_towards_the_goal():

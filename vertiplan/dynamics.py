@@ -7,7 +7,8 @@ implements it, so any model plugs into any planner.
 from __future__ import annotations
 
 import math
-from typing import Protocol, runtime_checkable
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 
@@ -22,12 +23,53 @@ class Dynamics(Protocol):
     K action sequences ``actions`` (K, H, 2) (throttle, steering in [-1, 1], one per 0.1 s control
     step) on ``map`` and return the predicted poses (K, H, 6): ``poses[k, h]`` is the pose after
     applying ``actions[k, h]``. Runs without autograd, on ``self.device``, returns float32.
+
+    ``state`` may also be a sequence of K States, one per sample: sample k starts from ``state[k]``
+    (e.g. the global planner's roadmap edges, each from the robot at rest at its own start, in one
+    call). Every model supports both forms; the result for sample k is what ``rollout(state[k],
+    actions[k:k+1], map)`` gives. Models that cannot share work across different starts use
+    :func:`rollout_each`. Models are causal: ``poses[k, :h]`` does not depend on ``actions[k, h:]``.
     """
 
     name: str
     device: torch.device
 
-    def rollout(self, state: State, actions: torch.Tensor, map: ElevationMap) -> torch.Tensor: ...
+    def rollout(
+        self, state: State | Sequence[State], actions: torch.Tensor, map: ElevationMap
+    ) -> torch.Tensor: ...
+
+
+def per_sample_states(state: Any, k: int) -> list[State] | None:
+    """``None`` for one State (every sample starts from it); the list for a sequence of ``k`` States
+    (sample i from ``state[i]``). Anything else, or a sequence of the wrong length, is a ValueError."""
+    if isinstance(state, State):
+        return None
+    if isinstance(state, (list, tuple)):
+        if len(state) != k:
+            raise ValueError(f"got {len(state)} start states for {k} action sequences: one per sample")
+        for i, s in enumerate(state):
+            if not isinstance(s, State):
+                raise ValueError(f"state[{i}] must be a vertiplan.State, got {type(s).__name__}")
+        return list(state)
+    raise ValueError(f"state must be a vertiplan.State or a list of K States, got {type(state).__name__}")
+
+
+def rollout_each(
+    rollout_one: Callable[[State, torch.Tensor, Any], torch.Tensor],
+    states: Sequence[State],
+    actions: torch.Tensor,
+    map: Any,  # noqa: A002 - the protocol's name
+) -> torch.Tensor:
+    """Per-sample start states for a model that rolls out from one State: one ``rollout_one`` call per
+    run of identical consecutive States (the same object), concatenated -> (K, H, 6)."""
+    out, i = [], 0
+    while i < len(states):
+        j = i + 1
+        while j < len(states) and states[j] is states[i]:
+            j += 1
+        out.append(rollout_one(states[i], actions[i:j], map))
+        i = j
+    return torch.cat(out, 0)
 
 
 def check_actions(actions: torch.Tensor) -> None:
