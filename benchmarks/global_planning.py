@@ -6,7 +6,7 @@ first also grows and caches the PRM* roadmap; ``solve_s`` / ``solve_cpu_s`` = me
 CPU seconds of the other two; ``successes``: how many returned a traversable path), the path's cost
 (edge-cost units: length + 2 x integral of the traversability cost) and length, or the reason it
 failed. ``prm-roadmap`` is the deterministic default; BIT* / RRT* run OMPL's ``solve`` with a
-Python objective and an iteration budget. With ``--model verticoder`` also the model-scored (lazy)
+Python objective and an iteration budget; FMT* the C++ path-length objective over soft motions. With ``--model verticoder`` also the model-scored (lazy)
 roadmap with the exact VertiCoder model on the rock testbed (issue target <= 10 s).
 
 Part 2 (trackers): time per control step of the NMPC (CasADi / IPOPT) and IKD trackers on the rock
@@ -46,6 +46,7 @@ ALGOS = [
     ("bitstar", {"iterations": 1}),
     ("bitstar", {"iterations": 3}),
     ("rrtstar", {"iterations": 1500}),
+    ("fmt", {"iterations": 1000}),
 ]
 
 

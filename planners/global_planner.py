@@ -24,9 +24,12 @@ Other algorithms (``"bitstar"``, ``"rrtstar"``, ``"informed-rrtstar"``) run OMPL
 ``turning_radius``), with a Python ``OptimizationObjective`` (``motionCost`` = the same edge cost,
 hard motions priced at ``HARD_EDGE_COST``) and a state validity checker on the hard cells. Each has an
 iteration budget (``iterations``: batches for BIT*, iterations for RRT*) and a wall-clock cap
-(``time_limit``). FMT* is not offered: with this objective OMPL 2.0.1's FMT segfaulted the process
-on the rock testbed (it ran on a flat map with a wall). Time-limited anytime runs are not
-reproducible; iteration-limited ones are as reproducible as OMPL's process-wide RNG allows.
+(``time_limit``). ``"fmt"`` (FMT*, R2 only, ``iterations`` = samples, default 1000) runs with OMPL's
+C++ ``PathLengthOptimizationObjective`` and a Python motion validator that rejects motions through
+hard cells (heading-dependent, :func:`~vertiplan.traversability.segment_cost`): the shortest soft
+path, traversability cost not minimised (it is reported in ``cost`` all the same). With the Python
+objective OMPL 2.0.1's FMT segfaulted the process on the rock testbed. Time-limited anytime runs
+are not reproducible; iteration-limited ones are as reproducible as OMPL's process-wide RNG allows.
 
 Never reported as a success: a path with a hard sample on it (every returned path is re-costed).
 Bad input (start or goal off the map or in a hard cell, no path, a boxed-in start) raises
@@ -48,7 +51,7 @@ from vertiplan.types import ElevationMap, Goal, RobotSpec, State
 
 __all__ = ["ALGORITHMS", "SPACES", "GlobalPath", "GlobalPlanner", "ModelEdgeScorer", "NoPathError"]
 
-ALGORITHMS = ("prm-roadmap", "bitstar", "rrtstar", "informed-rrtstar")
+ALGORITHMS = ("prm-roadmap", "bitstar", "rrtstar", "informed-rrtstar", "fmt")
 SPACES = ("r2", "dubins", "reeds-shepp")
 HARD_PENALTY = 20.0
 """allow_hard mode: m-equivalent added per metre of a hard edge (a hard metre counts like 20 m)."""
@@ -210,8 +213,8 @@ class GlobalPlanner:
             raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {', '.join(ALGORITHMS)}")
         if space not in SPACES:
             raise ValueError(f"unknown space {space!r}; choose one of {', '.join(SPACES)}")
-        if algorithm == "prm-roadmap" and space != "r2":
-            raise ValueError("prm-roadmap plans in r2; use bitstar or rrtstar for dubins or reeds-shepp")
+        if algorithm in ("prm-roadmap", "fmt") and space != "r2":
+            raise ValueError(f"{algorithm} plans in r2; use bitstar or rrtstar for dubins or reeds-shepp")
         if not (math.isfinite(cost_weight) and cost_weight >= 0):
             raise ValueError(f"cost_weight must be finite and >= 0, got {cost_weight!r}")
         if not (math.isfinite(time_limit) and time_limit > 0):
@@ -754,7 +757,24 @@ class GlobalPlanner:
             planner = og.RRTstar(si) if name == "rrtstar" else og.InformedRRTstar(si)
             budget = 1500 if self.iterations is None else self.iterations
             return planner, budget, lambda: planner.numIterations() >= budget
+        if name == "fmt":
+            planner = og.FMT(si)
+            budget = 1000 if self.iterations is None else self.iterations
+            planner.setNumSamples(budget)
+            return planner, budget, lambda: False  # FMT* stops by itself after its samples
         raise ValueError(f"unknown algorithm {name!r}")  # __init__ checked it; kept for safety
+
+    def _soft_motion_validator(self, ob: Any, si: Any) -> Any:
+        """An OMPL MotionValidator (R2) rejecting straight motions with a hard sample on them."""
+        tm = self.trav
+
+        class _Soft(ob.MotionValidator):
+            def checkMotion(self, s1, s2, *rest) -> bool:  # noqa: ANN001, N802 - OMPL API
+                _, _, hard = segment_cost(tm, np.array([[s1[0], s1[1]]]), np.array([[s2[0], s2[1]]]))
+                return not bool(hard[0])
+
+        self._validator = _Soft(si)  # OMPL keeps a raw pointer: the planner holds the Python object
+        return self._validator
 
     def _solve_ompl(self, start: np.ndarray, goal: np.ndarray) -> GlobalPath:
         ob, og = _ompl()
@@ -765,6 +785,10 @@ class GlobalPlanner:
         si = ob.SpaceInformation(space)
         get, valid, objective = self._python_cost(ob, space, se2)
         si.setStateValidityChecker(valid)
+        fmt = self.algorithm == "fmt"
+        if fmt:
+            # FMT* segfaults with a Python objective: C++ path length, hard motions rejected here
+            si.setMotionValidator(self._soft_motion_validator(ob, si))
         # the default (discrete) motion validator follows space.interpolate, i.e. the exact Dubins /
         # Reeds-Shepp curve; the bound ReedsSheppMotionValidator crashed the process here
         si.setStateValidityCheckingResolution(max(1e-3, 2 * self.trav.resolution / max(x1 - x0, y1 - y0)))
@@ -782,7 +806,7 @@ class GlobalPlanner:
             a[0], a[1] = start[0], start[1]
             b[0], b[1] = goal[0], goal[1]
         pdef.setStartAndGoalStates(a, b, 0.05)
-        obj = objective(si)
+        obj = ob.PathLengthOptimizationObjective(si) if fmt else objective(si)
         pdef.setOptimizationObjective(obj)
         t0 = time.perf_counter()
         t_end = t0 + self.time_limit

@@ -235,3 +235,17 @@ def gp_tree_query(v, x, k):
     from scipy.spatial import cKDTree
 
     return cKDTree(v).query(x, min(k, len(v)))[1]
+
+
+def test_fmt_by_name_goes_round_a_wall_on_soft_cells():
+    m = _with_wall(_flat(), 1.4, 1.6, 0.0, 1.3)
+    gp = GlobalPlanner(m, algorithm="fmt", iterations=600, time_limit=10.0)
+    p = gp.solve((0.3, 0.6, 0.0), vp.Goal(2.7, 0.6))
+    assert p.algorithm == "fmt" and p.info["hard"] is False
+    pts = p.resample(0.02)
+    near = pts[np.abs(pts[:, 0] - 1.5) < 0.1]
+    assert near.size and near[:, 1].min() > 1.3  # round the end of the wall
+    _, _, hard = segment_cost(gp.trav, p.xy[:-1], p.xy[1:])
+    assert not hard[1:].any()
+    with pytest.raises(ValueError, match="fmt plans in r2"):
+        GlobalPlanner(m, algorithm="fmt", space="dubins")
