@@ -6,8 +6,13 @@ first also grows and caches the PRM* roadmap; ``solve_s`` / ``solve_cpu_s`` = me
 CPU seconds of the other two; ``successes``: how many returned a traversable path), the path's cost
 (edge-cost units: length + 2 x integral of the traversability cost) and length, or the reason it
 failed. ``prm-roadmap`` is the deterministic default; BIT* / RRT* run OMPL's ``solve`` with a
-Python objective and an iteration budget; FMT* the C++ path-length objective over soft motions. With ``--model verticoder`` also the model-scored (lazy)
-roadmap with the exact VertiCoder model on the rock testbed (issue target <= 10 s).
+Python objective and an iteration budget; FMT* the C++ path-length objective over soft motions.
+With ``--model verticoder,tal`` also the model-scored (lazy) roadmap with those models on the rock
+testbed (issue target <= 10 s with the exact VertiCoder), edges rolled out one call per edge
+(before) and batched (one call per lazy iteration), same run.
+
+Part 0 (first-solve): a map the process has not seen, CPU of the traversability map + the first
+solve (target <= 0.5 s on the 10 x 10 m map at 2 cm), with same-run baselines.
 
 Part 2 (trackers): time per control step of the NMPC (CasADi / IPOPT) and IKD trackers on the rock
 testbed while following the global path in MuJoCo (targets: NMPC <= 20 ms per solve, IKD <= 30 ms
