@@ -8,15 +8,26 @@ drives a short straight primitive:
 throttle 0.6 for 1.5 s. Ground truth "hard" = it rolled over / left the map / ended past 45 deg of
 roll or pitch, or covered less than 35 % of the distance the command asks on flat ground (stalled).
 
-Prediction: the largest terrain cost (rollover + high_centre + steep_face, MPPI weights) of the
-traversability map along the primitive's intended segment (``PRIMITIVE_LENGTH`` m ahead, heading =
-the primitive's). For each candidate ``hard_cost`` threshold it reports precision and recall of
-"hard", F1 and F2 (recall weighted twice); the threshold with the best F1 is the pick, which
-``vertiplan.traversability.DEFAULT_HARD_COST`` should hold. (F2 picks the lowest threshold on rock
-beds, which marks nearly the whole bed hard and leaves the planner no path.)
+Prediction: the largest hardness score (``hard_weights`` . (rollover, high_centre, steep_face), each
+term at its MPPI weight) of the traversability map along the primitive's intended segment
+(``PRIMITIVE_LENGTH`` m ahead, heading = the primitive's). For each candidate ``hard_cost`` threshold
+it reports precision and recall of "hard", F1 and F2 (recall weighted twice); the threshold with the
+best F1 is the pick, which ``vertiplan.traversability.DEFAULT_HARD_COST`` should hold. (F2 picks the
+lowest threshold on rock beds, which marks nearly the whole bed hard and leaves the planner no path.)
 
-    .venv/bin/python benchmarks/traversability.py            # ~2 min (240 placements)
-    .venv/bin/python benchmarks/traversability.py --quick    # ~30 s
+Both settings are scored on the same placements, in one run: ``before`` (every term at weight 1 in
+the hardness score, hard poses inflated 6 cm: the previous defaults) and ``after`` (the defaults:
+``DEFAULT_HARD_WEIGHTS``, ``DEFAULT_INFLATE``).
+
+Certified runs (``--certified``, default on): the suite's certificates
+(``benchmarks/suites/closed_loop_v1.certs.jsonl``: primitive actions MuJoCo drove to the goal) on the
+rock testbeds with a corridor of 0.15 / 0.2 / 0.3 m rocks are replayed in the simulator; every pose
+of those runs is one the robot held, so a hard prediction there is a false "hard". Per setting: the
+share of certified poses the grid calls hard, and on how many of those testbeds the global planner
+finds a path of soft cells from the task's start to its goal.
+
+    .venv/bin/python benchmarks/traversability.py            # ~3 min (240 placements + 11 replays)
+    .venv/bin/python benchmarks/traversability.py --quick    # ~1 min
 
 Writes benchmarks/results/traversability.json, .md and .png.
 """
@@ -37,7 +48,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import vertiplan as vp  # noqa: E402
 from benchmarks._common import write_results  # noqa: E402
 from vertiplan.sim import Simulator  # noqa: E402
-from vertiplan.traversability import DEFAULT_HARD_COST, traversability_map  # noqa: E402
+from vertiplan.traversability import (  # noqa: E402
+    DEFAULT_HARD_COST,
+    DEFAULT_HARD_WEIGHTS,
+    DEFAULT_INFLATE,
+    traversability_map,
+)
+
+SETTINGS = {
+    "before": {"hard_weights": (1.0, 1.0, 1.0), "inflate": 0.06},
+    "after": {"hard_weights": DEFAULT_HARD_WEIGHTS, "inflate": DEFAULT_INFLATE},
+}
+CERT_LEVELS = ("rock_h0.15", "rock_h0.20", "rock_h0.30")
 
 THROTTLE = 0.6
 STEPS = 15
@@ -62,11 +84,65 @@ def _terrain_cost(tm, pts: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     return np.where(on, t, 1e3)
 
 
-def predicted_score(tm, x: float, y: float, yaw: float, n: int = 12) -> float:
-    """Largest terrain cost along the primitive's segment (module docstring)."""
+def predicted_score(tm, x: float, y: float, yaw: float, n: int = 12, weights=(1.0, 1.0, 1.0)) -> float:
+    """Largest hardness score (``weights`` . terms) along the primitive's segment (module docstring)."""
     s = np.linspace(0.0, PRIMITIVE_LENGTH, n)
     pts = np.stack([x + s * math.cos(yaw), y + s * math.sin(yaw)], -1)
-    return float(_terrain_cost(tm, pts, np.full(n, yaw)).max())
+    ix, iy, on = tm.cell(pts)
+    k = tm.yaw_index(np.full(n, yaw))
+    wr, wh, ws = weights
+    t = wr * tm.terms["rollover"][k, ix, iy] + wh * tm.terms["high_centre"][k, ix, iy]
+    t = t + ws * tm.terms["steep_face"][k, ix, iy]
+    return float(np.where(on, t, 1e3).max())
+
+
+def certified_runs(levels=CERT_LEVELS) -> list[dict]:
+    """Replay the suite's certificates on ``levels``: per task its world and seen map, start, goal and
+    the poses (T + 1, 6) of the certified run."""
+    from vertiplan.bench_suite import build_task, decode_actions, load_certificates, load_suite
+
+    root = Path(__file__).resolve().parent / "suites"
+    suite = load_suite(root / "closed_loop_v1.json").by_id()
+    certs = load_certificates(root / "closed_loop_v1.certs.jsonl")
+    runs = []
+    for tid in sorted(certs):
+        c = certs[tid]
+        if not c.get("certified") or tid.split("/")[0] not in levels:
+            continue
+        world, seen, start, goal = build_task(suite[tid])
+        sim = Simulator(world, seed=0, n_threads=1)
+        s = sim.reset(start)
+        poses = [s.pose.copy()]
+        for act in decode_actions(c["actions"]):
+            s = sim.step(act)
+            poses.append(s.pose.copy())
+        runs.append({"task": tid, "seen": seen, "start": start, "goal": goal, "poses": np.array(poses)})
+    return runs
+
+
+def score_certified(runs: list[dict], setting: str, kw: dict) -> dict:
+    """Share of certified poses the grid (with settings ``kw``) calls hard; soft paths found."""
+    from vertiplan.planners.global_planner import GlobalPlanner, NoPathError
+
+    shares, soft = [], 0
+    for r in runs:
+        tm = traversability_map(r["seen"], **kw)
+        ix, iy, _ = tm.cell(r["poses"][:, :2])
+        shares.append(float(tm.hard[tm.yaw_index(r["poses"][:, 5]), ix, iy].mean()))
+        try:
+            GlobalPlanner(r["seen"], traversability=tm, seed=0).solve(r["start"], r["goal"])
+            soft += 1
+        except NoPathError:
+            pass
+    return {
+        "part": "certified",
+        "setting": setting,
+        "hard_weights": str(tuple(kw["hard_weights"])),
+        "inflate": kw["inflate"],
+        "certified_poses_hard": round(float(np.mean(shares)), 3),
+        "soft_paths": f"{soft}/{len(runs)}",
+        "tasks": ", ".join(r["task"] for r in runs),
+    }
 
 
 def drive(sim: Simulator, x: float, y: float, yaw: float) -> tuple[bool, dict]:
@@ -131,6 +207,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="60 placements instead of 240")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--no-certified", dest="certified", action="store_false", help="skip the certified-run replays"
+    )
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -159,13 +238,81 @@ def main(argv: list[str] | None = None) -> int:
                     "y": y,
                     "yaw": yaw,
                     "hard": hard,
-                    "score": predicted_score(tm, x, y, yaw),
+                    "score": predicted_score(tm, x, y, yaw, weights=SETTINGS["before"]["hard_weights"]),
+                    "score_after": predicted_score(tm, x, y, yaw, weights=SETTINGS["after"]["hard_weights"]),
                     **det,
                 }
             )
-    seconds = time.perf_counter() - t0
     truth = np.array([s["hard"] for s in samples])
-    score = np.array([s["score"] for s in samples])
+    rows = []
+    for setting, key in (("before", "score"), ("after", "score_after")):
+        score = np.array([s[key] for s in samples])
+        rows += _threshold_rows(setting, score, truth)
+    certified = []
+    if a.certified:
+        runs = certified_runs()
+        certified = [score_certified(runs, name, kw) for name, kw in SETTINGS.items()]
+        for r in certified:
+            print(r)
+    seconds = time.perf_counter() - t0
+    after = [r for r in rows if r["setting"] == "after"]
+    best = max(after, key=lambda r: (r["f1"], -r["hard_cost"]))
+    for r in rows:
+        r["pick"] = "<-" if r is best else ""
+        r["default"] = "*" if r["hard_cost"] == DEFAULT_HARD_COST else ""
+
+    def plot(ax, rows):
+        for setting, ls in (("before", ":"), ("after", "-")):
+            rs = [r for r in rows if r.get("setting") == setting and "precision" in r]
+            ax.plot(
+                [r["hard_cost"] for r in rs],
+                [r["precision"] for r in rs],
+                "o" + ls,
+                label=f"precision ({setting})",
+            )
+            ax.plot(
+                [r["hard_cost"] for r in rs], [r["recall"] for r in rs], "s" + ls, label=f"recall ({setting})"
+            )
+        ax.axvline(DEFAULT_HARD_COST, color="k", ls=":", label="default")
+        ax.set_xlabel("hard_cost threshold")
+        ax.set_ylabel("score")
+        ax.legend(fontsize=7)
+
+    b0 = next(r for r in rows if r["setting"] == "before" and r["hard_cost"] == DEFAULT_HARD_COST)
+    a0 = next(r for r in rows if r["setting"] == "after" and r["hard_cost"] == DEFAULT_HARD_COST)
+    cert = "; ".join(
+        f"{r['setting']}: {r['certified_poses_hard']:.0%} of the certified poses hard, soft path on "
+        f"{r['soft_paths']} certified testbeds"
+        for r in certified
+    )
+    notes = (
+        f"{len(samples)} placements on {len(maps)} rock testbeds; {int(truth.sum())} hard in the simulator "
+        f"(rollover / off-map / tilt > {TILT_DEG:g} deg / moved < {STALL_FRACTION:.0%} of the expected "
+        f"distance under throttle {THROTTLE} for {STEPS * vp.DT:g} s). Prediction: max hardness score "
+        f"along {PRIMITIVE_LENGTH} m ahead >= hard_cost. At hard_cost {DEFAULT_HARD_COST}: before "
+        f"(weights {SETTINGS['before']['hard_weights']}, inflate {SETTINGS['before']['inflate']} m) "
+        f"precision {b0['precision']}, recall {b0['recall']}; after (weights "
+        f"{SETTINGS['after']['hard_weights']}, inflate {SETTINGS['after']['inflate']} m) precision "
+        f"{a0['precision']}, recall {a0['recall']}. Best F1 after: "
+        f"hard_cost = {best['hard_cost']}. Certified runs ({', '.join(CERT_LEVELS)}): {cert or 'not run'}. "
+        f"{seconds:.0f} s."
+    )
+    write_results(
+        "traversability",
+        rows + certified,
+        "Traversability calibration against MuJoCo",
+        plot,
+        meta={"samples": samples, "maps": [f"{n}{k}" for n, k in maps], "pick": best["hard_cost"]},
+        notes=notes,
+        out_dir=a.out,
+    )
+    print(notes)
+    for r in rows:
+        print(r)
+    return 0
+
+
+def _threshold_rows(setting: str, score: np.ndarray, truth: np.ndarray) -> list[dict]:
     rows = []
     for th in THRESHOLDS:
         pred = score >= th
@@ -178,6 +325,8 @@ def main(argv: list[str] | None = None) -> int:
         f2 = 5 * prec * rec / max(4 * prec + rec, 1e-9)
         rows.append(
             {
+                "part": "placements",
+                "setting": setting,
                 "hard_cost": th,
                 "precision": round(prec, 3),
                 "recall": round(rec, 3),
@@ -189,41 +338,7 @@ def main(argv: list[str] | None = None) -> int:
                 "accuracy": round(float((pred == truth).mean()), 3),
             }
         )
-    best = max(rows, key=lambda r: (r["f1"], -r["hard_cost"]))
-    for r in rows:
-        r["pick"] = "<-" if r is best else ""
-        r["default"] = "*" if r["hard_cost"] == DEFAULT_HARD_COST else ""
-
-    def plot(ax, rows):
-        ax.plot([r["hard_cost"] for r in rows], [r["precision"] for r in rows], "o-", label="precision")
-        ax.plot([r["hard_cost"] for r in rows], [r["recall"] for r in rows], "s-", label="recall")
-        ax.plot([r["hard_cost"] for r in rows], [r["f2"] for r in rows], "^-", label="F2")
-        ax.axvline(DEFAULT_HARD_COST, color="k", ls=":", label="default")
-        ax.set_xlabel("hard_cost threshold")
-        ax.set_ylabel("score")
-        ax.legend()
-
-    notes = (
-        f"{len(samples)} placements on {len(maps)} rock testbeds; {int(truth.sum())} hard in the simulator "
-        f"(rollover / off-map / tilt > {TILT_DEG:g} deg / moved < {STALL_FRACTION:.0%} of the expected "
-        f"distance under throttle {THROTTLE} for {STEPS * vp.DT:g} s). Prediction: max terrain cost along "
-        f"{PRIMITIVE_LENGTH} m ahead >= hard_cost. Pick (best F1): hard_cost = {best['hard_cost']} "
-        f"(precision {best['precision']}, recall {best['recall']}); default in vertiplan.traversability: "
-        f"{DEFAULT_HARD_COST}. {seconds:.0f} s."
-    )
-    write_results(
-        "traversability",
-        rows,
-        "Traversability calibration against MuJoCo",
-        plot,
-        meta={"samples": samples, "maps": [f"{n}{k}" for n, k in maps], "pick": best["hard_cost"]},
-        notes=notes,
-        out_dir=a.out,
-    )
-    print(notes)
-    for r in rows:
-        print(r)
-    return 0
+    return rows
 
 
 if __name__ == "__main__":

@@ -249,3 +249,34 @@ def test_fmt_by_name_goes_round_a_wall_on_soft_cells():
     assert not hard[1:].any()
     with pytest.raises(ValueError, match="fmt plans in r2"):
         GlobalPlanner(m, algorithm="fmt", space="dubins")
+
+
+def test_certified_hard_testbed_has_a_soft_path():
+    """The suite's certificate for rock_h0.20/00 (MuJoCo drove it to the goal): the grid calls few
+    of the poses that run held hard, and the planner finds a path of soft cells (none before the
+    calibration against the certified runs)."""
+    from pathlib import Path
+
+    from vertiplan.bench_suite import build_task, decode_actions, load_certificates, load_suite
+    from vertiplan.sim import Simulator
+
+    root = Path(__file__).resolve().parent.parent / "benchmarks" / "suites"
+    task = load_suite(root / "closed_loop_v1.json").by_id()["rock_h0.20/00"]
+    cert = load_certificates(root / "closed_loop_v1.certs.jsonl")["rock_h0.20/00"]
+    world, seen, start, goal = build_task(task)
+    sim = Simulator(world, seed=0, n_threads=1)
+    poses = [sim.reset(start).pose]
+    for a in decode_actions(cert["actions"]):
+        poses.append(sim.step(a).pose)
+    poses = np.array(poses)
+    assert sim.failure is None and goal.reached(poses[-1])
+    tm = traversability_map(seen)
+    ix, iy, _ = tm.cell(poses[:, :2])
+    assert tm.hard[tm.yaw_index(poses[:, 5]), ix, iy].mean() < 0.35
+    p = GlobalPlanner(seen, seed=0).solve(start, goal)
+    assert p.info["hard"] is False
+    old = traversability_map(seen, hard_weights=(1.0, 1.0, 1.0), inflate=0.06)
+    with pytest.raises(NoPathError):
+        GlobalPlanner(seen, traversability=old, seed=0).solve(start, goal)
+    with pytest.raises(ValueError, match="hard_weights must be 3 finite weights"):
+        traversability_map(seen, hard_weights=(1.0, -1.0, 1.0))

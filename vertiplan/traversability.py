@@ -16,12 +16,15 @@ pitch) and scored by the SAME cost terms MPPI uses (:mod:`vertiplan.costs`), eac
 ``cost[k, i, j]`` (dimensionless, finite, >= 0) = rollover + high_centre + steep_face (weighted as
 in MPPI, capped at ``hard_cost``) + ``unknown_cost`` x share of the footprint on unknown cells.
 A pose is **hard** (untraversable) when the rollover term declares it infeasible, its centre is off
-the map (within ``margin``), or the terrain part of its cost reaches ``hard_cost``. Unknown cells are
+the map (within ``margin``), or its hardness score ``hard_weights . (rollover, high_centre,
+steep_face)`` reaches ``hard_cost``; hard poses are then inflated by ``inflate``. Unknown cells are
 never hard, only expensive (``unknown_cost``), so a map with holes can still be crossed.
 
-``hard_cost`` is the one number the simulator calibrates (``benchmarks/traversability.py`` places
-the MuJoCo robot at sampled cells and headings, drives a short primitive, and scores the hard /
-passable prediction); :data:`DEFAULT_HARD_COST` is the value it picked (README, "Global planning").
+``hard_cost``, ``hard_weights`` and ``inflate`` are calibrated against the simulator
+(``benchmarks/traversability.py``: MuJoCo placements driving a short primitive give precision /
+recall of "hard"; the certified runs of the suite's rock testbeds give poses known passable);
+:data:`DEFAULT_HARD_COST`, :data:`DEFAULT_HARD_WEIGHTS` and :data:`DEFAULT_INFLATE` are its picks
+(README, "Global planning").
 
 The grid is cached per map object (weakly, like :class:`vertiplan.terrain.MapGrid`) and settings.
 """
@@ -43,6 +46,8 @@ from vertiplan.types import ElevationMap, Goal, RobotSpec, State
 
 __all__ = [
     "DEFAULT_HARD_COST",
+    "DEFAULT_HARD_WEIGHTS",
+    "DEFAULT_INFLATE",
     "TraversabilityMap",
     "traversability_map",
     "segment_cost",
@@ -50,9 +55,19 @@ __all__ = [
 ]
 
 DEFAULT_HARD_COST = 1.0
-"""Terrain cost (rollover + high_centre + steep_face, MPPI weights) at or above which a pose is hard.
-Picked by ``benchmarks/traversability.py`` (the README's "Global planning" section gives the
-precision / recall it measured)."""
+"""Hardness score (below) at or above which a pose is hard. Picked by ``benchmarks/traversability.py``
+(the README's "Global planning" section gives the precision / recall it measured)."""
+
+DEFAULT_HARD_WEIGHTS = (1.0, 0.1, 1.0)
+"""Weights of the (rollover, high_centre, steep_face) terms (each already at its MPPI weight) in the
+hardness score: hard when ``w . terms >= hard_cost``. Calibrated with the simulator's own evidence
+(``benchmarks/traversability.py``): on the certified runs of the hard rock testbeds (MuJoCo drove
+them to the goal) the map's high-centre term flagged most of the poses the robot actually held --
+the tyres climb the rocks and lift the chassis above the rest-pose plane the term assumes -- so it
+counts at 0.1 for hardness (it still counts fully in the cost)."""
+
+DEFAULT_INFLATE = 0.04
+"""m; hard poses grow by this radius (one 4 cm cell) within each heading slice."""
 
 TERMS = ("rollover", "high_centre", "steep_face", "map")
 
@@ -67,7 +82,7 @@ class TraversabilityMap:
         terms: name -> (n_yaw, nx, ny) float32 weighted value of each cost term.
         resolution: cell size (m). origin: (x, y) of the grid's lower outer corner (m).
         yaws: (n_yaw,) headings (rad) of the slices: k * 2 pi / n_yaw.
-        hard_cost, unknown_cost, margin: the settings it was built with.
+        hard_cost, unknown_cost, margin, hard_weights, inflate: the settings it was built with.
         bounds: (x_min, x_max, y_min, y_max) of the source map, m.
     """
 
@@ -81,6 +96,8 @@ class TraversabilityMap:
     unknown_cost: float
     margin: float
     bounds: tuple[float, float, float, float]
+    hard_weights: tuple[float, float, float] = DEFAULT_HARD_WEIGHTS
+    inflate: float = DEFAULT_INFLATE
     _memo: dict[Any, np.ndarray] = field(default_factory=dict, repr=False)  # derived arrays, by key
 
     @property
@@ -250,7 +267,8 @@ def traversability_map(
     hard_cost: float = DEFAULT_HARD_COST,
     unknown_cost: float = 1.0,
     margin: float = 0.05,
-    inflate: float = 0.06,
+    inflate: float = DEFAULT_INFLATE,
+    hard_weights: tuple[float, float, float] = DEFAULT_HARD_WEIGHTS,
     device: str | torch.device = "cpu",
 ) -> TraversabilityMap:
     """Build (or fetch from the per-map cache) the traversability map of ``m``.
@@ -259,7 +277,8 @@ def traversability_map(
         m: the elevation map. robot: footprint geometry (default V4W).
         n_yaw: heading slices (>= 1). resolution: grid cell (m), default max(map cell, 0.04 m):
             the cost terms still probe the full-resolution map, only the pose grid is coarser.
-        hard_cost: terrain cost at or above which a pose is hard (calibrated, module docstring).
+        hard_cost: hardness score at or above which a pose is hard (calibrated, module docstring).
+        hard_weights: weights of (rollover, high_centre, steep_face) in the hardness score.
         unknown_cost: finite penalty for a footprint fully on unknown cells.
         margin: a pose whose centre is within ``margin`` of the map edge (or beyond) is hard.
         inflate: hard poses grow by this radius (m) within each heading slice: the probes of the cost
@@ -291,6 +310,12 @@ def traversability_map(
             raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
     if float(hard_cost) <= 0:
         raise ValueError(f"hard_cost must be > 0, got {hard_cost!r}")
+    hw = tuple(float(w) for w in hard_weights)
+    if len(hw) != 3 or not all(math.isfinite(w) and w >= 0 for w in hw):
+        raise ValueError(
+            "hard_weights must be 3 finite weights >= 0 (rollover, high_centre, steep_face), "
+            f"got {hard_weights!r}"
+        )
     dev = torch.device(device)
     key = (
         robot,
@@ -300,6 +325,7 @@ def traversability_map(
         float(unknown_cost),
         float(margin),
         float(inflate),
+        hw,
         str(dev),
     )
     per_map = _CACHE.setdefault(m, {})
@@ -314,6 +340,7 @@ def traversability_map(
         float(unknown_cost),
         float(margin),
         float(inflate),
+        hw,
         dev,
     )
     per_map[key] = tm
@@ -329,6 +356,7 @@ def _build(
     unknown_cost: float,
     margin: float,
     inflate: float,
+    hard_weights: tuple[float, float, float],
     dev: torch.device,
 ) -> TraversabilityMap:
     x0, x1, y0, y1 = m.bounds
@@ -424,7 +452,9 @@ def _build(
         | (cy[None] < y0 + margin)
         | (cy[None] > y1 - margin)
     )
-    hard = (terrain >= hard_cost) | bad.cpu().numpy()
+    wr, wh, ws = hard_weights
+    score = wr * terms["rollover"] + wh * terms["high_centre"] + ws * terms["steep_face"]
+    hard = (score >= hard_cost) | bad.cpu().numpy()
     r = int(round(inflate / res))
     if r > 0:
         ii, jj = np.mgrid[-r : r + 1, -r : r + 1]
@@ -444,6 +474,8 @@ def _build(
         unknown_cost=unknown_cost,
         margin=margin,
         bounds=m.bounds,
+        hard_weights=hard_weights,
+        inflate=inflate,
     )
 
 
