@@ -97,6 +97,24 @@ def test_two_workers_give_identical_bytes(base, tmp_path):
     assert (tmp_path / "two" / "meta.json").read_bytes() == (root / "meta.json").read_bytes()
 
 
+def test_ray_executor_gives_identical_bytes(base, tmp_path):
+    """`--executor ray` (the shared executor of the closed-loop suite) on a local Ray instance."""
+    root, _ = base
+    ray = pytest.importorskip("ray")  # the `ray` extra (in requirements.lock, so CI has it)
+    ray.init(num_cpus=1, include_dashboard=False)
+    try:
+        summary = collect(tmp_path / "ray", workers=2, executor="ray", **SMALL)
+    finally:
+        ray.shutdown()
+    assert summary["episodes"] > 0
+    assert _files(tmp_path / "ray") == _files(root)
+    assert (tmp_path / "ray" / "meta.json").read_bytes() == (root / "meta.json").read_bytes()
+    with pytest.raises(ValueError, match="executor must be one of process, ray"):
+        collect(tmp_path / "bad", executor="dask", **SMALL)
+    with pytest.raises(ValueError, match="ray_address needs executor='ray'"):
+        collect(tmp_path / "bad", ray_address="auto", **SMALL)
+
+
 def test_kill_and_resume_completes_without_duplicates(base, tmp_path):
     root, _ = base
     out = tmp_path / "killed"

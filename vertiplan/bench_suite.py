@@ -569,7 +569,7 @@ OUTCOME_FIELDS = ("success", "reason", "time", "path_length", "final_distance", 
 """Record fields that depend only on the physics and the planner (not on wall time) in lockstep mode."""
 
 
-def _ray_run_one(spec_dict: dict[str, Any]) -> dict[str, Any]:
+def _run_spec_dict(spec_dict: dict[str, Any]) -> dict[str, Any]:
     return run_one(_spec_from_dict(spec_dict))
 
 
@@ -620,38 +620,20 @@ def run_suite(
 
 
 def _execute(todo: list[EpisodeSpec], workers: int, executor: str, ray_address: str | None) -> Iterator[dict]:
+    """Each record as its episode ends, on the shared executor (:mod:`vertiplan.executors`)."""
     if not todo:
         return
-    if executor == "ray":
-        import ray
+    from vertiplan.executors import make_executor
 
-        started = False
-        if not ray.is_initialized():
-            ray.init(address=ray_address, num_cpus=None if ray_address else workers, include_dashboard=False)
-            started = True
+    with make_executor(executor, workers, ray_address=ray_address) as ex:
+        pending = [ex.submit(_run_spec_dict, _spec_to_dict(s)) for s in todo]
         try:
-            task_fn = ray.remote(num_cpus=1)(_ray_run_one)
-            pending = [task_fn.remote(_spec_to_dict(s)) for s in todo]
             while pending:
-                ready, pending = ray.wait(pending, num_returns=1)
-                yield ray.get(ready[0])
+                finished, pending = ex.wait(pending)
+                for h in finished:
+                    yield ex.result(h)
         finally:
-            if started:
-                ray.shutdown()
-        return
-    if workers == 1:
-        for s in todo:
-            yield run_one(s)
-        return
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from multiprocessing import get_context
-
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        pending = {pool.submit(run_one, s) for s in todo}
-        while pending:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for f in finished:
-                yield f.result()
+            ex.cancel(pending)
 
 
 # ----------------------------------------------------------------------------------------- metrics

@@ -31,7 +31,16 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--out", required=True, help="dataset folder (created; an unfinished one is resumed)")
     p.add_argument("--minutes-rock", type=float, default=30.0, help="simulated minutes on rock testbeds")
     p.add_argument("--minutes-flat", type=float, default=30.0, help="simulated minutes on flat ground")
-    p.add_argument("--workers", type=int, default=2, help="parallel simulator processes")
+    p.add_argument("--workers", type=int, default=2, help="parallel simulator processes (or Ray tasks)")
+    p.add_argument(
+        "--executor",
+        choices=("process", "ray"),
+        default="process",
+        help="where episodes run: a local process pool, or Ray tasks (the `ray` extra)",
+    )
+    p.add_argument(
+        "--ray-address", default=None, help="Ray cluster to join (with --executor ray; default: a local one)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--test-fraction", type=float, default=0.1, help="fraction of terrains held out for test")
     p.add_argument("--episode-seconds", type=float, default=30.0, help="maximum episode length, s")
@@ -80,6 +89,8 @@ def _run(args: argparse.Namespace) -> int:
         flat_params=args.flat_params,
         friction_jitter=args.friction_jitter,
         progress=not args.no_progress,
+        executor=args.executor,
+        ray_address=args.ray_address,
     )
     print(
         f"collected {summary['episodes']} episodes ({summary['train_episodes']} train / "

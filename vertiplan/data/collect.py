@@ -35,9 +35,7 @@ import re
 import sys
 import time
 import warnings
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -218,13 +216,12 @@ def _init_worker() -> None:
             pass
 
 
-def _job(out: str, cfg_dict: dict[str, Any], kind: str, k: int) -> tuple[str, int, int, str, float]:
-    """Worker: simulate and atomically write one episode; returns (kind, k, steps, failure, wall s)."""
+def _job(cfg_dict: dict[str, Any], kind: str, k: int) -> tuple[str, int, Episode, float]:
+    """Worker (any executor): simulate one episode; returns (kind, k, episode, wall s). The caller
+    writes it, so a Ray worker on another machine never needs the dataset's file system."""
     t0 = time.perf_counter()
-    cfg = CollectConfig(**cfg_dict)
-    ep = collect_episode(cfg, kind, k)
-    save_episode(Path(out) / "episodes" / f"{episode_name(2 * k + KINDS.index(kind))}.npz", ep)
-    return kind, k, ep.steps, ep.failure, time.perf_counter() - t0
+    ep = collect_episode(CollectConfig(**cfg_dict), kind, k)
+    return kind, k, ep, time.perf_counter() - t0
 
 
 class _Plan:
@@ -355,8 +352,15 @@ def collect(
     robot: RobotSpec | None = None,
     progress: bool = True,
     start_method: str | None = None,
+    executor: str = "process",
+    ray_address: str | None = None,
 ) -> dict[str, Any]:
     """Collect (or resume collecting) a simulated dataset into ``out``; see the module docstring.
+
+    ``executor``: "process" (a local pool of ``workers`` processes; 1 = in this process) or "ray"
+    (each episode a Ray task, ``workers`` of them in flight, on a local Ray instance or the cluster
+    at ``ray_address``; :mod:`vertiplan.executors`, shared with the closed-loop suite). Episodes come
+    back to this process, which alone writes ``out``; the dataset is the same for every executor.
 
     ``start_method``: multiprocessing start method of the workers (default "fork" where the
     platform has it: workers start instantly and need no ``if __name__ == "__main__"`` guard; they
@@ -368,6 +372,12 @@ def collect(
     """
     if int(workers) != workers or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers}")
+    from vertiplan.executors import EXECUTORS
+
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if ray_address and executor != "ray":
+        raise ValueError("ray_address needs executor='ray'")
     cfg = CollectConfig(
         seed=seed,
         minutes_rock=minutes_rock,
@@ -401,7 +411,9 @@ def collect(
     _scan_existing(ep_dir, cfg, plan)
     reused = sum(len(d) for d in plan.done.values())
 
-    simulated_now = _simulate(out, cfg, plan, int(workers), start_method, progress)
+    simulated_now = _simulate(
+        out, cfg, plan, int(workers), start_method, progress, executor=executor, ray_address=ray_address
+    )
     records = _cut_to_budget(ep_dir, cfg, plan)
     records.sort(key=lambda r: r["name"])
     splits = {s: [r["name"] for r in records if r["split"] == s] for s in ("train", "test")}
@@ -447,10 +459,22 @@ def _scan_existing(ep_dir: Path, cfg: CollectConfig, plan: _Plan) -> None:
 
 
 def _simulate(
-    out: Path, cfg: CollectConfig, plan: _Plan, workers: int, start_method: str | None, progress: bool
+    out: Path,
+    cfg: CollectConfig,
+    plan: _Plan,
+    workers: int,
+    start_method: str | None,
+    progress: bool,
+    executor: str = "process",
+    ray_address: str | None = None,
 ) -> int:
-    """Simulate what ``plan`` still needs (a progress bar over simulated minutes); returns the steps."""
+    """Simulate what ``plan`` still needs (a progress bar over simulated minutes) on ``executor``
+    (:mod:`vertiplan.executors`); returns the steps simulated."""
+    import multiprocessing
+
     from tqdm import tqdm
+
+    from vertiplan.executors import make_executor
 
     total_min = cfg.minutes_rock + cfg.minutes_flat
     bar = tqdm(
@@ -463,56 +487,40 @@ def _simulate(
         bar.refresh()
 
     refresh()
+    method = start_method or ("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
     try:
-        if workers == 1:
-            return _run_serial(out, cfg, plan, refresh)
-        return _run_pool(out, cfg, plan, workers, start_method, refresh)
+        with make_executor(
+            executor, workers, ray_address=ray_address, start_method=method, initializer=_init_worker
+        ) as ex:
+            return _run_jobs(out, cfg, plan, ex, workers, refresh)
     finally:
         bar.close()
 
 
-def _run_serial(out: Path, cfg: CollectConfig, plan: _Plan, refresh: Any) -> int:
-    """Simulate the missing episodes in this process; returns the steps simulated."""
+def _run_jobs(out: Path, cfg: CollectConfig, plan: _Plan, ex: Any, slots: int, refresh: Any) -> int:
+    """Keep ``slots`` episodes in flight on ``ex``; save each (atomically) as it comes back."""
     simulated, cfg_dict = 0, asdict(cfg)
-    while (job := plan.next_job()) is not None:
-        kind, k, steps, failure, _ = _job(str(out), cfg_dict, *job)
-        plan.done[kind][k] = (steps, failure)
-        simulated += steps
-        refresh()
-    return simulated
-
-
-def _run_pool(
-    out: Path, cfg: CollectConfig, plan: _Plan, workers: int, start_method: str | None, refresh: Any
-) -> int:
-    """Simulate the missing episodes on ``workers`` processes; returns the steps simulated."""
-    import multiprocessing
-
-    method = start_method or ("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
-    simulated, cfg_dict = 0, asdict(cfg)
-    with ProcessPoolExecutor(
-        max_workers=workers, mp_context=get_context(method), initializer=_init_worker
-    ) as ex:
-        futures: dict[Future, tuple[str, int]] = {}
-        try:
-            while True:
-                while len(futures) < workers and (job := plan.next_job()) is not None:
-                    futures[ex.submit(_job, str(out), cfg_dict, *job)] = job
-                    plan.running[job[0]].add(job[1])
-                if not futures:
-                    break
-                finished, _ = wait(futures, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    kind, k = futures.pop(fut)
-                    plan.running[kind].discard(k)
-                    _, _, steps, failure, _ = fut.result()
-                    plan.done[kind][k] = (steps, failure)
-                    simulated += steps
-                refresh()
-        except BaseException:
-            for fut in futures:
-                fut.cancel()
-            raise
+    inflight: list[tuple[Any, tuple[str, int]]] = []
+    try:
+        while True:
+            while len(inflight) < slots and (job := plan.next_job()) is not None:
+                inflight.append((ex.submit(_job, cfg_dict, *job), job))
+                plan.running[job[0]].add(job[1])
+            if not inflight:
+                break
+            finished, _ = ex.wait([h for h, _ in inflight])
+            for h in finished:
+                kind, k = next(j for hh, j in inflight if hh is h)
+                inflight = [(hh, j) for hh, j in inflight if hh is not h]
+                plan.running[kind].discard(k)
+                _, _, ep, _ = ex.result(h)
+                save_episode(out / "episodes" / f"{episode_name(2 * k + KINDS.index(kind))}.npz", ep)
+                plan.done[kind][k] = (ep.steps, ep.failure)
+                simulated += ep.steps
+            refresh()
+    except BaseException:
+        ex.cancel([h for h, _ in inflight])
+        raise
     return simulated
 
 
