@@ -280,3 +280,14 @@ def test_certified_hard_testbed_has_a_soft_path():
         GlobalPlanner(seen, traversability=old, seed=0).solve(start, goal)
     with pytest.raises(ValueError, match="hard_weights must be 3 finite weights"):
         traversability_map(seen, hard_weights=(1.0, -1.0, 1.0))
+
+
+def test_wheels_off_the_map_are_hard_heading_by_heading():
+    """The simulator ends a run when a wheel centre leaves the map: so does the grid."""
+    tm = traversability_map(_flat())
+    y = 0.13 + 0.02  # the wheels (track / 2 = 0.13 m) within 5 cm of the edge when heading along x
+    _, h_along = tm.query(np.array([1.5, y]), np.array(0.0))
+    _, h_across = tm.query(np.array([1.5, 0.19]), np.array(math.pi / 2))  # wheelbase / 2 = 0.16 m
+    _, h_ok = tm.query(np.array([1.5, 0.23]), np.array(0.0))  # (cells of 4 cm: centres 0.18, 0.22)
+    assert h_along and h_across and not h_ok
+    assert GlobalPlanner(_flat(), seed=0).solve((0.3, 0.6), vp.Goal(2.7, 0.25)).xy[:, 1].min() >= 0.18 - 1e-6

@@ -15,9 +15,10 @@ pitch) and scored by the SAME cost terms MPPI uses (:mod:`vertiplan.costs`), eac
 
 ``cost[k, i, j]`` (dimensionless, finite, >= 0) = rollover + high_centre + steep_face (weighted as
 in MPPI, capped at ``hard_cost``) + ``unknown_cost`` x share of the footprint on unknown cells.
-A pose is **hard** (untraversable) when the rollover term declares it infeasible, its centre is off
-the map (within ``margin``), or its hardness score ``hard_weights . (rollover, high_centre,
-steep_face)`` reaches ``hard_cost``; hard poses are then inflated by ``inflate``. Unknown cells are
+A pose is **hard** (untraversable) when the rollover term declares it infeasible, its centre or a
+wheel contact is off the map (within ``margin``: the simulator's off_map), or its hardness score
+``hard_weights . (rollover, high_centre, steep_face)`` reaches ``hard_cost``; hard poses are then
+inflated by ``inflate``. Unknown cells are
 never hard, only expensive (``unknown_cost``), so a map with holes can still be crossed.
 
 ``hard_cost``, ``hard_weights`` and ``inflate`` are calibrated against the simulator
@@ -280,7 +281,8 @@ def traversability_map(
         hard_cost: hardness score at or above which a pose is hard (calibrated, module docstring).
         hard_weights: weights of (rollover, high_centre, steep_face) in the hardness score.
         unknown_cost: finite penalty for a footprint fully on unknown cells.
-        margin: a pose whose centre is within ``margin`` of the map edge (or beyond) is hard.
+        margin: a pose whose centre or a wheel contact is within ``margin`` of the map edge (or
+            beyond) is hard.
         inflate: hard poses grow by this radius (m) within each heading slice: the probes of the cost
             terms (wheel contacts, chassis centre line, the leading wheels' face probes) do not see
             a rock corner that touches a tyre's side between the axles; a few cm of clearance do.
@@ -460,7 +462,7 @@ def _build(
         ii, jj = np.mgrid[-r : r + 1, -r : r + 1]
         disk = (ii * ii + jj * jj) <= (inflate / res) ** 2 + 1e-9
         hard = ndimage.binary_dilation(hard, structure=disk[None])
-    hard = hard | off[None]
+    hard = hard | off[None] | _wheels_off(robot, n_yaw, cx, cy, m.bounds, margin)
     terms["map"] = unknown_cost * terms["map"]
     cost = np.minimum(terrain, hard_cost) + terms["map"]
     return TraversabilityMap(
@@ -477,6 +479,29 @@ def _build(
         hard_weights=hard_weights,
         inflate=inflate,
     )
+
+
+def _wheels_off(
+    robot: RobotSpec,
+    n_yaw: int,
+    cx: np.ndarray,
+    cy: np.ndarray,
+    bounds: tuple[float, float, float, float],
+    margin: float,
+) -> np.ndarray:
+    """(n_yaw, nx, ny) True where a wheel contact (+-wheelbase/2, +-track/2) lies within ``margin`` of
+    the map edge or beyond: the simulator ends a run as off_map when any wheel centre leaves the map,
+    and a path along the edge with the wheels outside is not one the robot can drive."""
+    x0, x1, y0, y1 = bounds
+    hx, hy = robot.wheelbase / 2, robot.track / 2
+    out = np.zeros((n_yaw, cx.size, cy.size), dtype=bool)
+    for k in range(n_yaw):
+        c, s = math.cos(2 * math.pi * k / n_yaw), math.sin(2 * math.pi * k / n_yaw)
+        for bx, by in ((hx, hy), (hx, -hy), (-hx, hy), (-hx, -hy)):
+            wx, wy = cx + (c * bx - s * by), cy + (s * bx + c * by)
+            out[k] |= ((wx < x0 + margin) | (wx > x1 - margin))[:, None]
+            out[k] |= ((wy < y0 + margin) | (wy > y1 - margin))[None, :]
+    return out
 
 
 def _lattice_sample(grid: MapGrid, lx: torch.Tensor, ly: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
