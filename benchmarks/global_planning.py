@@ -153,10 +153,12 @@ def part_solve(quick: bool, model: str | None) -> list[dict]:
 
 def _grid_pose_by_pose(m: vp.ElevationMap, n_yaw: int = 16, chunk: int = 200_000) -> float:
     """Baseline for the same run: the traversability terms evaluated pose by pose with MPPI's own
-    terms (one terrain_attitude + one call per term on every (heading, cell) pose, as the grid was
-    built before the lattice build). Returns process CPU seconds."""
-    from vertiplan.costs import CostContext, HighCentreCost, RolloverCost, SteepFaceCost
+    terms (terrain_attitude, then one TrajectoryBatch with one shared map query for the high-centre
+    and steep-face terms per chunk of (heading, cell) poses: how main built the grid before the
+    lattice build). Returns process CPU seconds."""
+    from vertiplan.costs import CostContext, HighCentreCost, RolloverCost, SteepFaceCost, TrajectoryBatch
     from vertiplan.terrain import MapGrid, rest_height_of, terrain_attitude
+    from vertiplan.terrain.grid import Workspace
 
     c0 = time.process_time()
     robot = vp.RobotSpec.v4w()
@@ -168,7 +170,8 @@ def _grid_pose_by_pose(m: vp.ElevationMap, n_yaw: int = 16, chunk: int = 200_000
     ys = y0 + (torch.arange(ny, dtype=torch.float32) + 0.5) * res
     yaws = torch.arange(n_yaw, dtype=torch.float32) * (2 * np.pi / n_yaw)
     ctx = CostContext(goal=vp.Goal(x0, y0), map=grid, state=vp.State.at_rest(np.zeros(6)), robot=robot)
-    terms = (RolloverCost(), HighCentreCost(), SteepFaceCost())
+    rollover, high, steep = RolloverCost(), HighCentreCost(), SteepFaceCost()
+    work = Workspace()
     YAW, X, Y = torch.meshgrid(yaws, xs, ys, indexing="ij")
     fx, fy, fyaw = X.reshape(-1), Y.reshape(-1), YAW.reshape(-1)
     total = torch.empty(fx.numel())
@@ -180,7 +183,8 @@ def _grid_pose_by_pose(m: vp.ElevationMap, n_yaw: int = 16, chunk: int = 200_000
             poses = torch.stack([xy[:, 0], xy[:, 1], z, roll, pitch, fyaw[s:e]], -1)[:, None]
             acts = torch.zeros(e - s, 1, 2)
             acts[..., 0] = 0.5
-            total[s:e] = sum(t(poses, acts, ctx) for t in terms)
+            batch = TrajectoryBatch(poses, acts, ctx, (high, steep), work)
+            total[s:e] = sum(t.score(batch, ctx)[0] for t in (rollover, high, steep))
     return time.process_time() - c0
 
 
