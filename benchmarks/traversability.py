@@ -16,8 +16,9 @@ best F1 is the pick, which ``vertiplan.traversability.DEFAULT_HARD_COST`` should
 lowest threshold on rock beds, which marks nearly the whole bed hard and leaves the planner no path.)
 
 Both settings are scored on the same placements, in one run: ``before`` (every term at weight 1 in
-the hardness score, hard poses inflated 6 cm: the previous defaults) and ``after`` (the defaults:
-``DEFAULT_HARD_WEIGHTS``, ``DEFAULT_INFLATE``).
+the hardness score: the previous default) and ``after`` (``DEFAULT_HARD_WEIGHTS``), both with
+``DEFAULT_INFLATE``; plus ``after, inflate 4 cm`` for the certified runs (more soft paths, but the
+IKD tracker stalled on a wall corner with it).
 
 Certified runs (``--certified``, default on): the suite's certificates
 (``benchmarks/suites/closed_loop_v1.certs.jsonl``: primitive actions MuJoCo drove to the goal) on the
@@ -56,9 +57,10 @@ from vertiplan.traversability import (  # noqa: E402
 )
 
 SETTINGS = {
-    "before": {"hard_weights": (1.0, 1.0, 1.0), "inflate": 0.06},
+    "before": {"hard_weights": (1.0, 1.0, 1.0), "inflate": DEFAULT_INFLATE},
     "after": {"hard_weights": DEFAULT_HARD_WEIGHTS, "inflate": DEFAULT_INFLATE},
 }
+CERT_EXTRA = {"after, inflate 4 cm": {"hard_weights": DEFAULT_HARD_WEIGHTS, "inflate": 0.04}}
 CERT_LEVELS = ("rock_h0.15", "rock_h0.20", "rock_h0.30")
 
 THROTTLE = 0.6
@@ -251,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     certified = []
     if a.certified:
         runs = certified_runs()
-        certified = [score_certified(runs, name, kw) for name, kw in SETTINGS.items()]
+        certified = [score_certified(runs, name, kw) for name, kw in {**SETTINGS, **CERT_EXTRA}.items()]
         for r in certified:
             print(r)
     seconds = time.perf_counter() - t0

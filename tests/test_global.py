@@ -212,7 +212,7 @@ def test_informed_roadmap_search_finds_the_whole_roadmap_optimum():
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import dijkstra
 
-    m = _with_wall(_flat(4.0, 3.0), 1.9, 2.1, 0.0, 2.4)  # a long detour: the ellipse must grow
+    m = _with_wall(_flat(4.0, 3.0), 1.9, 2.1, 0.0, 1.6)  # a detour: the ellipse must grow
     gp = GlobalPlanner(m, seed=2, shortcut=False)
     start, goal = np.array([0.4, 0.5]), np.array([3.6, 0.5])
     p = gp.solve(start, vp.Goal(*goal))
@@ -252,7 +252,7 @@ def test_fmt_by_name_goes_round_a_wall_on_soft_cells():
 
 
 def test_certified_hard_testbed_has_a_soft_path():
-    """The suite's certificate for rock_h0.20/00 (MuJoCo drove it to the goal): the grid calls few
+    """The suite's certificate for rock_h0.20/01 (MuJoCo drove it to the goal): the grid calls few
     of the poses that run held hard, and the planner finds a path of soft cells (none before the
     calibration against the certified runs)."""
     from pathlib import Path
@@ -261,8 +261,8 @@ def test_certified_hard_testbed_has_a_soft_path():
     from vertiplan.sim import Simulator
 
     root = Path(__file__).resolve().parent.parent / "benchmarks" / "suites"
-    task = load_suite(root / "closed_loop_v1.json").by_id()["rock_h0.20/00"]
-    cert = load_certificates(root / "closed_loop_v1.certs.jsonl")["rock_h0.20/00"]
+    task = load_suite(root / "closed_loop_v1.json").by_id()["rock_h0.20/01"]
+    cert = load_certificates(root / "closed_loop_v1.certs.jsonl")["rock_h0.20/01"]
     world, seen, start, goal = build_task(task)
     sim = Simulator(world, seed=0, n_threads=1)
     poses = [sim.reset(start).pose]

@@ -67,8 +67,10 @@ them to the goal) the map's high-centre term flagged most of the poses the robot
 the tyres climb the rocks and lift the chassis above the rest-pose plane the term assumes -- so it
 counts at 0.1 for hardness (it still counts fully in the cost)."""
 
-DEFAULT_INFLATE = 0.04
-"""m; hard poses grow by this radius (one 4 cm cell) within each heading slice."""
+DEFAULT_INFLATE = 0.06
+"""m; hard poses grow by this radius within each heading slice (side clearance the probes lack: a
+rock corner touching a tyre's side). 4 cm gave soft paths on 10 of the 11 certified hard testbeds
+(6 cm: 7), but the IKD tracker then stalled on a wall corner it passed with 6 cm (tests/test_trackers.py)."""
 
 TERMS = ("rollover", "high_centre", "steep_face", "map")
 
