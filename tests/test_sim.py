@@ -412,6 +412,15 @@ def test_oracle_dynamics_implements_the_protocol():
         oracle.rollout(st, acts, _bumpy_map())
     with pytest.raises(ValueError, match="sim_state"):
         oracle.rollout(vp.State.at_rest(st.pose), acts, sim.map)
+    # one start per sample (the Dynamics list form): the same as one rollout per start
+    for _ in range(3):
+        st2 = sim.step(np.array([0.6, 0.3]))
+    both = oracle.rollout([st, st2], acts, sim.map)
+    one = torch.cat([oracle.rollout(st, acts[:1], sim.map), oracle.rollout(st2, acts[1:], sim.map)])
+    torch.testing.assert_close(both, one, atol=1e-6, rtol=0)
+    assert float((both[1, -1, :2] - out[1, -1, :2]).abs().max()) > 0.01  # the starts really differ
+    with pytest.raises(ValueError, match="one per sample"):
+        oracle.rollout([st], acts, sim.map)
 
 
 def test_fine_map_collides_against_a_2cm_hfield_over_the_same_extent():

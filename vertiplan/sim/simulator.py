@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import os
 from collections import deque
+from collections.abc import Sequence
 
 import mujoco
 import numpy as np
@@ -506,16 +507,23 @@ class OracleDynamics:
         self.sim = sim
         self.device = torch.device(device)
 
-    def rollout(self, state: State, actions, map: ElevationMap):
-        import torch
-
-        from vertiplan.dynamics import check_actions
+    def rollout(self, state: State | Sequence[State], actions, map: ElevationMap):
+        """(K, H, 6) float32 poses from ``state`` (or a list of K States, one per sample)."""
+        from vertiplan.dynamics import check_actions, per_sample_states, rollout_each
         from vertiplan.frames import world_map
 
         check_actions(actions)
         # the simulator's map itself, or its copy in a planner's local frame (vertiplan.frames)
         if world_map(map) is not self.sim.map:
             raise ValueError("OracleDynamics can only roll out on its simulator's own map")
+        states = per_sample_states(state, actions.shape[0])
+        if states is not None:  # one mujoco.rollout per distinct start (each has its own physics state)
+            return rollout_each(self._rollout_one, states, actions, map)
+        return self._rollout_one(state, actions, map)
+
+    def _rollout_one(self, state: State, actions, map: ElevationMap):
+        import torch
+
         if state.sim_state is None:
             raise ValueError("OracleDynamics needs State.sim_state (a State produced by the Simulator)")
         poses = self.sim.rollout(actions.detach().cpu().double().numpy(), state.sim_state)
