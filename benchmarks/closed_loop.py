@@ -28,8 +28,8 @@ from benchmarks._common import write_results  # noqa: E402
 from vertiplan import bench_suite as bs  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-SUITE = HERE / "suites" / "closed_loop_v1.json"
-CERTS = HERE / "suites" / "closed_loop_v1.certs.jsonl"
+SUITE = HERE / "suites" / "closed_loop_v2.json"
+CERTS = HERE / "suites" / "closed_loop_v2.certs.jsonl"
 
 
 def parse_budgets(text: str) -> dict[str, dict]:
@@ -58,13 +58,46 @@ def select_tasks(suite: bs.Suite, levels: list[str] | None, per_level: int) -> l
     return [per[lv][i] for i in range(per_level) for lv in levels if i < len(per[lv])]
 
 
-def certify_all(tasks: list[bs.Task], budget: int, certs: Path) -> None:
+def plan_specs(plan: dict, suite: bs.Suite) -> list[bs.EpisodeSpec]:
+    """The episodes of a run plan (JSON: {"rows": [...]}), ordered so that every row progresses in
+    proportion: task i of a row of n tasks per level sorts at (i + 0.5) / n (times the row's
+    ``"pace"``, default 1; below 1 runs a row ahead of the others). A killed or stopped run thus
+    leaves every row with the same share of its tasks, each row's tasks a prefix of every level.
+
+    A row: {"row": name, "pipelines": [...], "budget": "K32-H10" (MPPI pipelines; others ignore it),
+    "budgets": {pipeline: budget} (per-pipeline override), "tasks_per_level": n, "levels": [...]
+    (default all), "latency": "lockstep" | "real", "speedup": 1.0, "pace": 1.0}."""
+    keyed: dict[str, tuple[float, bs.EpisodeSpec]] = {}
+    for row in plan["rows"]:
+        n = int(row["tasks_per_level"])
+        pace = float(row.get("pace", 1.0))
+        tasks = select_tasks(suite, row.get("levels"), n)
+        for t in tasks:
+            i = int(t.id.rsplit("/", 1)[1])
+            for name in row["pipelines"]:
+                budget = row.get("budgets", {}).get(name, row.get("budget"))
+                cfg, settings = ("", {})
+                if name.endswith("-mppi"):
+                    if not budget:
+                        raise SystemExit(f"error: plan row {row.get('row')!r}: {name} needs a budget")
+                    cfg, settings = next(iter(parse_budgets(budget).items()))
+                spec = bs.EpisodeSpec(
+                    t, name, settings, 0, row.get("latency", "lockstep"), float(row.get("speedup", 1.0)), cfg
+                )
+                order = pace * (i + 0.5) / n
+                if spec.key not in keyed or order < keyed[spec.key][0]:
+                    keyed[spec.key] = (order, spec)
+    return [s for _, s in sorted(keyed.values(), key=lambda kv: kv[0])]
+
+
+def certify_all(tasks: list[bs.Task], budget: int, certs: Path, version: str) -> None:
+    """Primitive search for every task of ``tasks`` without a certificate (resumable)."""
     have = bs.load_certificates(certs)
     for t in tasks:
-        if t.id in have and (have[t.id]["certified"] or have[t.id]["budget"] >= budget):
+        if t.id in have and (have[t.id]["certified"] or have[t.id].get("budget", 0) >= budget):
             continue
         c = bs.certify(t, budget=budget)
-        bs.append_record(certs, {"task": t.id, "budget": budget, "suite": "closed-loop-v1", **c})
+        bs.append_record(certs, {"task": t.id, "budget": budget, "suite": version, **c})
         print(
             f"certify {t.id}: {c['certified']} ({c['expansions']} expansions, {c['seconds']} s)", flush=True
         )
@@ -210,6 +243,12 @@ def main(argv: list[str] | None = None) -> int:
         "--certify", action="store_true", help="certify the selected tasks (resumable), run nothing"
     )
     p.add_argument("--budget", type=int, default=300, help="--certify: search expansions per task")
+    p.add_argument(
+        "--certify-from-runs",
+        action="store_true",
+        help="certify tasks from the successful episodes in --out (replayed), run nothing",
+    )
+    p.add_argument("--plan", type=Path, default=None, help="run plan JSON (rows with their own subsets)")
     a = p.parse_args(argv)
 
     suite = bs.load_suite(a.suite)
@@ -225,8 +264,15 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         raise SystemExit(f"error: unknown pipeline(s) {bad}; available: {sorted(known)}")
     tasks = select_tasks(suite, levels, a.tasks_per_level)
+    if a.certify_from_runs:
+        have = {tid for tid, c in bs.load_certificates(a.certs).items() if c["certified"]}
+        records = bs.read_records(a.out or HERE / "results" / "closed_loop.jsonl")
+        for c in bs.certificates_from_records(records, suite.by_id(), have):
+            bs.append_record(a.certs, {**c, "budget": 0, "suite": suite.version})
+            print(f"certified {c['task']} from episode {c['source']}", flush=True)
+        return 0
     if a.certify:
-        certify_all(tasks, a.budget, a.certs)
+        certify_all(tasks, a.budget, a.certs, suite.version)
         return 0
     budgets = parse_budgets(a.budgets)
     out = a.out or (HERE / "results" / ("closed_loop_quick.jsonl" if a.quick else "closed_loop.jsonl"))
@@ -236,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         else set()
     )
     specs = []
-    for t in tasks:
+    for t in tasks if a.plan is None else []:
         for name in pipelines:
             rows = budgets.items() if name.endswith("-mppi") else [("", {})]
             if name == "oracle-mppi" and t.id not in oracle_ids:
@@ -244,6 +290,15 @@ def main(argv: list[str] | None = None) -> int:
             for cfg, settings in rows:
                 for seed in range(a.seeds):
                     specs.append(bs.EpisodeSpec(t, name, settings, seed, a.latency, a.speedup, config=cfg))
+    if a.plan is not None:
+        import json
+
+        specs = plan_specs(json.loads(a.plan.read_text()), suite)
+        budgets = {s.config: s.settings for s in specs if s.config}
+        pipelines = sorted({s.pipeline for s in specs})
+        bad = sorted(set(pipelines) - known)
+        if bad:
+            raise SystemExit(f"error: plan names unknown pipeline(s) {bad}; available: {sorted(known)}")
     if a.quick:  # quick runs check the machinery: shorter episodes
         a.max_time = 12.0
     if a.max_time is not None:

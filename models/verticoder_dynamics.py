@@ -174,12 +174,24 @@ class _Linear:
 
 def _conv_as_dense(w: Tensor, in_hw: tuple[int, int], stride: int, padding: int) -> Tensor:
     """The (cout * Ho * Wo, cin * H * W) matrix of a bias-free conv on an H x W input, rows in
-    (h, w, c) order and columns in (h, w, c) order (channels-last flattening)."""
-    cout, cin = w.shape[:2]
+    (h, w, c) order and columns in (h, w, c) order (channels-last flattening), float64.
+
+    Built by placing each kernel tap where it lands (exactly the conv of an identity, which took ~2 s
+    per model load for a 256-channel 3x3 input)."""
+    cout, cin, kh, kw = w.shape
     h, wd = in_hw
-    eye = torch.eye(cin * h * wd, dtype=torch.float64).view(-1, h, wd, cin).permute(0, 3, 1, 2)
-    y = F.conv2d(eye, w.detach().double(), None, stride, padding)  # (cin*H*W, cout, Ho, Wo)
-    return y.permute(0, 2, 3, 1).reshape(cin * h * wd, -1).t().contiguous()
+    ho = (h + 2 * padding - kh) // stride + 1
+    wo = (wd + 2 * padding - kw) // stride + 1
+    wt = w.detach().double()
+    m = torch.zeros(ho, wo, cout, h, wd, cin, dtype=torch.float64)
+    for i in range(ho):
+        for j in range(wo):
+            for a in range(kh):
+                for b in range(kw):
+                    y, x = i * stride - padding + a, j * stride - padding + b
+                    if 0 <= y < h and 0 <= x < wd:
+                        m[i, j, :, y, x, :] = wt[:, :, a, b]
+    return m.reshape(ho * wo * cout, h * wd * cin)
 
 
 class _FastEncoder:

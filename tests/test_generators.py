@@ -152,6 +152,7 @@ def test_boulder_field() -> None:
         ("rock_testbed", {"length": 0.8}, "start_zone"),
         ("cul_de_sac", {"bottom_x": 7.0}, "must fit"),
         ("cul_de_sac", {"rock_height": -0.1}, "rock_height"),
+        ("cul_de_sac", {"centre_y": 0.3}, "must fit"),
     ],
 )
 def test_bad_params(name: str, params: dict, match: str) -> None:

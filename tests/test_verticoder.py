@@ -236,3 +236,23 @@ def test_build_model_from_arch_round_trip():
     assert build_model(v.arch()).config == v.config
     with pytest.raises(ValueError, match="unknown model kind"):
         build_model({"kind": "xyz", "backbone": v.config.to_dict()})
+
+
+def test_conv_as_dense_equals_the_conv_it_replaces() -> None:
+    """The dense matrix of the encoder's last conv, built tap by tap, is exactly the conv: its product
+    with a flattened channels-last input equals F.conv2d on that input (float64), for odd and even
+    input sizes."""
+    import torch.nn.functional as F
+
+    from vertiplan.models.verticoder_dynamics import _conv_as_dense
+
+    g = torch.Generator().manual_seed(0)
+    for h, w in ((3, 3), (4, 5)):
+        wt = torch.randn(6, 4, 3, 3, generator=g, dtype=torch.float64)
+        x = torch.randn(2, 4, h, w, generator=g, dtype=torch.float64)
+        ref = F.conv2d(x, wt, None, 2, 1)  # (2, 6, Ho, Wo)
+        m = _conv_as_dense(wt, (h, w), 2, 1)
+        got = x.permute(0, 2, 3, 1).reshape(2, -1) @ m.t()  # rows (h, w, c) in, (ho, wo, c) out
+        want = ref.permute(0, 2, 3, 1).reshape(2, -1)
+        assert m.shape == (want.shape[1], 4 * h * w)
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)

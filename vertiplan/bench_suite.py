@@ -27,7 +27,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -130,46 +130,11 @@ def save_suite(suite: Suite, path: str | Path) -> None:
     atomic_write_text(Path(path), json.dumps(d, indent=1) + "\n")
 
 
-def cul_de_sac(
-    depth: float = 1.0,
-    width: float = 1.0,
-    wall_height: float = 0.45,
-    length: float = 4.0,
-    map_width: float = 3.0,
-    resolution: float = 0.02,
-    seed: int = 0,
-) -> ElevationMap:
-    """Flat ground with a U of 0.45 m rocks opening towards -x (the start side): the straight line
-    from the start to a goal behind the U runs into its pocket, a local minimum for greedy planners.
-    The U's mouth is centred at y = map_width/2 (+-0.2 m by seed), its back wall at x ~ 2.3 m."""
-    from vertiplan.terrain.generators import _dome, _grid
-
-    x, y = _grid(length, map_width, resolution)
-    rng = np.random.default_rng(seed)
-    h = np.zeros((x.size, y.size))
-    yc = map_width / 2 + rng.uniform(-0.2, 0.2)
-    xb = 2.3 + rng.uniform(-0.15, 0.15)
-    r = 0.16  # rock footprint semi-axis: neighbours overlap, no gap the robot fits through
-    pts = []
-    for s in np.arange(0.0, depth + 1e-9, 0.2):  # the two arms, from the back wall towards the start
-        pts += [(xb - s, yc - width / 2), (xb - s, yc + width / 2)]
-    for t in np.arange(-width / 2, width / 2 + 1e-9, 0.2):  # the back wall
-        pts.append((xb, yc + t))
-    for cx, cy in pts:
-        hh = wall_height * rng.uniform(0.95, 1.05)
-        _dome(h, x, y, resolution, cx, cy, r, r, 0.0, hh, 1.2)
-    return ElevationMap(np.minimum(h, wall_height * 1.05).astype(np.float32), resolution)
-
-
-SUITE_GENERATORS: dict[str, Callable[..., ElevationMap]] = {"cul_de_sac": cul_de_sac}
-"""Generators of the suite beyond :data:`vertiplan.terrain.generators.GENERATORS`."""
-
-
 @lru_cache(maxsize=8)
 def _world(generator: str, params_json: str, seed: int) -> ElevationMap:
+    # one generator per name: vertiplan.terrain.GENERATORS serves the suite too (v1's cul-de-sac
+    # tasks therefore now build from the same generator as v2's; their v1 certificates were dropped)
     params = json.loads(params_json)
-    if generator in SUITE_GENERATORS:
-        return SUITE_GENERATORS[generator](seed=seed, **params)
     from vertiplan.terrain import generate
 
     return generate(generator, seed=seed, **params)
@@ -315,6 +280,96 @@ def make_suite_v1(tasks_per_level: int = 30) -> Suite:
     )
 
 
+V2_BOULDERS = {"density": 0.3, "max_height": 0.5, "min_height": 0.12, "clear_radius": 0.0}
+"""v2 boulder fields: 2.5x v1's density and no boulder lower than 0.12 m (twice the wheel radius)."""
+V2_MAX_TIME = {"rock": 20.0, "boulders": 40.0, "slopes": 25.0, "cul_de_sac": 30.0}
+"""v2 time limits (s) per kind of task: about 2.5x the time a 0.5 m/s drive needs (timeouts dominate cost)."""
+
+
+def make_suite_v2(tasks_per_level: int = 30) -> Suite:
+    """The graded suite ``closed-loop-v2`` (deterministic: the same file every time).
+
+    Against v1: the rock levels keep v1's tasks (generator, params, seed, start, goal; v1 certificates
+    still apply) with a 20 s limit; boulder fields are denser with taller boulders
+    (:data:`V2_BOULDERS`, 40 s); slopes are steeper (ramps of 36-48 deg: pure pursuit climbs 40 deg
+    straight on and stalls at 44, so the steeper ones need a diagonal climb on the 3 m wide map; side
+    slopes ending at 44-56 deg, the robot tipping at ~46 deg); cul-de-sacs come from :func:`vertiplan.terrain.generators.cul_de_sac` with
+    the U's opening, depth, position and axis varied per task (30 s).
+    """
+    v1 = make_suite_v1(tasks_per_level)
+    tasks: list[Task] = []
+    for t in v1.tasks:
+        if t.level.startswith("rock_"):
+            tasks.append(replace(t, max_time=V2_MAX_TIME["rock"]))
+    n = tasks_per_level
+
+    def add(level: str, gen: str, params: dict, seed: int, start, goal, max_time: float) -> None:
+        i = sum(t.level == level for t in tasks)
+        tasks.append(
+            Task(
+                id=f"{level}/{i:02d}",
+                level=level,
+                generator=gen,
+                params=params,
+                seed=seed,
+                start=tuple(round(float(v), 4) for v in start),  # type: ignore[arg-type]
+                goal=tuple(round(float(v), 4) for v in goal),  # type: ignore[arg-type]
+                max_time=max_time,
+            )
+        )
+
+    rng = np.random.default_rng(22)
+    for i in range(n):
+        m = _world("boulder_field", json.dumps(V2_BOULDERS, sort_keys=True), 5000 + i)
+        ys = 1.0 + 8.0 * rng.permutation(33) / 32
+        sx, sy = _flat_spot(m, [0.6, 0.8, 1.0, 1.2], ys)
+        gx, gy = _flat_spot(m, [9.4, 9.2, 9.0, 8.8], 1.0 + 8.0 * rng.permutation(33) / 32, r=0.2)
+        d = math.hypot(gx - sx, gy - sy)
+        if not 8.0 <= d <= 12.0:
+            raise AssertionError(f"boulder task {i}: goal {d:.1f} m away")
+        add(
+            "boulders",
+            "boulder_field",
+            V2_BOULDERS,
+            5000 + i,
+            (sx, sy, math.atan2(gy - sy, gx - sx)),
+            (gx, gy),
+            V2_MAX_TIME["boulders"],
+        )
+    for i in range(n):
+        j = i // 2
+        frac = j / max(1, (n + 1) // 2 - 1)
+        if i % 2 == 0:  # a ramp at or beyond straight-line traction; a diagonal climb is gentler
+            deg = 36.0 + 12.0 * frac
+            params = {"slope_deg": round(deg, 2), "ramp_length": 1.2, "length": 4.0, "width": 3.0}
+            add("slopes", "ramp", params, 6000 + i, (0.5, 1.5, 0.0), (3.6, 1.5), V2_MAX_TIME["slopes"])
+        else:  # a side slope steepening along the way to 44-56 deg at the map's end
+            deg = 44.0 + 12.0 * frac
+            params = {"max_deg": round(deg, 2), "length": 5.0, "width": 3.0}
+            add("slopes", "side_slope", params, 6000 + i, (0.5, 1.5, 0.0), (4.5, 1.5), V2_MAX_TIME["slopes"])
+    crng = np.random.default_rng(44)
+    for i in range(n):
+        params = {
+            "opening": round(float(crng.uniform(1.1, 1.6)), 3),
+            "depth": round(float(crng.uniform(0.9, 1.5)), 3),
+            "bottom_x": round(float(crng.uniform(3.0, 3.6)), 3),
+            "centre_y": round(float(1.5 + crng.uniform(-0.25, 0.25)), 3),
+        }
+        add("cul_de_sac", "cul_de_sac", params, 7000 + i, (0.5, 1.5, 0.0), (5.5, 1.5), V2_MAX_TIME["cul_de_sac"])
+    return Suite(
+        version="closed-loop-v2",
+        levels=list(v1.levels),
+        tasks=tasks,
+        description=(
+            "Graded closed-loop suite v2: v1's rock testbeds (3.1 x 1.3 m @ 1 cm; corridor rocks up to "
+            "0.08/0.15/0.20/0.30 m, none, and 0.15 m seen through holes + noise) with 20 s limits; "
+            "denser 10 x 10 m boulder fields of 0.12-0.5 m boulders (goals 8-12 m away, 40 s); "
+            "ramps of 36-48 deg and side slopes ending at 44-56 deg (25 s); U-shaped cul-de-sacs of "
+            "0.45 m rocks from terrain.generators.cul_de_sac with varied U geometry (30 s)."
+        ),
+    )
+
+
 # ----------------------------------------------------------------------------------- certificates
 class _Snapshot:
     """Everything a :class:`~vertiplan.sim.Simulator` needs to continue an episode from here."""
@@ -442,6 +497,35 @@ def verify_certificate(task: Task, actions: np.ndarray, seed: int = 0) -> bool:
     return False
 
 
+def certificates_from_records(
+    records: Iterable[dict[str, Any]], tasks: dict[str, Task], have: set[str] | None = None
+) -> Iterator[dict[str, Any]]:
+    """Certificates taken from successful episodes: a pipeline that reached the goal in MuJoCo has
+    shown the task passable. For each task in ``tasks`` not in ``have``, the first (in record order)
+    lockstep success whose recorded actions replay to the goal (:func:`verify_certificate`, with the
+    episode's simulator seed; the simulator is deterministic) yields one certificate record
+    {"task", "certified": True, "actions" (run-length), "source": the episode key, "seconds"}.
+    Records without ``actions`` (written before they were recorded) are skipped."""
+    done = set(have or ())
+    for r in records:
+        tid = r.get("task")
+        if tid in done or tid not in tasks or not r.get("success") or not r.get("actions"):
+            continue
+        t0 = time.perf_counter()
+        acts = np.asarray(r["actions"], dtype=np.float64)
+        if verify_certificate(tasks[tid], acts, seed=int(r.get("seed", 0))):
+            done.add(tid)
+            yield {
+                "task": tid,
+                "certified": True,
+                "actions": encode_actions(acts),
+                "seed": int(r.get("seed", 0)),
+                "source": r["key"],
+                "expansions": 0,
+                "seconds": round(time.perf_counter() - t0, 1),
+            }
+
+
 def load_certificates(path: str | Path) -> dict[str, dict[str, Any]]:
     """task id -> latest certificate record of a certificates JSON-lines file (absent file: {})."""
     return {r["task"]: r for r in read_records(path)}
@@ -520,6 +604,7 @@ def run_one(spec: EpisodeSpec, threads: int = 1) -> dict[str, Any]:
     from vertiplan.sim import Simulator, run_episode
 
     torch.set_num_threads(threads)
+    cpu0 = time.process_time()
     world, seen, start, goal = build_task(spec.task)
     sim = Simulator(world, seed=spec.seed, n_threads=threads)
     planner = _make(spec, sim, seen)
@@ -561,11 +646,18 @@ def run_one(spec: EpisodeSpec, threads: int = 1) -> dict[str, Any]:
         "plan_p95_ms": float(1e3 * np.percentile(ps, 95)) if len(ps) else 0.0,
         "plan_calls": len(ps),
         "wall_s": round(res.wall_time, 2),
+        "cpu_s": round(time.process_time() - cpu0, 2),
         "path_xy": np.round(res.poses[::step, :2], 3).tolist(),
+        # the executed trajectory, every 0.1 s step: poses (T + 1, 6) x y z roll pitch yaw (m, rad),
+        # actions (T, 2) throttle steering; actions[k] was applied at poses[k] (the dataset convention).
+        # Actions stay exact: a successful episode's actions are a certificate (replayed bit for bit).
+        "poses": np.round(res.poses, 4).tolist(),
+        "actions": np.asarray(res.actions, dtype=np.float64).tolist(),
+        "plan_ms": np.round(1e3 * ps, 1).tolist(),
     }
 
 
-OUTCOME_FIELDS = ("success", "reason", "time", "path_length", "final_distance", "path_xy")
+OUTCOME_FIELDS = ("success", "reason", "time", "path_length", "final_distance", "path_xy", "poses", "actions")
 """Record fields that depend only on the physics and the planner (not on wall time) in lockstep mode."""
 
 

@@ -377,13 +377,15 @@ def cul_de_sac(
     width: float = 3.0,
     resolution: float = 0.02,
     seed: int = 0,
+    centre_y: float | None = None,
 ) -> ElevationMap:
     """A U-shaped wall of rounded rocks (``rock_height`` m, footprint radius ``rock_radius`` m, placed
     every 1.2 radii so they touch) on flat ground, opening towards -x: the bottom of the U runs across y
     at x = ``bottom_x``, its two arms ``opening`` m apart reach ``depth`` m back towards the start.
     A robot starting at (0.5, width / 2) with the goal at (length - 0.5, width / 2) drives straight into
     the U: a local minimum for any planner that looks only ~2 m ahead. ``seed`` jitters the rock
-    heights by +-5 %."""
+    heights by +-5 %. ``centre_y``: the y (m) of the U's axis (None = ``width / 2``; the closed-loop
+    suite varies it per task so the start sits off-centre in the mouth)."""
     x, y = _grid(length, width, resolution)
     for name, v in (
         ("rock_height", rock_height),
@@ -396,10 +398,12 @@ def cul_de_sac(
     rng = np.random.default_rng(seed)
     h = np.zeros((x.size, y.size))
     lx, ly = x.size * resolution, y.size * resolution
-    if not (depth < bottom_x < lx and opening + 2 * rock_radius < ly):
-        raise ValueError("cul_de_sac: the U (bottom_x, depth, opening) must fit on the map")
+    yc = ly / 2 if centre_y is None else float(centre_y)
+    if not math.isfinite(yc):
+        raise ValueError(f"cul_de_sac: centre_y must be finite, got {centre_y!r}")
+    if not (depth < bottom_x < lx and rock_radius < yc - opening / 2 and yc + opening / 2 < ly - rock_radius):
+        raise ValueError("cul_de_sac: the U (bottom_x, depth, opening, centre_y) must fit on the map")
     step = 1.2 * rock_radius
-    yc = ly / 2
     y_lo, y_hi = yc - opening / 2, yc + opening / 2
     centres = [(bottom_x, yy) for yy in np.arange(y_lo, y_hi + 1e-9, step)]
     for xx in np.arange(bottom_x - depth, bottom_x + 1e-9, step):
