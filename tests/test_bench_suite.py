@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -16,8 +17,9 @@ import pytest
 from vertiplan import bench_suite as bs
 
 ROOT = Path(__file__).resolve().parent.parent
-SUITE = ROOT / "benchmarks" / "suites" / "closed_loop_v1.json"
-CERTS = ROOT / "benchmarks" / "suites" / "closed_loop_v1.certs.jsonl"
+SUITE_V1 = ROOT / "benchmarks" / "suites" / "closed_loop_v1.json"
+SUITE = ROOT / "benchmarks" / "suites" / "closed_loop_v2.json"
+CERTS = ROOT / "benchmarks" / "suites" / "closed_loop_v2.certs.jsonl"
 
 
 def tiny_suite(tmp_path: Path, n: int = 3) -> Path:
@@ -41,15 +43,16 @@ def tiny_suite(tmp_path: Path, n: int = 3) -> Path:
 
 
 # ----------------------------------------------------------------------------------------- suite
-def test_shipped_suite_is_graded_versioned_and_reproducible():
-    suite = bs.load_suite(SUITE)
-    assert suite.version == "closed-loop-v1"
+@pytest.mark.parametrize("path, make", [(SUITE_V1, bs.make_suite_v1), (SUITE, bs.make_suite_v2)])
+def test_shipped_suites_are_graded_versioned_and_reproducible(path, make):
+    suite = bs.load_suite(path)
+    assert suite.version == path.stem.replace("_", "-")
     want = {"rock_h0.08", "rock_h0.15", "rock_h0.20", "rock_h0.30", "rock_nocorridor", "boulders", "slopes"}
     assert want | {"cul_de_sac", "rock_h0.15_noisy"} == set(suite.levels)
     for lv in suite.levels:
         assert sum(t.level == lv for t in suite.tasks) >= 30
     # the file is what the generator function writes (so results of one version compare)
-    assert bs.make_suite_v1(30).digest() == suite.digest()
+    assert make(30).digest() == suite.digest()
     for t in suite.tasks:
         if t.level == "boulders":
             assert 8.0 <= np.hypot(t.goal[0] - t.start[0], t.goal[1] - t.start[1]) <= 12.0
@@ -58,13 +61,35 @@ def test_shipped_suite_is_graded_versioned_and_reproducible():
     assert not np.isnan(world.heights).any() and np.isnan(seen.heights).mean() > 0.03
 
 
-def test_cul_de_sac_blocks_the_straight_line():
-    t = bs.load_suite(SUITE).by_id()["cul_de_sac/00"]
-    world, _, start, goal = bs.build_task(t)
-    xs = np.linspace(start[0], goal.x, 200)
-    ix = ((xs - world.origin[0]) / world.resolution).astype(int)
-    iy = int((start[1] - world.origin[1]) / world.resolution)
-    assert world.heights[ix, iy].max() > 0.3  # the back wall (0.45 m rocks, saddles > 0.3 m) is in the way
+def test_v2_keeps_v1_rock_tasks_and_regrades_the_rest():
+    v1, v2 = bs.load_suite(SUITE_V1).by_id(), bs.load_suite(SUITE)
+    rock = [t for t in v2.tasks if t.level.startswith("rock_")]
+    assert len(rock) == 6 * 30
+    for t in rock:  # same task as v1 (so v1 certificates apply), only the time limit is v2's
+        assert t == dataclasses.replace(v1[t.id], max_time=20.0)
+    by = {lv: [t for t in v2.tasks if t.level == lv] for lv in v2.levels}
+    assert all(t.max_time == 40.0 and t.params["min_height"] >= 0.12 for t in by["boulders"])
+    v1_boulders = [v1[t.id] for t in by["boulders"]]
+    assert all(t.params["density"] > 2 * u.params["density"] for t, u in zip(by["boulders"], v1_boulders))
+    ramps = [t.params["slope_deg"] for t in by["slopes"] if t.generator == "ramp"]
+    sides = [t.params["max_deg"] for t in by["slopes"] if t.generator == "side_slope"]
+    assert len(ramps) == len(sides) == 15 and min(ramps) >= 36.0 and max(ramps) == 48.0 and min(sides) >= 44.0
+    cds = by["cul_de_sac"]
+    assert len({json.dumps(t.params, sort_keys=True) for t in cds}) == 30  # 30 different U's
+
+
+def test_one_cul_de_sac_generator_blocks_the_straight_line():
+    from vertiplan.terrain import generate
+
+    assert not hasattr(bs, "cul_de_sac")  # the suite has no generator of its own
+    for tid in ("cul_de_sac/00", "cul_de_sac/07"):
+        t = bs.load_suite(SUITE).by_id()[tid]
+        world, _, start, goal = bs.build_task(t)
+        np.testing.assert_array_equal(world.heights, generate("cul_de_sac", seed=t.seed, **t.params).heights)
+        xs = np.linspace(start[0], goal.x, 300)
+        ix = ((xs - world.origin[0]) / world.resolution).astype(int)
+        iy = int((start[1] - world.origin[1]) / world.resolution)
+        assert world.heights[ix, iy].max() > 0.3  # the back wall (0.45 m rocks, saddles > 0.3 m) is in the way
 
 
 def test_bad_suite_files_are_named(tmp_path):
@@ -81,6 +106,7 @@ def test_bad_suite_files_are_named(tmp_path):
 def test_stored_certificates_replay_to_the_goal():
     suite = bs.load_suite(SUITE).by_id()
     certs = bs.load_certificates(CERTS)
+    assert set(certs) <= set(suite)
     good = [c for c in certs.values() if c["certified"]]
     assert len(good) >= 9
     c = next(c for c in good if c["task"].startswith("rock_h0.20"))
@@ -228,7 +254,7 @@ def test_sigkill_mid_run_then_resume_loses_and_recomputes_nothing(tmp_path):
 def test_tasks_are_interleaved_across_levels():
     from benchmarks.closed_loop import select_tasks
 
-    suite = bs.load_suite(SUITE)
+    suite = bs.load_suite(SUITE_V1)
     tasks = select_tasks(suite, ["rock_h0.08", "slopes", "cul_de_sac"], 2)
     assert [t.id for t in tasks] == [
         "rock_h0.08/00",
@@ -238,3 +264,64 @@ def test_tasks_are_interleaved_across_levels():
         "slopes/01",
         "cul_de_sac/01",
     ]
+
+
+def test_episode_records_the_trajectory_and_a_success_certifies_its_task(tmp_path):
+    """The record holds every step (poses T + 1, actions T, plan times T); a successful episode's
+    actions replay to the goal, so it certifies the task; a record whose actions stop short does not."""
+    task = bs.load_suite(tiny_suite(tmp_path)).tasks[1]
+    rec = bs.run_one(bs.EpisodeSpec(task, "kinematic-mppi", {"K": 16, "H": 5}, 0, config="K16-H5"))
+    assert rec["success"]
+    T = len(rec["actions"])
+    assert len(rec["poses"]) == T + 1 and len(rec["plan_ms"]) == T and rec["time"] == pytest.approx(0.1 * T)
+    assert rec["cpu_s"] > 0
+    certs = list(bs.certificates_from_records([rec], {task.id: task}))
+    assert len(certs) == 1 and certs[0]["source"] == rec["key"]
+    assert bs.verify_certificate(task, bs.decode_actions(certs[0]["actions"]))
+    short = {**rec, "actions": rec["actions"][: T // 2]}
+    assert list(bs.certificates_from_records([short], {task.id: task})) == []
+    assert list(bs.certificates_from_records([rec], {task.id: task}, have={task.id})) == []
+
+
+def test_run_plan_rows_progress_in_proportion_on_level_prefixes():
+    from benchmarks.closed_loop import plan_specs
+
+    suite = bs.load_suite(SUITE)
+    plan = {
+        "rows": [
+            {"tasks_per_level": 4, "budget": "K16-H5", "pipelines": ["kinematic-mppi", "pure-pursuit"]},
+            {"tasks_per_level": 2, "levels": ["slopes"], "latency": "real", "pipelines": ["pure-pursuit"]},
+            {"tasks_per_level": 1, "budget": "K16-H5", "pipelines": ["kinematic-mppi"]},  # all duplicates
+        ]
+    }
+    specs = plan_specs(plan, suite)
+    assert len(specs) == 2 * 4 * 9 + 2 and len({s.key for s in specs}) == len(specs)
+    real = [i for i, s in enumerate(specs) if s.latency == "real"]
+    # the 2-task row's tasks sort at 0.25 and 0.75: after the 4-task row's first and third tasks
+    first = [specs.index(s) for s in specs if s.task.id.endswith("/00") and s.latency == "lockstep"]
+    third = [specs.index(s) for s in specs if s.task.id.endswith("/02") and s.latency == "lockstep"]
+    assert max(first) < real[0] < min(third) and max(third) < real[1]
+    assert [specs[i].task.id for i in real] == ["slopes/00", "slopes/01"]
+    with pytest.raises(SystemExit, match="needs a budget"):
+        plan_specs({"rows": [{"tasks_per_level": 1, "pipelines": ["kinematic-mppi"]}]}, suite)
+
+
+def test_diagnostic_state_is_the_state_the_simulator_handed_the_planner():
+    """state_at rebuilds, from a recorded trajectory, exactly the State the simulator produced at
+    every step (history, padding at the start), so the model sees what the planner saw."""
+    from benchmarks.closed_loop_diagnostic import state_at
+    from vertiplan.sim import Simulator
+    from vertiplan.terrain import generate
+    from vertiplan.types import HISTORY
+
+    sim = Simulator(generate("ramp", slope_deg=10.0, length=4.0, width=2.0), seed=0, n_threads=1)
+    states = [sim.reset((0.5, 1.0, 0.0))]
+    acts = [np.array([0.6, 0.3 * np.sin(0.3 * k)]) for k in range(30)]
+    for a in acts:
+        states.append(sim.step(a))
+    poses = np.asarray([s.pose for s in states])
+    for k in (0, 1, 5, HISTORY - 1, HISTORY, 29):
+        st = state_at(poses, np.asarray(acts), k, HISTORY)
+        np.testing.assert_array_equal(st.poses, states[k].poses)
+        np.testing.assert_array_equal(st.actions, states[k].actions)
+        np.testing.assert_array_equal(st.pose, states[k].pose)
