@@ -15,6 +15,7 @@ counted against a pipeline.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from dataclasses import replace
@@ -90,6 +91,19 @@ def plan_specs(plan: dict, suite: bs.Suite) -> list[bs.EpisodeSpec]:
     return [s for _, s in sorted(keyed.values(), key=lambda kv: kv[0])]
 
 
+def compare_rows(plan: dict) -> list[str]:
+    """Row names (``bs.row_name``) of the plan rows marked ``"compare": true`` (the shared budget)."""
+    out = set()
+    for row in plan["rows"]:
+        if not row.get("compare"):
+            continue
+        for name in row["pipelines"]:
+            budget = row.get("budgets", {}).get(name, row.get("budget")) if name.endswith("-mppi") else ""
+            lat, sp = row.get("latency", "lockstep"), float(row.get("speedup", 1.0))
+            out.add(bs.row_name({"pipeline": name, "config": budget, "latency": lat, "speedup": sp}))
+    return sorted(out)
+
+
 def certify_all(tasks: list[bs.Task], budget: int, certs: Path, version: str) -> None:
     """Primitive search for every task of ``tasks`` without a certificate (resumable)."""
     have = bs.load_certificates(certs)
@@ -103,7 +117,16 @@ def certify_all(tasks: list[bs.Task], budget: int, certs: Path, version: str) ->
         )
 
 
-def report(records: list[dict], certs: dict, suite: bs.Suite, meta: dict, out_dir: Path | None) -> dict:
+def report(
+    records: list[dict],
+    certs: dict,
+    suite: bs.Suite,
+    meta: dict,
+    out_dir: Path | None,
+    compare: list[str] | None = None,
+) -> dict:
+    """Write the report; ``compare``: rows (``bs.row_name``) compared on equal terms, on the tasks all
+    of them ran (their own table, paired tests and winners)."""
     certified = {tid for tid, c in certs.items() if c["certified"]}
     summary = bs.summarize(records, certified)
     ran = sorted({r["task"] for r in records})
@@ -145,8 +168,23 @@ def report(records: list[dict], certs: dict, suite: bs.Suite, meta: dict, out_di
         ax.legend(fontsize=6)
 
     md = bs.markdown(summary)
+    shared = ""
+    if compare:
+        sub = bs.summarize(bs.on_common_tasks(records, compare), certified)
+        summary["shared_budget"] = {"rows": sorted(compare), **sub}
+        smd = bs.markdown(sub)
+        shared = (
+            "\nShared budget: the rows "
+            + ", ".join(sorted(compare))
+            + " on the certified tasks all of them ran:\n\n"
+            + bs.pivot_markdown(sub, suite.levels)
+            + "\n"
+            + smd[smd.index("Pooled over all levels") :]
+            + "\nAll rows:\n\n"
+        )
     notes = (
-        bs.pivot_markdown(summary, suite.levels)
+        shared
+        + bs.pivot_markdown(summary, suite.levels)
         + "\n"
         + md[md.index("Paired comparisons") :]
         + (
@@ -212,9 +250,7 @@ def _plot_paths(records: list[dict], suite: bs.Suite, certified: set, path: Path
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
-    from vertiplan.planners import list_planners
-
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--suite", type=Path, default=SUITE)
     p.add_argument("--certs", type=Path, default=CERTS)
@@ -249,7 +285,21 @@ def main(argv: list[str] | None = None) -> int:
         help="certify tasks from the successful episodes in --out (replayed), run nothing",
     )
     p.add_argument("--plan", type=Path, default=None, help="run plan JSON (rows with their own subsets)")
-    a = p.parse_args(argv)
+    return p
+
+
+def _certify_from_runs(a: argparse.Namespace, suite: bs.Suite) -> None:
+    have = {tid for tid, c in bs.load_certificates(a.certs).items() if c["certified"]}
+    records = bs.read_records(a.out or HERE / "results" / "closed_loop.jsonl")
+    for c in bs.certificates_from_records(records, suite.by_id(), have):
+        bs.append_record(a.certs, {**c, "budget": 0, "suite": suite.version})
+        print(f"certified {c['task']} from episode {c['source']}", flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from vertiplan.planners import list_planners
+
+    a = _parser().parse_args(argv)
 
     suite = bs.load_suite(a.suite)
     if a.quick:
@@ -265,11 +315,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"error: unknown pipeline(s) {bad}; available: {sorted(known)}")
     tasks = select_tasks(suite, levels, a.tasks_per_level)
     if a.certify_from_runs:
-        have = {tid for tid, c in bs.load_certificates(a.certs).items() if c["certified"]}
-        records = bs.read_records(a.out or HERE / "results" / "closed_loop.jsonl")
-        for c in bs.certificates_from_records(records, suite.by_id(), have):
-            bs.append_record(a.certs, {**c, "budget": 0, "suite": suite.version})
-            print(f"certified {c['task']} from episode {c['source']}", flush=True)
+        _certify_from_runs(a, suite)
         return 0
     if a.certify:
         certify_all(tasks, a.budget, a.certs, suite.version)
@@ -291,8 +337,6 @@ def main(argv: list[str] | None = None) -> int:
                 for seed in range(a.seeds):
                     specs.append(bs.EpisodeSpec(t, name, settings, seed, a.latency, a.speedup, config=cfg))
     if a.plan is not None:
-        import json
-
         specs = plan_specs(json.loads(a.plan.read_text()), suite)
         budgets = {s.config: s.settings for s in specs if s.config}
         pipelines = sorted({s.pipeline for s in specs})
@@ -335,7 +379,8 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": round(time.time() - t0, 1),
         "records": str(out),
     }
-    report(records, bs.load_certificates(a.certs), suite, meta, a.results)
+    compare = compare_rows(json.loads(a.plan.read_text())) if a.plan is not None else None
+    report(records, bs.load_certificates(a.certs), suite, meta, a.results, compare)
     return 0
 
 

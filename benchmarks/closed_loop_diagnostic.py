@@ -139,7 +139,9 @@ def summarize(diags: list[dict]) -> list[dict]:
     for (pipe, cfg, lat, ok), ds in sorted(groups.items()):
         pos = np.concatenate([d["pos_m"] for d in ds])
         yaw = np.concatenate([d["yaw_deg"] for d in ds])
-        rp = np.maximum(np.concatenate([d["roll_deg"] for d in ds]), np.concatenate([d["pitch_deg"] for d in ds]))
+        rp = np.maximum(
+            np.concatenate([d["roll_deg"] for d in ds]), np.concatenate([d["pitch_deg"] for d in ds])
+        )
         rows.append(
             {
                 "pipeline": f"{pipe} {cfg} {lat}".replace("  ", " "),
@@ -162,7 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--records", type=Path, required=True, help="episode records (JSON lines)")
     p.add_argument("--suite", type=Path, default=HERE / "suites" / "closed_loop_v2.json")
-    p.add_argument("--cache", type=Path, default=None, help="per-episode results (default <records>.diag.jsonl)")
+    p.add_argument(
+        "--cache", type=Path, default=None, help="per-episode results (default <records>.diag.jsonl)"
+    )
     p.add_argument("--stride", type=int, default=10, help="predict from every stride-th step")
     p.add_argument("--pipelines", default="", help="comma-separated subset (default: every one with a model)")
     p.add_argument("--results", type=Path, default=None, help="report folder (default benchmarks/results)")
@@ -204,7 +208,10 @@ def main(argv: list[str] | None = None) -> int:
         names = sorted({r["pipeline"] for r in rows})
         x = np.arange(len(names))
         for j, (oc, c) in enumerate((("success", "tab:green"), ("failure", "tab:red"))):
-            v = [next((r["pos_mean_m"] for r in rows if r["pipeline"] == n and r["outcome"] == oc), math.nan) for n in names]
+            v = [
+                next((r["pos_mean_m"] for r in rows if r["pipeline"] == n and r["outcome"] == oc), math.nan)
+                for n in names
+            ]
             ax.bar(x + (j - 0.5) * 0.4, v, 0.4, color=c, label=oc)
         ax.set_xticks(x, names, rotation=30, fontsize=6, ha="right")
         ax.set_ylabel("1 s xy prediction error, mean (m)")
@@ -217,8 +224,14 @@ def main(argv: list[str] | None = None) -> int:
         rows,
         "Closed loop: each pipeline's model, 1 s prediction error along its executed trajectories",
         plot,
-        meta={"records": str(a.records), "stride": a.stride, "horizon_steps": HORIZON, "cpu": cpu_info(),
-              "episodes": len(diags), "wall_s": round(time.time() - t0, 1)},
+        meta={
+            "records": str(a.records),
+            "stride": a.stride,
+            "horizon_steps": HORIZON,
+            "cpu": cpu_info(),
+            "episodes": len(diags),
+            "wall_s": round(time.time() - t0, 1),
+        },
         out_dir=a.results,
     )
     return 0

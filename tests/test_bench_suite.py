@@ -89,7 +89,9 @@ def test_one_cul_de_sac_generator_blocks_the_straight_line():
         xs = np.linspace(start[0], goal.x, 300)
         ix = ((xs - world.origin[0]) / world.resolution).astype(int)
         iy = int((start[1] - world.origin[1]) / world.resolution)
-        assert world.heights[ix, iy].max() > 0.3  # the back wall (0.45 m rocks, saddles > 0.3 m) is in the way
+        assert (
+            world.heights[ix, iy].max() > 0.3
+        )  # the back wall (0.45 m rocks, saddles > 0.3 m) is in the way
 
 
 def test_bad_suite_files_are_named(tmp_path):

@@ -293,8 +293,9 @@ def make_suite_v2(tasks_per_level: int = 30) -> Suite:
     still apply) with a 20 s limit; boulder fields are denser with taller boulders
     (:data:`V2_BOULDERS`, 40 s); slopes are steeper (ramps of 36-48 deg: pure pursuit climbs 40 deg
     straight on and stalls at 44, so the steeper ones need a diagonal climb on the 3 m wide map; side
-    slopes ending at 44-56 deg, the robot tipping at ~46 deg); cul-de-sacs come from :func:`vertiplan.terrain.generators.cul_de_sac` with
-    the U's opening, depth, position and axis varied per task (30 s).
+    slopes ending at 44-56 deg, the robot tipping at ~46 deg); cul-de-sacs come from
+    :func:`vertiplan.terrain.generators.cul_de_sac` with the U's opening, depth, position and axis
+    varied per task (30 s).
     """
     v1 = make_suite_v1(tasks_per_level)
     tasks: list[Task] = []
@@ -355,7 +356,15 @@ def make_suite_v2(tasks_per_level: int = 30) -> Suite:
             "bottom_x": round(float(crng.uniform(3.0, 3.6)), 3),
             "centre_y": round(float(1.5 + crng.uniform(-0.25, 0.25)), 3),
         }
-        add("cul_de_sac", "cul_de_sac", params, 7000 + i, (0.5, 1.5, 0.0), (5.5, 1.5), V2_MAX_TIME["cul_de_sac"])
+        add(
+            "cul_de_sac",
+            "cul_de_sac",
+            params,
+            7000 + i,
+            (0.5, 1.5, 0.0),
+            (5.5, 1.5),
+            V2_MAX_TIME["cul_de_sac"],
+        )
     return Suite(
         version="closed-loop-v2",
         levels=list(v1.levels),
@@ -750,6 +759,22 @@ def mcnemar_exact(b: int, c: int) -> float:
     return float(min(1.0, 2.0 * binom.cdf(min(b, c), n, 0.5)))
 
 
+def row_name(r: dict[str, Any]) -> str:
+    """The row a record belongs to: "pipeline config latency", e.g. "tal-mppi K32-H10 lockstep"."""
+    lat = r["latency"] if r["latency"] == "lockstep" else f"real x{r['speedup']:g}"
+    return f"{r['pipeline']} {r['config']} {lat}".replace("  ", " ").strip()
+
+
+def on_common_tasks(records: list[dict[str, Any]], rows: Iterable[str]) -> list[dict[str, Any]]:
+    """The records of ``rows`` on the (task, seed) episodes that every one of those rows ran."""
+    rows = set(rows)
+    mine = [r for r in records if row_name(r) in rows]
+    have: dict[tuple, set[str]] = {}
+    for r in mine:
+        have.setdefault((r["task"], r["seed"]), set()).add(row_name(r))
+    return [r for r in mine if have[(r["task"], r["seed"])] == rows]
+
+
 def summarize(records: list[dict[str, Any]], certified: set[str] | None = None) -> dict[str, Any]:
     """Per (level, row) metrics and paired comparisons on certified tasks.
 
@@ -757,10 +782,7 @@ def summarize(records: list[dict[str, Any]], certified: set[str] | None = None) 
     records of other tasks are summarised apart under "uncertified".
     """
 
-    def row_of(r: dict) -> str:
-        lat = r["latency"] if r["latency"] == "lockstep" else f"real x{r['speedup']:g}"
-        return f"{r['pipeline']} {r['config']} {lat}".replace("  ", " ").strip()
-
+    row_of = row_name
     counted = [r for r in records if certified is None or r["task"] in certified]
     apart = [r for r in records if certified is not None and r["task"] not in certified]
     table: dict[str, dict[str, dict]] = {}
@@ -794,6 +816,9 @@ def summarize(records: list[dict[str, Any]], certified: set[str] | None = None) 
                 "max_abs_pitch_deg": _deg(mean("max_abs_pitch")),
                 "plan_p50_ms": float(np.median([r["plan_p50_ms"] for r in rs])),
                 "plan_p95_ms": float(np.percentile([r["plan_p95_ms"] for r in rs], 95)),
+                "cpu_s_mean": float(np.mean([r["cpu_s"] for r in rs]))
+                if all("cpu_s" in r for r in rs)
+                else None,
             }
         out["levels"][level] = lv
         pairs = _paired(rows)
@@ -871,8 +896,8 @@ def markdown(summary: dict[str, Any]) -> str:
     """pipeline x level table: success k/n with Wilson interval, failure mix, time, roll/pitch."""
     lines = [
         "| level | pipeline | success | 95% CI | rollover/stuck/off_map/timeout | time s | path m "
-        "| mean/max abs roll deg | mean/max abs pitch deg | plan p50/p95 ms |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| mean/max abs roll deg | mean/max abs pitch deg | plan p50/p95 ms | CPU s/episode |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def f(x: float | None, d: int = 1) -> str:
@@ -887,7 +912,7 @@ def markdown(summary: dict[str, Any]) -> str:
                 f"| {fm['rollover']}/{fm['stuck']}/{fm['off_map']}/{fm['timeout']} | {f(m['time_s'])} "
                 f"| {f(m['path_m'], 2)} | {f(m['mean_abs_roll_deg'])}/{f(m['max_abs_roll_deg'])} "
                 f"| {f(m['mean_abs_pitch_deg'])}/{f(m['max_abs_pitch_deg'])} "
-                f"| {m['plan_p50_ms']:.0f}/{m['plan_p95_ms']:.0f} |"
+                f"| {m['plan_p50_ms']:.0f}/{m['plan_p95_ms']:.0f} | {f(m.get('cpu_s_mean'))} |"
             )
     lines += ["", "Paired comparisons (same task and seed; exact McNemar p on discordant successes):", ""]
     lines += ["| level | A vs B | n | A only | B only | p |", "|---|---|---|---|---|---|"]
