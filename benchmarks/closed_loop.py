@@ -296,6 +296,21 @@ def _certify_from_runs(a: argparse.Namespace, suite: bs.Suite) -> None:
         print(f"certified {c['task']} from episode {c['source']}", flush=True)
 
 
+def _cap_time(specs: list[bs.EpisodeSpec], max_time: float) -> list[bs.EpisodeSpec]:
+    """Cap every task's time limit at ``max_time`` s; the row's config gets a -T<s> tag."""
+    if not max_time > 0:
+        raise SystemExit(f"error: --max-time must be positive, got {max_time}")
+    tag = f"T{max_time:g}"
+    return [
+        replace(
+            s,
+            task=replace(s.task, max_time=min(s.task.max_time, max_time)),
+            config=f"{s.config}-{tag}" if s.config else tag,
+        )
+        for s in specs
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     from vertiplan.planners import list_planners
 
@@ -346,17 +361,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.quick:  # quick runs check the machinery: shorter episodes
         a.max_time = 12.0
     if a.max_time is not None:
-        if not a.max_time > 0:
-            raise SystemExit(f"error: --max-time must be positive, got {a.max_time}")
-        tag = f"T{a.max_time:g}"
-        specs = [
-            replace(
-                s,
-                task=replace(s.task, max_time=min(s.task.max_time, a.max_time)),
-                config=f"{s.config}-{tag}" if s.config else tag,
-            )
-            for s in specs
-        ]
+        specs = _cap_time(specs, a.max_time)
     t0 = time.time()
     if not a.report_only:
         bs.run_suite(specs, out, workers=a.workers, executor=a.executor, ray_address=a.ray_address)
