@@ -7,7 +7,8 @@ For every recorded episode of a pipeline with a forward model, at every ``stride
 least 10 recorded steps after it), the model gets the state at k (pose and the 20-step history of
 poses and actions, exactly as the simulator handed it to the planner) and the 10 actions the robot
 then executed, on the map the planner saw, and predicts 10 steps (1 s). The error is against what the
-simulator did: xy position error (m) and yaw / roll / pitch error (deg) at the 10th step. Per pipeline
+simulator did: xy position error (m) and yaw / roll / pitch error (deg) at the 10th step (also on the
+"moving" predictions alone, those where the robot really drove >= 0.1 m in that second). Per pipeline
 the errors are split by episode outcome (success / failure): a failure whose model error is no larger
 than on successes points at the costs or the budget, a larger one at the model.
 
@@ -36,6 +37,9 @@ from vertiplan import bench_suite as bs  # noqa: E402
 HERE = Path(__file__).resolve().parent
 HORIZON = 10
 """Prediction steps (1 s at 0.1 s)."""
+MOVING = 0.1
+"""A prediction counts as "moving" when the robot really drove >= this (m) in that second: a robot
+stalled in front of a rock is easy to predict, so failures' errors are also given on moving steps."""
 MODEL_OF = {
     "kinematic-mppi": "kinematic-mppi",
     "ompl-kinematic-mppi": "kinematic-mppi",
@@ -102,12 +106,13 @@ def diagnose(rec: dict, task: bs.Task, pred: Predictor, stride: int) -> dict:
     poses = np.asarray(rec["poses"], dtype=np.float64)
     acts = np.asarray(rec["actions"], dtype=np.float64)
     _, seen, _, _ = bs.build_task(task)
-    pos, yaw, roll, pitch = [], [], [], []
+    pos, yaw, roll, pitch, disp = [], [], [], [], []
     for k in range(0, len(acts) - HORIZON + 1, stride):
         st = state_at(poses, acts, k, HISTORY)
         p = pred.predict(st, acts[k : k + HORIZON], seen)
         true = poses[k + HORIZON]
         pos.append(float(np.hypot(*(p[-1, :2] - true[:2]))))
+        disp.append(float(np.hypot(*(true[:2] - poses[k, :2]))))
         d = np.degrees(np.abs(_wrap(p[-1, 3:6] - true[3:6])))
         roll.append(float(d[0]))
         pitch.append(float(d[1]))
@@ -126,6 +131,7 @@ def diagnose(rec: dict, task: bs.Task, pred: Predictor, stride: int) -> dict:
         "yaw_deg": yaw,
         "roll_deg": roll,
         "pitch_deg": pitch,
+        "disp_m": disp,
     }
 
 
@@ -152,6 +158,8 @@ def summarize(diags: list[dict]) -> list[dict]:
                 "pos_mean_m": round(float(pos.mean()), 3),
                 "pos_median_m": round(float(np.median(pos)), 3),
                 "pos_p90_m": round(float(np.percentile(pos, 90)), 3),
+                "moving_share": round(float(moving.mean()), 2),
+                "pos_moving_mean_m": round(float(pos[moving].mean()), 3) if moving.any() else None,
                 "yaw_mean_deg": round(float(yaw.mean()), 1),
                 "rollpitch_mean_deg": round(float(rp.mean()), 1),
                 "rollpitch_p90_deg": round(float(np.percentile(rp, 90)), 1),
