@@ -145,6 +145,7 @@ def summarize(diags: list[dict]) -> list[dict]:
     for (pipe, cfg, lat, ok), ds in sorted(groups.items()):
         pos = np.concatenate([d["pos_m"] for d in ds])
         yaw = np.concatenate([d["yaw_deg"] for d in ds])
+        moving = np.concatenate([d["disp_m"] for d in ds]) >= MOVING
         rp = np.maximum(
             np.concatenate([d["roll_deg"] for d in ds]), np.concatenate([d["pitch_deg"] for d in ds])
         )
