@@ -512,7 +512,8 @@ def certificates_from_records(
     """Certificates taken from successful episodes: a pipeline that reached the goal in MuJoCo has
     shown the task passable. For each task in ``tasks`` not in ``have``, the first (in record order)
     lockstep success whose recorded actions replay to the goal (:func:`verify_certificate`, with the
-    episode's simulator seed; the simulator is deterministic) yields one certificate record
+    episode's simulator seed; the simulator is deterministic), stored rounded to 3 or 4 decimals when
+    the rounded actions replay to the goal too, yields one certificate record
     {"task", "certified": True, "actions" (run-length), "source": the episode key, "seconds"}.
     Records without ``actions`` (written before they were recorded) are skipped."""
     done = set(have or ())
@@ -521,18 +522,21 @@ def certificates_from_records(
         if tid in done or tid not in tasks or not r.get("success") or not r.get("actions"):
             continue
         t0 = time.perf_counter()
-        acts = np.asarray(r["actions"], dtype=np.float64)
-        if verify_certificate(tasks[tid], acts, seed=int(r.get("seed", 0))):
-            done.add(tid)
-            yield {
-                "task": tid,
-                "certified": True,
-                "actions": encode_actions(acts),
-                "seed": int(r.get("seed", 0)),
-                "source": r["key"],
-                "expansions": 0,
-                "seconds": round(time.perf_counter() - t0, 1),
-            }
+        exact = np.asarray(r["actions"], dtype=np.float64)
+        # the shortest stored form that still replays to the goal: 3 decimals, 4, else exact
+        for acts in (np.round(exact, 3), np.round(exact, 4), exact):
+            if verify_certificate(tasks[tid], acts, seed=int(r.get("seed", 0))):
+                done.add(tid)
+                yield {
+                    "task": tid,
+                    "certified": True,
+                    "actions": encode_actions(acts),
+                    "seed": int(r.get("seed", 0)),
+                    "source": r["key"],
+                    "expansions": 0,
+                    "seconds": round(time.perf_counter() - t0, 1),
+                }
+                break
 
 
 def load_certificates(path: str | Path) -> dict[str, dict[str, Any]]:
