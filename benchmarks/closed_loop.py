@@ -178,6 +178,8 @@ def report(
             + ", ".join(sorted(compare))
             + " on the certified tasks all of them ran:\n\n"
             + bs.pivot_markdown(sub, suite.levels)
+            + "\nPooled over levels:\n\n"
+            + bs.pooled_markdown(sub)
             + "\n"
             + smd[smd.index("Pooled over all levels") :]
             + "\nAll rows:\n\n"
@@ -185,6 +187,8 @@ def report(
     notes = (
         shared
         + bs.pivot_markdown(summary, suite.levels)
+        + "\nPooled over levels:\n\n"
+        + bs.pooled_markdown(summary)
         + "\n"
         + md[md.index("Paired comparisons") :]
         + (

@@ -74,6 +74,7 @@ def test_v2_keeps_v1_rock_tasks_and_regrades_the_rest():
     ramps = [t.params["slope_deg"] for t in by["slopes"] if t.generator == "ramp"]
     sides = [t.params["max_deg"] for t in by["slopes"] if t.generator == "side_slope"]
     assert len(ramps) == len(sides) == 15 and min(ramps) >= 36.0 and max(ramps) == 48.0 and min(sides) >= 44.0
+    assert max(ramps[:4]) - min(ramps[:4]) > 5.0  # difficulty is shuffled: a prefix spans the range
     cds = by["cul_de_sac"]
     assert len({json.dumps(t.params, sort_keys=True) for t in cds}) == 30  # 30 different U's
 

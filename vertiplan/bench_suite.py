@@ -248,7 +248,7 @@ def make_suite_v1(tasks_per_level: int = 30) -> Suite:
             add(
                 "slopes",
                 "ramp",
-                {"slope_deg": round(deg, 2), "ramp_length": 1.2, "length": 4.0},
+                {"slope_deg": round(float(deg), 2), "ramp_length": 1.2, "length": 4.0},
                 i,
                 (0.5, 1.0, 0.0),
                 (3.6, 1.0),
@@ -259,7 +259,7 @@ def make_suite_v1(tasks_per_level: int = 30) -> Suite:
             add(
                 "slopes",
                 "side_slope",
-                {"max_deg": round(deg, 2), "length": 5.0, "width": 3.0},
+                {"max_deg": round(float(deg), 2), "length": 5.0, "width": 3.0},
                 i,
                 (0.5, 1.5, 0.0),
                 (4.5, 1.5),
@@ -337,16 +337,18 @@ def make_suite_v2(tasks_per_level: int = 30) -> Suite:
             (gx, gy),
             V2_MAX_TIME["boulders"],
         )
+    half = (n + 1) // 2
+    # difficulty shuffled over the task index, so that the first k tasks (a run's subset) span the range
+    order = np.random.default_rng(33).permutation(half)
     for i in range(n):
-        j = i // 2
-        frac = j / max(1, (n + 1) // 2 - 1)
+        frac = order[i // 2] / max(1, half - 1)
         if i % 2 == 0:  # a ramp at or beyond straight-line traction; a diagonal climb is gentler
             deg = 36.0 + 12.0 * frac
-            params = {"slope_deg": round(deg, 2), "ramp_length": 1.2, "length": 4.0, "width": 3.0}
+            params = {"slope_deg": round(float(deg), 2), "ramp_length": 1.2, "length": 4.0, "width": 3.0}
             add("slopes", "ramp", params, 6000 + i, (0.5, 1.5, 0.0), (3.6, 1.5), V2_MAX_TIME["slopes"])
         else:  # a side slope steepening along the way to 44-56 deg at the map's end
             deg = 44.0 + 12.0 * frac
-            params = {"max_deg": round(deg, 2), "length": 5.0, "width": 3.0}
+            params = {"max_deg": round(float(deg), 2), "length": 5.0, "width": 3.0}
             add("slopes", "side_slope", params, 6000 + i, (0.5, 1.5, 0.0), (4.5, 1.5), V2_MAX_TIME["slopes"])
     crng = np.random.default_rng(44)
     for i in range(n):
@@ -794,36 +796,7 @@ def summarize(records: list[dict[str, Any]], certified: set[str] | None = None) 
         table.setdefault(r["level"], {}).setdefault(row_of(r), []).append(r)  # type: ignore[arg-type]
     out: dict[str, Any] = {"levels": {}, "paired": {}, "uncertified_episodes": len(apart)}
     for level, rows in table.items():
-        lv = {}
-        for name, rs in rows.items():
-            n = len(rs)
-            k = sum(r["success"] for r in rs)
-            lo, hi = wilson(k, n)
-            succ = [r for r in rs if r["success"]]
-
-            def mean(f: str, rs=succ) -> float | None:
-                return float(np.mean([r[f] for r in rs])) if rs else None
-
-            lv[name] = {
-                "n": n,
-                "success": k,
-                "rate": k / n if n else 0.0,
-                "wilson95": [lo, hi],
-                "failures": {f: sum(r["reason"] == f for r in rs) for f in FAILURES},
-                "time_s": mean("time"),
-                "path_m": mean("path_length"),
-                "mean_abs_roll_deg": _deg(mean("mean_abs_roll")),
-                "var_abs_roll_deg2": _deg2(mean("var_abs_roll")),
-                "max_abs_roll_deg": _deg(mean("max_abs_roll")),
-                "mean_abs_pitch_deg": _deg(mean("mean_abs_pitch")),
-                "var_abs_pitch_deg2": _deg2(mean("var_abs_pitch")),
-                "max_abs_pitch_deg": _deg(mean("max_abs_pitch")),
-                "plan_p50_ms": float(np.median([r["plan_p50_ms"] for r in rs])),
-                "plan_p95_ms": float(np.percentile([r["plan_p95_ms"] for r in rs], 95)),
-                "cpu_s_mean": float(np.mean([r["cpu_s"] for r in rs]))
-                if all("cpu_s" in r for r in rs)
-                else None,
-            }
+        lv = {name: _row_metrics(rs) for name, rs in rows.items()}
         out["levels"][level] = lv
         pairs = _paired(rows)
         out["paired"][level] = pairs
@@ -833,7 +806,47 @@ def summarize(records: list[dict[str, Any]], certified: set[str] | None = None) 
     for r in counted:
         pooled.setdefault(row_of(r), []).append(r)
     out["paired_pooled"] = _paired(pooled)
+    out["pooled"] = {name: _row_metrics(rs) for name, rs in sorted(pooled.items())}
     return out
+
+
+def _row_metrics(rs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Success (Wilson 95 %), failure mix, Verti-Bench metrics on successes, plan time, CPU of episodes.
+
+    Plan p50 / p95 are over every plan call of the episodes when they recorded ``plan_ms`` (else the
+    median of the episodes' p50 and the 95th percentile of their p95)."""
+    n = len(rs)
+    k = sum(r["success"] for r in rs)
+    lo, hi = wilson(k, n)
+    succ = [r for r in rs if r["success"]]
+
+    def mean(f: str) -> float | None:
+        return float(np.mean([r[f] for r in succ])) if succ else None
+
+    if all("plan_ms" in r for r in rs) and any(r["plan_ms"] for r in rs):
+        calls = np.concatenate([np.asarray(r["plan_ms"], dtype=np.float64) for r in rs])
+        p50, p95 = float(np.percentile(calls, 50)), float(np.percentile(calls, 95))
+    else:
+        p50 = float(np.median([r["plan_p50_ms"] for r in rs]))
+        p95 = float(np.percentile([r["plan_p95_ms"] for r in rs], 95))
+    return {
+        "n": n,
+        "success": k,
+        "rate": k / n if n else 0.0,
+        "wilson95": [lo, hi],
+        "failures": {f: sum(r["reason"] == f for r in rs) for f in FAILURES},
+        "time_s": mean("time"),
+        "path_m": mean("path_length"),
+        "mean_abs_roll_deg": _deg(mean("mean_abs_roll")),
+        "var_abs_roll_deg2": _deg2(mean("var_abs_roll")),
+        "max_abs_roll_deg": _deg(mean("max_abs_roll")),
+        "mean_abs_pitch_deg": _deg(mean("mean_abs_pitch")),
+        "var_abs_pitch_deg2": _deg2(mean("var_abs_pitch")),
+        "max_abs_pitch_deg": _deg(mean("max_abs_pitch")),
+        "plan_p50_ms": p50,
+        "plan_p95_ms": p95,
+        "cpu_s_mean": float(np.mean([r["cpu_s"] for r in rs])) if all("cpu_s" in r for r in rs) else None,
+    }
 
 
 def _paired(rows: dict[str, list[dict]]) -> dict[str, dict]:
@@ -893,6 +906,30 @@ def pivot_markdown(summary: dict[str, Any], levels: list[str]) -> str:
                 else f"{m['success']}/{m['n']} ({m['wilson95'][0]:.2f}-{m['wilson95'][1]:.2f})"
             )
         out.append(f"| {n} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
+def pooled_markdown(summary: dict[str, Any]) -> str:
+    """One line per row over every level: success with interval, failure mix, time, roll / pitch,
+    plan p50 / p95 (all plan calls) and CPU seconds per episode."""
+
+    def f(x: float | None, d: int = 1) -> str:
+        return "-" if x is None else f"{x:.{d}f}"
+
+    out = [
+        "| row | success | 95% CI | rollover/stuck/off_map/timeout | time s | mean/max abs roll deg "
+        "| mean/max abs pitch deg | plan p50/p95 ms | CPU s/episode |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, m in sorted(summary.get("pooled", {}).items(), key=lambda kv: -kv[1]["rate"]):
+        fm = m["failures"]
+        out.append(
+            f"| {name} | {m['success']}/{m['n']} | {m['wilson95'][0]:.2f}-{m['wilson95'][1]:.2f} "
+            f"| {fm['rollover']}/{fm['stuck']}/{fm['off_map']}/{fm['timeout']} | {f(m['time_s'])} "
+            f"| {f(m['mean_abs_roll_deg'])}/{f(m['max_abs_roll_deg'])} "
+            f"| {f(m['mean_abs_pitch_deg'])}/{f(m['max_abs_pitch_deg'])} "
+            f"| {m['plan_p50_ms']:.0f}/{m['plan_p95_ms']:.0f} | {f(m.get('cpu_s_mean'))} |"
+        )
     return "\n".join(out) + "\n"
 
 
