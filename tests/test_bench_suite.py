@@ -169,6 +169,13 @@ def test_summary_pairs_by_task_and_names_a_winner_only_when_significant():
     assert (pair["n"], pair["a_only"], pair["b_only"]) == (12, 10, 0)
     assert pair["p_mcnemar"] == pytest.approx(2 / 1024)
     assert s["winner"]["L"] == "a lockstep"
+    most = s["winner_most_tasks"]["L"]
+    assert most == {"n": 12, "rows": ["a lockstep", "b lockstep"], "winner": "a lockstep"}
+    # a third row on 2 tasks blocks the all-rows winner (too few pairs) but not the most-tasks one
+    extra = [{**r, "pipeline": "c"} for r in recs[:4] if r["pipeline"] == "a"]
+    s3 = bs.summarize(recs + extra)
+    assert s3["winner"]["L"] == "none distinguishable"
+    assert s3["winner_most_tasks"]["L"]["winner"] == "a lockstep"
     assert s["paired_pooled"]["a lockstep vs b lockstep"] == pair  # one level: pooled = per level
     assert s["levels"]["L"]["b lockstep"]["failures"]["stuck"] == 10
     s2 = bs.summarize(recs[:6])  # 3 tasks: 1 discordant pair is not evidence

@@ -801,6 +801,15 @@ def summarize(records: list[dict[str, Any]], certified: set[str] | None = None) 
         pairs = _paired(rows)
         out["paired"][level] = pairs
         out.setdefault("winner", {})[level] = _winner(lv, pairs)
+        # among the rows that ran the most tasks of this level (rows run on a subset left out)
+        nmax = max(m["n"] for m in lv.values())
+        full = {k: m for k, m in lv.items() if m["n"] == nmax}
+        fpairs = {k: p for k, p in pairs.items() if all(x in full for x in k.split(" vs "))}
+        out.setdefault("winner_most_tasks", {})[level] = {
+            "n": nmax,
+            "rows": sorted(full),
+            "winner": _winner(full, fpairs),
+        }
     # pooled over every level: each row against each other on the tasks both ran
     pooled: dict[str, list] = {}
     for r in counted:
@@ -970,4 +979,9 @@ def markdown(summary: dict[str, Any]) -> str:
     lines += ["", "Winner per level (best success rate AND p < 0.05 against every other row):", ""]
     for level, w in summary.get("winner", {}).items():
         lines.append(f"- {level}: {w}")
+    most = summary.get("winner_most_tasks", {})
+    if most:
+        lines += ["", "Winner per level among the rows that ran the most tasks of it (same test):", ""]
+        for level, w in most.items():
+            lines.append(f"- {level} ({w['n']} tasks; {len(w['rows'])} rows): {w['winner']}")
     return "\n".join(lines) + "\n"
