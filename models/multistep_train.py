@@ -119,7 +119,7 @@ def train_multistep(stage: str, data: str | Path, out: str | Path, options: Any)
     from vertiplan.data import WindowDataset
     from vertiplan.models.checkpoint import save_checkpoint
     from vertiplan.models.registry import build_stage_module
-    from vertiplan.models.stages import _init_from, stage_id, train_config
+    from vertiplan.models.stages import _init_from, begin_run, stage_id
     from vertiplan.models.train import count_parameters, data_fingerprint, fit, seed_everything
 
     if stage not in MULTISTEP_KINDS:
@@ -131,11 +131,7 @@ def train_multistep(stage: str, data: str | Path, out: str | Path, options: Any)
         raise ValueError(f"--horizon needs a forward model: e2e --task fkd, not {options.task!r}")
     if options.max_windows is not None:
         raise ValueError("--max-windows is not supported with --horizon; use --max-steps")
-    cfg = train_config(stage, options)
-    if options.resume and not (Path(out) / "train_state.json").is_file():
-        raise ValueError(f"--resume: {out} holds no training state to continue from")
-    if options.threads:
-        torch.set_num_threads(int(options.threads))
+    cfg = begin_run(stage, options, out)
     t0 = time.perf_counter()
     ds = WindowDataset(data, split="train", patches=False)
     tensors = multistep_tensors(ds, horizon)

@@ -240,6 +240,17 @@ def _checkpoint_config(
     return extra
 
 
+def begin_run(stage: str, options: TrainOptions, out: str | Path) -> TrainConfig:
+    """What every training run does first: its TrainConfig, the ``--resume`` check (``out`` must
+    hold a training state to continue from) and the torch thread count."""
+    cfg = train_config(stage, options)
+    if options.resume and not (Path(out) / "train_state.json").is_file():
+        raise ValueError(f"--resume: {out} holds no training state to continue from")
+    if options.threads:
+        torch.set_num_threads(int(options.threads))
+    return cfg
+
+
 def train_stage(
     stage: str,
     options: TrainOptions,
@@ -262,11 +273,7 @@ def train_stage(
     from vertiplan.models.checkpoint import save_checkpoint
 
     check_stage(stage)
-    cfg = train_config(stage, options)
-    if options.resume and not (Path(out) / "train_state.json").is_file():
-        raise ValueError(f"--resume: {out} holds no training state to continue from")
-    if options.threads:
-        torch.set_num_threads(int(options.threads))
+    cfg = begin_run(stage, options, out)
     t0 = time.perf_counter()
     cache = data if isinstance(data, WindowCache) else build_window_cache(data, progress=cfg.progress)
     if options.max_windows is not None:

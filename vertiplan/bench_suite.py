@@ -167,6 +167,34 @@ def _flat_spot(
     raise ValueError("no flat spot among the candidates")
 
 
+def _add_task(
+    tasks: list[Task],
+    level: str,
+    gen: str,
+    params: dict,
+    seed: int,
+    start,
+    goal,
+    max_time: float,
+    artifacts=None,
+) -> None:
+    """Append the next task of ``level`` (id ``level/NN``), start and goal rounded to 0.1 mm."""
+    i = sum(t.level == level for t in tasks)
+    tasks.append(
+        Task(
+            id=f"{level}/{i:02d}",
+            level=level,
+            generator=gen,
+            params=params,
+            seed=seed,
+            start=tuple(round(float(v), 4) for v in start),  # type: ignore[arg-type]
+            goal=tuple(round(float(v), 4) for v in goal),  # type: ignore[arg-type]
+            max_time=max_time,
+            artifacts=artifacts,
+        )
+    )
+
+
 def make_suite_v1(tasks_per_level: int = 30) -> Suite:
     """The graded suite ``closed-loop-v1`` (deterministic: the same file every time)."""
     tasks: list[Task] = []
@@ -175,20 +203,7 @@ def make_suite_v1(tasks_per_level: int = 30) -> Suite:
     def add(level: str, gen: str, params: dict, seed: int, start, goal, max_time: float, artifacts=None):
         if level not in levels:
             levels.append(level)
-        i = sum(t.level == level for t in tasks)
-        tasks.append(
-            Task(
-                id=f"{level}/{i:02d}",
-                level=level,
-                generator=gen,
-                params=params,
-                seed=seed,
-                start=tuple(round(float(v), 4) for v in start),
-                goal=tuple(round(float(v), 4) for v in goal),
-                max_time=max_time,
-                artifacts=artifacts,
-            )
-        )
+        _add_task(tasks, level, gen, params, seed, start, goal, max_time, artifacts)
 
     n = tasks_per_level
     for tag, cmh in (("0.08", 0.08), ("0.15", 0.15), ("0.20", 0.20), ("0.30", 0.30)):
@@ -305,19 +320,7 @@ def make_suite_v2(tasks_per_level: int = 30) -> Suite:
     n = tasks_per_level
 
     def add(level: str, gen: str, params: dict, seed: int, start, goal, max_time: float) -> None:
-        i = sum(t.level == level for t in tasks)
-        tasks.append(
-            Task(
-                id=f"{level}/{i:02d}",
-                level=level,
-                generator=gen,
-                params=params,
-                seed=seed,
-                start=tuple(round(float(v), 4) for v in start),  # type: ignore[arg-type]
-                goal=tuple(round(float(v), 4) for v in goal),  # type: ignore[arg-type]
-                max_time=max_time,
-            )
-        )
+        _add_task(tasks, level, gen, params, seed, start, goal, max_time)
 
     rng = np.random.default_rng(22)
     for i in range(n):
