@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from vertiplan.checks import check_state
 from vertiplan.dynamics import check_actions, per_sample_states
 from vertiplan.geometry import pose_delta
 from vertiplan.models.common import DELTA_SCALE_MIN
@@ -73,8 +74,7 @@ def state_history(state: State | list[State], K: int, device: torch.device) -> t
     if states is not None:
         rows = [state_history(s, 1, device) for s in states]
         return tuple(torch.cat(parts, 0) for parts in zip(*rows, strict=True))  # type: ignore[return-value]
-    if not isinstance(state, State):
-        raise ValueError(f"state must be a vertiplan.State, got {type(state).__name__}")
+    check_state(state)
     poses = torch.as_tensor(state.poses, dtype=torch.float64)
     pose = torch.as_tensor(state.pose, dtype=torch.float64)
     prev = poses[-2] if poses.shape[0] >= 2 else pose

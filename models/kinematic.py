@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from vertiplan.checks import resolve_robot
 from vertiplan.dynamics import check_actions, per_sample_states
 from vertiplan.geometry import wrap_angle
 from vertiplan.terrain import MapGrid, rest_height_of
@@ -97,9 +98,7 @@ class KinematicDynamics:
         rest_height: float | None = None,
         dt: float = DT,
     ) -> None:
-        self.robot = robot if robot is not None else RobotSpec.v4w()
-        if not isinstance(self.robot, RobotSpec):
-            raise ValueError(f"robot must be a RobotSpec, got {type(self.robot).__name__}")
+        self.robot = resolve_robot(robot)
         self.device = torch.device(device)
         self.rest_height = rest_height_of(self.robot) if rest_height is None else float(rest_height)
         if not math.isfinite(self.rest_height) or self.rest_height < 0:

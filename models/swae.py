@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from vertiplan.checks import check_type
 from vertiplan.models.config import ConfigDict
 
 PATCH_SHAPE = (40, 40)
@@ -107,8 +108,7 @@ class SWAE(nn.Module):
         return {}
 
     def _check_patches(self, patches: Tensor) -> None:
-        if not isinstance(patches, Tensor):
-            raise ValueError(f"patches must be a torch.Tensor, got {type(patches).__name__}")
+        check_type(patches, Tensor, "patches")
         if patches.ndim < 2 or tuple(patches.shape[-2:]) != tuple(self.config.patch_shape):
             raise ValueError(
                 f"patches must have shape (..., {self.config.patch_shape[0]}, {self.config.patch_shape[1]}), "

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from vertiplan.checks import check_goal, check_map, check_state
 from vertiplan.planners.trackers import head_window
 from vertiplan.safety import safe_stop, unactionable
 from vertiplan.types import ElevationMap, Goal, Plan, PlanInfo, PlanTimings, State
@@ -75,8 +76,7 @@ class BCPlanner:
             self.set_map(map)
 
     def set_map(self, m: ElevationMap) -> None:
-        if not isinstance(m, ElevationMap):
-            raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(m).__name__}")
+        check_map(m)
         from vertiplan.terrain import MapGrid
 
         self.map = m
@@ -88,8 +88,8 @@ class BCPlanner:
     def plan(self, state: State, goal: Goal) -> Plan:
         if self.map is None:
             raise ValueError("BCPlanner has no map: pass map= or call set_map(m) first")
-        if not isinstance(state, State) or not isinstance(goal, Goal):
-            raise ValueError("plan takes a vertiplan.State and a vertiplan.Goal")
+        check_state(state)
+        check_goal(goal)
         bad = unactionable(state, self.map)
         if bad is not None:  # the safety rule every pipeline shares (vertiplan.safety)
             return safe_stop(state, 1, *bad, planner=self.name, dynamics=self.name)

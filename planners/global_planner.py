@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from vertiplan.checks import check_map, resolve_robot
 from vertiplan.traversability import TraversabilityMap, segment_cost, traversability_map
 from vertiplan.types import ElevationMap, Goal, RobotSpec, State
 
@@ -219,7 +220,7 @@ class GlobalPlanner:
             raise ValueError(f"cost_weight must be finite and >= 0, got {cost_weight!r}")
         if not (math.isfinite(time_limit) and time_limit > 0):
             raise ValueError(f"time_limit must be a positive number of seconds, got {time_limit!r}")
-        self.robot = RobotSpec.v4w() if robot is None else robot
+        self.robot = resolve_robot(robot)
         self.algorithm = algorithm
         self.space = space
         self.seed = int(seed)
@@ -245,8 +246,7 @@ class GlobalPlanner:
     # --- map -------------------------------------------------------------------------------
     def set_map(self, m: ElevationMap) -> None:
         """Plan on ``m`` from now on (builds / fetches its traversability map)."""
-        if not isinstance(m, ElevationMap):
-            raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(m).__name__}")
+        check_map(m)
         t0 = time.perf_counter()
         if isinstance(self._trav_arg, TraversabilityMap):
             if self.map is not None and m is not self.map:
@@ -877,7 +877,7 @@ class ModelEdgeScorer:
         )
 
         self.dynamics = dynamics
-        self.robot = robot or getattr(dynamics, "robot", None) or RobotSpec.v4w()
+        self.robot = resolve_robot(robot or getattr(dynamics, "robot", None))
         self.speed = float(speed)
         self.stuck_hard = float(stuck_hard)
         self.cost_weight = float(cost_weight)

@@ -48,6 +48,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from vertiplan.checks import check_goal, check_map, check_state, check_type, resolve_robot
 from vertiplan.costs import INFEASIBLE_COST, CostContext, CostFunction, CostResult, CostTerm, summarize
 from vertiplan.dynamics import Dynamics
 from vertiplan.frames import LocalFrame
@@ -254,14 +255,11 @@ class MPPIPlanner:
         name: str | None = None,
         **overrides: Any,
     ) -> None:
-        if not isinstance(dynamics, Dynamics):
-            raise ValueError(
-                "dynamics must be a vertiplan.dynamics.Dynamics (name, device, "
-                f"rollout(state, actions, map)), got {type(dynamics).__name__}"
-            )
+        protocol = "vertiplan.dynamics.Dynamics (name, device, rollout(state, actions, map))"
+        check_type(dynamics, Dynamics, "dynamics", what=protocol)
         self.dynamics = dynamics
         self.costs = costs if isinstance(costs, CostFunction) else CostFunction(costs)
-        self.robot = robot or RobotSpec.v4w()
+        self.robot = resolve_robot(robot)
         self.optimizer = MPPI(
             settings, seed=seed, device=dynamics.device if device is None else device, **overrides
         )
@@ -278,8 +276,7 @@ class MPPIPlanner:
 
     @mppi.setter
     def mppi(self, settings: MPPISettings) -> None:
-        if not isinstance(settings, MPPISettings):
-            raise ValueError(f"mppi must be an MPPISettings, got {type(settings).__name__}")
+        check_type(settings, MPPISettings, "mppi")
         self.optimizer.settings = settings
 
     # --- Planner protocol ----------------------------------------------------------------------
@@ -288,8 +285,7 @@ class MPPIPlanner:
 
         Planning runs in the map's local frame (:mod:`vertiplan.frames`: offsets from the map origin,
         taken in float64), so plans do not depend on where the map sits (UTM / odometry frames)."""
-        if not isinstance(m, ElevationMap):
-            raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(m).__name__}")
+        check_map(m)
         self.map = m
         self._frame = LocalFrame.of_map(m)
         self._local_map = self._frame.map(m)
@@ -305,10 +301,8 @@ class MPPIPlanner:
         """One MPPI solve from ``state`` towards ``goal`` -> Plan (actions (H, 2), poses (H, 6))."""
         if self.map is None:
             raise ValueError("MPPIPlanner has no map: pass map= or call set_map(m) first")
-        if not isinstance(state, State):
-            raise ValueError(f"state must be a vertiplan.State, got {type(state).__name__}")
-        if not isinstance(goal, Goal):
-            raise ValueError(f"goal must be a vertiplan.Goal, got {type(goal).__name__}")
+        check_state(state)
+        check_goal(goal)
         opt = self.optimizer
         bad = unactionable(state, self.map)
         if bad is not None:  # off the map / rolled over / beyond float32: the shared safety rule

@@ -18,6 +18,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from vertiplan.checks import check_map
 from vertiplan.costs import CostFunction, default_costs
 from vertiplan.dynamics import Dynamics
 from vertiplan.planners.mppi import MPPIPlanner
@@ -171,8 +172,8 @@ def make_planner(
     from vertiplan.machine import check_device
 
     check_device(device)  # an unknown device or no CUDA here: a ValueError now, not torch's error later
-    if map is not None and not isinstance(map, ElevationMap):
-        raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(map).__name__}")
+    if map is not None:
+        check_map(map)
     if name in GLOBAL_PIPELINES:
         return _make_global(name, map, seed, device, dynamics, weights, settings, overrides)
     if name in BC_PIPELINES:

@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 
+from vertiplan.checks import resolve_robot
 from vertiplan.safety import safe_stop, unactionable
 from vertiplan.types import DT, ElevationMap, Goal, Plan, PlanInfo, PlanTimings, RobotSpec, State
 
@@ -71,7 +72,7 @@ class PurePursuit:
         seed: int = 0,
     ) -> None:
         self.name = "pure-pursuit"
-        self.robot = RobotSpec.v4w() if robot is None else robot
+        self.robot = resolve_robot(robot)
         if not (math.isfinite(lookahead) and lookahead > 0):
             raise ValueError(f"lookahead must be a positive distance in metres, got {lookahead}")
         if not (math.isfinite(speed) and 0 < speed <= self.robot.max_speed + 1e-9):

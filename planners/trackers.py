@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from vertiplan.checks import check_goal, check_map, check_state, resolve_robot
 from vertiplan.costs import CostFunction, CostToGoCost, PathCost, default_costs
 from vertiplan.planners.global_planner import GlobalPath, GlobalPlanner, NoPathError
 from vertiplan.planning import MPPISettings
@@ -81,7 +82,7 @@ class GlobalTracker:
         replan_distance: float = 0.35,
         lookahead: float = 0.6,
     ) -> None:
-        self.robot = RobotSpec.v4w() if robot is None else robot
+        self.robot = resolve_robot(robot)
         self.seed = int(seed)
         if not (math.isfinite(replan_distance) and replan_distance > 0):
             raise ValueError(f"replan_distance must be a positive number of metres, got {replan_distance!r}")
@@ -103,8 +104,7 @@ class GlobalTracker:
     # --- planner interface -------------------------------------------------------------------
     def set_map(self, m: ElevationMap) -> None:
         """Plan on ``m``; the global path is re-solved at the next ``plan``."""
-        if not isinstance(m, ElevationMap):
-            raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(m).__name__}")
+        check_map(m)
         self.map = m
         if self.global_planner is None:
             kw = {"seed": self.seed, **self._global_kwargs}
@@ -128,10 +128,8 @@ class GlobalTracker:
     def plan(self, state: State, goal: Goal) -> Plan:
         if self.map is None:
             raise ValueError(f"{self.name} has no map: pass map= or call set_map(m) first")
-        if not isinstance(state, State):
-            raise ValueError(f"state must be a vertiplan.State, got {type(state).__name__}")
-        if not isinstance(goal, Goal):
-            raise ValueError(f"goal must be a vertiplan.Goal, got {type(goal).__name__}")
+        check_state(state)
+        check_goal(goal)
         bad = unactionable(state, self.map)
         if bad is not None:  # the safety rule every pipeline shares (vertiplan.safety)
             return safe_stop(state, 20, *bad, planner=self.name)

@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from vertiplan.bags import ACKERMANN, ODOMETRY, TWIST, bag_typestore
+from vertiplan.checks import resolve_robot
 from vertiplan.geometry import euler_to_matrix, euler_to_quat
 from vertiplan.io import gridmap as _gm
 from vertiplan.types import ElevationMap, RobotSpec, State
@@ -222,7 +223,7 @@ class BagRecorder:
         t_ns = self.start_ns + int(round(state.time * 1e9))
         if t_ns <= self._last_ns:
             raise ValueError(f"state.time {state.time} s does not advance (bags are written in time order)")
-        robot = robot or self.robot or RobotSpec.v4w()
+        robot = resolve_robot(robot or self.robot)
         pose = np.asarray(state.pose, dtype=np.float64)
         if m is not None and self._steps % self.map_every == 0:
             try:

@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from vertiplan.checks import resolve_robot
 from vertiplan.geometry import quat_to_euler
 from vertiplan.io import gridmap as _gm
 from vertiplan.io.errors import MapFormatError
@@ -378,7 +379,7 @@ def read_commands(
     """Commands of ``topic`` (Twist, TwistStamped or AckermannDriveStamped) -> ``t_ns`` (M,) int64 stamps,
     ``actions`` (M, 2) (throttle, steering) clipped to [-1, 1], and how many were clipped."""
     _check_clock(clock)
-    robot = robot or RobotSpec.v4w()
+    robot = resolve_robot(robot)
     mapping = mapping or TwistMapping()
     ts, rows = [], []
     with _Bag(path) as bag:

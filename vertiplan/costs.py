@@ -34,6 +34,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
+from vertiplan.checks import check_goal, check_state, check_type
 from vertiplan.terrain.grid import MapGrid, Workspace, bilinear_local, into, local_xy, scratch
 from vertiplan.types import DT, ElevationMap, Goal, RobotSpec, State
 
@@ -66,19 +67,14 @@ class CostContext:
     goal_xy: Tensor = field(init=False)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.goal, Goal):
-            raise ValueError(f"CostContext.goal must be a vertiplan.Goal, got {type(self.goal).__name__}")
-        if not isinstance(self.state, State):
-            raise ValueError(f"CostContext.state must be a vertiplan.State, got {type(self.state).__name__}")
+        check_goal(self.goal, "CostContext.goal")
+        check_state(self.state, "CostContext.state")
         if not (math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"CostContext.dt must be a positive number of seconds, got {self.dt!r}")
         self.device = torch.device(self.device)
+        check_type(self.map, (ElevationMap, MapGrid), "CostContext.map")
         if isinstance(self.map, ElevationMap):
             self.map = MapGrid.from_map(self.map, device=self.device)
-        if not isinstance(self.map, MapGrid):
-            raise ValueError(
-                f"CostContext.map must be a vertiplan.ElevationMap or MapGrid, got {type(self.map).__name__}"
-            )
         if self.bounds is None:
             self.bounds = tuple(float(v) for v in self.map.bounds)
         f32 = dict(dtype=torch.float32, device=self.device)

@@ -12,6 +12,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import torch
 
+from vertiplan.checks import check_state, check_type
 from vertiplan.types import ElevationMap, State
 
 
@@ -48,8 +49,7 @@ def per_sample_states(state: Any, k: int) -> list[State] | None:
         if len(state) != k:
             raise ValueError(f"got {len(state)} start states for {k} action sequences: one per sample")
         for i, s in enumerate(state):
-            if not isinstance(s, State):
-                raise ValueError(f"state[{i}] must be a vertiplan.State, got {type(s).__name__}")
+            check_state(s, f"state[{i}]")
         return list(state)
     raise ValueError(f"state must be a vertiplan.State or a list of K States, got {type(state).__name__}")
 
@@ -74,8 +74,7 @@ def rollout_each(
 
 def check_actions(actions: torch.Tensor) -> None:
     """Raise ValueError unless ``actions`` is a finite (K, H, 2) tensor in [-1, 1]."""
-    if not isinstance(actions, torch.Tensor):
-        raise ValueError(f"actions must be a torch.Tensor (K, H, 2), got {type(actions).__name__}")
+    check_type(actions, torch.Tensor, "actions", what="torch.Tensor (K, H, 2)")
     if actions.ndim != 3 or actions.shape[-1] != 2 or actions.shape[0] < 1 or actions.shape[1] < 1:
         raise ValueError(f"actions must have shape (K, H, 2), got {tuple(actions.shape)}")
     peak = float(actions.abs().amax())  # NaN and inf propagate: one pass checks both

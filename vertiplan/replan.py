@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from vertiplan.checks import check_goal, check_map, check_type, resolve_robot
 from vertiplan.dynamics import Dynamics
 from vertiplan.planners.pipelines import MPPI_PIPELINES, make_planner, mppi_budget
 from vertiplan.planning import Planner
@@ -62,7 +63,7 @@ def start_state(m: ElevationMap, x: float, y: float, yaw: float, robot: RobotSpe
 
     from vertiplan.terrain import MapGrid, inside, known_at, rest_height_of, terrain_attitude
 
-    robot = robot or RobotSpec.v4w()
+    robot = resolve_robot(robot)
     vals = [float(v) for v in (x, y, yaw)]
     if not all(math.isfinite(v) for v in vals):
         raise ValueError(f"start must be three finite numbers (x, y, yaw), got {vals}")
@@ -149,10 +150,8 @@ def replan(
 def _check_inputs(m: ElevationMap, goal: Goal, steps: int, out: str | Path | None) -> None:
     from vertiplan.terrain import inside
 
-    if not isinstance(m, ElevationMap):
-        raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(m).__name__}")
-    if not isinstance(goal, Goal):
-        raise ValueError(f"goal must be a vertiplan.Goal, got {type(goal).__name__}")
+    check_map(m)
+    check_goal(goal)
     if int(steps) < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     if not bool(inside(m, goal.xy)):
@@ -219,8 +218,7 @@ def _build_planner(
 ) -> Planner:
     """The planner ``replan`` drives: a pipeline built by name on ``m``, or the given one given ``m``."""
     if not isinstance(planner, str):
-        if not isinstance(planner, Planner):
-            raise ValueError(f"planner must be a pipeline name or a vertiplan.Planner, got {planner!r}")
+        check_type(planner, Planner, "planner", what="pipeline name or a vertiplan.Planner")
         planner.set_map(m)
         return planner
     kw: dict[str, Any] = mppi_budget(planner, K, H)

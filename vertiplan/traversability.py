@@ -41,6 +41,7 @@ import numpy as np
 import torch
 from scipy import ndimage
 
+from vertiplan.checks import check_map, resolve_robot
 from vertiplan.costs import CostContext, HighCentreCost, RolloverCost, SteepFaceCost, TrajectoryBatch
 from vertiplan.terrain import MapGrid, attitude_from_heights, rest_height_of
 from vertiplan.types import ElevationMap, Goal, RobotSpec, State
@@ -293,11 +294,8 @@ def traversability_map(
     Returns:
         a :class:`TraversabilityMap` (numpy arrays on the CPU).
     """
-    if not isinstance(m, ElevationMap):
-        raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(m).__name__}")
-    robot = RobotSpec.v4w() if robot is None else robot
-    if not isinstance(robot, RobotSpec):
-        raise ValueError(f"robot must be a RobotSpec, got {type(robot).__name__}")
+    check_map(m)
+    robot = resolve_robot(robot)
     n_yaw = int(n_yaw)
     if n_yaw < 1:
         raise ValueError(f"n_yaw must be >= 1, got {n_yaw}")

@@ -61,6 +61,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 import torch
 
+from vertiplan.checks import check_map, resolve_robot
 from vertiplan.costs import INFEASIBLE_COST
 from vertiplan.geometry import euler_to_matrix
 from vertiplan.terrain import rest_height_of
@@ -284,8 +285,7 @@ def map_mesh_arrays(
     Returns:
         vertices (V, 3) float32 (x, y, z) m, triangles (T, 3) uint32, colours (V, 4) uint8, stride s.
     """
-    if not isinstance(m, ElevationMap):
-        raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(m).__name__}")
+    check_map(m)
     if max_vertices < 4:
         raise ValueError(f"max_vertices must be >= 4, got {max_vertices}")
     h = np.asarray(m.heights, dtype=np.float64)
@@ -361,7 +361,7 @@ def _rotation(pose: np.ndarray) -> np.ndarray:
 
 def log_robot(rec: rr.RecordingStream, robot: RobotSpec | None = None, path: str = "world/robot") -> None:
     """Log the robot's static geometry (chassis box, body axes) under ``path`` (body frame)."""
-    robot = robot or RobotSpec.v4w()
+    robot = resolve_robot(robot)
     half = [robot.chassis_length / 2, robot.chassis_width / 2, robot.chassis_height / 2]
     rec.log(
         f"{path}/body",

@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from vertiplan.checks import resolve_robot
 from vertiplan.data.format import (
     Episode,
     EpisodeError,
@@ -388,7 +389,7 @@ def collect(
         rock_params=dict(DEFAULT_PARAMS["rock"] if rock_params is None else rock_params),
         flat_params=dict(DEFAULT_PARAMS["flat"] if flat_params is None else flat_params),
         friction_jitter=friction_jitter,
-        robot=(robot or RobotSpec.v4w()).to_dict(),
+        robot=resolve_robot(robot).to_dict(),
     )
     out = Path(out)
     _check_out_dir(out, cfg)

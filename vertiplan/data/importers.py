@@ -33,6 +33,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from vertiplan.checks import resolve_robot
 from vertiplan.data.format import PATCH_SHAPE, Episode
 from vertiplan.geometry import quat_to_euler
 from vertiplan.types import DT, RobotSpec
@@ -205,7 +206,7 @@ def import_vertiencoder(
             "seed": int(seed),
             "test_fraction": test_fraction,
         },
-        robot=(robot or RobotSpec.v4w()).to_dict(),
+        robot=resolve_robot(robot).to_dict(),
         records=[{"bag_name": bag} for bag, _ in episodes],
     )
     records, splits = meta["episodes"], meta["splits"]

@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from vertiplan.checks import resolve_robot
 from vertiplan.types import DT, ElevationMap, RobotSpec, State
 
 __all__ = ["TeleopConfig", "TeleopPolicy", "sample_start_pose"]
@@ -275,7 +276,7 @@ def sample_start_pose(
     the robot's bounding circle is below ``max_relief`` m; after ``tries`` draws it returns the
     flattest candidate seen. Deterministic given ``rng``.
     """
-    robot = robot or RobotSpec.v4w()
+    robot = resolve_robot(robot)
     x0, x1, y0, y1 = map.bounds
     if x1 - x0 <= 2 * margin or y1 - y0 <= 2 * margin:
         raise ValueError(f"map {map.size} m is too small for a start pose {margin} m from its edges")

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vertiplan.checks import check_map
 from vertiplan.files import atomic_path
 from vertiplan.io.errors import MapFormatError
 from vertiplan.io.gridmap import BAG_SUFFIXES, DEFAULT_TOPIC, load_gridmap_bag, save_gridmap_bag
@@ -104,8 +105,7 @@ def save_map(
 
     Returns the path written.
     """
-    if not isinstance(m, ElevationMap):
-        raise ValueError(f"save_map needs an ElevationMap, got {type(m).__name__}")
+    check_map(m, "save_map: m")
     p = Path(path)
     suffix = p.suffix.lower()
     if p.exists() and not overwrite:

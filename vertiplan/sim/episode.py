@@ -26,6 +26,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from vertiplan.checks import check_goal, check_type
 from vertiplan.planning import Planner
 from vertiplan.sim.simulator import Simulator
 from vertiplan.types import DT, Goal, Plan, State
@@ -86,15 +87,14 @@ class EpisodeResult:
 
 def _check_inputs(sim: Simulator, planner: Planner, goal: Goal, max_time: float, logger: Any) -> float:
     """ValueError naming the first bad argument of :func:`run_episode`; returns ``max_time`` as a float."""
-    if not isinstance(sim, Simulator):
-        raise ValueError(f"sim must be a vertiplan.sim.Simulator, got {type(sim).__name__}")
-    if not isinstance(goal, Goal):
-        raise ValueError(f"goal must be a vertiplan.Goal, got {type(goal).__name__}")
-    if not isinstance(planner, Planner):
-        raise ValueError(
-            "planner must be a vertiplan.Planner (name, plan(state, goal), set_map(m), reset(seed)), "
-            f"got {type(planner).__name__}"
-        )
+    check_type(sim, Simulator, "sim")
+    check_goal(goal)
+    check_type(
+        planner,
+        Planner,
+        "planner",
+        what="vertiplan.Planner (name, plan(state, goal), set_map(m), reset(seed))",
+    )
     max_time = float(max_time)
     if not math.isfinite(max_time) or max_time <= 0:
         raise ValueError(f"max_time must be a positive number of seconds, got {max_time}")

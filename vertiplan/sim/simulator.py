@@ -32,6 +32,7 @@ from collections.abc import Sequence
 import mujoco
 import numpy as np
 
+from vertiplan.checks import check_map, resolve_robot
 from vertiplan.geometry import quat_to_euler
 from vertiplan.sim.mjcf import ACTUATORS, ackermann_controls, build_mjcf, nominal_geometry
 from vertiplan.types import DT, HISTORY, ElevationMap, RobotSpec, State
@@ -169,11 +170,8 @@ class Simulator:
         tyre_shape: str = "cylinder",
         collision_resolution: float | None = COLLISION_RESOLUTION,
     ) -> None:
-        if not isinstance(map, ElevationMap):
-            raise ValueError(f"map must be a vertiplan.ElevationMap, got {type(map).__name__}")
-        robot = RobotSpec.v4w() if robot is None else robot
-        if not isinstance(robot, RobotSpec):
-            raise ValueError(f"robot must be a RobotSpec, got {type(robot).__name__}")
+        check_map(map)
+        robot = resolve_robot(robot)
         physics_dt = float(physics_dt)
         if not math.isfinite(physics_dt) or physics_dt <= 0.0:
             raise ValueError(f"physics_dt must be a positive number of seconds, got {physics_dt}")

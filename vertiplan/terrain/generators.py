@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
+from vertiplan.checks import check_map
 from vertiplan.types import ElevationMap
 
 __all__ = ["GENERATORS", "generate", "add_sensor_artifacts", "describe_generators"]
@@ -509,8 +510,7 @@ def add_sensor_artifacts(
     N(0, ``noise_std``) m added to every known cell. ``layers`` and geometry are kept. Deterministic by
     ``seed``. ``hole_fraction=0`` adds no holes; ``noise_std=0`` no noise.
     """
-    if not isinstance(m, ElevationMap):
-        raise ValueError(f"add_sensor_artifacts needs an ElevationMap, got {type(m).__name__}")
+    check_map(m, "add_sensor_artifacts: m")
     hole_fraction = float(hole_fraction)
     if not math.isfinite(hole_fraction) or not 0.0 <= hole_fraction < 1.0:
         raise ValueError(f"hole_fraction must be in [0, 1), got {hole_fraction!r}")

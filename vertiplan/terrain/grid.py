@@ -28,6 +28,7 @@ import torch
 from scipy import ndimage
 from torch import Tensor
 
+from vertiplan.checks import check_type
 from vertiplan.types import ElevationMap
 
 __all__ = [
@@ -104,8 +105,7 @@ class MapGrid:
         dev = _canonical_device(device)
         if isinstance(m, MapGrid):
             return m.to(dev)
-        if not isinstance(m, ElevationMap):
-            raise ValueError(f"map must be an ElevationMap or MapGrid, got {type(m).__name__}")
+        check_type(m, (ElevationMap, MapGrid), "map")
         per_map = _CACHE.get(m)
         if per_map is None:
             per_map = {}

@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from vertiplan.checks import check_type
 from vertiplan.terrain.grid import MapGrid, _local, _local_bounds
 from vertiplan.types import ElevationMap
 
@@ -108,17 +109,14 @@ def extract_patches(
             ``out`` of the wrong shape, dtype or device.
     """
     length, width, shape = _check_params(length, width, shape)
+    check_type(map, (ElevationMap, MapGrid), "map")
     if isinstance(poses, Tensor):
         grid = MapGrid.from_map(map, poses.device) if isinstance(map, ElevationMap) else map
-        if not isinstance(grid, MapGrid):
-            raise ValueError(f"map must be an ElevationMap or MapGrid, got {type(map).__name__}")
         p = poses.to(grid.device)
         if not p.is_floating_point():
             p = p.to(torch.float64)
     else:
         grid = MapGrid.from_map(map, "cpu") if isinstance(map, ElevationMap) else map
-        if not isinstance(grid, MapGrid):
-            raise ValueError(f"map must be an ElevationMap or MapGrid, got {type(map).__name__}")
         p = torch.as_tensor(np.asarray(poses, dtype=np.float64), device=grid.device)
     if p.ndim < 1 or p.shape[-1] != 6:
         raise ValueError(f"poses must have shape (..., 6), got {tuple(p.shape)}")

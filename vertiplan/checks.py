@@ -1,0 +1,76 @@
+"""Type checks for the arguments entry points take: maps, robots, goals, states (and any class).
+
+One idiom, one message: a wrong argument is a ``ValueError`` (the project's error for bad input)
+reading ``<name> must be a <public class name>, got <type received>``, e.g.
+``map must be a vertiplan.ElevationMap, got ndarray``. Each check returns its argument, so a
+caller writes ``m = check_map(m)`` or ``self.robot = resolve_robot(robot)``.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any, TypeVar, overload
+
+from vertiplan.types import ElevationMap, Goal, RobotSpec, State
+
+__all__ = ["check_type", "check_map", "check_goal", "check_state", "resolve_robot", "public_name"]
+
+T = TypeVar("T")
+
+
+def public_name(cls: type) -> str:
+    """``cls``'s name as users import it: the shortest already-loaded package path that exports it
+    (``vertiplan.ElevationMap``, ``vertiplan.sim.Simulator``, ``vertiplan.terrain.MapGrid``), else
+    ``module.QualName``."""
+    parts = cls.__module__.split(".")
+    for i in range(1, len(parts) + 1):
+        mod = sys.modules.get(".".join(parts[:i]))
+        # getattr, not __dict__: a package may export lazily; a miss must not import anything new
+        if mod is not None and getattr(mod, cls.__qualname__, None) is cls:
+            return f"{mod.__name__}.{cls.__qualname__}"
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+@overload
+def check_type(value: Any, cls: type[T], name: str, *, what: str | None = None) -> T: ...
+
+
+@overload
+def check_type(value: Any, cls: tuple[type, ...], name: str, *, what: str | None = None) -> Any: ...
+
+
+def check_type(value: Any, cls: type | tuple[type, ...], name: str, *, what: str | None = None) -> Any:
+    """``value`` if it is an instance of ``cls`` (a class or a tuple of classes), else a ValueError
+    ``"{name} must be a {what}, got {type(value).__name__}"``; ``what`` defaults to the public class
+    name(s) joined by "or". Runtime-checkable protocols work as ``cls`` (pass ``what`` to spell
+    out the methods they need)."""
+    if isinstance(value, cls):
+        return value
+    if what is None:
+        what = " or ".join(public_name(c) for c in (cls if isinstance(cls, tuple) else (cls,)))
+    raise ValueError(f"{name} must be a {what}, got {type(value).__name__}")
+
+
+def check_map(m: Any, name: str = "map") -> ElevationMap:
+    """``m`` if it is a :class:`vertiplan.ElevationMap`, else a ValueError naming ``name`` and the type
+    received."""
+    return check_type(m, ElevationMap, name)
+
+
+def check_goal(goal: Any, name: str = "goal") -> Goal:
+    """``goal`` if it is a :class:`vertiplan.Goal`, else a ValueError naming ``name`` and the type
+    received."""
+    return check_type(goal, Goal, name)
+
+
+def check_state(state: Any, name: str = "state") -> State:
+    """``state`` if it is a :class:`vertiplan.State`, else a ValueError naming ``name`` and the type
+    received."""
+    return check_type(state, State, name)
+
+
+def resolve_robot(robot: Any, name: str = "robot") -> RobotSpec:
+    """The robot an entry point runs with: ``RobotSpec.v4w()`` (the default robot) when ``robot`` is
+    None, ``robot`` if it is a :class:`vertiplan.RobotSpec`, else a ValueError naming ``name`` and the
+    type received."""
+    return RobotSpec.v4w() if robot is None else check_type(robot, RobotSpec, name)
