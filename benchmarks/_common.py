@@ -24,7 +24,20 @@ from vertiplan.machine import cpu_info, library_versions
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
-__all__ = ["RESULTS_DIR", "machine_info", "machine_line", "time_call", "markdown_table", "write_results"]
+__all__ = [
+    "RESULTS_DIR",
+    "log",
+    "machine_info",
+    "machine_line",
+    "time_call",
+    "markdown_table",
+    "write_results",
+]
+
+
+def log(msg: str) -> None:
+    """Progress line on stderr (flushed at once), keeping stdout for a script's results."""
+    print(msg, file=sys.stderr, flush=True)
 
 
 def machine_info() -> dict[str, Any]:

@@ -40,7 +40,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import vertiplan as vp  # noqa: E402
-from benchmarks._common import time_call, write_results  # noqa: E402
+from benchmarks._common import log, time_call, write_results  # noqa: E402
 from benchmarks.planning import GOAL, START, random_actions, rock_state  # noqa: E402
 
 SECTIONS = ("throughput", "plan", "multistep", "closed")
@@ -295,9 +295,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, help="results folder (default benchmarks/results)")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
-
-    def log(msg: str) -> None:
-        print(msg, file=sys.stderr, flush=True)
 
     base = {"latent": a.latent or "shipped", "torch_threads": torch.get_num_threads(), "quick": a.quick}
     if "throughput" in a.sections:

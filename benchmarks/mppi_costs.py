@@ -42,7 +42,7 @@ sys.path.insert(0, str(ROOT / "tests"))  # the frozen reference lives with the t
 from reference import costs_v0, kinematic_v0, mppi_v0  # noqa: E402
 
 import vertiplan as vp  # noqa: E402
-from benchmarks._common import write_results  # noqa: E402
+from benchmarks._common import log, write_results  # noqa: E402
 from vertiplan.costs import CostContext, CostFunction  # noqa: E402
 from vertiplan.models.kinematic import KinematicDynamics  # noqa: E402
 from vertiplan.planners.mppi import MPPI, Evaluation, MPPIPlanner  # noqa: E402
@@ -208,6 +208,16 @@ def learned(names: tuple[str, ...], repeats: int, log) -> list[dict]:
     return rows
 
 
+def _before_after_bars(ax, rows: list[dict], labels: list[str], key: str, ylabel: str, fontsize: int) -> None:
+    """One pair of bars per row: ``rows[i][key.format("before")]`` and ``...format("after")``."""
+    x = range(len(rows))
+    for side, dx in (("before", -0.2), ("after", 0.2)):
+        ax.bar([i + dx for i in x], [r[key.format(side)] for r in rows], 0.4, label=side)
+    ax.set_xticks(list(x), labels, fontsize=fontsize)
+    ax.set_ylabel(ylabel)
+    ax.legend()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS))
@@ -221,9 +231,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, help="results folder (default benchmarks/results)")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
-
-    def log(msg: str) -> None:
-        print(msg, file=sys.stderr, flush=True)
 
     notes = (
         "Before = the frozen reference (tests/reference/), after = the current code, interleaved in one "
@@ -239,13 +246,8 @@ def main(argv: list[str] | None = None) -> int:
 
         def plot(ax, rows):
             labels = [f"{r['part']}\nK={r['K']}" for r in rows]
-            x = range(len(rows))
-            ax.bar([i - 0.2 for i in x], [r["before_sample_steps_per_s"] for r in rows], 0.4, label="before")
-            ax.bar([i + 0.2 for i in x], [r["after_sample_steps_per_s"] for r in rows], 0.4, label="after")
-            ax.set_xticks(list(x), labels, fontsize=7)
+            _before_after_bars(ax, rows, labels, "{}_sample_steps_per_s", "sample-steps / CPU s", fontsize=7)
             ax.set_yscale("log")
-            ax.set_ylabel("sample-steps / CPU s")
-            ax.legend()
 
         paths = write_results(
             "mppi_costs_parts",
@@ -264,12 +266,9 @@ def main(argv: list[str] | None = None) -> int:
         rows = learned(names, reps, log)
 
         def plot(ax, rows):
-            x = range(len(rows))
-            ax.bar([i - 0.2 for i in x], [r["mppi_costs_before_ms"] for r in rows], 0.4, label="before")
-            ax.bar([i + 0.2 for i in x], [r["mppi_costs_after_ms"] for r in rows], 0.4, label="after")
-            ax.set_xticks(list(x), [r["pipeline"] for r in rows], fontsize=8)
-            ax.set_ylabel("CPU ms per plan outside the model (K=256, H=20)")
-            ax.legend()
+            labels = [r["pipeline"] for r in rows]
+            ylabel = "CPU ms per plan outside the model (K=256, H=20)"
+            _before_after_bars(ax, rows, labels, "mppi_costs_{}_ms", ylabel, fontsize=8)
 
         paths = write_results(
             "mppi_costs_learned",

@@ -60,16 +60,23 @@ def save_finetuned_head(
     swae = load_trained(Path(weights_dir) / swae_name)
     if not _same_up_to_fp16(swae.state_dict(), model.backbone.swae.state_dict()):
         raise ValueError(f"{weights_dir}/{swae_name} is not the SWAE inside this model (weights differ)")
-    loaded = getattr(model, "checkpoint_config", {})
-    cfg = {k: v for k, v in loaded.items() if k not in _WRITTEN_BY_SAVE}
-    cfg.update(
-        arch=model.arch(),
-        stats=model.stats(),
+    cfg = _partial_config(
+        model,
         without_swae=True,
         swae_weights=swae_name,
         swae_sha256=read_config(Path(weights_dir) / swae_name)["weights_sha256"],
     )
     save_checkpoint(stem, _WithoutSWAE(model), cfg, **kw)
+
+
+def _partial_config(model: HeadModel, **refs: Any) -> dict[str, Any]:
+    """The config of a checkpoint holding part of ``model``: the config it was loaded with (data hash,
+    training settings; a head loaded from a checkpoint carries it) less what save_checkpoint writes,
+    its arch and stats, and ``refs`` (which checkpoint the missing part comes from, and its hash)."""
+    loaded = getattr(model, "checkpoint_config", {})
+    cfg = {k: v for k, v in loaded.items() if k not in _WRITTEN_BY_SAVE}
+    cfg.update(arch=model.arch(), stats=model.stats(), **refs)
+    return cfg
 
 
 def _same_up_to_fp16(ref: dict[str, torch.Tensor], own: dict[str, torch.Tensor]) -> bool:
@@ -121,12 +128,8 @@ def save_head_only(
     ``kw`` goes to :func:`save_checkpoint` (e.g. ``dtype="fp16"``)."""
     if not isinstance(model, HeadModel) or not model.frozen:
         raise ValueError("only a frozen head can be stored without its backbone")
-    # a head loaded from a checkpoint carries its config (data hash, training settings): keep it
-    loaded = getattr(model, "checkpoint_config", {})
-    cfg = {k: v for k, v in loaded.items() if k not in _WRITTEN_BY_SAVE}
-    cfg.update(
-        arch=model.arch(),
-        stats=model.stats(),
+    cfg = _partial_config(
+        model,
         head_only=True,
         backbone_weights=backbone_name,
         backbone_sha256=read_config(weights_dir / backbone_name)["weights_sha256"],

@@ -167,6 +167,20 @@ def _flat_spot(
     raise ValueError("no flat spot among the candidates")
 
 
+def _boulder_start_goal(
+    m: ElevationMap, rng: np.random.Generator, rows: int, start_xs: list[float], goal_xs: list[float], i: int
+) -> tuple[tuple[float, float, float], tuple[float, float]]:
+    """Boulder task ``i``'s start (x, y, yaw facing the goal) and goal (x, y) on the 10 x 10 m field
+    ``m``: the first flat spots at ``start_xs`` / ``goal_xs`` over ``rows`` y values from 1 to 9 m in
+    an order drawn from ``rng`` (two draws a task, start then goal). The goal must be 8-12 m away."""
+    sx, sy = _flat_spot(m, start_xs, 1.0 + 8.0 * rng.permutation(rows) / (rows - 1))
+    gx, gy = _flat_spot(m, goal_xs, 1.0 + 8.0 * rng.permutation(rows) / (rows - 1), r=0.2)
+    d = math.hypot(gx - sx, gy - sy)
+    if not 8.0 <= d <= 12.0:
+        raise AssertionError(f"boulder task {i}: goal {d:.1f} m away")
+    return (sx, sy, math.atan2(gy - sy, gx - sx)), (gx, gy)
+
+
 def _add_task(
     tasks: list[Task],
     level: str,
@@ -242,21 +256,8 @@ def make_suite_v1(tasks_per_level: int = 30) -> Suite:
     bparams = {"density": 0.12, "max_height": 0.5, "clear_radius": 0.0}
     for i in range(n):
         m = _world("boulder_field", json.dumps(bparams, sort_keys=True), 3000 + i)
-        ys = 1.0 + 8.0 * rng.permutation(17) / 16
-        sx, sy = _flat_spot(m, [0.8, 1.0, 1.2], ys)
-        gx, gy = _flat_spot(m, [9.2, 9.0, 8.8], 1.0 + 8.0 * rng.permutation(17) / 16, r=0.2)
-        d = math.hypot(gx - sx, gy - sy)
-        if not 8.0 <= d <= 12.0:
-            raise AssertionError(f"boulder task {i}: goal {d:.1f} m away")
-        add(
-            "boulders",
-            "boulder_field",
-            bparams,
-            3000 + i,
-            (sx, sy, math.atan2(gy - sy, gx - sx)),
-            (gx, gy),
-            60.0,
-        )
+        start, goal = _boulder_start_goal(m, rng, 17, [0.8, 1.0, 1.2], [9.2, 9.0, 8.8], i)
+        add("boulders", "boulder_field", bparams, 3000 + i, start, goal, 60.0)
     for i in range(n):
         if i % 2 == 0:  # climb a ramp near the robot's limit (traction ~30-35 deg at friction 1)
             deg = 22.0 + 12.0 * (i / max(1, n - 1))
@@ -325,21 +326,8 @@ def make_suite_v2(tasks_per_level: int = 30) -> Suite:
     rng = np.random.default_rng(22)
     for i in range(n):
         m = _world("boulder_field", json.dumps(V2_BOULDERS, sort_keys=True), 5000 + i)
-        ys = 1.0 + 8.0 * rng.permutation(33) / 32
-        sx, sy = _flat_spot(m, [0.6, 0.8, 1.0, 1.2], ys)
-        gx, gy = _flat_spot(m, [9.4, 9.2, 9.0, 8.8], 1.0 + 8.0 * rng.permutation(33) / 32, r=0.2)
-        d = math.hypot(gx - sx, gy - sy)
-        if not 8.0 <= d <= 12.0:
-            raise AssertionError(f"boulder task {i}: goal {d:.1f} m away")
-        add(
-            "boulders",
-            "boulder_field",
-            V2_BOULDERS,
-            5000 + i,
-            (sx, sy, math.atan2(gy - sy, gx - sx)),
-            (gx, gy),
-            V2_MAX_TIME["boulders"],
-        )
+        start, goal = _boulder_start_goal(m, rng, 33, [0.6, 0.8, 1.0, 1.2], [9.4, 9.2, 9.0, 8.8], i)
+        add("boulders", "boulder_field", V2_BOULDERS, 5000 + i, start, goal, V2_MAX_TIME["boulders"])
     half = (n + 1) // 2
     # difficulty shuffled over the task index, so that the first k tasks (a run's subset) span the range
     order = np.random.default_rng(33).permutation(half)
