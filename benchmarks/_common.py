@@ -26,6 +26,7 @@ RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 __all__ = [
     "RESULTS_DIR",
+    "episode_columns",
     "log",
     "machine_info",
     "machine_line",
@@ -38,6 +39,19 @@ __all__ = [
 def log(msg: str) -> None:
     """Progress line on stderr (flushed at once), keeping stdout for a script's results."""
     print(msg, file=sys.stderr, flush=True)
+
+
+def episode_columns(result: Any) -> dict[str, Any]:
+    """The columns a closed-loop benchmark row reports for one :class:`vertiplan.sim.EpisodeResult`:
+    outcome, simulated seconds, final x (m), mean |roll| and |pitch| (rad)."""
+    return {
+        "success": bool(result.success),
+        "reason": result.reason,
+        "time_s": float(result.time),
+        "final_x_m": float(result.poses[-1][0]),
+        "mean_abs_roll_rad": float(result.mean_abs_roll),
+        "mean_abs_pitch_rad": float(result.mean_abs_pitch),
+    }
 
 
 def machine_info() -> dict[str, Any]:

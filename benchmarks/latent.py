@@ -40,7 +40,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import vertiplan as vp  # noqa: E402
-from benchmarks._common import log, time_call, write_results  # noqa: E402
+from benchmarks._common import episode_columns, log, time_call, write_results  # noqa: E402
 from benchmarks.planning import GOAL, START, random_actions, rock_state  # noqa: E402
 
 SECTIONS = ("throughput", "plan", "multistep", "closed")
@@ -248,12 +248,7 @@ def closed_loop(
                     "K": kw["K"],
                     "H": kw["H"],
                     "seed": s,
-                    "success": bool(r.success),
-                    "reason": r.reason,
-                    "time_s": float(r.time),
-                    "final_x_m": float(r.poses[-1][0]),
-                    "mean_abs_roll_rad": float(r.mean_abs_roll),
-                    "mean_abs_pitch_rad": float(r.mean_abs_pitch),
+                    **episode_columns(r),
                     "mean_plan_ms": float(np.mean(r.plan_seconds)) * 1e3
                     if len(r.plan_seconds)
                     else float("nan"),

@@ -236,6 +236,13 @@ def main(argv: list[str] | None = None) -> int:
         "Before = the frozen reference (tests/reference/), after = the current code, interleaved in one "
         f"process, {a.threads} torch thread(s); median process-CPU time per call. sample-steps/s = K * H / s."
     )
+
+    def write(name: str, rows: list[dict], title: str, plot, reps: int) -> None:
+        paths = write_results(
+            name, rows, title, plot, meta={"quick": a.quick, "repeats": reps}, notes=notes, out_dir=a.out
+        )
+        log(f"wrote {paths['md']}")
+
     if "parts" in a.sections:
         Ks = a.K or ([256] if a.quick else [256, 1024])
         reps = a.repeats or (15 if a.quick else 60)
@@ -249,16 +256,8 @@ def main(argv: list[str] | None = None) -> int:
             _before_after_bars(ax, rows, labels, "{}_sample_steps_per_s", "sample-steps / CPU s", fontsize=7)
             ax.set_yscale("log")
 
-        paths = write_results(
-            "mppi_costs_parts",
-            rows,
-            "kinematic-mppi: sample-steps/s end to end and per part, before / after",
-            plot,
-            meta={"quick": a.quick, "repeats": reps},
-            notes=notes,
-            out_dir=a.out,
-        )
-        log(f"wrote {paths['md']}")
+        title = "kinematic-mppi: sample-steps/s end to end and per part, before / after"
+        write("mppi_costs_parts", rows, title, plot, reps)
     if "learned" in a.sections:
         names = tuple(a.learned or (["tal"] if a.quick else [n for n in LEARNED if n != "verticoder"]))
         reps = a.repeats or (3 if a.quick else 20)
@@ -270,16 +269,8 @@ def main(argv: list[str] | None = None) -> int:
             ylabel = "CPU ms per plan outside the model (K=256, H=20)"
             _before_after_bars(ax, rows, labels, "mppi_costs_{}_ms", ylabel, fontsize=8)
 
-        paths = write_results(
-            "mppi_costs_learned",
-            rows,
-            "Learned pipelines: CPU ms per plan outside the model, before / after (K=256, H=20)",
-            plot,
-            meta={"quick": a.quick, "repeats": reps},
-            notes=notes,
-            out_dir=a.out,
-        )
-        log(f"wrote {paths['md']}")
+        title = "Learned pipelines: CPU ms per plan outside the model, before / after (K=256, H=20)"
+        write("mppi_costs_learned", rows, title, plot, reps)
     return 0
 
 

@@ -30,7 +30,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import vertiplan as vp  # noqa: E402
-from benchmarks._common import time_call, write_results  # noqa: E402
+from benchmarks._common import episode_columns, time_call, write_results  # noqa: E402
 from vertiplan.costs import CostContext, CostFunction, default_costs  # noqa: E402
 from vertiplan.models.verticoder_dynamics import VerticoderDynamics  # noqa: E402
 from vertiplan.planners.pipelines import MPPI_DEFAULTS, make_planner  # noqa: E402
@@ -336,12 +336,7 @@ def closed_loop(quick: bool, log, terrain_params: dict | None = None) -> tuple[l
                     "seed": seed,
                     "K": kw.get("K"),
                     "H": kw.get("H"),
-                    "success": bool(r.success),
-                    "reason": r.reason,
-                    "time_s": float(r.time),
-                    "final_x_m": float(r.poses[-1][0]),
-                    "mean_abs_roll_rad": float(r.mean_abs_roll),
-                    "mean_abs_pitch_rad": float(r.mean_abs_pitch),
+                    **episode_columns(r),
                     "mean_plan_s": float(np.mean(r.plan_seconds)) if len(r.plan_seconds) else float("nan"),
                     "wall_s": time.perf_counter() - t0,
                 }

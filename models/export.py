@@ -8,6 +8,7 @@ form of a frozen head (the head alone, a few kB, referring to the backbone check
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -90,16 +91,42 @@ def _same_up_to_fp16(ref: dict[str, torch.Tensor], own: dict[str, torch.Tensor])
     return True
 
 
-def _load_without_swae(stem: Path, cfg: dict[str, Any], device: str | torch.device) -> HeadModel:
-    from vertiplan.models.heads import build_from_config
+def _referenced(stem: Path, cfg: dict[str, Any], key: str, label: str) -> tuple[Path, nn.Module]:
+    """The checkpoint a partial head checkpoint ``stem`` refers to (``cfg[key + "_weights"]``, next to
+    it) and its model; refused when its weights hash is not the one recorded at save time."""
+    ref = stem.parent / cfg[f"{key}_weights"]
+    if read_config(ref).get("weights_sha256") != cfg.get(f"{key}_sha256"):
+        raise CheckpointError(f"{stem}: its {label} checkpoint {ref} has changed (weights hash differs)")
+    return ref, load_trained(ref)
 
-    sstem = stem.parent / cfg["swae_weights"]
-    if read_config(sstem).get("weights_sha256") != cfg.get("swae_sha256"):
-        raise CheckpointError(f"{stem}: its SWAE checkpoint {sstem} has changed (weights hash differs)")
-    swae = load_trained(sstem)
+
+def _load_part(
+    stem: Path,
+    cfg: dict[str, Any],
+    device: str | torch.device,
+    make: Callable[[dict[str, Any]], HeadModel],
+    part: Callable[[HeadModel], nn.Module],
+) -> HeadModel:
+    """Load ``stem``, which holds ``part(model)`` of the head model ``make(config)`` builds (the rest
+    filled in by ``make``), -> the whole model in eval mode on ``device``, carrying ``cfg``."""
     built: list[HeadModel] = []
 
     def build(c: dict[str, Any]) -> nn.Module:
+        built.append(make(c))
+        return part(built[-1])
+
+    load_checkpoint(stem, build)
+    model = built[0].to(device).eval()
+    model.checkpoint_config = cfg
+    return model
+
+
+def _load_without_swae(stem: Path, cfg: dict[str, Any], device: str | torch.device) -> HeadModel:
+    from vertiplan.models.heads import build_from_config
+
+    sstem, swae = _referenced(stem, cfg, "swae", "SWAE")
+
+    def make(c: dict[str, Any]) -> HeadModel:
         model = build_from_config(c)
         if not isinstance(model, HeadModel) or model.frozen:
             raise CheckpointError(f"{stem}: without_swae holds a fine-tuned head model, not {c['arch']}")
@@ -107,13 +134,9 @@ def _load_without_swae(stem: Path, cfg: dict[str, Any], device: str | torch.devi
             model.backbone.swae.load_state_dict(swae.state_dict(), strict=True)
         except RuntimeError as e:
             raise CheckpointError(f"{stem}: the SWAE {sstem} does not fit its backbone: {e}") from e
-        built.append(model)
-        return _WithoutSWAE(model)
+        return model
 
-    load_checkpoint(stem, build)
-    model = built[0].to(device).eval()
-    model.checkpoint_config = cfg
-    return model
+    return _load_part(stem, cfg, device, make, _WithoutSWAE)
 
 
 def _copied_config(stem: str | Path) -> dict[str, Any]:
@@ -149,28 +172,19 @@ def load_head(stem: str | Path, device: str | torch.device = "cpu") -> HeadModel
         return _load_without_swae(stem, cfg, device)
     if not cfg.get("head_only"):
         return load_trained(stem, device=device).eval()  # a full checkpoint
-    bstem = stem.parent / cfg["backbone_weights"]
-    if read_config(bstem).get("weights_sha256") != cfg.get("backbone_sha256"):
-        raise CheckpointError(f"{stem}: its backbone checkpoint {bstem} has changed (weights hash differs)")
-    backbone = load_trained(bstem)
+    _, backbone = _referenced(stem, cfg, "backbone", "backbone")
     if isinstance(backbone, HeadModel):  # the backbone of a full head checkpoint (e.g. the FKD model)
         backbone = backbone.backbone
     kind = cfg["arch"]["kind"]
     head_cfg = cfg["arch"].get("head", {})
     kw = {"hidden": tuple(head_cfg["hidden"])} if "hidden" in head_cfg else {}
-    built: list[HeadModel] = []
 
-    def build(c: dict[str, Any]) -> nn.Module:
-        model = HEADS[kind](
+    def make(c: dict[str, Any]) -> HeadModel:
+        return HEADS[kind](
             backbone, frozen=True, stats=c.get("stats"), dropout=head_cfg.get("dropout", 0.1), **kw
         )
-        built.append(model)
-        return _HeadPart(model)
 
-    load_checkpoint(stem, build)
-    model = built[0].to(device).eval()
-    model.checkpoint_config = cfg
-    return model
+    return _load_part(stem, cfg, device, make, _HeadPart)
 
 
 def export_weights(
