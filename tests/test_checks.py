@@ -7,7 +7,16 @@ import pytest
 import torch
 
 import vertiplan as vp
-from vertiplan.checks import check_goal, check_map, check_state, check_type, public_name, resolve_robot
+from vertiplan.checks import (
+    check_goal,
+    check_map,
+    check_nonneg,
+    check_positive,
+    check_state,
+    check_type,
+    public_name,
+    resolve_robot,
+)
 from vertiplan.terrain import MapGrid
 
 
@@ -68,6 +77,22 @@ def test_resolve_robot_defaults_to_v4w():
 def test_wrong_type_is_a_value_error_naming_argument_class_and_type_received(call, message):
     with pytest.raises(ValueError, match="^" + re.escape(message) + "$"):
         call()
+
+
+def test_number_checks_return_floats_and_name_the_bad_value():
+    assert check_positive("resolution", 1) == 1.0 and isinstance(check_positive("r", np.float32(0.5)), float)
+    assert check_nonneg("height", 0) == 0.0
+    for bad in (0.0, -1.0, float("nan"), float("inf"), None, "abc"):
+        with pytest.raises(ValueError, match=r"^resolution must be a finite positive number, got "):
+            check_positive("resolution", bad)
+    for bad in (-1e-9, float("nan"), None, "abc"):
+        with pytest.raises(ValueError, match=r"^height must be a finite number >= 0, got "):
+            check_nonneg("height", bad)
+    # the core types and the generators report through them
+    with pytest.raises(ValueError, match=r"^Goal.tolerance must be a finite positive number, got -1"):
+        vp.Goal(1.0, 1.0, tolerance=-1)
+    with pytest.raises(ValueError, match=r"^length must be a finite positive number, got 'x'"):
+        vp.terrain.generate("step", length="x")
 
 
 def test_entry_points_report_through_the_helper(tmp_path):

@@ -1,19 +1,34 @@
-"""Type checks for the arguments entry points take: maps, robots, goals, states (and any class).
+"""Input checks for the arguments entry points take: maps, robots, goals, states (any class), numbers.
 
 One idiom, one message: a wrong argument is a ``ValueError`` (the project's error for bad input)
 reading ``<name> must be a <public class name>, got <type received>``, e.g.
-``map must be a vertiplan.ElevationMap, got ndarray``. Each check returns its argument, so a
-caller writes ``m = check_map(m)`` or ``self.robot = resolve_robot(robot)``.
+``map must be a vertiplan.ElevationMap, got ndarray`` (numbers: ``<name> must be a finite positive
+number, got <value>``). Each check returns its argument, so a caller writes ``m = check_map(m)`` or
+``self.robot = resolve_robot(robot)``.
+
+This module imports no other part of vertiplan at import time (the class checks import
+:mod:`vertiplan.types` when called), so the core types themselves can use it.
 """
 
 from __future__ import annotations
 
+import math
 import sys
-from typing import Any, TypeVar, overload
+from typing import TYPE_CHECKING, Any, TypeVar, overload
 
-from vertiplan.types import ElevationMap, Goal, RobotSpec, State
+if TYPE_CHECKING:
+    from vertiplan.types import ElevationMap, Goal, RobotSpec, State
 
-__all__ = ["check_type", "check_map", "check_goal", "check_state", "resolve_robot", "public_name"]
+__all__ = [
+    "check_type",
+    "check_map",
+    "check_goal",
+    "check_state",
+    "resolve_robot",
+    "public_name",
+    "check_positive",
+    "check_nonneg",
+]
 
 T = TypeVar("T")
 
@@ -51,21 +66,49 @@ def check_type(value: Any, cls: type | tuple[type, ...], name: str, *, what: str
     raise ValueError(f"{name} must be a {what}, got {type(value).__name__}")
 
 
+def check_positive(name: str, value: Any) -> float:
+    """``value`` as a float if it is a finite number > 0, else a ValueError naming ``name`` and ``value``."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a finite positive number, got {value!r}") from None
+    if not math.isfinite(v) or v <= 0.0:
+        raise ValueError(f"{name} must be a finite positive number, got {value!r}")
+    return v
+
+
+def check_nonneg(name: str, value: Any) -> float:
+    """``value`` as a float if it is a finite number >= 0, else a ValueError naming ``name`` and ``value``."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}") from None
+    if not math.isfinite(v) or v < 0.0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return v
+
+
 def check_map(m: Any, name: str = "map") -> ElevationMap:
     """``m`` if it is a :class:`vertiplan.ElevationMap`, else a ValueError naming ``name`` and the type
     received."""
+    from vertiplan.types import ElevationMap
+
     return check_type(m, ElevationMap, name)
 
 
 def check_goal(goal: Any, name: str = "goal") -> Goal:
     """``goal`` if it is a :class:`vertiplan.Goal`, else a ValueError naming ``name`` and the type
     received."""
+    from vertiplan.types import Goal
+
     return check_type(goal, Goal, name)
 
 
 def check_state(state: Any, name: str = "state") -> State:
     """``state`` if it is a :class:`vertiplan.State`, else a ValueError naming ``name`` and the type
     received."""
+    from vertiplan.types import State
+
     return check_type(state, State, name)
 
 
@@ -73,4 +116,6 @@ def resolve_robot(robot: Any, name: str = "robot") -> RobotSpec:
     """The robot an entry point runs with: ``RobotSpec.v4w()`` (the default robot) when ``robot`` is
     None, ``robot`` if it is a :class:`vertiplan.RobotSpec`, else a ValueError naming ``name`` and the
     type received."""
+    from vertiplan.types import RobotSpec
+
     return RobotSpec.v4w() if robot is None else check_type(robot, RobotSpec, name)

@@ -15,6 +15,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from vertiplan.checks import check_positive, check_type
+
 if TYPE_CHECKING:
     from vertiplan.planning import MPPISettings
 
@@ -22,16 +24,6 @@ DT = 0.1
 """Control period in seconds (10 Hz)."""
 HISTORY = 20
 """Number of past control steps the models see (2 s)."""
-
-
-def _finite_positive(name: str, value: float) -> float:
-    try:
-        value = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a finite positive number, got {value!r}") from None
-    if not math.isfinite(value) or value <= 0.0:
-        raise ValueError(f"{name} must be a finite positive number, got {value!r}")
-    return value
 
 
 def _as_array(name: str, value: Any, shape: tuple[int | None, ...], dtype=np.float64) -> np.ndarray:
@@ -90,7 +82,7 @@ class ElevationMap:
             )
         if np.isnan(h).all():
             raise ValueError("heights is all NaN: the map has no known cell")
-        res = _finite_positive("resolution", self.resolution)
+        res = check_positive("resolution", self.resolution)
         try:
             origin = tuple(float(o) for o in _real_array("origin", self.origin, np.float64).reshape(-1))
         except (TypeError, ValueError):
@@ -199,7 +191,7 @@ class RobotSpec:
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            _finite_positive(f"RobotSpec.{f.name}", getattr(self, f.name))
+            check_positive(f"RobotSpec.{f.name}", getattr(self, f.name))
 
     @classmethod
     def v4w(cls) -> RobotSpec:
@@ -281,7 +273,7 @@ class Goal:
         for name in ("x", "y"):
             if not math.isfinite(float(getattr(self, name))):
                 raise ValueError(f"Goal.{name} must be finite, got {getattr(self, name)!r}")
-        _finite_positive("Goal.tolerance", self.tolerance)
+        check_positive("Goal.tolerance", self.tolerance)
 
     @property
     def xy(self) -> np.ndarray:
@@ -352,8 +344,7 @@ class PlanInfo:
             self.global_path = _as_array("PlanInfo.global_path", self.global_path, (None, 3))
         if self.target is not None:
             self.target = _as_array("PlanInfo.target", self.target, (2,))
-        if not isinstance(self.seconds, PlanTimings):
-            raise ValueError(f"PlanInfo.seconds must be a PlanTimings, got {type(self.seconds).__name__}")
+        check_type(self.seconds, PlanTimings, "PlanInfo.seconds")
 
     def to_dict(self) -> dict[str, Any]:
         """The values as a plain dictionary (for printing and JSON; arrays stay numpy arrays):
@@ -408,5 +399,4 @@ class Plan:
         self.actions = _as_array("Plan.actions", self.actions, (None, 2))
         self.poses = _as_array("Plan.poses", self.poses, (None, 6))
         self.cost = float(self.cost)
-        if not isinstance(self.info, PlanInfo):
-            raise ValueError(f"Plan.info must be a vertiplan.PlanInfo, got {type(self.info).__name__}")
+        check_type(self.info, PlanInfo, "Plan.info")

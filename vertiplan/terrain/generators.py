@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
-from vertiplan.checks import check_map
+from vertiplan.checks import check_map, check_nonneg, check_positive
 from vertiplan.types import ElevationMap
 
 __all__ = ["GENERATORS", "generate", "add_sensor_artifacts", "describe_generators"]
@@ -34,31 +34,11 @@ MAX_CELLS = 25_000_000
 # helpers
 
 
-def _check_positive(name: str, value: Any) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise ValueError(f"{name} must be a finite positive number, got {value!r}")
-    return v
-
-
-def _check_nonneg(name: str, value: Any) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(v) or v < 0:
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-    return v
-
-
 def _grid(length: float, width: float, resolution: float) -> tuple[np.ndarray, np.ndarray]:
     """Cell-centre coordinates: x (nx,), y (ny,) for a map of ``length`` (x) by ``width`` (y)."""
-    length = _check_positive("length", length)
-    width = _check_positive("width", width)
-    resolution = _check_positive("resolution", resolution)
+    length = check_positive("length", length)
+    width = check_positive("width", width)
+    resolution = check_positive("resolution", resolution)
     nx, ny = int(round(length / resolution)), int(round(width / resolution))
     if nx < 2 or ny < 2:
         raise ValueError(
@@ -135,10 +115,10 @@ def ramp(
     slope_deg = float(slope_deg)
     if not math.isfinite(slope_deg) or abs(slope_deg) >= 80.0:
         raise ValueError(f"slope_deg must be finite and within (-80, 80) degrees, got {slope_deg!r}")
-    run_in = _check_nonneg("run_in", run_in)
+    run_in = check_nonneg("run_in", run_in)
     span = np.clip(x - run_in, 0.0, None)
     if ramp_length is not None:
-        span = np.minimum(span, _check_positive("ramp_length", ramp_length))
+        span = np.minimum(span, check_positive("ramp_length", ramp_length))
     hx = math.tan(math.radians(slope_deg)) * span
     hx -= hx.min()
     return _make(np.repeat(hx[:, None], y.size, axis=1), resolution)
@@ -155,7 +135,7 @@ def step(
     """Flat ground with an up-step of ``height`` m (>= 0) at x = ``step_x`` (the edge lies between the
     cells whose centres straddle it)."""
     x, y = _grid(length, width, resolution)
-    height = _check_nonneg("height", height)
+    height = check_nonneg("height", height)
     step_x = float(step_x)
     if not 0.0 < step_x < x[-1] + resolution / 2:
         raise ValueError(f"step_x must lie inside the map (0, {length}), got {step_x!r}")
@@ -178,7 +158,7 @@ def side_slope(
     max_deg = float(max_deg)
     if not math.isfinite(max_deg) or not 0.0 <= max_deg < 80.0:
         raise ValueError(f"max_deg must be within [0, 80) degrees, got {max_deg!r}")
-    run_in = _check_nonneg("run_in", run_in)
+    run_in = check_nonneg("run_in", run_in)
     if run_in >= float(length):
         raise ValueError(f"run_in ({run_in}) must be shorter than length ({length})")
     angle = np.radians(max_deg) * np.clip((x - run_in) / (float(length) - run_in), 0.0, 1.0)
@@ -200,11 +180,11 @@ def boulder_field(
     heights in [min_height, max_height] m (small ones more common), footprint semi-axes up to
     ``max_radius`` m. A disc of ``clear_radius`` m around the map centre stays flat (a start spot)."""
     x, y = _grid(length, width, resolution)
-    density = _check_nonneg("density", density)
-    max_height = _check_positive("max_height", max_height)
-    min_height = _check_positive("min_height", min_height)
-    max_radius = _check_positive("max_radius", max_radius)
-    clear_radius = _check_nonneg("clear_radius", clear_radius)
+    density = check_nonneg("density", density)
+    max_height = check_positive("max_height", max_height)
+    min_height = check_positive("min_height", min_height)
+    max_radius = check_positive("max_radius", max_radius)
+    clear_radius = check_nonneg("clear_radius", clear_radius)
     if min_height > max_height:
         raise ValueError(f"min_height ({min_height}) must not exceed max_height ({max_height})")
     rng = np.random.default_rng(seed)
@@ -251,14 +231,14 @@ def rock_testbed(
     ``smooth`` (cells) is the Gaussian blur that rounds the creases where rocks meet.
     """
     x, y = _grid(length, width, resolution)
-    density = _check_nonneg("density", density)
-    max_height = _check_positive("max_height", max_height)
-    min_height = _check_positive("min_height", min_height)
-    start_zone = _check_nonneg("start_zone", start_zone)
-    goal_zone = _check_nonneg("goal_zone", goal_zone)
-    corridor_width = _check_nonneg("corridor_width", corridor_width)
-    corridor_max_height = _check_nonneg("corridor_max_height", corridor_max_height)
-    smooth = _check_nonneg("smooth", smooth)
+    density = check_nonneg("density", density)
+    max_height = check_positive("max_height", max_height)
+    min_height = check_positive("min_height", min_height)
+    start_zone = check_nonneg("start_zone", start_zone)
+    goal_zone = check_nonneg("goal_zone", goal_zone)
+    corridor_width = check_nonneg("corridor_width", corridor_width)
+    corridor_max_height = check_nonneg("corridor_max_height", corridor_max_height)
+    smooth = check_nonneg("smooth", smooth)
     if min_height > max_height:
         raise ValueError(f"min_height ({min_height}) must not exceed max_height ({max_height})")
     if isinstance(blockers, bool) or not isinstance(blockers, (int, np.integer)) or not 0 <= blockers <= 3:
@@ -395,7 +375,7 @@ def cul_de_sac(
         ("depth", depth),
         ("bottom_x", bottom_x),
     ):
-        _check_positive(name, v)
+        check_positive(name, v)
     rng = np.random.default_rng(seed)
     h = np.zeros((x.size, y.size))
     lx, ly = x.size * resolution, y.size * resolution
@@ -514,11 +494,11 @@ def add_sensor_artifacts(
     hole_fraction = float(hole_fraction)
     if not math.isfinite(hole_fraction) or not 0.0 <= hole_fraction < 1.0:
         raise ValueError(f"hole_fraction must be in [0, 1), got {hole_fraction!r}")
-    noise_std = _check_nonneg("noise_std", noise_std)
+    noise_std = check_nonneg("noise_std", noise_std)
     shadow_share = float(shadow_share)
     if not 0.0 <= shadow_share <= 1.0:
         raise ValueError(f"shadow_share must be in [0, 1], got {shadow_share!r}")
-    sensor_height = _check_positive("sensor_height", sensor_height)
+    sensor_height = check_positive("sensor_height", sensor_height)
     r_lo, r_hi = (float(r) for r in blob_radius)
     if not 0 < r_lo <= r_hi:
         raise ValueError(f"blob_radius must be (min, max) cells with 0 < min <= max, got {blob_radius!r}")
