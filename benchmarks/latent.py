@@ -158,17 +158,12 @@ def multistep(
     multistep_runs: list[str] | None = None,
 ) -> tuple[list[dict], dict]:
     from vertiplan.data import WindowDataset
-    from vertiplan.data.cache import episode_maps
-    from vertiplan.models.evaluate import ConstantVelocity, EpisodeData, multistep_errors, start_points
+    from vertiplan.models.evaluate import ConstantVelocity, episodes_of, multistep_errors, start_points
     from vertiplan.models.kinematic import KinematicDynamics
     from vertiplan.types import RobotSpec
 
     test = WindowDataset(data, "test", patches=False)
-    maps = episode_maps(test)
-    eps = [
-        EpisodeData(ep.poses, ep.actions, mm, n, ep.kind)
-        for ep, mm, n in zip(test.episodes, maps, test.names)
-    ]
+    eps = episodes_of(test)
     horizons = (1, 5, 10, 20)
     starts = start_points(eps, max(horizons), n_starts, seed=seed)
     robot = test.meta.get("robot")

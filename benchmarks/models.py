@@ -39,7 +39,7 @@ from vertiplan.data.cache import CachedWindows, build_window_cache, episode_maps
 from vertiplan.models.common import psnr  # noqa: E402
 from vertiplan.models.evaluate import (  # noqa: E402
     ConstantVelocity,
-    EpisodeData,
+    episodes_of,
     multistep_errors,
     start_points,
     task_mse,
@@ -377,11 +377,7 @@ def _multistep(
     from vertiplan.models.kinematic import KinematicDynamics
     from vertiplan.types import RobotSpec
 
-    test_maps = episode_maps(test_ds)
-    episodes = [
-        EpisodeData(ep.poses, ep.actions, m, n, ep.kind)
-        for ep, m, n in zip(test_ds.episodes, test_maps, test_ds.names)
-    ]
+    episodes = episodes_of(test_ds)
     horizons = (1, 5, 10, 20)
     starts = start_points(episodes, max(horizons), n_starts, seed=seed)
     rock = {i for i, ep in enumerate(episodes) if ep.kind == "rock"}

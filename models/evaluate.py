@@ -22,7 +22,7 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 
-from vertiplan.data.cache import collate
+from vertiplan.data.cache import collate, episode_maps
 from vertiplan.dynamics import check_actions, per_sample_states, rollout_each
 from vertiplan.geometry import compose_delta, euler_to_matrix, pose_delta
 from vertiplan.models.common import DELTA_SCALE_MIN
@@ -157,6 +157,13 @@ class EpisodeData:
     map: ElevationMap
     name: str = ""
     kind: str = ""
+
+
+def episodes_of(ds: Any) -> list[EpisodeData]:
+    """Every episode of a :class:`vertiplan.data.WindowDataset` split as :class:`EpisodeData`, with
+    its terrain map, name and kind."""
+    maps = episode_maps(ds)
+    return [EpisodeData(ep.poses, ep.actions, m, n, ep.kind) for ep, m, n in zip(ds.episodes, maps, ds.names)]
 
 
 def rotation_error_deg(p: Tensor, q: Tensor) -> Tensor:
