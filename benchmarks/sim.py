@@ -63,19 +63,108 @@ def _terrain(name: str, seed: int) -> tuple[vp.ElevationMap, str]:
     raise ValueError(f"unknown benchmark terrain {name!r}")
 
 
-VARIANTS = {
-    "before": {"collision_resolution": None},
-    "after": {},
-    "ellipsoid tyres (rejected)": {"tyre_shape": "ellipsoid"},
+def _sphere_tyres(model) -> None:
+    """Tyres as spheres of the wheel radius (cheaper native CCD: a point core, no EPA)."""
+    import mujoco
+
+    for n in ("fl", "fr", "rl", "rr"):
+        g = model.geom(f"tyre_{n}")
+        r = float(g.size[0])
+        g.type = mujoco.mjtGeom.mjGEOM_SPHERE
+        g.size[:] = [r, 0.0, 0.0]
+        model.geom_rbound[g.id] = r
+
+
+def _libccd(model) -> None:
+    import mujoco
+
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_NATIVECCD)
+
+
+def _elliptic(model) -> None:
+    import mujoco
+
+    model.opt.cone = int(mujoco.mjtCone.mjCONE_ELLIPTIC)
+
+
+def _ccd_iterations_10(model) -> None:
+    model.opt.ccd_iterations = 10
+
+
+def _no_shell(model) -> None:
+    """Chassis collisions off: not a lever (the robot cannot high-centre), the upper bound of one."""
+    for i in range(model.ngeom):
+        if model.geom(i).name.startswith("chassis"):
+            model.geom_contype[i] = 0
+            model.geom_conaffinity[i] = 0
+
+
+VARIANTS: dict[str, dict] = {
+    "before": {"kw": {"collision_resolution": None}},
+    "after": {"kw": {}},
+    "ellipsoid tyres (rejected)": {"kw": {"tyre_shape": "ellipsoid"}, "rock_only": True},
+    "sphere tyres (rejected)": {"kw": {}, "edit": _sphere_tyres, "rock_only": True},
+    "physics_dt 4 ms (rejected)": {"kw": {"physics_dt": 0.004}, "rock_only": True},
+    "libccd MPR (no gain)": {"kw": {}, "edit": _libccd, "rock_only": True},
+    "ccd_iterations 10 (no gain)": {"kw": {}, "edit": _ccd_iterations_10, "rock_only": True},
+    "elliptic cone (slower)": {"kw": {}, "edit": _elliptic, "rock_only": True},
+    "no chassis collision (bound)": {"kw": {}, "edit": _no_shell, "rock_only": True},
 }
-"""Simulator settings compared in one run: "before" collides against the map at its own resolution
-(the simulator up to 2026-12-16), "after" is the default (2 cm collision hfield); the ellipsoid-tyre
-variant is faster still but fails physical tests in tests/test_sim.py, so it is not the default."""
+"""Simulator settings compared in one run. "before" collides against the map at its own resolution
+(the simulator up to 2026-12-16), "after" is the default (2 cm collision hfield). The others are the
+levers measured for issue 12's 3x target on top of "after" (``edit`` changes the compiled model):
+each rejected one fails physical tests in tests/test_sim.py (README, "Terrain, simulator,
+collection"); "no chassis collision" is no lever at all but bounds what any chassis-collision lever
+(cheaper shell shape, colliding only near the ground) could gain."""
 
 
-def bench_stepping(m: vp.ElevationMap, seconds: float, seed: int, **sim_kwargs) -> dict:
-    """Drive for ``seconds`` of simulated time; return timing numbers."""
-    sim = Simulator(m, seed=seed, **sim_kwargs)
+def _make_sim(m: vp.ElevationMap, seed: int, spec: dict) -> Simulator:
+    sim = Simulator(m, seed=seed, **spec.get("kw", {}))
+    if spec.get("edit") is not None:
+        spec["edit"](sim.model)
+    return sim
+
+
+def bench_timers(m: vp.ElevationMap, seconds: float, seed: int, spec: dict) -> dict:
+    """MuJoCo's own timers (mjTIMER_*) over ``seconds`` of the weaving drive: microseconds per
+    physics step in the step, in narrow-phase collision and in the constraint solver. The timer
+    callback is Python's ``time.perf_counter``, which adds its own cost to each timed section, so
+    the shares are what to compare, not the absolute microseconds."""
+    import mujoco
+
+    sim = _make_sim(m, seed, spec)
+    x0, x1, y0, y1 = m.bounds
+    start = (x0 + 0.4, 0.5 * (y0 + y1), 0.0)
+    sim.reset(start)
+    for t in sim.data.timer:
+        t.duration, t.number = 0.0, 0
+    mujoco.set_mjcb_time(time.perf_counter)
+    try:
+        for k in range(int(round(seconds / vp.DT))):
+            if sim.failure is not None:
+                sim.reset(start)
+            sim.step(np.array([0.5, math.sin(0.07 * k)]))
+    finally:
+        mujoco.set_mjcb_time(None)
+    T = mujoco.mjtTimer
+    n = max(1, sim.data.timer[T.mjTIMER_STEP].number)
+
+    def us(t: int) -> float:
+        return 1e6 * sim.data.timer[t].duration / n
+
+    step = us(T.mjTIMER_STEP)
+    return {
+        "timer_step_us": round(step, 1),
+        "timer_narrow_us": round(us(T.mjTIMER_COL_NARROW), 1),
+        "timer_constraint_us": round(us(T.mjTIMER_CONSTRAINT), 1),
+        "narrow_share": round(us(T.mjTIMER_COL_NARROW) / step, 3) if step > 0 else float("nan"),
+    }
+
+
+def bench_stepping(m: vp.ElevationMap, seconds: float, seed: int, spec: dict | None = None) -> dict:
+    """Drive for ``seconds`` of simulated time with the settings ``spec`` (a ``VARIANTS`` value;
+    default: the default simulator); return timing numbers."""
+    sim = _make_sim(m, seed, spec or {})
     x0, x1, y0, y1 = m.bounds
     start = (x0 + 0.4, 0.5 * (y0 + y1), 0.0)
     t_reset = time.perf_counter()
@@ -134,8 +223,41 @@ def bench_rollout(m: vp.ElevationMap, K: int, H: int, n_threads: int, seed: int)
     }
 
 
-def _stepping_row(m: vp.ElevationMap, desc: str, secs: float, seed: int, variant: str, kw: dict) -> dict:
-    r = bench_stepping(m, secs, seed, **kw)
+def tall_rock_spin_probe(seed: int = 0) -> dict:
+    """How often the wheel-spin assertion of tests/test_sim.py's tall-steep-rock test holds under
+    perturbations that should not matter (tyre friction x 0.995 ... 1.005, start y +-2 mm), on the
+    unchanged default physics. The rear wheels stick-slip while the robot is stuck, so the speed
+    sampled on the step "stuck" is declared is close to a coin toss: any change to the contact
+    physics can flip that assertion whether or not the physics got worse. Returns pass counts."""
+    res = 0.02
+    x = (np.arange(150) + 0.5) * res
+    y = (np.arange(60) + 0.5) * res
+    X, Y = np.meshgrid(x, y, indexing="ij")
+    d = np.hypot((X - 1.5) / 0.2, (Y - 0.6) / 0.5)
+    m = vp.ElevationMap(0.30 * np.sqrt(np.clip(1.0 - d**2, 0.0, 1.0)), res)
+    out = {}
+    cases = [(f, 0.6) for f in (0.995, 0.999, 1.0, 1.001, 1.005)]
+    cases += [(1.0, y0) for y0 in (0.598, 0.599, 0.601, 0.602)]
+    for shape in ("ellipsoid", "capsules"):
+        passed, speeds = 0, []
+        for fr, y0 in cases:
+            sim = Simulator(m, robot=vp.RobotSpec(friction=fr), seed=seed, chassis_shape=shape)
+            sim.reset((0.6, y0, 0.0))
+            for _ in range(80):
+                if sim.failure is not None:
+                    break
+                sim.step(np.array([1.0, 0.0]))
+            w = min(float(sim.data.qvel[sim.model.joint(f"wheel_{n}").dofadr[0]]) for n in ("rl", "rr"))
+            speeds.append(round(w, 1))
+            w_cmd = sim.robot.max_speed / sim.robot.wheel_radius
+            passed += int(sim.failure == "stuck" and 3.0 <= sim.time <= 6.0 and w > 0.5 * w_cmd)
+        out[shape] = {"passed": passed, "cases": len(cases), "rear_wheel_speed_rad_s": speeds}
+        print(f"tall-rock wheel-spin assertion, {shape} chassis: {passed}/{len(cases)} runs pass", flush=True)
+    return out
+
+
+def _stepping_row(m: vp.ElevationMap, desc: str, secs: float, seed: int, variant: str, spec: dict) -> dict:
+    r = bench_stepping(m, secs, seed, spec)
     rtf = f"RTF {r['rtf_cpu']:6.1f}x (CPU)  {r['rtf_wall']:6.1f}x (wall)"
     print(f"{desc:36s} {variant:28s} {rtf}", flush=True)
     return {
@@ -164,15 +286,21 @@ def run(quick: bool = False, seed: int = 0, out_dir: Path | str | None = None) -
     speedups = {}
     for name, secs in seconds.items():
         m, desc = _terrain(name, seed)
-        for variant, kw in VARIANTS.items():
-            if variant.startswith("ellipsoid") and name != "rock_testbed":
+        for variant, spec in VARIANTS.items():
+            if spec.get("rock_only") and name != "rock_testbed":
                 continue
-            r = _stepping_row(m, desc, secs, seed, variant, kw)
+            r = _stepping_row(m, desc, secs, seed, variant, spec)
+            if name == "rock_testbed":
+                r.update(bench_timers(m, secs / 4, seed, spec))
             rows.append(r)
         base = next(r for r in rows if r["terrain"] == desc and r["variant"] == "before")
         after = next(r for r in rows if r["terrain"] == desc and r["variant"] == "after")
         speedups[desc] = round(base["ms_per_control_step_cpu"] / after["ms_per_control_step_cpu"], 2)
+        for r in rows:
+            if r["terrain"] == desc:
+                r["x_before"] = round(base["ms_per_control_step_cpu"] / r["ms_per_control_step_cpu"], 2)
         print(f"{desc:36s} speed-up after/before {speedups[desc]:.2f}x (CPU time)", flush=True)
+    probe = None if quick else tall_rock_spin_probe(seed)
     m, _ = _terrain("rock_testbed", seed)
     K, H = (32, 10) if quick else (64, 20)
     rollout = [bench_rollout(m, K, H, t, seed) for t in sorted({1, os.cpu_count() or 1})]
@@ -194,7 +322,20 @@ def run(quick: bool = False, seed: int = 0, out_dir: Path | str | None = None) -
         + ", ".join(f"{k}: {v:.2f}x" for k, v in speedups.items())
         + f". Issue target >= {TARGET_SPEEDUP:g}x on the rock testbed: "
         + f"{'met' if speed_ok else 'NOT met'}.\n\n"
-        "Oracle `Simulator.rollout` (mujoco.rollout, K sequences x H control steps from one state):\n\n"
+        'x_before = CPU time per control step of "before" / this row\'s (same terrain, same run). '
+        "timer_* = MuJoCo's own timers (mjTIMER_STEP, COL_NARROW, CONSTRAINT) in us per 2 ms physics "
+        "step on a quarter-length run; the Python timer callback inflates them, compare the shares. "
+        'Levers marked rejected fail physical tests in tests/test_sim.py; "no chassis collision" '
+        "bounds any chassis-collision lever.\n\n"
+        + (
+            "Tall-rock wheel-spin assertion on the unchanged physics under harmless perturbations "
+            "(friction x 0.995-1.005, start y +-2 mm): "
+            + ", ".join(f"{k} chassis {v['passed']}/{v['cases']} pass" for k, v in probe.items())
+            + ".\n\n"
+            if probe
+            else ""
+        )
+        + "Oracle `Simulator.rollout` (mujoco.rollout, K sequences x H control steps from one state):\n\n"
         + markdown_table(
             [
                 {
@@ -223,6 +364,7 @@ def run(quick: bool = False, seed: int = 0, out_dir: Path | str | None = None) -
     meta["rollout"] = rollout
     meta["speedup_after_over_before"] = speedups
     meta["meets_speedup_target"] = speed_ok
+    meta["tall_rock_spin_probe"] = probe
     paths = write_results(
         "sim", rows, "Simulator speed (MuJoCo Verti-4-Wheeler)", plot, meta=meta, notes=notes, out_dir=out_dir
     )
