@@ -38,6 +38,7 @@ the cost terms (:mod:`vertiplan.costs`) and a map, and answers ``plan(state, goa
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Iterable
@@ -316,13 +317,27 @@ class MPPIPlanner:
             if opt.solves > 0:
                 opt.shift()
             r = opt.optimize(evaluate)
-            # Score the optimised plan itself (one more rollout, K = 1).
-            chosen = _Chosen.of(r.U.clone(), evaluate(r.U.clone()[None]))
-            info = PlanInfo(planner=self.name, dynamics=self.dynamics.name)
-            if bool(chosen.res.infeasible[0]):
-                chosen = self._recover(state, r, chosen, evaluate, info)
+            # The optimised plan itself: one more rollout (K = 1) and the terms that can reject it.
+            # Whether it is feasible decides what is returned; its other terms only fill Plan.cost
+            # and PlanInfo.costs, so they are scored when first read (the same numbers, bit for bit).
+            # (A CostFunction subclass may score its own way: it is scored at once, as before.)
+            U = r.U.clone()[None]
+            poses = evaluate.rollout(U)
+            later = type(self.costs) is CostFunction
+            res = evaluate.feasibility(poses, U) if later else evaluate.score(poses, U)
+            if bool(res.infeasible[0]) or not later:
+                info = PlanInfo(planner=self.name, dynamics=self.dynamics.name)
+                score = _Score(result=evaluate.score(poses, U) if later else res)
+                chosen = _Chosen(U[0], poses[0], score)
+                if bool(res.infeasible[0]):
+                    chosen = self._recover(state, r, chosen, evaluate, info)
+            else:
+                score = _Score(later=(self.costs.snapshot(), poses, U, evaluate.ctx))
+                chosen = _Chosen(U[0], poses[0], score)
+                info = _ScoredInfo(planner=self.name, dynamics=self.dynamics.name)
+                info._score = score
         last_poses, last_res = r.last.payload
-        info.costs, info.mean_costs = summarize(chosen.res, 0), summarize(last_res)
+        info.mean_costs = summarize(last_res)
         info.n_infeasible = int(last_res.infeasible.sum())
         info.ess, info.iterations, info.settings = r.ess, r.iterations, opt.settings.replace()
         if opt.settings.return_rollouts:
@@ -339,7 +354,10 @@ class MPPIPlanner:
             p = np.repeat(state.pose[None], a.shape[0], 0)
             info.infeasible, info.reason = True, "non-finite plan replaced by the safe action (stop)"
         p = frame.poses_to_world(p)
-        return Plan(actions=a, poses=p, cost=min(chosen.cost, 10 * INFEASIBLE_COST), info=info)
+        if chosen.score.done:
+            info.costs = summarize(chosen.score.result(), 0)
+            return Plan(actions=a, poses=p, cost=min(chosen.cost, 10 * INFEASIBLE_COST), info=info)
+        return _ScoredPlan(actions=a, poses=p, info=info, score=chosen.score)
 
     # --- helpers ---------------------------------------------------------------------------------
     def _recover(
@@ -351,10 +369,13 @@ class MPPIPlanner:
             # The weighted mean of good samples can still be bad (e.g. two ways round a rock
             # averaged into the rock): fall back to the best sample actually rolled out.
             b = r.best_actions[None]
-            chosen = _Chosen.of(b[0], evaluate(b))
+            ev = evaluate(b)
+            chosen = _Chosen(b[0], ev.payload[0][0], _Score(result=ev.payload[1]))
             opt.U = b[0].clone()
             info.fallback = "best_sample"
-            info.reason = f"optimised plan infeasible ({_why(rejected.res, 0)}); returned the best sample"
+            info.reason = (
+                f"optimised plan infeasible ({_why(rejected.score.result(), 0)}); returned the best sample"
+            )
             return chosen
         info.infeasible = True
         last_res: CostResult = r.last.payload[1]
@@ -369,7 +390,7 @@ class MPPIPlanner:
         opt.U = stop.clone()  # next solve starts from standing still
         pose = torch.as_tensor(state.pose, dtype=torch.float32, device=self.device).expand(H, 6)
         # the rejected plan's terms stay in info.costs: they say why it was rejected
-        return _Chosen(actions=stop, poses=pose, cost=rejected.cost, res=rejected.res)
+        return _Chosen(actions=stop, poses=pose, score=rejected.score)
 
     def _attach_rollouts(
         self, info: PlanInfo, r: MPPIResult, poses: Tensor, res: CostResult, frame: LocalFrame
@@ -383,20 +404,108 @@ class MPPIPlanner:
         info.rollout_actions = r.samples[order].float().cpu().numpy()
 
 
+class _Score:
+    """The chosen plan's CostResult (batch of one): given (``result``), or scored on first
+    :meth:`result` from ``later`` = (a :meth:`CostFunction.snapshot`, poses (1, H, 6), actions
+    (1, H, 2), the solve's CostContext), exactly as the planner would have scored it at once."""
+
+    def __init__(self, result: CostResult | None = None, later: tuple | None = None) -> None:
+        self._result, self._later = result, later
+
+    @property
+    def done(self) -> bool:
+        return self._result is not None
+
+    def result(self) -> CostResult:
+        if self._result is None:
+            costs, poses, actions, ctx = self._later
+            with torch.inference_mode():
+                self._result = costs(poses, actions, ctx)
+            self._later = None  # the inputs are no longer needed
+        return self._result
+
+
 @dataclass
 class _Chosen:
-    """The plan handed out: ``actions`` (H, 2), ``poses`` (H, 6), ``cost`` and the cost result
-    (batch of one) whose terms go into ``PlanInfo.costs``."""
+    """The plan handed out: ``actions`` (H, 2), ``poses`` (H, 6) and its :class:`_Score`, whose
+    terms go into ``PlanInfo.costs`` and total into ``Plan.cost``."""
 
     actions: Tensor
     poses: Tensor
-    cost: float
-    res: CostResult
+    score: _Score
 
-    @classmethod
-    def of(cls, actions: Tensor, ev: Evaluation) -> _Chosen:
-        poses, res = ev.payload
-        return cls(actions=actions, poses=poses[0], cost=float(res.total[0]), res=res)
+    @property
+    def cost(self) -> float:
+        return float(self.score.result().total[0])
+
+
+class _ScoredInfo(PlanInfo):
+    """A PlanInfo whose ``costs`` (the chosen plan's terms) are scored on first read (``_score``).
+    Copies and pickles are plain PlanInfos with the values filled in."""
+
+    _score: _Score | None = None
+
+    @property  # type: ignore[override]
+    def costs(self) -> dict[str, float]:
+        s = self.__dict__.get("_score")
+        if s is not None:
+            self.__dict__["_costs"] = summarize(s.result(), 0)
+            self.__dict__["_score"] = None
+        return self.__dict__["_costs"]
+
+    @costs.setter
+    def costs(self, value: dict[str, float]) -> None:
+        self.__dict__["_costs"], self.__dict__["_score"] = value, None
+
+    def __reduce__(self) -> tuple:
+        return _plain_info, (self._fields(),)
+
+    def _fields(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(PlanInfo)}
+
+
+def _plain_info(fields: dict[str, Any]) -> PlanInfo:
+    info = PlanInfo.__new__(PlanInfo)
+    info.__dict__.update(fields)  # already checked when the original was built
+    return info
+
+
+class _ScoredPlan(Plan):
+    """A Plan whose ``cost`` is scored on first read (with ``info.costs``, from one :class:`_Score`).
+    Copies and pickles are plain Plans with the values filled in; ``dataclasses.replace`` works."""
+
+    def __init__(
+        self,
+        actions: Any,
+        poses: Any,
+        cost: float = 0.0,
+        info: PlanInfo | None = None,
+        score: _Score | None = None,
+    ) -> None:
+        super().__init__(actions=actions, poses=poses, cost=cost, info=PlanInfo() if info is None else info)
+        self.__dict__["_score"] = score
+
+    @property  # type: ignore[override]
+    def cost(self) -> float:
+        s = self.__dict__.get("_score")
+        if s is not None:
+            self.__dict__["_cost"] = min(float(s.result().total[0]), 10 * INFEASIBLE_COST)
+            self.__dict__["_score"] = None
+        return self.__dict__["_cost"]
+
+    @cost.setter
+    def cost(self, value: float) -> None:
+        self.__dict__["_cost"], self.__dict__["_score"] = float(value), None
+
+    def __reduce__(self) -> tuple:
+        info = self.info
+        if isinstance(info, _ScoredInfo):
+            info = _plain_info(info._fields())
+        return _plain_plan, (self.actions, self.poses, self.cost, info)
+
+
+def _plain_plan(actions: np.ndarray, poses: np.ndarray, cost: float, info: PlanInfo) -> Plan:
+    return Plan(actions=actions, poses=poses, cost=cost, info=info)
 
 
 class _Evaluator:
@@ -424,17 +533,33 @@ class _Evaluator:
             raise ValueError(f"dynamics {pl.dynamics.name} returned {got}, expected (K, H, 6)")
         return poses.to(pl.device, torch.float32)
 
-    def __call__(self, V: Tensor) -> Evaluation:
-        dev = self.planner.device
+    def rollout(self, V: Tensor) -> Tensor:
+        """(K, H, 2) actions -> (K, H, 6) poses, timed as dynamics."""
         ta = time.perf_counter()
         poses = self._rollout(V)
-        _sync(dev)
+        _sync(self.planner.device)
+        self.seconds["dynamics"] += time.perf_counter() - ta
+        return poses
+
+    def score(self, poses: Tensor, V: Tensor) -> CostResult:
+        """Every cost term, timed as costs."""
+        return self._timed(self.planner.costs, poses, V)
+
+    def feasibility(self, poses: Tensor, V: Tensor) -> CostResult:
+        """Only the terms that can reject a sample (:meth:`CostFunction.feasibility`), timed as costs."""
+        return self._timed(self.planner.costs.feasibility, poses, V)
+
+    def _timed(self, fn: Callable[..., CostResult], poses: Tensor, V: Tensor) -> CostResult:
         tb = time.perf_counter()
         with torch.inference_mode():
-            res = self.planner.costs(poses, V, self.ctx)
-        _sync(dev)
-        self.seconds["dynamics"] += tb - ta
+            res = fn(poses, V, self.ctx)
+        _sync(self.planner.device)
         self.seconds["costs"] += time.perf_counter() - tb
+        return res
+
+    def __call__(self, V: Tensor) -> Evaluation:
+        poses = self.rollout(V)
+        res = self.score(poses, V)
         return Evaluation(cost=res.total, infeasible=res.infeasible, payload=(poses, res))
 
 

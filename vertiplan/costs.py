@@ -26,6 +26,7 @@ Terms (names as they appear in ``Plan.info["costs"]``):
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -763,6 +764,33 @@ class CostFunction:
         return [t.name for t in self.terms]
 
     def __call__(self, poses: Tensor, actions: Tensor, ctx: CostContext) -> CostResult:
+        return self._score(poses, actions, ctx, self.terms, self._work)
+
+    def feasibility(self, poses: Tensor, actions: Tensor, ctx: CostContext) -> CostResult:
+        """The infeasible mask and ``reasons`` of ``costs(poses, actions, ctx)`` (the same tensors'
+        values, bit for bit) without scoring the terms that never declare a sample infeasible
+        (:func:`may_reject`: the built-in terms other than ``rollover``). ``terms`` / ``total`` hold
+        only the terms scored. A planner decides on its chosen plan with this and scores the rest
+        only when asked (:class:`vertiplan.planners.mppi.MPPIPlanner`)."""
+        return self._score(poses, actions, ctx, [t for t in self.terms if may_reject(t)], self._work)
+
+    def snapshot(self) -> CostFunction:
+        """A CostFunction over shallow copies of the terms, with no shared scratch buffers: it scores
+        as this one does now, whatever is later set on the terms (``PathCost.set_path``,
+        ``CostToGoCost.set_field`` rebind their attributes), and it may run on another thread."""
+        cf = copy.copy(self)
+        cf.terms = [copy.copy(t) for t in self.terms]
+        cf._work = None
+        return cf
+
+    def _score(
+        self,
+        poses: Tensor,
+        actions: Tensor,
+        ctx: CostContext,
+        terms: list[CostTerm],
+        work: Workspace | None,
+    ) -> CostResult:
         if poses.ndim != 3 or poses.shape[-1] != 6:
             raise ValueError(f"poses must have shape (K, H, 6), got {tuple(poses.shape)}")
         if actions.shape[:2] != poses.shape[:2] or actions.shape[-1] != 2:
@@ -777,18 +805,17 @@ class CostFunction:
             poses = torch.where(finite[:, None, None], poses, ctx.pose0.expand_as(poses))
             reasons["non_finite"] = ~finite
         total = torch.zeros(poses.shape[0], dtype=torch.float32, device=poses.device)
-        terms: dict[str, Tensor] = {}
+        out: dict[str, Tensor] = {}
         # one batch for the terms that score on it: pose columns split once, one map query for all
         # their probe points; other terms (user-defined) get the plain tensors
-        on_batch = [_on_batch(t) for t in self.terms]
-        probed = [t for t, b in zip(self.terms, on_batch) if b and isinstance(t, ProbedTerm)]
-        batch = TrajectoryBatch(poses, actions, ctx, probed, self._work) if any(on_batch) else None
+        on_batch = [_on_batch(t) for t in terms]
+        probed = [t for t, b in zip(terms, on_batch) if b and isinstance(t, ProbedTerm)]
+        batch = TrajectoryBatch(poses, actions, ctx, probed, work) if any(on_batch) else None
         scored = [
-            t.score(batch, ctx) if b else t.evaluate(poses, actions, ctx)
-            for t, b in zip(self.terms, on_batch)
+            t.score(batch, ctx) if b else t.evaluate(poses, actions, ctx) for t, b in zip(terms, on_batch)
         ]
-        for t, c, (_, bad) in zip(self.terms, self._combine(scored, total), scored):
-            terms[t.name] = c
+        for t, c, (_, bad) in zip(terms, self._combine(terms, scored, total), scored):
+            out[t.name] = c
             total = total + c
             if bad is not None and bool(bad.any()):
                 reasons[t.name] = bad
@@ -797,12 +824,17 @@ class CostFunction:
             infeasible = infeasible | bad
         if "non_finite" in reasons:  # else every sample is finite: the penalty would add 0
             total = total + INFEASIBLE_COST * (~finite).to(total.dtype)
-        return CostResult(total=total, terms=terms, infeasible=infeasible, reasons=reasons)
+        return CostResult(total=total, terms=out, infeasible=infeasible, reasons=reasons)
 
-    def _combine(self, scored: list[tuple[Tensor, Tensor | None]], like: Tensor) -> list[Tensor]:
+    @staticmethod
+    def _combine(
+        terms: list[CostTerm], scored: list[tuple[Tensor, Tensor | None]], like: Tensor
+    ) -> list[Tensor]:
         """Each term's ``weight * clamp(raw) + INFEASIBLE_COST * infeasible`` (CostTerm._combine),
         for all terms in one stacked pass when every raw is a (K,) tensor like ``like``."""
         raws = [raw for raw, _ in scored]
+        if not raws:
+            return []
         same = all(
             isinstance(r, Tensor)
             and r.shape == like.shape
@@ -811,8 +843,8 @@ class CostFunction:
             for r in raws
         )
         if not same:
-            return [t._combine(raw, bad) for t, (raw, bad) in zip(self.terms, scored)]
-        w = torch.tensor([t.weight for t in self.terms], dtype=like.dtype, device=like.device)[:, None]
+            return [t._combine(raw, bad) for t, (raw, bad) in zip(terms, scored)]
+        w = torch.tensor([t.weight for t in terms], dtype=like.dtype, device=like.device)[:, None]
         out = w * torch.nan_to_num(torch.stack(raws), nan=_MAX_RAW, posinf=_MAX_RAW).clamp_(0.0, _MAX_RAW)
         for i, (_, bad) in enumerate(scored):
             if bad is not None:
@@ -824,6 +856,32 @@ def _on_batch(t: CostTerm) -> bool:
     """Whether ``t`` scores on the shared batch: a BatchTerm whose ``evaluate`` is not overridden
     (a subclass that overrides ``evaluate`` keeps its own)."""
     return isinstance(t, BatchTerm) and type(t).evaluate is BatchTerm.evaluate
+
+
+def may_reject(t: CostTerm) -> bool:
+    """Whether ``t`` can declare a sample infeasible: False only for the built-in terms whose code
+    never does (``goal``, ``stuck``, ``high_centre``, ``steep_face``, ``map``, ``control``, ``path``,
+    ``cost_to_go``) with the methods that score them not overridden; True for anything else (a user
+    term, a subclass with its own ``score`` / ``evaluate``, ``rollover``)."""
+    cls = type(t)
+    if isinstance(t, BatchTerm):
+        return not (cls.evaluate is BatchTerm.evaluate and cls.score in _NEVER_REJECTS)
+    return cls.evaluate not in _NEVER_REJECTS
+
+
+# the scoring methods that always return None for the infeasible mask (read them before adding one)
+_NEVER_REJECTS = frozenset(
+    {
+        GoalCost.score,
+        StuckCost.score,
+        HighCentreCost.score,
+        SteepFaceCost.score,
+        MapCost.score,
+        ControlCost.score,
+        PathCost.evaluate,
+        CostToGoCost.evaluate,
+    }
+)
 
 
 def summarize(result: CostResult, index: int | Sequence[int] | None = None) -> dict[str, float]:
