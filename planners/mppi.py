@@ -335,9 +335,11 @@ class MPPIPlanner:
                 score = _Score(later=(self.costs.snapshot(), poses, U, evaluate.ctx))
                 chosen = _Chosen(U[0], poses[0], score)
                 info = _ScoredInfo(planner=self.name, dynamics=self.dynamics.name)
-                info._score = score
         last_poses, last_res = r.last.payload
-        info.mean_costs = summarize(last_res)
+        if isinstance(info, _ScoredInfo):  # both filled from the results when first read
+            info._score, info._last = score, last_res
+        else:
+            info.mean_costs = summarize(last_res)
         info.n_infeasible = int(last_res.infeasible.sum())
         info.ess, info.iterations, info.settings = r.ess, r.iterations, opt.settings.replace()
         if opt.settings.return_rollouts:
@@ -440,22 +442,34 @@ class _Chosen:
 
 
 class _ScoredInfo(PlanInfo):
-    """A PlanInfo whose ``costs`` (the chosen plan's terms) are scored on first read (``_score``).
+    """A PlanInfo whose ``costs`` (the chosen plan's terms, from ``_score``) and ``mean_costs`` (the
+    last iteration's sample means, from the CostResult ``_last``) are summarised on first read.
     Copies and pickles are plain PlanInfos with the values filled in."""
 
     _score: _Score | None = None
+    _last: CostResult | None = None
 
     @property  # type: ignore[override]
     def costs(self) -> dict[str, float]:
-        s = self.__dict__.get("_score")
-        if s is not None:
-            self.__dict__["_costs"] = summarize(s.result(), 0)
-            self.__dict__["_score"] = None
-        return self.__dict__["_costs"]
+        d = self.__dict__
+        if d.get("_score") is not None:
+            d["_costs"], d["_score"] = summarize(d["_score"].result(), 0), None
+        return d["_costs"]
 
     @costs.setter
     def costs(self, value: dict[str, float]) -> None:
         self.__dict__["_costs"], self.__dict__["_score"] = value, None
+
+    @property  # type: ignore[override]
+    def mean_costs(self) -> dict[str, float]:
+        d = self.__dict__
+        if d.get("_last") is not None:
+            d["_mean_costs"], d["_last"] = summarize(d["_last"]), None
+        return d["_mean_costs"]
+
+    @mean_costs.setter
+    def mean_costs(self, value: dict[str, float]) -> None:
+        self.__dict__["_mean_costs"], self.__dict__["_last"] = value, None
 
     def __reduce__(self) -> tuple:
         return _plain_info, (self._fields(),)

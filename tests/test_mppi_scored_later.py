@@ -87,12 +87,12 @@ def test_copies_pickles_and_replace_give_plain_plans_with_the_values():
     state = vp.State.at_rest(np.array([x0 + 0.3, 0.5 * (y0 + y1), 0.11, 0.0, 0.0, 0.0]))
     pl = MPPIPlanner(KinematicDynamics(), map=m, K=32, H=10, seed=0)
     want = pl.plan(state, goal)
-    want_cost, want_costs = want.cost, dict(want.info.costs)
+    want_cost, want_costs, want_mean = want.cost, dict(want.info.costs), dict(want.info.mean_costs)
     for make in (copy.deepcopy, copy.copy, lambda p: pickle.loads(pickle.dumps(p))):
         pl.reset()
         got = make(pl.plan(state, goal))  # copied before its cost was read
         assert type(got) is vp.Plan and type(got.info) is vp.PlanInfo
-        assert got.cost == want_cost and got.info.costs == want_costs
+        assert got.cost == want_cost and got.info.costs == want_costs and got.info.mean_costs == want_mean
         np.testing.assert_array_equal(got.actions, want.actions)
     pl.reset()
     r = dataclasses.replace(pl.plan(state, goal), cost=1.5)

@@ -27,6 +27,7 @@ Terms (names as they appear in ``Plan.info["costs"]``):
 from __future__ import annotations
 
 import copy
+import functools
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -844,12 +845,19 @@ class CostFunction:
         )
         if not same:
             return [t._combine(raw, bad) for t, (raw, bad) in zip(terms, scored)]
-        w = torch.tensor([t.weight for t in terms], dtype=like.dtype, device=like.device)[:, None]
+        w = _weights(tuple(t.weight for t in terms), like.dtype, like.device)
         out = w * torch.nan_to_num(torch.stack(raws), nan=_MAX_RAW, posinf=_MAX_RAW).clamp_(0.0, _MAX_RAW)
         for i, (_, bad) in enumerate(scored):
             if bad is not None:
                 out[i] += INFEASIBLE_COST * bad.to(out.dtype)
         return list(out.unbind(0))
+
+
+@functools.lru_cache(maxsize=64)
+def _weights(weights: tuple[float, ...], dtype: torch.dtype, device: torch.device) -> Tensor:
+    """(T, 1) term weights as a tensor, built once per weight set (the same values every call)."""
+    with _normal_tensors():
+        return torch.tensor(weights, dtype=dtype, device=device)[:, None]
 
 
 def _on_batch(t: CostTerm) -> bool:
