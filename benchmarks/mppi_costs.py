@@ -10,10 +10,12 @@ torch thread; times are process CPU seconds (the machine is shared: wall time is
     .venv/bin/python benchmarks/mppi_costs.py --quick    # K = 256 only, fewer repeats, TAL only
 
 Sections (``--sections``):
-- ``parts``: per K (H = 20), sample-steps/s (K * H / CPU s) of ``plan()`` of kinematic-mppi and of
-  its parts: ``dynamics`` (KinematicDynamics.rollout of the K samples), ``costs`` (the default
-  CostFunction on them), ``sampling`` (MPPI.sample_noise), ``weights`` (the rest of one MPPI
-  iteration: perturbation, importance-sampling term, softmax, update), each before / after.
+- ``parts``: per K (H = 20), sample-steps/s (K * H / CPU s) of ``plan()`` of kinematic-mppi (and,
+  ``after_read_ms``, of a plan whose ``cost`` / ``info.costs`` / ``info.mean_costs`` are then read:
+  they are computed on first read) and of its parts: ``dynamics`` (KinematicDynamics.rollout of
+  the K samples), ``costs`` (the default CostFunction on them), ``sampling`` (MPPI.sample_noise),
+  ``weights`` (the rest of one MPPI iteration: perturbation, importance-sampling term, softmax,
+  update), each before / after.
 - ``learned``: the learned ``*-mppi`` pipelines (shipped weights) at K = 256, H = 20: CPU ms per
   ``plan()`` of everything but the model (its rollouts recorded once and replayed: the model did
   not change, and its 100+ ms would drown the difference), before / after, plus the model's own
@@ -76,6 +78,11 @@ def scene(seed: int = 100) -> tuple[vp.ElevationMap, vp.State]:
     return m, vp.sim.Simulator(m, seed=0).reset(START)
 
 
+def _read(plan: vp.Plan) -> float:
+    """Read every value the planner fills when first asked (the chosen plan's cost terms)."""
+    return plan.cost + sum(plan.info.costs.values()) + sum(plan.info.mean_costs.values())
+
+
 def _stub(ev: Evaluation) -> Callable[[torch.Tensor], Evaluation]:
     return lambda V: ev
 
@@ -95,6 +102,8 @@ def parts(K: int, H: int, repeats: int, log) -> list[dict]:
     opt_n, opt_r = MPPI(seed=0, K=K, H=H), mppi_v0.MPPI(seed=0, K=K, H=H)
     fns = {
         "plan/after": lambda: new.plan(st, GOAL),
+        # the chosen plan's terms are scored when first read: a caller that reads them pays this
+        "plan+read/after": lambda: _read(new.plan(st, GOAL)),
         "plan/before": lambda: ref.plan(st, GOAL),
         "dynamics/after": lambda: new.dynamics.rollout(st, V, new._local_map),
         "dynamics/before": lambda: ref.dynamics.rollout(st, V, ref._local_map),
@@ -120,8 +129,15 @@ def parts(K: int, H: int, repeats: int, log) -> list[dict]:
         if part == "plan":
             row["after_min_ms"] = 1e3 * t["plan/after"]["min_s"]
             row["after_best_sample_steps_per_s"] = K * H / t["plan/after"]["min_s"]
+            row["after_read_ms"] = 1e3 * t["plan+read/after"]["median_s"]
+            row["after_read_min_ms"] = 1e3 * t["plan+read/after"]["min_s"]
         row["speedup"] = row["before_ms"] / row["after_ms"] if row["after_ms"] > 0 else float("inf")
         rows.append(row)
+        if part == "plan":
+            log(
+                f"  K={K} plan, reading cost, info.costs, info.mean_costs: {row['after_read_ms']:8.3f} ms "
+                f"(best {row['after_read_min_ms']:.3f}; plan alone best {row['after_min_ms']:.3f})"
+            )
         log(
             f"  K={K} {part:9s} before {row['before_ms']:8.3f} ms  after {row['after_ms']:8.3f} ms  "
             f"x{row['speedup']:.2f}  ({row['after_sample_steps_per_s'] / 1e6:.2f}M sample-steps/s after)"
