@@ -800,7 +800,7 @@ class CostFunction:
             )
         poses = poses.to(torch.float32)
         actions = actions.to(torch.float32)
-        finite = torch.isfinite(poses).flatten(1).all(-1)
+        finite = _finite_rows(poses)
         reasons: dict[str, Tensor] = {}
         if not bool(finite.all()):
             poses = torch.where(finite[:, None, None], poses, ctx.pose0.expand_as(poses))
@@ -858,6 +858,16 @@ def _weights(weights: tuple[float, ...], dtype: torch.dtype, device: torch.devic
     """(T, 1) term weights as a tensor, built once per weight set (the same values every call)."""
     with _normal_tensors():
         return torch.tensor(weights, dtype=dtype, device=device)[:, None]
+
+
+def _finite_rows(poses: Tensor) -> Tensor:
+    """(K,) bool: every value of ``poses[k]`` is finite. A finite row sum proves it (any NaN or inf
+    makes the sum NaN or inf), one pass instead of isfinite's four; a non-finite sum (a broken
+    sample, or finite values summing past float32's range) is settled element by element."""
+    rows = poses.flatten(1)
+    if bool(torch.isfinite(rows.sum(-1)).all()):
+        return torch.ones(rows.shape[0], dtype=torch.bool, device=rows.device)
+    return torch.isfinite(rows).all(-1)
 
 
 def _on_batch(t: CostTerm) -> bool:
