@@ -241,6 +241,12 @@ class MPPIPlanner:
     optimised plan was infeasible but a sample was not), ``ess``, ``iterations``, ``n_infeasible``,
     ``settings`` (a copy), ``seconds`` (total, dynamics, costs, other) and, with
     ``settings.return_rollouts``, the top ``n_rollouts`` rollouts, their costs and actions.
+
+    The chosen plan is rolled out and checked by the terms that can reject it
+    (:meth:`CostFunction.feasibility`) during the solve; ``Plan.cost``, ``info.costs`` and
+    ``info.mean_costs`` are computed when first read (the same values as scoring at once, from the
+    terms as they were at plan time), so a caller that only applies the actions does not pay for
+    them. ``seconds`` covers the solve, not that later scoring.
     """
 
     def __init__(
