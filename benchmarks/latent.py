@@ -14,7 +14,8 @@ Sections (``--sections``):
 - ``multistep``: the multi-step FKD protocol of benchmarks/models.py (150 random starts on the
   dataset's held-out test episodes, recorded actions, mean 3-D position / orientation error after
   1, 5, 10, 20 steps) for the shipped exact fine-tuned VertiCoder, the latent model (multi-step
-  trained), the single-step-trained latent model (``--single-step``), the shipped TAL, E2E and
+  trained, backbone frozen), the same with its backbone fine-tuned on that loss (``--latent-ft``),
+  the single-step-trained latent model (``--single-step``), the shipped TAL, E2E and
   WM-VCT (trained on one-step error), the same fine-tuned on the N-step unrolled loss
   (``--multistep-run``, e.g. ``tal=runs/tal_h20/model`` or ``tal-ms``), the kinematic model and
   constant velocity.
@@ -148,6 +149,16 @@ def _multistep_trained(spec: str) -> tuple[str, Any]:
     return f"{MULTISTEP_LABELS[kind]} ({h}-step loss, fine-tuned, {where})", dyn
 
 
+def _latent_ft(spec: str) -> tuple[str, Any]:
+    """``--latent-ft``: "shipped" (verticoder-latent-ft) or a run's checkpoint stem -> (label, Dynamics)."""
+    if spec == "shipped":
+        return "VertiCoder latent, 20-step loss, backbone fine-tuned (shipped)", vp.models.load_default(
+            "verticoder-latent-ft"
+        )
+    dyn = vp.models.load_dynamics("verticoder-latent-ft", spec)
+    return "VertiCoder latent, 20-step loss, backbone fine-tuned (run)", dyn
+
+
 def multistep(
     data: Path,
     latent: str | None,
@@ -156,6 +167,7 @@ def multistep(
     seed: int,
     log,
     multistep_runs: list[str] | None = None,
+    latent_ft: str | None = None,
 ) -> tuple[list[dict], dict]:
     from vertiplan.data import WindowDataset
     from vertiplan.models.evaluate import ConstantVelocity, episodes_of, multistep_errors, start_points
@@ -171,8 +183,11 @@ def multistep(
         "VertiCoder FKD fine-tuned, exact rollout (shipped)": vp.models.load_default(
             "verticoder", dtype="fp32"
         ),
-        "VertiCoder latent, 20-step loss": _latent(latent),
+        "VertiCoder latent, 20-step loss, backbone frozen": _latent(latent),
     }
+    if latent_ft:
+        label, dyn = _latent_ft(latent_ft)
+        forward[label] = dyn
     if single:
         forward["VertiCoder latent, 1-step loss"] = _latent(single)
     forward["TAL (1-step loss, shipped)"] = vp.models.load_default("tal")
@@ -268,6 +283,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--latent", help="latent checkpoint stem (default: the shipped verticoder-latent)")
     ap.add_argument("--single-step", help="a latent checkpoint trained with --horizon 1, for its row")
     ap.add_argument(
+        "--latent-ft",
+        help="multistep: the backbone-fine-tuned latent model for its row: 'shipped' "
+        "(verticoder-latent-ft) or a run's checkpoint stem (verticoder-latent --finetune)",
+    )
+    ap.add_argument(
         "--multistep-run",
         action="append",
         help="multistep: a forward model trained with --horizon, for its row: KIND=STEM (a run, e.g. "
@@ -346,7 +366,14 @@ def main(argv: list[str] | None = None) -> int:
         if a.data is None:
             ap.error("--data is required for the multistep section")
         rows, meta = multistep(
-            a.data, a.latent, a.single_step, 8 if a.quick else a.n_starts, a.seed, log, a.multistep_run
+            a.data,
+            a.latent,
+            a.single_step,
+            8 if a.quick else a.n_starts,
+            a.seed,
+            log,
+            a.multistep_run,
+            a.latent_ft,
         )
 
         def plot(ax, rows):

@@ -22,6 +22,8 @@ DEFAULTS: dict[str, str] = {
     "tal": "vertiplan.models.baselines_common:load_default_dynamics",
     "wmvct": "vertiplan.models.baselines_common:load_default_dynamics",
     "verticoder-latent": "vertiplan.models.verticoder_latent:load_default",
+    # backbone fine-tuned with the cell on the same multi-step loss (--finetune): its own backbone
+    "verticoder-latent-ft": "vertiplan.models.verticoder_latent:load_default_ft",
     # the same baselines fine-tuned on the multi-step (unrolled) loss (vertiplan.models.multistep_train)
     "tal-ms": "vertiplan.models.baselines_common:load_default_dynamics",
     "wmvct-ms": "vertiplan.models.baselines_common:load_default_dynamics",

@@ -204,19 +204,33 @@ def lr_at(step: int, total: int, cfg: TrainConfig) -> float:
 
 
 def make_optimizer(module: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
-    """AdamW over the trainable parameters; no weight decay on vectors (biases, norms, tokens)."""
-    decay, no_decay = [], []
-    for _, p in sorted(module.named_parameters(), key=lambda kv: kv[0]):
+    """AdamW over the trainable parameters; no weight decay on vectors (biases, norms, tokens).
+
+    A module with a method ``lr_scale(name) -> float`` gets its parameters grouped by that factor
+    (e.g. a fine-tuned backbone at 0.1x the head's learning rate): each group's ``lr_scale`` multiplies
+    the scheduled rate (:meth:`Trainer.step`). The groups of factor 1 come first."""
+    scale_of = getattr(module, "lr_scale", None)
+    groups: dict[tuple[float, bool], list[nn.Parameter]] = {}
+    for name, p in sorted(module.named_parameters(), key=lambda kv: kv[0]):
         if not p.requires_grad:
             continue
-        (decay if p.ndim >= 2 else no_decay).append(p)
-    if not decay and not no_decay:
+        scale = float(scale_of(name)) if callable(scale_of) else 1.0
+        if not (math.isfinite(scale) and scale > 0):
+            raise ValueError(f"lr_scale of {name} must be a finite positive number, got {scale}")
+        groups.setdefault((scale, p.ndim >= 2), []).append(p)
+    if not groups:
         raise ValueError("the module has no trainable parameters (everything is frozen)")
-    groups = [
-        {"params": decay, "weight_decay": cfg.weight_decay},
-        {"params": no_decay, "weight_decay": 0.0},
-    ]
-    return torch.optim.AdamW([g for g in groups if g["params"]], lr=cfg.lr)
+    order = sorted(groups, key=lambda k: (k[0] != 1.0, -k[0], not k[1]))
+    param_groups = []
+    for scale, decay in order:
+        g: dict[str, Any] = {
+            "params": groups[(scale, decay)],
+            "weight_decay": cfg.weight_decay if decay else 0.0,
+        }
+        if scale != 1.0:
+            g["lr_scale"] = scale
+        param_groups.append(g)
+    return torch.optim.AdamW(param_groups, lr=cfg.lr)
 
 
 def count_parameters(module: nn.Module) -> tuple[int, int]:
@@ -512,8 +526,9 @@ class Trainer:
     def step(self, batch: dict[str, Any]) -> float:
         """One optimiser step on ``batch`` at the scheduled learning rate; returns the loss."""
         batch = to_device(batch, self.device)
+        lr = lr_at(self.global_step, self.total, self.cfg)
         for g in self.opt.param_groups:
-            g["lr"] = lr_at(self.global_step, self.total, self.cfg)
+            g["lr"] = lr * g.get("lr_scale", 1.0)
         with _autocast(self.device, self.amp or "off"):
             loss, self.metrics = self.wrapped(batch)
         if not torch.isfinite(loss):

@@ -376,3 +376,132 @@ def load_default(stem: Any, device: str | torch.device = "cpu", dtype: str = "fp
     """The latent checkpoint at ``stem`` as a :class:`LatentDynamics`."""
     backbone, cell = load_latent(stem, device=device)
     return LatentDynamics(backbone, cell, device=device, dtype=dtype)
+
+
+# ----------------------------------------------------------------------------------------------
+# the fine-tuned variant ("verticoder-latent-ft"): its own backbone + cell in one checkpoint
+
+KIND_FT = "verticoder-latent-ft"
+
+
+class LatentFT(nn.Module):
+    """A backbone fine-tuned together with its latent cell (``vertiplan train verticoder-latent
+    --finetune``): one module, one checkpoint, so the pair can never be split. The SWAE inside the
+    backbone stays frozen (it is the shipped ``swae`` checkpoint bit for bit)."""
+
+    def __init__(self, backbone: VertiCoder, cell: LatentCell) -> None:
+        super().__init__()
+        if cell.config.d_ctx != backbone.config.d_model:
+            raise ValueError(
+                f"cell takes a ctx of {cell.config.d_ctx}, the backbone gives {backbone.config.d_model}"
+            )
+        self.backbone = backbone
+        self.cell = cell
+
+    def arch(self) -> dict[str, Any]:
+        return {
+            "kind": KIND_FT,
+            "backbone": self.backbone.config.to_dict(),
+            "cell": self.cell.config.to_dict(),
+        }
+
+    def stats(self) -> dict[str, list[float]]:
+        return self.cell.stats()
+
+
+class _FTWithoutSWAE(nn.Module):
+    """The parameters of a :class:`LatentFT` except the frozen SWAE, sharing storage with it (loading
+    into it loads into the model): the shipped form, ~1.2 MB in fp16 instead of ~8.5 MB."""
+
+    def __init__(self, model: LatentFT) -> None:
+        super().__init__()
+        backbone = copy.copy(model.backbone)  # shallow: same parameters, its own submodule table
+        backbone._modules = {k: v for k, v in model.backbone._modules.items() if k != "swae"}
+        self.backbone = backbone
+        self.cell = model.cell
+
+
+def _ref(target: Path, stem: Path) -> str:
+    """``target`` relative to ``stem``'s folder when inside it (the folder can move), else absolute."""
+    try:
+        return str(target.resolve().relative_to(stem.resolve().parent))
+    except ValueError:
+        return str(target.resolve())
+
+
+def save_latent_ft(
+    stem: str | Path,
+    model: LatentFT,
+    extra: dict[str, Any] | None = None,
+    dtype: str = "fp32",
+    swae_stem: str | Path | None = None,
+) -> None:
+    """Write a :class:`LatentFT` checkpoint. With ``swae_stem`` (a SWAE checkpoint equal to the
+    model's frozen SWAE up to fp16, checked now) the SWAE is left out and referenced by path and
+    sha256, as the shipped fine-tuned IKD does; without it the checkpoint holds everything."""
+    from vertiplan.models.checkpoint import _sha256, checkpoint_paths, save_checkpoint
+
+    stem = Path(stem)
+    cfg = {**(extra or {}), "arch": model.arch(), "stats": model.stats()}
+    if swae_stem is None:
+        save_checkpoint(stem, model, cfg, dtype=dtype)
+        return
+    from vertiplan.models.export import _same_up_to_fp16
+    from vertiplan.models.registry import load_trained
+
+    sstem = Path(swae_stem)
+    swae = load_trained(sstem)
+    if not _same_up_to_fp16(swae.state_dict(), model.backbone.swae.state_dict()):
+        raise ValueError(f"{sstem} is not the SWAE inside this model (weights differ)")
+    cfg["swae"] = {"stem": _ref(sstem, stem), "sha256": _sha256(checkpoint_paths(sstem)[0])}
+    save_checkpoint(stem, _FTWithoutSWAE(model), cfg, dtype=dtype)
+
+
+def load_latent_ft(stem: str | Path, device: str | torch.device = "cpu") -> LatentFT:
+    """The :class:`LatentFT` of a checkpoint written by :func:`save_latent_ft` (eval mode). ValueError
+    when it is not a ``verticoder-latent-ft`` checkpoint, or when the SWAE checkpoint it names is
+    missing or not the one it was trained with (sha256): the fine-tuned backbone's ctx, and so the
+    cell, are only valid on that SWAE's latents."""
+    from vertiplan.models.checkpoint import _sha256, checkpoint_paths, load_checkpoint, read_config
+    from vertiplan.models.verticoder import VertiCoderConfig
+
+    stem = Path(stem)
+    cfg = read_config(stem)
+    arch = cfg.get("arch") or {}
+    if arch.get("kind") != KIND_FT:
+        raise ValueError(f"{stem} is not a {KIND_FT} checkpoint (arch kind {arch.get('kind')!r})")
+    backbone = VertiCoder(VertiCoderConfig.from_dict(arch["backbone"]), stats=cfg.get("stats"))
+    model = LatentFT(backbone, LatentCell(LatentConfig.from_dict(arch["cell"]), stats=cfg.get("stats")))
+    ref = cfg.get("swae")
+    if ref is None:
+        load_checkpoint(stem, lambda c: model, expect={"arch": {"kind": KIND_FT}})
+    else:
+        from vertiplan.models.registry import load_trained
+
+        sstem = Path(ref["stem"])
+        if not sstem.is_absolute():
+            sstem = stem.parent / sstem
+        wpath, _ = checkpoint_paths(sstem)
+        if not wpath.is_file():
+            raise ValueError(f"{stem}: its SWAE checkpoint {wpath} does not exist")
+        if _sha256(wpath) != ref.get("sha256"):
+            raise ValueError(
+                f"{stem}: SWAE {wpath} is not the one this fine-tuned latent model was trained with "
+                "(sha256 differs)"
+            )
+        try:
+            model.backbone.swae.load_state_dict(load_trained(sstem).state_dict(), strict=True)
+        except RuntimeError as e:
+            raise ValueError(f"{stem}: the SWAE {sstem} does not fit its backbone: {e}") from e
+        load_checkpoint(stem, lambda c: _FTWithoutSWAE(model), expect={"arch": {"kind": KIND_FT}})
+    model.checkpoint_config = cfg
+    return model.to(device).eval()
+
+
+def load_default_ft(stem: Any, device: str | torch.device = "cpu", dtype: str = "fp32") -> LatentDynamics:
+    """The fine-tuned latent checkpoint at ``stem`` as a :class:`LatentDynamics` named
+    ``verticoder-latent-ft`` (the same interface and batching as ``verticoder-latent``)."""
+    model = load_latent_ft(stem, device=device)
+    dyn = LatentDynamics(model.backbone, model.cell, device=device, dtype=dtype)
+    dyn.name = KIND_FT
+    return dyn

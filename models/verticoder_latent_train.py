@@ -46,6 +46,10 @@ POS_SCALE = 0.05
 ANG_SCALE = 0.05
 """Angle errors are divided by this (radians, ~3 deg) inside the Huber loss."""
 MAX_HORIZON = 20
+FT_EPOCHS = 10
+"""Default epochs of a ``--finetune`` run (it starts from a trained cell and backbone)."""
+FT_LR = 1e-3
+"""Default cell learning rate of a ``--finetune`` run (the backbone's is :data:`BACKBONE_LR_SCALE` of it)."""
 
 
 class MultiMapCropper:
@@ -426,12 +430,29 @@ def train_from_options(data: str | Path, out: str | Path, options: Any) -> Any:
     spec = STAGES["verticoder-latent"]
     if not options.backbone:
         raise ValueError("verticoder-latent needs --backbone (a VertiCoder or fine-tuned FKD checkpoint)")
-    if options.finetune:
-        raise ValueError("verticoder-latent trains with the backbone frozen; --finetune is not supported")
 
     def pick(v: Any, default: Any) -> Any:
         return default if v is None else v
 
+    if options.finetune:  # backbone + cell together (train_latent_ft)
+        return train_latent_ft(
+            data,
+            out,
+            options.backbone,
+            options.init,
+            horizon=pick(options.horizon, MAX_HORIZON),
+            epochs=pick(options.epochs, FT_EPOCHS),
+            batch_size=pick(options.batch_size, spec.batch_size),
+            lr=pick(options.lr, FT_LR),
+            weight_decay=pick(options.weight_decay, spec.weight_decay),
+            seed=options.seed,
+            max_steps=options.max_steps,
+            threads=options.threads,
+            arch=options.arch_kw() or None,
+            progress=options.progress,
+        )
+    if options.init:
+        raise ValueError("verticoder-latent --init starts a fine-tune run: it needs --finetune")
     return train_latent(
         data,
         out,
@@ -469,3 +490,252 @@ def export_latent(
     cell = load_checkpoint(run_stem, build_cell)
     keep = {k: v for k, v in cfg.items() if k in ("stage", "data_hash", "robot", "train")}
     save_latent(dest_stem, cell, target, {**keep, "exported_from": str(run_stem)}, dtype="fp16")
+
+
+# ----------------------------------------------------------------------------------------------
+# the fine-tuned variant: backbone and cell trained together on the same unrolled loss
+
+BACKBONE_LR_SCALE = 0.3
+"""The fine-tuned backbone's learning rate as a fraction of the cell's: it starts trained and moves
+every window's ctx at once (with the default cell rate 1e-3 it gets 3e-4, the rate the shipped
+fine-tuned FKD was trained at)."""
+
+
+class FineTuneTrainee(nn.Module):
+    """Backbone (transformer, tokens, input projections) + cell trained on the unrolled loss; the SWAE
+    stays frozen and its latents of every distinct patch are precomputed (``latents`` (U, d), a plain
+    attribute: data, not state). A batch's windows are ``idx`` (B, T) into ``latents`` with their
+    recorded ``win_deltas`` (B, T, 6) and ``win_actions`` (B, T, 2) (the last one masked as in
+    deployment), plus what :class:`MultiStepTrainee` needs except ``ctx``."""
+
+    def __init__(
+        self,
+        model: Any,
+        cropper: MultiMapCropper,
+        latents: Tensor,
+        backbone_lr_scale: float = BACKBONE_LR_SCALE,
+        delta_weight: float = 1.0,
+    ) -> None:
+        super().__init__()
+        self.model = model  # a verticoder_latent.LatentFT
+        self.cropper = cropper
+        self.latents = latents
+        self.backbone_lr_scale = float(backbone_lr_scale)
+        self.delta_weight = float(delta_weight)
+        bb = model.backbone
+        bb.swae.requires_grad_(False)
+        # the pretext's own output heads take no part in this loss: keep them out of the optimiser
+        bb.next_patch_head.requires_grad_(False)
+        bb.recon_head.requires_grad_(False)
+
+    def lr_scale(self, name: str) -> float:
+        """Read by :func:`vertiplan.models.train.make_optimizer`: the backbone at a lower rate."""
+        return self.backbone_lr_scale if name.startswith("model.backbone.") else 1.0
+
+    def loss(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        for k in (
+            "idx",
+            "win_deltas",
+            "win_actions",
+            "pose0",
+            "nd_prev",
+            "actions",
+            "poses",
+            "mask",
+            "map_id",
+        ):
+            if k not in batch:
+                raise ValueError(f"FineTuneTrainee.loss needs batch[{k!r}]")
+        bb, cell = self.model.backbone, self.model.cell
+        lat = self.latents[batch["idx"]]
+        x, _ = bb.embed(lat, batch["win_deltas"], batch["win_actions"], mask_last_action=True)
+        ctx = bb.transformer(x)[:, 0]
+        mid = batch["map_id"]
+        pred, nd = cell.unroll(
+            ctx, batch["pose0"], batch["nd_prev"], batch["actions"], lambda p: self.cropper(p, mid)
+        )
+        return unrolled_pose_loss(
+            pred, nd, batch["pose0"], batch["poses"], batch["mask"], cell.scale(), self.delta_weight
+        )
+
+
+@torch.no_grad()
+def cached_latents(backbone: VertiCoder, cache: Any, key: str, path: Path, progress: bool = False) -> Tensor:
+    """SWAE latents (U, d) of the cache's distinct patches, computed once and kept in ``path``
+    (reused while its metadata ``key`` matches: the SWAE is frozen, so they never change)."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    from vertiplan.models.stages import encode_patches
+
+    if path.is_file():
+        with safe_open(str(path), "pt") as f:
+            if (f.metadata() or {}).get("key") == key:
+                return load_file(str(path))["latents"]
+    t0 = time.perf_counter()
+    lat = encode_patches(backbone.swae, cache.patches, progress=progress).float().contiguous()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    save_file({"latents": lat}, str(tmp), metadata={"key": key})
+    tmp.replace(path)
+    print(
+        f"[latent-ft] SWAE latents of {lat.shape[0]} patches in {time.perf_counter() - t0:.1f} s",
+        file=sys.stderr,
+        flush=True,
+    )
+    return lat
+
+
+def train_latent_ft(
+    data: str | Path,
+    out: str | Path,
+    backbone: str | Path,
+    init: str | Path | None = None,
+    *,
+    horizon: int = MAX_HORIZON,
+    epochs: int = FT_EPOCHS,
+    batch_size: int = 128,
+    lr: float = FT_LR,
+    backbone_lr_scale: float = BACKBONE_LR_SCALE,
+    weight_decay: float = 1e-4,
+    seed: int = 0,
+    max_steps: int | None = None,
+    threads: int | None = None,
+    arch: dict[str, Any] | None = None,
+    delta_weight: float = 1.0,
+    progress: bool = False,
+    stop_after: int | None = None,
+) -> Any:
+    """Fine-tune ``backbone`` (a VertiCoder checkpoint stem: pretext or fine-tuned FKD) together with
+    a latent cell on the N-step unrolled loss over the train split of ``data`` into ``out``
+    (resumable, through :func:`vertiplan.models.train.fit`). ``init``: a ``verticoder-latent``
+    checkpoint whose cell to start from; it must have been trained on this very backbone (sha256;
+    ValueError otherwise). The cell's rate is ``lr``, the backbone's ``lr * backbone_lr_scale``; the
+    SWAE stays frozen (its latents are computed once per distinct patch and cached in ``out``).
+    Returns the :class:`~vertiplan.models.train.TrainResult` (``module`` = the
+    :class:`~vertiplan.models.verticoder_latent.LatentFT`); the checkpoint is ``out/model``
+    (self-contained; :func:`export_latent_ft` ships it without the SWAE)."""
+    from vertiplan.data import WindowDataset
+    from vertiplan.data.cache import build_window_cache
+    from vertiplan.models.checkpoint import read_config
+    from vertiplan.models.train import TrainConfig, data_fingerprint, fit, seed_everything
+    from vertiplan.models.verticoder_latent import LatentFT, build_cell, save_latent_ft
+
+    if not 1 <= int(horizon) <= MAX_HORIZON:
+        raise ValueError(f"horizon must be in 1..{MAX_HORIZON}, got {horizon!r}")
+    if not (np.isfinite(backbone_lr_scale) and backbone_lr_scale > 0):
+        raise ValueError(f"backbone_lr_scale must be a finite positive number, got {backbone_lr_scale!r}")
+    if threads:
+        torch.set_num_threads(int(threads))
+    out = Path(out)
+    from vertiplan.models.checkpoint import checkpoint_paths
+
+    for what, stem in (("--backbone", backbone), ("--init", init)):
+        if stem is not None and not checkpoint_paths(stem)[0].is_file():
+            raise ValueError(
+                f"{what} {stem}: no such checkpoint ({checkpoint_paths(stem)[0]} does not exist)"
+            )
+    bsha = _sha_of(backbone)
+    if init is not None:
+        ref = read_config(init).get("backbone") or {}
+        if ref.get("sha256") != bsha:
+            raise ValueError(
+                f"--init {init} is a latent cell trained on another backbone than {backbone} (sha256 "
+                "differs): a cell is only valid on the backbone whose ctx it learnt"
+            )
+    try:
+        ds = WindowDataset(data, split="train", cache="disk")
+    except OSError:  # read-only dataset folder
+        ds = WindowDataset(data, split="train")
+    t0 = time.perf_counter()
+    fut = future_arrays(ds, int(horizon))
+    cache = build_window_cache(ds, progress=progress)
+    if len(cache) != fut["pose0"].shape[0]:
+        raise RuntimeError(f"window cache has {len(cache)} windows, the dataset {fut['pose0'].shape[0]}")
+    bb = backbone_of(backbone)
+    lat = cached_latents(
+        bb, cache, f"{bsha}:{cache.patches.shape[0]}", out / "latent_cache.safetensors", progress
+    )
+    print(f"[latent-ft] data ready in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+    seed_everything(seed)
+    if init is not None:
+        from vertiplan.models.checkpoint import load_checkpoint
+
+        if arch:
+            raise ValueError("--arch does not apply with --init (the cell's architecture is the init's)")
+        cell = load_checkpoint(init, build_cell, expect={"arch": {"kind": "verticoder-latent"}})
+    else:
+        cell_cfg = LatentConfig.from_dict({"d_ctx": bb.config.d_model, **(arch or {})})
+        cell = LatentCell(cell_cfg, stats={"delta_scale": bb.delta_scale.tolist()})
+    model = LatentFT(bb, cell)
+    grids, ep_map = map_ids(ds)
+    trainee = FineTuneTrainee(
+        model, MultiMapCropper(grids, cell.config.patch_shape), lat, backbone_lr_scale, delta_weight
+    )
+    t = cache.history
+    scale = bb.delta_scale.clamp_min(DELTA_SCALE_MIN)
+    tensors = {k: fut[k] for k in ("pose0", "actions", "poses", "mask")}
+    tensors.update(
+        idx=cache.index[:, :t].contiguous(),
+        win_deltas=cache.small["deltas"].float(),
+        win_actions=cache.small["actions"].float(),
+        nd_prev=cache.small["deltas"][:, -1].float() / scale,
+        map_id=ep_map[fut["episode"]],
+    )
+    cfg = TrainConfig(
+        epochs=epochs,
+        batch_size=batch_size,
+        lr=lr,
+        weight_decay=weight_decay,
+        seed=seed,
+        max_steps=max_steps,
+        device="cpu",
+        amp="off",
+        progress=progress,
+    )
+    dhash = data_fingerprint(data)
+    extra = {
+        "stage": "verticoder-latent",
+        "data_hash": dhash,
+        "robot": ds.meta.get("robot"),
+        "train": {
+            **cfg.to_dict(),
+            "horizon": int(horizon),
+            "delta_weight": float(delta_weight),
+            "frozen": False,
+            "backbone_lr_scale": float(backbone_lr_scale),
+            "backbone_init": str(backbone),
+            "backbone_init_sha256": bsha,
+            "init": None if init is None else str(init),
+        },
+    }
+    res = fit(
+        trainee,
+        TensorRows(tensors),
+        out,
+        cfg,
+        stage=f"verticoder-latent-ft-h{int(horizon)}",
+        export=lambda m, stem: save_latent_ft(stem, m.model, extra),
+        meta={"data_hash": dhash},
+        stop_after=stop_after,
+    )
+    res.module = trainee.model
+    return res
+
+
+def export_latent_ft(run_stem: str | Path, dest_stem: str | Path, swae_stem: str | Path) -> int:
+    """Copy a finished fine-tuned latent run (``RUN/model``) to ``dest_stem`` in fp16 without its
+    frozen SWAE, which it then takes from ``swae_stem`` (checked equal now, by sha256 on load).
+    Returns the weights file's size in bytes."""
+    from vertiplan.models.checkpoint import read_config
+    from vertiplan.models.registry import check_finished
+    from vertiplan.models.verticoder_latent import load_latent_ft, save_latent_ft
+
+    check_finished(run_stem)
+    model = load_latent_ft(run_stem)
+    keep = {k: v for k, v in read_config(run_stem).items() if k in ("stage", "data_hash", "robot", "train")}
+    save_latent_ft(
+        dest_stem, model, {**keep, "exported_from": str(run_stem)}, dtype="fp16", swae_stem=swae_stem
+    )
+    dest = Path(dest_stem)
+    return dest.with_name(dest.name + ".safetensors").stat().st_size

@@ -218,8 +218,8 @@ def test_train_latent_resumes_and_learns(tiny_data, tmp_path):
 
 
 def test_train_stage_cli_checks_its_options(tmp_path):
-    """`vertiplan train verticoder-latent` is a registered stage; it names a missing backbone and
-    refuses --finetune (the backbone is frozen: its ctx is precomputed)."""
+    """`vertiplan train verticoder-latent` is a registered stage; it names a missing backbone (frozen
+    and --finetune) and refuses --init without --finetune (a frozen run trains a fresh cell)."""
     import argparse
 
     from vertiplan.cli.train import add_arguments, options_from_args
@@ -233,6 +233,111 @@ def test_train_stage_cli_checks_its_options(tmp_path):
             "verticoder-latent", tmp_path, tmp_path / "o", options_from_args(p.parse_args(base))
         )
     opts = options_from_args(p.parse_args([*base, "--backbone", "x", "--finetune", "--horizon", "5"]))
-    assert opts.horizon == 5
-    with pytest.raises(ValueError, match="frozen"):
+    assert opts.horizon == 5 and opts.finetune
+    with pytest.raises(ValueError, match="--backbone x: no such checkpoint"):
         train_from_folder("verticoder-latent", tmp_path, tmp_path / "o", opts)
+    opts = options_from_args(p.parse_args([*base, "--backbone", "x", "--init", "y"]))
+    with pytest.raises(ValueError, match="needs --finetune"):
+        train_from_folder("verticoder-latent", tmp_path, tmp_path / "o", opts)
+
+
+def _ft_args(data, out, bb, init, *extra):
+    return ["verticoder-latent", "--data", str(data), "--out", str(out), "--backbone", str(bb),
+            "--init", str(init), "--finetune", "--horizon", "4", "--epochs", "2", "--batch-size", "16",
+            "--max-steps", "6", "--threads", "1", "--no-progress", *extra]  # fmt: skip
+
+
+def test_finetune_trains_backbone_and_cell_resumes_and_loads(tiny_data, tmp_path, world):
+    """`vertiplan train verticoder-latent --finetune --init CELL`: backbone (not its SWAE) and cell
+    both move, a run stopped and resumed ends where a straight one does, and the checkpoint loads as
+    the "verticoder-latent-ft" Dynamics, with batched rollouts equal to one-by-one ones."""
+    import argparse
+
+    from vertiplan.cli.train import add_arguments, options_from_args
+    from vertiplan.models.stages import train_from_folder
+    from vertiplan.models.verticoder_latent import load_latent_ft
+    from vertiplan.models.verticoder_latent_train import FT_LR, train_latent_ft
+
+    bb, cell = _tiny_backbone(), _tiny_cell()
+    save_checkpoint(tmp_path / "bb", bb)
+    save_latent(tmp_path / "lat", cell, tmp_path / "bb")
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    args = options_from_args(
+        p.parse_args(_ft_args(tiny_data, tmp_path / "full", tmp_path / "bb", tmp_path / "lat"))
+    )
+    full = train_from_folder("verticoder-latent", tiny_data, tmp_path / "full", args)
+    assert full.steps == 6
+    part = train_latent_ft(tiny_data, tmp_path / "part", tmp_path / "bb", tmp_path / "lat", horizon=4,
+                           epochs=2, batch_size=16, lr=FT_LR, max_steps=6, stop_after=3)  # fmt: skip
+    assert part.steps == 3
+    args_p = options_from_args(
+        p.parse_args(_ft_args(tiny_data, tmp_path / "part", tmp_path / "bb", tmp_path / "lat"))
+    )
+    resumed = train_from_folder("verticoder-latent", tiny_data, tmp_path / "part", args_p)
+    assert resumed.resumed and resumed.steps == 6
+    sd_a, sd_b = full.module.state_dict(), resumed.module.state_dict()
+    assert all(torch.equal(sd_a[k], sd_b[k]) for k in sd_a)
+
+    ft = load_latent_ft(tmp_path / "full" / "model")
+    ref_bb, ref_cell = bb.state_dict(), cell.state_dict()
+    got_bb = ft.backbone.state_dict()
+    assert not torch.equal(got_bb["action_tok.weight"], ref_bb["action_tok.weight"])  # fine-tuned
+    assert not torch.equal(
+        got_bb["encoder.layers.0.linear1.weight"], ref_bb["encoder.layers.0.linear1.weight"]
+    )
+    assert all(torch.equal(got_bb[k], ref_bb[k]) for k in ref_bb if k.startswith("swae."))  # frozen
+    assert not torch.equal(ft.cell.state_dict()["cell.weight_ih"], ref_cell["cell.weight_ih"])
+
+    m, state, actions = world
+    dyn = vp.models.load_dynamics("verticoder-latent-ft", tmp_path / "full" / "model")
+    assert dyn.name == "verticoder-latent-ft"
+    batched = dyn.rollout(state, actions, m)
+    assert batched.shape == (actions.shape[0], actions.shape[1], 6) and torch.isfinite(batched).all()
+    for k in (0, 3):
+        torch.testing.assert_close(
+            batched[k : k + 1], dyn.rollout(state, actions[k : k + 1], m), atol=1e-5, rtol=0
+        )
+    other = vp.State(pose=state.poses[-2], poses=np.concatenate([state.poses[:1], state.poses[:-1]]),
+                     actions=state.actions)  # fmt: skip
+    starts = [state, other, state, other, other, state]
+    each = dyn.rollout(starts, actions, m)
+    for k, s in enumerate(starts):
+        torch.testing.assert_close(each[k : k + 1], dyn.rollout(s, actions[k : k + 1], m), atol=1e-5, rtol=0)
+    assert not torch.allclose(each[1], batched[1])  # a different start is a different rollout
+
+
+def test_finetune_refuses_mismatched_pairs(tiny_data, tmp_path, world):
+    """A cell trained on another backbone is refused as --init; the shipped form (no SWAE, fp16)
+    matches the run up to fp16 and refuses a SWAE checkpoint other than the one it was trained with."""
+    from vertiplan.models.verticoder_latent_train import export_latent_ft, train_latent_ft
+
+    bb = _tiny_backbone()
+    save_checkpoint(tmp_path / "bb", bb)
+    save_checkpoint(tmp_path / "other", _tiny_backbone(seed=7))
+    save_latent(tmp_path / "lat_other", _tiny_cell(), tmp_path / "other")
+    with pytest.raises(ValueError, match="another backbone"):
+        train_latent_ft(
+            tiny_data, tmp_path / "x", tmp_path / "bb", tmp_path / "lat_other", horizon=3, max_steps=1
+        )
+    save_latent(tmp_path / "lat", _tiny_cell(), tmp_path / "bb")
+    train_latent_ft(tiny_data, tmp_path / "run", tmp_path / "bb", tmp_path / "lat", horizon=3, epochs=1,
+                    batch_size=16, max_steps=2)  # fmt: skip
+    (tmp_path / "w").mkdir()
+    save_checkpoint(tmp_path / "w" / "swae", bb.swae, dtype="fp16")
+    size = export_latent_ft(tmp_path / "run" / "model", tmp_path / "w" / "ft", tmp_path / "w" / "swae")
+    assert size < 0.5 * (tmp_path / "run" / "model.safetensors").stat().st_size  # no SWAE, fp16
+    m, state, actions = world
+    ref = vp.models.load_dynamics("verticoder-latent-ft", tmp_path / "run" / "model").rollout(
+        state, actions, m
+    )
+    got = vp.models.load_dynamics("verticoder-latent-ft", tmp_path / "w" / "ft").rollout(state, actions, m)
+    assert (got - ref)[..., :3].abs().max() < 5e-3
+    with pytest.raises(ValueError, match="not the SWAE"):  # exporting against another SWAE
+        save_checkpoint(tmp_path / "w" / "swae2", _tiny_backbone(seed=7).swae, dtype="fp16")
+        export_latent_ft(tmp_path / "run" / "model", tmp_path / "w" / "ft2", tmp_path / "w" / "swae2")
+    save_checkpoint(tmp_path / "w" / "swae", _tiny_backbone(seed=7).swae, dtype="fp16")
+    with pytest.raises(ValueError, match="sha256"):
+        vp.models.load_dynamics("verticoder-latent-ft", tmp_path / "w" / "ft")
+    with pytest.raises(ValueError, match="not a verticoder-latent-ft"):
+        vp.models.load_dynamics("verticoder-latent-ft", tmp_path / "lat")

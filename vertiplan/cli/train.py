@@ -50,7 +50,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--frozen", dest="finetune", action="store_false", help="heads: freeze VertiCoder (default)"
     )
-    g.add_argument("--finetune", dest="finetune", action="store_true", help="heads: fine-tune VertiCoder too")
+    g.add_argument(
+        "--finetune",
+        dest="finetune",
+        action="store_true",
+        help="heads, verticoder-latent: fine-tune VertiCoder too",
+    )
     p.set_defaults(finetune=False)
     p.add_argument("--swae", help="verticoder: trained SWAE checkpoint (stem or .safetensors path)")
     p.add_argument("--backbone", help="heads: trained VertiCoder checkpoint")
