@@ -169,10 +169,13 @@ def test_multimap_cropper_matches_extract_patches():
         torch.testing.assert_close(got[ids == i], ref, atol=1e-5, rtol=0)
 
 
-def test_shipped_latent_model_drives_forward():
-    """The shipped weights: full throttle straight on flat ground moves forward (x grows by a
-    plausible distance), steering left turns left, the rollout stays finite."""
-    dyn = vp.models.load_default("verticoder-latent")
+@pytest.mark.parametrize("name", ["verticoder-latent", "verticoder-latent-ft"])
+def test_shipped_latent_model_drives_forward(name):
+    """The shipped weights (frozen backbone; fine-tuned backbone, its SWAE from models/weights/swae):
+    full throttle straight on flat ground moves forward (x grows by a plausible distance), steering
+    left turns left, the rollout stays finite."""
+    dyn = vp.models.load_default(name)
+    assert dyn.name == name
     m = vp.terrain.generate("flat", seed=0)
     state = vp.State.at_rest([1.0, 1.0, 0.0, 0.0, 0.0, 0.0])
     acts = torch.zeros(3, 20, 2)
@@ -256,7 +259,7 @@ def test_finetune_trains_backbone_and_cell_resumes_and_loads(tiny_data, tmp_path
     from vertiplan.cli.train import add_arguments, options_from_args
     from vertiplan.models.stages import train_from_folder
     from vertiplan.models.verticoder_latent import load_latent_ft
-    from vertiplan.models.verticoder_latent_train import FT_LR, train_latent_ft
+    from vertiplan.models.verticoder_latent_train import BACKBONE_LR_SCALE, FT_LR, train_latent_ft
 
     bb, cell = _tiny_backbone(), _tiny_cell()
     save_checkpoint(tmp_path / "bb", bb)
@@ -268,6 +271,11 @@ def test_finetune_trains_backbone_and_cell_resumes_and_loads(tiny_data, tmp_path
     )
     full = train_from_folder("verticoder-latent", tiny_data, tmp_path / "full", args)
     assert full.steps == 6
+    groups = json.loads((tmp_path / "full" / "train_state.json").read_text())["optimizer"]["param_groups"]
+    cell_lr = {g["lr"] for g in groups if "lr_scale" not in g}
+    bb_lr = {g["lr"] for g in groups if g.get("lr_scale") == BACKBONE_LR_SCALE}
+    assert len(cell_lr) == len(bb_lr) == 1 and len(groups) == 4  # the backbone at its lower rate
+    assert bb_lr.pop() == pytest.approx(BACKBONE_LR_SCALE * cell_lr.pop(), rel=1e-9)
     part = train_latent_ft(tiny_data, tmp_path / "part", tmp_path / "bb", tmp_path / "lat", horizon=4,
                            epochs=2, batch_size=16, lr=FT_LR, max_steps=6, stop_after=3)  # fmt: skip
     assert part.steps == 3

@@ -13,6 +13,8 @@
 #    exports it as the default IKD (verticoder_ikd; the frozen one stays as verticoder_ikd_frozen);
 # 6. fine-tunes the shipped TAL / WM-VCT / E2E on the multi-step (unrolled) loss (--horizon) into
 #    extra weights loadable by their own names (tal-ms, ...), next to the 1-step defaults.
+# 7. fine-tunes the shipped VertiCoder backbone together with the shipped latent cell on the same
+#    20-step loss into the extra weight verticoder-latent-ft (its own backbone + cell, no SWAE).
 # Every run is resumable: rerun the script after a kill and it continues where it stopped.
 # --amp is pinned to what `--amp auto` chose (by timing) for the shipped runs, so that a rerun does
 # the same arithmetic whatever the machine's load (auto may pick differently elsewhere).
@@ -106,3 +108,16 @@ train wmvct_h20 wmvct --horizon 20 --init models/weights/wmvct --epochs 3 --batc
 $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/wmvct_h20/model', 'models/weights/wmvct-ms')"
 train e2e_h10 e2e --task fkd --horizon 10 --init models/weights/e2e --epochs 2 --batch-size 32 --lr 3e-4 --amp off
 $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/e2e_h10/model', 'models/weights/e2e-ms')"
+
+# 7. the latent rollout with its backbone FINE-TUNED ("verticoder-latent-ft"): the shipped backbone
+# (models/weights/verticoder: transformer, tokens, input projections; its SWAE stays frozen, latents
+# computed once per distinct patch) and the shipped latent cell trained together on the same 20-step
+# unrolled loss, the backbone at 0.3x the cell's learning rate (1e-3). --init must be a cell trained on
+# this very backbone (sha256, else the run refuses). Its export holds its own fine-tuned backbone and
+# cell without the SWAE (taken from models/weights/swae by sha256); the default verticoder-latent
+# weights stay as they are. Shipped run (2026-12-16, one torch thread on the shared 2-core CPU, load
+# 3-7): 1,796 s in all (window cache + SWAE latents 20 s, then 10 epochs of 125-305 s as the load rose).
+train latent_ft_h20 verticoder-latent --finetune --epochs 10 --horizon 20 --lr 1e-3 \
+  --backbone models/weights/verticoder --init models/weights/verticoder-latent
+$PY -c "from vertiplan.models.verticoder_latent_train import export_latent_ft as e; \
+e('$RUNS/latent_ft_h20/model', 'models/weights/verticoder-latent-ft', 'models/weights/swae')"
