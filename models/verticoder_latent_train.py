@@ -358,7 +358,7 @@ def train_latent(
     (resumable); ``backbone``: a VertiCoder checkpoint stem (pretext or fine-tuned FKD), kept frozen.
     Returns :class:`vertiplan.models.train.TrainResult`; the checkpoint is ``out/model``."""
     from vertiplan.data import WindowDataset
-    from vertiplan.models.train import TrainConfig, data_fingerprint, fit, seed_everything
+    from vertiplan.models.train import fit, seed_everything
 
     if not 1 <= int(horizon) <= MAX_HORIZON:
         raise ValueError(f"horizon must be in 1..{MAX_HORIZON}, got {horizon!r}")
@@ -380,29 +380,20 @@ def train_latent(
     tensors = {k: t[k] for k in ("ctx", "pose0", "actions", "poses", "mask", "map_id")}
     tensors["nd_prev"] = t["last_delta"] / scale
     dataset = TensorRows(tensors)
-    cfg = TrainConfig(
-        epochs=epochs,
-        batch_size=batch_size,
-        lr=lr,
-        weight_decay=weight_decay,
-        seed=seed,
-        max_steps=max_steps,
-        device="cpu",
-        amp="off",
-        progress=progress,
+    cfg, extra, dhash = _run_config(
+        data,
+        ds,
+        epochs,
+        batch_size,
+        lr,
+        weight_decay,
+        seed,
+        max_steps,
+        progress,
+        horizon,
+        delta_weight,
+        frozen=True,
     )
-    dhash = data_fingerprint(data)
-    extra = {
-        "stage": "verticoder-latent",
-        "data_hash": dhash,
-        "robot": ds.meta.get("robot"),
-        "train": {
-            **cfg.to_dict(),
-            "horizon": int(horizon),
-            "delta_weight": float(delta_weight),
-            "frozen": True,
-        },
-    }
 
     def export(m: nn.Module, stem: Path) -> None:
         inner = m.cell if hasattr(m, "cell") else m
@@ -618,7 +609,7 @@ def train_latent_ft(
     from vertiplan.data import WindowDataset
     from vertiplan.data.cache import build_window_cache
     from vertiplan.models.checkpoint import read_config
-    from vertiplan.models.train import TrainConfig, data_fingerprint, fit, seed_everything
+    from vertiplan.models.train import fit, seed_everything
     from vertiplan.models.verticoder_latent import LatentFT, build_cell, save_latent_ft
 
     if not 1 <= int(horizon) <= MAX_HORIZON:
@@ -682,33 +673,24 @@ def train_latent_ft(
         nd_prev=cache.small["deltas"][:, -1].float() / scale,
         map_id=ep_map[fut["episode"]],
     )
-    cfg = TrainConfig(
-        epochs=epochs,
-        batch_size=batch_size,
-        lr=lr,
-        weight_decay=weight_decay,
-        seed=seed,
-        max_steps=max_steps,
-        device="cpu",
-        amp="off",
-        progress=progress,
+    cfg, extra, dhash = _run_config(
+        data,
+        ds,
+        epochs,
+        batch_size,
+        lr,
+        weight_decay,
+        seed,
+        max_steps,
+        progress,
+        horizon,
+        delta_weight,
+        frozen=False,
+        backbone_lr_scale=float(backbone_lr_scale),
+        backbone_init=str(backbone),
+        backbone_init_sha256=bsha,
+        init=None if init is None else str(init),
     )
-    dhash = data_fingerprint(data)
-    extra = {
-        "stage": "verticoder-latent",
-        "data_hash": dhash,
-        "robot": ds.meta.get("robot"),
-        "train": {
-            **cfg.to_dict(),
-            "horizon": int(horizon),
-            "delta_weight": float(delta_weight),
-            "frozen": False,
-            "backbone_lr_scale": float(backbone_lr_scale),
-            "backbone_init": str(backbone),
-            "backbone_init_sha256": bsha,
-            "init": None if init is None else str(init),
-        },
-    }
     res = fit(
         trainee,
         TensorRows(tensors),
@@ -739,3 +721,42 @@ def export_latent_ft(run_stem: str | Path, dest_stem: str | Path, swae_stem: str
     )
     dest = Path(dest_stem)
     return dest.with_name(dest.name + ".safetensors").stat().st_size
+
+
+def _run_config(
+    data: str | Path,
+    ds: Any,
+    epochs: int,
+    batch_size: int,
+    lr: float,
+    weight_decay: float,
+    seed: int,
+    max_steps: int | None,
+    progress: bool,
+    horizon: int,
+    delta_weight: float,
+    **train: Any,
+) -> tuple[Any, dict, str]:
+    """The latent stage's TrainConfig (CPU, fp32), the checkpoint metadata both of its variants
+    store (``train`` adds the variant's own keys after the shared ones) and the data fingerprint."""
+    from vertiplan.models.train import TrainConfig, data_fingerprint
+
+    cfg = TrainConfig(
+        epochs=epochs,
+        batch_size=batch_size,
+        lr=lr,
+        weight_decay=weight_decay,
+        seed=seed,
+        max_steps=max_steps,
+        device="cpu",
+        amp="off",
+        progress=progress,
+    )
+    dhash = data_fingerprint(data)
+    extra = {
+        "stage": "verticoder-latent",
+        "data_hash": dhash,
+        "robot": ds.meta.get("robot"),
+        "train": {**cfg.to_dict(), "horizon": int(horizon), "delta_weight": float(delta_weight), **train},
+    }
+    return cfg, extra, dhash
