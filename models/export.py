@@ -7,7 +7,6 @@ form of a frozen head (the head alone, a few kB, referring to the backbone check
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -42,9 +41,7 @@ class _WithoutSWAE(nn.Module):
 
     def __init__(self, model: HeadModel) -> None:
         super().__init__()
-        backbone = copy.copy(model.backbone)  # shallow: same parameters, its own submodule table
-        backbone._modules = {k: v for k, v in model.backbone._modules.items() if k != "swae"}
-        self.backbone = backbone
+        self.backbone = model.backbone.without_swae()
         self.head = model.head
         if isinstance(model, BC):
             self.register_buffer("goal_scale", model.goal_scale)

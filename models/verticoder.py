@@ -166,6 +166,14 @@ class VertiCoder(nn.Module):
     def learnable_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
 
+    def without_swae(self) -> nn.Module:
+        """A shallow view of this backbone without its frozen SWAE: the same parameters and buffers
+        (loading into it loads into this model), for checkpoints that reference the shipped SWAE
+        instead of storing it again."""
+        view = copy.copy(self)  # shallow: same parameters, its own submodule table
+        view._modules = {k: v for k, v in self._modules.items() if k != "swae"}
+        return view
+
     # -- inputs -------------------------------------------------------------------------------
     def check_window(self, patches: Tensor | None, deltas: Tensor, actions: Tensor) -> int:
         """Validate a batch of windows; returns the batch size B."""

@@ -318,6 +318,35 @@ def backbone_of(stem: str | Path) -> VertiCoder:
     return bb.eval()
 
 
+def _ref(target: Path, stem: Path) -> str:
+    """``target`` relative to ``stem``'s folder when inside it (the folder can move), else absolute."""
+    try:
+        return str(target.resolve().relative_to(stem.resolve().parent))
+    except ValueError:
+        return str(target.resolve())
+
+
+def _named_checkpoint(
+    stem: Path, ref: dict[str, Any], label: str, trained: str, sha_required: bool = True
+) -> Path:
+    """The checkpoint stem that ``stem``'s reference ``ref`` = {"stem": as :func:`_ref` wrote it,
+    "sha256": of its weights file} names. ValueError when its weights file is missing or its sha256
+    is not the recorded one ("{label} ... is not the one {trained}"); without a recorded sha256 that
+    is an error only when ``sha_required``."""
+    from vertiplan.models.checkpoint import _sha256, checkpoint_paths
+
+    target = Path(ref["stem"])
+    if not target.is_absolute():
+        target = stem.parent / target
+    wpath, _ = checkpoint_paths(target)
+    if not wpath.is_file():
+        raise ValueError(f"{stem}: its {label} checkpoint {wpath} does not exist")
+    sha = ref.get("sha256")
+    if (sha or sha_required) and _sha256(wpath) != sha:
+        raise ValueError(f"{stem}: {label} {wpath} is not the one {trained}")
+    return target
+
+
 def save_latent(
     stem: str | Path,
     cell: LatentCell,
@@ -330,36 +359,30 @@ def save_latent(
     from vertiplan.models.checkpoint import _sha256, checkpoint_paths, save_checkpoint
 
     stem, bstem = Path(stem), Path(backbone_stem)
-    wpath, _ = checkpoint_paths(bstem)
-    try:
-        ref = str(bstem.resolve().relative_to(stem.resolve().parent))
-    except ValueError:
-        ref = str(bstem.resolve())
-    cfg = {**(extra or {}), "backbone": {"stem": ref, "sha256": _sha256(wpath)}}
+    cfg = {
+        **(extra or {}),
+        "backbone": {"stem": _ref(bstem, stem), "sha256": _sha256(checkpoint_paths(bstem)[0])},
+    }
     save_checkpoint(stem, cell, cfg, dtype=dtype)
 
 
 def load_latent(stem: str | Path, device: str | torch.device = "cpu") -> tuple[VertiCoder, LatentCell]:
     """(backbone, cell) of a latent checkpoint; ValueError when the backbone it names is missing or
     is not the one it was trained on (sha256)."""
-    from vertiplan.models.checkpoint import _sha256, checkpoint_paths, load_checkpoint, read_config
+    from vertiplan.models.checkpoint import load_checkpoint, read_config
 
     stem = Path(stem)
     cfg = read_config(stem)
     ref = cfg.get("backbone") or {}
     if "stem" not in ref:
         raise ValueError(f"{stem}.json names no backbone checkpoint ('backbone': {{'stem': ...}})")
-    bstem = Path(ref["stem"])
-    if not bstem.is_absolute():
-        bstem = stem.parent / bstem
-    wpath, _ = checkpoint_paths(bstem)
-    if not wpath.is_file():
-        raise ValueError(f"{stem}: its backbone checkpoint {wpath} does not exist")
-    if ref.get("sha256") and _sha256(wpath) != ref["sha256"]:
-        raise ValueError(
-            f"{stem}: backbone {wpath} is not the one this latent model was trained on (sha256 differs); "
-            "retrain it (vertiplan train verticoder-latent)"
-        )
+    bstem = _named_checkpoint(
+        stem,
+        ref,
+        "backbone",
+        "this latent model was trained on (sha256 differs); retrain it (vertiplan train verticoder-latent)",
+        sha_required=False,
+    )
     cell = load_checkpoint(stem, build_cell, expect={"arch": {"kind": KIND}}, device=device)
     return backbone_of(bstem).to(device), cell
 
@@ -415,18 +438,8 @@ class _FTWithoutSWAE(nn.Module):
 
     def __init__(self, model: LatentFT) -> None:
         super().__init__()
-        backbone = copy.copy(model.backbone)  # shallow: same parameters, its own submodule table
-        backbone._modules = {k: v for k, v in model.backbone._modules.items() if k != "swae"}
-        self.backbone = backbone
+        self.backbone = model.backbone.without_swae()
         self.cell = model.cell
-
-
-def _ref(target: Path, stem: Path) -> str:
-    """``target`` relative to ``stem``'s folder when inside it (the folder can move), else absolute."""
-    try:
-        return str(target.resolve().relative_to(stem.resolve().parent))
-    except ValueError:
-        return str(target.resolve())
 
 
 def save_latent_ft(
@@ -462,7 +475,7 @@ def load_latent_ft(stem: str | Path, device: str | torch.device = "cpu") -> Late
     when it is not a ``verticoder-latent-ft`` checkpoint, or when the SWAE checkpoint it names is
     missing or not the one it was trained with (sha256): the fine-tuned backbone's ctx, and so the
     cell, are only valid on that SWAE's latents."""
-    from vertiplan.models.checkpoint import _sha256, checkpoint_paths, load_checkpoint, read_config
+    from vertiplan.models.checkpoint import load_checkpoint, read_config
     from vertiplan.models.verticoder import VertiCoderConfig
 
     stem = Path(stem)
@@ -478,17 +491,9 @@ def load_latent_ft(stem: str | Path, device: str | torch.device = "cpu") -> Late
     else:
         from vertiplan.models.registry import load_trained
 
-        sstem = Path(ref["stem"])
-        if not sstem.is_absolute():
-            sstem = stem.parent / sstem
-        wpath, _ = checkpoint_paths(sstem)
-        if not wpath.is_file():
-            raise ValueError(f"{stem}: its SWAE checkpoint {wpath} does not exist")
-        if _sha256(wpath) != ref.get("sha256"):
-            raise ValueError(
-                f"{stem}: SWAE {wpath} is not the one this fine-tuned latent model was trained with "
-                "(sha256 differs)"
-            )
+        sstem = _named_checkpoint(
+            stem, ref, "SWAE", "this fine-tuned latent model was trained with (sha256 differs)"
+        )
         try:
             model.backbone.swae.load_state_dict(load_trained(sstem).state_dict(), strict=True)
         except RuntimeError as e:
