@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import sys
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TypeVar, overload
 
 if TYPE_CHECKING:
@@ -68,23 +69,23 @@ def check_type(value: Any, cls: type | tuple[type, ...], name: str, *, what: str
 
 def check_positive(name: str, value: Any) -> float:
     """``value`` as a float if it is a finite number > 0, else a ValueError naming ``name`` and ``value``."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a finite positive number, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0.0:
-        raise ValueError(f"{name} must be a finite positive number, got {value!r}")
-    return v
+    return _finite(name, value, lambda v: v > 0.0, "a finite positive number")
 
 
 def check_nonneg(name: str, value: Any) -> float:
     """``value`` as a float if it is a finite number >= 0, else a ValueError naming ``name`` and ``value``."""
+    return _finite(name, value, lambda v: v >= 0.0, "a finite number >= 0")
+
+
+def _finite(name: str, value: Any, ok: Callable[[float], bool], what: str) -> float:
+    """``float(value)`` when it converts, is finite and passes ``ok``; else the ValueError
+    ``"{name} must be {what}, got {value!r}"``."""
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}") from None
-    if not math.isfinite(v) or v < 0.0:
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        v = math.nan
+    if not math.isfinite(v) or not ok(v):
+        raise ValueError(f"{name} must be {what}, got {value!r}")
     return v
 
 
