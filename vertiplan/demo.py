@@ -144,29 +144,37 @@ def run_demo(
     if planner == "oracle-mppi":
         kw["sim"] = sim
     pl = make_planner(planner, map=m, seed=seed, **kw)
-    viz = None
-    if out is not None or spawn:
-        viz = RerunLogger(
-            out,
-            map=m,
-            spawn=spawn,
-            top_n=None if all_rollouts else top_n,
-            robot=sim.robot,
-            recording_id=f"vertiplan-demo-{planner}-{terrain}-seed{seed}",
-            # ompl-* pipelines: their traversability map as a layer on the terrain
-            traversability=pl.global_planner.trav if isinstance(pl, GlobalTracker) else None,
-        )
     recorder = None
     if bag is not None:
         from vertiplan.bag_writer import BagRecorder
 
+        # before the recording: a bad --bag is refused before anything is written
         recorder = BagRecorder(bag, robot=sim.robot)
+    viz = None
+    if out is not None or spawn:
+        try:
+            viz = RerunLogger(
+                out,
+                map=m,
+                spawn=spawn,
+                top_n=None if all_rollouts else top_n,
+                robot=sim.robot,
+                recording_id=f"vertiplan-demo-{planner}-{terrain}-seed{seed}",
+                # ompl-* pipelines: their traversability map as a layer on the terrain
+                traversability=pl.global_planner.trav if isinstance(pl, GlobalTracker) else None,
+            )
+        except BaseException:
+            if recorder is not None:
+                recorder.abort()
+            raise
     logger = _Progress(viz, max_time, enabled=progress, also=() if recorder is None else (recorder,))
     try:
         result = run_episode(sim, pl, goal, max_time=max_time, seed=seed, logger=logger)
     except BaseException:
         if recorder is not None:
             recorder.abort()  # no half-written bag
+        if viz is not None:
+            viz.abort()  # no half-written recording: an earlier one at ``out`` stays as it was
         raise
     finally:
         logger.bar.close()

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 
@@ -67,4 +67,63 @@ def check_writable(path: str | Path, what: str = "output") -> Path:
         probe.unlink()
     except OSError as e:
         raise ValueError(f"{what} {str(p)!r} cannot be written: {e.strerror or e}") from None
+    return p
+
+
+# What an existing file must look like to be replaced without --force: a recording over a recording,
+# a bag over a bag, records over records. Anything else (notes.txt, the input bag, a CSV where an
+# .rrd goes) is refused, so a typo never destroys a file of another kind.
+OUTPUT_KINDS: dict[str, tuple[str, tuple[bytes, ...]]] = {
+    "rrd": ("rerun recording (.rrd)", (b"RRF",)),
+    "bag": ("ROS bag", (b"#ROSBAG V2.0", b"\x89MCAP", b"SQLite format 3\x00")),
+    "csv": ("replay CSV", (b"k,t,stamp_ns,",)),
+    "records": ("JSON-lines records file", (b"{",)),
+    "json": ("JSON file", (b"{", b"[")),
+}
+"""kind -> (what it is, the byte prefixes a file of that kind starts with), for :func:`check_output`."""
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve() or (a.exists() and b.exists() and os.path.samefile(a, b))
+    except OSError:
+        return False
+
+
+def _is_kind(path: Path, kind: str) -> bool:
+    """True when the existing file ``path`` starts like a file of ``kind`` (or is empty)."""
+    prefixes = OUTPUT_KINDS[kind][1]
+    try:
+        with open(path, "rb") as f:
+            head = f.read(64).lstrip() if kind in ("records", "json") else f.read(64)
+    except OSError:
+        return False
+    return not head or head.startswith(prefixes)
+
+
+def check_output(
+    path: str | Path,
+    *,
+    inputs: Iterable[str | Path | None] = (),
+    force: bool = False,
+    kind: str | None = None,
+    what: str = "output",
+) -> Path:
+    """The one output rule of every command, checked before any work starts (ValueError, one line).
+
+    ``path`` must be writable and not a directory (:func:`check_writable`; a missing folder is
+    created), must not be one of ``inputs`` (the files the command reads, or its other outputs),
+    and an existing file there must be of ``kind`` (a key of :data:`OUTPUT_KINDS`, recognised by its
+    first bytes) unless ``force``: ``--csv run.bag`` or ``--out notes.txt`` is refused instead of
+    destroying the file. The writer then writes atomically (:func:`atomic_path`). Returns the Path.
+    """
+    p = check_writable(path, what)
+    for other in inputs:
+        if other is not None and _same_file(p, Path(other)):
+            raise ValueError(f"{what} {str(p)!r} is also an input or another output; give another file name")
+    if kind is not None and p.is_file() and not force and not _is_kind(p, kind):
+        raise ValueError(
+            f"{what} {str(p)!r} exists and is not a {OUTPUT_KINDS[kind][0]}; "
+            "choose another name or pass --force to replace it"
+        )
     return p

@@ -140,6 +140,10 @@ def replan(
         viz = RerunLogger(out, map=m, top_n=top_n, recording_id=f"vertiplan-replan-{pl.name}-seed{seed}")
     try:
         res = _open_loop(pl, state, goal, int(steps), viz, on_step)
+    except BaseException:
+        if viz is not None:
+            viz.abort()  # an earlier recording at ``out`` stays as it was
+        raise
     finally:
         if viz is not None:
             viz.close()

@@ -193,6 +193,10 @@ def replay_run(
             steps.append(step)
             if on_step is not None:
                 on_step(step, state, plan)
+    except BaseException:
+        if viz is not None:
+            viz.abort()  # an earlier recording at ``out`` stays as it was
+        raise
     finally:
         if viz is not None:
             viz.close()
@@ -273,6 +277,9 @@ class _ReplayRecording:
 
     def close(self) -> None:
         self.viz.close()
+
+    def abort(self) -> None:
+        self.viz.abort()
 
 
 def _scalar(v: float) -> Any:

@@ -51,7 +51,9 @@ plan carries; build the planner with ``return_rollouts=True, n_rollouts=K`` to g
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import uuid
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -227,6 +229,19 @@ def default_blueprint(
     return rrb.Blueprint(*parts, collapse_panels=True)
 
 
+def _check_rrd_path(path: str | Path) -> Path:
+    """``path`` as a Path when an .rrd can be written there (ValueError otherwise)."""
+    path = Path(path)
+    if path.suffix != ".rrd":
+        raise ValueError(f"rerun recordings are .rrd files, got {str(path)!r}")
+    if not path.parent.exists():
+        raise ValueError(f"folder {str(path.parent)!r} for the recording does not exist")
+    from vertiplan.files import check_writable
+
+    check_writable(path, "recording")  # a directory or an unwritable place: say so before rerun does
+    return path
+
+
 def new_recording(
     path: str | Path | None = None,
     *,
@@ -247,14 +262,7 @@ def new_recording(
     if path is None and not spawn:
         raise ValueError("new_recording needs a path to write an .rrd to, or spawn=True for a live viewer")
     if path is not None:
-        path = Path(path)
-        if path.suffix != ".rrd":
-            raise ValueError(f"rerun recordings are .rrd files, got {str(path)!r}")
-        if not path.parent.exists():
-            raise ValueError(f"folder {str(path.parent)!r} for the recording does not exist")
-        from vertiplan.files import check_writable
-
-        check_writable(path, "recording")  # a directory or an unwritable place: say so before rerun does
+        path = _check_rrd_path(path)
     # headless: batch rows into few large chunks (per-chunk overhead dominates small per-step logs);
     # live: the default low-latency batching so the viewer updates every step
     batcher = None if spawn else rr.ChunkBatcherConfig(flush_tick=5.0, flush_num_bytes=8 << 20)
@@ -571,8 +579,13 @@ class RerunLogger:
         extra_plots: dict[str, list[str]] | None = None,
         traversability: Any = None,
     ) -> None:
-        self.path = None if path is None else Path(path)
-        self.rec = new_recording(self.path, spawn=spawn, recording_id=recording_id, blueprint=False)
+        self.path = None if path is None else _check_rrd_path(path)
+        # rerun writes the file as it goes: write a temporary .rrd beside it and move it into place on
+        # close(), so a failed or interrupted run never replaces an earlier recording (abort() drops it)
+        self._tmp = None
+        if self.path is not None:
+            self._tmp = self.path.with_name(f".{self.path.name}.tmp{os.getpid()}.rrd")
+        self.rec = new_recording(self._tmp, spawn=spawn, recording_id=recording_id, blueprint=False)
         self.top_n = top_n
         self.max_map_vertices = int(max_map_vertices)
         self.robot = robot
@@ -710,9 +723,24 @@ class RerunLogger:
             self.rec.flush()
             self.rec.disconnect()
             self._closed = True
+            if self._tmp is not None:
+                os.replace(self._tmp, self.path)
+
+    def abort(self) -> None:
+        """Stop recording and drop the file being written: ``path`` keeps what it held before."""
+        if not self._closed:
+            self._closed = True
+            with contextlib.suppress(Exception):
+                self.rec.disconnect()
+            if self._tmp is not None:
+                with contextlib.suppress(FileNotFoundError):
+                    self._tmp.unlink()
 
     def __enter__(self) -> RerunLogger:
         return self
 
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
+    def __exit__(self, exc_type: Any, *exc: Any) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()

@@ -39,12 +39,33 @@ def weights_dynamics(planner: str, stem: str | Path | None, device: str) -> Any:
     return learned_dynamics(planner, stem, device)
 
 
-def check_run_options(device: str, out: str | Path | None) -> None:
-    """ValueError (one line for the CLI) for a ``--device`` this machine does not have and an ``--out``
-    that cannot be written (a directory, ``/proc``, no permission): checked before any work starts."""
-    from vertiplan.files import check_writable
+def add_force_option(p: argparse.ArgumentParser) -> None:
+    """``--force``: replace an existing output file that is not of the output's kind."""
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an existing output file even when it is not of the output's kind (e.g. not an .rrd)",
+    )
+
+
+def check_run_options(
+    device: str,
+    out: str | Path | None,
+    *,
+    outputs: dict[str, tuple[str | Path | None, str]] | None = None,
+    inputs: tuple[str | Path | None, ...] = (),
+    force: bool = False,
+) -> None:
+    """ValueError (one line for the CLI) for a ``--device`` this machine does not have and any output
+    that breaks the output rule (:func:`vertiplan.files.check_output`: a directory, ``/proc``, no
+    permission, an input or another output, an existing file of another kind without ``--force``);
+    checked before any work starts. ``out`` is the ``--out`` recording (.rrd); ``outputs`` maps
+    other options to (path or None, kind)."""
+    from vertiplan.files import check_output
     from vertiplan.machine import check_device
 
     check_device(device)
-    if out is not None:
-        check_writable(out, "--out")
+    named = [(w, p, k) for w, (p, k) in {"--out": (out, "rrd"), **(outputs or {})}.items() if p is not None]
+    for i, (what, path, kind) in enumerate(named):
+        others = [*inputs, *(p for j, (_, p, _) in enumerate(named) if j != i)]
+        check_output(path, inputs=others, force=force, kind=kind, what=what)

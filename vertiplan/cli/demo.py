@@ -11,7 +11,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from vertiplan.cli._common import add_threads_option, check_run_options, set_threads, weights_dynamics
+from vertiplan.cli._common import (
+    add_force_option,
+    add_threads_option,
+    check_run_options,
+    set_threads,
+    weights_dynamics,
+)
 from vertiplan.demo import DEFAULT_PLANNER
 
 WEIGHTS_HINT = (
@@ -58,6 +64,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--spawn", action="store_true", help="also stream to a live rerun viewer")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     add_threads_option(p)
+    add_force_option(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -76,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
     )
     t0 = time.perf_counter()
     try:
-        check_run_options(args.device, out)
+        check_run_options(args.device, out, outputs={"--bag": (args.bag, "bag")}, force=args.force)
         dyn = weights_dynamics(args.planner, args.weights, args.device)
         result = run_demo(
             planner=args.planner,

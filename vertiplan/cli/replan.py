@@ -12,7 +12,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from vertiplan.cli._common import add_threads_option, check_run_options, set_threads, weights_dynamics
+from vertiplan.cli._common import (
+    add_force_option,
+    add_threads_option,
+    check_run_options,
+    set_threads,
+    weights_dynamics,
+)
 from vertiplan.types import DT, Goal, Plan, State
 
 
@@ -64,6 +70,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--top-n", type=int, default=32, help="rollouts logged per step")
     p.add_argument("--device", default="cpu")
     add_threads_option(p)
+    add_force_option(p)
     p.add_argument("--quiet", action="store_true", help="print only the summary, not every step")
     b = p.add_argument_group("replay a recorded run (--bag)")
     b.add_argument(
@@ -144,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
             args.map, topic=args.topic, layer=args.layer, index=args.index, resolution=args.resolution
         )
         goal = Goal(args.goal[0], args.goal[1], tolerance=args.tolerance)
-        check_run_options(args.device, out)
+        check_run_options(args.device, out, inputs=(args.map,), force=args.force)
         dyn = weights_dynamics(args.planner, args.weights, args.device)
         print(f"replan: {args.planner} on {args.map}: {m!r}")
         print(f"start {tuple(args.start)} -> goal ({goal.x}, {goal.y}), up to {steps} steps")
@@ -209,6 +216,9 @@ def _run_bag(args: argparse.Namespace, out: str | None) -> int:
         goal = None if args.goal is None else Goal(args.goal[0], args.goal[1], tolerance=args.tolerance)
         mapping = TwistMapping(
             mode=args.twist, throttle_scale=args.throttle_scale, steering_scale=args.steering_scale
+        )
+        check_run_options(
+            args.device, out, outputs={"--csv": (args.csv, "csv")}, inputs=(args.bag,), force=args.force
         )
         dyn = weights_dynamics(args.planner, args.weights, args.device)
         print(f"replan --bag {args.bag}: {args.planner}, every {args.every} step(s)")
