@@ -20,6 +20,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from vertiplan.files import atomic_path, atomic_write_text
 from vertiplan.machine import cpu_info, library_versions
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
@@ -165,13 +166,14 @@ def write_results(
     machine = machine_info()
     payload = {"name": name, "title": title, "machine": machine, "meta": meta or {}, "rows": rows}
     paths = {"json": out / f"{name}.json", "md": out / f"{name}.md"}
-    paths["json"].write_text(json.dumps(payload, indent=2, default=str) + "\n")
+    # atomic: an interrupted report never leaves half a file over the previous one
+    atomic_write_text(paths["json"], json.dumps(payload, indent=2, default=str) + "\n")
     md = [f"# {title}", ""]
     if notes:
         md += [notes.strip(), ""]
     md += [markdown_table(rows)]
     md += [machine_line(machine) + f"; command: `{' '.join([Path(sys.argv[0]).name, *sys.argv[1:]])}`", ""]
-    paths["md"].write_text("\n".join(md))
+    atomic_write_text(paths["md"], "\n".join(md))
     if plot is not None:
         import matplotlib
 
@@ -184,7 +186,8 @@ def write_results(
             ax.set_title(title)
             fig.tight_layout()
             paths["png"] = out / f"{name}.png"
-            fig.savefig(paths["png"])
+            with atomic_path(paths["png"], keep_suffix=True) as tmp:
+                fig.savefig(tmp)
         finally:
             plt.close(fig)
     return paths

@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks._common import write_results  # noqa: E402
 from vertiplan import bench_suite as bs  # noqa: E402
+from vertiplan.planning import MPPISettings  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 SUITE = HERE / "suites" / "closed_loop_v2.json"
@@ -43,9 +44,13 @@ def parse_budgets(text: str) -> dict[str, dict]:
                 raise ValueError
             out[item] = {"K": int(k[1:]), "H": int(h[1:])}
         except ValueError:
-            raise SystemExit(f"error: bad budget {item!r}; write e.g. K64-H15") from None
+            raise ValueError(f"bad budget {item!r}; write e.g. K64-H15") from None
+        try:
+            MPPISettings(**out[item])  # K >= 2, H >= 1, K x H within the bound: before any episode runs
+        except ValueError as e:
+            raise ValueError(f"budget {item!r}: {e}") from None
     if not out:
-        raise SystemExit("error: --budgets is empty")
+        raise ValueError("--budgets is empty")
     return out
 
 
@@ -54,7 +59,7 @@ def select_tasks(suite: bs.Suite, levels: list[str] | None, per_level: int) -> l
     levels = levels or suite.levels
     unknown = sorted(set(levels) - set(suite.levels))
     if unknown:
-        raise SystemExit(f"error: unknown level(s) {unknown}; the suite has {suite.levels}")
+        raise ValueError(f"unknown level(s) {unknown}; the suite has {suite.levels}")
     per = {lv: [t for t in suite.tasks if t.level == lv][:per_level] for lv in levels}
     return [per[lv][i] for i in range(per_level) for lv in levels if i < len(per[lv])]
 
@@ -80,7 +85,7 @@ def plan_specs(plan: dict, suite: bs.Suite) -> list[bs.EpisodeSpec]:
                 cfg, settings = ("", {})
                 if name.endswith("-mppi"):
                     if not budget:
-                        raise SystemExit(f"error: plan row {row.get('row')!r}: {name} needs a budget")
+                        raise ValueError(f"plan row {row.get('row')!r}: {name} needs a budget")
                     cfg, settings = next(iter(parse_budgets(budget).items()))
                 spec = bs.EpisodeSpec(
                     t, name, settings, 0, row.get("latency", "lockstep"), float(row.get("speedup", 1.0)), cfg
@@ -258,12 +263,23 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--suite", type=Path, default=SUITE)
     p.add_argument("--certs", type=Path, default=CERTS)
-    p.add_argument("--quick", action="store_true", help="CI-sized: 3 levels x 1 task, K32-H10, 2 pipelines")
-    p.add_argument("--levels", default="", help="comma-separated levels (default: all)")
-    p.add_argument("--tasks-per-level", type=int, default=30)
-    p.add_argument("--pipelines", default="", help="comma-separated (default: every list_planners() name)")
-    p.add_argument("--oracle-tasks-per-level", type=int, default=2, help="oracle-mppi runs on this subset")
-    p.add_argument("--budgets", default="K64-H15,K256-H30", help="MPPI K and H rows, e.g. K64-H15,K256-H30")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="CI-sized defaults (options given explicitly win): "
+        + ", ".join(f"{k} {v}" for k, v in QUICK.items()),
+    )
+    p.add_argument("--levels", default=None, help="comma-separated levels (default: all)")
+    p.add_argument("--tasks-per-level", type=int, default=None, help="default 30")
+    p.add_argument("--pipelines", default=None, help="comma-separated (default: every list_planners() name)")
+    p.add_argument(
+        "--oracle-tasks-per-level", type=int, default=None, help="oracle-mppi runs on this subset (default 2)"
+    )
+    p.add_argument(
+        "--budgets",
+        default=None,
+        help=f"MPPI K and H rows, e.g. K64-H15,K256-H30 (default {FULL['budgets']})",
+    )
     p.add_argument("--seeds", type=int, default=1, help="episodes per task and row (planner seeds 0..n-1)")
     p.add_argument("--latency", choices=("lockstep", "real"), default="lockstep")
     p.add_argument("--speedup", type=float, default=1.0, help="real mode: emulate a machine this much faster")
@@ -276,7 +292,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--executor", choices=("process", "ray"), default="process")
     p.add_argument("--ray-address", default=None, help="existing Ray cluster (default: a local instance)")
-    p.add_argument("--out", type=Path, default=None, help="episode records (JSON lines)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="episode records (JSON lines; an existing records file is resumed, any other file is refused "
+        "without --force)",
+    )
+    p.add_argument("--force", action="store_true", help="replace an --out that is not a records file")
     p.add_argument("--results", type=Path, default=None, help="report folder (default benchmarks/results)")
     p.add_argument("--report-only", action="store_true", help="report every record in --out (run nothing)")
     p.add_argument(
@@ -303,7 +326,7 @@ def _certify_from_runs(a: argparse.Namespace, suite: bs.Suite) -> None:
 def _cap_time(specs: list[bs.EpisodeSpec], max_time: float) -> list[bs.EpisodeSpec]:
     """Cap every task's time limit at ``max_time`` s; the row's config gets a -T<s> tag."""
     if not max_time > 0:
-        raise SystemExit(f"error: --max-time must be positive, got {max_time}")
+        raise ValueError(f"--max-time must be positive, got {max_time}")
     tag = f"T{max_time:g}"
     return [
         replace(
@@ -315,23 +338,97 @@ def _cap_time(specs: list[bs.EpisodeSpec], max_time: float) -> list[bs.EpisodeSp
     ]
 
 
+FULL = {
+    "levels": "",
+    "tasks_per_level": 30,
+    "pipelines": "",
+    "oracle_tasks_per_level": 2,
+    "budgets": "K64-H15,K256-H30",
+}
+"""Defaults of the selection options."""
+QUICK = {
+    "levels": "rock_h0.08,slopes,cul_de_sac",
+    "tasks_per_level": 1,
+    "pipelines": "kinematic-mppi,pure-pursuit",
+    "oracle_tasks_per_level": 0,
+    "budgets": "K32-H10",
+    "max_time": 12.0,
+}
+"""``--quick``: CI-sized defaults (shorter episodes check the machinery); explicit options win."""
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the suite; 0 when it ran, 2 (one ``error:`` line) on bad input, 130 on Ctrl-C (the records
+    written so far are kept, the pool workers are shut down; the same command resumes)."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print(
+            "interrupted: the records written so far are kept; run the same command to resume",
+            file=sys.stderr,
+        )
+        return 130
+    except (ValueError, OSError) as e:  # bad input (json.JSONDecodeError is a ValueError)
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def _check_options(a: argparse.Namespace) -> None:
+    """Everything that can be checked before any episode runs (ValueError, one line)."""
+    from vertiplan.files import check_output, check_writable
+
+    for name, lo in (
+        ("--workers", 1),
+        ("--seeds", 1),
+        ("--tasks-per-level", 1),
+        ("--oracle-tasks-per-level", 0),
+    ):
+        v = getattr(a, name[2:].replace("-", "_"))
+        if v < lo:
+            raise ValueError(f"{name} must be >= {lo}, got {v}")
+    for name in ("suite", "plan"):
+        path = getattr(a, name)
+        if path is not None and not path.is_file():
+            raise ValueError(f"--{name} {str(path)!r} is not a file")
+    if a.report_only or a.certify_from_runs:
+        if not a.out.is_file():
+            raise ValueError(f"--out {str(a.out)!r}: no records file to read")
+    elif not a.certify:
+        check_output(a.out, inputs=(a.suite, a.plan, a.certs), force=a.force, kind="records", what="--out")
+        if a.force and a.out.is_file() and not _is_records(a.out):
+            a.out.unlink()  # --force: the other file is replaced by the new records
+    if a.certify or a.certify_from_runs:
+        check_output(a.certs, inputs=(a.suite, a.plan, a.out), kind="records", what="--certs")
+    else:
+        check_writable((a.results or HERE / "results") / "closed_loop.json", "--results")
+
+
+def _is_records(path: Path) -> bool:
+    from vertiplan.files import check_output
+
+    try:
+        check_output(path, kind="records")
+        return True
+    except ValueError:
+        return False
+
+
+def _main(argv: list[str] | None) -> int:
     from vertiplan.planners import list_planners
 
     a = _parser().parse_args(argv)
-
+    for k, v in (QUICK if a.quick else FULL).items():
+        if getattr(a, k, None) is None:
+            setattr(a, k, v)
+    a.out = a.out or (HERE / "results" / ("closed_loop_quick.jsonl" if a.quick else "closed_loop.jsonl"))
+    _check_options(a)
     suite = bs.load_suite(a.suite)
-    if a.quick:
-        levels = ["rock_h0.08", "slopes", "cul_de_sac"]
-        a.tasks_per_level, a.budgets, a.oracle_tasks_per_level = 1, "K32-H10", 0
-        pipelines = ["kinematic-mppi", "pure-pursuit"]
-    else:
-        levels = [s for s in a.levels.split(",") if s] or None
-        pipelines = [s for s in a.pipelines.split(",") if s] or [n for n, _ in list_planners()]
+    levels = [s for s in a.levels.split(",") if s] or None
     known = {n for n, _ in list_planners()}
+    pipelines = [s for s in a.pipelines.split(",") if s] or [n for n, _ in list_planners()]
     bad = sorted(set(pipelines) - known)
     if bad:
-        raise SystemExit(f"error: unknown pipeline(s) {bad}; available: {sorted(known)}")
+        raise ValueError(f"unknown pipeline(s) {bad}; available: {sorted(known)}")
     tasks = select_tasks(suite, levels, a.tasks_per_level)
     if a.certify_from_runs:
         _certify_from_runs(a, suite)
@@ -339,39 +436,23 @@ def main(argv: list[str] | None = None) -> int:
     if a.certify:
         certify_all(tasks, a.budget, a.certs, suite.version)
         return 0
-    budgets = parse_budgets(a.budgets)
-    out = a.out or (HERE / "results" / ("closed_loop_quick.jsonl" if a.quick else "closed_loop.jsonl"))
-    oracle_ids = (
-        {t.id for t in select_tasks(suite, levels, a.oracle_tasks_per_level)}
-        if a.oracle_tasks_per_level
-        else set()
-    )
-    specs = []
-    for t in tasks if a.plan is None else []:
-        for name in pipelines:
-            rows = budgets.items() if name.endswith("-mppi") else [("", {})]
-            if name == "oracle-mppi" and t.id not in oracle_ids:
-                continue
-            for cfg, settings in rows:
-                for seed in range(a.seeds):
-                    specs.append(bs.EpisodeSpec(t, name, settings, seed, a.latency, a.speedup, config=cfg))
-    if a.plan is not None:
-        specs = plan_specs(json.loads(a.plan.read_text()), suite)
-        budgets = {s.config: s.settings for s in specs if s.config}
-        pipelines = sorted({s.pipeline for s in specs})
-        bad = sorted(set(pipelines) - known)
-        if bad:
-            raise SystemExit(f"error: plan names unknown pipeline(s) {bad}; available: {sorted(known)}")
-    if a.quick:  # quick runs check the machinery: shorter episodes
-        a.max_time = 12.0
+    plan = _load_plan(a.plan)
+    specs, budgets, pipelines = _build_specs(a, suite, levels, tasks, pipelines, plan)
+    bad = sorted(set(pipelines) - known)
+    if bad:
+        raise ValueError(f"plan names unknown pipeline(s) {bad}; available: {sorted(known)}")
+    out = a.out
     if a.max_time is not None:
         specs = _cap_time(specs, a.max_time)
+    if not specs and not a.report_only:
+        raise ValueError("the selection holds no episode (check --levels, --pipelines, --plan)")
     t0 = time.time()
+    warn = _print_warning
     if not a.report_only:
-        bs.run_suite(specs, out, workers=a.workers, executor=a.executor, ray_address=a.ray_address)
+        bs.run_suite(specs, out, workers=a.workers, executor=a.executor, ray_address=a.ray_address, warn=warn)
     wanted = {s.key for s in specs}
-    # --report-only reports every record in --out (e.g. several runs concatenated)
-    records = [r for r in bs.read_records(out) if a.report_only or r["key"] in wanted]
+    # --report-only reports every record in --out (e.g. several runs concatenated; a key twice counts once)
+    records = [r for r in bs.read_records(out, warn=warn) if a.report_only or r["key"] in wanted]
     from vertiplan.machine import cpu_info
 
     meta = {
@@ -388,9 +469,59 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": round(time.time() - t0, 1),
         "records": str(out),
     }
-    compare = compare_rows(json.loads(a.plan.read_text())) if a.plan is not None else None
+    compare = compare_rows(plan) if plan is not None else None
     report(records, bs.load_certificates(a.certs), suite, meta, a.results, compare)
     return 0
+
+
+def _load_plan(path: Path | None) -> dict | None:
+    """The run plan JSON at ``path`` (None: none); ValueError naming it when it is not one."""
+    if path is None:
+        return None
+    try:
+        plan = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"--plan {str(path)!r} is not valid JSON: {e}") from None
+    if not isinstance(plan, dict) or not isinstance(plan.get("rows"), list):
+        raise ValueError(f'--plan {str(path)!r} must be a JSON object with a list of "rows"')
+    return plan
+
+
+def _build_specs(
+    a: argparse.Namespace,
+    suite: bs.Suite,
+    levels: list[str] | None,
+    tasks: list[bs.Task],
+    pipelines: list[str],
+    plan: dict | None,
+) -> tuple[list[bs.EpisodeSpec], dict[str, dict], list[str]]:
+    """The episodes to run (from the options, or from ``plan``), their budgets and pipelines."""
+    budgets = parse_budgets(a.budgets)
+    if plan is not None:
+        try:
+            specs = plan_specs(plan, suite)
+        except (KeyError, TypeError, AttributeError) as e:
+            raise ValueError(f"--plan {str(a.plan)!r}: a row lacks or mistypes {e}") from None
+        return specs, {s.config: s.settings for s in specs if s.config}, sorted({s.pipeline for s in specs})
+    oracle_ids = (
+        {t.id for t in select_tasks(suite, levels, a.oracle_tasks_per_level)}
+        if a.oracle_tasks_per_level
+        else set()
+    )
+    specs = []
+    for t in tasks:
+        for name in pipelines:
+            rows = budgets.items() if name.endswith("-mppi") else [("", {})]
+            if name == "oracle-mppi" and t.id not in oracle_ids:
+                continue
+            for cfg, settings in rows:
+                for seed in range(a.seeds):
+                    specs.append(bs.EpisodeSpec(t, name, settings, seed, a.latency, a.speedup, config=cfg))
+    return specs, budgets, pipelines
+
+
+def _print_warning(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr, flush=True)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _tiny_suite import tiny_suite
 
 from vertiplan import bench_suite as bs
 
@@ -20,26 +21,6 @@ ROOT = Path(__file__).resolve().parent.parent
 SUITE_V1 = ROOT / "benchmarks" / "suites" / "closed_loop_v1.json"
 SUITE = ROOT / "benchmarks" / "suites" / "closed_loop_v2.json"
 CERTS = ROOT / "benchmarks" / "suites" / "closed_loop_v2.certs.jsonl"
-
-
-def tiny_suite(tmp_path: Path, n: int = 3) -> Path:
-    """n short tasks on 2 x 1.2 m flat ground at 2 cm (fast episodes)."""
-    tasks = [
-        bs.Task(
-            id=f"flat/{i:02d}",
-            level="flat",
-            generator="flat",
-            params={"length": 2.4, "width": 1.2},
-            seed=i,
-            start=(0.4, 0.6, 0.0),
-            goal=(1.2 + 0.2 * i, 0.6 + 0.1 * i),
-            max_time=4.0,
-        )
-        for i in range(n)
-    ]
-    path = tmp_path / "suite.json"
-    bs.save_suite(bs.Suite("test-v0", ["flat"], tasks), path)
-    return path
 
 
 # ----------------------------------------------------------------------------------------- suite
@@ -312,7 +293,7 @@ def test_run_plan_rows_progress_in_proportion_on_level_prefixes():
     third = [specs.index(s) for s in specs if s.task.id.endswith("/02") and s.latency == "lockstep"]
     assert max(first) < real[0] < min(third) and max(third) < real[1]
     assert [specs[i].task.id for i in real] == ["slopes/00", "slopes/01"]
-    with pytest.raises(SystemExit, match="needs a budget"):
+    with pytest.raises(ValueError, match="needs a budget"):
         plan_specs({"rows": [{"tasks_per_level": 1, "pipelines": ["kinematic-mppi"]}]}, suite)
 
 

@@ -91,6 +91,11 @@ PASS_THROUGH = {"closed-loop": "closed_loop"}
 
 
 def run_pass_through(name: str, argv: list[str]) -> int:
-    """Run ``benchmarks/<PASS_THROUGH[name]>.py`` with ``argv`` (its own options); its exit status."""
+    """Run ``benchmarks/<PASS_THROUGH[name]>.py`` with ``argv`` (its own options); its exit status.
+    It runs in the caller's working directory, so relative paths in ``argv`` are the user's (the
+    script finds the repository from its own path). Ctrl-C: the script shuts down and exits 130."""
     script = benchmarks_dir() / f"{PASS_THROUGH[name]}.py"
-    return subprocess.run([sys.executable, str(script), *argv], cwd=script.parent.parent).returncode
+    try:
+        return subprocess.run([sys.executable, str(script), *argv]).returncode
+    except KeyboardInterrupt:  # the child got the same Ctrl-C (one process group) and reports it
+        return 130

@@ -770,12 +770,14 @@ def run_suite(
     executor: str = "process",
     ray_address: str | None = None,
     log: Callable[[str], None] | None = print,
+    warn: Callable[[str], None] | None = _warn,
 ) -> list[dict[str, Any]]:
     """Run every spec whose key is not yet in ``out`` (JSON lines); append each record as it ends.
 
     ``executor``: "process" (a local process pool of ``workers``; 1 = in this process) or "ray"
     (Ray tasks, ``ray.init(address=ray_address)``; None starts a local instance with ``workers``
-    CPUs). Only this process writes ``out``. Returns all records in ``out`` afterwards.
+    CPUs). Only this process writes ``out``. Returns all records in ``out`` afterwards. ``warn``: see
+    :func:`read_records`. Ctrl-C (KeyboardInterrupt) stops the workers; the records so far stay.
     """
     if executor not in ("process", "ray"):
         raise ValueError(f"executor must be 'process' or 'ray', got {executor!r}")
@@ -784,7 +786,7 @@ def run_suite(
     keys = [s.key for s in specs]
     if len(set(keys)) != len(keys):
         raise ValueError("duplicate episode specs")
-    done = {r["key"] for r in read_records(out)}
+    done = {r["key"] for r in read_records(out, warn=warn)}
     todo = [s for s in specs if s.key not in done]
     if log:
         log(
@@ -792,13 +794,13 @@ def run_suite(
             f"{len(todo)} to run"
         )
     for i, rec in enumerate(_execute(todo, int(workers), executor, ray_address)):
-        append_record(out, rec)
+        append_record(out, rec, warn=warn)
         if log:
             log(
                 f"[{i + 1}/{len(todo)}] {rec['key']}: {rec['reason']} t={rec['time']:.1f}s "
                 f"plan p50 {rec['plan_p50_ms']:.0f} ms"
             )
-    return read_records(out)
+    return read_records(out, warn=warn)
 
 
 def _execute(todo: list[EpisodeSpec], workers: int, executor: str, ray_address: str | None) -> Iterator[dict]:

@@ -54,14 +54,15 @@ class Executor:
     def cancel(self, handles: Sequence[Any]) -> None:
         """Best effort: drop jobs not started yet."""
 
-    def close(self) -> None:
-        """Release the workers."""
+    def close(self, abort: bool = False) -> None:
+        """Release the workers; ``abort``: stop the running jobs too instead of waiting for them."""
 
     def __enter__(self) -> Executor:
         return self
 
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
+    def __exit__(self, exc_type: Any, *exc: Any) -> None:
+        # an exception (Ctrl-C included) leaves the block: stop the workers, do not wait for their jobs
+        self.close(abort=exc_type is not None)
 
 
 class _Inline(Executor):
@@ -101,9 +102,24 @@ class _Pool(Executor):
         self._pool = ProcessPoolExecutor(
             max_workers=workers, mp_context=multiprocessing.get_context(method), initializer=initializer
         )
+        self._started = False
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> Any:
-        return self._pool.submit(fn, *args)
+        # The pool starts its workers in the first submit. They start with SIGINT ignored (an ignored
+        # signal stays ignored across exec, and Python then installs no KeyboardInterrupt handler), so
+        # a terminal's Ctrl-C, sent to the whole process group, reaches only this process, which then
+        # shuts the workers down (close(abort=True)) instead of each worker dying with a traceback.
+        import signal
+        import threading
+
+        if self._started or threading.current_thread() is not threading.main_thread():
+            return self._pool.submit(fn, *args)
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            return self._pool.submit(fn, *args)
+        finally:
+            signal.signal(signal.SIGINT, old)
+            self._started = True
 
     def wait(self, handles: Sequence[Any]) -> tuple[list[Any], list[Any]]:
         from concurrent.futures import FIRST_COMPLETED, wait
@@ -118,7 +134,13 @@ class _Pool(Executor):
         for h in handles:
             h.cancel()
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
+        if abort:
+            # the running jobs are dropped (their results would be lost anyway): terminate the workers
+            # so shutdown() does not wait for them (ProcessPoolExecutor has no public API for this)
+            procs = getattr(self._pool, "_processes", None) or {}
+            for proc in list(procs.values()):
+                proc.terminate()
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
@@ -153,7 +175,7 @@ class _Ray(Executor):
         for h in handles:
             self._ray.cancel(h)
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
         if self._started:
             self._ray.shutdown()
             self._started = False
