@@ -194,6 +194,15 @@ def export_weights(
     Returns file sizes in bytes.
     The fine-tuned IKD (``verticoder_ikd``) is exported by :func:`export_finetuned_head`."""
     runs, wd = Path(runs_dir), Path(weights_dir)
+    # every run this export reads, checked before anything is written into ``weights_dir``
+    needed = ["swae", fkd_run, "ikd_frozen", "bc_frozen", "pr_frozen", "e2e_fkd", "tal", "wmvct"]
+    if not runs.is_dir():
+        raise ValueError(f"training runs folder {str(runs)!r} does not exist")
+    missing = [r for r in needed if not (runs / r / "model.json").is_file()]
+    if missing:
+        raise ValueError(
+            f"training runs folder {str(runs)!r} lacks the run(s) {', '.join(missing)} (model.json)"
+        )
     wd.mkdir(parents=True, exist_ok=True)
 
     def full(run: str, name: str) -> None:

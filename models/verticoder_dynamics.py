@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import copy
 import math
+import threading
 import time
 from typing import Any
 
@@ -414,6 +415,7 @@ class VerticoderDynamics:
             self.backbone.delta_scale.copy_(stats_tensor(stats, "delta_scale", 6))
         self.config = self.backbone.config
         self.history = self.config.history
+        self._local = threading.local()
         self._build_fast()
         self.last_timing: dict[str, float] = {}
 
@@ -430,9 +432,8 @@ class VerticoderDynamics:
                 raise ValueError(f"attention must be 'sdpa' or 'matmul', got {self.attention!r}")
             # key-axis length of the bmm attention (None: SDPA)
             self._attn_pad = None if self.attention == "sdpa" else -(-n // 8) * 8
-            # zero-padded head-major attention buffers by shape, reused across calls (so a
-            # rollout is not re-entrant from several threads on one VerticoderDynamics)
-            self._ws: dict[tuple[int, ...], Tensor] = {}
+            # zero-padded head-major attention buffers by shape, reused across calls: one set per
+            # thread (see _ws), so planners sharing this model in several threads stay exact
             self._pos = bb.pos_embed.detach().to(cd)
             self._scale = bb.delta_scale.clamp_min(DELTA_SCALE_MIN).detach().float()
             ps, as_, ds = bb.slots
@@ -445,6 +446,26 @@ class VerticoderDynamics:
             self._ctx_row = (bb.ctx_token.detach() + bb.pos_embed.detach()[0]).to(cd)
             # the oldest delta of a window is always zero, so its token is the tokenizer's bias
             self._pose0_row = (bb.pose_tok.bias.detach() + bb.pos_embed.detach()[ds.start]).to(cd)
+
+    @property
+    def _ws(self) -> dict[tuple[int, ...], Tensor]:
+        """This thread's attention workspaces (shape -> buffer). Every other piece of the model is
+        read-only during a rollout, so one VerticoderDynamics serves any number of threads, each
+        rolling out exactly what it would alone (tests/test_verticoder.py, two threads vs serial)."""
+        local = self._local
+        ws = getattr(local, "ws", None)
+        if ws is None:
+            ws = local.ws = {}
+        return ws
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()  # a thread-local cannot be copied or pickled; a copy starts empty
+        state.pop("_local", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._local = threading.local()
 
     # -- protocol -----------------------------------------------------------------------------
     def rollout(self, state: State | list[State], actions: Tensor, map: ElevationMap | MapGrid) -> Tensor:

@@ -50,10 +50,23 @@ from vertiplan.checks import check_map, resolve_robot
 from vertiplan.traversability import TraversabilityMap, segment_cost, traversability_map
 from vertiplan.types import ElevationMap, Goal, RobotSpec, State
 
-__all__ = ["ALGORITHMS", "SPACES", "GlobalPath", "GlobalPlanner", "ModelEdgeScorer", "NoPathError"]
+__all__ = [
+    "ALGORITHMS",
+    "MAX_CELLS",
+    "SPACES",
+    "GlobalPath",
+    "GlobalPlanner",
+    "ModelEdgeScorer",
+    "NoPathError",
+]
 
 ALGORITHMS = ("prm-roadmap", "bitstar", "rrtstar", "informed-rrtstar", "fmt")
 SPACES = ("r2", "dubins", "reeds-shepp")
+MAX_CELLS = 4_000_000
+"""Largest map (cells, nx x ny) the global planner accepts: 2000 x 2000, e.g. 20 x 20 m at 1 cm or
+40 x 40 m at 2 cm. Its traversability grid and roadmap grow with the map: 2000 x 2000 takes ~10 s and
+0.8 GB on one core, 5000 x 5000 64 s and 9.7 GB, so a bigger map is refused up front (crop it or use a
+coarser resolution) instead of running out of memory."""
 HARD_PENALTY = 20.0
 """allow_hard mode: m-equivalent added per metre of a hard edge (a hard metre counts like 20 m)."""
 HARD_EDGE_COST = 1.0e6
@@ -245,8 +258,16 @@ class GlobalPlanner:
 
     # --- map -------------------------------------------------------------------------------
     def set_map(self, m: ElevationMap) -> None:
-        """Plan on ``m`` from now on (builds / fetches its traversability map)."""
+        """Plan on ``m`` from now on (builds / fetches its traversability map). ValueError for a map
+        of more than :data:`MAX_CELLS` cells."""
         check_map(m)
+        nx, ny = m.heights.shape
+        if nx * ny > MAX_CELLS:
+            raise ValueError(
+                f"map of {nx} x {ny} = {nx * ny:,} cells is too large for the global planner (at most "
+                f"{MAX_CELLS:,}, vertiplan.planners.global_planner.MAX_CELLS); crop it or use a coarser "
+                "resolution"
+            )
         t0 = time.perf_counter()
         if isinstance(self._trav_arg, TraversabilityMap):
             if self.map is not None and m is not self.map:

@@ -157,6 +157,13 @@ class GlobalTracker:
             "error": self._last_error,
             "timings": dict(self.path.timings),
         }
+        fallback = self.path.info.get("fallback")
+        if fallback is not None:
+            # no traversable global path: the plan follows a fallback; say so where every caller looks
+            info.fallback = info.fallback or fallback
+            what = "the straight line to the goal" if fallback == "straight-line" else "the least-bad path"
+            msg = f"no traversable global path ({self.path.info.get('error')}); tracking {what}"
+            info.reason = f"{info.reason}; {msg}" if info.reason else msg
         info.seconds.global_plan = t_global
         info.seconds.total = time.perf_counter() - t0
         info.seconds.other = max(
@@ -197,7 +204,7 @@ class GlobalTracker:
                 cost=math.inf,
                 length=float(np.hypot(*d)),
                 algorithm="straight-line-fallback",
-                info={"error": self._last_error},
+                info={"error": self._last_error, "fallback": "straight-line"},
             )
         self.path = path
         self._path_goal = (goal.x, goal.y)
@@ -211,9 +218,11 @@ class GlobalTracker:
         if self.global_planner.algorithm != "prm-roadmap" or err.reason.endswith("off_map"):
             return None
         try:
-            return self.global_planner.solve(state, goal, allow_hard=True)
+            path = self.global_planner.solve(state, goal, allow_hard=True)
         except NoPathError:
             return None
+        path.info.update(fallback="least-bad-path", error=self._last_error)
+        return path
 
     def carrot(self, state: State, goal: Goal, s0: float | None = None) -> np.ndarray:
         """(3,) x, y, yaw of the point ``lookahead`` m ahead of the robot's projection on the path."""

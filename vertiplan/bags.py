@@ -402,6 +402,15 @@ def read_commands(
 
 
 # ------------------------------------------------------------------------------------ control grid
+MAX_POSE_GAP = 10.0
+"""Longest gap (s) between consecutive recorded poses that :func:`resample` accepts by default.
+Odometry arrives at 10-100 Hz; a longer gap is lost data or a clock glitch (one stamp a day ahead
+turned a 30 s run into an 864,000-step replay whose default goal was the glitched pose), so it is
+refused, naming where it is. ``vertiplan replan --max-pose-gap S`` (``max_pose_gap=``) raises it."""
+MAX_REPLAY_STEPS = 360_000
+"""Most control steps (0.1 s) of a recorded run's grid: 10 hours. Bounds memory and replay time."""
+
+
 @dataclass
 class RecordedRun:
     """A recorded run on the 0.1 s control grid (see the module docstring for the conventions).
@@ -482,6 +491,7 @@ def resample(
     cmd_timeout: float | None = 0.5,
     t_start: float | None = None,
     t_end: float | None = None,
+    max_pose_gap: float = MAX_POSE_GAP,
 ) -> RecordedRun:
     """Put recorded poses (N, 6) at times (N,) and commands (M, 2) at times (M,) on the control grid.
 
@@ -489,6 +499,10 @@ def resample(
     every DT. A grid time between poses takes the linear interpolation; the command in force at a grid
     time is the last one at or before it (1 us tolerance for clock rounding), (0, 0) before the first
     and when the last is older than ``cmd_timeout`` seconds (None: held forever).
+
+    ValueError, before anything is allocated, when two consecutive poses are more than
+    ``max_pose_gap`` seconds apart (:data:`MAX_POSE_GAP`; ``math.inf`` accepts any gap) or the grid
+    would exceed :data:`MAX_REPLAY_STEPS` steps.
     """
     pose_t = np.asarray(pose_t, dtype=np.float64).reshape(-1)
     P = np.asarray(poses, dtype=np.float64)
@@ -500,7 +514,20 @@ def resample(
     t1 = pose_t[-1] if t_end is None else float(t_end)
     if t1 < t0:
         raise ValueError(f"empty time range [{t0}, {t1}]")
+    gaps = np.diff(pose_t)
+    if len(gaps) and float(gaps.max()) > max_pose_gap:
+        i = int(gaps.argmax())
+        raise ValueError(
+            f"the recorded poses jump {gaps[i]:.3g} s between pose {i} (t={pose_t[i]:.2f} s) and pose "
+            f"{i + 1} (t={pose_t[i + 1]:.2f} s), more than {max_pose_gap:g} s: lost odometry or a clock "
+            "glitch; trim the bag, or raise the bound (--max-pose-gap)"
+        )
     n = int(math.floor((t1 - t0) / DT + 1e-6)) + 1
+    if n > MAX_REPLAY_STEPS:
+        raise ValueError(
+            f"the recorded run spans {t1 - t0:.1f} s = {n:,} control steps, more than {MAX_REPLAY_STEPS:,} "
+            "(vertiplan.bags.MAX_REPLAY_STEPS); trim the bag"
+        )
     t = t0 + DT * np.arange(n)
     grid_poses = _interp_poses(pose_t, P, t)
     actions = np.zeros((n, 2))
@@ -521,7 +548,6 @@ def resample(
         d = np.diff(grid_poses, axis=0)
         d[:, 3:] = np.remainder(d[:, 3:] + math.pi, 2 * math.pi) - math.pi
         vel[1:] = d / DT  # backward difference: the velocity the robot arrived with
-    gaps = np.diff(pose_t)
     info = dict(
         n_poses=len(P),
         n_commands=n_cmd,
@@ -539,6 +565,7 @@ def read_run(
     robot: RobotSpec | None = None,
     clock: str = "header",
     cmd_timeout: float | None = 0.5,
+    max_pose_gap: float = MAX_POSE_GAP,
 ) -> RecordedRun:
     """Read poses and (optionally) commands from a bag and put them on the control grid
     (:func:`read_poses`, :func:`read_commands`, :func:`resample`). ``cmd_topic=None`` picks the only
@@ -552,7 +579,7 @@ def read_run(
     if has_cmd:
         ct_ns, C, clipped = read_commands(path, cmd_topic, mapping=mapping, robot=robot, clock=clock)
         ct = (ct_ns - start_ns) * 1e-9
-    run = resample(pt, P, ct, C, cmd_timeout=cmd_timeout)
+    run = resample(pt, P, ct, C, cmd_timeout=cmd_timeout, max_pose_gap=max_pose_gap)
     run.start_ns = start_ns
     run.info.update(path=str(path), pose_topic=pose_topic, cmd_topic=cmd_topic, clipped_commands=clipped)
     return run

@@ -148,6 +148,13 @@ _CHECKS = {
 }
 
 
+MAX_SAMPLE_STEPS = 1 << 20
+"""Upper bound on K x H (samples x horizon steps) of one MPPI solve: 1,048,576, e.g. K = 52,428 at
+H = 20 or K = 4,096 at H = 256. Every rollout buffer is (K, H, ...), a learned model's (K, 20 + H, d);
+beyond this a solve needs gigabytes and minutes, so it is refused up front with a clear message
+instead of failing inside an allocation (K = 1e9 asked for 64 GB)."""
+
+
 @dataclass
 class MPPISettings:
     """Settings of an MPPI solve, checked when built and on every assignment.
@@ -157,6 +164,7 @@ class MPPISettings:
 
     Attributes:
         K: samples per iteration (>= 2). H: horizon, control steps of 0.1 s (>= 1).
+            K x H is at most :data:`MAX_SAMPLE_STEPS`.
         temperature: lambda > 0, in cost units; smaller = greedier (the effective sample size falls).
         sigma: noise std per action dimension (throttle, steering), action units.
         iterations: optimisation iterations per solve (>= 1).
@@ -186,7 +194,15 @@ class MPPISettings:
         check = _CHECKS.get(name)
         if check is None:
             raise ValueError(f"unknown MPPI setting {name!r}; the settings are {', '.join(_CHECKS)}")
-        object.__setattr__(self, name, check(value))
+        value = check(value)
+        if name in ("K", "H"):
+            k, h = (value, getattr(self, "H", 1)) if name == "K" else (getattr(self, "K", 2), value)
+            if k * h > MAX_SAMPLE_STEPS:
+                raise ValueError(
+                    f"K x H = {k} x {h} = {k * h:,} sample steps exceeds the bound of {MAX_SAMPLE_STEPS:,} "
+                    "(vertiplan.planning.MAX_SAMPLE_STEPS); use fewer samples or a shorter horizon"
+                )
+        object.__setattr__(self, name, value)
 
     def replace(self, **changes: Any) -> MPPISettings:
         """A copy with ``changes`` applied (ValueError naming any unknown or bad setting)."""

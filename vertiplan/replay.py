@@ -300,13 +300,16 @@ def replay_bag(
     mapping: TwistMapping | None = None,
     robot: RobotSpec | None = None,
     clock: str = "header",
+    max_pose_gap: float | None = None,
     **kwargs: Any,
 ) -> ReplayResult:
     """:func:`replay_run` on a bag: the map stream of ``map_topic`` (:class:`vertiplan.bags.MapStream`)
     and the run of ``pose_topic`` / ``cmd_topic`` (:func:`vertiplan.bags.read_run`); None picks the only
-    topic of the right type. ``kwargs`` go to :func:`replay_run`."""
+    topic of the right type. ``max_pose_gap``: s (default :data:`vertiplan.bags.MAX_POSE_GAP`).
+    ``kwargs`` go to :func:`replay_run`."""
+    gap = {} if max_pose_gap is None else {"max_pose_gap": float(max_pose_gap)}
     maps = MapStream.read(path, map_topic, layer, clock=clock)
-    run = read_run(path, pose_topic, cmd_topic, mapping=mapping, robot=robot, clock=clock)
+    run = read_run(path, pose_topic, cmd_topic, mapping=mapping, robot=robot, clock=clock, **gap)
     res = replay_run(run, maps, planner, goal, **kwargs)
     res.info["bag"] = str(path)
     return res
@@ -322,6 +325,14 @@ def format_replay(res: ReplayResult, rows: int = 20) -> str:
         f"(every {res.info.get('every', 1)}), {res.skipped} skipped before the first map, "
         f"{res.info.get('maps', '?')} map(s); goal ({res.goal.x:.2f}, {res.goal.y:.2f})",
     ]
+    gap, clipped = res.run.info.get("max_pose_gap"), res.run.info.get("clipped_commands", 0)
+    lines.append(
+        f"recording: {len(res.run)} control steps, longest gap between poses {gap:.2f} s"
+        if gap is not None
+        else f"recording: {len(res.run)} control steps"
+    )
+    if clipped:
+        lines.append(f"warning: {clipped} recorded command(s) outside [-1, 1] were clipped to it")
     if not len(P):
         return "\n".join(lines)
     d = np.abs(P - R)

@@ -213,6 +213,13 @@ class RobotSpec:
         return cls(**{k: float(v) for k, v in d.items()})
 
 
+STATE_POSE_TOLERANCE = 1e-3
+"""How far (m, or rad for the angles) ``State.pose`` may differ from ``State.poses[-1]``: rounding only
+(float32 stores, bag stamps); anything more is a history that does not end at the robot."""
+ACTION_TOLERANCE = 1e-6
+"""How far past [-1, 1] a history action may lie (float32 rounding of a saturated command)."""
+
+
 @dataclass
 class State:
     """What a planner knows about the robot at one control step.
@@ -244,6 +251,20 @@ class State:
             raise ValueError("State.pose / State.poses contain non-finite values")
         if not np.isfinite(self.actions).all():
             raise ValueError("State.actions contain non-finite values")
+        # the models plan from the history: one that ends elsewhere than the robot, or holds actions
+        # no robot can apply, gives a silently wrong plan (a latent model planned from 0.5 m behind)
+        diff = self.pose - self.poses[-1]
+        diff[3:] = np.remainder(diff[3:] + math.pi, 2 * math.pi) - math.pi  # angles compare mod 2 pi
+        if float(np.abs(diff).max()) > STATE_POSE_TOLERANCE:
+            raise ValueError(
+                f"State.pose must equal State.poses[-1] (the history ends at the current pose); they differ "
+                f"by up to {float(np.abs(diff).max()):.3g} (m / rad), more than {STATE_POSE_TOLERANCE:g}"
+            )
+        worst = float(np.abs(self.actions).max())
+        if worst > 1.0 + ACTION_TOLERANCE:
+            raise ValueError(
+                f"State.actions must lie in [-1, 1] (normalised throttle, steering), got |a| = {worst:.3g}"
+            )
         if self.velocity is not None:
             self.velocity = _as_array("State.velocity", self.velocity, (6,))
         self.time = float(self.time)

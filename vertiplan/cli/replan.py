@@ -109,6 +109,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         default="header",
         help="message stamps (default) or bag log times",
     )
+    b.add_argument(
+        "--max-pose-gap",
+        type=float,
+        default=None,
+        metavar="S",
+        help="longest gap between recorded poses accepted, s (default 10: a longer one is lost odometry "
+        "or a clock glitch)",
+    )
     b.add_argument("--follow", action="store_true", help="the recording's 3D eye follows the robot")
     b.add_argument(
         "--csv", default=None, metavar="PATH", help="write every replayed step (recorded vs planned) as CSV"
@@ -232,6 +240,7 @@ def _run_bag(args: argparse.Namespace, out: str | None) -> int:
             goal=goal,
             mapping=mapping,
             clock=args.clock,
+            max_pose_gap=args.max_pose_gap,
             every=args.every,
             seed=args.seed,
             out=out,

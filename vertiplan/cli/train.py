@@ -111,7 +111,11 @@ def _export(args: argparse.Namespace) -> int:
     from vertiplan.models.export import export_weights
 
     _require(args, ("runs", "weights"))
-    sizes = export_weights(args.runs, args.weights, args.fkd)
+    try:
+        sizes = export_weights(args.runs, args.weights, args.fkd)
+    except (ValueError, OSError) as e:  # a missing runs folder or run, an unwritable --weights
+        print(f"vertiplan train: error: {e}", file=sys.stderr)
+        return 2
     for k, v in sizes.items():
         print(f"{v / 1e6:8.3f} MB  {k}")
     print(f"{sum(sizes.values()) / 1e6:8.3f} MB  total")
