@@ -180,3 +180,18 @@ def test_ctrl_c_with_a_pool_shuts_every_worker_down(tmp_path, group):
         time.sleep(0.1)
     assert _session_pids(proc.pid) == []  # no pool worker, no resource tracker left
     assert [r["task"] for r in bs.read_records(out)] == ["flat/00"]
+
+
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ('{"key": "a"}\ngarbage\n{"key": "c"}\n', "corrupt record on line 2"),
+        ('[{"key": "a"}]\n', "line 1 is a JSON list"),
+        ('{"task": "t"}\n', "has no 'key'"),
+    ],
+)
+def test_report_only_on_a_broken_records_file_is_one_error_line(tmp_path, capsys, text, needle):
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text(text)
+    assert closed_loop(_base(tmp_path, **{"--out": str(bad)}) + ["--report-only"]) == 2
+    _one_line_error(capsys, needle)

@@ -4,6 +4,7 @@ typo or a failed run never destroys data. Real MuJoCo runs, real rosbags bags, r
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -130,3 +131,55 @@ def test_check_output_rule(tmp_path):
     assert check_output(p, kind="records") == p
     with pytest.raises(ValueError, match="is a directory"):
         check_output(tmp_path, kind="records")
+
+
+# ---------------------------------------------------------------------------------- replay bounds
+def _glitch(src: Path, dst: Path, shift_s: float, k: int = 3) -> None:
+    """Copy the ROS 1 bag ``src`` to ``dst`` with the header stamp of odometry message ``k`` moved
+    ``shift_s`` seconds ahead (a clock glitch); everything else byte for byte."""
+    from rosbags.rosbag1 import Reader, Writer
+
+    from vertiplan.bags import ODOMETRY, bag_typestore
+
+    store = bag_typestore(1)
+    with Reader(src) as r, Writer(dst) as w:
+        conns = {
+            c.id: w.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest)
+            for c in r.connections
+        }
+        n = 0
+        for c, t, raw in r.messages():
+            if c.msgtype == ODOMETRY:
+                if n == k:
+                    msg = store.deserialize_ros1(raw, c.msgtype)
+                    msg.header.stamp.sec += int(shift_s)
+                    raw = store.serialize_ros1(msg, c.msgtype)
+                n += 1
+            w.write(conns[c.id], t, raw)
+
+
+def test_a_clock_glitch_in_the_odometry_is_refused_before_the_replay(run_bag, tmp_path, capsys):
+    bad = tmp_path / "glitch.bag"
+    _glitch(run_bag, bad, 86_400)  # one stamp a day ahead
+    t0 = time.perf_counter()
+    assert _replay(bad, "--steps", "5") == 2
+    _one_line_error(capsys, "jump", "--max-pose-gap")
+    # a higher gap bound still meets the replay-length bound (864,000 steps > MAX_REPLAY_STEPS)
+    assert _replay(bad, "--steps", "5", "--max-pose-gap", "1e9") == 2
+    _one_line_error(capsys, "control steps", "MAX_REPLAY_STEPS")
+    assert time.perf_counter() - t0 < 5
+
+
+def test_the_replay_reports_the_longest_gap_and_clipped_commands(run_bag, capsys):
+    assert _replay(run_bag) == 0
+    out = capsys.readouterr().out
+    assert "longest gap between poses 0.10 s" in out and "clipped" not in out
+    assert _replay(run_bag, "--throttle-scale", "0.01") == 0  # every moving command x 100: beyond [-1, 1]
+    assert "recorded command(s) outside [-1, 1] were clipped" in capsys.readouterr().out
+
+
+def test_train_export_from_a_missing_runs_folder_is_one_line(tmp_path, capsys):
+    weights = tmp_path / "weights"
+    assert main(["train", "export", "--runs", str(tmp_path / "missing"), "--weights", str(weights)]) == 2
+    _one_line_error(capsys, "missing", "does not exist")
+    assert not weights.exists()  # nothing written
