@@ -51,6 +51,27 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--import-vertiencoder", metavar="PKL", default=None, help="convert this pickle instead")
     p.add_argument("--trust", action="store_true", help="allow unpickling --import-vertiencoder (runs code!)")
+    d = p.add_argument_group("planner demonstrations (vertiplan.demonstrations)")
+    d.add_argument(
+        "--policy",
+        metavar="PIPELINE",
+        default=None,
+        help="drive the rock-testbed crossing with this planner pipeline instead of teleop "
+        "(--minutes-rock kept minutes, --episode-seconds the time limit per crossing)",
+    )
+    d.add_argument(
+        "--successes-only", action="store_true", help="with --policy: keep only crossings that reach the goal"
+    )
+    d.add_argument(
+        "--dagger-bc",
+        metavar="BC",
+        default=None,
+        help="with --policy: a DAgger round, BC policy BC (verticoder-bc, e2e-bc or "
+        "PIPELINE=CHECKPOINT_STEM) drives and --policy labels every state it visits",
+    )
+    d.add_argument(
+        "--beta", type=float, default=0.0, help="DAgger: probability of executing the demonstrator's action"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,6 +85,8 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from vertiplan.data.collect import collect
 
+    if args.policy is not None or args.successes_only or args.dagger_bc:
+        return _run_demos(args)
     if args.import_vertiencoder:
         from vertiplan.data.importers import import_vertiencoder
 
@@ -99,4 +122,35 @@ def _run(args: argparse.Namespace) -> int:
         f"{summary['wall_s']:.1f} s -> {summary['out']}"
     )
     print("endings: " + ", ".join(f"{k} {v}" for k, v in sorted(summary["failures"].items())))
+    return 0
+
+
+def _run_demos(args: argparse.Namespace) -> int:
+    from vertiplan.demonstrations import DemoConfig, collect_demos
+
+    if args.policy is None:
+        raise ValueError("--successes-only and --dagger-bc need --policy PIPELINE (the demonstrator)")
+    if args.import_vertiencoder:
+        raise ValueError("--policy and --import-vertiencoder exclude each other")
+    cfg = DemoConfig(
+        pipeline=args.policy,
+        seed=args.seed,
+        minutes=args.minutes_rock,
+        max_time=args.episode_seconds,
+        episodes_per_terrain=args.episodes_per_terrain,
+        test_fraction=args.test_fraction,
+        successes_only=bool(args.successes_only),
+        terrain_params=dict(args.rock_params or {}),
+        mode="dagger" if args.dagger_bc else "demo",
+        bc=args.dagger_bc or "",
+        beta=args.beta,
+    )
+    s = collect_demos(args.out, cfg, progress=not args.no_progress)
+    print(
+        f"{s['kept']} episodes kept of {s['attempts']} attempts ({s['successes']} reached the goal; "
+        f"{s['minutes']:.1f} min; {s['train_episodes']} train / {s['test_episodes']} test) "
+        f"in {s['wall_s']:.1f} s, "
+        f"{s['cpu_s']:.0f} CPU s -> {s['out']}"
+    )
+    print("endings: " + ", ".join(f"{k} {v}" for k, v in sorted(s["outcomes"].items())))
     return 0

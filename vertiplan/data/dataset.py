@@ -15,8 +15,10 @@ key                    shape          content
 ``next_pose``          (6,)           p_{t+1}
 ``next_patch``         (40, 40)       patch under p_{t+1} (PR target)
 ``goal``               (2,)           (x, y) of p_{min(t+20, T)} (~2 s ahead) in the robot's heading
-                                      frame at p_t (rotated by yaw only), for BC
-``target_action``      (2,)           a_t (IKD / BC target)
+                                      frame at p_t (rotated by yaw only), for BC; the episode's
+                                      ``bc_goals[t]`` where it has them (planner demonstrations)
+``target_action``      (2,)           a_t (IKD / BC target); the episode's ``bc_actions[t]`` where it
+                                      has them (DAgger relabelling: a BC-only label, not for IKD)
 ``patch_valid``        (20,) bool     extract_patches' valid flag of each window patch
 ``next_patch_valid``   () bool        same for ``next_patch``
 ``episode``, ``t``     () int64       where the window comes from
@@ -86,6 +88,8 @@ def episode_arrays(ep: Episode, goal_steps: int = GOAL_STEPS) -> dict[str, np.nd
     dxy = P[g_idx, :2] - P[t, :2]
     c, s = np.cos(P[t, 5]), np.sin(P[t, 5])
     goals = np.stack([c * dxy[:, 0] + s * dxy[:, 1], -s * dxy[:, 0] + c * dxy[:, 1]], -1)
+    if ep.bc_goals is not None:  # a demonstration's own goals (the task goal it drove to, pulled in)
+        goals = np.asarray(ep.bc_goals, dtype=np.float64)
     return {"deltas": d.numpy(), "goals": goals}
 
 
@@ -272,6 +276,7 @@ class WindowDataset(Dataset):
         self._deltas: list[torch.Tensor] = []
         self._actions: list[torch.Tensor] = []
         self._goals: list[torch.Tensor] = []
+        self._labels: list[torch.Tensor | None] = []
         self._patches: list[torch.Tensor | None] = []
         self._valid: list[torch.Tensor | None] = []
         ep_idx, ts = [], []
@@ -281,6 +286,8 @@ class WindowDataset(Dataset):
             self._deltas.append(_pad(torch.as_tensor(arr["deltas"], dtype=torch.float32)))
             self._actions.append(_pad(torch.as_tensor(ep.actions, dtype=torch.float32)))
             self._goals.append(torch.as_tensor(arr["goals"], dtype=torch.float32))
+            bl = ep.bc_actions
+            self._labels.append(None if bl is None else torch.as_tensor(bl, dtype=torch.float32))
             pt = valid = None
             if self.use_patches and (cache or drop_invalid):
                 pt, valid = self._episode_patches(e)
@@ -344,7 +351,7 @@ class WindowDataset(Dataset):
             "target_delta": D[nxt].clone(),
             "next_pose": P[nxt].clone(),
             "goal": self._goals[e][t].clone(),
-            "target_action": A[nxt - 1].clone(),
+            "target_action": A[nxt - 1].clone() if self._labels[e] is None else self._labels[e][t].clone(),
             "episode": torch.tensor(e, dtype=torch.int64),
             "t": torch.tensor(t, dtype=torch.int64),
         }

@@ -120,6 +120,8 @@ class Episode:
     velocities: np.ndarray | None = None
     map: ElevationMap | None = None
     patches: np.ndarray | None = None
+    bc_goals: np.ndarray | None = None
+    bc_actions: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -148,6 +150,16 @@ class Episode:
             raise EpisodeError(f"{where}: failure must be one of {FAILURES}, got {self.failure!r}")
         if self.velocities is not None and self.velocities.shape != p.shape:
             raise EpisodeError(f"{where}: velocities must have shape {p.shape}, got {self.velocities.shape}")
+        for name in ("bc_goals", "bc_actions"):
+            arr = getattr(self, name)
+            if arr is None:
+                continue
+            if arr.shape != a.shape:
+                raise EpisodeError(f"{where}: {name} must have shape {a.shape}, got {arr.shape}")
+            if not np.isfinite(arr).all():
+                raise EpisodeError(f"{where}: {name} contain non-finite values")
+        if self.bc_actions is not None and np.abs(self.bc_actions).max(initial=0.0) > 1.0 + 1e-6:
+            raise EpisodeError(f"{where}: bc_actions must be in [-1, 1]")
         self._validate_terrain(where)
         if self.patches is not None:
             want = (p.shape[0], *PATCH_SHAPE)
@@ -211,6 +223,9 @@ def save_episode(path: str | Path, ep: Episode) -> None:
         arrays["map_origin"] = np.asarray(ep.map.origin, dtype=np.float64)
     if ep.patches is not None:
         arrays["patches"] = np.asarray(ep.patches, dtype=np.float32)
+    for name in ("bc_goals", "bc_actions"):
+        if getattr(ep, name) is not None:
+            arrays[name] = np.asarray(getattr(ep, name), dtype=np.float32)
     write_npz(path, arrays)
 
 
@@ -258,6 +273,8 @@ def load_episode(path: str | Path) -> Episode:
         velocities=arrays.get("velocities"),
         map=m,
         patches=arrays.get("patches"),
+        bc_goals=arrays.get("bc_goals"),
+        bc_actions=arrays.get("bc_actions"),
     )
     ep.validate(str(path))
     return ep
