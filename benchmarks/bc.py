@@ -154,9 +154,16 @@ def summarize(records: list[dict[str, Any]], reference: str = REFERENCE) -> list
 
 
 def run(
-    pipelines: list[str], tasks: list[Task], records_path: Path, seed: int = 0, log: Any = None
+    pipelines: list[str],
+    tasks: list[Task],
+    records_path: Path,
+    seed: int = 0,
+    log: Any = None,
+    weights: dict[str, str] | None = None,
 ) -> list[dict[str, Any]]:
-    """Run every (pipeline, task) episode not yet in ``records_path``; return the records."""
+    """Run every (pipeline, task) episode not yet in ``records_path``; return the records.
+    ``weights``: BC pipeline -> checkpoint stem to drive with instead of the shipped weights."""
+    weights = weights or {}
     if not tasks:
         raise ValueError("no tasks to run")
     from vertiplan.planners.pipelines import check_planner_name
@@ -167,7 +174,14 @@ def run(
     out = []
     for p in pipelines:
         for t in tasks:
-            spec = EpisodeSpec(task=t, pipeline=p, seed=seed, config="deploy")
+            w = weights.get(p)
+            spec = EpisodeSpec(
+                task=t,
+                pipeline=p,
+                seed=seed,
+                settings={"checkpoint": w} if w else {},
+                config=f"deploy:{w}" if w else "deploy",
+            )
             r = done.get(spec.key)
             if r is None:
                 r = run_one(spec)
@@ -193,6 +207,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="planner seed")
     ap.add_argument("--name", default="bc_pipelines", help="results file stem")
     ap.add_argument("--label", default="", help="free text in the notes (e.g. which weights)")
+    ap.add_argument("--verticoder-bc-weights", help="checkpoint stem for verticoder-bc (default: shipped)")
+    ap.add_argument("--e2e-bc-weights", help="checkpoint stem for e2e-bc (default: shipped)")
     ap.add_argument("--quick", action="store_true", help="2 testbeds, 3 s: tests the script")
     ap.add_argument("--out", type=Path, help="results folder (default benchmarks/results)")
     a = ap.parse_args(argv)
@@ -216,7 +232,9 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = a.out if a.out is not None else Path(__file__).resolve().parent / "results"
     records_path = out_dir / f"{a.name}.records.jsonl"
     try:
-        records = run(pipelines, tasks, records_path, seed=a.seed, log=sys.stderr)
+        weights = {"verticoder-bc": a.verticoder_bc_weights, "e2e-bc": a.e2e_bc_weights}
+        weights = {k: v for k, v in weights.items() if v}
+        records = run(pipelines, tasks, records_path, seed=a.seed, log=sys.stderr, weights=weights)
     except ValueError as exc:
         print(f"bc.py: error: {exc}", file=sys.stderr)
         return 2
@@ -241,6 +259,7 @@ def main(argv: list[str] | None = None) -> int:
             "pipelines": pipelines,
             "quick": a.quick,
             "label": a.label,
+            "weights": {"verticoder-bc": a.verticoder_bc_weights, "e2e-bc": a.e2e_bc_weights},
             "records": str(records_path),
             "seconds": round(time.perf_counter() - t0, 1),
         },

@@ -34,6 +34,7 @@ class BCPlanner:
             E2E model of task "bc" (default: the shipped ``vertiplan.models.load_default_head("bc")``,
             or with ``model="e2e"`` the shipped ``load_default_policy("e2e-bc")``). reach: goal
             distance cap, m. model: "verticoder" or "e2e", which shipped model ``head=None`` loads.
+            checkpoint: a checkpoint stem of that model to load instead (a trained run's ``OUT/model``).
     """
 
     def __init__(
@@ -45,11 +46,23 @@ class BCPlanner:
         device: str = "cpu",
         seed: int = 0,
         model: str = "verticoder",
+        checkpoint: str | None = None,
     ) -> None:
         from vertiplan.models.e2e import E2E
 
         if model not in ("verticoder", "e2e"):
             raise ValueError(f"model must be 'verticoder' or 'e2e', got {model!r}")
+        if checkpoint is not None:  # a checkpoint stem instead of the shipped weights (e.g. a trained run)
+            if head is not None:
+                raise ValueError("pass head= or checkpoint=, not both")
+            from vertiplan.models.export import load_head
+            from vertiplan.models.registry import load_trained
+
+            head = (
+                load_head(checkpoint, device=device)
+                if model == "verticoder"
+                else load_trained(checkpoint, device)
+            )
         if head is None:
             from vertiplan.models import load_default_head, load_default_policy
 

@@ -681,7 +681,7 @@ class EpisodeSpec:
 def _make(spec: EpisodeSpec, sim: Any, seen: ElevationMap) -> Any:
     from vertiplan.planners import make_planner
 
-    kw = dict(spec.settings) if spec.pipeline.endswith("-mppi") else {}
+    kw = dict(spec.settings) if spec.pipeline.endswith(("-mppi", "-bc")) else {}
     if spec.pipeline == "oracle-mppi":
         return make_planner(spec.pipeline, sim=sim, seed=spec.seed, **kw)  # plans on the true map
     return make_planner(spec.pipeline, map=seen, seed=spec.seed, sim=sim, **kw)

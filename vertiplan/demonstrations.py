@@ -149,11 +149,7 @@ def _bc_planner(spec: str, m: Any, seed: int) -> Any:
     from vertiplan.planners import make_planner
 
     name, _, stem = spec.partition("=")
-    if not stem:
-        return make_planner(name, map=m, seed=seed)
-    from vertiplan.models.registry import load_trained
-
-    return make_planner(name, map=m, seed=seed, head=load_trained(stem))
+    return make_planner(name, map=m, seed=seed, **({"checkpoint": stem} if stem else {}))
 
 
 class _Dagger:
@@ -304,9 +300,12 @@ def collect_demos(
     ``max_attempts``), resuming the attempts already made in ``out``; write the dataset.
 
     ``cfg`` or its fields as keywords. Returns a summary (attempts, kept, successes, minutes, CPU s)."""
+    import torch
+
     from vertiplan.bench_suite import append_record, read_records
     from vertiplan.data.format import episode_name, save_episode
 
+    torch.set_num_threads(1)  # small models: more threads only contend (the suite's runner does the same)
     cfg = cfg or DemoConfig(**kw)
     out = Path(out)
     _check_out(out, cfg)
