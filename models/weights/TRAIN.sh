@@ -121,3 +121,32 @@ train latent_ft_h20 verticoder-latent --finetune --epochs 10 --horizon 20 --lr 1
   --backbone models/weights/verticoder --init models/weights/verticoder-latent
 $PY -c "from vertiplan.models.verticoder_latent_train import export_latent_ft as e; \
 e('$RUNS/latent_ft_h20/model', 'models/weights/verticoder-latent-ft', 'models/weights/swae')"
+
+# 8. the BC policies (verticoder_bc, e2e_bc; issue 22): trained on planner DEMONSTRATIONS, not on the
+# teleop data (which wobbles towards random targets: both BC pipelines were 0/10 on the deployment
+# benchmark, benchmarks/bc.py). kinematic-mppi (the cheap demonstrator: ~12 ms a step on this CPU; the
+# oracle and the learned pipelines are 10-100x slower) crosses training rock testbeds (seeds 500000+,
+# disjoint from the suite, the deployment testbeds and the teleop data), successes only; then one
+# DAgger round: the demo-trained VertiCoder BC head drives (the demonstrator's action executed with
+# probability 0.3) and kinematic-mppi labels every state it visits. Both heads train on the union.
+# Shipped run (2026-12-25, 2 shared cores, one torch thread, load 6-9): demos 20.0 simulated min (336
+# of 344 crossings kept) in 146 CPU s; DAgger 5 min; the frozen BC head (on the shipped pretext
+# backbone, ctx cached once) and E2E BC (4 epochs) ~1-2 min each; see docs/deployment.md.
+DEMOS=${DEMOS:-data/demos_v1}
+DAGGER=${DAGGER:-data/dagger_v1}
+BCDATA=${BCDATA:-data/bc_v1}
+$VP collect --policy kinematic-mppi --successes-only --minutes-rock 20 --episode-seconds 20 --seed 0 \
+  --out "$DEMOS" --no-progress
+COMMON="--data $DEMOS --seed $SEED --threads 1 --no-progress"
+train bc_demo bc --epochs 10 --backbone models/weights/verticoder_pretext \
+  --cache-dir "$RUNS/ctx_cache" --amp off
+$VP collect --policy kinematic-mppi --dagger-bc "verticoder-bc=$RUNS/bc_demo/model" --beta 0.3 \
+  --minutes-rock 5 --episode-seconds 20 --seed 0 --out "$DAGGER" --no-progress
+[ -f "$BCDATA/meta.json" ] || $PY -c "from vertiplan.demonstrations import merge_datasets as m; \
+m('$BCDATA', ['$DEMOS', '$DAGGER'])"
+COMMON="--data $BCDATA --seed $SEED --threads 1 --no-progress"
+train bc_dagger1 bc --epochs 20 --backbone models/weights/verticoder_pretext --cache-dir "$RUNS/ctx_cache" --amp off
+train e2e_bc_dagger1 e2e --task bc --epochs 4 --amp off
+$PY -c "from vertiplan.models.export import save_head_only as s; from vertiplan.models.registry import load_trained as l; \
+from pathlib import Path; s('models/weights/verticoder_bc', l('$RUNS/bc_dagger1/model'), 'verticoder_pretext', Path('models/weights'), dtype='fp16')"
+$PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/e2e_bc_dagger1/model', 'models/weights/e2e_bc')"
