@@ -95,7 +95,7 @@ def test_demonstrations_are_windows_with_their_goals_and_dagger_labels(tmp_path)
     # a DAgger round: the BC policy drives, the demonstrator's actions are the labels
     dag = tmp_path / "dagger"
     s = collect_demos(dag, DemoConfig(mode="dagger", bc="e2e-bc", minutes=0.02, max_time=1.0), progress=False)
-    assert s["kept"] == 1
+    assert s["kept"] >= 1 and s["kept"] == s["attempts"]  # DAgger keeps every episode
     dd = WindowDataset(dag, "train", patches=False)
     e = dd.episodes[0]
     assert e.bc_actions is not None and e.bc_actions.shape == e.actions.shape
