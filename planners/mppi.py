@@ -53,6 +53,7 @@ from vertiplan.checks import check_goal, check_map, check_state, check_type, res
 from vertiplan.costs import INFEASIBLE_COST, CostContext, CostFunction, CostResult, CostTerm, summarize
 from vertiplan.dynamics import Dynamics
 from vertiplan.frames import LocalFrame
+from vertiplan.navigation import NavigationField, navigation_field, no_route
 from vertiplan.planning import MPPISettings
 from vertiplan.safety import safe_stop, unactionable
 from vertiplan.terrain import MapGrid
@@ -136,11 +137,12 @@ class MPPI:
         elif self.U.shape[0] < H:
             self.U = torch.cat([self.U, self.U[-1:].expand(H - self.U.shape[0], 2)], 0)
 
-    def _sigma(self) -> Tensor:
-        return torch.tensor(self.settings.sigma, dtype=torch.float32, device=self.device)
+    def _sigma(self, widen: float = 1.0) -> Tensor:
+        sigma = self.settings.sigma if widen == 1.0 else tuple(widen * v for v in self.settings.sigma)
+        return torch.tensor(sigma, dtype=torch.float32, device=self.device)
 
-    def sample_noise(self) -> Tensor:
-        """(K, H, 2) noise with per-step std ``sigma`` (white or AR(1)-smoothed along H)."""
+    def sample_noise(self, widen: float = 1.0) -> Tensor:
+        """(K, H, 2) noise with per-step std ``widen * sigma`` (white or AR(1)-smoothed along H)."""
         s = self.settings
         w = torch.randn(s.K, s.H, 2, generator=self.generator, device=self.device)
         if s.noise == "smooth" and s.smoothing > 0 and s.H > 1:
@@ -154,11 +156,17 @@ class MPPI:
             for h in range(1, s.H):  # H is short (10-50); K is vectorised
                 rows[h].add_(rows[h - 1] * a)  # b w_h + a out_{h-1} == a out_{h-1} + b w_h
             # back to (K, H, 2), written contiguously by the sigma product itself (no extra copy)
-            return torch.mul(bw.transpose(0, 1), self._sigma(), out=torch.empty_like(w))
-        return w * self._sigma()
+            return torch.mul(bw.transpose(0, 1), self._sigma(widen), out=torch.empty_like(w))
+        return w * self._sigma(widen)
 
-    def optimize(self, evaluate: Callable[[Tensor], Evaluation]) -> MPPIResult:
-        """Run the iterations on the current nominal plan ``self.U`` and update it in place."""
+    def optimize(
+        self, evaluate: Callable[[Tensor], Evaluation], widen: float = 1.0, extra: Tensor | None = None
+    ) -> MPPIResult:
+        """Run the iterations on the current nominal plan ``self.U`` and update it in place.
+
+        ``widen`` scales ``sigma`` for this solve (noise and control term alike); ``extra`` (M, H, 2)
+        fixed action sequences (e.g. reverse / full-lock primitives) replace the last M samples of
+        every iteration, weighted like any other sample (their perturbation is ``extra - U``)."""
         s = self.settings
         self._fit_horizon()
         if not bool(torch.isfinite(self.U).all()):  # e.g. assigned by hand: start over from standing still
@@ -166,7 +174,9 @@ class MPPI:
         t_start = time.perf_counter()
         t_eval = 0.0
         lam = s.temperature
-        inv_var = 1.0 / self._sigma() ** 2
+        inv_var = 1.0 / self._sigma(widen) ** 2
+        if extra is not None and not 0 < extra.shape[0] < s.K - int(s.include_nominal):
+            extra = None  # no room beside the nominal and at least one random sample
         best_actions, best_cost = None, math.inf
         last = None
         it = 0
@@ -175,10 +185,12 @@ class MPPI:
                 per_iter = (time.perf_counter() - t_start) / it
                 if time.perf_counter() - t_start + per_iter > s.time_budget:
                     break
-            eps = self.sample_noise()
+            eps = self.sample_noise(widen)
             if s.include_nominal:
                 eps[0] = 0.0
             V = (self.U + eps).clamp(-1.0, 1.0)
+            if extra is not None:
+                V[-extra.shape[0] :] = extra.to(V)
             eps_c = V - self.U  # the clamped perturbation (module docstring)
             _sync(self.device)
             t0 = time.perf_counter()
@@ -220,6 +232,41 @@ class MPPI:
             any_feasible=best_actions is not None,
             seconds={"total": time.perf_counter() - t_start, "evaluate": t_eval},
         )
+
+
+STALL_SECONDS = 2.0
+"""s; an MPPI planner that gained less than :data:`STALL_PROGRESS` along the route over this long
+(and is not at the goal) is stalled: it widens its search until it moves again."""
+STALL_PROGRESS = 0.05
+"""m of route progress (navigation function, or straight-line distance without one)."""
+STALL_WIDEN = 2.0
+"""Noise scale of a stalled solve (sigma x 2, the control term with it)."""
+PRIMITIVES = ((-0.6, 0.0), (-0.6, 1.0), (-0.6, -1.0), (0.8, 1.0), (0.8, -1.0), (1.0, 0.0))
+"""(throttle, steering) held over the horizon, added to a stalled solve's samples: back off
+straight or turning, full lock either way, straight at full throttle (Ackermann: no turn in place)."""
+
+
+class _Progress:
+    """Route distance to go at each plan (time, m): is the robot stalled? (module constants)."""
+
+    def __init__(self) -> None:
+        self.log: list[tuple[float, float]] = []
+
+    def reset(self) -> None:
+        self.log.clear()
+
+    def update(self, t: float, to_go: float, done: float) -> float | None:
+        """Record ``to_go`` (m) at time ``t`` (s); -> seconds stalled, or None when not stalled
+        (moving, at the goal: ``to_go <= done``, or less than STALL_SECONDS of history)."""
+        if self.log and t < self.log[-1][0]:  # time went back: a new episode without reset()
+            self.log.clear()
+        self.log.append((t, to_go))
+        while len(self.log) > 2 and self.log[1][0] <= t - STALL_SECONDS:
+            self.log.pop(0)
+        t0, d0 = self.log[0]
+        if to_go <= done or t - t0 < STALL_SECONDS - 1e-6:
+            return None
+        return None if d0 - to_go >= STALL_PROGRESS else t - t0
 
 
 class MPPIPlanner:
@@ -272,6 +319,7 @@ class MPPIPlanner:
         )
         self.device = self.optimizer.device
         self.name = name or f"{dynamics.name}-mppi"
+        self._progress = _Progress()
         self.map: ElevationMap | None = None
         if map is not None:
             self.set_map(map)
@@ -303,6 +351,7 @@ class MPPIPlanner:
         if seed is not None:
             self.optimizer.seed = int(seed)
         self.optimizer.reset()
+        self._progress.reset()
 
     def plan(self, state: State, goal: Goal) -> Plan:
         """One MPPI solve from ``state`` towards ``goal`` -> Plan (actions (H, 2), poses (H, 6))."""
@@ -318,11 +367,16 @@ class MPPIPlanner:
         t0 = time.perf_counter()
         frame = self._frame
         state, goal = frame.state(state), frame.goal(goal)  # everything below is in the local frame
-        evaluate = _Evaluator(self, state, goal)
+        nav = navigation_field(self._local_map, goal, self.robot) if self.costs.needs_nav else None
+        evaluate = _Evaluator(self, state, goal, nav)
+        stalled = self._progress.update(state.time, self._to_go(state, goal, nav), 0.5 * goal.tolerance)
         with torch.inference_mode():
             if opt.solves > 0:
                 opt.shift()
-            r = opt.optimize(evaluate)
+            if stalled is None:
+                r = opt.optimize(evaluate)
+            else:
+                r = opt.optimize(evaluate, widen=STALL_WIDEN, extra=self._primitives())
             # The optimised plan itself: one more rollout (K = 1) and the terms that can reject it.
             # Whether it is feasible decides what is returned; its other terms only fill Plan.cost
             # and PlanInfo.costs, so they are scored when first read (the same numbers, bit for bit).
@@ -347,6 +401,10 @@ class MPPIPlanner:
         else:
             info.mean_costs = summarize(last_res)
         info.n_infeasible = int(last_res.infeasible.sum())
+        if stalled is not None:
+            info.search = "widened"
+            info.extra["stall"] = {"seconds": round(stalled, 3), "widen": STALL_WIDEN}
+        self._flag_navigation(info, nav, state)
         info.ess, info.iterations, info.settings = r.ess, r.iterations, opt.settings.replace()
         if opt.settings.return_rollouts:
             self._attach_rollouts(info, r, last_poses, last_res, frame)
@@ -368,6 +426,39 @@ class MPPIPlanner:
         return _ScoredPlan(actions=a, poses=p, info=info, score=chosen.score)
 
     # --- helpers ---------------------------------------------------------------------------------
+    @staticmethod
+    def _to_go(state: State, goal: Goal, nav: NavigationField | None) -> float:
+        """Route distance (m-equivalent) from the robot to the goal; straight-line without a field."""
+        xy = torch.as_tensor(state.pose[:2], dtype=torch.float32)
+        if nav is None:
+            return float(torch.linalg.vector_norm(xy - torch.tensor([goal.x, goal.y])))
+        return float(nav.query(xy))
+
+    def _primitives(self) -> Tensor:
+        H = self.optimizer.settings.H
+        return torch.tensor(PRIMITIVES, dtype=torch.float32, device=self.device)[:, None].expand(-1, H, 2)
+
+    @staticmethod
+    def _flag_navigation(info: PlanInfo, nav: NavigationField | None, state: State) -> None:
+        """The navigation function's fallback (or no route from here) in ``info.fallback`` / ``reason``."""
+        if nav is None:
+            return
+        if nav.fallback is not None:
+            kind, why = nav.fallback, nav.reason
+        elif no_route(nav, state.pose[:2]):
+            kind = "no_route"
+            why = (
+                f"no traversable route from ({state.pose[0]:.2f}, {state.pose[1]:.2f}) to the goal on this map "
+                f"(nearest cell with one {nav.route_gap(state.pose[:2]):.2f} m away): progress through hard cells"
+            )
+        else:
+            return
+        info.extra["navigation"] = {"fallback": kind, "reason": why}
+        if info.fallback is None:
+            info.fallback, info.reason = kind, why
+        else:
+            info.reason = f"{info.reason}; {why}" if info.reason else why
+
     def _recover(
         self, state: State, r: MPPIResult, rejected: _Chosen, evaluate: _Evaluator, info: PlanInfo
     ) -> _Chosen:
@@ -531,9 +622,10 @@ def _plain_plan(actions: np.ndarray, poses: np.ndarray, cost: float, info: PlanI
 class _Evaluator:
     """``evaluate(V (K, H, 2)) -> Evaluation`` for one solve: rollout + costs, timing both."""
 
-    def __init__(self, planner: MPPIPlanner, state: State, goal: Goal) -> None:
+    def __init__(self, planner: MPPIPlanner, state: State, goal: Goal, nav: NavigationField | None) -> None:
         self.planner, self.state = planner, state
         self.ctx = CostContext(
+            nav=nav,
             goal=goal,
             map=planner._grid,
             state=state,

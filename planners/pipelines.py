@@ -160,6 +160,8 @@ def make_planner(
         dynamics: replace the pipeline's dynamics (e.g. a randomly initialised model in tests).
         sim: the :class:`vertiplan.sim.Simulator` (required by ``oracle-mppi``).
         weights: cost-term weight overrides by term name, e.g. ``{"rollover": 5.0}``.
+            ``cost_set`` (an override, ``*-mppi`` only): the named cost set, "v2" (default) or "v1"
+            (:data:`vertiplan.costs.COST_SETS`).
         settings: the :class:`vertiplan.MPPISettings` to start from (default ``MPPISettings()``).
         **overrides: single MPPI settings (K, H, temperature, sigma, iterations, noise, smoothing,
             control_cost, time_budget, include_nominal, return_rollouts, n_rollouts), ``costs`` (a
@@ -197,10 +199,11 @@ def make_planner(
             raise ValueError("oracle-mppi plans on its simulator's own map: pass map=sim.map or no map")
     robot = overrides.pop("robot", None)
     costs = overrides.pop("costs", None)
+    cost_set = overrides.pop("cost_set", "v2")
     if costs is None:
-        costs = default_costs(**(weights or {}))
-    elif weights:
-        raise ValueError("pass either costs= or weights=, not both")
+        costs = default_costs(cost_set, **(weights or {}))
+    elif weights or cost_set != "v2":
+        raise ValueError("pass either costs= or weights= / cost_set=, not both")
     mppi = (settings or MPPISettings()).replace(**overrides)
     if dynamics is None:
         dynamics = _dynamics(name, device, robot, sim)

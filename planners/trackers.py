@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from vertiplan.checks import check_goal, check_map, check_state, resolve_robot
-from vertiplan.costs import CostFunction, CostToGoCost, PathCost, default_costs
+from vertiplan.costs import CostFunction, CostToGoCost, GoalCost, PathCost, default_costs
 from vertiplan.planners.global_planner import GlobalPath, GlobalPlanner, NoPathError
 from vertiplan.planning import MPPISettings
 from vertiplan.safety import safe_stop, unactionable
@@ -268,7 +268,17 @@ class MPPITracker(GlobalTracker):
 
         self.path_term = PathCost(path_weight)
         self.ctg_term = CostToGoCost(cost_to_go_weight)
-        terms = [*default_costs(**(weights or {})), self.path_term, self.ctg_term]
+        weights = dict(weights or {})
+        if "progress" in weights:
+            raise ValueError(
+                "the ompl-*-mppi trackers have no progress term: weight goal= (the carrot) instead"
+            )
+        goal_term = GoalCost(weights.pop("goal", 1.0))
+        # The local goal is a carrot that moves every plan: progress towards it is the straight-line
+        # goal term (a navigation function per carrot would cost a Dijkstra a plan); the route itself
+        # is priced by the global cost-to-go term. The hazard terms are the shared default set's.
+        shared = [goal_term if t.name == "progress" else t for t in default_costs(**weights)]
+        terms = [*shared, self.path_term, self.ctg_term]
         self.local = MPPIPlanner(
             dynamics, CostFunction(terms), settings=settings, robot=robot, seed=seed, device=device, **mppi
         )

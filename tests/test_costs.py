@@ -192,7 +192,7 @@ def test_cost_function_totals_terms_and_stays_finite_for_extreme_and_nan_poses()
     m = vp.terrain.generate("rock_testbed", seed=1)
     ctx = _ctx(m, goal=(2.8, 0.65), pose=(0.3, 0.65, REST_Z, 0, 0, 0))
     costs = CostFunction()
-    assert costs.names == ["goal", "rollover", "stuck", "high_centre", "steep_face", "map", "control"]
+    assert costs.names == ["progress", "rollover", "stuck", "high_centre", "steep_face", "map", "control"]
     g = torch.Generator().manual_seed(0)
     K = 32
     poses = _straight(x0=0.3, y=0.65).repeat(K, 1, 1)
@@ -215,14 +215,20 @@ def test_cost_function_totals_terms_and_stays_finite_for_extreme_and_nan_poses()
 
 
 def test_default_costs_weight_overrides_and_bad_input():
-    terms = {t.name: t for t in default_costs(goal=2.5, rollover=0.0)}
-    assert terms["goal"].weight == 2.5 and terms["rollover"].weight == 0.0
+    terms = {t.name: t for t in default_costs(progress=2.5, rollover=0.0)}
+    assert terms["progress"].weight == 2.5 and terms["rollover"].weight == 0.0
+    terms = {t.name: t for t in default_costs("v1", goal=2.5)}
+    assert terms["goal"].weight == 2.5 and isinstance(terms["goal"], GoalCost)
+    with pytest.raises(ValueError, match="unknown cost set"):
+        default_costs("v3")
+    with pytest.raises(ValueError, match="unknown cost term"):
+        default_costs(goal=1.0)  # the default set measures progress, not straight-line distance
     with pytest.raises(ValueError, match="unknown cost term"):
         default_costs(gaol=1.0)
     with pytest.raises(ValueError, match="weight"):
         GoalCost(weight=-1.0)
     with pytest.raises(ValueError, match="weight"):
-        default_costs(goal=float("nan"))
+        default_costs(progress=float("nan"))
     with pytest.raises(ValueError, match="unique"):
         CostFunction([GoalCost(), GoalCost()])
     with pytest.raises(ValueError, match="Goal"):

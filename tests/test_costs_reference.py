@@ -234,7 +234,7 @@ def test_a_kinematic_mppi_plan_sequence_matches_the_reference(origin):
     x0, x1, y0, y1 = m.bounds
     goal = vp.Goal(x1 - 0.2, 0.5 * (y0 + y1))
     kw = dict(K=256, H=20, seed=7)
-    new = MPPIPlanner(KinematicDynamics(), costs.CostFunction(), map=m, **kw)
+    new = MPPIPlanner(KinematicDynamics(), costs.CostFunction(costs.default_costs("v1")), map=m, **kw)
     ref = mppi_v0.MPPIPlanner(kinematic_v0.KinematicDynamics(), costs_v0.CostFunction(), map=m, **kw)
     starts = [
         vp.State.at_rest(np.array([x0 + 0.3, 0.5 * (y0 + y1), 0.11, 0.0, 0.0, 0.0])),
@@ -271,7 +271,7 @@ def test_reused_buffers_work_in_and_out_of_inference_mode_and_under_autograd():
     cn, cr = _contexts(m, state, vp.Goal(*m.bounds[::2]))
     poses, actions = _random_batch(m, 64, 10, 50)  # K * H >= 512: the buffers are used
     want = costs_v0.CostFunction()(poses, actions, cr).total
-    fn = costs.CostFunction()
+    fn = costs.CostFunction(costs.default_costs("v1"))
     with torch.inference_mode():
         _close(fn(poses, actions, cn).total, want, "inference mode")
     _close(fn(poses, actions, cn).total, want, "then outside it")

@@ -24,7 +24,9 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 def _planners(m, costs_new=None, costs_ref=None, **kw):
     kw = dict(K=64, H=15, seed=3) | kw
-    new = MPPIPlanner(KinematicDynamics(), costs_new or costs.CostFunction(), map=m, **kw)
+    new = MPPIPlanner(
+        KinematicDynamics(), costs_new or costs.CostFunction(costs.default_costs("v1")), map=m, **kw
+    )
     ref = mppi_v0.MPPIPlanner(
         kinematic_v0.KinematicDynamics(), costs_ref or costs_v0.CostFunction(), map=m, **kw
     )
@@ -69,7 +71,9 @@ def test_terms_changed_after_the_plan_do_not_change_its_cost():
     def planner():
         pc = costs.PathCost(weight=2.0)
         pc.set_path(path)
-        return MPPIPlanner(KinematicDynamics(), [*costs.default_costs(), pc], map=m, K=64, H=15, seed=1), pc
+        return MPPIPlanner(
+            KinematicDynamics(), [*costs.default_costs("v1"), pc], map=m, K=64, H=15, seed=1
+        ), pc
 
     (early, _), (late, pc_late) = planner(), planner()
     a = early.plan(state, goal)
@@ -110,7 +114,7 @@ def test_feasibility_gives_the_mask_and_reasons_of_the_full_call(seed):
     poses, actions = _random_batch(m, 64, 12, seed)  # roll/pitch past the limit in some samples
     poses[3, 4, 0] = float("nan")  # a broken model's sample
     ctx, _ = _contexts(m, _state(m, seed), vp.Goal(*m.bounds[1::2]))
-    cf = costs.CostFunction()
+    cf = costs.CostFunction(costs.default_costs("v1"))
     full, feas = cf(poses, actions, ctx), cf.feasibility(poses, actions, ctx)
     assert bool(full.infeasible.any()) and not bool(full.infeasible.all())
     assert torch.equal(feas.infeasible, full.infeasible)
@@ -132,8 +136,10 @@ def test_only_unmodified_built_in_terms_are_skipped():
         def evaluate(self, poses, actions, ctx):
             return poses[..., 0].mean(-1), None
 
-    skipped = {t.name for t in costs.default_costs() if not costs.may_reject(t)}
+    skipped = {t.name for t in costs.default_costs("v1") if not costs.may_reject(t)}
     assert skipped == {"goal", "stuck", "high_centre", "steep_face", "map", "control"}
+    skipped = {t.name for t in costs.default_costs() if not costs.may_reject(t)}
+    assert skipped == {"progress", "stuck", "high_centre", "steep_face", "map", "control"}
     assert not costs.may_reject(costs.PathCost()) and not costs.may_reject(costs.CostToGoCost())
     assert costs.may_reject(costs.RolloverCost()) and costs.may_reject(Wall()) and costs.may_reject(Mine())
     m = _random_map(60)

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import vertiplan as vp
+from vertiplan.costs import default_costs
 from vertiplan.models.kinematic import KinematicDynamics
 from vertiplan.planners import list_planners, make_planner
 from vertiplan.planners.pipelines import MPPI_DEFAULTS, PipelineUnavailable
@@ -84,9 +85,13 @@ def test_mppi_pipelines_share_costs_and_settings():
     assert [repr(t) for t in a.costs.terms] == [repr(t) for t in b.costs.terms]
     st = vp.State.at_rest(np.array([0.5, 1.0, REST_Z, 0, 0, 0]))
     np.testing.assert_array_equal(a.plan(st, vp.Goal(3, 1)).actions, b.plan(st, vp.Goal(3, 1)).actions)
-    c = make_planner("kinematic-mppi", map=m, K=32, H=7, weights={"goal": 3.0})
+    c = make_planner("kinematic-mppi", map=m, K=32, H=7, weights={"progress": 3.0})
     assert c.mppi.K == 32 and c.mppi.H == 7
-    assert {t.name: t.weight for t in c.costs.terms}["goal"] == 3.0
+    assert {t.name: t.weight for t in c.costs.terms}["progress"] == 3.0
+    v1 = make_planner("kinematic-mppi", map=m, cost_set="v1", weights={"goal": 2.0})
+    assert {t.name: t.weight for t in v1.costs.terms}["goal"] == 2.0
+    with pytest.raises(ValueError, match="not both"):
+        make_planner("kinematic-mppi", map=m, costs=default_costs(), cost_set="v1")
 
 
 def test_kinematic_mppi_drives_to_a_goal_on_flat_ground():

@@ -11,8 +11,9 @@ Terms (names as they appear in ``Plan.info["costs"]``):
 
 | name          | job                                                                      |
 |---------------|--------------------------------------------------------------------------|
-| ``goal``      | distance to the goal along the horizon (mean) and at its end (m)          |
-| ``rollover``  | |roll|, |pitch| vs soft limits, barrier to 60 deg; infeasible past it / upside down |
+| ``progress``  | time still to go (s) along the route-aware navigation function (default set) |
+| ``goal``      | distance to the goal along the horizon (mean) and at its end (m; ``v1`` set) |
+| ``rollover``  | risk: tilt vs the static tip angles (default set); tilt vs soft limits (``v1``); infeasible past 60 deg / upside down |
 | ``stuck``     | little predicted progress while |throttle| >= 0.2 is commanded          |
 | ``high_centre`` | terrain under the chassis higher than the wheel contact plane allows   |
 | ``steep_face``| terrain ahead of the leading wheels steeper than the robot climbs        |
@@ -54,7 +55,10 @@ class CostContext:
 
     ``map`` is a :class:`vertiplan.terrain.MapGrid` (an ElevationMap is converted on construction);
     ``bounds`` (x_min, x_max, y_min, y_max) in metres; ``pose0`` (6,) the current pose and
-    ``prev_action`` (2,) the last applied command, as tensors on ``device``.
+    ``prev_action`` (2,) the last applied command, as tensors on ``device``. ``nav``: the
+    navigation function towards ``goal`` on ``map`` (a :class:`vertiplan.navigation.NavigationField`,
+    ``query(xy (..., 2)) -> (...)`` m-equivalent), which the ``progress`` term measures along; None:
+    straight-line distance (:func:`vertiplan.navigation.cost_context` builds a context with it).
     """
 
     goal: Goal
@@ -64,6 +68,7 @@ class CostContext:
     dt: float = DT
     device: torch.device | str = "cpu"
     bounds: tuple[float, float, float, float] | None = None
+    nav: Any = None
     pose0: Tensor = field(init=False)
     prev_action: Tensor = field(init=False)
     goal_xy: Tensor = field(init=False)
@@ -407,6 +412,90 @@ class GoalCost(BatchTerm):
         return d.mean(-1) + self.terminal * d[:, -1], None
 
 
+class ProgressCost(BatchTerm):
+    """Time still to go (s): the route-aware cost-to-go (``ctx.nav``, m-equivalent; the straight-line
+    distance when the context has none) at the end of the horizon, plus ``running`` x its mean over
+    the horizon, divided by the reference speed ``speed_fraction`` x ``robot.max_speed``.
+
+    This is the price on time: a sample that stands still keeps the whole time-to-go, one that
+    drives 0.3 m along the route saves 0.3 / speed seconds, whatever the straight line says. The
+    running part prefers making that progress early (a plan that waits, then dashes, ends at the
+    same point). Zero inside ``goal.tolerance`` / 2, so the planner settles at the goal."""
+
+    name = "progress"
+    needs_nav = True  # the planner builds ctx.nav for a cost function with this term
+
+    def __init__(self, weight: float = 1.0, running: float = 0.5, speed_fraction: float = 0.5) -> None:
+        super().__init__(weight)
+        if not (math.isfinite(running) and running >= 0):
+            raise ValueError(f"ProgressCost.running must be finite and >= 0, got {running!r}")
+        if not (math.isfinite(speed_fraction) and speed_fraction > 0):
+            raise ValueError(f"ProgressCost.speed_fraction must be > 0, got {speed_fraction!r}")
+        self.running = float(running)
+        self.speed_fraction = float(speed_fraction)
+
+    def score(self, batch, ctx):
+        xy = torch.stack([batch.x, batch.y], -1)
+        if ctx.nav is None:
+            d = torch.linalg.vector_norm(xy - ctx.goal_xy, dim=-1)
+        else:
+            d = ctx.nav.query(xy)
+        d = (d - 0.5 * ctx.goal.tolerance).clamp_min(0.0)
+        speed = self.speed_fraction * ctx.robot.max_speed
+        return (d[:, -1] + self.running * d.mean(-1)) / speed, None
+
+
+TIP_ROLL_DEG = 50.3
+"""Static tip-over angle in roll (deg) of the default robot: atan(half the outer tyre track 0.151 m /
+centre-of-mass height 0.125 m), both read off the MuJoCo model at rest on flat ground
+(tests/test_costs_v2.py measures them again). Beyond it the robot falls over even standing still."""
+TIP_PITCH_DEG = 52.0
+"""Static tip-over angle in pitch (deg): atan(half the wheelbase 0.16 m / 0.125 m), as above."""
+
+
+class TipRiskCost(BatchTerm):
+    """Rollover priced as risk, not tilt: 0 for the survivable tilts of a rock climb, rising to 1 at
+    the robot's static tip-over angles.
+
+    Per step and angle: x = clamp((|a| - safe * tip) / ((1 - safe) * tip), 0, 1), with ``tip`` the
+    static tip angle (:data:`TIP_ROLL_DEG`, :data:`TIP_PITCH_DEG`) and ``safe`` the share of it with
+    no risk (default 0.5: 25 deg roll, 26 deg pitch); risk = x^2 at the worst step of the horizon
+    (max over steps, summed over roll and pitch: one moment past the tip is a rollover, however
+    short). The weight is the price of a rollover in seconds. Infeasible, as :class:`RolloverCost`,
+    past ``limit_deg`` (the simulator's rollover event, 60 deg) or with the up axis below horizontal.
+    Dimensionless (a risk in [0, 2])."""
+
+    name = "rollover"
+
+    def __init__(
+        self,
+        weight: float = 20.0,
+        safe: float = 0.5,
+        tip_roll_deg: float = TIP_ROLL_DEG,
+        tip_pitch_deg: float = TIP_PITCH_DEG,
+        limit_deg: float = 60.0,
+    ) -> None:
+        super().__init__(weight)
+        if not 0 <= safe < 1:
+            raise ValueError(f"TipRiskCost.safe must be in [0, 1), got {safe!r}")
+        if not (0 < tip_roll_deg <= 90 and 0 < tip_pitch_deg <= 90 and 0 < limit_deg <= 90):
+            raise ValueError("TipRiskCost needs tip angles and limit_deg in (0, 90]")
+        self.safe = float(safe)
+        self.tip = (math.radians(tip_roll_deg), math.radians(tip_pitch_deg))
+        self.limit = math.radians(limit_deg)
+
+    def score(self, batch, ctx):
+        ar, ap = batch.roll.abs(), batch.pitch.abs()
+        risk = torch.zeros_like(ar[:, 0])
+        for a, tip in ((ar, self.tip[0]), (ap, self.tip[1])):
+            x = ((a - self.safe * tip) / ((1 - self.safe) * tip)).clamp(0.0, 1.0)
+            risk = risk + (x * x).amax(-1)
+        past = (ar > self.limit) | (ap > self.limit)
+        if self.limit > 1.5707:
+            past = past | (torch.cos(batch.pitch) * torch.cos(batch.roll) < 0)
+        return risk, past.any(-1)
+
+
 class RolloverCost(BatchTerm):
     """|roll| and |pitch| against soft limits, rising steeply towards ``limit`` (default 60 deg).
 
@@ -709,21 +798,54 @@ class CostToGoCost(CostTerm):
         return torch.where(on, val, v.max()), None
 
 
-def default_costs(**weights: float) -> list[CostTerm]:
-    """The shared cost set of every MPPI pipeline; ``weights`` override by term name, e.g. goal=2.0."""
-    terms: list[CostTerm] = [
-        GoalCost(),
-        RolloverCost(),
-        StuckCost(),
-        HighCentreCost(),
-        SteepFaceCost(),
-        MapCost(),
-        ControlCost(),
-    ]
+COST_SETS = ("v2", "v1")
+"""Named cost sets, newest (the default) first: ``v2`` prices time along the route and hazards as
+risk (:class:`ProgressCost`, :class:`TipRiskCost`); ``v1`` is the set every pipeline used before
+(straight-line :class:`GoalCost`, tilt :class:`RolloverCost`), kept so that results stay comparable."""
+
+V2_WEIGHTS = {
+    "progress": 1.0,
+    "rollover": 20.0,
+    "stuck": 1.0,
+    "high_centre": 1.0,
+    "steep_face": 0.5,
+    "map": 20.0,
+    "control": 0.5,
+}
+"""The shared default weights of the ``v2`` set (seconds per unit of each raw term; ``progress`` is
+already in seconds). See the README's "Costs" section for how they were chosen."""
+
+
+def default_costs(cost_set: str = "v2", **weights: float) -> list[CostTerm]:
+    """The shared cost set of every MPPI pipeline; ``weights`` override by term name, e.g.
+    ``progress=2.0``. ``cost_set``: one of :data:`COST_SETS` (``"v1"``: the set before the costs were
+    calibrated, with a ``goal`` term instead of ``progress``)."""
+    if cost_set == "v2":
+        terms: list[CostTerm] = [
+            ProgressCost(V2_WEIGHTS["progress"]),
+            TipRiskCost(V2_WEIGHTS["rollover"]),
+            StuckCost(V2_WEIGHTS["stuck"]),
+            HighCentreCost(V2_WEIGHTS["high_centre"]),
+            SteepFaceCost(V2_WEIGHTS["steep_face"]),
+            MapCost(V2_WEIGHTS["map"]),
+            ControlCost(V2_WEIGHTS["control"]),
+        ]
+    elif cost_set == "v1":
+        terms = [
+            GoalCost(),
+            RolloverCost(),
+            StuckCost(),
+            HighCentreCost(),
+            SteepFaceCost(),
+            MapCost(),
+            ControlCost(),
+        ]
+    else:
+        raise ValueError(f"unknown cost set {cost_set!r}; choose one of {COST_SETS}")
     names = {t.name for t in terms}
     unknown = set(weights) - names
     if unknown:
-        raise ValueError(f"unknown cost term(s) {sorted(unknown)}; terms are {sorted(names)}")
+        raise ValueError(f"unknown cost term(s) {sorted(unknown)}; terms of {cost_set} are {sorted(names)}")
     for t in terms:
         if t.name in weights:
             CostTerm.__init__(t, weights[t.name])  # re-validates the weight
@@ -763,6 +885,11 @@ class CostFunction:
     @property
     def names(self) -> list[str]:
         return [t.name for t in self.terms]
+
+    @property
+    def needs_nav(self) -> bool:
+        """Whether a term reads ``ctx.nav`` (the navigation field the planner then builds)."""
+        return any(getattr(t, "needs_nav", False) for t in self.terms)
 
     def __call__(self, poses: Tensor, actions: Tensor, ctx: CostContext) -> CostResult:
         return self._score(poses, actions, ctx, self.terms, self._work)
@@ -878,7 +1005,7 @@ def _on_batch(t: CostTerm) -> bool:
 
 def may_reject(t: CostTerm) -> bool:
     """Whether ``t`` can declare a sample infeasible: False only for the built-in terms whose code
-    never does (``goal``, ``stuck``, ``high_centre``, ``steep_face``, ``map``, ``control``, ``path``,
+    never does (``goal``, ``progress``, ``stuck``, ``high_centre``, ``steep_face``, ``map``, ``control``, ``path``,
     ``cost_to_go``) with the methods that score them not overridden; True for anything else (a user
     term, a subclass with its own ``score`` / ``evaluate``, ``rollover``)."""
     cls = type(t)
@@ -891,6 +1018,7 @@ def may_reject(t: CostTerm) -> bool:
 _NEVER_REJECTS = frozenset(
     {
         GoalCost.score,
+        ProgressCost.score,
         StuckCost.score,
         HighCentreCost.score,
         SteepFaceCost.score,

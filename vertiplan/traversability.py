@@ -34,12 +34,15 @@ from __future__ import annotations
 
 import math
 import weakref
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 from scipy import ndimage
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from vertiplan.checks import check_map, resolve_robot
 from vertiplan.costs import CostContext, HighCentreCost, RolloverCost, SteepFaceCost, TrajectoryBatch
@@ -54,6 +57,7 @@ __all__ = [
     "traversability_map",
     "segment_cost",
     "cost_to_go",
+    "route_distances",
 ]
 
 DEFAULT_HARD_COST = 1.0
@@ -545,14 +549,30 @@ def cost_to_go(tm: TraversabilityMap, goal_xy: Any, cost_weight: float = 2.0) ->
     planner's edge cost) from every cell to ``goal_xy`` over the 8-connected grid, each move costed
     with the heading slice nearest its direction; moves touching a hard pose are not allowed. Cells
     that cannot reach the goal get the largest finite value + 1 m (finite: it is a terminal cost)."""
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import dijkstra
-
-    nx, ny = tm.shape
     gi, gj, on = tm.cell(np.asarray(goal_xy, dtype=np.float64)[:2])
     if not bool(on):
         raise ValueError(f"goal {tuple(np.asarray(goal_xy)[:2])} is off the traversability grid")
-    idx = np.arange(nx * ny).reshape(nx, ny)
+    d = route_distances(tm, [(int(gi), int(gj))], cost_weight=cost_weight)
+    fin = np.isfinite(d)
+    top = float(d[fin].max()) if fin.any() else 0.0
+    return np.where(fin, d, top + 1.0).astype(np.float32)
+
+
+def route_distances(
+    tm: TraversabilityMap,
+    sources: Sequence[tuple[int, int]],
+    offsets: Sequence[float] | None = None,
+    cost_weight: float = 2.0,
+) -> np.ndarray:
+    """(nx, ny) float64 least route cost (m-equivalent, as :func:`cost_to_go`) from every cell to the
+    nearest of the ``sources`` cells (ix, iy), each source starting at its ``offsets`` value (m;
+    default 0); inf where no source can be reached. One Dijkstra over the 8-connected grid (scipy),
+    searched from the sources over the reversed moves."""
+    if len(sources) == 0:
+        raise ValueError("route_distances needs at least one source cell")
+    nx, ny = tm.shape
+    n = nx * ny
+    idx = np.arange(n).reshape(nx, ny)
     rows, cols, vals = [], [], []
     for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)):
         k = int(tm.yaw_index(math.atan2(dj, di)))
@@ -563,14 +583,19 @@ def cost_to_go(tm: TraversabilityMap, goal_xy: Any, cost_weight: float = 2.0) ->
         ok = ~(tm.hard[k][a] | tm.hard[k][b])
         step = tm.resolution * math.hypot(di, dj)
         c = step * (1.0 + cost_weight * 0.5 * (tm.cost[k][a] + tm.cost[k][b]))
-        rows.append(idx[a][ok])
-        cols.append(idx[b][ok])
+        # reversed moves (b -> a) so that one search from the sources gives distances TO them
+        rows.append(idx[b][ok])
+        cols.append(idx[a][ok])
         vals.append(c[ok])
-    g = csr_matrix(
-        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(nx * ny, nx * ny)
-    )
-    # distances TO the goal: search from the goal over the reversed moves
-    d = dijkstra(g.T.tocsr(), indices=int(idx[gi, gj]))
-    fin = np.isfinite(d)
-    top = float(d[fin].max()) if fin.any() else 0.0
-    return np.where(fin, d, top + 1.0).reshape(nx, ny).astype(np.float32)
+    src = np.array([idx[i, j] for i, j in sources], dtype=np.int64)
+    if len(src) == 1 and offsets is None:
+        g = csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+        return dijkstra(g, indices=int(src[0])).reshape(nx, ny)
+    # several sources: a virtual node n with an edge to each (csgraph drops explicit zeros, hence the
+    # tiny floor on the offsets)
+    off = np.zeros(len(src)) if offsets is None else np.asarray(offsets, dtype=np.float64)
+    rows.append(np.full(len(src), n))
+    cols.append(src)
+    vals.append(np.maximum(off, 1e-9))
+    g = csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n + 1, n + 1))
+    return dijkstra(g, indices=n)[:n].reshape(nx, ny)

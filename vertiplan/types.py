@@ -305,7 +305,10 @@ class PlanInfo:
     safe action, stop) and ``reason`` says why; ``safety`` names the shared safety rule that stopped the
     robot ("off_map", "rolled_over", "non_finite"; :mod:`vertiplan.safety`), None otherwise;
     ``fallback`` names a fallback taken (e.g.
-    ``"best_sample"``, with ``reason``). Sampling planners fill ``ess`` (effective sample size, 1..K),
+    ``"best_sample"``, or the navigation function's ``"straight_line"`` / ``"no_route"``, with
+    ``reason``). ``search`` is ``"widened"`` when an MPPI planner that made no progress for a while
+    sampled wider and added reverse / full-lock primitives (``extra["stall"]`` says how long), else
+    ``"normal"``. Sampling planners fill ``ess`` (effective sample size, 1..K),
     ``iterations``, ``n_infeasible`` (infeasible samples in the last iteration), ``settings`` (a copy
     of the :class:`vertiplan.planning.MPPISettings` used) and, when asked for, ``rollouts`` (N, H, 6)
     (world poses, float64: float32 would round them on a map far from 0), ``rollout_costs`` (N,) and
@@ -326,6 +329,7 @@ class PlanInfo:
     infeasible: bool = False
     reason: str = ""
     fallback: str | None = None
+    search: str = "normal"
     safety: str | None = None
     ess: float | None = None
     iterations: int = 0
@@ -358,6 +362,7 @@ class PlanInfo:
             "infeasible": self.infeasible,
             "reason": self.reason,
             "fallback": self.fallback,
+            "search": self.search,
             "safety": self.safety,
             "ess": self.ess,
             "iterations": self.iterations,
