@@ -447,9 +447,10 @@ class MPPIPlanner:
             kind, why = nav.fallback, nav.reason
         elif no_route(nav, state.pose[:2]):
             kind = "no_route"
+            x, y = state.pose[:2]
             why = (
-                f"no traversable route from ({state.pose[0]:.2f}, {state.pose[1]:.2f}) to the goal on this map "
-                f"(nearest cell with one {nav.route_gap(state.pose[:2]):.2f} m away): progress through hard cells"
+                f"no traversable route from ({x:.2f}, {y:.2f}) to the goal on this map (nearest cell "
+                f"with one {nav.route_gap(state.pose[:2]):.2f} m away): progress through hard cells"
             )
         else:
             return

@@ -13,7 +13,7 @@ Terms (names as they appear in ``Plan.info["costs"]``):
 |---------------|--------------------------------------------------------------------------|
 | ``progress``  | time still to go (s) along the route-aware navigation function (default set) |
 | ``goal``      | distance to the goal along the horizon (mean) and at its end (m; ``v1`` set) |
-| ``rollover``  | risk: tilt vs the static tip angles (default set); tilt vs soft limits (``v1``); infeasible past 60 deg / upside down |
+| ``rollover``  | tip-over risk vs the static tip angles (``v1``: tilt); infeasible past 60 deg   |
 | ``stuck``     | little predicted progress while |throttle| >= 0.2 is commanded          |
 | ``high_centre`` | terrain under the chassis higher than the wheel contact plane allows   |
 | ``steep_face``| terrain ahead of the leading wheels steeper than the robot climbs        |
@@ -1005,8 +1005,8 @@ def _on_batch(t: CostTerm) -> bool:
 
 def may_reject(t: CostTerm) -> bool:
     """Whether ``t`` can declare a sample infeasible: False only for the built-in terms whose code
-    never does (``goal``, ``progress``, ``stuck``, ``high_centre``, ``steep_face``, ``map``, ``control``, ``path``,
-    ``cost_to_go``) with the methods that score them not overridden; True for anything else (a user
+    never does (``goal``, ``progress``, ``stuck``, ``high_centre``, ``steep_face``, ``map``, ``control``,
+    ``path``, ``cost_to_go``) with the methods that score them not overridden; True for anything else (a user
     term, a subclass with its own ``score`` / ``evaluate``, ``rollover``)."""
     cls = type(t)
     if isinstance(t, BatchTerm):

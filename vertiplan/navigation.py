@@ -17,10 +17,10 @@ beside a rock is still reachable). Cells that cannot reach the goal region over 
 
 Fallbacks (flagged, never silent; the planner copies them into ``PlanInfo.fallback`` / ``reason``):
 
-| ``fallback``      | when                                                              | field |
-|-------------------|-------------------------------------------------------------------|-------|
-| ``straight_line`` | the goal is off the map, or every cell of the goal region is hard | distance to the goal |
-| ``no_route``      | (per plan) the robot is more than :data:`NO_ROUTE_RADIUS` from any cell that reaches the goal | as above |
+- ``straight_line``: the goal is off the map, or every cell of the goal region is hard; the field
+  is then the straight-line distance to the goal.
+- ``no_route`` (decided per plan): the robot is more than :data:`NO_ROUTE_RADIUS` from every cell that
+  reaches the goal (a walled-off goal); progress is then priced through the hard cells.
 
 A map with no measured cell cannot be built (:class:`vertiplan.ElevationMap` refuses it); unknown
 cells are traversable at the traversability map's ``unknown_cost``, so a map with holes gives a route
