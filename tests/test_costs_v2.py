@@ -1,0 +1,190 @@
+"""The v2 cost set: progress along a navigation function, rollover as risk, the stalled planner.
+
+Each test pins one promise of the calibrated costs (issue 19): waiting costs time, the route goes
+round a wall the straight line hits, a survivable climb is cheap and a tip-over is not, the static
+tip angles are the MuJoCo model's, a planner that stops making progress widens its search and says
+so, and every navigation fallback shows in PlanInfo.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+import vertiplan as vp
+from vertiplan.costs import (
+    TIP_PITCH_DEG,
+    TIP_ROLL_DEG,
+    CostFunction,
+    ProgressCost,
+    TipRiskCost,
+    default_costs,
+)
+from vertiplan.models.kinematic import KinematicDynamics
+from vertiplan.navigation import DETOUR, cost_context, navigation_field
+from vertiplan.planners.mppi import STALL_SECONDS, MPPIPlanner
+from vertiplan.terrain.generators import flat
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+H = 10
+REST_Z = 0.11
+
+
+def _walled(gap_y: float | None = None) -> vp.ElevationMap:
+    """4 m x 2 m flat ground, a 0.4 m wall across x = 2.0 m, with a 0.6 m gap centred at ``gap_y``
+    (None: no gap, the goal side is walled off)."""
+    m = flat(4.0, 2.0, 0.02)
+    h = m.heights.copy()
+    h[98:103, :] = 0.4
+    if gap_y is not None:
+        j0, j1 = int((gap_y - 0.3) / 0.02), int((gap_y + 0.3) / 0.02)
+        h[98:103, j0:j1] = 0.0
+    return vp.ElevationMap(h, 0.02)
+
+
+def _state(x: float, y: float, yaw: float = 0.0) -> vp.State:
+    return vp.State.at_rest(np.array([x, y, REST_Z, 0.0, 0.0, yaw]))
+
+
+def _poses(xy: list[tuple[float, float]], roll: float = 0.0, pitch: float = 0.0) -> torch.Tensor:
+    """(1, len(xy), 6) poses at the points given (heading +x, level unless roll / pitch, rad)."""
+    p = torch.zeros(1, len(xy), 6)
+    p[0, :, :2] = torch.tensor(xy, dtype=torch.float32)
+    p[0, :, 2] = REST_Z
+    p[0, :, 3], p[0, :, 4] = roll, pitch
+    return p
+
+
+def test_the_navigation_field_goes_round_a_wall_the_straight_line_hits():
+    m = _walled(gap_y=1.6)
+    goal = vp.Goal(3.5, 0.5)
+    nav = navigation_field(m, goal)
+    assert nav.fallback is None
+    q = nav.query(torch.tensor([[0.5, 0.5], [0.5, 1.6], [2.6, 0.5]]))
+    # behind the wall on the straight line (3.0 m): the route runs up to the gap and back, >= 3.7 m
+    assert float(q[0]) > 3.6
+    # in front of the gap the route is shorter though the straight line is longer
+    assert float(q[1]) < float(q[0])
+    # past the wall: close to the straight distance (open ground)
+    assert float(q[2]) == pytest.approx(0.9, abs=0.15)
+    assert navigation_field(m, goal) is nav  # cached per map and goal
+
+
+def test_progress_makes_waiting_cost_time_and_prices_the_route():
+    m = _walled(gap_y=1.6)
+    goal = vp.Goal(3.5, 0.5)
+    ctx = cost_context(m, goal, _state(0.5, 0.5))
+    term = ProgressCost()
+    a = torch.zeros(1, H, 2)
+    stay = term(_poses([(0.5, 0.5)] * H), a, ctx)
+    drive = term(_poses([(0.5 + 0.03 * (h + 1), 0.5) for h in range(H)]), a, ctx)  # 0.3 m straight on
+    speed = term.speed_fraction * ctx.robot.max_speed
+    assert float(stay - drive) > 0.0  # moving toward the goal saves time
+    # towards the gap is progress along the route, though the straight-line distance grows
+    to_gap = term(_poses([(0.5, 0.5 + 0.03 * (h + 1)) for h in range(H)]), a, ctx)
+    assert float(to_gap) < float(stay)
+    assert math.hypot(3.0, 1.1 - 0.5) > math.hypot(3.0, 0.0)
+    # units: seconds = route metres / the reference speed (terminal + running mean)
+    d0 = float(ctx.nav.query(torch.tensor([0.5, 0.5])))
+    want = (d0 - 0.5 * goal.tolerance) * (1 + term.running) / speed
+    assert float(stay) == pytest.approx(want, rel=1e-5)
+
+
+def test_tip_risk_prices_a_survivable_climb_cheaply_and_a_tip_over_dearly():
+    ctx = cost_context(flat(4.0, 2.0, 0.02), vp.Goal(3.5, 1.0), _state(1.0, 1.0))
+    term = TipRiskCost()
+    a = torch.zeros(1, H, 2)
+    xy = [(1.0 + 0.03 * h, 1.0) for h in range(H)]
+    level = term(_poses(xy), a, ctx)
+    climb = term(_poses(xy, pitch=math.radians(30)), a, ctx)
+    sidehill = term(_poses(xy, roll=math.radians(30)), a, ctx)
+    near_tip = term(_poses(xy, roll=math.radians(TIP_ROLL_DEG - 2)), a, ctx)
+    assert float(level) == 0.0
+    assert float(climb) < 0.1 * term.weight and float(sidehill) < 0.1 * term.weight
+    assert float(near_tip) > 0.8 * term.weight
+    # one moment near the tip counts as much as a whole horizon there (risk, not mean tilt)
+    brief = _poses(xy)
+    brief[0, 4, 3] = math.radians(TIP_ROLL_DEG - 2)
+    assert float(term(brief, a, ctx)) == pytest.approx(float(near_tip))
+    # past the simulator's rollover angle: infeasible
+    raw, bad = term.evaluate(_poses(xy, roll=math.radians(61)), a, ctx)
+    assert bool(bad[0])
+
+
+def test_the_static_tip_angles_are_the_mujoco_models():
+    """Measured again: the robot at rest on flat ground, its centre of mass and its outermost tyre
+    contacts (across for roll, along for pitch) give atan(half-span / CoM height)."""
+    sim = vp.sim.Simulator(flat(4.0, 2.0, 0.02), seed=0)
+    sim.reset((2.0, 1.0, 0.0))
+    d, root = sim.data, sim.model.body("chassis").id
+    com = d.subtree_com[root]
+    ground = float(sim.terrain_height(com[None, :2])[0])
+    contacts = np.array([d.contact[i].pos for i in range(d.ncon)])
+    assert len(contacts) >= 4 and mujoco.mj_name2id is not None
+    h = com[2] - ground
+    roll = math.degrees(math.atan2(np.abs(contacts[:, 1] - com[1]).max(), h))
+    pitch = math.degrees(math.atan2(np.abs(contacts[:, 0] - com[0]).max(), h))
+    assert roll == pytest.approx(TIP_ROLL_DEG, abs=1.0)
+    assert pitch == pytest.approx(TIP_PITCH_DEG, abs=1.0)
+
+
+def test_navigation_fallbacks_are_flagged_in_plan_info():
+    def plan(m, goal, start=(0.5, 1.0)):
+        pl = MPPIPlanner(KinematicDynamics(), CostFunction(), map=m, K=16, H=6, seed=0)
+        return pl.plan(_state(*start), goal).info
+
+    open_ground = plan(flat(4.0, 2.0, 0.02), vp.Goal(3.5, 1.0))
+    assert open_ground.fallback is None and open_ground.reason == ""
+    off = plan(flat(4.0, 2.0, 0.02), vp.Goal(9.0, 1.0))
+    assert off.fallback == "straight_line" and "off the map" in off.reason
+    walled = plan(_walled(gap_y=None), vp.Goal(3.5, 1.0))
+    assert walled.fallback == "no_route" and "no traversable route" in walled.reason
+    on_wall = plan(_walled(gap_y=1.6), vp.Goal(2.0, 0.5, tolerance=0.05))
+    assert on_wall.fallback == "straight_line" and "untraversable" in on_wall.reason
+
+
+def test_an_unreachable_cell_keeps_a_finite_slope_out_of_the_hard_zone():
+    nav = navigation_field(_walled(gap_y=None), vp.Goal(3.5, 1.0))
+    xs = nav.origin[0] + (np.arange(nav.values.shape[0]) + 0.5) * nav.resolution
+    assert np.isfinite(nav.values).all() and not nav.reachable[xs < 1.9].any()
+    q = nav.query(torch.tensor([[1.0, 1.0], [1.5, 1.0]]))
+    # a metre further from the goal side costs DETOUR metres, roughly
+    assert float(q[0] - q[1]) == pytest.approx(0.5 * DETOUR, rel=0.1)
+
+
+def test_a_stalled_planner_widens_its_search_and_says_so():
+    # a wall the kinematic model cannot cross in front, the goal behind it: the robot makes no progress
+    m = _walled(gap_y=None)
+    pl = MPPIPlanner(KinematicDynamics(), CostFunction(), map=m, K=16, H=6, seed=0)
+    goal = vp.Goal(3.5, 1.0)
+    seen = []
+    for k in range(int(STALL_SECONDS / vp.DT) + 3):
+        st = _state(1.0, 1.0)
+        st.time = k * vp.DT
+        info = pl.plan(st, goal).info
+        seen.append(info.search)
+    assert seen[0] == "normal" and seen[-1] == "widened"
+    assert info.extra["stall"]["seconds"] >= STALL_SECONDS - 1e-6
+    # the primitives are among the samples: one of them backs off at full lock
+    pl.mppi.return_rollouts, pl.mppi.n_rollouts = True, None
+    st = _state(1.0, 1.0)
+    st.time = 100.0  # keeps the stalled history (time moves forward)
+    info = pl.plan(st, goal).info
+    acts = info.rollout_actions
+    assert any(np.allclose(a, [-0.6, 1.0]) for a in acts[:, 0])
+    pl.reset()
+    st.time = 0.0
+    assert pl.plan(st, goal).info.search == "normal"  # reset forgets the history
+
+
+def test_v1_is_kept_as_a_named_cost_set():
+    v1, v2 = CostFunction(default_costs("v1")), CostFunction()
+    assert "goal" in v1.names and "progress" not in v1.names and not v1.needs_nav
+    assert "progress" in v2.names and v2.needs_nav
+    with pytest.raises(ValueError, match="cost set"):
+        default_costs("best")
