@@ -10,7 +10,8 @@ one Dijkstra per map and goal (:func:`vertiplan.traversability.route_distances`,
 ``progress`` cost term (:class:`vertiplan.costs.ProgressCost`) divides it by a reference speed, so
 waiting costs time and a way around a rock is cheaper than one through it.
 
-The goal region is every cell within half the goal tolerance that some heading can hold (a goal
+Cells within :data:`EDGE_MARGIN` of the map's edge cost more (no terrain beyond it). The goal
+region is every cell within half the goal tolerance that some heading can hold (a goal
 beside a rock is still reachable). Cells that cannot reach the goal region over traversable moves
 (inside a hard zone, behind a wall) get the value of the nearest reachable cell plus
 :data:`DETOUR` x the distance to it, so the field stays finite with a slope out of the hard zone.
@@ -54,6 +55,12 @@ DETOUR = 4.0
 """Route cost per metre (m-equivalent / m) of the straight way out of a cell that cannot reach the
 goal to the nearest one that can: 4x the price of open ground, so leaving a hard zone the short way
 is preferred, and driving through one is priced, not forbidden."""
+EDGE_MARGIN = 0.3
+"""m; cells closer than this to the map's edge cost up to :data:`EDGE_COST` more (quadratic ramp):
+past the edge there is no terrain (the simulator's off_map), and a route hugging it leaves a
+model that drifts a few centimetres sideways no room. About the robot's half length plus 6 cm."""
+EDGE_COST = 2.0
+"""Traversability-cost units added at the very edge (the ramp's top; a hard pose scores 1)."""
 NO_ROUTE_RADIUS = 0.25
 """m; a robot farther than this from every cell that reaches the goal has no route (``no_route``).
 Closer is the normal case of a robot inside the inflated margin of a rock it is passing."""
@@ -165,7 +172,12 @@ def _build(m: ElevationMap, goal: Goal, robot: RobotSpec, cost_weight: float) ->
             "untraversable: progress by straight-line distance"
         )
     src = np.argwhere(region)
-    d = route_distances(tm, [tuple(ij) for ij in src], offsets=dist[region], cost_weight=cost_weight)
+    x0, x1, y0, y1 = m.bounds
+    edge = np.minimum(np.minimum(cx - x0, x1 - cx), np.minimum(cy - y0, y1 - cy))
+    near_edge = EDGE_COST * np.clip(1.0 - edge / EDGE_MARGIN, 0.0, 1.0) ** 2
+    d = route_distances(
+        tm, [tuple(ij) for ij in src], offsets=dist[region], cost_weight=cost_weight, extra_cost=near_edge
+    )
     reachable = np.isfinite(d)
     if not reachable.all():
         # unreachable cells: the nearest reachable cell's value + DETOUR x the way there

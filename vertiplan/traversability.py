@@ -563,10 +563,12 @@ def route_distances(
     sources: Sequence[tuple[int, int]],
     offsets: Sequence[float] | None = None,
     cost_weight: float = 2.0,
+    extra_cost: np.ndarray | None = None,
 ) -> np.ndarray:
     """(nx, ny) float64 least route cost (m-equivalent, as :func:`cost_to_go`) from every cell to the
     nearest of the ``sources`` cells (ix, iy), each source starting at its ``offsets`` value (m;
-    default 0); inf where no source can be reached. One Dijkstra over the 8-connected grid (scipy),
+    default 0); inf where no source can be reached. ``extra_cost`` (nx, ny), dimensionless like
+    ``tm.cost``, is added to every heading's cost. One Dijkstra over the 8-connected grid (scipy),
     searched from the sources over the reversed moves."""
     if len(sources) == 0:
         raise ValueError("route_distances needs at least one source cell")
@@ -582,7 +584,8 @@ def route_distances(
         b = (slice(i0 + di, i1 + di), slice(j0 + dj, j1 + dj))
         ok = ~(tm.hard[k][a] | tm.hard[k][b])
         step = tm.resolution * math.hypot(di, dj)
-        c = step * (1.0 + cost_weight * 0.5 * (tm.cost[k][a] + tm.cost[k][b]))
+        cost = tm.cost[k] if extra_cost is None else tm.cost[k] + extra_cost
+        c = step * (1.0 + cost_weight * 0.5 * (cost[a] + cost[b]))
         # reversed moves (b -> a) so that one search from the sources gives distances TO them
         rows.append(idx[b][ok])
         cols.append(idx[a][ok])
