@@ -38,7 +38,8 @@ def specs_for(args: argparse.Namespace) -> list[bs.EpisodeSpec]:
     for t in tasks:
         for p in args.pipelines:
             for cs in args.cost_sets:
-                settings = {**budget, "cost_set": cs}
+                # v1 is the planner as it was: v1 costs, no widening when stalled
+                settings = {**budget, "cost_set": cs, **({"widen_on_stall": False} if cs == "v1" else {})}
                 out.append(bs.EpisodeSpec(task=t, pipeline=p, settings=settings, config=f"{name}-{cs}"))
     return out
 

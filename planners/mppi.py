@@ -370,6 +370,8 @@ class MPPIPlanner:
         nav = navigation_field(self._local_map, goal, self.robot) if self.costs.needs_nav else None
         evaluate = _Evaluator(self, state, goal, nav)
         stalled = self._progress.update(state.time, self._to_go(state, goal, nav), 0.5 * goal.tolerance)
+        if not opt.settings.widen_on_stall:
+            stalled = None
         with torch.inference_mode():
             if opt.solves > 0:
                 opt.shift()

@@ -38,13 +38,14 @@ __all__ = [
     "planners",
     "models",
     "geometry",
+    "navigation",
 ]
 
 # Submodules load on first use: `import vertiplan` stays light (no MuJoCo, no OMPL) and
 # vertiplan.planners / vertiplan.models can import vertiplan without a cycle.
 _SUBMODULES = {
     *("terrain", "sim", "data", "planners", "models", "geometry", "costs", "viz", "io", "planning"),
-    *("bags", "replay"),
+    *("bags", "replay", "navigation", "traversability"),
 }
 _LAZY_ATTRS = {"load_map": "vertiplan.io", "save_map": "vertiplan.io", "iter_maps": "vertiplan.bags"}
 

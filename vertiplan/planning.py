@@ -145,6 +145,7 @@ _CHECKS = {
     "include_nominal": lambda v: _check_flag("include_nominal", v),
     "return_rollouts": lambda v: _check_flag("return_rollouts", v),
     "n_rollouts": _check_n_rollouts,
+    "widen_on_stall": lambda v: _check_flag("widen_on_stall", v),
 }
 
 
@@ -167,6 +168,8 @@ class MPPISettings:
         include_nominal: sample 0 is the current plan without noise.
         return_rollouts: put the last iteration's sampled rollouts into ``Plan.info``.
         n_rollouts: how many of them, lowest cost first (None = all K).
+        widen_on_stall: after 2 s without route progress, sample wider and add reverse / full-lock
+            primitives until the robot moves again (:class:`vertiplan.planners.mppi.MPPIPlanner`).
     """
 
     K: int = 256
@@ -181,6 +184,7 @@ class MPPISettings:
     include_nominal: bool = True
     return_rollouts: bool = False
     n_rollouts: int | None = 64
+    widen_on_stall: bool = True
 
     def __setattr__(self, name: str, value: Any) -> None:
         check = _CHECKS.get(name)
