@@ -62,7 +62,7 @@ def test_replan_open_loop_follows_its_own_predictions(flat_npz):
     for k, p in enumerate(plans):
         np.testing.assert_allclose(res.poses[k + 1], p.poses[0])
         np.testing.assert_allclose(res.actions[k], p.actions[0])
-    assert set(res.costs[0]) >= {"goal", "rollover", "stuck", "map", "control"}
+    assert set(res.costs[0]) >= {"progress", "rollover", "stuck", "map", "control"}
     again = replan(
         m, (0.3, 0.5, 0.0), vp.Goal(1.5, 0.5), planner="kinematic-mppi", seed=0, steps=40, K=32, H=10
     )
@@ -77,14 +77,14 @@ def test_replan_cli_prints_path_and_costs_and_writes_rrd(flat_npz, tmp_path, cap
     text = capsys.readouterr().out
     steps = int(re.search(r"reached the goal after (\d+) steps", text).group(1))
     assert len(re.findall(r"^\s*\d+ t=", text, re.M)) == steps
-    assert "mean per-term plan cost: goal=" in text and "rollover=" in text
+    assert "mean per-term plan cost: progress=" in text and "rollover=" in text
     assert text.count("path: (0.30,0.50)") == 1
     counts: dict[str, int] = {}
     for chunk in rrc.RrdReader(out).stream().to_chunks():
         counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
     assert counts["/world/rollouts"] == steps and counts["/world/plan"] == steps and counts["/world/map"] == 1
     # the driven-path trail grows from the second step on, and the whole path lands at the end
-    assert counts["/world/path"] == steps and counts["/metrics/cost/goal"] == steps
+    assert counts["/world/path"] == steps and counts["/metrics/cost/progress"] == steps
 
 
 def test_replan_npy_with_resolution(tmp_path, capsys):

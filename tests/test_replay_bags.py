@@ -20,6 +20,10 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 GOAL = vp.Goal(3.0, 1.5)
 START = (1.2, 1.5, 0.0)
 BUDGET = dict(K=16, H=8)
+# The v2 progress term measures along a navigation function of the map it is given: the exported
+# windows are 3 m crops (the goal lies beyond them), so a v2 replay plans a different, valid, run.
+# Replay reproduces the run with the map-local v1 set (and the planner as it was: no stall widening).
+V1 = dict(cost_set="v1", widen_on_stall=False)
 
 
 def _terrain() -> vp.ElevationMap:
@@ -31,7 +35,7 @@ def _terrain() -> vp.ElevationMap:
 def _export(path: Path, planner: str, max_time: float, cmd_type: str = "twist") -> vp.sim.EpisodeResult:
     m = _terrain()
     sim = vp.sim.Simulator(m, seed=0)
-    pl = vp.planners.make_planner(planner, map=m, seed=0, **BUDGET)
+    pl = vp.planners.make_planner(planner, map=m, seed=0, **BUDGET, **V1)
     with BagRecorder(path, crop=(3.0, 3.0), cmd_type=cmd_type) as rec:
         return vp.sim.run_episode(sim, pl, GOAL, max_time=max_time, start=START, logger=rec, seed=0)
 
@@ -41,7 +45,7 @@ def test_exported_run_replays_to_the_same_first_actions(tmp_path: Path, ext: str
     path = tmp_path / f"run{ext}"
     res = _export(path, "kinematic-mppi", 1.5, cmd_type="ackermann" if ext == ".bag" else "twist")
     T = len(res.actions)
-    rp = replay_bag(path, "kinematic-mppi", goal=GOAL, seed=0, **BUDGET)
+    rp = replay_bag(path, "kinematic-mppi", goal=GOAL, seed=0, cost_set="v1", **BUDGET)
     assert rp.skipped == 0 and len(rp.steps) == T + 1  # every control step and the final pose
     # ackermann commands travel as float32: the history differs by ~1e-8, the plans barely
     tol = 1e-4 if ext == ".bag" else 1e-9
@@ -49,7 +53,7 @@ def test_exported_run_replays_to_the_same_first_actions(tmp_path: Path, ext: str
     np.testing.assert_allclose(rp.recorded[:T], res.actions, atol=1e-6)
     assert [s.map_index for s in rp.steps[:6]] == [0, 0, 1, 1, 2, 2]  # 5 Hz maps, 10 Hz steps
     # a different seed plans differently: the agreement above is not an accident of the terrain
-    other = replay_bag(path, "kinematic-mppi", goal=GOAL, seed=1, max_steps=3, **BUDGET)
+    other = replay_bag(path, "kinematic-mppi", goal=GOAL, seed=1, max_steps=3, cost_set="v1", **BUDGET)
     assert np.abs(other.planned - res.actions[:3]).max() > 1e-3
 
 
@@ -125,7 +129,7 @@ def test_vertiplan_replan_bag_reproduces_the_exported_run(tmp_path: Path, planne
     path = tmp_path / "run.mcap"
     m = _terrain()
     sim = vp.sim.Simulator(m, seed=0)
-    budget = {} if planner == "pure-pursuit" else BUDGET
+    budget = {} if planner == "pure-pursuit" else {**BUDGET, **V1}
     pl = vp.planners.make_planner(planner, map=m, seed=0, **budget)
     with BagRecorder(path, crop=(3.0, 3.0)) as rec:
         res = vp.sim.run_episode(sim, pl, GOAL, max_time=0.8, start=START, logger=rec, seed=0)
@@ -133,7 +137,7 @@ def test_vertiplan_replan_bag_reproduces_the_exported_run(tmp_path: Path, planne
     argv += ["--map-topic", "/elevation_mapping/elevation_map_raw", "--pose-topic", "/odom"]
     argv += ["--cmd-topic", "/cmd_vel", "--csv", str(tmp_path / "steps.csv"), "--no-rrd", "--quiet"]
     if budget:
-        argv += ["--K", "16", "--H", "8"]
+        argv += ["--K", "16", "--H", "8", "--cost-set", "v1"]
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "first action vs recorded command" in out and "predicts" in out

@@ -134,7 +134,7 @@ def test_logged_entities_and_values_round_trip(tmp_path):
         states.append(state)
     data = read_rrd(path)
     world = ["map", "robot", "robot/body", "robot/wheels", "robot/axes", "goal", "rollouts", "plan"]
-    metrics = ["ess", "plan_ms", "cost/total", "cost/goal", "cost/rollover", "roll_deg", "pitch_deg"]
+    metrics = ["ess", "plan_ms", "cost/total", "cost/progress", "cost/rollover", "roll_deg", "pitch_deg"]
     for entity in [f"/world/{w}" for w in world] + [f"/metrics/{k}" for k in metrics]:
         assert entity in data, f"{entity} missing; logged: {sorted(data)}"
     # map mesh: exactly the vertices map_mesh_arrays builds
@@ -171,8 +171,8 @@ def test_logged_entities_and_values_round_trip(tmp_path):
     ess = data["/metrics/ess"]
     assert [r["sim_time"].total_seconds() for r in ess] == pytest.approx([0.0, 0.1, 0.2, 0.3])
     assert [r["Scalars:scalars"][0] for r in ess] == pytest.approx([p.info.ess for p in plans])
-    assert [r["Scalars:scalars"][0] for r in data["/metrics/cost/goal"]] == pytest.approx(
-        [p.info.costs["goal"] for p in plans], rel=1e-6
+    assert [r["Scalars:scalars"][0] for r in data["/metrics/cost/progress"]] == pytest.approx(
+        [p.info.costs["progress"] for p in plans], rel=1e-6
     )
     assert [r["Scalars:scalars"][0] for r in data["/metrics/cost/total"]] == pytest.approx(
         [p.cost for p in plans]

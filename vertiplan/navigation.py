@@ -90,7 +90,7 @@ class NavigationField:
     def _on(self, device: torch.device) -> Tensor:
         t = self._tensors.get(device)
         if t is None:
-            t = self._tensors[device] = torch.as_tensor(self.values, dtype=torch.float32, device=device)
+            t = self._tensors[device] = torch.as_tensor(self.values, dtype=torch.float64, device=device)
         return t
 
     def query(self, xy: Tensor) -> Tensor:
@@ -98,6 +98,9 @@ class NavigationField:
         beyond the grid, the edge value plus the straight distance to the grid (finite everywhere)."""
         v = self._on(xy.device)
         nx, ny = v.shape
+        # float64 from here: the grid index of a point tens of metres from 0 keeps its digits (a plan
+        # must not depend on where the map sits, vertiplan.frames)
+        xy = xy.double()
         u = (xy[..., 0] - self.origin[0]) / self.resolution - 0.5
         w = (xy[..., 1] - self.origin[1]) / self.resolution - 0.5
         uc, wc = u.clamp(0.0, nx - 1.0), w.clamp(0.0, ny - 1.0)
@@ -112,7 +115,7 @@ class NavigationField:
             + v[i1, j1] * fu * fw
         )
         outside = torch.hypot(u - uc, w - wc) * self.resolution
-        return val + outside
+        return (val + outside).float()
 
     def route_gap(self, xy: np.ndarray) -> float:
         """Distance (m) from world point ``xy`` (2,) to the nearest cell that reaches the goal."""

@@ -25,7 +25,7 @@ import numpy as np
 
 from vertiplan.checks import check_goal, check_map, check_type, resolve_robot
 from vertiplan.dynamics import Dynamics
-from vertiplan.planners.pipelines import MPPI_PIPELINES, make_planner, mppi_budget
+from vertiplan.planners.pipelines import GLOBAL_PIPELINES, MPPI_PIPELINES, make_planner, mppi_budget
 from vertiplan.planning import Planner
 from vertiplan.types import DT, ElevationMap, Goal, Plan, RobotSpec, State
 
@@ -117,6 +117,7 @@ def replan(
     device: str = "cpu",
     on_step: Any = None,
     dynamics: Dynamics | None = None,
+    cost_set: str | None = None,
 ) -> ReplanResult:
     """Plan open loop on ``m`` from ``start`` (x, y, yaw) towards ``goal`` for up to ``steps`` steps.
 
@@ -128,10 +129,11 @@ def replan(
         on_step: optional callable(step, state, plan) after each plan (e.g. printing).
         dynamics: replaces a named pipeline's dynamics (e.g.
             :func:`vertiplan.planners.pipelines.learned_dynamics`).
+        cost_set: a named ``*-mppi`` pipeline's cost set (:data:`vertiplan.costs.COST_SETS`; None: default).
     """
     _check_inputs(m, goal, steps, out)
     state = start_state(m, *start)
-    pl = _build_planner(planner, m, seed, out is not None, K, H, top_n, device, dynamics)
+    pl = _build_planner(planner, m, seed, out is not None, K, H, top_n, device, dynamics, cost_set)
     pl.reset(seed=seed)
     viz = None
     if out is not None:
@@ -215,6 +217,7 @@ def _build_planner(
     top_n: int | None,
     device: str,
     dynamics: Dynamics | None,
+    cost_set: str | None = None,
 ) -> Planner:
     """The planner ``replan`` drives: a pipeline built by name on ``m``, or the given one given ``m``."""
     if not isinstance(planner, str):
@@ -226,4 +229,8 @@ def _build_planner(
         raise ValueError("oracle-mppi needs the simulator; replan plans on a recorded map without one")
     if planner in MPPI_PIPELINES:
         kw.update(return_rollouts=rollouts, n_rollouts=top_n or 32)
+    if cost_set is not None:
+        if planner not in MPPI_PIPELINES or planner in GLOBAL_PIPELINES:
+            raise ValueError(f"{planner} takes no cost set (the local *-mppi pipelines do)")
+        kw["cost_set"] = cost_set
     return make_planner(planner, map=m, seed=seed, device=device, dynamics=dynamics, **kw)

@@ -133,6 +133,7 @@ def replay_run(
     follow: bool = False,
     on_step: Any = None,
     dynamics: Any = None,
+    cost_set: str | None = None,
 ) -> ReplayResult:
     """Replay ``run`` with the map stream ``maps`` through ``planner`` (a pipeline name or a Planner).
 
@@ -147,6 +148,9 @@ def replay_run(
         on_step: callable(step: ReplayStep, state, plan) after each plan.
         dynamics: replaces a named pipeline's dynamics (e.g.
             :func:`vertiplan.planners.pipelines.learned_dynamics` of your own checkpoint).
+        cost_set: a named local ``*-mppi`` pipeline's cost set (None: the default ``v2``). The ``v2``
+            progress term measures along a navigation function of each map given, so a replay on
+            cropped map windows plans towards the goal as seen in the window; ``v1`` is map-local.
     """
     every = int(every)
     if out is not None and Path(out).suffix != ".rrd":
@@ -157,7 +161,9 @@ def replay_run(
     first = maps.at(run.stamp_ns(ks[0]))
     from vertiplan.replan import _build_planner
 
-    pl = _build_planner(planner, maps.maps[first], seed, out is not None, K, H, top_n, device, dynamics)
+    pl = _build_planner(
+        planner, maps.maps[first], seed, out is not None, K, H, top_n, device, dynamics, cost_set
+    )
     pl.reset(seed=seed)
     viz = None if out is None else _ReplayRecording(out, run, goal, top_n, follow, pl.name)
     steps: list[ReplayStep] = []

@@ -61,6 +61,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--K", type=int, default=None, help="MPPI samples")
     p.add_argument("--H", type=int, default=None, help="MPPI horizon steps")
+    p.add_argument("--cost-set", default=None, help="cost set of a local *-mppi pipeline: v2 (default) or v1")
     p.add_argument("--top-n", type=int, default=32, help="rollouts logged per step")
     p.add_argument("--device", default="cpu")
     add_threads_option(p)
@@ -162,6 +163,7 @@ def run(args: argparse.Namespace) -> int:
             device=args.device,
             on_step=show,
             dynamics=dyn,
+            cost_set=args.cost_set,
         )
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -233,6 +235,7 @@ def _run_bag(args: argparse.Namespace, out: str | None) -> int:
             follow=args.follow,
             on_step=show,
             dynamics=dyn,
+            cost_set=args.cost_set,
         )
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
