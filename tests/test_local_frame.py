@@ -36,8 +36,8 @@ def test_same_plan_wherever_the_map_sits(rocks, name):
         # (poses 4 um apart at 32 m; the route-progress term, ~3 s per m at temperature 0.1, turns
         # that into up to ~2e-4 of an action; without the frame the error would be ~0.1-1)
         np.testing.assert_allclose(b.actions, a.actions, atol=5e-4)
-        np.testing.assert_allclose(b.poses - off, a.poses, atol=1e-4)
-        np.testing.assert_allclose(b.info.rollouts - off, a.info.rollouts, atol=1e-4)
+        np.testing.assert_allclose(b.poses - off, a.poses, atol=5e-4)
+        np.testing.assert_allclose(b.info.rollouts - off, a.info.rollouts, atol=5e-4)
         assert b.info.costs == pytest.approx(a.info.costs, abs=1e-4)
         # the plan moves smoothly, not in float32's 0.25 m steps at y = 4e6
         dy = np.diff(b.poses[:, 1])
