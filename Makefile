@@ -30,6 +30,8 @@ $(STAMP): pyproject.toml requirements.lock
 
 setup: $(STAMP)
 
+# verticoder-latent-mppi in real time (the robot drives on while the planner thinks); the exact
+# VertiCoder rollout: `vertiplan demo --planner verticoder-mppi` (seconds a plan on a 2-core CPU)
 demo: $(STAMP)
 	$(BIN)/vertiplan demo --seed 0
 

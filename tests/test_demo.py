@@ -17,7 +17,9 @@ from vertiplan.demo import demo_endpoints, run_demo
 
 torch.set_num_threads(1)
 
+# lockstep: one plan per control step, so the step counts below are exact whatever the machine's load
 TINY = ["--planner", "kinematic-mppi", "--K", "32", "--H", "10", "--max-time", "3", "--no-progress"]
+TINY += ["--latency", "lockstep"]
 
 
 def _entities(path: Path) -> dict[str, int]:
@@ -50,8 +52,9 @@ def test_demo_cli_writes_summary_and_recording(tmp_path, capsys):
 
 
 def test_demo_same_seed_same_episode_and_endpoints():
-    a = run_demo("kinematic-mppi", seed=1, out=None, max_time=1.5, K=16, H=8, progress=True)
-    b = run_demo("kinematic-mppi", seed=1, out=None, max_time=1.5, K=16, H=8, progress=False)
+    kw = dict(seed=1, out=None, max_time=1.5, K=16, H=8, latency="lockstep")
+    a = run_demo("kinematic-mppi", progress=True, **kw)
+    b = run_demo("kinematic-mppi", progress=False, **kw)
     np.testing.assert_array_equal(a.poses, b.poses)
     np.testing.assert_allclose(a.poses[0, [0, 1, 5]], [0.3, 0.65, 0.0], atol=0.03)  # reset at one end
     assert (a.goal.x, a.goal.y) == pytest.approx((2.8, 0.65)) and a.info["K"] == 16 and a.info["H"] == 8
@@ -71,13 +74,14 @@ def test_demo_bad_input_gives_clear_errors(tmp_path, capsys):
 
 
 def test_demo_verticoder_weights_missing_error_or_runs(tmp_path, capsys):
-    weights = Path(vertiplan.models.__file__).parent / "weights" / "verticoder.safetensors"
+    weights = Path(vertiplan.models.__file__).parent / "weights" / "verticoder-latent.safetensors"
     out = tmp_path / "v.rrd"
     args = ["demo", "--K", "8", "--H", "4", "--max-time", "0.3", "--no-progress", "--out", str(out)]
-    rc = main(args)  # the default planner is verticoder-mppi
+    rc = main(args)  # the default planner is verticoder-latent-mppi, in real time
     cap = capsys.readouterr()
     if weights.exists():
-        assert rc == 0 and "verticoder-mppi (K=8, H=4)" in cap.out and out.exists()
+        assert rc == 0 and "verticoder-latent-mppi (K=8, H=4)" in cap.out and out.exists()
+        assert "latency real" in cap.out and "plan rate:" in cap.out
     else:
         assert rc == 2 and not out.exists()
         assert "verticoder" in cap.err and "--planner kinematic-mppi" in cap.err
@@ -117,7 +121,7 @@ def test_demo_learned_pipeline_from_a_checkpoint(tmp_path, capsys):
         "--H",
         "4",
     ]
-    argv += ["--max-time", "0.5", "--no-progress", "--out", str(out)]
+    argv += ["--max-time", "0.5", "--no-progress", "--out", str(out), "--latency", "lockstep"]
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "verticoder-mppi (K=8, H=4)" in text and "over 5 steps" in text and out.exists()
@@ -145,3 +149,24 @@ def test_bench_runs_scripts_from_the_repo_root_with_quick_and_args(tmp_path, cap
     assert "== bench beta: FAILED (exit 3)" in capsys.readouterr().out
     with pytest.raises(ValueError, match="available: alpha, beta"):
         run_benchmarks(["gamma"], root=root)
+
+
+def test_demo_defaults_to_the_latent_pipeline_in_real_time():
+    from vertiplan.demo import DEFAULT_LATENCY, DEFAULT_PLANNER, demo_budget
+
+    assert (DEFAULT_PLANNER, DEFAULT_LATENCY) == ("verticoder-latent-mppi", "real")
+    assert demo_budget(DEFAULT_PLANNER) == {"K": 128, "H": 20}
+    r = run_demo("kinematic-mppi", seed=0, out=None, max_time=1.0, K=16, H=8, progress=False)
+    assert r.info["latency"] == "real" and len(r.info["steps_per_plan"]) == len(r.plan_seconds)
+    assert int(r.info["steps_per_plan"].sum()) >= len(r.actions)  # the last plan may be cut short
+
+
+def test_plan_rate_line_against_the_10hz_control_rate():
+    from vertiplan.demo import plan_rate_line
+
+    fast = plan_rate_line([0.05, 0.05], "real", [1, 1])
+    assert "20.0 Hz vs the 10 Hz control rate (fast enough; 2 of 2 plans ready" in fast
+    assert "latency real" in fast
+    slow = plan_rate_line([2.3], "lockstep")
+    assert "0.4 Hz" in slow and "23.0x too slow" in slow and "latency lockstep" in slow
+    assert plan_rate_line([]) == "plan rate:     - (no plans)"

@@ -1,6 +1,7 @@
 """The demo (`vertiplan demo`): plan across a generated rock testbed, closed loop in the MuJoCo simulator.
 
-    vertiplan demo                                   # verticoder-mppi with the shipped weights
+    vertiplan demo                                   # verticoder-latent-mppi, shipped weights, real time
+    vertiplan demo --planner verticoder-mppi         # the exact VertiCoder rollout (seconds a plan)
     vertiplan demo --planner kinematic-mppi --seed 1 --out demo.rrd
     rerun demo.rrd                                   # open the recording (viewer ships with rerun-sdk)
 
@@ -8,6 +9,11 @@ Generates the terrain (``--terrain``, seeded by ``--seed``), resets the simulato
 (x = x_min + 0.3 m, mid-width, heading +x; (0.3, 0.65) on the 3.1 x 1.3 m rock testbed), drives the
 planner to the other end (x = x_max - 0.3 m: (2.8, 0.65)) until the goal, a failure (rollover, stuck,
 off the map) or ``--max-time`` simulated seconds, prints a summary and writes a rerun recording.
+
+The demo runs in real time by default (``latency="real"``, :func:`vertiplan.sim.run_episode`): the
+simulated robot keeps executing the previous plan while the planner thinks, as on a robot, so a
+planner slower than the 10 Hz control rate drives on stale plans; the summary prints the plan rate
+against that control rate. ``latency="lockstep"`` (``--latency lockstep``) makes the world wait.
 
 The same as a function: :func:`run_demo`.
 """
@@ -24,12 +30,24 @@ import numpy as np
 from vertiplan.planners.pipelines import MPPI_PIPELINES, make_planner
 from vertiplan.types import DT, Goal
 
-DEFAULT_PLANNER = "verticoder-mppi"
+DEFAULT_PLANNER = "verticoder-latent-mppi"
+"""The demo's pipeline: VertiCoder's context token once per plan, a GRU unrolls the K samples. It plans
+the same model as ``verticoder-mppi`` (the exact rollout, ~2.3 s a plan on a 2-core CPU) in ~70 ms."""
+DEFAULT_LATENCY = "real"
+"""The demo's :func:`vertiplan.sim.run_episode` latency mode: the world does not wait for the planner."""
 # Per-pipeline sample budget: a learned model's rollout costs one transformer/CNN call per horizon step
 # for all K samples, so learned pipelines get fewer samples to finish in minutes on a small CPU.
 # oracle-mppi rolls MuJoCo itself out (K x H physics steps x 50 substeps per plan): seconds per plan.
-DEMO_BUDGET = {"kinematic-mppi": dict(K=128, H=20), "oracle-mppi": dict(K=16, H=10)}
+# verticoder-latent-mppi: K = 128 costs the same as K = 64 (72 ms a plan, one thread, 2-core Xeon at
+# load ~4: a fixed per-step cost dominates), K = 256 costs 95 ms, too close to the 100 ms control step.
+DEMO_BUDGET = {
+    "kinematic-mppi": dict(K=128, H=20),
+    "oracle-mppi": dict(K=16, H=10),
+    "verticoder-latent-mppi": dict(K=128, H=20),
+}
 LEARNED_BUDGET = dict(K=64, H=20)
+CONTROL_RATE_HZ = 1.0 / DT
+"""The rate (Hz) a planner must keep up with to plan every control step."""
 
 
 def demo_endpoints(m: Any, margin: float = 0.3) -> tuple[tuple[float, float, float], Goal]:
@@ -103,6 +121,7 @@ def run_demo(
     progress: bool = True,
     dynamics: Any = None,
     bag: str | Path | None = None,
+    latency: str = DEFAULT_LATENCY,
 ) -> Any:
     """Run the demo episode; returns the :class:`vertiplan.sim.EpisodeResult` (``info["rrd"]`` = path).
 
@@ -119,6 +138,8 @@ def run_demo(
             :func:`vertiplan.planners.pipelines.learned_dynamics`).
         bag: also write the run as a robot's bag (.bag, .db3, .mcap;
             :class:`vertiplan.bag_writer.BagRecorder`); ``info["bag_messages"]`` counts what it holds.
+        latency: "real" (default: the robot drives on while the planner thinks) or "lockstep" (the
+            simulator waits for every plan: same seed, same episode).
     Raises:
         ValueError (PipelineUnavailable for missing weights) on bad settings.
     """
@@ -163,7 +184,7 @@ def run_demo(
         recorder = BagRecorder(bag, robot=sim.robot)
     logger = _Progress(viz, max_time, enabled=progress, also=() if recorder is None else (recorder,))
     try:
-        result = run_episode(sim, pl, goal, max_time=max_time, seed=seed, logger=logger)
+        result = run_episode(sim, pl, goal, max_time=max_time, seed=seed, logger=logger, latency=latency)
     except BaseException:
         if recorder is not None:
             recorder.abort()  # no half-written bag
@@ -186,6 +207,22 @@ def run_demo(
     return result
 
 
+def plan_rate_line(plan_seconds: Any, latency: str | None = None, steps_per_plan: Any = None) -> str:
+    """``plan rate:`` line of the summary: plans per wall second (1 / mean plan time) against the
+    10 Hz control rate; ``plan_seconds`` (N,) wall seconds per plan; ``steps_per_plan`` (N,) the
+    control steps each plan took in ``latency="real"`` (1 = ready within its control step)."""
+    ps = np.asarray(plan_seconds, dtype=np.float64)
+    if len(ps) == 0 or not np.all(np.isfinite(ps)) or ps.mean() <= 0:
+        return "plan rate:     - (no plans)"
+    rate = 1.0 / ps.mean()
+    verdict = "fast enough" if rate >= CONTROL_RATE_HZ else f"{CONTROL_RATE_HZ / rate:.1f}x too slow"
+    line = f"plan rate:     {rate:.1f} Hz vs the {CONTROL_RATE_HZ:.0f} Hz control rate ({verdict}"
+    if steps_per_plan is not None and len(steps_per_plan):
+        n = np.asarray(steps_per_plan)
+        line += f"; {int((n == 1).sum())} of {len(n)} plans ready within one control step"
+    return line + (f", latency {latency})" if latency else ")")
+
+
 def format_summary(result: Any) -> str:
     """Human-readable multi-line summary of a demo episode."""
     i = result.info
@@ -205,6 +242,7 @@ def format_summary(result: Any) -> str:
         f"mean |pitch|:  {math.degrees(result.mean_abs_pitch):.1f} deg "
         f"(max {math.degrees(result.max_abs_pitch):.1f})",
         f"plan time:     mean {ps.mean() if len(ps) else 0:.1f} ms, max {ps.max() if len(ps) else 0:.1f} ms"
-        f" over {len(ps)} steps",
+        f" over {len(ps)} {'plans' if i.get('latency') == 'real' else 'steps'}",
+        plan_rate_line(result.plan_seconds, i.get("latency"), i.get("steps_per_plan")),
     ]
     return "\n".join(lines)

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from vertiplan.cli._common import add_threads_option, check_run_options, set_threads, weights_dynamics
-from vertiplan.demo import DEFAULT_PLANNER
+from vertiplan.demo import DEFAULT_LATENCY, DEFAULT_PLANNER
 
 WEIGHTS_HINT = (
     "The shipped weights for this pipeline are not installed (models/weights/). "
@@ -32,6 +32,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     names = ", ".join(n for n, _ in list_planners())
     p.add_argument("--planner", default=DEFAULT_PLANNER, help=f"one of {names} (default {DEFAULT_PLANNER})")
     p.add_argument("--seed", type=int, default=0, help="terrain, simulator and planner seed")
+    p.add_argument(
+        "--latency",
+        choices=("real", "lockstep"),
+        default=DEFAULT_LATENCY,
+        help="real (default): the robot drives on while the planner thinks; lockstep: the world waits "
+        "for every plan (same seed, same episode)",
+    )
     p.add_argument(
         "--weights",
         default=None,
@@ -72,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     out = None if args.no_rrd else args.out
     print(
         f"vertiplan demo: {args.planner} on {args.terrain} (seed {args.seed}), "
-        f"up to {args.max_time:g} s simulated"
+        f"up to {args.max_time:g} s simulated, latency {args.latency}"
     )
     t0 = time.perf_counter()
     try:
@@ -93,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             dynamics=dyn,
             bag=args.bag,
+            latency=args.latency,
         )
     except PipelineUnavailable as e:
         print(f"error: {e}", file=sys.stderr)
