@@ -13,7 +13,7 @@ QUIET := 2>&1 | { grep -v "is ignored: it is neither" || true; }
 SHELL := /bin/bash
 .SHELLFLAGS := -o pipefail -c
 
-.PHONY: demo test bench lint setup lock clean
+.PHONY: demo test bench results lint setup lock clean
 
 $(STAMP): pyproject.toml requirements.lock
 	@echo "==> venv $(VENV)"
@@ -40,6 +40,10 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/vertiplan bench --quick
+
+# docs/RESULTS.md from the committed benchmarks/results/ (JSON + recorded.md)
+results: $(STAMP)
+	$(BIN)/python benchmarks/results_page.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check vertiplan planners models benchmarks tests

@@ -38,10 +38,19 @@ def benchmarks_dir() -> Path:
     return d
 
 
+NOT_BENCHMARKS = frozenset({"results_page"})
+"""Scripts in benchmarks/ that measure nothing (results_page builds docs/RESULTS.md from the results)."""
+
+
 def available(root: Path | None = None) -> dict[str, Path]:
-    """name -> script path of every benchmark (``benchmarks/<name>.py``, not starting with ``_``)."""
+    """name -> script path of every benchmark (``benchmarks/<name>.py``, not starting with ``_``, not
+    one of :data:`NOT_BENCHMARKS`)."""
     root = benchmarks_dir() if root is None else Path(root)
-    return {p.stem: p for p in sorted(root.glob("*.py")) if not p.stem.startswith("_")}
+    return {
+        p.stem: p
+        for p in sorted(root.glob("*.py"))
+        if not p.stem.startswith("_") and p.stem not in NOT_BENCHMARKS
+    }
 
 
 def describe(path: Path) -> str:
