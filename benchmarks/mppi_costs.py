@@ -1,7 +1,7 @@
 """MPPI's own work, before and after the shared map query: sample-steps/s of kinematic-mppi end to end
 and per part (dynamics, costs, sampling, weights), and the learned pipelines' plan times.
 
-"Before" is the frozen reference (tests/reference/: the cost terms each querying the map, the
+"Before" is the frozen reference (benchmarks/reference_v0/: the cost terms each querying the map, the
 kinematic model, the noise sampler and MPPI as they were); "after" is the current code. Both run in
 the same process, interleaved repeat by repeat, on the same map, state, actions and seed, with one
 torch thread; times are process CPU seconds (the machine is shared: wall time is not comparable).
@@ -39,12 +39,10 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 if __package__ in (None, ""):
     sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))  # the frozen reference lives with the tests that check it
-
-from reference import costs_v0, kinematic_v0, mppi_v0  # noqa: E402
 
 import vertiplan as vp  # noqa: E402
 from benchmarks._common import log, write_results  # noqa: E402
+from benchmarks.reference_v0 import costs_v0, kinematic_v0, mppi_v0  # noqa: E402
 from vertiplan.costs import CostContext, CostFunction  # noqa: E402
 from vertiplan.models.kinematic import KinematicDynamics  # noqa: E402
 from vertiplan.planners.mppi import MPPI, Evaluation, MPPIPlanner  # noqa: E402
@@ -249,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(a.threads)
 
     notes = (
-        "Before = the frozen reference (tests/reference/), after = the current code, interleaved in one "
+        "Before = the frozen reference (benchmarks/reference_v0/), after = the current code, interleaved in one "
         f"process, {a.threads} torch thread(s); median process-CPU time per call. sample-steps/s = K * H / s."
     )
 

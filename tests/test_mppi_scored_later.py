@@ -11,8 +11,8 @@ import pickle
 import numpy as np
 import pytest
 import torch
-from reference import costs_v0, kinematic_v0, mppi_v0
-from test_costs_reference import _contexts, _random_batch, _random_map, _state
+from reference import golden
+from test_costs_reference import _context, _random_batch, _random_map, _state
 
 import vertiplan as vp
 from vertiplan import costs
@@ -22,39 +22,37 @@ from vertiplan.planners.mppi import MPPIPlanner
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def _planners(m, costs_new=None, costs_ref=None, **kw):
-    kw = dict(K=64, H=15, seed=3) | kw
-    new = MPPIPlanner(KinematicDynamics(), costs_new or costs.CostFunction(), map=m, **kw)
-    ref = mppi_v0.MPPIPlanner(
-        kinematic_v0.KinematicDynamics(), costs_ref or costs_v0.CostFunction(), map=m, **kw
-    )
-    return new, ref
+G = golden("costs_v0")  # the outputs of the code before the deferred scoring (tests/reference/)
 
 
 def test_plan_cost_and_terms_read_later_equal_the_reference_exactly():
     m = _random_map(41, (0.37, -0.11))
     x0, x1, y0, y1 = m.bounds
     goal = vp.Goal(x1 - 0.2, 0.5 * (y0 + y1))
-    new, ref = _planners(m)
+    new = MPPIPlanner(KinematicDynamics(), costs.CostFunction(), map=m, K=64, H=15, seed=3)
     state = vp.State.at_rest(np.array([x0 + 0.3, 0.5 * (y0 + y1), 0.11, 0.0, 0.0, 0.0]))
     plans = []
     for _ in range(5):
-        a, b = new.plan(state, goal), ref.plan(state, goal)
-        plans.append((a, b))
+        a = new.plan(state, goal)
+        plans.append(a)
         p = a.poses[0]
         state = vp.State.at_rest(np.array([p[0], p[1], 0.11, 0.0, 0.0, p[5]]))
     # read only now, after later solves reused the planner's buffers
-    assert any(type(a).__name__ == "_ScoredPlan" for a, _ in plans)  # the deferred path ran
-    for a, b in plans:
-        assert np.array_equal(a.actions, b.actions) and np.array_equal(a.poses, b.poses)
-        assert a.cost == b.cost
-        assert a.info.costs == b.info.costs and a.info.mean_costs == b.info.mean_costs
-        assert a.info["costs"] == b.info["costs"]
-        assert (a.info.infeasible, a.info.fallback, a.info.reason) == (
-            b.info.infeasible,
-            b.info.fallback,
-            b.info.reason,
-        )
+    assert any(type(a).__name__ == "_ScoredPlan" for a in plans)  # the deferred path ran
+    for i, a in enumerate(plans):
+        case = f"scored_later/plan{i}"
+        assert np.array_equal(a.actions, G.expect(f"{case}/actions", a.actions))
+        assert np.array_equal(a.poses, G.expect(f"{case}/poses", a.poses))
+        assert a.cost == float(G.expect(f"{case}/cost", np.float64(a.cost)))
+        by_name = a.info["costs"]  # the same values by name: {"plan": costs, "mean": mean_costs}
+        assert by_name == {"plan": a.info.costs, "mean": a.info.mean_costs}
+        for what, d in (("costs", a.info.costs), ("mean_costs", a.info.mean_costs)):
+            names = G.expect(f"{case}/{what}_names", np.array(list(d), dtype=str)).tolist()
+            assert list(d) == names, what
+            for k, v in d.items():  # exact: bit for bit what the planner computed at once before
+                assert v == float(G.expect(f"{case}/{what}/{k}", np.float64(v))), (what, k)
+        flags = [str(a.info.infeasible), str(a.info.fallback), str(a.info.reason)]
+        assert flags == G.expect(f"{case}/flags", np.array(flags, dtype=str)).tolist()
 
 
 def test_terms_changed_after_the_plan_do_not_change_its_cost():
@@ -109,7 +107,7 @@ def test_feasibility_gives_the_mask_and_reasons_of_the_full_call(seed):
     m = _random_map(50 + seed)
     poses, actions = _random_batch(m, 64, 12, seed)  # roll/pitch past the limit in some samples
     poses[3, 4, 0] = float("nan")  # a broken model's sample
-    ctx, _ = _contexts(m, _state(m, seed), vp.Goal(*m.bounds[1::2]))
+    ctx = _context(m, _state(m, seed), vp.Goal(*m.bounds[1::2]))
     cf = costs.CostFunction()
     full, feas = cf(poses, actions, ctx), cf.feasibility(poses, actions, ctx)
     assert bool(full.infeasible.any()) and not bool(full.infeasible.all())
@@ -138,7 +136,7 @@ def test_only_unmodified_built_in_terms_are_skipped():
     assert costs.may_reject(costs.RolloverCost()) and costs.may_reject(Wall()) and costs.may_reject(Mine())
     m = _random_map(60)
     poses, actions = _random_batch(m, 32, 8, 0)
-    ctx, _ = _contexts(m, _state(m, 0), vp.Goal(*m.bounds[1::2]))
+    ctx = _context(m, _state(m, 0), vp.Goal(*m.bounds[1::2]))
     cf = costs.CostFunction([costs.GoalCost(), Wall()])
     full, feas = cf(poses, actions, ctx), cf.feasibility(poses, actions, ctx)
     assert bool(full.infeasible.any()) and torch.equal(feas.infeasible, full.infeasible)

@@ -50,7 +50,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from reference.costs_v0 import INFEASIBLE_COST, CostContext, CostFunction, CostResult, CostTerm, summarize
+from benchmarks.reference_v0.costs_v0 import (
+    INFEASIBLE_COST,
+    CostContext,
+    CostFunction,
+    CostResult,
+    CostTerm,
+    summarize,
+)
 from vertiplan.dynamics import Dynamics
 from vertiplan.frames import LocalFrame
 from vertiplan.planning import MPPISettings

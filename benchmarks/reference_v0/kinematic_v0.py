@@ -32,7 +32,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from reference.grid_v0 import terrain_attitude
+from benchmarks.reference_v0.grid_v0 import terrain_attitude
 from vertiplan.geometry import wrap_angle
 from vertiplan.terrain import MapGrid, rest_height_of
 from vertiplan.types import DT, ElevationMap, RobotSpec, State

@@ -135,7 +135,7 @@ def _body_points(poses: Tensor, offsets: Tensor) -> Tensor:
 
 
 def _height(ctx: CostContext, xy: Tensor) -> Tensor:
-    from reference.grid_v0 import height_at
+    from benchmarks.reference_v0.grid_v0 import height_at
 
     h = torch.as_tensor(height_at(ctx.map, xy), device=xy.device, dtype=torch.float32)
     return torch.nan_to_num(h, nan=0.0)
@@ -310,7 +310,7 @@ class MapCost(CostTerm):
         self.unknown_weight = float(unknown_weight)
 
     def evaluate(self, poses, actions, ctx):
-        from reference.grid_v0 import inside, known_at
+        from benchmarks.reference_v0.grid_v0 import inside, known_at
 
         r = ctx.robot
         hx, hy = r.wheelbase / 2, r.track / 2
