@@ -247,7 +247,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(a.threads)
 
     notes = (
-        "Before = the frozen reference (benchmarks/reference_v0/), after = the current code, interleaved in one "
+        "Before = the frozen reference (benchmarks/reference_v0/), after = the current code, interleaved in "
+        "one "
         f"process, {a.threads} torch thread(s); median process-CPU time per call. sample-steps/s = K * H / s."
     )
 

@@ -47,7 +47,7 @@ class Golden:
                 self.data = {k: z[k] for k in z.files}
 
     def expect(self, key: str, value: Any) -> np.ndarray:
-        """The recorded value for ``key`` (KeyError naming it when missing); records ``value`` when writing."""
+        """The recorded value for ``key`` (KeyError naming it if missing); records ``value`` when writing."""
         if self.writing:
             arr = np.asarray(value.detach().cpu() if hasattr(value, "detach") else value)
             self.data[key] = arr
