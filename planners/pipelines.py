@@ -14,6 +14,7 @@ nothing else.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -21,57 +22,198 @@ from typing import Any
 from vertiplan.checks import check_map
 from vertiplan.costs import CostFunction, default_costs
 from vertiplan.dynamics import Dynamics
+from vertiplan.machine import check_device
+from vertiplan.models import load_dynamics
+from vertiplan.models.kinematic import KinematicDynamics
+from vertiplan.planners.bc import BCPlanner
+from vertiplan.planners.global_planner import ModelEdgeScorer
 from vertiplan.planners.mppi import MPPIPlanner
+from vertiplan.planners.nmpc import NMPCTracker
 from vertiplan.planners.pure_pursuit import PURE_PURSUIT_SETTINGS, PurePursuit
+from vertiplan.planners.trackers import IKDTracker, MPPITracker
 from vertiplan.planning import MPPISettings, Planner
+from vertiplan.sim import OracleDynamics
 from vertiplan.types import ElevationMap, RobotSpec
 
 MPPI_DEFAULTS: Mapping[str, Any] = MappingProxyType(MPPISettings().to_dict())
 """The MPPI settings every ``*-mppi`` pipeline starts from (read-only; override any per call)."""
 
-_LEARNED = {"verticoder-mppi": "verticoder", "tal-mppi": "tal", "wmvct-mppi": "wmvct", "e2e-mppi": "e2e"}
-_LEARNED["verticoder-latent-mppi"] = "verticoder-latent"
 
-_DESCRIPTIONS = {
-    "verticoder-mppi": "MPPI with the VertiCoder FKD head (ctx of 2 s of patches/actions/poses) as dynamics",
-    "verticoder-latent-mppi": "MPPI with the VertiCoder latent rollout (ctx once per plan, a GRU unrolls)",
-    "tal-mppi": "MPPI with TAL (terrain-attentive 6-DoF forward model) as dynamics",
-    "wmvct-mppi": "MPPI with WM-VCT (learned roll/pitch on the footprint + planar kinematics) as dynamics",
-    "e2e-mppi": "MPPI with the end-to-end ResNet-18 FKD as dynamics",
-    "kinematic-mppi": "MPPI with planar Ackermann kinematics, z/roll/pitch read off the map (non-learned)",
-    "oracle-mppi": "MPPI with the MuJoCo simulator itself as dynamics (needs sim=; upper bound)",
-    "pure-pursuit": "terrain-blind pure pursuit towards the goal (simulator baseline)",
-    "ompl-kinematic-mppi": "OMPL path on the map-geometry traversability grid, tracked by kinematic MPPI",
-    "ompl-verticoder-mppi": "OMPL path scored with VertiCoder rollouts (lazy), tracked by VertiCoder MPPI",
-    "ompl-verticoder-latent-mppi": "OMPL path scored with VertiCoder latent rollouts, tracked by its MPPI",
-    "ompl-tal-mppi": "OMPL global path scored with TAL rollouts (lazy), tracked by TAL MPPI",
-    "ompl-wmvct-mppi": "OMPL global path scored with WM-VCT rollouts (lazy), tracked by WM-VCT MPPI",
-    "ompl-e2e-mppi": "OMPL global path scored with E2E rollouts (lazy), tracked by E2E MPPI",
-    "ompl-nmpc": "OMPL global path (VertiCoder-scored), tracked by a CasADi/IPOPT bicycle NMPC",
-    "ompl-ikd": "OMPL global path (VertiCoder-scored), tracked by the VertiCoder IKD head (one-step deltas)",
-    "verticoder-bc": "the VertiCoder BC head drives towards the goal (goal pulled in to ~2 s ahead)",
-    "e2e-bc": "the E2E ResNet-18 BC model drives towards the goal (goal pulled in to ~2 s ahead)",
+@dataclass(frozen=True)
+class PipelineSpec:
+    """One named pipeline: what :func:`make_planner` builds for ``name``.
+
+    Attributes:
+        name: the pipeline's name (``make_planner(name)``, ``vertiplan demo --planner``).
+        description: one line for :func:`list_planners` and the CLI's help.
+        kind: how it is built: ``"mppi"`` (MPPIPlanner over ``dynamics``), ``"global"`` (an OMPL
+            global path tracked by ``tracker``), ``"bc"`` (a behaviour-cloning policy) or
+            ``"pure-pursuit"``.
+        dynamics: the model it plans with: a learned model's name (``vertiplan.models.load_dynamics``;
+            shipped weights), ``"kinematic"``, ``"oracle"`` (the simulator) or None (none).
+        tracker: the local layer of a global pipeline (``"mppi"``, ``"nmpc"``, ``"ikd"``), else None.
+        global_layer: None (local only), ``"map"`` (the map-geometry traversability grid) or
+            ``"model"`` (edges scored with ``dynamics``' rollouts); the default of ``global_scoring``.
+        local: for ``ompl-<model>-mppi``, the local pipeline whose dynamics it uses.
+        defaults: keyword defaults the pipeline starts from (overridable per call).
+    """
+
+    name: str
+    description: str
+    kind: str
+    dynamics: str | None = None
+    tracker: str | None = None
+    global_layer: str | None = None
+    local: str | None = None
+    defaults: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+
+    @property
+    def learned(self) -> bool:
+        """True when the pipeline's own dynamics is a learned model with shipped weights."""
+        return self.kind == "mppi" and self.dynamics not in (None, "kinematic", "oracle")
+
+    @property
+    def takes_mppi_settings(self) -> bool:
+        """True for the pipelines that take MPPI settings (K, H, ...): MPPI itself or an MPPI tracker."""
+        return self.kind == "mppi" or self.tracker == "mppi"
+
+
+def _mppi(name: str, dynamics: str, description: str) -> PipelineSpec:
+    return PipelineSpec(name, description, "mppi", dynamics=dynamics)
+
+
+def _global(name: str, tracker: str, layer: str, description: str, local: str | None = None) -> PipelineSpec:
+    dyn = None if local is None else _SPECS_LOCAL[local].dynamics
+    return PipelineSpec(
+        name, description, "global", dynamics=dyn, tracker=tracker, global_layer=layer, local=local
+    )
+
+
+_SPECS_LOCAL = {
+    s.name: s
+    for s in (
+        _mppi(
+            "verticoder-mppi",
+            "verticoder",
+            "MPPI with the VertiCoder FKD head (ctx of 2 s of patches/actions/poses) as dynamics",
+        ),
+        _mppi(
+            "verticoder-latent-mppi",
+            "verticoder-latent",
+            "MPPI with the VertiCoder latent rollout (ctx once per plan, a GRU unrolls)",
+        ),
+        _mppi("tal-mppi", "tal", "MPPI with TAL (terrain-attentive 6-DoF forward model) as dynamics"),
+        _mppi(
+            "wmvct-mppi",
+            "wmvct",
+            "MPPI with WM-VCT (learned roll/pitch on the footprint + planar kinematics) as dynamics",
+        ),
+        _mppi("e2e-mppi", "e2e", "MPPI with the end-to-end ResNet-18 FKD as dynamics"),
+        _mppi(
+            "kinematic-mppi",
+            "kinematic",
+            "MPPI with planar Ackermann kinematics, z/roll/pitch read off the map (non-learned)",
+        ),
+        _mppi(
+            "oracle-mppi",
+            "oracle",
+            "MPPI with the MuJoCo simulator itself as dynamics (needs sim=; upper bound)",
+        ),
+        PipelineSpec(
+            "pure-pursuit", "terrain-blind pure pursuit towards the goal (simulator baseline)", "pure-pursuit"
+        ),
+    )
 }
-BC_PIPELINES = {"verticoder-bc": "verticoder", "e2e-bc": "e2e"}
+_SPECS_GLOBAL = (
+    _global(
+        "ompl-kinematic-mppi",
+        "mppi",
+        "map",
+        "OMPL path on the map-geometry traversability grid, tracked by kinematic MPPI",
+        local="kinematic-mppi",
+    ),
+    _global(
+        "ompl-verticoder-mppi",
+        "mppi",
+        "model",
+        "OMPL path scored with VertiCoder rollouts (lazy), tracked by VertiCoder MPPI",
+        local="verticoder-mppi",
+    ),
+    _global(
+        "ompl-verticoder-latent-mppi",
+        "mppi",
+        "model",
+        "OMPL path scored with VertiCoder latent rollouts, tracked by its MPPI",
+        local="verticoder-latent-mppi",
+    ),
+    _global(
+        "ompl-tal-mppi",
+        "mppi",
+        "model",
+        "OMPL global path scored with TAL rollouts (lazy), tracked by TAL MPPI",
+        local="tal-mppi",
+    ),
+    _global(
+        "ompl-wmvct-mppi",
+        "mppi",
+        "model",
+        "OMPL global path scored with WM-VCT rollouts (lazy), tracked by WM-VCT MPPI",
+        local="wmvct-mppi",
+    ),
+    _global(
+        "ompl-e2e-mppi",
+        "mppi",
+        "model",
+        "OMPL global path scored with E2E rollouts (lazy), tracked by E2E MPPI",
+        local="e2e-mppi",
+    ),
+    # ompl-nmpc / ompl-ikd score their roadmap with VertiCoder's rollouts (the model their trackers come from)
+    _global(
+        "ompl-nmpc",
+        "nmpc",
+        "model",
+        "OMPL global path (VertiCoder-scored), tracked by a CasADi/IPOPT bicycle NMPC",
+    ),
+    _global(
+        "ompl-ikd",
+        "ikd",
+        "model",
+        "OMPL global path (VertiCoder-scored), tracked by the VertiCoder IKD head (one-step deltas)",
+    ),
+)
+_SPECS_BC = (
+    PipelineSpec(
+        "verticoder-bc",
+        "the VertiCoder BC head drives towards the goal (goal pulled in to ~2 s ahead)",
+        "bc",
+        dynamics="verticoder",
+    ),
+    PipelineSpec(
+        "e2e-bc",
+        "the E2E ResNet-18 BC model drives towards the goal (goal pulled in to ~2 s ahead)",
+        "bc",
+        dynamics="e2e",
+    ),
+)
+# the order of list_planners (and of the CLI's help): local MPPI, pure pursuit, global, BC
+PIPELINES: Mapping[str, PipelineSpec] = MappingProxyType(
+    {s.name: s for s in (*_SPECS_LOCAL.values(), *_SPECS_GLOBAL, *_SPECS_BC)}
+)
+"""The pipeline registry: name -> :class:`PipelineSpec`. make_planner, list_planners, the CLI and the
+benchmarks all read it; the name tables below are views of it."""
+
+GLOBAL_SCORER_DYNAMICS = "verticoder-mppi"
+"""The local pipeline whose model scores ompl-nmpc's and ompl-ikd's roadmap edges."""
+
+BC_PIPELINES = {n: s.dynamics for n, s in PIPELINES.items() if s.kind == "bc"}
 """Behaviour-cloning pipelines -> the BC model each drives with (planners/bc.py BCPlanner)."""
-
-_GLOBAL_MPPI = {
-    "ompl-kinematic-mppi": "kinematic-mppi",
-    "ompl-verticoder-mppi": "verticoder-mppi",
-    "ompl-verticoder-latent-mppi": "verticoder-latent-mppi",
-    "ompl-tal-mppi": "tal-mppi",
-    "ompl-wmvct-mppi": "wmvct-mppi",
-    "ompl-e2e-mppi": "e2e-mppi",
-}
-"""ompl-<model>-mppi -> the local pipeline whose dynamics it uses."""
-GLOBAL_PIPELINES = (*_GLOBAL_MPPI, "ompl-nmpc", "ompl-ikd")
+GLOBAL_PIPELINES = tuple(n for n, s in PIPELINES.items() if s.kind == "global")
 """Names of the global + local pipelines (an OMPL global path tracked locally)."""
-_TRACKER_KEYS = {"global_kwargs", "global_planner", "replan_distance", "lookahead"}
-
-MPPI_PIPELINES = frozenset(n for n in _DESCRIPTIONS if n.endswith("-mppi"))
+MPPI_PIPELINES = frozenset(n for n, s in PIPELINES.items() if s.takes_mppi_settings)
 """Names of the pipelines that take MPPI settings (K, H, ...)."""
-LEARNED_PIPELINES = tuple(_LEARNED)
+LEARNED_PIPELINES = tuple(n for n, s in PIPELINES.items() if s.learned)
 """Names of the pipelines whose dynamics is a learned model (shipped weights, or ``learned_dynamics``)."""
+_TRACKER_KEYS = {"global_kwargs", "global_planner", "replan_distance", "lookahead"}
 
 
 class PipelineUnavailable(ValueError):
@@ -79,14 +221,20 @@ class PipelineUnavailable(ValueError):
 
 
 def list_planners() -> list[tuple[str, str]]:
-    """All pipeline names with a one-line description each."""
-    return list(_DESCRIPTIONS.items())
+    """All pipeline names with a one-line description each (from :data:`PIPELINES`)."""
+    return [(n, s.description) for n, s in PIPELINES.items()]
+
+
+def pipeline_spec(name: str) -> PipelineSpec:
+    """The :class:`PipelineSpec` of ``name``; ValueError listing the pipelines for an unknown one."""
+    check_planner_name(name)
+    return PIPELINES[name]
 
 
 def check_planner_name(name: str) -> None:
     """Raise ValueError unless ``name`` is a pipeline of :func:`list_planners` (the message lists them)."""
-    if name not in _DESCRIPTIONS:
-        raise ValueError(f"unknown planner {name!r}; choose one of {', '.join(_DESCRIPTIONS)}")
+    if name not in PIPELINES:
+        raise ValueError(f"unknown planner {name!r}; choose one of {', '.join(PIPELINES)}")
 
 
 def mppi_budget(name: str, K: int | None = None, H: int | None = None) -> dict[str, int]:
@@ -103,29 +251,26 @@ def learned_dynamics(pipeline: str, stem: str | Path | None = None, device: str 
     """The Dynamics of the learned pipeline ``pipeline`` (``verticoder-mppi``, ``tal-mppi``, ...) from the
     checkpoint ``stem`` (``<stem>.safetensors`` + ``<stem>.json``; None: the shipped weights).
     ValueError for a pipeline without a learned model or missing files."""
-    check_planner_name(pipeline)
-    if pipeline not in _LEARNED:
-        raise ValueError(f"weights are for the learned pipelines ({', '.join(_LEARNED)}), not {pipeline!r}")
-    from vertiplan.models import load_dynamics
-
-    return load_dynamics(_LEARNED[pipeline], stem, device=device)
+    spec = pipeline_spec(pipeline)
+    if not spec.learned:
+        raise ValueError(
+            f"weights are for the learned pipelines ({', '.join(LEARNED_PIPELINES)}), not {pipeline!r}"
+        )
+    return load_dynamics(spec.dynamics, stem, device=device)
 
 
 def _dynamics(name: str, device: str, robot: RobotSpec | None, sim: Any) -> Dynamics:
-    """The default dynamics of the ``*-mppi`` pipeline ``name``."""
-    if name == "kinematic-mppi":
-        from vertiplan.models.kinematic import KinematicDynamics
-
+    """The default dynamics of the local MPPI pipeline ``name`` (its spec's ``dynamics``)."""
+    kind = PIPELINES[name].dynamics
+    if kind == "kinematic":
         return KinematicDynamics(robot=robot, device=device)
-    if name == "oracle-mppi":
-        from vertiplan.sim import OracleDynamics
-
+    if kind == "oracle":
         return OracleDynamics(sim, device=device)
     try:
         return learned_dynamics(name, None, device)
     except (FileNotFoundError, OSError, ValueError) as e:  # ValueError when the weights are missing
         raise PipelineUnavailable(
-            f"{name}: cannot load the shipped {_LEARNED[name]!r} model ({e}); or pass dynamics="
+            f"{name}: cannot load the shipped {kind!r} model ({e}); or pass dynamics="
         ) from e
 
 
@@ -168,25 +313,37 @@ def make_planner(
     Returns:
         a :class:`vertiplan.Planner` named ``name``.
     """
-    check_planner_name(name)
-    from vertiplan.machine import check_device
-
+    spec = pipeline_spec(name)
     check_device(device)  # an unknown device or no CUDA here: a ValueError now, not torch's error later
     if map is not None:
         check_map(map)
-    if name in GLOBAL_PIPELINES:
-        return _make_global(name, map, seed, device, dynamics, weights, settings, overrides)
-    if name in BC_PIPELINES:
-        from vertiplan.planners.bc import BCPlanner
-
+    if spec.kind == "global":
+        return _make_global(spec, map, seed, device, dynamics, weights, settings, overrides)
+    if spec.kind == "bc":
         if dynamics is not None or weights or settings is not None:
             raise ValueError(f"{name} takes no dynamics=, weights= or MPPI settings=")
-        return BCPlanner(map, seed=seed, device=device, model=BC_PIPELINES[name], **overrides)
-    if name == "pure-pursuit":
+        return BCPlanner(map, seed=seed, device=device, model=spec.dynamics, **overrides)
+    if spec.kind == "pure-pursuit":
         if settings is not None or weights is not None:
             raise ValueError("pure-pursuit takes no MPPI settings= or cost weights=")
         return _pure_pursuit(map, seed, dynamics, overrides)
-    if name == "oracle-mppi":
+    return _make_mppi(spec, map, seed, device, dynamics, sim, weights, settings, overrides)
+
+
+def _make_mppi(
+    spec: PipelineSpec,
+    map: ElevationMap | None,
+    seed: int,
+    device: str,
+    dynamics: Dynamics | None,
+    sim: Any,
+    weights: dict[str, float] | None,
+    settings: MPPISettings | None,
+    overrides: dict[str, Any],
+) -> Planner:
+    """A local ``*-mppi`` pipeline: MPPIPlanner over the spec's dynamics (or ``dynamics``)."""
+    name = spec.name
+    if spec.dynamics == "oracle":
         if sim is None:
             raise PipelineUnavailable(
                 "oracle-mppi needs sim= (a vertiplan.sim.Simulator): its dynamics is the simulator"
@@ -201,7 +358,7 @@ def make_planner(
         costs = default_costs(**(weights or {}))
     elif weights:
         raise ValueError("pass either costs= or weights=, not both")
-    mppi = (settings or MPPISettings()).replace(**overrides)
+    mppi = (settings or MPPISettings()).replace(**{**spec.defaults, **overrides})
     if dynamics is None:
         dynamics = _dynamics(name, device, robot, sim)
     return MPPIPlanner(
@@ -217,7 +374,7 @@ def make_planner(
 
 
 def _make_global(
-    name: str,
+    spec: PipelineSpec,
     m: ElevationMap | None,
     seed: int,
     device: str,
@@ -231,30 +388,27 @@ def _make_global(
     ompl-nmpc / ompl-ikd, unless ``global_scoring="map"``) and a tracker. ``global_kwargs`` go to
     :class:`~vertiplan.planners.global_planner.GlobalPlanner`; ``replan_distance`` / ``lookahead`` to
     the tracker; the rest to the tracker (MPPI settings for ``ompl-*-mppi``)."""
-    from vertiplan.planners.global_planner import ModelEdgeScorer
-    from vertiplan.planners.trackers import IKDTracker, MPPITracker
-
-    scoring = overrides.pop("global_scoring", "map" if name == "ompl-kinematic-mppi" else "model")
+    name = spec.name
+    overrides = {**spec.defaults, **overrides}
+    scoring = overrides.pop("global_scoring", spec.global_layer)
     if scoring not in ("map", "model"):
         raise ValueError(f"global_scoring must be 'map' or 'model', got {scoring!r}")
     robot = overrides.pop("robot", None)
-    local = _GLOBAL_MPPI.get(name, "verticoder-mppi")
-    if dynamics is None and (name in _GLOBAL_MPPI or scoring == "model"):
+    local = spec.local or GLOBAL_SCORER_DYNAMICS
+    if dynamics is None and (spec.tracker == "mppi" or scoring == "model"):
         dynamics = _dynamics(local, device, robot, None)
     gkw = dict(overrides.pop("global_kwargs", None) or {})
     if scoring == "model" and "scorer" not in gkw:
         gkw["scorer"] = ModelEdgeScorer(dynamics, robot=robot)
     tracker_kw = {k: overrides.pop(k) for k in list(overrides) if k in _TRACKER_KEYS}
     common = dict(robot=robot, seed=seed, global_kwargs=gkw, **tracker_kw)
-    if name == "ompl-nmpc":
-        from vertiplan.planners.nmpc import NMPCTracker
-
+    if spec.tracker == "nmpc":
         if weights or settings is not None:
             raise ValueError(
                 "ompl-nmpc takes no cost weights= or MPPI settings=: pass w_track, w_terrain, ..."
             )
         planner: Planner = NMPCTracker(m, **common, **overrides)
-    elif name == "ompl-ikd":
+    elif spec.tracker == "ikd":
         if weights or settings is not None:
             raise ValueError("ompl-ikd takes no cost weights= or MPPI settings=")
         planner = IKDTracker(m, device=device, **common, **overrides)

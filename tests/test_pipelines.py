@@ -211,3 +211,30 @@ def test_verticoder_latent_mppi_with_shipped_weights_reaches_a_goal_closed_loop(
     res = run_episode(sim, pl, vp.Goal(x0 + 1.2, y0), max_time=8.0, start=(x0, y0, 0.0))
     assert res.success and res.reason == "goal", res.summary()
     assert res.time < 5.0
+
+
+def test_the_registry_is_the_one_table_every_pipeline_list_reads():
+    from vertiplan.planners import PIPELINES, PipelineSpec, list_planners, pipeline_spec
+    from vertiplan.planners.pipelines import BC_PIPELINES, GLOBAL_PIPELINES, LEARNED_PIPELINES, MPPI_PIPELINES
+
+    assert [n for n, _ in list_planners()] == list(PIPELINES)
+    assert all(isinstance(s, PipelineSpec) and s.name == n and s.description for n, s in PIPELINES.items())
+    assert {s.kind for s in PIPELINES.values()} == {"mppi", "global", "bc", "pure-pursuit"}
+    assert MPPI_PIPELINES == {n for n in PIPELINES if n.endswith("-mppi")}
+    assert set(GLOBAL_PIPELINES) == {n for n in PIPELINES if n.startswith("ompl-")}
+    assert BC_PIPELINES == {"verticoder-bc": "verticoder", "e2e-bc": "e2e"}
+    assert set(LEARNED_PIPELINES) == {
+        "verticoder-mppi",
+        "verticoder-latent-mppi",
+        "tal-mppi",
+        "wmvct-mppi",
+        "e2e-mppi",
+    }
+    for n in GLOBAL_PIPELINES:  # a global pipeline's tracker, layer and local dynamics
+        s = pipeline_spec(n)
+        assert s.tracker in ("mppi", "nmpc", "ikd") and s.global_layer in ("map", "model")
+        assert (s.local is not None) == (s.tracker == "mppi")
+        assert s.local is None or PIPELINES[s.local].dynamics == s.dynamics
+    assert pipeline_spec("ompl-kinematic-mppi").global_layer == "map"
+    with pytest.raises(ValueError, match="unknown planner 'nope'"):
+        pipeline_spec("nope")
