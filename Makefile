@@ -45,9 +45,12 @@ bench: $(STAMP)
 results: $(STAMP)
 	$(BIN)/python benchmarks/results_page.py
 
+# ruff (style, and C901: cyclomatic complexity <= 15), no function over 80 lines, the import layers
 lint: $(STAMP)
-	$(BIN)/ruff check vertiplan planners models benchmarks tests
-	$(BIN)/ruff format --check vertiplan planners models benchmarks tests
+	$(BIN)/ruff check vertiplan planners models benchmarks tests scripts
+	$(BIN)/ruff format --check vertiplan planners models benchmarks tests scripts
+	$(BIN)/python scripts/check_function_length.py
+	scripts/lint_imports.sh $(BIN)
 
 # Regenerate requirements.lock from pyproject.toml's ranges (pip-tools, resolving like pip does, so
 # torch resolves to the CPU build on disk). Upgrade one package on purpose with

@@ -27,7 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from vertiplan.planners.pipelines import MPPI_PIPELINES, make_planner
+from vertiplan.planners.pipelines import MPPI_PIPELINES, make_planner, mppi_budget
+from vertiplan.planners.trackers import GlobalTracker
+from vertiplan.sim import Simulator, run_episode
+from vertiplan.terrain import GENERATORS, generate
 from vertiplan.types import DT, Goal
 
 DEFAULT_PLANNER = "verticoder-latent-mppi"
@@ -64,7 +67,7 @@ class _Progress:
     :class:`vertiplan.bag_writer.BagRecorder`) and advances a tqdm bar over sim time."""
 
     def __init__(self, rerun_logger: Any, max_time: float, enabled: bool = True, also: tuple = ()) -> None:
-        from tqdm import tqdm
+        from tqdm import tqdm  # the progress bar only: tqdm loads late, the demo imports light
 
         self.viz = rerun_logger
         self.also = tuple(also)
@@ -101,8 +104,6 @@ class _Progress:
 def demo_budget(planner: str, K: int | None = None, H: int | None = None) -> dict[str, int]:
     """The demo's MPPI budget {"K", "H"} for ``planner`` (:data:`DEMO_BUDGET`, else
     :data:`LEARNED_BUDGET`), with ``K`` / ``H`` when given (ValueError for a non-MPPI pipeline)."""
-    from vertiplan.planners.pipelines import mppi_budget
-
     return {**DEMO_BUDGET.get(planner, LEARNED_BUDGET), **mppi_budget(planner, K, H)}
 
 
@@ -143,17 +144,7 @@ def run_demo(
     Raises:
         ValueError (PipelineUnavailable for missing weights) on bad settings.
     """
-    from vertiplan.planners.trackers import GlobalTracker
-    from vertiplan.sim import Simulator, run_episode
-    from vertiplan.terrain import GENERATORS, generate
-    from vertiplan.viz import RerunLogger
-
-    if terrain not in GENERATORS:
-        raise ValueError(f"unknown terrain {terrain!r}; choose one of {', '.join(GENERATORS)}")
-    if not (math.isfinite(max_time) and max_time > 0):
-        raise ValueError(f"max_time must be a positive number of seconds, got {max_time}")
-    if out is not None and Path(out).suffix != ".rrd":
-        raise ValueError(f"--out must be an .rrd file, got {str(out)!r}")
+    _check_demo_args(terrain, max_time, out)
     budget = demo_budget(planner, K, H)
     m = generate(terrain, seed=seed)
     start, goal = demo_endpoints(m)
@@ -167,6 +158,9 @@ def run_demo(
     pl = make_planner(planner, map=m, seed=seed, **kw)
     viz = None
     if out is not None or spawn:
+        # rerun is heavy to import: only when recording
+        from vertiplan.viz import RerunLogger
+
         viz = RerunLogger(
             out,
             map=m,
@@ -177,8 +171,44 @@ def run_demo(
             # ompl-* pipelines: their traversability map as a layer on the terrain
             traversability=pl.global_planner.trav if isinstance(pl, GlobalTracker) else None,
         )
+    result = _drive(sim, pl, goal, max_time, seed, latency, viz, bag, progress)
+    result.info.update(
+        planner=planner,
+        terrain=terrain,
+        seed=seed,
+        start=start,
+        rrd=None if out is None else str(out),
+        **budget,
+    )
+    return result
+
+
+def _check_demo_args(terrain: str, max_time: float, out: str | Path | None) -> None:
+    """ValueError naming the first bad demo argument (before any work starts)."""
+    if terrain not in GENERATORS:
+        raise ValueError(f"unknown terrain {terrain!r}; choose one of {', '.join(GENERATORS)}")
+    if not (math.isfinite(max_time) and max_time > 0):
+        raise ValueError(f"max_time must be a positive number of seconds, got {max_time}")
+    if out is not None and Path(out).suffix != ".rrd":
+        raise ValueError(f"--out must be an .rrd file, got {str(out)!r}")
+
+
+def _drive(
+    sim: Simulator,
+    pl: Any,
+    goal: Goal,
+    max_time: float,
+    seed: int,
+    latency: str,
+    viz: Any,
+    bag: str | Path | None,
+    progress: bool,
+) -> Any:
+    """The episode, logged to ``viz`` (or None) and to a bag at ``bag`` (or None; removed if the run
+    fails: no half-written bag); ``info["bag"]`` / ``info["bag_messages"]`` when a bag was written."""
     recorder = None
     if bag is not None:
+        # rosbags' writers: only when recording a bag
         from vertiplan.bag_writer import BagRecorder
 
         recorder = BagRecorder(bag, robot=sim.robot)
@@ -196,14 +226,6 @@ def run_demo(
     if recorder is not None:
         recorder.close()
         result.info.update(bag=str(bag), bag_messages=dict(recorder.counts))
-    result.info.update(
-        planner=planner,
-        terrain=terrain,
-        seed=seed,
-        start=start,
-        rrd=None if out is None else str(out),
-        **budget,
-    )
     return result
 
 

@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from vertiplan.checks import resolve_robot
+from vertiplan.data.dataset import compute_stats
 from vertiplan.data.format import (
     Episode,
     EpisodeError,
@@ -53,7 +54,9 @@ from vertiplan.data.format import (
     write_meta,
 )
 from vertiplan.data.policy import TeleopConfig, TeleopPolicy, sample_start_pose
+from vertiplan.executors import EXECUTORS, make_executor
 from vertiplan.machine import installed_version
+from vertiplan.terrain import generate
 from vertiplan.types import DT, RobotSpec
 
 __all__ = ["CollectConfig", "collect", "collect_episode", "terrain_reference"]
@@ -337,6 +340,24 @@ def _check_out_dir(out: Path, cfg: CollectConfig) -> None:
         raise ValueError(f"--out {out} is not empty and is not a vertiplan dataset (has {others[:5]})")
 
 
+def _check_executor(workers: int, executor: str, ray_address: str | None) -> None:
+    """ValueError for a bad worker count, executor name or a Ray address without Ray."""
+    if int(workers) != workers or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers}")
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if ray_address and executor != "ray":
+        raise ValueError("ray_address needs executor='ray'")
+
+
+def _check_generators(cfg: CollectConfig) -> None:
+    """Fail fast on bad generator names / params (the generator's ValueError names the problem)."""
+    for kind in KINDS:
+        if cfg.minutes(kind) > 0:
+            ref = terrain_reference(cfg, kind, 0)
+            generate(ref["generator"], seed=ref["seed"], **ref["params"])
+
+
 def collect(
     out: str | Path,
     *,
@@ -371,14 +392,7 @@ def collect(
     seconds, simulated seconds simulated in this call (``simulated_now``), and the number of
     episodes that were already there (``reused``).
     """
-    if int(workers) != workers or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers}")
-    from vertiplan.executors import EXECUTORS
-
-    if executor not in EXECUTORS:
-        raise ValueError(f"executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
-    if ray_address and executor != "ray":
-        raise ValueError("ray_address needs executor='ray'")
+    _check_executor(workers, executor, ray_address)
     cfg = CollectConfig(
         seed=seed,
         minutes_rock=minutes_rock,
@@ -393,14 +407,7 @@ def collect(
     )
     out = Path(out)
     _check_out_dir(out, cfg)
-    # Fail fast on bad generator names / params (ValueError from the generator names the problem).
-    from vertiplan.terrain import generate
-
-    for kind in KINDS:
-        if cfg.minutes(kind) > 0:
-            ref = terrain_reference(cfg, kind, 0)
-            generate(ref["generator"], seed=ref["seed"], **ref["params"])
-
+    _check_generators(cfg)
     t_start = time.perf_counter()
     ep_dir = out / "episodes"
     ep_dir.mkdir(parents=True, exist_ok=True)
@@ -418,8 +425,6 @@ def collect(
     records = _cut_to_budget(ep_dir, cfg, plan)
     records.sort(key=lambda r: r["name"])
     splits = {s: [r["name"] for r in records if r["split"] == s] for s in ("train", "test")}
-
-    from vertiplan.data.dataset import compute_stats
 
     train_eps = (load_episode(ep_dir / f"{n}.npz") for n in splits["train"])
     stats = compute_stats(train_eps) if splits["train"] else {}
@@ -474,8 +479,6 @@ def _simulate(
     import multiprocessing
 
     from tqdm import tqdm
-
-    from vertiplan.executors import make_executor
 
     total_min = cfg.minutes_rock + cfg.minutes_flat
     bar = tqdm(

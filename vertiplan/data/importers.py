@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F
 
 from vertiplan.checks import resolve_robot
+from vertiplan.data.dataset import write_dataset
 from vertiplan.data.format import PATCH_SHAPE, Episode
 from vertiplan.geometry import quat_to_euler
 from vertiplan.types import DT, RobotSpec
@@ -137,6 +138,28 @@ def _bag_patches(bag: str, fps: list[Any], pose: np.ndarray, base: Path, flip_ac
     return patches
 
 
+def _unpickle(pickle_path: Path) -> Any:
+    """The object in a trusted pickle; ValueError naming the file when it is not a readable pickle."""
+    try:
+        with open(pickle_path, "rb") as f:
+            return pickle.load(f)  # the caller checked trust=True
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # UnpicklingError, EOFError, an unknown class (AttributeError/ImportError), ...
+        raise ValueError(
+            f"{pickle_path} is not a readable VertiEncoder pickle ({type(e).__name__}: {e})"
+        ) from None
+
+
+def _test_bags(n_bags: int, test_fraction: float, seed: int) -> set[int]:
+    """Indices of the test bags: about ``test_fraction`` of ``n_bags``, at least one of two or more,
+    never all, chosen by ``seed``."""
+    n_test = (
+        0 if test_fraction <= 0 or n_bags < 2 else min(n_bags - 1, max(1, int(round(test_fraction * n_bags))))
+    )
+    return set(np.random.default_rng(seed).permutation(n_bags)[:n_test].tolist())
+
+
 def import_vertiencoder(
     pickle_path: str | Path,
     out: str | Path,
@@ -166,15 +189,7 @@ def import_vertiencoder(
     out = Path(out)
     if (out / "meta.json").exists() or (out.exists() and any(out.iterdir())):
         raise ValueError(f"--out {out} must be a new or empty folder")
-    try:
-        with open(pickle_path, "rb") as f:
-            obj = pickle.load(f)  # guarded by trust=True above
-    except FileNotFoundError:
-        raise
-    except Exception as e:  # UnpicklingError, EOFError, an unknown class (AttributeError/ImportError), ...
-        raise ValueError(
-            f"{pickle_path} is not a readable VertiEncoder pickle ({type(e).__name__}: {e})"
-        ) from None
+    obj = _unpickle(pickle_path)
     base = pickle_path.parent
     bags = _bags(obj)
     episodes: list[tuple[str, Episode]] = []
@@ -189,13 +204,7 @@ def import_vertiencoder(
         raise ValueError(f"{pickle_path}: no bag with at least 2 samples")
 
     n_bags = len(episodes)
-    n_test = (
-        0 if test_fraction <= 0 or n_bags < 2 else min(n_bags - 1, max(1, int(round(test_fraction * n_bags))))
-    )
-    order = np.random.default_rng(seed).permutation(n_bags)
-    test_ids = set(order[:n_test].tolist())
-    from vertiplan.data.dataset import write_dataset
-
+    test_ids = _test_bags(n_bags, test_fraction, seed)
     meta = write_dataset(
         out,
         [ep for _, ep in episodes],
