@@ -64,7 +64,7 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -112,7 +112,7 @@ def save_checkpoint(
     with atomic_path(cpath) as tmp_c, atomic_path(wpath) as tmp_w:
         meta = {"format_version": str(FORMAT_VERSION), "storage_dtype": dtype}
         save_file(tensors, str(tmp_w), metadata=meta)
-        cfg["weights_sha256"] = _sha256(tmp_w)
+        cfg["weights_sha256"] = file_sha256(tmp_w)
         tmp_c.write_text(json.dumps(_jsonable(cfg), indent=1, sort_keys=True, allow_nan=False))
     return wpath, cpath
 
@@ -204,7 +204,7 @@ def load_checkpoint(
     if not wpath.is_file():
         raise CheckpointError(f"checkpoint weights {wpath} do not exist")
     cfg = read_config(path_stem)
-    sha = _sha256(wpath)
+    sha = file_sha256(wpath)
     if cfg.get("weights_sha256") != sha:
         raise CheckpointError(
             f"checkpoint weights {wpath} are corrupt or do not belong to {cpath.name} "

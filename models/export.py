@@ -56,7 +56,7 @@ def save_finetuned_head(
     if not isinstance(model, HeadModel) or model.frozen:
         raise ValueError("save_finetuned_head stores a fine-tuned head (frozen=False); use save_head_only")
     swae = load_trained(Path(weights_dir) / swae_name)
-    if not _same_up_to_fp16(swae.state_dict(), model.backbone.swae.state_dict()):
+    if not same_up_to_fp16(swae.state_dict(), model.backbone.swae.state_dict()):
         raise ValueError(f"{weights_dir}/{swae_name} is not the SWAE inside this model (weights differ)")
     cfg = _partial_config(
         model,
@@ -77,7 +77,7 @@ def _partial_config(model: HeadModel, **refs: Any) -> dict[str, Any]:
     return cfg
 
 
-def _same_up_to_fp16(ref: dict[str, torch.Tensor], own: dict[str, torch.Tensor]) -> bool:
+def same_up_to_fp16(ref: dict[str, torch.Tensor], own: dict[str, torch.Tensor]) -> bool:
     """The same tensors, ``own``'s floats rounded to fp16 (how shipped checkpoints store them)."""
     if set(ref) != set(own):
         return False

@@ -119,7 +119,7 @@ def train_multistep(stage: str, data: str | Path, out: str | Path, options: Any)
     from vertiplan.data import WindowDataset
     from vertiplan.models.checkpoint import save_checkpoint
     from vertiplan.models.registry import build_stage_module
-    from vertiplan.models.stages import _init_from, begin_run, stage_id
+    from vertiplan.models.stages import begin_run, init_from, stage_id
     from vertiplan.models.train import count_parameters, data_fingerprint, fit, seed_everything
 
     if stage not in MULTISTEP_KINDS:
@@ -138,7 +138,7 @@ def train_multistep(stage: str, data: str | Path, out: str | Path, options: Any)
     seed_everything(cfg.seed)
     model = build_stage_module(stage, options, ds.stats)
     if options.init:
-        _init_from(model, stage, options.init)
+        init_from(model, stage, options.init)
     grids, _ = map_ids(ds)
     trainee = BaselineMultiStep(model, MultiMapCropper(grids, PATCH_SHAPE))
     learn, total = count_parameters(model)

@@ -179,7 +179,7 @@ def prepare_dataset(
 # training a stage
 
 
-def _init_from(module: nn.Module, stage: str, path: str, backbone: str | None = None) -> None:
+def init_from(module: nn.Module, stage: str, path: str, backbone: str | None = None) -> None:
     """Copy the weights of the finished checkpoint ``path`` into ``module`` (same architecture).
     ``backbone``: the stage's ``--backbone``; a head stored without its backbone must have been
     trained on that one (its backbone weights are copied too, so another would be silently replaced)."""
@@ -281,7 +281,7 @@ def train_stage(
     seed_everything(cfg.seed)
     module = build_stage_module(stage, options, stats)
     if options.init:
-        _init_from(module, stage, options.init, options.backbone)
+        init_from(module, stage, options.init, options.backbone)
     ctx_path = _ctx_cache_of(stage, module, options, data_hash, len(cache))
     dataset = prepare_dataset(stage, module, cache, maps=maps, progress=cfg.progress, ctx_cache=ctx_path)
     provenance = {"data_hash": data_hash, "robot": dict(robot) if robot is not None else None}

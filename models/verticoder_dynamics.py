@@ -18,7 +18,7 @@ What the optimised :meth:`VerticoderDynamics.rollout` does differently from
   are not page-faulted in fresh from the OS at every op (see ``CHUNK``);
 - on CPU, every linear layer and convolution is one oneDNN call with prepacked weights and the
   bias / exact GELU / LeakyReLU fused; the SWAE's first conv (1 channel) is an im2col GEMM and its
-  last conv (3x3 -> 2x2) one dense GEMM (see :class:`_FastEncoder`);
+  last conv (3x3 -> 2x2) one dense GEMM (see :class:`FastEncoder`);
 - all action tokens are computed once; tokens live in preallocated (K, 20 + H, d) buffers and the
   window is a sliding view copied into one preallocated (K, 61, d) sequence buffer;
 - BatchNorm folded into the SWAE convolutions; weights pre-cast to the compute dtype;
@@ -194,7 +194,7 @@ def _conv_as_dense(w: Tensor, in_hw: tuple[int, int], stride: int, padding: int)
     return m.reshape(ho * wo * cout, h * wd * cin)
 
 
-class _FastEncoder:
+class FastEncoder:
     """The BN-folded SWAE encoder with pre-cast weights.
 
     Fused path (CPU with oneDNN): every layer is one oneDNN call with bias and LeakyReLU fused and
@@ -424,7 +424,7 @@ class VerticoderDynamics:
             self._cd = cd
             self._layers = [_Layer(layer, cd, self.fused) for layer in bb.encoder.layers]
             self._final_ln = (bb.norm.weight.detach().to(cd), bb.norm.bias.detach().to(cd), bb.norm.eps)
-            self._enc = _FastEncoder(bb.swae.fused_encoder(), cd, self.fused)
+            self._enc = FastEncoder(bb.swae.fused_encoder(), cd, self.fused)
             n = self.config.n_tokens
             if self.attention not in ("sdpa", "matmul"):
                 raise ValueError(f"attention must be 'sdpa' or 'matmul', got {self.attention!r}")

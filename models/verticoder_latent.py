@@ -211,10 +211,10 @@ class LatentDynamics:
         self._scale64 = self.cell.scale().double()
         # the SWAE encoder of the exact rollout's fast path (BN folded, oneDNN-fused on CPU): the 20
         # history patches are ~460 MFLOP, most of a plan's backbone cost (~5x faster than eager)
-        from vertiplan.models.verticoder_dynamics import _FastEncoder, mkldnn_fused_ops_available
+        from vertiplan.models.verticoder_dynamics import FastEncoder, mkldnn_fused_ops_available
 
         with torch.no_grad():
-            self._enc = _FastEncoder(
+            self._enc = FastEncoder(
                 self.backbone.swae.fused_encoder(), torch.float32, mkldnn_fused_ops_available(self.device)
             )
         self.last_timing: dict[str, float] = {}
@@ -333,7 +333,7 @@ def _named_checkpoint(
     "sha256": of its weights file} names. ValueError when its weights file is missing or its sha256
     is not the recorded one ("{label} ... is not the one {trained}"); without a recorded sha256 that
     is an error only when ``sha_required``."""
-    from vertiplan.models.checkpoint import _sha256, checkpoint_paths
+    from vertiplan.models.checkpoint import checkpoint_paths, file_sha256
 
     target = Path(ref["stem"])
     if not target.is_absolute():
@@ -342,7 +342,7 @@ def _named_checkpoint(
     if not wpath.is_file():
         raise ValueError(f"{stem}: its {label} checkpoint {wpath} does not exist")
     sha = ref.get("sha256")
-    if (sha or sha_required) and _sha256(wpath) != sha:
+    if (sha or sha_required) and file_sha256(wpath) != sha:
         raise ValueError(f"{stem}: {label} {wpath} is not the one {trained}")
     return target
 
@@ -356,12 +356,12 @@ def save_latent(
 ) -> None:
     """Write the cell's checkpoint; the JSON names ``backbone_stem`` (stored relative to the
     checkpoint's folder when it lies inside it) and its weights' sha256."""
-    from vertiplan.models.checkpoint import _sha256, checkpoint_paths, save_checkpoint
+    from vertiplan.models.checkpoint import checkpoint_paths, file_sha256, save_checkpoint
 
     stem, bstem = Path(stem), Path(backbone_stem)
     cfg = {
         **(extra or {}),
-        "backbone": {"stem": _ref(bstem, stem), "sha256": _sha256(checkpoint_paths(bstem)[0])},
+        "backbone": {"stem": _ref(bstem, stem), "sha256": file_sha256(checkpoint_paths(bstem)[0])},
     }
     save_checkpoint(stem, cell, cfg, dtype=dtype)
 
@@ -452,21 +452,21 @@ def save_latent_ft(
     """Write a :class:`LatentFT` checkpoint. With ``swae_stem`` (a SWAE checkpoint equal to the
     model's frozen SWAE up to fp16, checked now) the SWAE is left out and referenced by path and
     sha256, as the shipped fine-tuned IKD does; without it the checkpoint holds everything."""
-    from vertiplan.models.checkpoint import _sha256, checkpoint_paths, save_checkpoint
+    from vertiplan.models.checkpoint import checkpoint_paths, file_sha256, save_checkpoint
 
     stem = Path(stem)
     cfg = {**(extra or {}), "arch": model.arch(), "stats": model.stats()}
     if swae_stem is None:
         save_checkpoint(stem, model, cfg, dtype=dtype)
         return
-    from vertiplan.models.export import _same_up_to_fp16
+    from vertiplan.models.export import same_up_to_fp16
     from vertiplan.models.registry import load_trained
 
     sstem = Path(swae_stem)
     swae = load_trained(sstem)
-    if not _same_up_to_fp16(swae.state_dict(), model.backbone.swae.state_dict()):
+    if not same_up_to_fp16(swae.state_dict(), model.backbone.swae.state_dict()):
         raise ValueError(f"{sstem} is not the SWAE inside this model (weights differ)")
-    cfg["swae"] = {"stem": _ref(sstem, stem), "sha256": _sha256(checkpoint_paths(sstem)[0])}
+    cfg["swae"] = {"stem": _ref(sstem, stem), "sha256": file_sha256(checkpoint_paths(sstem)[0])}
     save_checkpoint(stem, _FTWithoutSWAE(model), cfg, dtype=dtype)
 
 

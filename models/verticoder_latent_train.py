@@ -280,9 +280,9 @@ def map_ids(dataset: Any) -> tuple[list[MapGrid], Tensor]:
 
 
 def _sha_of(stem: str | Path) -> str:
-    from vertiplan.models.checkpoint import _sha256, checkpoint_paths
+    from vertiplan.models.checkpoint import checkpoint_paths, file_sha256
 
-    return _sha256(checkpoint_paths(stem)[0])
+    return file_sha256(checkpoint_paths(stem)[0])
 
 
 def prepare(

@@ -14,7 +14,7 @@ import vertiplan.models as vm
 from vertiplan.models.checkpoint import (
     FORMAT_VERSION,
     CheckpointError,
-    _sha256,
+    file_sha256,
     load_checkpoint,
     read_config,
     save_checkpoint,
@@ -124,7 +124,7 @@ def test_missing_key_fails_clearly(tmp_path):
     save_file(tensors, str(wpath))
     cpath = tmp_path / "fkd.json"
     cfg = json.loads(cpath.read_text())
-    cfg["weights_sha256"] = _sha256(wpath)  # a consistent, but incomplete, checkpoint
+    cfg["weights_sha256"] = file_sha256(wpath)  # a consistent, but incomplete, checkpoint
     cpath.write_text(json.dumps(cfg))
     with pytest.raises(CheckpointError, match=r"missing keys \['head.net.0.bias'\]"):
         load_checkpoint(stem, build_from_config)
@@ -142,7 +142,7 @@ def test_corrupt_files_fail_clearly(tmp_path):
     wpath.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00not json")
     cpath = tmp_path / "fkd.json"
     cfg = json.loads(cpath.read_text())
-    cfg["weights_sha256"] = _sha256(wpath)
+    cfg["weights_sha256"] = file_sha256(wpath)
     cpath.write_text(json.dumps(cfg))
     with pytest.raises(CheckpointError, match="cannot be read as safetensors"):
         load_checkpoint(stem, build_from_config)

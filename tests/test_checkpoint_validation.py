@@ -13,7 +13,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from vertiplan.models.checkpoint import CheckpointError, _sha256
+from vertiplan.models.checkpoint import CheckpointError, file_sha256
 from vertiplan.models.stages import load_trained
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "models" / "weights"
@@ -100,7 +100,7 @@ def test_non_finite_weights_are_refused_even_with_a_matching_hash(tmp_path, bad)
     tensors[name] = tensors[name].clone()
     tensors[name].view(-1)[0] = bad
     save_file(tensors, str(wpath))
-    _edit(stem, "weights_sha256", _sha256(wpath))  # a consistent, re-hashed checkpoint
+    _edit(stem, "weights_sha256", file_sha256(wpath))  # a consistent, re-hashed checkpoint
     with pytest.raises(CheckpointError, match=f"tensor '{name}' holds 1 non-finite value") as e:
         load_trained(stem)
     assert str(wpath) in str(e.value)

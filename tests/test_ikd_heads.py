@@ -17,7 +17,7 @@ import vertiplan as vp
 from vertiplan.cli import main
 from vertiplan.data import write_dataset
 from vertiplan.models import WEIGHTS_DIR, load_default_head
-from vertiplan.models.checkpoint import CheckpointError, _sha256
+from vertiplan.models.checkpoint import CheckpointError, file_sha256
 from vertiplan.models.export import load_head, save_finetuned_head
 from vertiplan.models.registry import load_trained
 
@@ -47,7 +47,7 @@ def _perturb(stem):
     t[k] = t[k] + 0.01
     save_file(t, str(w), metadata={"format_version": "1", "storage_dtype": "fp16"})
     cfg = json.loads(stem.with_suffix(".json").read_text())
-    cfg["weights_sha256"] = _sha256(w)
+    cfg["weights_sha256"] = file_sha256(w)
     stem.with_suffix(".json").write_text(json.dumps(cfg))
 
 

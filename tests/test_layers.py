@@ -33,3 +33,22 @@ def test_function_length_check_finds_a_long_function(tmp_path):
     f.write_text(f"def short():\n    return 1\n\n\nclass C:\n    def long(self):\n{body}\n")
     assert check_function_length.long_functions(f) == [("C.long", 6, 86)]
     assert check_function_length.long_functions(f, max_lines=100) == []
+
+
+# replay.py and replan.py are being rewritten on another branch; the one private import between them
+# goes with that rewrite
+PRIVATE_ALLOWED = {("vertiplan/replay.py", "vertiplan.replan", "_build_planner")}
+
+
+def test_no_module_imports_another_modules_private_names():
+    import ast
+
+    found = set()
+    for base in ("vertiplan", "planners", "models"):
+        for f in (ROOT / base).rglob("*.py"):
+            for node in ast.walk(ast.parse(f.read_text())):
+                if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("vertiplan"):
+                    for a in node.names:
+                        if a.name.startswith("_") and not a.name.startswith("__"):
+                            found.add((f.relative_to(ROOT).as_posix(), node.module, a.name))
+    assert found == PRIVATE_ALLOWED, sorted(found - PRIVATE_ALLOWED)

@@ -194,10 +194,10 @@ def _points(m: ElevationMap | MapGrid, xy: Any, name: str = "xy") -> tuple[MapGr
         raise ValueError(f"{name} must have shape (..., 2), got {tuple(pts.shape)}")
     if not bool(torch.isfinite(pts).all()):
         raise ValueError(f"{name} contains non-finite values")
-    return grid, _local(grid, pts), not is_tensor
+    return grid, local_points(grid, pts), not is_tensor
 
 
-def _local(grid: MapGrid, pts: Tensor) -> Tensor:
+def local_points(grid: MapGrid, pts: Tensor) -> Tensor:
     """World points -> offsets from the map origin (metres), in ``pts``' dtype.
 
     Every query works on these offsets, so a map far from 0 (UTM / odometry frames: 5e5, 4e6) is
@@ -215,8 +215,9 @@ def _local(grid: MapGrid, pts: Tensor) -> Tensor:
 
 
 def local_xy(grid: MapGrid, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
-    """World coordinates ``x``, ``y`` (same shape) -> offsets from the map origin, each as :func:`_local`
-    computes them (the same values; for callers that keep x and y in separate contiguous tensors)."""
+    """World coordinates ``x``, ``y`` (same shape) -> offsets from the map origin, each as
+    :func:`local_points` computes them (the same values; for callers that keep x and y in separate
+    contiguous tensors)."""
     ox, oy = grid.origin
     if ox == 0.0 and oy == 0.0:
         return x, y
@@ -226,7 +227,7 @@ def local_xy(grid: MapGrid, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
     return (x.to(torch.float64) - ox).to(x.dtype), (y.to(torch.float64) - oy).to(y.dtype)
 
 
-def _local_bounds(grid: MapGrid) -> tuple[float, float, float, float]:
+def local_bounds(grid: MapGrid) -> tuple[float, float, float, float]:
     """The map's outer cell edges as offsets from its origin."""
     nx, ny = grid.shape
     return 0.0, nx * grid.resolution, 0.0, ny * grid.resolution
@@ -238,7 +239,7 @@ def _out(t: Tensor, as_numpy: bool) -> Tensor | np.ndarray:
 
 def _centre_index(grid: MapGrid, pts: Tensor) -> tuple[Tensor, Tensor]:
     """Continuous cell-centre indices (u along x, v along y), clamped to [0, n - 1], of points given
-    as offsets from the map origin (:func:`_local`)."""
+    as offsets from the map origin (:func:`local_points`)."""
     nx, ny = grid.shape
     res = grid.resolution
     u = (pts[..., 0] / res - 0.5).clamp(0.0, nx - 1)
@@ -248,7 +249,7 @@ def _centre_index(grid: MapGrid, pts: Tensor) -> tuple[Tensor, Tensor]:
 
 def _bilinear(grid: MapGrid, pts: Tensor) -> Tensor:
     """Bilinear height over cell centres, edge-clamped; result in ``pts``' dtype. ``pts`` are offsets
-    from the map origin (:func:`_local`)."""
+    from the map origin (:func:`local_points`)."""
     return bilinear_local(grid, pts[..., 0], pts[..., 1])[0]
 
 
@@ -382,7 +383,7 @@ def _gradient(grid: MapGrid, pts: Tensor) -> tuple[Tensor, Tensor]:
     gradient of a plane is exact everywhere."""
     nx, ny = grid.shape
     res = grid.resolution
-    lo_x, lo_y = 0.5 * res, 0.5 * res  # pts are offsets from the origin (_local)
+    lo_x, lo_y = 0.5 * res, 0.5 * res  # pts are offsets from the origin (local_points)
     hi_x, hi_y = lo_x + (nx - 1) * res, lo_y + (ny - 1) * res
     x = pts[..., 0].clamp(lo_x, hi_x)
     y = pts[..., 1].clamp(lo_y, hi_y)
@@ -427,7 +428,7 @@ def inside(m: ElevationMap | MapGrid, xy: Any, margin: float = 0.0) -> Tensor | 
     if not math.isfinite(margin):
         raise ValueError(f"margin must be finite, got {margin!r}")
     grid, pts, np_out = _points(m, xy)
-    x0, x1, y0, y1 = _local_bounds(grid)
+    x0, x1, y0, y1 = local_bounds(grid)
     x, y = pts[..., 0], pts[..., 1]
     ok = (x >= x0 + margin) & (x <= x1 - margin) & (y >= y0 + margin) & (y <= y1 - margin)
     return _out(ok, np_out)
@@ -438,7 +439,7 @@ def known_at(m: ElevationMap | MapGrid, xy: Any) -> Tensor | np.ndarray:
     cells whose centres surround it, clamped at the edges) was measured, i.e. :func:`height_at` there
     uses no filled value."""
     grid, pts, np_out = _points(m, xy)
-    x0, x1, y0, y1 = _local_bounds(grid)
+    x0, x1, y0, y1 = local_bounds(grid)
     x, y = pts[..., 0], pts[..., 1]
     ok = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
     if not grid.all_known:

@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from vertiplan.checks import check_type
-from vertiplan.terrain.grid import MapGrid, _local, _local_bounds
+from vertiplan.terrain.grid import MapGrid, local_bounds, local_points
 from vertiplan.types import ElevationMap
 
 __all__ = ["extract_patches", "PATCH_LENGTH", "PATCH_WIDTH", "PATCH_SHAPE", "CLIP"]
@@ -182,7 +182,7 @@ def _pose_terms(
     kx = 2.0 / (res * (nx - 1))
     ky = 2.0 / (res * (ny - 1))
     # offsets from the map origin (float64 where needed), so a map far from 0 crops as precisely
-    xy = _local(grid, p[:, :2])
+    xy = local_points(grid, p[:, :2])
     theta = torch.stack(
         [
             torch.stack([ky * s, ky * c, ky * (xy[:, 1] - 0.5 * res) - 1.0], -1),
@@ -200,7 +200,7 @@ def _pose_terms(
     cb = b[[0, 0, -1, -1]]
     cx = xy[:, 0:1] + c[:, None] * ca - s[:, None] * cb
     cy = xy[:, 1:2] + s[:, None] * ca + c[:, None] * cb
-    x0, x1, y0, y1 = _local_bounds(grid)
+    x0, x1, y0, y1 = local_bounds(grid)
     valid.copy_(((cx >= x0) & (cx <= x1) & (cy >= y0) & (cy <= y1)).all(-1))
     return rows, cols, z
 
