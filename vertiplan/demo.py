@@ -156,13 +156,7 @@ def run_demo(
     if planner == "oracle-mppi":
         kw["sim"] = sim
     pl = make_planner(planner, map=m, seed=seed, **kw)
-    recorder = None
-    if bag is not None:
-        # rosbags' writers: only when recording a bag; opened before the recording, so a bad --bag
-        # is refused before anything is written
-        from vertiplan.bag_writer import BagRecorder
-
-        recorder = BagRecorder(bag, robot=sim.robot)
+    recorder = _bag_recorder(bag, sim)
     viz = None
     if out is not None or spawn:
         # rerun is heavy to import: only when recording
@@ -193,6 +187,17 @@ def run_demo(
         **budget,
     )
     return result
+
+
+def _bag_recorder(bag: str | Path | None, sim: Simulator) -> Any:
+    """The bag recorder for ``bag`` (None: none), opened before the recording so that a bad --bag is
+    refused before anything is written."""
+    if bag is None:
+        return None
+    # rosbags' writers: only when recording a bag
+    from vertiplan.bag_writer import BagRecorder
+
+    return BagRecorder(bag, robot=sim.robot)
 
 
 def _check_demo_args(terrain: str, max_time: float, out: str | Path | None) -> None:
