@@ -13,7 +13,7 @@ QUIET := 2>&1 | { grep -v "is ignored: it is neither" || true; }
 SHELL := /bin/bash
 .SHELLFLAGS := -o pipefail -c
 
-.PHONY: demo test bench lint setup lock clean
+.PHONY: demo test bench results lint setup lock clean
 
 $(STAMP): pyproject.toml requirements.lock
 	@echo "==> venv $(VENV)"
@@ -30,6 +30,8 @@ $(STAMP): pyproject.toml requirements.lock
 
 setup: $(STAMP)
 
+# verticoder-latent-mppi in real time (the robot drives on while the planner thinks); the exact
+# VertiCoder rollout: `vertiplan demo --planner verticoder-mppi` (seconds a plan on a 2-core CPU)
 demo: $(STAMP)
 	$(BIN)/vertiplan demo --seed 0
 
@@ -39,9 +41,16 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/vertiplan bench --quick
 
+# docs/RESULTS.md from the committed benchmarks/results/ (JSON + recorded.md)
+results: $(STAMP)
+	$(BIN)/python benchmarks/results_page.py
+
+# ruff (style, and C901: cyclomatic complexity <= 15), no function over 80 lines, the import layers
 lint: $(STAMP)
-	$(BIN)/ruff check vertiplan planners models benchmarks tests
-	$(BIN)/ruff format --check vertiplan planners models benchmarks tests
+	$(BIN)/ruff check vertiplan planners models benchmarks tests scripts
+	$(BIN)/ruff format --check vertiplan planners models benchmarks tests scripts
+	$(BIN)/python scripts/check_function_length.py
+	scripts/lint_imports.sh $(BIN)
 
 # Regenerate requirements.lock from pyproject.toml's ranges (pip-tools, resolving like pip does, so
 # torch resolves to the CPU build on disk). Upgrade one package on purpose with
