@@ -150,3 +150,38 @@ train e2e_bc_dagger1 e2e --task bc --epochs 4 --amp off
 $PY -c "from vertiplan.models.export import save_head_only as s; from vertiplan.models.registry import load_trained as l; \
 from pathlib import Path; s('models/weights/verticoder_bc', l('$RUNS/bc_dagger1/model'), 'verticoder_pretext', Path('models/weights'), dtype='fp16')"
 $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/e2e_bc_dagger1/model', 'models/weights/e2e_bc')"
+
+# 8b. two further DAgger rounds and a fine-tuned head (issue 22; 2026-12-25, branch i22, after the merge
+# of main's costs v2: the kinematic-mppi demonstrator now labels with the v2 set, the demos and round 1
+# above were labelled with v1). NOT SHIPPED: on the 10 deployment testbeds every candidate was worse than
+# the round-1 weights above (verticoder-bc 7/10): round 2 6/10, round 3 5/10, fine-tuned head 3/10;
+# docs/deployment.md. Recorded so the rounds can be reproduced. Each round: the previous round's frozen
+# BC head drives, kinematic-mppi labels every visited state; seed k puts round k's terrains at
+# 500000 + 10000 k + 5000 + j (disjoint from the demos, the other rounds, the suite and the deployment).
+# Shipped-run machine: 2 shared cores, one torch thread, load 4-8.
+#   round 2: 5.0 simulated min, 93 episodes (72 goal), 62 CPU s (213 s wall)
+#   round 3: 5.0 simulated min, 94 episodes (64 goal), 71 CPU s (126 s wall)
+#   frozen BC head, 20 epochs: 101 CPU s (round 2, 16,268 samples), 133 CPU s (round 3, 18,964)
+#   E2E BC, 4 epochs: 72 CPU s (round 2), 91 CPU s (round 3)
+#   fine-tuned BC head (backbone + head from the round-3 frozen head, lr 3e-4, 3 epochs): 486 CPU s
+if [ -n "${BC_MORE_ROUNDS:-}" ]; then
+  PREV=bc_dagger1
+  for K in 2 3; do
+    BETA=$([ $K = 2 ] && echo 0.2 || echo 0.1)
+    $VP collect --policy kinematic-mppi --dagger-bc "verticoder-bc=$RUNS/$PREV/model" --beta $BETA \
+      --minutes-rock 5 --episode-seconds 20 --seed $K --out "${DAGGER%_v1}${K}_v1" --no-progress
+    SRCS="'$DEMOS', '$DAGGER'"; for I in $(seq 2 $K); do SRCS="$SRCS, '${DAGGER%_v1}${I}_v1'"; done
+    [ -f "${BCDATA}_r$K/meta.json" ] || $PY -c "from vertiplan.demonstrations import merge_datasets as m; \
+m('${BCDATA}_r$K', [$SRCS])"
+    COMMON="--data ${BCDATA}_r$K --seed $SEED --threads 1 --no-progress"
+    train bc_dagger$K bc --epochs 20 --backbone models/weights/verticoder_pretext --cache-dir "$RUNS/ctx_cache" --amp off
+    train e2e_bc_dagger$K e2e --task bc --epochs 4 --amp off
+    PREV=bc_dagger$K
+  done
+  train bc_ft3 bc --finetune --epochs 3 --lr 3e-4 --backbone models/weights/verticoder_pretext \
+    --init "$RUNS/bc_dagger3/model" --amp off
+  # candidates on the deployment testbeds (run checkpoints, fp32):
+  for K in 2 3; do $PY benchmarks/bc.py --pipelines verticoder-bc,e2e-bc --name bc_deploy_cand_r$K \
+    --verticoder-bc-weights "$RUNS/bc_dagger$K/model" --e2e-bc-weights "$RUNS/e2e_bc_dagger$K/model"; done
+  $PY benchmarks/bc.py --pipelines verticoder-bc --name bc_deploy_cand_ft3 --verticoder-bc-weights "$RUNS/bc_ft3/model"
+fi
