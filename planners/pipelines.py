@@ -418,7 +418,10 @@ def _make_global(
     else:
         if "costs" in overrides:
             raise ValueError(f"{name} builds its own cost set; pass weights= to re-weight terms")
+        cost_set = overrides.pop("cost_set", "v2")
         mppi = (settings or MPPISettings()).replace(**overrides)
-        planner = MPPITracker(dynamics, m, weights=weights, settings=mppi, device=device, **common)
+        planner = MPPITracker(
+            dynamics, m, weights=weights, cost_set=cost_set, settings=mppi, device=device, **common
+        )
     planner.name = name
     return planner

@@ -249,7 +249,9 @@ class MPPITracker(GlobalTracker):
 
     Args:
         dynamics: any Dynamics. path_weight, cost_to_go_weight: weights of the two added terms.
-        weights: overrides of the shared cost terms by name; settings: the
+        weights: overrides of the shared cost terms by name; cost_set: their set
+            (:data:`vertiplan.costs.COST_SETS`; its progress / goal term is the goal term towards
+            the carrot); settings: the
             :class:`vertiplan.MPPISettings` (default ``MPPISettings()``), **mppi: single overrides.
     """
 
@@ -263,6 +265,7 @@ class MPPITracker(GlobalTracker):
         path_weight: float = 1.0,
         cost_to_go_weight: float = 0.5,
         weights: dict[str, float] | None = None,
+        cost_set: str = "v2",
         settings: MPPISettings | None = None,
         robot: RobotSpec | None = None,
         seed: int = 0,
@@ -285,8 +288,10 @@ class MPPITracker(GlobalTracker):
         goal_term = GoalCost(weights.pop("goal", 1.0))
         # The local goal is a carrot that moves every plan: progress towards it is the straight-line
         # goal term (a navigation function per carrot would cost a Dijkstra a plan); the route itself
-        # is priced by the global cost-to-go term. The hazard terms are the shared default set's.
-        shared = [goal_term if t.name == "progress" else t for t in default_costs(**weights)]
+        # is priced by the global cost-to-go term. The hazard terms are the shared set's.
+        shared = [
+            goal_term if t.name in ("progress", "goal") else t for t in default_costs(cost_set, **weights)
+        ]
         terms = [*shared, self.path_term, self.ctg_term]
         self.local = MPPIPlanner(
             dynamics, CostFunction(terms), settings=settings, robot=robot, seed=seed, device=device, **mppi

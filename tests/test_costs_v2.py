@@ -188,3 +188,14 @@ def test_v1_is_kept_as_a_named_cost_set():
     assert "progress" in v2.names and v2.needs_nav
     with pytest.raises(ValueError, match="cost set"):
         default_costs("best")
+
+
+def test_the_ompl_trackers_take_the_shared_hazards_of_either_set():
+    m = flat(4.0, 2.0, 0.02)
+    for cs, rollover in (("v1", "RolloverCost"), ("v2", "TipRiskCost")):
+        p = vp.planners.make_planner("ompl-kinematic-mppi", map=m, cost_set=cs, K=16, H=6)
+        terms = {t.name: type(t).__name__ for t in p.local.costs.terms}
+        # the carrot is aimed at with the straight-line goal term in both sets
+        assert terms["goal"] == "GoalCost" and terms["rollover"] == rollover and "progress" not in terms
+    with pytest.raises(ValueError, match="progress"):
+        vp.planners.make_planner("ompl-kinematic-mppi", map=m, weights={"progress": 2.0})
