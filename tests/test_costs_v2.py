@@ -100,20 +100,26 @@ def test_tip_risk_prices_a_survivable_climb_cheaply_and_a_tip_over_dearly():
     term = TipRiskCost()
     a = torch.zeros(1, H, 2)
     xy = [(1.0 + 0.03 * h, 1.0) for h in range(H)]
-    level = term(_poses(xy), a, ctx)
-    climb = term(_poses(xy, pitch=math.radians(30)), a, ctx)
-    sidehill = term(_poses(xy, roll=math.radians(30)), a, ctx)
-    near_tip = term(_poses(xy, roll=math.radians(TIP_ROLL_DEG - 2)), a, ctx)
-    assert float(level) == 0.0
-    assert float(climb) < 0.1 * term.weight and float(sidehill) < 0.1 * term.weight
-    assert float(near_tip) > 0.8 * term.weight
+
+    def risk(**tilt):
+        return float(term(_poses(xy, **tilt), a, ctx)) / term.weight
+
+    assert risk() == 0.0 and risk(pitch=math.radians(12)) == 0.0  # no risk on gentle ground
+    climb, sidehill = risk(pitch=math.radians(30)), risk(roll=math.radians(30))
+    near_tip, past_tip = risk(roll=math.radians(TIP_ROLL_DEG - 2)), risk(pitch=math.radians(57))
+    # the calibrated risk (TIP_RISK): ~9 % for a 30 deg climb, ~20 % at the tip angle, > 70 % past it
+    assert 0.05 < climb < 0.12 and 0.05 < sidehill < 0.12
+    assert 0.15 < near_tip < 0.25 and past_tip > 0.7
+    assert risk(roll=math.radians(40)) > climb  # monotone in the tilt
     # one moment near the tip counts as much as a whole horizon there (risk, not mean tilt)
     brief = _poses(xy)
     brief[0, 4, 3] = math.radians(TIP_ROLL_DEG - 2)
-    assert float(term(brief, a, ctx)) == pytest.approx(float(near_tip))
+    assert float(term(brief, a, ctx)) / term.weight == pytest.approx(near_tip)
     # past the simulator's rollover angle: infeasible
     raw, bad = term.evaluate(_poses(xy, roll=math.radians(61)), a, ctx)
-    assert bool(bad[0])
+    assert bool(bad[0]) and float(raw[0]) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="knots"):
+        TipRiskCost(risk=((0.5, 0.3), (0.4, 0.6)))
 
 
 def test_the_static_tip_angles_are_the_mujoco_models():

@@ -453,47 +453,65 @@ TIP_PITCH_DEG = 52.0
 """Static tip-over angle in pitch (deg): atan(half the wheelbase 0.16 m / 0.125 m), as above."""
 
 
-class TipRiskCost(BatchTerm):
-    """Rollover priced as risk, not tilt: 0 for the survivable tilts of a rock climb, rising to 1 at
-    the robot's static tip-over angles.
+TIP_RISK = ((0.3, 0.0), (1.0, 0.22), (1.154, 1.0))
+"""The calibrated risk of a rollover within the next second, by the worst tilt of the horizon as a
+share z of the static tip angle: (z, probability) knots, linear between them, 0 below the first and
+1 past the last. Read off MuJoCo: the rollouts of 2,560 MPPI samples from 80 states of kinematic-mppi
+driving on training rock beds, over 1.5 s plus 1 s holding the last command (``vertiplan collect
+--branched``; ``benchmarks/tip_risk.py`` prints the table): 0.3 % below z = 0.3 (16 deg), 5-8 %
+at 21-31 deg, 20-25 % at 31-57 deg (held-out states: 2-5 % at 21-47 deg, 23-29 % at 47-57 deg),
+rounded to a line through 22 % at the static tip angle, reaching certainty at the simulator's
+rollover angle (60 deg = 1.154 x 52 deg)."""
 
-    Per step and angle: x = clamp((|a| - safe * tip) / ((1 - safe) * tip), 0, 1), with ``tip`` the
-    static tip angle (:data:`TIP_ROLL_DEG`, :data:`TIP_PITCH_DEG`) and ``safe`` the share of it with
-    no risk (default 0.5: 25 deg roll, 26 deg pitch); risk = x^2 at the worst step of the horizon
-    (max over steps, summed over roll and pitch: one moment past the tip is a rollover, however
-    short). The weight is the price of a rollover in seconds. Infeasible, as :class:`RolloverCost`,
-    past ``limit_deg`` (the simulator's rollover event, 60 deg) or with the up axis below horizontal.
-    Dimensionless (a risk in [0, 2])."""
+
+class TipRiskCost(BatchTerm):
+    """Rollover priced as risk, not tilt: the probability of a rollover (:data:`TIP_RISK`, calibrated
+    on MuJoCo rollouts) given the worst tilt of the horizon, z = max over steps of max(|roll| /
+    tip_roll, |pitch| / tip_pitch), with the static tip angles :data:`TIP_ROLL_DEG` and
+    :data:`TIP_PITCH_DEG`. The worst moment counts (a short excursion past the tip is a rollover),
+    not the mean tilt. The weight is the price of a rollover in seconds, so ``weight * raw`` is the
+    expected time lost. Infeasible, as :class:`RolloverCost`, past ``limit_deg`` (the simulator's
+    rollover event, 60 deg) or with the up axis below horizontal. Dimensionless (a probability)."""
 
     name = "rollover"
 
     def __init__(
         self,
         weight: float = 20.0,
-        safe: float = 0.5,
+        risk: tuple[tuple[float, float], ...] = TIP_RISK,
         tip_roll_deg: float = TIP_ROLL_DEG,
         tip_pitch_deg: float = TIP_PITCH_DEG,
         limit_deg: float = 60.0,
     ) -> None:
         super().__init__(weight)
-        if not 0 <= safe < 1:
-            raise ValueError(f"TipRiskCost.safe must be in [0, 1), got {safe!r}")
+        knots = [(float(z), float(p)) for z, p in risk]
+        zs, ps = [z for z, _ in knots], [p for _, p in knots]
+        if len(knots) < 2 or zs != sorted(zs) or len(set(zs)) != len(zs) or ps != sorted(ps):
+            raise ValueError(f"TipRiskCost.risk must be >= 2 (z, p) knots, z and p ascending, got {risk!r}")
+        if not all(0.0 <= p <= 1.0 and math.isfinite(z) and z >= 0 for z, p in knots):
+            raise ValueError(f"TipRiskCost.risk needs z >= 0 and p in [0, 1], got {risk!r}")
         if not (0 < tip_roll_deg <= 90 and 0 < tip_pitch_deg <= 90 and 0 < limit_deg <= 90):
             raise ValueError("TipRiskCost needs tip angles and limit_deg in (0, 90]")
-        self.safe = float(safe)
+        self.risk = tuple(knots)
         self.tip = (math.radians(tip_roll_deg), math.radians(tip_pitch_deg))
         self.limit = math.radians(limit_deg)
 
+    def probability(self, z: Tensor) -> Tensor:
+        """Rollover probability at tilt share ``z`` (any shape): the knots, linearly interpolated."""
+        (z0, p0), out = self.risk[0], torch.zeros_like(z)
+        for z1, p1 in self.risk[1:]:
+            seg = p0 + (p1 - p0) * ((z - z0) / (z1 - z0)).clamp(0.0, 1.0)
+            out = torch.where(z >= z0, seg, out)
+            z0, p0 = z1, p1
+        return torch.where(z >= self.risk[0][0], out, torch.zeros_like(z))
+
     def score(self, batch, ctx):
         ar, ap = batch.roll.abs(), batch.pitch.abs()
-        risk = torch.zeros_like(ar[:, 0])
-        for a, tip in ((ar, self.tip[0]), (ap, self.tip[1])):
-            x = ((a - self.safe * tip) / ((1 - self.safe) * tip)).clamp(0.0, 1.0)
-            risk = risk + (x * x).amax(-1)
+        z = torch.maximum(ar / self.tip[0], ap / self.tip[1]).amax(-1)
         past = (ar > self.limit) | (ap > self.limit)
         if self.limit > 1.5707:
             past = past | (torch.cos(batch.pitch) * torch.cos(batch.roll) < 0)
-        return risk, past.any(-1)
+        return self.probability(z), past.any(-1)
 
 
 class RolloverCost(BatchTerm):
