@@ -49,6 +49,21 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--flat-params", type=_json_dict, default=None, help="JSON params for the flat generator")
     p.add_argument("--friction-jitter", type=float, default=0.0, help="per-episode relative friction jitter")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b = p.add_argument_group("branched MuJoCo rollouts (--branched; vertiplan.data.branched)")
+    b.add_argument(
+        "--branched",
+        action="store_true",
+        help="collect MPPI's own samples at visited states, rolled out by MuJoCo (planner-ranking data)",
+    )
+    b.add_argument("--policy", default="kinematic-mppi", help="MPPI pipeline that drives and samples")
+    b.add_argument("--states", type=int, default=80, help="states to keep")
+    b.add_argument("--K", type=int, default=32, help="samples per state")
+    b.add_argument("--H", type=int, default=15, help="horizon, control steps")
+    b.add_argument("--C", type=int, default=10, help="continuation steps after the horizon")
+    b.add_argument("--continuation", choices=("hold", "stop"), default="hold")
+    b.add_argument("--split", choices=("train", "heldout"), default="train", help="terrain seed range")
+    b.add_argument("--stride", type=int, default=5, help="control steps between kept states")
+    b.add_argument("--per-episode", type=int, default=8, help="most states kept per episode")
     p.add_argument("--import-vertiencoder", metavar="PKL", default=None, help="convert this pickle instead")
     p.add_argument("--trust", action="store_true", help="allow unpickling --import-vertiencoder (runs code!)")
 
@@ -64,6 +79,8 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from vertiplan.data.collect import collect
 
+    if args.branched:
+        return _run_branched(args)
     if args.import_vertiencoder:
         from vertiplan.data.importers import import_vertiencoder
 
@@ -99,4 +116,37 @@ def _run(args: argparse.Namespace) -> int:
         f"{summary['wall_s']:.1f} s -> {summary['out']}"
     )
     print("endings: " + ", ".join(f"{k} {v}" for k, v in sorted(summary["failures"].items())))
+    return 0
+
+
+def _run_branched(args: argparse.Namespace) -> int:
+    from vertiplan.data.branched import BranchedConfig, collect_branched
+
+    cfg = BranchedConfig(
+        split=args.split,
+        seed=args.seed,
+        states=args.states,
+        policy=args.policy,
+        K=args.K,
+        H=args.H,
+        C=args.C,
+        continuation=args.continuation,
+        stride=args.stride,
+        per_episode=args.per_episode,
+    )
+    s = collect_branched(
+        args.out,
+        cfg,
+        workers=args.workers,
+        progress=not args.no_progress,
+        executor=args.executor,
+        ray_address=args.ray_address,
+    )
+    print(
+        f"collected {s['states']} branched states ({s['episodes']} episodes, {s['reused']} reused; "
+        + ", ".join(f"{k} {v}" for k, v in s["categories"].items())
+        + f") = {s['sample_steps']} MuJoCo sample-steps, {s['cpu_s']:.1f} CPU s, "
+        + f"{s['wall_s']:.1f} s -> {s['out']}"
+    )
+    print("sample endings: " + ", ".join(f"{k} {v}" for k, v in s["failures"].items()))
     return 0

@@ -1,0 +1,812 @@
+"""Branched MuJoCo rollouts: MPPI's own samples at states planners visit, rolled out by the simulator.
+
+    vertiplan collect --branched --policy kinematic-mppi --states 80 --K 32 --H 15 --C 10 \\
+        --split train --out data/branched_train --seed 0
+
+What a dataset holds. Closed-loop episodes are driven by an MPPI pipeline (``policy``) on generated
+terrain (:data:`TERRAIN_KINDS`: rock testbeds with corridor rocks of 0.08-0.30 m, boulder fields,
+ramps). Every ``stride`` control steps the visited :class:`~vertiplan.State` (its ``sim_state`` is the
+MuJoCo physics state) is kept, and at it ``K`` action sequences are drawn exactly as the planner's
+optimiser draws them -- :meth:`vertiplan.planners.mppi.MPPI.sample_noise` around its nominal plan ``U``
+after the real solve there, clamped to [-1, 1], sample 0 the nominal itself -- and rolled out by
+:meth:`vertiplan.sim.Simulator.rollout` over the horizon ``H`` plus a continuation of ``C`` steps
+(the last action held, or stop), so what happens just after the horizon is labelled too: rollover,
+stuck, off_map (:func:`failure_labels`, the simulator's own rules applied to the rolled-out poses).
+
+Each state is labelled "moving_rocks" (chassis speed >= :data:`MOVING_SPEED` and local roughness >=
+:data:`ROUGH_RELIEF`) or "rest_flat" (everything else), with its terrain kind.
+
+Seeds. Terrain generator seeds live in two disjoint ranges, ``SPLITS["train"]`` and
+``SPLITS["heldout"]`` (:func:`terrain_seed`), both far from the closed-loop suites' (< 10 000) and,
+checked by a test, from the seeds `vertiplan collect` derives for the model training data. Episode
+``i`` of a dataset is a pure function of (seed, split, i, settings): the same command gives the same
+dataset, byte for byte, for any number of workers.
+
+Files. ``<out>/meta.json`` (settings, ``mujoco`` version, robot, seeds, ``complete``) and one
+``episodes/ep_XXXXX.npz`` per episode (all its kept states), each written atomically. A dataset is
+the shortest prefix of episodes holding ``states`` states (its last episode cut there when loading);
+rerunning the same command resumes a killed run (valid episode files are kept, missing ones are
+simulated, none twice). :func:`load_branched` refuses a dataset simulated with another MuJoCo
+version, or a mix of versions, with an error naming both.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vertiplan.checks import resolve_robot
+from vertiplan.files import atomic_path, atomic_write_text
+from vertiplan.machine import installed_version
+from vertiplan.types import DT, ElevationMap, Goal, RobotSpec, State
+
+__all__ = [
+    "FAILURES",
+    "SPLITS",
+    "TERRAIN_KINDS",
+    "BranchedConfig",
+    "BranchedDataset",
+    "BranchedState",
+    "collect_branched",
+    "failure_labels",
+    "load_branched",
+    "terrain_seed",
+]
+
+FORMAT = "vertiplan-branched"
+FORMAT_VERSION = 1
+SPLITS = {"train": 900_000, "heldout": 950_000}
+"""First terrain generator seed of each split; a split's seeds are ``base + 1000 * seed + i``."""
+SEEDS_PER_RUN = 1000
+"""Episodes (terrains) one dataset seed may use: seed s of a split owns the seeds
+``[base + 1000 s, base + 1000 (s + 1))``."""
+MAX_SEED = 49
+"""Largest dataset seed: 50 x 1000 seeds per split keep train [900 000, 950 000) and held-out
+[950 000, 1 000 000) apart."""
+TERRAIN_KINDS = {"rock": 0.7, "boulders": 0.15, "slopes": 0.15}
+"""Terrain mix of the episodes (probability of each kind): mostly rock testbeds, as in the suite."""
+CORRIDOR_HEIGHTS = (0.08, 0.15, 0.20, 0.30)
+"""Rock testbed corridor rock heights (m), the suite's rock levels."""
+MAX_TIME = {"rock": 20.0, "boulders": 30.0, "slopes": 25.0}
+"""Simulated seconds an episode may drive (it usually stops earlier, once its states are kept)."""
+FAILURES = ("none", "rollover", "stuck", "off_map")
+"""Failure codes of :func:`failure_labels` (index = code)."""
+MOVING_SPEED = 0.1
+"""m/s: a state at or above it is moving."""
+ROUGH_RELIEF = 0.03
+"""m: largest deviation from the best-fit plane within ``ROUGH_RADIUS`` of the robot at or above which
+the ground under it is rocky (a smooth slope is not rough)."""
+ROUGH_RADIUS = 0.25
+CATEGORIES = ("rest_flat", "moving_rocks")
+
+
+def terrain_seed(split: str, seed: int, i: int) -> int:
+    """Generator seed of episode ``i`` of a ``split`` dataset collected with ``seed``."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {sorted(SPLITS)}, got {split!r}")
+    if not 0 <= int(seed) <= MAX_SEED:
+        raise ValueError(f"seed must be in [0, {MAX_SEED}] (each owns a block of terrain seeds), got {seed}")
+    if not 0 <= int(i) < SEEDS_PER_RUN:
+        raise ValueError(f"episode index must be in [0, {SEEDS_PER_RUN}), got {i}")
+    return SPLITS[split] + SEEDS_PER_RUN * int(seed) + int(i)
+
+
+@dataclass
+class BranchedConfig:
+    """Everything that defines a branched dataset (module docstring).
+
+    Attributes:
+        split: "train" or "heldout" (which terrain seed range). seed: dataset seed in [0, MAX_SEED].
+        states: how many states the dataset holds. policy: the MPPI pipeline that drives and samples.
+        K, H: samples per state and horizon (control steps of 0.1 s), the policy's MPPI budget.
+        C: continuation steps rolled out after the horizon. continuation: "hold" (the last action
+            repeated) or "stop" (zeros).
+        stride: control steps between kept states. per_episode: most states kept per episode.
+        robot: the robot (RobotSpec dict).
+    """
+
+    split: str = "train"
+    seed: int = 0
+    states: int = 80
+    policy: str = "kinematic-mppi"
+    K: int = 32
+    H: int = 15
+    C: int = 10
+    continuation: str = "hold"
+    stride: int = 5
+    per_episode: int = 8
+    robot: dict[str, float] = field(default_factory=lambda: RobotSpec.v4w().to_dict())
+
+    def __post_init__(self) -> None:
+        if self.split not in SPLITS:
+            raise ValueError(f"split must be one of {sorted(SPLITS)}, got {self.split!r}")
+        for name, lo in (("seed", 0), ("states", 1), ("K", 2), ("H", 1), ("C", 0), ("stride", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or int(v) < lo:
+                raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+            setattr(self, name, int(v))
+        if self.seed > MAX_SEED:
+            raise ValueError(f"seed must be in [0, {MAX_SEED}], got {self.seed}")
+        if int(self.per_episode) != self.per_episode or self.per_episode < 1:
+            raise ValueError(f"per_episode must be a positive integer, got {self.per_episode!r}")
+        self.per_episode = int(self.per_episode)
+        if self.continuation not in ("hold", "stop"):
+            raise ValueError(f"continuation must be 'hold' or 'stop', got {self.continuation!r}")
+        RobotSpec.from_dict(self.robot)
+
+    def content(self) -> dict[str, Any]:
+        """The settings that define each episode's contents (not how many states)."""
+        d = json.loads(json.dumps(asdict(self)))
+        d.pop("states")
+        return d
+
+
+# ------------------------------------------------------------------------------------ episodes
+def episode_terrain(cfg: BranchedConfig, i: int) -> dict[str, Any]:
+    """Episode ``i``'s terrain reference (generator, params, seed, kind) and start / goal."""
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, list(SPLITS).index(cfg.split), 77, i]))
+    kinds = list(TERRAIN_KINDS)
+    kind = kinds[int(rng.choice(len(kinds), p=list(TERRAIN_KINDS.values())))]
+    seed = terrain_seed(cfg.split, cfg.seed, i)
+    if kind == "rock":
+        h = float(CORRIDOR_HEIGHTS[int(rng.integers(len(CORRIDOR_HEIGHTS)))])
+        gen, params = "rock_testbed", {"corridor_max_height": h}
+        start = (0.3, 0.65 + rng.uniform(-0.1, 0.1), rng.uniform(-0.2, 0.2))
+        goal = (2.8, 0.65 + rng.uniform(-0.2, 0.2))
+        label = f"rock_h{h:.2f}"
+    elif kind == "boulders":  # the v2 suite's boulder density on a smaller field (cheaper steps)
+        params = {"density": 0.3, "min_height": 0.12, "max_height": 0.35, "clear_radius": 0.4}
+        gen, params = "boulder_field", {**params, "length": 6.0, "width": 3.0}
+        start = (3.0, 1.5, 0.0)
+        goal = (5.4, rng.uniform(0.9, 2.1))
+        label = "boulders"
+    else:
+        deg = round(float(rng.uniform(20.0, 40.0)), 2)
+        gen, params = "ramp", {"slope_deg": deg, "ramp_length": 1.2, "length": 4.0, "width": 3.0}
+        start = (0.5, 1.5 + rng.uniform(-0.3, 0.3), 0.0)
+        goal = (3.6, 1.5 + rng.uniform(-0.3, 0.3))
+        label = f"ramp_{deg:.0f}deg"
+    return {
+        "generator": gen,
+        "params": params,
+        "seed": seed,
+        "kind": kind,
+        "label": label,
+        "start": [round(float(v), 4) for v in start],
+        "goal": [round(float(v), 4) for v in goal],
+        "max_time": MAX_TIME[kind],
+    }
+
+
+_MAPS: dict[str, ElevationMap] = {}
+
+
+def terrain_map(ref: dict[str, Any]) -> ElevationMap:
+    """The map of a terrain reference (generated once per process, then cached)."""
+    from vertiplan.terrain import generate
+
+    key = json.dumps({k: ref[k] for k in ("generator", "params", "seed")}, sort_keys=True)
+    m = _MAPS.get(key)
+    if m is None:
+        if len(_MAPS) > 16:
+            _MAPS.clear()
+        m = _MAPS[key] = generate(ref["generator"], seed=int(ref["seed"]), **ref["params"])
+    return m
+
+
+def map_digest(m: ElevationMap) -> str:
+    """Short SHA-256 of a map's heights, resolution and origin (detects a changed generator)."""
+    h = hashlib.sha256(np.ascontiguousarray(m.heights, dtype=np.float32).tobytes())
+    h.update(json.dumps([float(m.resolution), *map(float, m.origin)]).encode())
+    return h.hexdigest()[:16]
+
+
+def _filled(m: ElevationMap) -> np.ndarray:
+    from vertiplan.terrain.grid import fill_unknown
+
+    return fill_unknown(np.asarray(m.heights, dtype=np.float64))[0]
+
+
+def local_roughness(m: ElevationMap, xy: np.ndarray, radius: float = ROUGH_RADIUS) -> float:
+    """Largest |deviation| (m) of the map from its best-fit plane within ``radius`` m of ``xy``.
+
+    A plane fit first, so a smooth ramp (large height range, no rocks) is not called rough."""
+    h = _filled(m)
+    r = m.resolution
+    ix = (np.arange(h.shape[0]) + 0.5) * r + m.origin[0]
+    iy = (np.arange(h.shape[1]) + 0.5) * r + m.origin[1]
+    sx = (ix >= xy[0] - radius) & (ix <= xy[0] + radius)
+    sy = (iy >= xy[1] - radius) & (iy <= xy[1] + radius)
+    X, Y = np.meshgrid(ix[sx], iy[sy], indexing="ij")
+    Z = h[np.ix_(sx, sy)]
+    inside = (X - xy[0]) ** 2 + (Y - xy[1]) ** 2 <= radius**2
+    if inside.sum() < 3:
+        return 0.0
+    A = np.stack([X[inside], Y[inside], np.ones(int(inside.sum()))], 1)
+    z = Z[inside]
+    coef, *_ = np.linalg.lstsq(A, z, rcond=None)
+    return float(np.abs(z - A @ coef).max())
+
+
+def categorize(speed: float, roughness: float) -> str:
+    """ "moving_rocks" when moving (>= MOVING_SPEED m/s) over rough ground (>= ROUGH_RELIEF m)."""
+    return "moving_rocks" if speed >= MOVING_SPEED and roughness >= ROUGH_RELIEF else "rest_flat"
+
+
+def _rotation(poses: np.ndarray) -> np.ndarray:
+    """(..., 6) poses -> (..., 3, 3) rotation matrices, R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    r, p, y = poses[..., 3], poses[..., 4], poses[..., 5]
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    R = np.empty((*poses.shape[:-1], 3, 3))
+    R[..., 0, 0], R[..., 0, 1], R[..., 0, 2] = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr
+    R[..., 1, 0], R[..., 1, 1], R[..., 1, 2] = sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr
+    R[..., 2, 0], R[..., 2, 1], R[..., 2, 2] = -sp, cp * sr, cp * cr
+    return R
+
+
+def failure_labels(
+    poses: np.ndarray,
+    actions: np.ndarray,
+    hist_poses: np.ndarray,
+    hist_actions: np.ndarray,
+    bounds: tuple[float, float, float, float],
+    robot: RobotSpec | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The simulator's failure rules applied to rolled-out poses (any model's, or MuJoCo's).
+
+    Args:
+        poses: (K, T, 6) poses at the end of each control step. actions: (K, T, 2) the commands.
+        hist_poses: (Hh, 6), hist_actions: (Hh, 2) the state's history (``State.poses`` /
+            ``State.actions``, oldest first; ``hist_poses[-1]`` is the current pose), so the 3 s
+            stuck window can reach back before the rollout as the simulator's does.
+        bounds: the map's (x_min, x_max, y_min, y_max), m.
+    Returns:
+        code (K,) int8 (index into :data:`FAILURES`) of the first failure, step (K,) int16: the
+        1-based control step it happened at (0 = none). At one step the order is rollover, off_map,
+        stuck, as in :class:`vertiplan.sim.Simulator` (which also calls a chassis 0.5 m below the
+        terrain off_map; that fall-through check is left out here: it needs the collision terrain).
+    """
+    from vertiplan.sim.simulator import ROLLOVER_ANGLE, STUCK_DISTANCE, STUCK_THROTTLE, STUCK_WINDOW
+
+    r = resolve_robot(robot)
+    poses = np.asarray(poses, dtype=np.float64)
+    actions = np.asarray(actions, dtype=np.float64)
+    K, T, _ = poses.shape
+    R = _rotation(poses)
+    finite = np.isfinite(poses).all(-1)
+    roll_bad = (np.abs(poses[..., 3]) > ROLLOVER_ANGLE) | (np.abs(poses[..., 4]) > ROLLOVER_ANGLE)
+    roll_bad |= R[..., 2, 2] < 0.0
+    hl, ht = 0.5 * r.wheelbase, 0.5 * r.track
+    offs = np.array([[hl, ht, 0.0], [hl, -ht, 0.0], [-hl, ht, 0.0], [-hl, -ht, 0.0]])
+    pts = np.concatenate(
+        [poses[..., None, :2], poses[..., None, :2] + np.einsum("ktij,wj->ktwi", R, offs)[..., :2]], -2
+    )
+    x0, x1, y0, y1 = bounds
+    on = (pts[..., 0] >= x0) & (pts[..., 0] <= x1) & (pts[..., 1] >= y0) & (pts[..., 1] <= y1)
+    off = ~on.all(-1) | ~finite  # a non-finite pose counts as leaving the world (as in the simulator)
+    # stuck: the last `window` commands all >= STUCK_THROTTLE and no point of the last window + 1
+    # poses got STUCK_DISTANCE from the first of them
+    window = int(round(STUCK_WINDOW / DT))
+    Hh = hist_poses.shape[0]
+    xy = np.concatenate([np.broadcast_to(hist_poses[None, :, :2], (K, Hh, 2)), poses[..., :2]], 1)
+    thr = np.concatenate(
+        [np.broadcast_to(np.abs(hist_actions[None, :, 0]), (K, Hh)), np.abs(actions[..., 0])], 1
+    )
+    stuck = np.zeros((K, T), dtype=bool)
+    for t in range(T):
+        j = Hh + t  # combined index of rollout step t + 1
+        if j - window < 0:  # the window (``window`` commands, ``window`` + 1 poses) is not full yet
+            continue
+        cmd = (thr[:, j - window + 1 : j + 1] >= STUCK_THROTTLE).all(1)
+        seg = xy[:, j - window : j + 1]
+        moved = np.hypot(*(seg - seg[:, :1]).transpose(2, 0, 1)).max(1)
+        stuck[:, t] = cmd & (moved < STUCK_DISTANCE)
+    code = np.zeros(K, dtype=np.int8)
+    step = np.zeros(K, dtype=np.int16)
+    for t in range(T):
+        fresh = code == 0
+        for c, bad in ((1, roll_bad[:, t] & finite[:, t]), (3, off[:, t]), (2, stuck[:, t])):
+            hit = fresh & bad
+            code[hit], step[hit] = c, t + 1
+            fresh &= ~hit
+    return code, step
+
+
+def branch_actions(planner: Any, seed: int, C: int, continuation: str) -> tuple[np.ndarray, np.ndarray]:
+    """K sequences drawn as ``planner``'s MPPI draws them, around its nominal plan after a solve.
+
+    Uses the optimiser's own :meth:`~vertiplan.planners.mppi.MPPI.sample_noise` (same sigma, smoothing,
+    K, H) with a generator seeded by ``seed`` swapped in, so the planner's own random stream -- and the
+    episode it drives -- is untouched. Returns (U (H, 2) the nominal, actions (K, H + C, 2)): sample 0
+    is the nominal (``include_nominal``), all clamped to [-1, 1], then ``C`` continuation steps.
+    """
+    import torch
+
+    opt = planner.optimizer
+    U = opt.U.detach().clone().float().cpu()
+    own = opt.generator
+    gen = torch.Generator(device=opt.device)
+    gen.manual_seed(int(seed))
+    try:
+        opt.generator = gen
+        eps = opt.sample_noise().float().cpu()
+    finally:
+        opt.generator = own
+    if opt.settings.include_nominal:
+        eps[0] = 0.0
+    V = (U + eps).clamp(-1.0, 1.0).double().numpy()
+    if C:
+        tail = V[:, -1:] if continuation == "hold" else np.zeros_like(V[:, -1:])
+        V = np.concatenate([V, np.repeat(tail, C, 1)], 1)
+    return U.double().numpy(), np.clip(V, -1.0, 1.0)
+
+
+def collect_branched_episode(cfg: BranchedConfig, i: int) -> dict[str, np.ndarray]:
+    """Drive episode ``i`` and branch at its kept states -> the arrays of its .npz file.
+
+    A pure function of (cfg, i) (module docstring). ValueError if the policy cannot be built here
+    (e.g. missing weights) or is not an MPPI pipeline."""
+    import torch
+
+    from vertiplan.planners import make_planner
+    from vertiplan.sim import Simulator
+
+    ref = episode_terrain(cfg, i)
+    m = terrain_map(ref)
+    robot = RobotSpec.from_dict(cfg.robot)
+    ss = np.random.SeedSequence([cfg.seed, list(SPLITS).index(cfg.split), 78, i])
+    planner_seed, branch_seed = (int(s.generate_state(1)[0] & 0x7FFFFFFF) for s in ss.spawn(2))
+    planner = make_planner(cfg.policy, map=m, seed=planner_seed, K=cfg.K, H=cfg.H)
+    if not hasattr(planner, "optimizer"):
+        raise ValueError(f"policy {cfg.policy!r} is not an MPPI pipeline (no optimiser to sample from)")
+    sim = Simulator(m, robot=robot, seed=0, n_threads=1)
+    goal = Goal(x=ref["goal"][0], y=ref["goal"][1])
+    rows: dict[str, list[Any]] = {
+        k: []
+        for k in (
+            "U", "actions", "poses", "failure", "fail_step", "state_pose", "state_poses",
+            "state_actions", "state_velocity", "sim_state", "state_time", "step", "speed",
+            "roughness", "category",
+        )
+    }  # fmt: skip
+    failure, plan_s, roll_s = "none", 0.0, 0.0
+    state = sim.reset(tuple(ref["start"]))
+    if sim.failure is None:
+        planner.reset(seed=planner_seed)
+        n_steps = int(round(ref["max_time"] / DT))
+        for t in range(n_steps):
+            t0 = time.perf_counter()
+            with torch.inference_mode():
+                plan = planner.plan(state, goal)
+            plan_s += time.perf_counter() - t0
+            if t % cfg.stride == 0:
+                U, V = branch_actions(planner, branch_seed + t, cfg.C, cfg.continuation)
+                t0 = time.perf_counter()
+                P = sim.rollout(V, state.sim_state)
+                roll_s += time.perf_counter() - t0
+                code, fstep = failure_labels(P, V, state.poses, state.actions, m.bounds, robot)
+                speed = float(np.hypot(*state.velocity[:2]))
+                rough = local_roughness(m, state.pose[:2])
+                for k, v in (
+                    ("U", U), ("actions", V), ("poses", P), ("failure", code), ("fail_step", fstep),
+                    ("state_pose", state.pose), ("state_poses", state.poses),
+                    ("state_actions", state.actions), ("state_velocity", state.velocity),
+                    ("sim_state", state.sim_state), ("state_time", state.time), ("step", t),
+                    ("speed", speed), ("roughness", rough), ("category", categorize(speed, rough)),
+                ):  # fmt: skip
+                    rows[k].append(v)
+                if len(rows["step"]) >= cfg.per_episode:
+                    break
+            state = sim.step(np.clip(plan.actions[0], -1.0, 1.0))
+            if sim.failure is not None:
+                failure = sim.failure
+                break
+            if math.hypot(state.pose[0] - goal.x, state.pose[1] - goal.y) <= goal.tolerance:
+                failure = "goal"
+                break
+    else:
+        failure = f"reset_{sim.failure}"
+    f32 = {"U", "actions", "poses", "state_velocity"}
+    out = {}
+    for k, v in rows.items():
+        if k == "category":
+            out[k] = np.asarray(v, dtype="<U16")
+        elif k in ("failure", "fail_step", "step"):
+            out[k] = np.asarray(v, dtype=np.int16)
+        else:
+            out[k] = np.asarray(v, dtype=np.float32 if k in f32 else np.float64)
+    n = len(rows["step"])
+    if n == 0:  # keep the shapes, so a state-less episode still loads and concatenates
+        T = cfg.H + cfg.C
+        out.update(
+            U=np.zeros((0, cfg.H, 2), np.float32),
+            actions=np.zeros((0, cfg.K, T, 2), np.float32),
+            poses=np.zeros((0, cfg.K, T, 6), np.float32),
+            failure=np.zeros((0, cfg.K), np.int16),
+            fail_step=np.zeros((0, cfg.K), np.int16),
+            state_pose=np.zeros((0, 6)),
+            state_poses=np.zeros((0, 20, 6)),
+            state_actions=np.zeros((0, 20, 2)),
+            state_velocity=np.zeros((0, 6), np.float32),
+            sim_state=np.zeros((0, sim.get_physics_state().size)),
+        )
+    info = {
+        "episode": i,
+        "terrain": ref,
+        "map_digest": map_digest(m),
+        "ending": failure,
+        "mujoco": installed_version("mujoco"),
+        "config": cfg.content(),
+        "planner_seed": planner_seed,
+        "branch_seed": branch_seed,
+        "plan_s": round(plan_s, 4),
+        "rollout_s": round(roll_s, 4),
+    }
+    out["info"] = np.asarray(json.dumps(info, sort_keys=True))
+    return out
+
+
+# ------------------------------------------------------------------------------------ collection
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    if sys.platform.startswith("linux"):  # die with the parent (see vertiplan.data.collect)
+        try:
+            import ctypes
+            import signal
+
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))
+        except (OSError, AttributeError):
+            pass
+
+
+def _job(cfg_dict: dict[str, Any], i: int) -> tuple[int, dict[str, np.ndarray], float]:
+    t0 = time.process_time()
+    arrays = collect_branched_episode(BranchedConfig(**cfg_dict), i)
+    return i, arrays, time.process_time() - t0
+
+
+def _ep_path(out: Path, i: int) -> Path:
+    return out / "episodes" / f"ep_{i:05d}.npz"
+
+
+def _save(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+
+
+def _read_episode(path: Path) -> dict[str, Any]:
+    with np.load(path, allow_pickle=False) as z:
+        d = {k: z[k] for k in z.files}
+    d["info"] = json.loads(str(d["info"]))
+    return d
+
+
+def _new_meta(cfg: BranchedConfig) -> dict[str, Any]:
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "simulator": {"mujoco": installed_version("mujoco"), "physics_dt": 0.002},
+        "config": asdict(cfg),
+        "content": cfg.content(),
+        "terrain_seed_range": [terrain_seed(cfg.split, cfg.seed, 0), terrain_seed(cfg.split, cfg.seed, 999)],
+        "complete": False,
+    }
+
+
+def _check_meta(out: Path, cfg: BranchedConfig) -> None:
+    meta_path = out / "meta.json"
+    if not meta_path.exists():
+        if (out / "episodes").exists() and any((out / "episodes").glob("ep_*.npz")):
+            raise ValueError(f"{out} has episode files but no meta.json: not a branched dataset folder")
+        return
+    meta = json.loads(meta_path.read_text())
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{out} holds a {meta.get('format')!r} dataset, not a branched one")
+    _check_version(meta["simulator"].get("mujoco"), str(out))
+    if meta.get("content") != cfg.content():
+        raise ValueError(
+            f"{out} was collected with other settings ({meta.get('content')}); use a new --out "
+            "or the same settings to resume"
+        )
+
+
+def _check_version(version: str | None, what: str) -> None:
+    here = installed_version("mujoco")
+    if version != here:
+        raise ValueError(
+            f"{what} was simulated with mujoco {version}, this is mujoco {here}: rollouts of another "
+            "simulator version are not ground truth here; re-collect it"
+        )
+
+
+def _scan_existing(out: Path, cfg: BranchedConfig) -> tuple[dict[int, int], dict[int, float]]:
+    """Episodes already in ``out`` -> ({index: states}, {index: CPU s}); corrupt or truncated files
+    (a killed write) are removed to be simulated again; another MuJoCo version is refused."""
+    done: dict[int, int] = {}
+    cpu: dict[int, float] = {}
+    for p in sorted((out / "episodes").glob("ep_*.npz")) if (out / "episodes").exists() else []:
+        try:
+            d = _read_episode(p)
+            ok = d["info"]["config"] == cfg.content() and d["info"]["episode"] == int(p.stem[3:])
+        except Exception:  # noqa: BLE001 - a truncated or corrupt file: simulate it again
+            ok = False
+        if ok:
+            _check_version(d["info"].get("mujoco"), str(p))  # never mix versions in one folder
+            done[int(p.stem[3:])] = int(d["step"].shape[0])
+            cpu[int(p.stem[3:])] = float(d["info"].get("cpu_s", 0.0))
+        else:
+            p.unlink()
+    return done, cpu
+
+
+def _check_policy(cfg: BranchedConfig) -> None:
+    """ValueError unless ``cfg.policy`` is a local MPPI pipeline that can be built here (its weights
+    load): one clear error now, not one per worker later."""
+    from vertiplan.planners.pipelines import MPPI_PIPELINES, check_planner_name, make_planner
+
+    check_planner_name(cfg.policy)
+    if cfg.policy not in MPPI_PIPELINES or cfg.policy.startswith("ompl-") or cfg.policy == "oracle-mppi":
+        raise ValueError(f"policy must be a local MPPI pipeline (e.g. kinematic-mppi), got {cfg.policy!r}")
+    if not hasattr(make_planner(cfg.policy, K=cfg.K, H=cfg.H), "optimizer"):
+        raise ValueError(f"policy {cfg.policy!r} is not an MPPI pipeline (no optimiser to sample from)")
+
+
+def collect_branched(
+    out: str | Path,
+    cfg: BranchedConfig,
+    workers: int = 1,
+    *,
+    progress: bool = True,
+    executor: str = "process",
+    ray_address: str | None = None,
+) -> dict[str, Any]:
+    """Collect (or resume) the branched dataset ``cfg`` into ``out`` (module docstring).
+
+    Runs episodes on ``executor`` (:mod:`vertiplan.executors`) with ``workers`` processes, a progress
+    bar over states on stderr. Returns a summary: states, episodes, categories, failures, CPU seconds.
+    """
+    import multiprocessing
+
+    from tqdm import tqdm
+
+    from vertiplan.executors import make_executor
+
+    _check_policy(cfg)
+    out = Path(out)
+    _check_meta(out, cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = _new_meta(cfg)
+    if not (out / "meta.json").exists():
+        atomic_write_text(out / "meta.json", json.dumps(meta, indent=1) + "\n")
+    done, cpu = _scan_existing(out, cfg)
+    reused = len(done)
+
+    def prefix() -> tuple[int, int | None]:
+        """(states in the done prefix, index of its last episode if it reaches cfg.states)."""
+        n, i = 0, 0
+        while i in done:
+            n += done[i]
+            if n >= cfg.states:
+                return n, i
+            i += 1
+        return n, None
+
+    bar = tqdm(
+        total=cfg.states, unit="state", desc=f"branched {cfg.split}", disable=not progress, file=sys.stderr
+    )
+    t_wall = time.perf_counter()
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    inflight: list[tuple[Any, int]] = []  # (handle, episode); inline handles are not hashable
+    cfg_dict = asdict(cfg)
+    try:
+        with make_executor(
+            executor, workers, ray_address=ray_address, start_method=method, initializer=_init_worker
+        ) as ex:
+            nxt = 0
+            while True:
+                n, last = prefix()
+                bar.n = min(n, cfg.states)
+                bar.refresh()
+                if last is not None:
+                    break
+                # optimistic: stop submitting once done + running episodes could fill the dataset
+                guess = sum(done.values()) + cfg.per_episode * len(inflight)
+                while len(inflight) < workers and guess < cfg.states + cfg.per_episode * workers:
+                    while nxt in done or any(nxt == j for _, j in inflight):
+                        nxt += 1
+                    if nxt >= SEEDS_PER_RUN:
+                        break
+                    inflight.append((ex.submit(_job, cfg_dict, nxt), nxt))
+                    guess += cfg.per_episode
+                if not inflight:
+                    if nxt >= SEEDS_PER_RUN:
+                        raise ValueError(f"{SEEDS_PER_RUN} episodes gave fewer than {cfg.states} states")
+                    continue
+                finished, _ = ex.wait([h for h, _ in inflight])
+                for h in finished:
+                    i = next(j for hh, j in inflight if hh is h)
+                    inflight = [(hh, j) for hh, j in inflight if hh is not h]
+                    _, arrays, cpu_s = ex.result(h)
+                    info = json.loads(str(arrays["info"]))
+                    info["cpu_s"] = round(cpu_s, 3)
+                    arrays["info"] = np.asarray(json.dumps(info, sort_keys=True))
+                    _save(_ep_path(out, i), arrays)
+                    done[i], cpu[i] = int(arrays["step"].shape[0]), cpu_s
+            ex.cancel([h for h, _ in inflight])
+    finally:
+        bar.close()
+    n, last = prefix()
+    for i in [j for j in done if j > last]:  # run ahead past the prefix: not part of the dataset
+        _ep_path(out, i).unlink(missing_ok=True)
+        done.pop(i)
+    meta.update(
+        complete=True,
+        episodes=last + 1,
+        states=cfg.states,
+        cpu_s=round(sum(cpu[i] for i in range(last + 1)), 2),
+    )
+    atomic_write_text(out / "meta.json", json.dumps(meta, indent=1) + "\n")
+    ds = load_branched(out)
+    return {
+        "out": str(out),
+        "states": len(ds),
+        "episodes": last + 1,
+        "reused": reused,
+        "categories": {c: int((ds.category == c).sum()) for c in CATEGORIES},
+        "failures": {f: int((ds.failure == k).sum()) for k, f in enumerate(FAILURES)},
+        "sample_steps": int(len(ds) * cfg.K * (cfg.H + cfg.C)),
+        "cpu_s": meta["cpu_s"],
+        "wall_s": round(time.perf_counter() - t_wall, 2),
+    }
+
+
+# ------------------------------------------------------------------------------------ loading
+@dataclass
+class BranchedState:
+    """One kept state: what a model or a cost function needs to score its samples.
+
+    ``state`` the :class:`~vertiplan.State` (``sim_state`` included), ``map``, ``goal``; ``U`` (H, 2)
+    the nominal plan; ``actions`` (K, H + C, 2); ``poses`` (K, H + C, 6) MuJoCo's rollouts (world
+    frame); ``failure`` (K,) codes into :data:`FAILURES`, ``fail_step`` (K,) 1-based step (0 none);
+    ``category``, ``terrain`` (reference dict with ``kind`` and ``label``), ``speed`` m/s,
+    ``roughness`` m."""
+
+    state: State
+    map: ElevationMap
+    goal: Goal
+    U: np.ndarray
+    actions: np.ndarray
+    poses: np.ndarray
+    failure: np.ndarray
+    fail_step: np.ndarray
+    category: str
+    terrain: dict[str, Any]
+    speed: float
+    roughness: float
+    episode: int
+    step: int
+
+
+class BranchedDataset:
+    """The states of one or more branched datasets of the same simulator version and shapes.
+
+    ``len(ds)``, ``ds[i]`` -> :class:`BranchedState`; ``ds.meta`` (list, one per folder);
+    ``ds.H``, ``ds.C``, ``ds.K``; ``ds.category`` (N,) and ``ds.failure`` (N, K) arrays;
+    ``ds.digest`` a SHA-256 over the files' contents (what a result was computed on)."""
+
+    def __init__(self, parts: list[tuple[dict[str, Any], list[dict[str, Any]]]], digest: str) -> None:
+        self.meta = [m for m, _ in parts]
+        self._rows: list[tuple[dict[str, Any], int]] = []
+        for _, eps in parts:
+            for e in eps:
+                self._rows.extend((e, j) for j in range(e["n"]))
+        c = self.meta[0]["config"]
+        self.K, self.H, self.C = int(c["K"]), int(c["H"]), int(c["C"])
+        self.robot = RobotSpec.from_dict(c["robot"])
+        self.digest = digest
+        self.category = np.asarray([e["category"][j] for e, j in self._rows])
+        self.failure = (
+            np.stack([e["failure"][j] for e, j in self._rows]) if self._rows else np.zeros((0, self.K))
+        )
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def __getitem__(self, i: int) -> BranchedState:
+        e, j = self._rows[i]
+        ref = e["info"]["terrain"]
+        m = terrain_map(ref)
+        if map_digest(m) != e["info"]["map_digest"]:
+            raise ValueError(
+                f"terrain {ref['generator']} seed {ref['seed']} no longer generates the map this dataset "
+                "was simulated on (the generator changed); re-collect it"
+            )
+        st = State(
+            pose=e["state_pose"][j],
+            poses=e["state_poses"][j],
+            actions=e["state_actions"][j],
+            time=float(e["state_time"][j]),
+            velocity=e["state_velocity"][j].astype(np.float64),
+            sim_state=e["sim_state"][j],
+        )
+        return BranchedState(
+            state=st,
+            map=m,
+            goal=Goal(x=ref["goal"][0], y=ref["goal"][1]),
+            U=e["U"][j].astype(np.float64),
+            actions=e["actions"][j].astype(np.float64),
+            poses=e["poses"][j].astype(np.float64),
+            failure=e["failure"][j].astype(np.int64),
+            fail_step=e["fail_step"][j].astype(np.int64),
+            category=str(e["category"][j]),
+            terrain=ref,
+            speed=float(e["speed"][j]),
+            roughness=float(e["roughness"][j]),
+            episode=int(e["info"]["episode"]),
+            step=int(e["step"][j]),
+        )
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
+
+
+def load_branched(paths: str | Path | list[str | Path]) -> BranchedDataset:
+    """Load one or more complete branched dataset folders (the first ``states`` of each).
+
+    ValueError: not a branched dataset, incomplete (resume it), simulated with another MuJoCo version
+    than the installed one, a mix of versions, or folders with different K / H / C / continuation."""
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    if not paths:
+        raise ValueError("no branched dataset given")
+    parts, h = [], hashlib.sha256()
+    versions: dict[str, str] = {}
+    shapes = set()
+    for p in map(Path, paths):
+        mp = p / "meta.json"
+        if not mp.exists():
+            raise ValueError(f"{p} is not a branched dataset (no meta.json)")
+        meta = json.loads(mp.read_text())
+        if meta.get("format") != FORMAT:
+            raise ValueError(f"{p} holds a {meta.get('format')!r} dataset, not a branched one")
+        if not meta.get("complete"):
+            raise ValueError(f"{p} is incomplete: rerun its collect command to finish it")
+        versions[str(p)] = meta["simulator"]["mujoco"]
+        c = meta["config"]
+        shapes.add((c["K"], c["H"], c["C"], c["continuation"]))
+        eps, left = [], int(meta["states"])
+        for i in range(int(meta["episodes"])):
+            f = _ep_path(p, i)
+            if not f.exists():
+                raise ValueError(f"{f} is missing: rerun the collect command to re-simulate it")
+            d = _read_episode(f)
+            versions[str(f)] = d["info"].get("mujoco")
+            d["n"] = min(left, int(d["step"].shape[0]))
+            left -= d["n"]
+            h.update(f.read_bytes())
+            eps.append(d)
+        parts.append((meta, eps))
+    distinct = sorted({str(v) for v in versions.values()})
+    if len(distinct) > 1:
+        raise ValueError(
+            "branched datasets from different simulator versions cannot be mixed: "
+            + ", ".join(f"{k}: mujoco {v}" for k, v in versions.items() if k in map(str, paths))
+            + f" (versions found: {', '.join(distinct)})"
+        )
+    _check_version(distinct[0], ", ".join(map(str, paths)))
+    if len(shapes) > 1:
+        raise ValueError(
+            f"branched datasets with different (K, H, C, continuation) cannot be mixed: {sorted(shapes)}"
+        )
+    return BranchedDataset(parts, h.hexdigest()[:16])
