@@ -19,6 +19,10 @@ runs already complete with the same settings -- e.g. from models/weights/TRAIN.s
 
 Writes benchmarks/results/models_table1.{json,md,png}, models_ablations.* and models_multistep.*
 (``--out`` to write elsewhere).
+
+``--sections ranking --branched DATASET``: the planning-aware metric instead (benchmarks/ranking.py):
+how each shipped model ranks the samples MPPI draws, against MuJoCo, on a held-out branched dataset
+(``vertiplan collect --branched --split heldout``); writes models_ranking.{json,md}.
 """
 
 from __future__ import annotations
@@ -531,7 +535,37 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--only", nargs="+", help="only train these runs (no evaluation), e.g. to run lanes in parallel"
     )
+    p.add_argument(
+        "--sections",
+        nargs="+",
+        choices=("paper", "ranking"),
+        default=["paper"],
+        help="paper: Table I, ablations, multi-step errors (trains the models); ranking: how the shipped "
+        "models rank MPPI's samples vs MuJoCo on a held-out branched dataset (benchmarks/ranking.py)",
+    )
+    p.add_argument("--branched", type=Path, nargs="+", help="ranking: held-out branched dataset folder(s)")
+    p.add_argument("--ranking-models", nargs="+", help="ranking: models (default: all shipped + kinematic)")
+    p.add_argument("--max-states", type=int, help="ranking: at most this many states (a seeded subset)")
     a = p.parse_args(argv)
+    if "ranking" in a.sections:
+        from benchmarks.ranking import MODELS, run_ranking
+
+        if not a.branched:
+            p.error(
+                "--sections ranking needs --branched DATASET (vertiplan collect --branched --split heldout)"
+            )
+        if a.threads:
+            torch.set_num_threads(a.threads)
+        try:
+            r = run_ranking(
+                a.branched, a.ranking_models or MODELS, out_dir=a.out, max_states=a.max_states, seed=a.seed
+            )
+        except ValueError as e:  # bad input (a dataset of another simulator version, a model missing)
+            print(f"models.py: error: {e}", file=sys.stderr)
+            return 2
+        print(f"ranking: {r['paths']['md']}")
+        if a.sections == ["ranking"]:
+            return 0
     with tempfile.TemporaryDirectory() as tmp:
         data = a.data
         if data is None:

@@ -810,3 +810,57 @@ def load_branched(paths: str | Path | list[str | Path]) -> BranchedDataset:
             f"branched datasets with different (K, H, C, continuation) cannot be mixed: {sorted(shapes)}"
         )
     return BranchedDataset(parts, h.hexdigest()[:16])
+
+
+# ------------------------------------------------------------------------------------ scoring
+@dataclass
+class Scoring:
+    """One state set up as an MPPI solve sees it: the planner's local frame (:mod:`vertiplan.frames`),
+    the local map / state / goal, the :class:`~vertiplan.costs.CostContext` built as
+    :class:`~vertiplan.planners.mppi.MPPIPlanner` builds it, and the actions as a (K, H + C, 2)
+    float32 tensor. ``local(poses)`` shifts world poses (..., 6) into the frame."""
+
+    map: ElevationMap
+    state: State
+    goal: Goal
+    ctx: Any
+    actions: Any
+    offset: tuple[float, float]
+
+    def local(self, poses: np.ndarray) -> np.ndarray:
+        p = np.array(poses, dtype=np.float64)
+        p[..., 0] -= self.offset[0]
+        p[..., 1] -= self.offset[1]
+        return p
+
+
+def scoring(b: BranchedState, robot: RobotSpec | None = None) -> Scoring:
+    """The :class:`Scoring` of a dataset state (costs on the planner's local map, as in a solve)."""
+    import torch
+
+    from vertiplan.costs import CostContext
+    from vertiplan.frames import LocalFrame
+    from vertiplan.terrain import MapGrid
+
+    frame = LocalFrame.of_map(b.map)
+    m, st, g = frame.map(b.map), frame.state(b.state), frame.goal(b.goal)
+    ctx = CostContext(goal=g, map=MapGrid.from_map(m), state=st, robot=resolve_robot(robot), bounds=m.bounds)
+    acts = torch.as_tensor(b.actions, dtype=torch.float32)
+    return Scoring(map=m, state=st, goal=g, ctx=ctx, actions=acts, offset=frame.offset)
+
+
+def mppi_weights(cost: np.ndarray, eps_c: np.ndarray, U: np.ndarray, settings: Any = None) -> np.ndarray:
+    """MPPI's sample weights (K,) for costs ``cost`` (K,): softmax(-(S + control) / lambda) with the
+    importance-sampling term gamma * lambda * sum_h U_h^T Sigma^-1 eps_c (planners/mppi.py step 4);
+    ``eps_c`` (K, H, 2) the clamped perturbations, ``U`` (H, 2) the nominal; ``settings`` an
+    MPPISettings (default ``MPPISettings()``)."""
+    from vertiplan.planning import MPPISettings
+
+    s = settings or MPPISettings()
+    lam = float(s.temperature)
+    inv_var = 1.0 / np.asarray(s.sigma, dtype=np.float64) ** 2
+    S = np.nan_to_num(np.asarray(cost, dtype=np.float64), nan=1e30, posinf=1e30, neginf=-1e30)
+    total = S + s.control_cost * lam * (eps_c * (U * inv_var)).sum((1, 2))
+    z = -(total - total.min()) / lam
+    w = np.exp(z - z.max())
+    return w / w.sum()
