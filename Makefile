@@ -48,7 +48,7 @@ lint: $(STAMP)
 #   make lock LOCK_ARGS="--upgrade-package mujoco==4.1.0"
 lock: $(STAMP)
 	@echo "torch==$(TORCH)" > $(VENV)/torch-pin.txt
-	$(BIN)/pip-compile -q --extra dev --extra ray --strip-extras --allow-unsafe --no-emit-find-links \
+	$(BIN)/pip-compile -q --extra dev --extra ray --extra tune --strip-extras --allow-unsafe --no-emit-find-links \
 		--no-emit-index-url -c $(VENV)/torch-pin.txt $(LOCK_ARGS) -o requirements.lock pyproject.toml
 
 clean:

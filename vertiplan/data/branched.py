@@ -623,7 +623,7 @@ def collect_branched(
                     break
                 # optimistic: stop submitting once done + running episodes could fill the dataset
                 guess = sum(done.values()) + cfg.per_episode * len(inflight)
-                while len(inflight) < workers and guess < cfg.states + cfg.per_episode * workers:
+                while len(inflight) < workers and guess < cfg.states:
                     while nxt in done or any(nxt == j for _, j in inflight):
                         nxt += 1
                     if nxt >= SEEDS_PER_RUN:
