@@ -203,3 +203,16 @@ def test_cli_branched_errors_are_one_line(tmp_path: Path, capsys) -> None:
     rc = main(["collect", "--branched", "--policy", "nosuch-mppi", "--out", str(tmp_path / "y")])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "unknown planner" in err[0]
+
+
+def test_cli_branched_collects_and_resumes(tmp_path: Path, capsys) -> None:
+    from vertiplan.cli import main
+
+    argv = "collect --branched --states 1 --K 4 --H 3 --C 2 --per-episode 1 --split heldout --workers 1"
+    argv = [*argv.split(), "--no-progress", "--seed", "2", "--out", str(tmp_path / "d")]
+    assert main(argv) == 0
+    assert "collected 1 branched states (1 episodes, 0 reused" in capsys.readouterr().out
+    assert main(argv) == 0  # rerun: everything reused
+    assert "1 reused" in capsys.readouterr().out
+    ds = load_branched(tmp_path / "d")
+    assert ds[0].terrain["seed"] == terrain_seed("heldout", 2, 0)
