@@ -19,7 +19,8 @@ state over the horizon H MPPI sees, and per model and state category (``moving_r
   ``MPPISettings().temperature``) under the model's costs vs under MuJoCo's;
 - precision / recall (pooled over samples) of rollover and stuck predicted from the model's H-step
   rollout by the simulator's own rules (:func:`vertiplan.data.branched.failure_labels`) against
-  MuJoCo's labels over the horizon and the continuation (what happens just after what MPPI sees).
+  MuJoCo's labels over the horizon and the continuation (what happens just after what MPPI sees);
+  ``rollover_tilt45_*``: rollover predicted by a looser threshold, max tilt > 45 deg.
 
 A state whose MuJoCo values are all equal (e.g. every sample at rest) has no ranking: it is left out
 of that correlation's mean (``n_states`` counts the states used for the cost correlation).
@@ -50,6 +51,8 @@ from vertiplan.planning import MPPISettings
 
 MODELS = ("verticoder", "verticoder-latent", "tal", "wmvct", "e2e", "kinematic")
 TOP = 8
+TILT_ALARM_DEG = 45.0
+"""A looser rollover prediction: the model's max tilt over the horizon beyond this (deg)."""
 BASELINE = {
     "note": "issue 21, previous session, smooth random sequences, moving inside rocks",
     "progress_spearman": (0.55, 0.69),
@@ -118,6 +121,8 @@ def state_metrics(
     out["update_ratio"] = nm / nj if nj > 1e-12 else math.nan
     code, _ = failure_labels(model_poses, b.actions[:, :H], sc.state.poses, sc.state.actions, sc.map.bounds)
     out["pred"] = code
+    # a looser threshold too: a model that under-predicts tilt may still see the danger coming
+    out["pred_tilt45"] = q["tilt"] > math.radians(TILT_ALARM_DEG)
     return out
 
 
@@ -228,6 +233,9 @@ def aggregate(per_state: list[dict[str, Any]], names: list[str]) -> list[dict[st
                     pr, rc, npos = _pr(pred == code, true)
                     row[f"{lab}{suffix}_precision"], row[f"{lab}{suffix}_recall"] = pr, rc
                     row[f"{lab}{suffix}_n"] = npos
+            alarm = np.concatenate([r["models"][n]["pred_tilt45"] for r in recs])
+            true = np.concatenate([r["mj"]["labels"] for r in recs]) == 1
+            row["rollover_tilt45_precision"], row["rollover_tilt45_recall"], _ = _pr(alarm, true)
             rows.append(row)
     return rows
 
