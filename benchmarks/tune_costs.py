@@ -23,8 +23,9 @@ multiplier in [-log2(range), log2(range)] around its default weight (default ran
 searched by optuna's TPESampler(seed) (the ``tune`` extra), or ``--sampler random`` (a seeded
 uniform search, no extra needed). Trial 0 is the default weights. A trial is cost evaluation only:
 the terms' unweighted values are computed once per state, and a weight set is a matrix product
-(checked against the full CostFunction at the start). Tuned on the train states; the objective on
-held-out states is reported for the default and the best weights. Writes
+(checked against the full CostFunction at the start). The search fits the train states except a
+seeded quarter of the train terrains (``--val-fraction``), on which the best trial is chosen; the
+objective on held-out states is reported for the default and the chosen weights. Writes
 ``benchmarks/results/cost_tuning.{json,md}`` (best weights, trial history, dataset digests, seeds).
 """
 
@@ -80,6 +81,7 @@ class StateTable:
         self.value = true_value(b, penalty, ref_speed)
         self.regret = self.value - self.value.min()
         self.category = b.category
+        self.terrain_seed = int(b.terrain["seed"])  # one terrain = one episode: the validation unit
         self._check = (sc, poses, b)
 
     def total(self, w: np.ndarray) -> np.ndarray:
@@ -164,8 +166,11 @@ def tune(
     sampler: str,
     weight_range: float,
     settings: MPPISettings,
+    val: list[StateTable] | None = None,
 ) -> list[dict[str, Any]]:
-    """The trial history: [{trial, multipliers (log2), weights, objective_s, ...}], trial 0 = defaults."""
+    """The trial history: [{trial, multipliers (log2), weights, objective_s, ...}], trial 0 = defaults.
+    The sampler minimises the objective on ``train``; with ``val`` each trial's objective on those
+    states is recorded too (``val_objective_s``), for choosing among trials without fitting to it."""
     span = math.log2(weight_range)
     tunable = [k for k, n in enumerate(names) if defaults[k] > 0]  # x multiplier on 0 stays 0
     history: list[dict[str, Any]] = []
@@ -173,12 +178,14 @@ def tune(
     def record(logm: np.ndarray) -> float:
         w = defaults * np.exp2(logm)
         r = evaluate(train, w, settings)
+        v = {f"val_{k}": x for k, x in evaluate(val, w, settings).items()} if val else {}
         history.append(
             {
                 "trial": len(history),
                 "log2_multipliers": {names[k]: round(float(logm[k]), 5) for k in tunable},
                 "weights": {n: float(v) for n, v in zip(names, w)},
                 **r,
+                **v,
             }
         )
         return r["objective_s"]
@@ -224,8 +231,13 @@ def run(
     penalty: float = FAILURE_PENALTY,
     ref_speed: float | None = None,
     out_dir: Path | None = None,
+    val_fraction: float = 0.25,
 ) -> dict[str, Any]:
-    """Tune on ``train_paths``, report on ``heldout_paths``; write cost_tuning.{json,md}."""
+    """Tune on ``train_paths``, report on ``heldout_paths``; write cost_tuning.{json,md}.
+
+    ``val_fraction`` of the train terrains (seeded, whole episodes) are kept out of the search: the
+    best trial is the one with the lowest objective on them (the search fits the rest), so the
+    chosen weights are not simply the ones that fit the search states best. 0 = choose on the fit."""
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
     if not weight_range > 1.0:
@@ -253,16 +265,28 @@ def run(
         raise ValueError(f"the cost set is not linear in its weights (relative difference {check:.2g})")
     t_tables = time.perf_counter() - t0
     t1 = time.perf_counter()
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val fraction must be in [0, 1), got {val_fraction}")
+    terrains = sorted({t.terrain_seed for t in train})
+    n_val = int(round(val_fraction * len(terrains)))
+    if val_fraction > 0 and len(terrains) >= 2:
+        n_val = min(max(n_val, 1), len(terrains) - 1)
+    else:
+        n_val = 0
+    val_set = set(np.random.default_rng([seed, 1]).permutation(terrains)[:n_val].tolist())
+    fit = [t for t in train if t.terrain_seed not in val_set]
+    val = [t for t in train if t.terrain_seed in val_set]
     history = tune(
-        train, names, defaults, trials=trials, seed=seed, sampler=sampler, weight_range=weight_range,
-        settings=settings,
+        fit, names, defaults, trials=trials, seed=seed, sampler=sampler, weight_range=weight_range,
+        settings=settings, val=val,
     )  # fmt: skip
     t_search = time.perf_counter() - t1
-    best = min(history, key=lambda h: h["objective_s"])
+    key = "val_objective_s" if val else "objective_s"
+    best = min(history, key=lambda h: h[key])
     w_best = np.array([best["weights"][n] for n in names])
     rows = []
     for label, w in (("default", defaults), ("best", w_best)):
-        for split, tabs in (("train", train), ("heldout", held)):
+        for split, tabs in (("train", train), ("train_fit", fit), ("train_val", val), ("heldout", held)):
             if not tabs:
                 continue
             for cat in ("all", "moving_rocks", "rest_flat"):
@@ -274,6 +298,11 @@ def run(
         "best_weights": best["weights"],
         "default_weights": defaults_d,
         "best_trial": best["trial"],
+        "chosen_by": key,
+        "val_fraction": val_fraction,
+        "val_terrain_seeds": sorted(val_set),
+        "fit_states": len(fit),
+        "val_states": len(val),
         "trials": trials,
         "sampler": sampler,
         "seed": seed,
@@ -327,12 +356,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--ref-speed", type=float, help="m/s turning cost-to-go into seconds (default max_speed/2)"
     )
+    p.add_argument(
+        "--val-fraction",
+        type=float,
+        default=0.25,
+        help="train terrains kept out of the search to choose the best",
+    )
     p.add_argument("--out", type=Path, help="results folder (default benchmarks/results)")
     a = p.parse_args(argv)
     try:
         r = run(
             a.train, a.heldout, trials=a.trials, seed=a.seed, sampler=a.sampler, weight_range=a.range,
-            penalty=a.failure_penalty, ref_speed=a.ref_speed, out_dir=a.out,
+            penalty=a.failure_penalty, ref_speed=a.ref_speed, out_dir=a.out, val_fraction=a.val_fraction,
         )  # fmt: skip
     except ValueError as e:
         print(f"tune_costs.py: error: {e}", file=sys.stderr)
@@ -342,7 +377,8 @@ def main(argv: list[str] | None = None) -> int:
     for row in r["rows"]:
         if row["category"] == "all":
             print(
-                f"{row['weights']:>7} {row['split']:>7}: objective {row['objective_s']:.3f} s, "
+                f"{row['weights']:>7} {row['split']:>9} ({row['states']} states): "
+                f"objective {row['objective_s']:.3f} s, "
                 f"top-1 regret {row['top1_regret_s']:.3f} s, spearman {row['spearman']:.3f}"
             )
     print(f"-> {r['paths']['json']}")

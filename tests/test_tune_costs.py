@@ -45,10 +45,12 @@ def test_tuner_is_seeded_starts_at_the_defaults_and_writes_results(
     hist = a["meta"]["history"]
     assert len(hist) == 6 and hist[0]["weights"] == default_weights()  # trial 0 = the default set
     assert set(a["meta"]["best_weights"]) == set(default_weights())  # the term set read at run time
-    best = min(h["objective_s"] for h in hist)
-    assert a["meta"]["best_weights"] == next(h["weights"] for h in hist if h["objective_s"] == best)
+    best = min(h["val_objective_s"] for h in hist)  # chosen on the train terrains kept out of the search
+    assert a["meta"]["best_weights"] == next(h["weights"] for h in hist if h["val_objective_s"] == best)
     splits = {(r["weights"], r["split"]) for r in a["rows"]}
-    assert splits == {("default", "train"), ("default", "heldout"), ("best", "train"), ("best", "heldout")}
+    want = {"train", "train_fit", "train_val", "heldout"}
+    assert splits == {(w, s) for w in ("default", "best") for s in want}
+    assert a["meta"]["chosen_by"] == "val_objective_s" and a["meta"]["val_states"] == 1  # 1 of 2 terrains
     assert a["meta"]["train"]["digest"] and a["meta"]["heldout"]["digest"]
 
 
