@@ -248,17 +248,20 @@ def run(
     splits = {m["config"]["split"] for m in ds_train.meta}
     if splits != {"train"}:
         raise ValueError(f"tune on training terrains only: {train_paths} hold split(s) {sorted(splits)}")
-    ds_held = load_branched(heldout_paths) if heldout_paths else None
-    if ds_held is not None and {m["config"]["split"] for m in ds_held.meta} != {"heldout"}:
-        raise ValueError(f"--heldout {heldout_paths} is not a held-out split")
+    # each held-out folder loaded on its own: their K may differ (the objective is per state)
+    held_ds = [load_branched(p) for p in heldout_paths or []]
+    for p, d in zip(heldout_paths or [], held_ds):
+        if {m["config"]["split"] for m in d.meta} != {"heldout"}:
+            raise ValueError(f"--heldout {p} is not a held-out split")
     defaults_d = default_weights()
     names = list(defaults_d)
     defaults = np.array([defaults_d[n] for n in names])
     v_ref = float(ref_speed if ref_speed is not None else 0.5 * ds_train.robot.max_speed)
     settings = MPPISettings()
-    log(f"tables: {len(ds_train)} train states" + (f", {len(ds_held)} held-out" if ds_held else ""))
+    log(f"tables: {len(ds_train)} train states, {sum(map(len, held_ds))} held-out")
     train = build_tables(ds_train, names, penalty, v_ref)
-    held = build_tables(ds_held, names, penalty, v_ref) if ds_held is not None else []
+    held_parts = [build_tables(d, names, penalty, v_ref) for d in held_ds]
+    held = [t for part in held_parts for t in part]
     rng = np.random.default_rng(seed)
     check = max(t.verify(names, defaults * np.exp2(rng.uniform(-3, 3, len(names)))) for t in train[:3])
     if check > 1e-4:  # a term that is not weight * clamp(raw) (a new kind of term): refuse, loudly
@@ -286,7 +289,10 @@ def run(
     w_best = np.array([best["weights"][n] for n in names])
     rows = []
     for label, w in (("default", defaults), ("best", w_best)):
-        for split, tabs in (("train", train), ("train_fit", fit), ("train_val", val), ("heldout", held)):
+        groups = [("train", train), ("train_fit", fit), ("train_val", val), ("heldout", held)]
+        if len(held_parts) > 1:
+            groups += [(f"heldout:{Path(p).name}", part) for p, part in zip(heldout_paths, held_parts)]
+        for split, tabs in groups:
             if not tabs:
                 continue
             for cat in ("all", "moving_rocks", "rest_flat"):
@@ -313,9 +319,11 @@ def run(
         "temperature": settings.temperature,
         "train": {"datasets": [str(p) for p in train_paths], "digest": ds_train.digest, "states": len(train),
                   "seeds": [m["terrain_seed_range"] for m in ds_train.meta]},
-        "heldout": None if ds_held is None else {
-            "datasets": [str(p) for p in heldout_paths], "digest": ds_held.digest, "states": len(held),
-            "seeds": [m["terrain_seed_range"] for m in ds_held.meta]},
+        "heldout": [
+            {"dataset": str(p), "digest": d.digest, "states": len(d), "K": d.K,
+             "seeds": [m["terrain_seed_range"] for m in d.meta]}
+            for p, d in zip(heldout_paths or [], held_ds)
+        ],
         "simulator": ds_train.meta[0]["simulator"],
         "seconds": {"tables": round(t_tables, 1), "search": round(t_search, 1),
                     "per_trial_ms": round(1000 * t_search / trials, 2)},

@@ -51,7 +51,7 @@ def test_tuner_is_seeded_starts_at_the_defaults_and_writes_results(
     want = {"train", "train_fit", "train_val", "heldout"}
     assert splits == {(w, s) for w in ("default", "best") for s in want}
     assert a["meta"]["chosen_by"] == "val_objective_s" and a["meta"]["val_states"] == 1  # 1 of 2 terrains
-    assert a["meta"]["train"]["digest"] and a["meta"]["heldout"]["digest"]
+    assert a["meta"]["train"]["digest"] and a["meta"]["heldout"][0]["digest"]
 
 
 def test_tuner_refuses_held_out_data_as_training_data(data, capsys) -> None:
