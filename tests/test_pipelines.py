@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import vertiplan as vp
+from vertiplan.costs import default_costs
 from vertiplan.models.kinematic import KinematicDynamics
 from vertiplan.planners import list_planners, make_planner
 from vertiplan.planners.pipelines import MPPI_DEFAULTS, PipelineUnavailable
@@ -84,9 +85,13 @@ def test_mppi_pipelines_share_costs_and_settings():
     assert [repr(t) for t in a.costs.terms] == [repr(t) for t in b.costs.terms]
     st = vp.State.at_rest(np.array([0.5, 1.0, REST_Z, 0, 0, 0]))
     np.testing.assert_array_equal(a.plan(st, vp.Goal(3, 1)).actions, b.plan(st, vp.Goal(3, 1)).actions)
-    c = make_planner("kinematic-mppi", map=m, K=32, H=7, weights={"goal": 3.0})
+    c = make_planner("kinematic-mppi", map=m, K=32, H=7, weights={"progress": 3.0})
     assert c.mppi.K == 32 and c.mppi.H == 7
-    assert {t.name: t.weight for t in c.costs.terms}["goal"] == 3.0
+    assert {t.name: t.weight for t in c.costs.terms}["progress"] == 3.0
+    v1 = make_planner("kinematic-mppi", map=m, cost_set="v1", weights={"goal": 2.0})
+    assert {t.name: t.weight for t in v1.costs.terms}["goal"] == 2.0
+    with pytest.raises(ValueError, match="not both"):
+        make_planner("kinematic-mppi", map=m, costs=default_costs(), cost_set="v1")
 
 
 def test_kinematic_mppi_drives_to_a_goal_on_flat_ground():
@@ -211,3 +216,30 @@ def test_verticoder_latent_mppi_with_shipped_weights_reaches_a_goal_closed_loop(
     res = run_episode(sim, pl, vp.Goal(x0 + 1.2, y0), max_time=8.0, start=(x0, y0, 0.0))
     assert res.success and res.reason == "goal", res.summary()
     assert res.time < 5.0
+
+
+def test_the_registry_is_the_one_table_every_pipeline_list_reads():
+    from vertiplan.planners import PIPELINES, PipelineSpec, list_planners, pipeline_spec
+    from vertiplan.planners.pipelines import BC_PIPELINES, GLOBAL_PIPELINES, LEARNED_PIPELINES, MPPI_PIPELINES
+
+    assert [n for n, _ in list_planners()] == list(PIPELINES)
+    assert all(isinstance(s, PipelineSpec) and s.name == n and s.description for n, s in PIPELINES.items())
+    assert {s.kind for s in PIPELINES.values()} == {"mppi", "global", "bc", "pure-pursuit"}
+    assert MPPI_PIPELINES == {n for n in PIPELINES if n.endswith("-mppi")}
+    assert set(GLOBAL_PIPELINES) == {n for n in PIPELINES if n.startswith("ompl-")}
+    assert BC_PIPELINES == {"verticoder-bc": "verticoder", "e2e-bc": "e2e"}
+    assert set(LEARNED_PIPELINES) == {
+        "verticoder-mppi",
+        "verticoder-latent-mppi",
+        "tal-mppi",
+        "wmvct-mppi",
+        "e2e-mppi",
+    }
+    for n in GLOBAL_PIPELINES:  # a global pipeline's tracker, layer and local dynamics
+        s = pipeline_spec(n)
+        assert s.tracker in ("mppi", "nmpc", "ikd") and s.global_layer in ("map", "model")
+        assert (s.local is not None) == (s.tracker == "mppi")
+        assert s.local is None or PIPELINES[s.local].dynamics == s.dynamics
+    assert pipeline_spec("ompl-kinematic-mppi").global_layer == "map"
+    with pytest.raises(ValueError, match="unknown planner 'nope'"):
+        pipeline_spec("nope")

@@ -38,10 +38,19 @@ def benchmarks_dir() -> Path:
     return d
 
 
+NOT_BENCHMARKS = frozenset({"results_page"})
+"""Scripts in benchmarks/ that measure nothing (results_page builds docs/RESULTS.md from the results)."""
+
+
 def available(root: Path | None = None) -> dict[str, Path]:
-    """name -> script path of every benchmark (``benchmarks/<name>.py``, not starting with ``_``)."""
+    """name -> script path of every benchmark (``benchmarks/<name>.py``, not starting with ``_``, not
+    one of :data:`NOT_BENCHMARKS`)."""
     root = benchmarks_dir() if root is None else Path(root)
-    return {p.stem: p for p in sorted(root.glob("*.py")) if not p.stem.startswith("_")}
+    return {
+        p.stem: p
+        for p in sorted(root.glob("*.py"))
+        if not p.stem.startswith("_") and p.stem not in NOT_BENCHMARKS
+    }
 
 
 def describe(path: Path) -> str:
@@ -91,6 +100,11 @@ PASS_THROUGH = {"closed-loop": "closed_loop"}
 
 
 def run_pass_through(name: str, argv: list[str]) -> int:
-    """Run ``benchmarks/<PASS_THROUGH[name]>.py`` with ``argv`` (its own options); its exit status."""
+    """Run ``benchmarks/<PASS_THROUGH[name]>.py`` with ``argv`` (its own options); its exit status.
+    It runs in the caller's working directory, so relative paths in ``argv`` are the user's (the
+    script finds the repository from its own path). Ctrl-C: the script shuts down and exits 130."""
     script = benchmarks_dir() / f"{PASS_THROUGH[name]}.py"
-    return subprocess.run([sys.executable, str(script), *argv], cwd=script.parent.parent).returncode
+    try:
+        return subprocess.run([sys.executable, str(script), *argv]).returncode
+    except KeyboardInterrupt:  # the child got the same Ctrl-C (one process group) and reports it
+        return 130

@@ -145,7 +145,15 @@ _CHECKS = {
     "include_nominal": lambda v: _check_flag("include_nominal", v),
     "return_rollouts": lambda v: _check_flag("return_rollouts", v),
     "n_rollouts": _check_n_rollouts,
+    "widen_on_stall": lambda v: _check_flag("widen_on_stall", v),
 }
+
+
+MAX_SAMPLE_STEPS = 1 << 20
+"""Upper bound on K x H (samples x horizon steps) of one MPPI solve: 1,048,576, e.g. K = 52,428 at
+H = 20 or K = 4,096 at H = 256. Every rollout buffer is (K, H, ...), a learned model's (K, 20 + H, d);
+beyond this a solve needs gigabytes and minutes, so it is refused up front with a clear message
+instead of failing inside an allocation (K = 1e9 asked for 64 GB)."""
 
 
 @dataclass
@@ -157,6 +165,7 @@ class MPPISettings:
 
     Attributes:
         K: samples per iteration (>= 2). H: horizon, control steps of 0.1 s (>= 1).
+            K x H is at most :data:`MAX_SAMPLE_STEPS`.
         temperature: lambda > 0, in cost units; smaller = greedier (the effective sample size falls).
         sigma: noise std per action dimension (throttle, steering), action units.
         iterations: optimisation iterations per solve (>= 1).
@@ -167,6 +176,8 @@ class MPPISettings:
         include_nominal: sample 0 is the current plan without noise.
         return_rollouts: put the last iteration's sampled rollouts into ``Plan.info``.
         n_rollouts: how many of them, lowest cost first (None = all K).
+        widen_on_stall: after 2 s without route progress, sample wider and add reverse / full-lock
+            primitives until the robot moves again (:class:`vertiplan.planners.mppi.MPPIPlanner`).
     """
 
     K: int = 256
@@ -181,12 +192,21 @@ class MPPISettings:
     include_nominal: bool = True
     return_rollouts: bool = False
     n_rollouts: int | None = 64
+    widen_on_stall: bool = True
 
     def __setattr__(self, name: str, value: Any) -> None:
         check = _CHECKS.get(name)
         if check is None:
             raise ValueError(f"unknown MPPI setting {name!r}; the settings are {', '.join(_CHECKS)}")
-        object.__setattr__(self, name, check(value))
+        value = check(value)
+        if name in ("K", "H"):
+            k, h = (value, getattr(self, "H", 1)) if name == "K" else (getattr(self, "K", 2), value)
+            if k * h > MAX_SAMPLE_STEPS:
+                raise ValueError(
+                    f"K x H = {k} x {h} = {k * h:,} sample steps exceeds the bound of {MAX_SAMPLE_STEPS:,} "
+                    "(vertiplan.planning.MAX_SAMPLE_STEPS); use fewer samples or a shorter horizon"
+                )
+        object.__setattr__(self, name, value)
 
     def replace(self, **changes: Any) -> MPPISettings:
         """A copy with ``changes`` applied (ValueError naming any unknown or bad setting)."""

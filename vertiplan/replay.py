@@ -133,6 +133,7 @@ def replay_run(
     follow: bool = False,
     on_step: Any = None,
     dynamics: Any = None,
+    cost_set: str | None = None,
 ) -> ReplayResult:
     """Replay ``run`` with the map stream ``maps`` through ``planner`` (a pipeline name or a Planner).
 
@@ -147,6 +148,9 @@ def replay_run(
         on_step: callable(step: ReplayStep, state, plan) after each plan.
         dynamics: replaces a named pipeline's dynamics (e.g.
             :func:`vertiplan.planners.pipelines.learned_dynamics` of your own checkpoint).
+        cost_set: a named local ``*-mppi`` pipeline's cost set (None: the default ``v2``). The ``v2``
+            progress term measures along a navigation function of each map given, so a replay on
+            cropped map windows plans towards the goal as seen in the window; ``v1`` is map-local.
     """
     every = int(every)
     if out is not None and Path(out).suffix != ".rrd":
@@ -157,7 +161,9 @@ def replay_run(
     first = maps.at(run.stamp_ns(ks[0]))
     from vertiplan.replan import _build_planner
 
-    pl = _build_planner(planner, maps.maps[first], seed, out is not None, K, H, top_n, device, dynamics)
+    pl = _build_planner(
+        planner, maps.maps[first], seed, out is not None, K, H, top_n, device, dynamics, cost_set
+    )
     pl.reset(seed=seed)
     viz = None if out is None else _ReplayRecording(out, run, goal, top_n, follow, pl.name)
     steps: list[ReplayStep] = []
@@ -193,6 +199,10 @@ def replay_run(
             steps.append(step)
             if on_step is not None:
                 on_step(step, state, plan)
+    except BaseException:
+        if viz is not None:
+            viz.abort()  # an earlier recording at ``out`` stays as it was
+        raise
     finally:
         if viz is not None:
             viz.close()
@@ -274,6 +284,9 @@ class _ReplayRecording:
     def close(self) -> None:
         self.viz.close()
 
+    def abort(self) -> None:
+        self.viz.abort()
+
 
 def _scalar(v: float) -> Any:
     import rerun as rr
@@ -293,13 +306,16 @@ def replay_bag(
     mapping: TwistMapping | None = None,
     robot: RobotSpec | None = None,
     clock: str = "header",
+    max_pose_gap: float | None = None,
     **kwargs: Any,
 ) -> ReplayResult:
     """:func:`replay_run` on a bag: the map stream of ``map_topic`` (:class:`vertiplan.bags.MapStream`)
     and the run of ``pose_topic`` / ``cmd_topic`` (:func:`vertiplan.bags.read_run`); None picks the only
-    topic of the right type. ``kwargs`` go to :func:`replay_run`."""
+    topic of the right type. ``max_pose_gap``: s (default :data:`vertiplan.bags.MAX_POSE_GAP`).
+    ``kwargs`` go to :func:`replay_run`."""
+    gap = {} if max_pose_gap is None else {"max_pose_gap": float(max_pose_gap)}
     maps = MapStream.read(path, map_topic, layer, clock=clock)
-    run = read_run(path, pose_topic, cmd_topic, mapping=mapping, robot=robot, clock=clock)
+    run = read_run(path, pose_topic, cmd_topic, mapping=mapping, robot=robot, clock=clock, **gap)
     res = replay_run(run, maps, planner, goal, **kwargs)
     res.info["bag"] = str(path)
     return res
@@ -315,6 +331,14 @@ def format_replay(res: ReplayResult, rows: int = 20) -> str:
         f"(every {res.info.get('every', 1)}), {res.skipped} skipped before the first map, "
         f"{res.info.get('maps', '?')} map(s); goal ({res.goal.x:.2f}, {res.goal.y:.2f})",
     ]
+    gap, clipped = res.run.info.get("max_pose_gap"), res.run.info.get("clipped_commands", 0)
+    lines.append(
+        f"recording: {len(res.run)} control steps, longest gap between poses {gap:.2f} s"
+        if gap is not None
+        else f"recording: {len(res.run)} control steps"
+    )
+    if clipped:
+        lines.append(f"warning: {clipped} recorded command(s) outside [-1, 1] were clipped to it")
     if not len(P):
         return "\n".join(lines)
     d = np.abs(P - R)

@@ -12,7 +12,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from vertiplan.cli._common import add_threads_option, check_run_options, set_threads, weights_dynamics
+from vertiplan.cli._common import (
+    add_force_option,
+    add_threads_option,
+    check_run_options,
+    set_threads,
+    weights_dynamics,
+)
 from vertiplan.types import DT, Goal, Plan, State
 
 
@@ -61,9 +67,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--K", type=int, default=None, help="MPPI samples")
     p.add_argument("--H", type=int, default=None, help="MPPI horizon steps")
+    p.add_argument("--cost-set", default=None, help="cost set of a local *-mppi pipeline: v2 (default) or v1")
     p.add_argument("--top-n", type=int, default=32, help="rollouts logged per step")
     p.add_argument("--device", default="cpu")
     add_threads_option(p)
+    add_force_option(p)
     p.add_argument("--quiet", action="store_true", help="print only the summary, not every step")
     b = p.add_argument_group("replay a recorded run (--bag)")
     b.add_argument(
@@ -101,6 +109,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         choices=("header", "bag"),
         default="header",
         help="message stamps (default) or bag log times",
+    )
+    b.add_argument(
+        "--max-pose-gap",
+        type=float,
+        default=None,
+        metavar="S",
+        help="longest gap between recorded poses accepted, s (default 10: a longer one is lost odometry "
+        "or a clock glitch)",
     )
     b.add_argument("--follow", action="store_true", help="the recording's 3D eye follows the robot")
     b.add_argument(
@@ -144,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
             args.map, topic=args.topic, layer=args.layer, index=args.index, resolution=args.resolution
         )
         goal = Goal(args.goal[0], args.goal[1], tolerance=args.tolerance)
-        check_run_options(args.device, out)
+        check_run_options(args.device, out, inputs=(args.map,), force=args.force)
         dyn = weights_dynamics(args.planner, args.weights, args.device)
         print(f"replan: {args.planner} on {args.map}: {m!r}")
         print(f"start {tuple(args.start)} -> goal ({goal.x}, {goal.y}), up to {steps} steps")
@@ -162,6 +178,7 @@ def run(args: argparse.Namespace) -> int:
             device=args.device,
             on_step=show,
             dynamics=dyn,
+            cost_set=args.cost_set,
         )
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -210,6 +227,9 @@ def _run_bag(args: argparse.Namespace, out: str | None) -> int:
         mapping = TwistMapping(
             mode=args.twist, throttle_scale=args.throttle_scale, steering_scale=args.steering_scale
         )
+        check_run_options(
+            args.device, out, outputs={"--csv": (args.csv, "csv")}, inputs=(args.bag,), force=args.force
+        )
         dyn = weights_dynamics(args.planner, args.weights, args.device)
         print(f"replan --bag {args.bag}: {args.planner}, every {args.every} step(s)")
         res = replay_bag(
@@ -222,6 +242,7 @@ def _run_bag(args: argparse.Namespace, out: str | None) -> int:
             goal=goal,
             mapping=mapping,
             clock=args.clock,
+            max_pose_gap=args.max_pose_gap,
             every=args.every,
             seed=args.seed,
             out=out,
@@ -233,6 +254,7 @@ def _run_bag(args: argparse.Namespace, out: str | None) -> int:
             follow=args.follow,
             on_step=show,
             dynamics=dyn,
+            cost_set=args.cost_set,
         )
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -445,6 +445,7 @@ def collect_branched_episode(cfg: BranchedConfig, i: int) -> dict[str, np.ndarra
         "ending": failure,
         "mujoco": installed_version("mujoco"),
         "config": cfg.content(),
+        "costs": {t.name: float(t.weight) for t in planner.costs.terms},  # what the policy optimised
         "planner_seed": planner_seed,
         "branch_seed": branch_seed,
         "plan_s": round(plan_s, 4),
@@ -835,16 +836,17 @@ class Scoring:
 
 
 def scoring(b: BranchedState, robot: RobotSpec | None = None) -> Scoring:
-    """The :class:`Scoring` of a dataset state (costs on the planner's local map, as in a solve)."""
+    """The :class:`Scoring` of a dataset state (costs on the planner's local map, as in a solve, with
+    :func:`vertiplan.navigation.cost_context`)."""
     import torch
 
-    from vertiplan.costs import CostContext
     from vertiplan.frames import LocalFrame
-    from vertiplan.terrain import MapGrid
+    from vertiplan.navigation import cost_context
 
     frame = LocalFrame.of_map(b.map)
     m, st, g = frame.map(b.map), frame.state(b.state), frame.goal(b.goal)
-    ctx = CostContext(goal=g, map=MapGrid.from_map(m), state=st, robot=resolve_robot(robot), bounds=m.bounds)
+    # the route-aware navigation field the progress term measures along, as a planner's solve has it
+    ctx = cost_context(m, g, st, resolve_robot(robot))
     acts = torch.as_tensor(b.actions, dtype=torch.float32)
     return Scoring(map=m, state=st, goal=g, ctx=ctx, actions=acts, offset=frame.offset)
 
