@@ -9,11 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from vertiplan import branched_collect as bc
+from vertiplan.branched_collect import collect_branched
 from vertiplan.data import branched as br
 from vertiplan.data.branched import (
     SPLITS,
     BranchedConfig,
-    collect_branched,
     failure_labels,
     load_branched,
     terrain_seed,
@@ -140,7 +141,7 @@ def test_tiny_dataset_contents(tiny: Path) -> None:
 def test_same_seed_same_dataset_and_resume_after_a_kill(tiny: Path, tmp_path: Path, monkeypatch) -> None:
     cfg = BranchedConfig(split="train", seed=0, **TINY)
     # a killed run: the second episode never finishes
-    real = br.collect_branched_episode
+    real = bc.collect_branched_episode
     calls = []
 
     def dies_on_second(c: BranchedConfig, i: int):
@@ -149,7 +150,7 @@ def test_same_seed_same_dataset_and_resume_after_a_kill(tiny: Path, tmp_path: Pa
             raise KeyboardInterrupt
         return real(c, i)
 
-    monkeypatch.setattr(br, "collect_branched_episode", dies_on_second)
+    monkeypatch.setattr(bc, "collect_branched_episode", dies_on_second)
     out = tmp_path / "killed"
     with pytest.raises(KeyboardInterrupt):
         collect_branched(out, cfg, workers=1, progress=False)
@@ -157,7 +158,7 @@ def test_same_seed_same_dataset_and_resume_after_a_kill(tiny: Path, tmp_path: Pa
     with pytest.raises(ValueError, match="incomplete"):
         load_branched(out)
     (out / "episodes" / "ep_00001.npz").write_bytes(b"truncated")  # a half-written leftover
-    monkeypatch.setattr(br, "collect_branched_episode", real)
+    monkeypatch.setattr(bc, "collect_branched_episode", real)
     s = collect_branched(out, cfg, workers=1, progress=False)
     assert s["reused"] == 1 and s["states"] == 2
     _same(_arrays(out), _arrays(tiny))  # same seed, same dataset, killed or not

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from vertiplan.data.branched import BranchedConfig, collect_branched, load_branched
+from vertiplan.branched_collect import collect_branched
+from vertiplan.data.branched import BranchedConfig, load_branched
 
 pytest.importorskip("scipy")
 

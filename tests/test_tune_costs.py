@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vertiplan.data.branched import BranchedConfig, collect_branched
+from vertiplan.branched_collect import collect_branched
+from vertiplan.data.branched import BranchedConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 

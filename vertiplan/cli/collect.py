@@ -120,7 +120,8 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _run_branched(args: argparse.Namespace) -> int:
-    from vertiplan.data.branched import BranchedConfig, collect_branched
+    from vertiplan.branched_collect import collect_branched
+    from vertiplan.data.branched import BranchedConfig
 
     cfg = BranchedConfig(
         split=args.split,
