@@ -68,7 +68,13 @@ def report(records: list[dict]) -> dict:
             "v1_only": only_v1,
             "p": bs.mcnemar_exact(only_v2, only_v1),
         }
-    return {"rows": rows, "paired": pairs}
+    levels = sorted({r["level"] for r in records})
+    per_level = {
+        name: {lv: [sum(r["success"] for r in recs.values() if r["level"] == lv),
+                    sum(1 for r in recs.values() if r["level"] == lv)] for lv in levels}
+        for name, recs in ((f"{p} {cs}", recs) for (p, cs), recs in sorted(by.items()))
+    }  # fmt: skip
+    return {"rows": rows, "paired": pairs, "levels": levels, "per_level": per_level}
 
 
 def markdown(rep: dict) -> str:
@@ -91,6 +97,11 @@ def markdown(rep: dict) -> str:
         lines.append(
             f"| {p} | {q['tasks']} | {q['v1']} | {q['v2']} | {q['v2_only']} | {q['v1_only']} | {q['p']:.3g} |"
         )
+    lv = rep["levels"]
+    lines += ["", "| row | " + " | ".join(lv) + " |", "|---" * (len(lv) + 1) + "|"]
+    for name, counts in rep["per_level"].items():
+        cells = [f"{k}/{n}" if n else "-" for k, n in (counts[x] for x in lv)]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -105,15 +116,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--suite", default=str(SUITE))
     ap.add_argument("--out", default="runs/cost_sets.jsonl")
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--report-only", action="store_true", help="report every record of --out (and --more)")
+    ap.add_argument("--more", nargs="*", default=[], help="more records files for --report-only")
     args = ap.parse_args(argv)
     if args.tasks_per_level < 1 or args.workers < 1:
         raise SystemExit("error: --tasks-per-level and --workers must be >= 1")
-    specs = specs_for(args)
-    keys = {s.key for s in specs}
-    if args.report_only:
-        records = [r for r in bs.read_records(args.out) if r["key"] in keys]
+    if args.report_only:  # every record of every file given (each a run of this script)
+        records = [r for path in [args.out, *args.more] for r in bs.read_records(path)]
     else:
+        specs = specs_for(args)
+        keys = {s.key for s in specs}
         records = [r for r in bs.run_suite(specs, args.out, workers=args.workers) if r["key"] in keys]
     rep = report(records)
     md = markdown(rep)
