@@ -49,6 +49,20 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--flat-params", type=_json_dict, default=None, help="JSON params for the flat generator")
     p.add_argument("--friction-jitter", type=float, default=0.0, help="per-episode relative friction jitter")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b = p.add_argument_group("branched MuJoCo rollouts (--branched; vertiplan.data.branched)")
+    b.add_argument(
+        "--branched",
+        action="store_true",
+        help="collect MPPI's own samples at visited states, rolled out by MuJoCo (planner-ranking data)",
+    )
+    b.add_argument("--states", type=int, default=80, help="states to keep")
+    b.add_argument("--K", type=int, default=32, help="samples per state")
+    b.add_argument("--H", type=int, default=15, help="horizon, control steps")
+    b.add_argument("--C", type=int, default=10, help="continuation steps after the horizon")
+    b.add_argument("--continuation", choices=("hold", "stop"), default="hold")
+    b.add_argument("--split", choices=("train", "heldout"), default="train", help="terrain seed range")
+    b.add_argument("--stride", type=int, default=5, help="control steps between kept states")
+    b.add_argument("--per-episode", type=int, default=8, help="most states kept per episode")
     p.add_argument("--import-vertiencoder", metavar="PKL", default=None, help="convert this pickle instead")
     p.add_argument("--trust", action="store_true", help="allow unpickling --import-vertiencoder (runs code!)")
     d = p.add_argument_group("planner demonstrations (vertiplan.demonstrations)")
@@ -57,7 +71,8 @@ def add_parser(subparsers: Any) -> None:
         metavar="PIPELINE",
         default=None,
         help="drive the rock-testbed crossing with this planner pipeline instead of teleop "
-        "(--minutes-rock kept minutes, --episode-seconds the time limit per crossing)",
+        "(--minutes-rock kept minutes, --episode-seconds the time limit per crossing); with "
+        "--branched: the MPPI pipeline that drives and samples (default kinematic-mppi)",
     )
     d.add_argument(
         "--successes-only", action="store_true", help="with --policy: keep only crossings that reach the goal"
@@ -85,6 +100,10 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from vertiplan.data.collect import collect
 
+    if args.branched:
+        if args.successes_only or args.dagger_bc:
+            raise ValueError("--branched excludes --successes-only and --dagger-bc (demonstrations)")
+        return _run_branched(args)
     if args.policy is not None or args.successes_only or args.dagger_bc:
         return _run_demos(args)
     if args.import_vertiencoder:
@@ -153,4 +172,38 @@ def _run_demos(args: argparse.Namespace) -> int:
         f"{s['cpu_s']:.0f} CPU s -> {s['out']}"
     )
     print("endings: " + ", ".join(f"{k} {v}" for k, v in sorted(s["outcomes"].items())))
+    return 0
+
+
+def _run_branched(args: argparse.Namespace) -> int:
+    from vertiplan.branched_collect import collect_branched
+    from vertiplan.data.branched import BranchedConfig
+
+    cfg = BranchedConfig(
+        split=args.split,
+        seed=args.seed,
+        states=args.states,
+        policy=args.policy or "kinematic-mppi",
+        K=args.K,
+        H=args.H,
+        C=args.C,
+        continuation=args.continuation,
+        stride=args.stride,
+        per_episode=args.per_episode,
+    )
+    s = collect_branched(
+        args.out,
+        cfg,
+        workers=args.workers,
+        progress=not args.no_progress,
+        executor=args.executor,
+        ray_address=args.ray_address,
+    )
+    print(
+        f"collected {s['states']} branched states ({s['episodes']} episodes, {s['reused']} reused; "
+        + ", ".join(f"{k} {v}" for k, v in s["categories"].items())
+        + f") = {s['sample_steps']} MuJoCo sample-steps, {s['cpu_s']:.1f} CPU s, "
+        + f"{s['wall_s']:.1f} s -> {s['out']}"
+    )
+    print("sample endings: " + ", ".join(f"{k} {v}" for k, v in s["failures"].items()))
     return 0
