@@ -253,21 +253,7 @@ class WindowDataset(Dataset):
             if unknown:
                 raise ValueError(f"episodes {unknown} are not in split {split!r}")
             names = [n for n in names if n in set(episodes)]
-        self.skipped: list[str] = []
-        self.episodes: list[Episode] = []
-        self.names: list[str] = []
-        for name in names:
-            path = self.root / "episodes" / f"{name}.npz"
-            try:
-                ep = load_episode(path)
-            except EpisodeError as exc:
-                if strict:
-                    raise
-                warnings.warn(f"skipping episode {name}: {exc}", stacklevel=2)
-                self.skipped.append(name)
-                continue
-            self.episodes.append(ep)
-            self.names.append(name)
+        self._load_episodes(names, strict)
 
         # Per episode, every per-step array is stored front-padded with PAD = HISTORY - 1 rows that
         # repeat the at-rest state (pose p_0, zero delta, zero action, patch under p_0), so the window
@@ -305,6 +291,23 @@ class WindowDataset(Dataset):
             ts.append(t.astype(np.int64))
         self._ep_idx = np.concatenate(ep_idx) if ep_idx else np.zeros(0, np.int64)
         self._t = np.concatenate(ts) if ts else np.zeros(0, np.int64)
+
+    def _load_episodes(self, names: Sequence[str], strict: bool) -> None:
+        """Fill ``episodes`` / ``names`` (loaded) and ``skipped`` (unreadable; raises when ``strict``)."""
+        self.skipped: list[str] = []
+        self.episodes: list[Episode] = []
+        self.names: list[str] = []
+        for name in names:
+            try:
+                ep = load_episode(self.root / "episodes" / f"{name}.npz")
+            except EpisodeError as exc:
+                if strict:
+                    raise
+                warnings.warn(f"skipping episode {name}: {exc}", stacklevel=3)
+                self.skipped.append(name)
+                continue
+            self.episodes.append(ep)
+            self.names.append(name)
 
     def _episode_patches(self, e: int) -> tuple[torch.Tensor, torch.Tensor]:
         ep, name = self.episodes[e], self.names[e]
