@@ -31,8 +31,14 @@ EDGES = (0.0, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2)
 """Bins of z (worst tilt / static tip angle)."""
 
 
-def tilt_share_and_rollover(path: str) -> tuple[np.ndarray, np.ndarray]:
-    """z (N,) and rolled over (N,) bool for every sample of the branched dataset at ``path``."""
+def tilt_share_and_rollover(paths: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """z (N,) and rolled over (N,) bool for every sample of the branched datasets at ``paths`` (each
+    loaded on its own: their K may differ)."""
+    parts = [_one(p) for p in paths]
+    return np.concatenate([z for z, _ in parts]), np.concatenate([y for _, y in parts])
+
+
+def _one(path: str) -> tuple[np.ndarray, np.ndarray]:
     ds = load_branched(path)
     tips = (math.radians(TIP_ROLL_DEG), math.radians(TIP_PITCH_DEG))
     rollover = FAILURES.index("rollover")
@@ -53,8 +59,8 @@ def log_loss(p: np.ndarray, y: np.ndarray) -> float:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--train", required=True, help="branched dataset of training terrains")
-    ap.add_argument("--heldout", default=None, help="branched dataset of held-out terrains")
+    ap.add_argument("--train", nargs="+", required=True, help="branched datasets of training terrains")
+    ap.add_argument("--heldout", nargs="*", default=None, help="branched datasets of held-out terrains")
     args = ap.parse_args(argv)
     term = TipRiskCost()
     splits = {"train": tilt_share_and_rollover(args.train)}
@@ -71,17 +77,22 @@ def main(argv: list[str] | None = None) -> None:
             row[f"{name}_rollover"] = round(float(y[m].mean()), 3) if m.any() else None
         rows.append(row)
     meta = {}
+    # the risk prices samples the term does not reject: past the rollover angle it declares them
+    # infeasible instead, so the log-loss is over the samples below it
+    below = term.limit / math.radians(TIP_PITCH_DEG)
     for name, (z, y) in splits.items():
-        p = term.probability(torch.as_tensor(z, dtype=torch.float32)).numpy()
+        keep = z < below
+        p = term.probability(torch.as_tensor(z[keep], dtype=torch.float32)).numpy()
         meta[name] = {
             "samples": int(len(z)),
             "rollovers": int(y.sum()),
-            "log_loss_TIP_RISK": log_loss(p, y),
-            "log_loss_constant": log_loss(np.full_like(p, y.mean()), y),
+            "samples_below_limit": int(keep.sum()),
+            "log_loss_TIP_RISK": log_loss(p, y[keep]),
+            "log_loss_constant": log_loss(np.full_like(p, y[keep].mean()), y[keep]),
         }
     notes = "; ".join(
-        f"{k}: {v['samples']} samples, {v['rollovers']} rollovers, log-loss TIP_RISK "
-        f"{v['log_loss_TIP_RISK']:.3f} vs constant rate {v['log_loss_constant']:.3f}"
+        f"{k}: {v['samples']} samples, {v['rollovers']} rollovers; below 60 deg ({v['samples_below_limit']}) "
+        f"log-loss TIP_RISK {v['log_loss_TIP_RISK']:.3f} vs constant rate {v['log_loss_constant']:.3f}"
         for k, v in meta.items()
     )
     paths = write_results(
