@@ -28,15 +28,15 @@ from vertiplan.data.branched import (
     SEEDS_PER_RUN,
     SPLITS,
     BranchedConfig,
-    _check_version,
-    _ep_path,
-    _read_episode,
     categorize,
+    check_version,
+    episode_path,
     episode_terrain,
     failure_labels,
     load_branched,
     local_roughness,
     map_digest,
+    read_episode,
     terrain_map,
     terrain_seed,
 )
@@ -241,7 +241,7 @@ def _check_meta(out: Path, cfg: BranchedConfig) -> None:
     meta = json.loads(meta_path.read_text())
     if meta.get("format") != FORMAT:
         raise ValueError(f"{out} holds a {meta.get('format')!r} dataset, not a branched one")
-    _check_version(meta["simulator"].get("mujoco"), str(out))
+    check_version(meta["simulator"].get("mujoco"), str(out))
     if meta.get("content") != cfg.content():
         raise ValueError(
             f"{out} was collected with other settings ({meta.get('content')}); use a new --out "
@@ -256,12 +256,12 @@ def _scan_existing(out: Path, cfg: BranchedConfig) -> tuple[dict[int, int], dict
     cpu: dict[int, float] = {}
     for p in sorted((out / "episodes").glob("ep_*.npz")) if (out / "episodes").exists() else []:
         try:
-            d = _read_episode(p)
+            d = read_episode(p)
             ok = d["info"]["config"] == cfg.content() and d["info"]["episode"] == int(p.stem[3:])
         except Exception:  # noqa: BLE001 - a truncated or corrupt file: simulate it again
             ok = False
         if ok:
-            _check_version(d["info"].get("mujoco"), str(p))  # never mix versions in one folder
+            check_version(d["info"].get("mujoco"), str(p))  # never mix versions in one folder
             done[int(p.stem[3:])] = int(d["step"].shape[0])
             cpu[int(p.stem[3:])] = float(d["info"].get("cpu_s", 0.0))
         else:
@@ -322,7 +322,7 @@ def _run_jobs(
             info = json.loads(str(arrays["info"]))
             info["cpu_s"] = round(cpu_s, 3)
             arrays["info"] = np.asarray(json.dumps(info, sort_keys=True))
-            _save(_ep_path(out, i), arrays)
+            _save(episode_path(out, i), arrays)
             done[i], cpu[i] = int(arrays["step"].shape[0]), cpu_s
     ex.cancel([h for h, _ in inflight])
 
@@ -384,7 +384,7 @@ def collect_branched(
     last = _prefix(done, cfg.states)[1]
     assert last is not None
     for i in [j for j in done if j > last]:  # run ahead past the prefix: not part of the dataset
-        _ep_path(out, i).unlink(missing_ok=True)
+        episode_path(out, i).unlink(missing_ok=True)
         done.pop(i)
     meta.update(
         complete=True,

@@ -317,18 +317,18 @@ def failure_labels(
 
 
 # ------------------------------------------------------------------------------------ collection
-def _ep_path(out: Path, i: int) -> Path:
+def episode_path(out: Path, i: int) -> Path:
     return out / "episodes" / f"ep_{i:05d}.npz"
 
 
-def _read_episode(path: Path) -> dict[str, Any]:
+def read_episode(path: Path) -> dict[str, Any]:
     with np.load(path, allow_pickle=False) as z:
         d = {k: z[k] for k in z.files}
     d["info"] = json.loads(str(d["info"]))
     return d
 
 
-def _check_version(version: str | None, what: str) -> None:
+def check_version(version: str | None, what: str) -> None:
     here = installed_version("mujoco")
     if version != here:
         raise ValueError(
@@ -452,10 +452,10 @@ def load_branched(paths: str | Path | list[str | Path]) -> BranchedDataset:
         shapes.add((c["K"], c["H"], c["C"], c["continuation"]))
         eps, left = [], int(meta["states"])
         for i in range(int(meta["episodes"])):
-            f = _ep_path(p, i)
+            f = episode_path(p, i)
             if not f.exists():
                 raise ValueError(f"{f} is missing: rerun the collect command to re-simulate it")
-            d = _read_episode(f)
+            d = read_episode(f)
             versions[str(f)] = d["info"].get("mujoco")
             d["n"] = min(left, int(d["step"].shape[0]))
             left -= d["n"]
@@ -469,7 +469,7 @@ def load_branched(paths: str | Path | list[str | Path]) -> BranchedDataset:
             + ", ".join(f"{k}: mujoco {v}" for k, v in versions.items() if k in map(str, paths))
             + f" (versions found: {', '.join(distinct)})"
         )
-    _check_version(distinct[0], ", ".join(map(str, paths)))
+    check_version(distinct[0], ", ".join(map(str, paths)))
     if len(shapes) > 1:
         raise ValueError(
             f"branched datasets with different (K, H, C, continuation) cannot be mixed: {sorted(shapes)}"
