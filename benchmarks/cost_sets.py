@@ -32,7 +32,9 @@ def specs_for(args: argparse.Namespace) -> list[bs.EpisodeSpec]:
     per_level: dict[str, list[bs.Task]] = defaultdict(list)
     for t in tasks:
         per_level[t.level].append(t)
-    tasks = [t for lv in per_level.values() for t in lv[args.skip : args.skip + args.tasks_per_level]]
+    chosen = [lv[args.skip : args.skip + args.tasks_per_level] for lv in per_level.values()]
+    # interleaved (task i of every level before task i + 1 of any): a stopped run covers every level
+    tasks = [ts[i] for i in range(args.tasks_per_level) for ts in chosen if i < len(ts)]
     ((name, budget),) = parse_budgets(args.budget).items()
     out = []
     for t in tasks:

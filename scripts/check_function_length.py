@@ -20,7 +20,7 @@ DEFAULT_PATHS = ("vertiplan", "planners", "models")
 
 # Known offenders, each with the reason it is not split yet ("path::qualified name").
 ALLOWED: dict[str, str] = {
-    "vertiplan/bench_suite.py::make_suite_v1": "bench_suite moves to the apps layer after the i20 merge",
+    "vertiplan/bench/suite.py::make_suite_v1": "suite v1 is frozen data: one add() call per task",
     "vertiplan/cli/replan.py::add_parser": "being rewritten on another branch",
     "vertiplan/replay.py::replay_run": "being rewritten on another branch",
     "vertiplan/traversability.py::traversability_map": "being rewritten on another branch",
