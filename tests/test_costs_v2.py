@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 
-import mujoco
 import numpy as np
 import pytest
 import torch
@@ -131,7 +130,7 @@ def test_the_static_tip_angles_are_the_mujoco_models():
     com = d.subtree_com[root]
     ground = float(sim.terrain_height(com[None, :2])[0])
     contacts = np.array([d.contact[i].pos for i in range(d.ncon)])
-    assert len(contacts) >= 4 and mujoco.mj_name2id is not None
+    assert len(contacts) >= 4  # all four tyres touch the ground
     h = com[2] - ground
     roll = math.degrees(math.atan2(np.abs(contacts[:, 1] - com[1]).max(), h))
     pitch = math.degrees(math.atan2(np.abs(contacts[:, 0] - com[0]).max(), h))

@@ -453,6 +453,17 @@ TIP_PITCH_DEG = 52.0
 """Static tip-over angle in pitch (deg): atan(half the wheelbase 0.16 m / 0.125 m), as above."""
 
 
+def rolled_over(batch: TrajectoryBatch, abs_roll: Tensor, abs_pitch: Tensor, limit: float) -> Tensor:
+    """(K,) bool: some pose of the sample is past ``limit`` (rad) in |roll| or |pitch| (``abs_roll``,
+    ``abs_pitch`` (K, H)), or upside down: the rollover terms' infeasibility rule."""
+    past = (abs_roll > limit) | (abs_pitch > limit)
+    if limit > 1.5707:
+        # the up axis (z = cos(pitch) cos(roll)) can point down with both angles within the
+        # limit only when the limit reaches 90 deg; below it the check can never fire
+        past = past | (torch.cos(batch.pitch) * torch.cos(batch.roll) < 0)
+    return past.any(-1)
+
+
 TIP_RISK = ((0.3, 0.0), (1.0, 0.22), (1.154, 1.0))
 """The calibrated risk of a rollover within the next second, by the worst tilt of the horizon as a
 share z of the static tip angle: (z, probability) knots, linear between them, 0 below the first and
@@ -508,10 +519,7 @@ class TipRiskCost(BatchTerm):
     def score(self, batch, ctx):
         ar, ap = batch.roll.abs(), batch.pitch.abs()
         z = torch.maximum(ar / self.tip[0], ap / self.tip[1]).amax(-1)
-        past = (ar > self.limit) | (ap > self.limit)
-        if self.limit > 1.5707:
-            past = past | (torch.cos(batch.pitch) * torch.cos(batch.roll) < 0)
-        return self.probability(z), past.any(-1)
+        return self.probability(z), rolled_over(batch, ar, ap, self.limit)
 
 
 class RolloverCost(BatchTerm):
@@ -545,12 +553,7 @@ class RolloverCost(BatchTerm):
     def score(self, batch, ctx):
         ar, ap = batch.roll.abs(), batch.pitch.abs()
         raw = (self._barrier(ar, self.soft_roll) + self._barrier(ap, self.soft_pitch)).mean(-1)
-        past = (ar > self.limit) | (ap > self.limit)
-        if self.limit > 1.5707:
-            # the up axis (z = cos(pitch) cos(roll)) can point down with both angles within the
-            # limit only when the limit reaches 90 deg; below it the check can never fire
-            past = past | (torch.cos(batch.pitch) * torch.cos(batch.roll) < 0)
-        return raw, past.any(-1)
+        return raw, rolled_over(batch, ar, ap, self.limit)
 
 
 class StuckCost(BatchTerm):
