@@ -196,6 +196,10 @@ def test_settings_mismatch_and_bad_input_are_refused(base, tmp_path):
         collect(tmp_path / "x", minutes_rock=0, minutes_flat=0, progress=False)
     with pytest.raises(ValueError, match="unknown parameter"):
         collect(tmp_path / "x", **dict(SMALL, rock_params={"bogus": 1}))
+    with pytest.raises(ValueError, match="unknown terrain generator"):
+        collect(tmp_path / "x", **dict(SMALL, rock_generator="nope"))
+    with pytest.raises(ValueError, match="rock_generator"):  # a resume with another terrain
+        collect(work, workers=1, **dict(SMALL, rock_generator="slope_course", rock_params={}))
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "notes.txt").write_text("mine")
     with pytest.raises(ValueError, match="not a vertiplan dataset"):
@@ -284,3 +288,15 @@ def test_changed_test_fraction_is_refused_and_meta_kept(base, tmp_path):
         collect(work, workers=1, **dict(SMALL, test_fraction=0.5))
     assert (work / "meta.json").read_bytes() == before  # not re-split, not rewritten
     collect(work, workers=1, **SMALL)  # the same fraction resumes as before
+
+
+def test_rock_stream_on_another_generator(tmp_path):
+    out = tmp_path / "slopes"
+    s = collect(
+        out, workers=1, **dict(SMALL, minutes_flat=0.0, rock_generator="slope_course", rock_params={})
+    )
+    assert s["minutes"]["flat"] == 0.0 and s["minutes"]["rock"] >= 0.25
+    meta = read_meta(out)
+    assert {e["terrain"]["generator"] for e in meta["episodes"]} == {"slope_course"}
+    ep = load_episode(out / "episodes" / f"{meta['episodes'][0]['name']}.npz")
+    assert ep.terrain["generator"] == "slope_course" and ep.poses.shape[0] == ep.steps + 1

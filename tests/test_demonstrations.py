@@ -114,6 +114,28 @@ def test_demo_config_refuses_bad_input():
         DemoConfig(mode="dagger")
     with pytest.raises(ValueError, match="minutes"):
         DemoConfig(minutes=float("nan"))
+    with pytest.raises(ValueError, match="unknown terrain generator"):
+        DemoConfig(generator="nope")
+
+
+def test_demonstrations_on_another_terrain_cross_it_end_to_end(tmp_path):
+    # the slope course is 4 x 3 m: start and goal 0.3 m inside its ends, at mid-width (+- jitter)
+    cfg = DemoConfig(generator="slope_course", minutes=0.02, max_time=1.0, successes_only=False)
+    for k in (0, 1):
+        ref, start, goal, _ = attempt_task(cfg, k)
+        assert ref["generator"] == "slope_course"
+        assert {round(start[0], 6), round(goal.x, 6)} == {0.3, 3.7}
+        assert abs(start[1] - 1.5) <= 0.25 and abs(goal.y - 1.5) <= 0.3
+    s = collect_demos(tmp_path / "d", cfg, progress=False)
+    assert s["kept"] == s["attempts"] >= 1
+    # a folder made before the option existed (no "generator" in its config) resumes as rock_testbed
+    old = tmp_path / "old"
+    collect_demos(old, minutes=0.02, max_time=0.5, max_attempts=1, successes_only=False, progress=False)
+    c = json.loads((old / "demo_config.json").read_text())
+    del c["generator"]
+    (old / "demo_config.json").write_text(json.dumps(c))
+    s = collect_demos(old, minutes=0.02, max_time=0.5, max_attempts=1, successes_only=False, progress=False)
+    assert s["attempts"] == 1
 
 
 def test_deployment_benchmark_table_and_paired_test(tmp_path):

@@ -21,6 +21,7 @@ def test_registry_names() -> None:
         "ramp",
         "step",
         "side_slope",
+        "slope_course",
         "boulder_field",
         "cul_de_sac",
     }
@@ -36,7 +37,7 @@ def test_deterministic_floor_and_origin(name: str) -> None:
     assert a.heights.min() == 0.0  # floor at z = 0, nothing below it
 
 
-@pytest.mark.parametrize("name", ["rock_testbed", "boulder_field"])
+@pytest.mark.parametrize("name", ["rock_testbed", "boulder_field", "slope_course"])
 def test_seed_changes_random_terrains(name: str) -> None:
     assert not np.array_equal(generate(name, seed=1).heights, generate(name, seed=2).heights)
 
@@ -298,3 +299,21 @@ def test_cul_de_sac_u_opens_towards_the_start() -> None:
     assert h(3.4, 0.3) == 0.0 and h(4.5, 1.5) == 0.0  # a way round outside the U
     # a disc the robot's size can get from the start to the goal (round an arm), not straight through
     assert _passable(m, (0.5, 1.5), (5.5, 1.5))
+
+
+def test_slope_course_draws_ramps_up_and_down_and_side_slopes() -> None:
+    kinds = set()
+    for seed in range(24):
+        m = generate("slope_course", seed=seed)
+        h = m.heights.astype(np.float64)
+        gx, gy = np.gradient(h, m.resolution)
+        deg_x, deg_y = np.degrees(np.arctan(np.abs(gx).max())), np.degrees(np.arctan(np.abs(gy).max()))
+        if deg_y > 1.0:  # a side slope: rises along +y, steepest at the far end in x
+            assert 19.5 <= deg_y <= 50.5 and h[-1, -1] > h[0, -1]
+            kinds.add("side")
+        else:
+            assert 9.5 <= deg_x <= 50.5  # a ramp of 10 deg to max_deg; up (far end high) or down
+            kinds.add("up" if h[-1].mean() > h[0].mean() else "down")
+    assert kinds == {"side", "up", "down"}
+    with pytest.raises(ValueError, match="max_deg"):
+        generate("slope_course", max_deg=85.0)

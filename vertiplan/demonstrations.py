@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from vertiplan.terrain import GENERATORS, generate
 from vertiplan.types import DT, Goal, Plan, RobotSpec, State
 
 __all__ = [
@@ -78,6 +79,9 @@ class DemoConfig:
     terrain_params: dict[str, Any] = field(default_factory=dict)
     settings: dict[str, Any] = field(default_factory=dict)
     mode: str = "demo"
+    generator: str = "rock_testbed"
+    """Terrain generator (:data:`vertiplan.terrain.GENERATORS`); off the rock testbed the task runs
+    along x from 0.3 m inside one end of the map to 0.3 m inside the other, at mid-width."""
     bc: str = ""
     """DAgger only: the BC policy -- a pipeline name ("verticoder-bc", "e2e-bc") or "PIPELINE=STEM"
     with a checkpoint stem of its model (a trained run's OUT/model)."""
@@ -108,6 +112,8 @@ class DemoConfig:
                 raise ValueError(f"bc must name verticoder-bc or e2e-bc, got {self.bc!r}")
         if not 0.0 <= float(self.beta) <= 1.0:
             raise ValueError(f"beta must be in [0, 1], got {self.beta}")
+        if self.generator not in GENERATORS:
+            raise ValueError(f"unknown terrain generator {self.generator!r}; valid: {sorted(GENERATORS)}")
 
 
 def demo_terrain_seed(cfg: DemoConfig, j: int) -> int:
@@ -120,11 +126,14 @@ def demo_terrain_seed(cfg: DemoConfig, j: int) -> int:
 def attempt_task(cfg: DemoConfig, k: int) -> tuple[dict[str, Any], tuple[float, float, float], Goal, int]:
     """(terrain reference, start (x, y, yaw), goal, sim seed) of attempt ``k``: pure in (cfg, k)."""
     j = k // cfg.episodes_per_terrain
-    ref = {"generator": "rock_testbed", "seed": demo_terrain_seed(cfg, j), "params": dict(cfg.terrain_params)}
+    ref = {"generator": cfg.generator, "seed": demo_terrain_seed(cfg, j), "params": dict(cfg.terrain_params)}
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, _STREAM[cfg.mode], k]))
-    y0, y1 = 0.65 + rng.uniform(-0.25, 0.25), 0.65 + rng.uniform(-0.3, 0.3)
+    (x0, x1), yc = (0.3, 2.8), 0.65  # the rock testbed's ends (3.1 x 1.3 m)
+    if cfg.generator != "rock_testbed":
+        bx0, bx1, by0, by1 = generate(ref["generator"], seed=ref["seed"], **ref["params"]).bounds
+        (x0, x1), yc = (bx0 + 0.3, bx1 - 0.3), 0.5 * (by0 + by1)
+    y0, y1 = yc + rng.uniform(-0.25, 0.25), yc + rng.uniform(-0.3, 0.3)
     yaw = rng.uniform(-0.3, 0.3)
-    x0, x1 = 0.3, 2.8
     if k % 2 == 1:  # the other way across
         x0, x1, yaw = x1, x0, math.pi + yaw
     return (
@@ -278,6 +287,7 @@ def _check_out(out: Path, cfg: DemoConfig) -> None:
     if cfg_path.exists():
         old = json.loads(cfg_path.read_text())
         old.pop("minutes", None)
+        old.setdefault("generator", "rock_testbed")  # made before the option existed
         now = {k: v for k, v in json.loads(json.dumps(asdict(cfg))).items() if k != "minutes"}
         if old != now:
             diff = sorted(k for k in now if old.get(k) != now[k])

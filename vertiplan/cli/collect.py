@@ -45,7 +45,12 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--test-fraction", type=float, default=0.1, help="fraction of terrains held out for test")
     p.add_argument("--episode-seconds", type=float, default=30.0, help="maximum episode length, s")
     p.add_argument("--episodes-per-terrain", type=int, default=2)
-    p.add_argument("--rock-params", type=_json_dict, default=None, help="JSON params for rock_testbed")
+    p.add_argument(
+        "--rock-generator",
+        default="rock_testbed",
+        help="terrain generator of the rock stream (e.g. slope_course: ramps and side slopes)",
+    )
+    p.add_argument("--rock-params", type=_json_dict, default=None, help="JSON params for the rock generator")
     p.add_argument("--flat-params", type=_json_dict, default=None, help="JSON params for the flat generator")
     p.add_argument("--friction-jitter", type=float, default=0.0, help="per-episode relative friction jitter")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -129,6 +134,7 @@ def _run(args: argparse.Namespace) -> int:
         episodes_per_terrain=args.episodes_per_terrain,
         rock_params=args.rock_params,
         flat_params=args.flat_params,
+        rock_generator=args.rock_generator,
         friction_jitter=args.friction_jitter,
         progress=not args.no_progress,
         executor=args.executor,
@@ -160,6 +166,7 @@ def _run_demos(args: argparse.Namespace) -> int:
         test_fraction=args.test_fraction,
         successes_only=bool(args.successes_only),
         terrain_params=dict(args.rock_params or {}),
+        generator=args.rock_generator,
         mode="dagger" if args.dagger_bc else "demo",
         bc=args.dagger_bc or "",
         beta=args.beta,

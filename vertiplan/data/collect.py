@@ -370,6 +370,7 @@ def collect(
     episodes_per_terrain: int = 2,
     rock_params: dict[str, Any] | None = None,
     flat_params: dict[str, Any] | None = None,
+    rock_generator: str = "rock_testbed",
     friction_jitter: float = 0.0,
     robot: RobotSpec | None = None,
     progress: bool = True,
@@ -383,6 +384,9 @@ def collect(
     (each episode a Ray task, ``workers`` of them in flight, on a local Ray instance or the cluster
     at ``ray_address``; :mod:`vertiplan.executors`, shared with the closed-loop suite). Episodes come
     back to this process, which alone writes ``out``; the dataset is the same for every executor.
+
+    ``rock_generator``: the terrain generator of the "rock" stream (default the rock testbed; e.g.
+    ``"slope_course"`` for a dataset of ramps and side slopes, with ``minutes_flat=0``).
 
     ``start_method``: multiprocessing start method of the workers (default "fork" where the
     platform has it: workers start instantly and need no ``if __name__ == "__main__"`` guard; they
@@ -400,6 +404,7 @@ def collect(
         episode_seconds=episode_seconds,
         episodes_per_terrain=episodes_per_terrain,
         test_fraction=test_fraction,
+        rock_generator=rock_generator,
         rock_params=dict(DEFAULT_PARAMS["rock"] if rock_params is None else rock_params),
         flat_params=dict(DEFAULT_PARAMS["flat"] if flat_params is None else flat_params),
         friction_jitter=friction_jitter,

@@ -165,6 +165,29 @@ def side_slope(
     return _make(np.tan(angle)[:, None] * y[None, :], resolution)
 
 
+def slope_course(
+    max_deg: float = 50.0,
+    length: float = 4.0,
+    width: float = 3.0,
+    resolution: float = 0.02,
+    seed: int = 0,
+) -> ElevationMap:
+    """A seeded training slope (for collecting data on slopes): with equal odds a :func:`ramp` (10 deg
+    to ``max_deg``, rising along +x three times in four, else descending; 0.8-2 m long with a flat top)
+    or a :func:`side_slope` steepening to 20 deg .. ``max_deg``; run-in 0.5-1.5 m. The suite's slope
+    tasks are fixed ramps and side slopes; these draw their angles and lengths from ``seed``."""
+    max_deg = float(max_deg)
+    if not math.isfinite(max_deg) or not 20.0 <= max_deg < 80.0:
+        raise ValueError(f"max_deg must be within [20, 80) degrees, got {max_deg!r}")
+    rng = np.random.default_rng(seed)
+    run_in = float(rng.uniform(0.5, 1.5))
+    if rng.random() < 0.5:
+        deg = float(rng.uniform(10.0, max_deg)) * (1.0 if rng.random() < 0.75 else -1.0)
+        ramp_length = float(rng.uniform(0.8, 2.0))
+        return ramp(deg, run_in, ramp_length, length, width, resolution)
+    return side_slope(float(rng.uniform(20.0, max_deg)), run_in, length, width, resolution)
+
+
 def boulder_field(
     density: float = 0.3,
     max_height: float = 0.5,
@@ -401,6 +424,7 @@ GENERATORS: dict[str, Callable[..., ElevationMap]] = {
     "ramp": ramp,
     "step": step,
     "side_slope": side_slope,
+    "slope_course": slope_course,
     "boulder_field": boulder_field,
     "cul_de_sac": cul_de_sac,
 }
