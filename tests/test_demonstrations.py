@@ -23,6 +23,7 @@ from vertiplan.demonstrations import (
     demo_terrain_seed,
     merge_datasets,
     pulled_goals,
+    run_attempt,
 )
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -193,3 +194,10 @@ def test_bc_stops_safely_off_map_upside_down_and_refuses_nan(name):
         vp.State(
             pose=np.array([np.nan, 0.65, 0.1, 0, 0, 0]), poses=np.zeros((20, 6)), actions=np.zeros((20, 2))
         )
+
+
+def test_an_attempt_set_down_past_its_tipping_angle_is_a_failure_not_an_error():
+    # attempt 3 of this config starts at the far end of a side slope, steeper than the robot tips
+    cfg = DemoConfig(generator="slope_course", seed=4, successes_only=False)
+    rec, ep = run_attempt(cfg, 3)
+    assert ep is None and rec["reason"] == "rollover" and rec["steps"] == 0 and not rec["kept"]

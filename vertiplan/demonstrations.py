@@ -201,7 +201,12 @@ def run_attempt(cfg: DemoConfig, k: int) -> tuple[dict[str, Any], Any]:
         rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 99, k]))
         planner = _Dagger(_bc_planner(cfg.bc, m, cfg.seed), expert, float(cfg.beta), rng)
     t0 = time.process_time()
-    res = run_episode(sim, planner, goal, max_time=cfg.max_time, seed=cfg.seed + k, start=start)
+    sim.reset(start)
+    if sim.failure is not None:  # e.g. set down on a side slope past its tipping angle: nothing to drive
+        rec = {"key": str(k), "attempt": k, "terrain": ref, "start": list(start), "goal": [goal.x, goal.y],
+               "success": False, "reason": sim.failure, "steps": 0, "cpu_s": 0.0, "kept": False}  # fmt: skip
+        return rec, None
+    res = run_episode(sim, planner, goal, max_time=cfg.max_time, seed=cfg.seed + k)
     rec = {
         "key": str(k),
         "attempt": k,
