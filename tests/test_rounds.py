@@ -1,0 +1,57 @@
+"""benchmarks/rounds.py: rounds paired on the tasks every round of a pipeline ran, references on them."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from benchmarks import rounds  # noqa: E402
+
+
+def _rec(task: str, pipeline: str, reason: str, config: str = "K32-H10-v2") -> dict:
+    level = task.split("/")[0]
+    key = f"{task}|{pipeline}|{config}|lockstep|1|0"
+    return {"key": key, "task": task, "level": level, "pipeline": pipeline, "config": config,
+            "success": reason == "goal", "reason": reason}  # fmt: skip
+
+
+def _write(path: Path, recs: list[dict]) -> str:
+    path.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    return str(path)
+
+
+def test_rounds_pair_on_common_tasks_and_references_follow(tmp_path):
+    p = "tal-mppi"
+    before = [("slopes/00", "timeout"), ("slopes/01", "goal"), ("rock/00", "rollover"), ("rock/09", "goal")]
+    after = [("slopes/00", "goal"), ("slopes/01", "goal"), ("rock/00", "goal")]
+    r0 = _write(tmp_path / "r0.jsonl", [_rec(t, p, why) for t, why in before])
+    # a record of another config (budget) does not count
+    r1 = _write(
+        tmp_path / "r1.jsonl", [_rec(t, p, why) for t, why in after] + [_rec("rock/09", p, "goal", "K64")]
+    )
+    ref = _write(
+        tmp_path / "pp.jsonl",
+        [_rec("slopes/00", "pure-pursuit", "stuck"), _rec("rock/09", "pure-pursuit", "goal")],
+    )
+    data = {n: rounds.by_task([f], "K32-H10-v2") for n, f in (("r0", r0), ("r1", r1))}
+    rep = rounds.report(data, rounds.by_task([ref], "K32-H10-v2"))
+    assert rep["tasks"] == 3  # rock/09 only in r0: not common
+    (q,) = rep["paired"]
+    assert (q["tasks"], q["before"], q["after"], q["gained"], q["lost"]) == (3, 1, 3, 2, 0)
+    assert q["p"] == pytest.approx(0.5)
+    rows = {r["row"]: r for r in rep["rows"]}
+    assert rows["tal-mppi r1"]["levels"] == {"rock": "1/1", "slopes": "2/2"}
+    assert rows["tal-mppi r0"]["timeout"] == 1 and rows["tal-mppi r0"]["rollover"] == 1
+    (ref_row,) = [r for name, r in rows.items() if name.startswith("pure-pursuit")]
+    assert ref_row["n"] == 1 and ref_row["stuck"] == 1  # only the task the rounds share
+    assert "| tal-mppi | r1 vs r0 | 3 | 1 | 3 | 2 | 0 | 0.5 |" in rounds.markdown(rep)
+
+
+def test_round_argument_is_checked():
+    assert rounds.parse_round("r1=a.jsonl,b.jsonl") == ("r1", ["a.jsonl", "b.jsonl"])
+    with pytest.raises(SystemExit, match="NAME=FILE"):
+        rounds.parse_round("r1")
