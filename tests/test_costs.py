@@ -233,3 +233,25 @@ def test_default_costs_weight_overrides_and_bad_input():
         CostFunction([GoalCost(), GoalCost()])
     with pytest.raises(ValueError, match="Goal"):
         CostContext(goal=(1.0, 2.0), map=_map(), state=vp.State.at_rest(np.zeros(6)))
+
+
+def test_cost_sets_are_one_table_of_terms_and_weights():
+    """The weights of every set live in vertiplan.costs.sets, one per term of the set, in the order
+    the set scores; v1 is the set as it was built before it moved there (each term's default)."""
+    from vertiplan.costs import COST_SET_TERMS, COST_SET_WEIGHTS, COST_SETS, V1_WEIGHTS
+
+    assert COST_SETS == ("v2", "v1") and set(COST_SET_WEIGHTS) == set(COST_SETS)
+    for cs in COST_SETS:
+        terms = default_costs(cs)
+        assert [type(t) for t in terms] == list(COST_SET_TERMS[cs])
+        assert {t.name: t.weight for t in terms} == COST_SET_WEIGHTS[cs]
+    v1 = [
+        GoalCost(),
+        RolloverCost(),
+        StuckCost(),
+        HighCentreCost(),
+        SteepFaceCost(),
+        MapCost(),
+        ControlCost(),
+    ]
+    assert V1_WEIGHTS == {t.name: t.weight for t in v1}

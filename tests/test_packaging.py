@@ -53,6 +53,7 @@ def test_wheel_contains_mapped_packages_and_imports(tmp_path: Path) -> None:
         "vertiplan/io/maps.py",
         "vertiplan/io/gridmap.py",
         "vertiplan/cli/__init__.py",
+        "vertiplan/costs/__init__.py",
     ):
         assert f in names, f"{f} missing from {whl.name}"
     assert not any(n.startswith(("planners/", "models/")) for n in names), "top-level planners/models leaked"
