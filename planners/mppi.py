@@ -34,11 +34,13 @@ same seed gives the same plans.
 :class:`MPPI` is the sampler/optimiser over any ``evaluate(actions (K, H, 2)) -> (cost (K,),
 infeasible (K,) bool)``; :class:`MPPIPlanner` binds it to a :class:`vertiplan.dynamics.Dynamics`,
 the cost terms (:mod:`vertiplan.costs`) and a map, and answers ``plan(state, goal) -> Plan``.
+The support pieces live beside this file: the noise and the stalled robot's widened search in
+:mod:`vertiplan.planners.mppi_sampling`, the rollout + scoring of the samples and the chosen plan's
+score (read when first asked for) in :mod:`vertiplan.planners.mppi_scoring`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from collections.abc import Callable, Iterable
@@ -54,25 +56,41 @@ from vertiplan.costs import INFEASIBLE_COST, CostContext, CostFunction, CostResu
 from vertiplan.dynamics import Dynamics
 from vertiplan.frames import LocalFrame
 from vertiplan.navigation import NavigationField, navigation_field, no_route
+from vertiplan.planners.mppi_sampling import (
+    PRIMITIVES,
+    STALL_PROGRESS,
+    STALL_SECONDS,
+    STALL_WIDEN,
+    StallMonitor,
+    primitive_actions,
+    route_to_go,
+    sample_noise,
+)
+from vertiplan.planners.mppi_scoring import (
+    Chosen,
+    Evaluation,
+    Evaluator,
+    Score,
+    deferred_info,
+    deferred_plan,
+    rejected_by,
+    sync_device,
+)
 from vertiplan.planning import MPPISettings
 from vertiplan.safety import safe_stop, unactionable
 from vertiplan.terrain import MapGrid
 from vertiplan.types import DT, ElevationMap, Goal, Plan, PlanInfo, PlanTimings, RobotSpec, State
 
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-@dataclass
-class Evaluation:
-    """What ``evaluate`` returns for one batch: ``cost`` (K,), ``infeasible`` (K,) bool, and any
-    ``payload`` the caller wants back for the last iteration (e.g. poses and per-term costs)."""
-
-    cost: Tensor
-    infeasible: Tensor
-    payload: Any = None
+__all__ = [
+    "MPPI",
+    "MPPIPlanner",
+    "MPPIResult",
+    "Evaluation",
+    "STALL_SECONDS",
+    "STALL_PROGRESS",
+    "STALL_WIDEN",
+    "PRIMITIVES",
+]
 
 
 @dataclass
@@ -143,21 +161,7 @@ class MPPI:
 
     def sample_noise(self, widen: float = 1.0) -> Tensor:
         """(K, H, 2) noise with per-step std ``widen * sigma`` (white or AR(1)-smoothed along H)."""
-        s = self.settings
-        w = torch.randn(s.K, s.H, 2, generator=self.generator, device=self.device)
-        if s.noise == "smooth" and s.smoothing > 0 and s.H > 1:
-            a = s.smoothing
-            b = math.sqrt(1.0 - a * a)
-            # the recursion runs along H on (H, K, 2) rows, each a contiguous block (two kernels a
-            # step on strided slices cost several times more); same operations, same rounding
-            bw = w.transpose(0, 1).mul(b)  # (H, K, 2) contiguous: b * w_h for every step at once
-            bw[0] = w[:, 0]
-            rows = bw.unbind(0)  # views, taken once
-            for h in range(1, s.H):  # H is short (10-50); K is vectorised
-                rows[h].add_(rows[h - 1] * a)  # b w_h + a out_{h-1} == a out_{h-1} + b w_h
-            # back to (K, H, 2), written contiguously by the sigma product itself (no extra copy)
-            return torch.mul(bw.transpose(0, 1), self._sigma(widen), out=torch.empty_like(w))
-        return w * self._sigma(widen)
+        return sample_noise(self.settings, self._sigma(widen), self.generator)
 
     def optimize(
         self, evaluate: Callable[[Tensor], Evaluation], widen: float = 1.0, extra: Tensor | None = None
@@ -192,10 +196,10 @@ class MPPI:
             if extra is not None:
                 V[-extra.shape[0] :] = extra.to(V)
             eps_c = V - self.U  # the clamped perturbation (module docstring)
-            _sync(self.device)
+            sync_device(self.device)
             t0 = time.perf_counter()
             ev = evaluate(V)
-            _sync(self.device)
+            sync_device(self.device)
             t_eval += time.perf_counter() - t0
             # Guard: a NaN/inf cost never reaches the weights (treated as the worst finite cost).
             S = torch.nan_to_num(ev.cost.to(torch.float32), nan=1e30, posinf=1e30, neginf=-1e30).clamp(
@@ -232,41 +236,6 @@ class MPPI:
             any_feasible=best_actions is not None,
             seconds={"total": time.perf_counter() - t_start, "evaluate": t_eval},
         )
-
-
-STALL_SECONDS = 2.0
-"""s; an MPPI planner that gained less than :data:`STALL_PROGRESS` along the route over this long
-(and is not at the goal) is stalled: it widens its search until it moves again."""
-STALL_PROGRESS = 0.05
-"""m of route progress (navigation function, or straight-line distance without one)."""
-STALL_WIDEN = 2.0
-"""Noise scale of a stalled solve (sigma x 2, the control term with it)."""
-PRIMITIVES = ((-0.6, 0.0), (-0.6, 1.0), (-0.6, -1.0), (0.8, 1.0), (0.8, -1.0), (1.0, 0.0))
-"""(throttle, steering) held over the horizon, added to a stalled solve's samples: back off
-straight or turning, full lock either way, straight at full throttle (Ackermann: no turn in place)."""
-
-
-class _Progress:
-    """Route distance to go at each plan (time, m): is the robot stalled? (module constants)."""
-
-    def __init__(self) -> None:
-        self.log: list[tuple[float, float]] = []
-
-    def reset(self) -> None:
-        self.log.clear()
-
-    def update(self, t: float, to_go: float, done: float) -> float | None:
-        """Record ``to_go`` (m) at time ``t`` (s); -> seconds stalled, or None when not stalled
-        (moving, at the goal: ``to_go <= done``, or less than STALL_SECONDS of history)."""
-        if self.log and t < self.log[-1][0]:  # time went back: a new episode without reset()
-            self.log.clear()
-        self.log.append((t, to_go))
-        while len(self.log) > 2 and self.log[1][0] <= t - STALL_SECONDS:
-            self.log.pop(0)
-        t0, d0 = self.log[0]
-        if to_go <= done or t - t0 < STALL_SECONDS - 1e-6:
-            return None
-        return None if d0 - to_go >= STALL_PROGRESS else t - t0
 
 
 class MPPIPlanner:
@@ -319,7 +288,7 @@ class MPPIPlanner:
         )
         self.device = self.optimizer.device
         self.name = name or f"{dynamics.name}-mppi"
-        self._progress = _Progress()
+        self._stall = StallMonitor()
         self.map: ElevationMap | None = None
         if map is not None:
             self.set_map(map)
@@ -351,7 +320,7 @@ class MPPIPlanner:
         if seed is not None:
             self.optimizer.seed = int(seed)
         self.optimizer.reset()
-        self._progress.reset()
+        self._stall.reset()
 
     def plan(self, state: State, goal: Goal) -> Plan:
         """One MPPI solve from ``state`` towards ``goal`` -> Plan (actions (H, 2), poses (H, 6))."""
@@ -368,8 +337,8 @@ class MPPIPlanner:
         frame = self._frame
         state, goal = frame.state(state), frame.goal(goal)  # everything below is in the local frame
         nav = navigation_field(self._local_map, goal, self.robot) if self.costs.needs_nav else None
-        evaluate = _Evaluator(self, state, goal, nav)
-        stalled = self._progress.update(state.time, self._to_go(state, goal, nav), 0.5 * goal.tolerance)
+        evaluate = self._evaluator(state, goal, nav)
+        stalled = self._stall.update(state.time, route_to_go(state, goal, nav), 0.5 * goal.tolerance)
         if not opt.settings.widen_on_stall:
             stalled = None
         with torch.inference_mode():
@@ -377,8 +346,9 @@ class MPPIPlanner:
                 opt.shift()
             if stalled is None:
                 r = opt.optimize(evaluate)
-            else:
-                r = opt.optimize(evaluate, widen=STALL_WIDEN, extra=self._primitives())
+            else:  # wider noise, and fixed primitives among the samples
+                extra = primitive_actions(opt.settings.H, self.device)
+                r = opt.optimize(evaluate, widen=STALL_WIDEN, extra=extra)
             # The optimised plan itself: one more rollout (K = 1) and the terms that can reject it.
             # Whether it is feasible decides what is returned; its other terms only fill Plan.cost
             # and PlanInfo.costs, so they are scored when first read (the same numbers, bit for bit).
@@ -387,20 +357,18 @@ class MPPIPlanner:
             poses = evaluate.rollout(U)
             later = type(self.costs) is CostFunction
             res = evaluate.feasibility(poses, U) if later else evaluate.score(poses, U)
-            if bool(res.infeasible[0]) or not later:
+            deferred = later and not bool(res.infeasible[0])
+            if deferred:  # info.costs, info.mean_costs and Plan.cost filled from the results when first read
+                score = Score(later=(self.costs.snapshot(), poses, U, evaluate.ctx))
+                chosen = Chosen(U[0], poses[0], score)
+                info = deferred_info(score, r.last.payload[1], planner=self.name, dynamics=self.dynamics.name)
+            else:
                 info = PlanInfo(planner=self.name, dynamics=self.dynamics.name)
-                score = _Score(result=evaluate.score(poses, U) if later else res)
-                chosen = _Chosen(U[0], poses[0], score)
+                chosen = Chosen(U[0], poses[0], Score(result=evaluate.score(poses, U) if later else res))
                 if bool(res.infeasible[0]):
                     chosen = self._recover(state, r, chosen, evaluate, info)
-            else:
-                score = _Score(later=(self.costs.snapshot(), poses, U, evaluate.ctx))
-                chosen = _Chosen(U[0], poses[0], score)
-                info = _ScoredInfo(planner=self.name, dynamics=self.dynamics.name)
         last_poses, last_res = r.last.payload
-        if isinstance(info, _ScoredInfo):  # both filled from the results when first read
-            info._score, info._last = score, last_res
-        else:
+        if not deferred:
             info.mean_costs = summarize(last_res)
         info.n_infeasible = int(last_res.infeasible.sum())
         if stalled is not None:
@@ -425,20 +393,22 @@ class MPPIPlanner:
         if chosen.score.done:
             info.costs = summarize(chosen.score.result(), 0)
             return Plan(actions=a, poses=p, cost=min(chosen.cost, 10 * INFEASIBLE_COST), info=info)
-        return _ScoredPlan(actions=a, poses=p, info=info, score=chosen.score)
+        return deferred_plan(a, p, info, chosen.score)
 
     # --- helpers ---------------------------------------------------------------------------------
-    @staticmethod
-    def _to_go(state: State, goal: Goal, nav: NavigationField | None) -> float:
-        """Route distance (m-equivalent) from the robot to the goal; straight-line without a field."""
-        xy = torch.as_tensor(state.pose[:2], dtype=torch.float32)
-        if nav is None:
-            return float(torch.linalg.vector_norm(xy - torch.tensor([goal.x, goal.y])))
-        return float(nav.query(xy))
-
-    def _primitives(self) -> Tensor:
-        H = self.optimizer.settings.H
-        return torch.tensor(PRIMITIVES, dtype=torch.float32, device=self.device)[:, None].expand(-1, H, 2)
+    def _evaluator(self, state: State, goal: Goal, nav: NavigationField | None) -> Evaluator:
+        """The solve's ``evaluate``: rollouts on the local map, scored in this solve's CostContext."""
+        ctx = CostContext(
+            nav=nav,
+            goal=goal,
+            map=self._grid,
+            state=state,
+            robot=self.robot,
+            dt=DT,
+            device=self.device,
+            bounds=self._local_map.bounds,
+        )
+        return Evaluator(self.dynamics, self.costs, self._local_map, state, ctx)
 
     @staticmethod
     def _flag_navigation(info: PlanInfo, nav: NavigationField | None, state: State) -> None:
@@ -463,8 +433,8 @@ class MPPIPlanner:
             info.reason = f"{info.reason}; {why}" if info.reason else why
 
     def _recover(
-        self, state: State, r: MPPIResult, rejected: _Chosen, evaluate: _Evaluator, info: PlanInfo
-    ) -> _Chosen:
+        self, state: State, r: MPPIResult, rejected: Chosen, evaluate: Evaluator, info: PlanInfo
+    ) -> Chosen:
         """The optimised plan is infeasible: the best feasible sample, else the safe action (stop)."""
         opt = self.optimizer
         if r.any_feasible:
@@ -472,12 +442,11 @@ class MPPIPlanner:
             # averaged into the rock): fall back to the best sample actually rolled out.
             b = r.best_actions[None]
             ev = evaluate(b)
-            chosen = _Chosen(b[0], ev.payload[0][0], _Score(result=ev.payload[1]))
+            chosen = Chosen(b[0], ev.payload[0][0], Score(result=ev.payload[1]))
             opt.U = b[0].clone()
             info.fallback = "best_sample"
-            info.reason = (
-                f"optimised plan infeasible ({_why(rejected.score.result(), 0)}); returned the best sample"
-            )
+            by = rejected_by(rejected.score.result(), 0)
+            info.reason = f"optimised plan infeasible ({by}); returned the best sample"
             return chosen
         info.infeasible = True
         last_res: CostResult = r.last.payload[1]
@@ -492,7 +461,7 @@ class MPPIPlanner:
         opt.U = stop.clone()  # next solve starts from standing still
         pose = torch.as_tensor(state.pose, dtype=torch.float32, device=self.device).expand(H, 6)
         # the rejected plan's terms stay in info.costs: they say why it was rejected
-        return _Chosen(actions=stop, poses=pose, score=rejected.score)
+        return Chosen(actions=stop, poses=pose, score=rejected.score)
 
     def _attach_rollouts(
         self, info: PlanInfo, r: MPPIResult, poses: Tensor, res: CostResult, frame: LocalFrame
@@ -504,180 +473,3 @@ class MPPIPlanner:
         info.rollouts = frame.poses_to_world(poses[order].float().cpu().numpy())
         info.rollout_costs = res.total[order].float().cpu().numpy()
         info.rollout_actions = r.samples[order].float().cpu().numpy()
-
-
-class _Score:
-    """The chosen plan's CostResult (batch of one): given (``result``), or scored on first
-    :meth:`result` from ``later`` = (a :meth:`CostFunction.snapshot`, poses (1, H, 6), actions
-    (1, H, 2), the solve's CostContext), exactly as the planner would have scored it at once."""
-
-    def __init__(self, result: CostResult | None = None, later: tuple | None = None) -> None:
-        self._result, self._later = result, later
-
-    @property
-    def done(self) -> bool:
-        return self._result is not None
-
-    def result(self) -> CostResult:
-        if self._result is None:
-            costs, poses, actions, ctx = self._later
-            with torch.inference_mode():
-                self._result = costs(poses, actions, ctx)
-            self._later = None  # the inputs are no longer needed
-        return self._result
-
-
-@dataclass
-class _Chosen:
-    """The plan handed out: ``actions`` (H, 2), ``poses`` (H, 6) and its :class:`_Score`, whose
-    terms go into ``PlanInfo.costs`` and total into ``Plan.cost``."""
-
-    actions: Tensor
-    poses: Tensor
-    score: _Score
-
-    @property
-    def cost(self) -> float:
-        return float(self.score.result().total[0])
-
-
-class _ScoredInfo(PlanInfo):
-    """A PlanInfo whose ``costs`` (the chosen plan's terms, from ``_score``) and ``mean_costs`` (the
-    last iteration's sample means, from the CostResult ``_last``) are summarised on first read.
-    Copies and pickles are plain PlanInfos with the values filled in."""
-
-    _score: _Score | None = None
-    _last: CostResult | None = None
-
-    @property  # type: ignore[override]
-    def costs(self) -> dict[str, float]:
-        d = self.__dict__
-        if d.get("_score") is not None:
-            d["_costs"], d["_score"] = summarize(d["_score"].result(), 0), None
-        return d["_costs"]
-
-    @costs.setter
-    def costs(self, value: dict[str, float]) -> None:
-        self.__dict__["_costs"], self.__dict__["_score"] = value, None
-
-    @property  # type: ignore[override]
-    def mean_costs(self) -> dict[str, float]:
-        d = self.__dict__
-        if d.get("_last") is not None:
-            d["_mean_costs"], d["_last"] = summarize(d["_last"]), None
-        return d["_mean_costs"]
-
-    @mean_costs.setter
-    def mean_costs(self, value: dict[str, float]) -> None:
-        self.__dict__["_mean_costs"], self.__dict__["_last"] = value, None
-
-    def __reduce__(self) -> tuple:
-        return _plain_info, (self._fields(),)
-
-    def _fields(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(PlanInfo)}
-
-
-def _plain_info(fields: dict[str, Any]) -> PlanInfo:
-    info = PlanInfo.__new__(PlanInfo)
-    info.__dict__.update(fields)  # already checked when the original was built
-    return info
-
-
-class _ScoredPlan(Plan):
-    """A Plan whose ``cost`` is scored on first read (with ``info.costs``, from one :class:`_Score`).
-    Copies and pickles are plain Plans with the values filled in; ``dataclasses.replace`` works."""
-
-    def __init__(
-        self,
-        actions: Any,
-        poses: Any,
-        cost: float = 0.0,
-        info: PlanInfo | None = None,
-        score: _Score | None = None,
-    ) -> None:
-        super().__init__(actions=actions, poses=poses, cost=cost, info=PlanInfo() if info is None else info)
-        self.__dict__["_score"] = score
-
-    @property  # type: ignore[override]
-    def cost(self) -> float:
-        s = self.__dict__.get("_score")
-        if s is not None:
-            self.__dict__["_cost"] = min(float(s.result().total[0]), 10 * INFEASIBLE_COST)
-            self.__dict__["_score"] = None
-        return self.__dict__["_cost"]
-
-    @cost.setter
-    def cost(self, value: float) -> None:
-        self.__dict__["_cost"], self.__dict__["_score"] = float(value), None
-
-    def __reduce__(self) -> tuple:
-        info = self.info
-        if isinstance(info, _ScoredInfo):
-            info = _plain_info(info._fields())
-        return _plain_plan, (self.actions, self.poses, self.cost, info)
-
-
-def _plain_plan(actions: np.ndarray, poses: np.ndarray, cost: float, info: PlanInfo) -> Plan:
-    return Plan(actions=actions, poses=poses, cost=cost, info=info)
-
-
-class _Evaluator:
-    """``evaluate(V (K, H, 2)) -> Evaluation`` for one solve: rollout + costs, timing both."""
-
-    def __init__(self, planner: MPPIPlanner, state: State, goal: Goal, nav: NavigationField | None) -> None:
-        self.planner, self.state = planner, state
-        self.ctx = CostContext(
-            nav=nav,
-            goal=goal,
-            map=planner._grid,
-            state=state,
-            robot=planner.robot,
-            dt=DT,
-            device=planner.device,
-            bounds=planner._local_map.bounds,
-        )
-        self.seconds = {"dynamics": 0.0, "costs": 0.0}
-
-    def _rollout(self, actions: Tensor) -> Tensor:
-        pl = self.planner
-        with torch.inference_mode():
-            poses = pl.dynamics.rollout(self.state, actions.to(pl.dynamics.device), pl._local_map)
-        if not isinstance(poses, Tensor) or tuple(poses.shape) != (*actions.shape[:2], 6):
-            got = tuple(poses.shape) if isinstance(poses, Tensor) else type(poses).__name__
-            raise ValueError(f"dynamics {pl.dynamics.name} returned {got}, expected (K, H, 6)")
-        return poses.to(pl.device, torch.float32)
-
-    def rollout(self, V: Tensor) -> Tensor:
-        """(K, H, 2) actions -> (K, H, 6) poses, timed as dynamics."""
-        ta = time.perf_counter()
-        poses = self._rollout(V)
-        _sync(self.planner.device)
-        self.seconds["dynamics"] += time.perf_counter() - ta
-        return poses
-
-    def score(self, poses: Tensor, V: Tensor) -> CostResult:
-        """Every cost term, timed as costs."""
-        return self._timed(self.planner.costs, poses, V)
-
-    def feasibility(self, poses: Tensor, V: Tensor) -> CostResult:
-        """Only the terms that can reject a sample (:meth:`CostFunction.feasibility`), timed as costs."""
-        return self._timed(self.planner.costs.feasibility, poses, V)
-
-    def _timed(self, fn: Callable[..., CostResult], poses: Tensor, V: Tensor) -> CostResult:
-        tb = time.perf_counter()
-        with torch.inference_mode():
-            res = fn(poses, V, self.ctx)
-        _sync(self.planner.device)
-        self.seconds["costs"] += time.perf_counter() - tb
-        return res
-
-    def __call__(self, V: Tensor) -> Evaluation:
-        poses = self.rollout(V)
-        res = self.score(poses, V)
-        return Evaluation(cost=res.total, infeasible=res.infeasible, payload=(poses, res))
-
-
-def _why(res: CostResult, i: int) -> str:
-    bad = [k for k, v in res.reasons.items() if bool(v[i])]
-    return ", ".join(bad) or "cost"
