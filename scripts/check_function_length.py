@@ -22,7 +22,6 @@ DEFAULT_PATHS = ("vertiplan", "planners", "models")
 ALLOWED: dict[str, str] = {
     "vertiplan/bench/suite.py::make_suite_v1": "suite v1 is frozen data: one add() call per task",
     "vertiplan/cli/replan.py::add_parser": "being rewritten on another branch",
-    "vertiplan/replay.py::replay_run": "being rewritten on another branch",
     "vertiplan/traversability.py::traversability_map": "being rewritten on another branch",
     "vertiplan/traversability.py::_build": "being rewritten on another branch",
     "planners/global_planner.py::GlobalPlanner._solve_roadmap": "goes with the global_planner.py split",

@@ -35,9 +35,7 @@ def test_function_length_check_finds_a_long_function(tmp_path):
     assert check_function_length.long_functions(f, max_lines=100) == []
 
 
-# replay.py and replan.py are being rewritten on another branch; the one private import between them
-# goes with that rewrite
-PRIVATE_ALLOWED = {("vertiplan/replay.py", "vertiplan.replan", "_build_planner")}
+PRIVATE_ALLOWED: set[tuple[str, str, str]] = set()
 
 
 def test_no_module_imports_another_modules_private_names():

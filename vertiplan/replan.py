@@ -133,7 +133,7 @@ def replan(
     """
     _check_inputs(m, goal, steps, out)
     state = start_state(m, *start)
-    pl = _build_planner(planner, m, seed, out is not None, K, H, top_n, device, dynamics, cost_set)
+    pl = build_planner(planner, m, seed, out is not None, K, H, top_n, device, dynamics, cost_set)
     pl.reset(seed=seed)
     viz = None
     if out is not None:
@@ -211,7 +211,7 @@ def _open_loop(pl: Planner, state: State, goal: Goal, steps: int, viz: Any, on_s
     )
 
 
-def _build_planner(
+def build_planner(
     planner: str | Planner,
     m: ElevationMap,
     seed: int,
@@ -223,7 +223,10 @@ def _build_planner(
     dynamics: Dynamics | None,
     cost_set: str | None = None,
 ) -> Planner:
-    """The planner ``replan`` drives: a pipeline built by name on ``m``, or the given one given ``m``."""
+    """The planner :func:`replan` (and :func:`vertiplan.replay.replay_run`) drives: a pipeline built by
+    name on ``m`` (``rollouts``: it returns its top ``top_n`` sampled rollouts for the recording;
+    ``K``, ``H``, ``cost_set``: a ``*-mppi`` pipeline's budget and cost set), or the given Planner,
+    given ``m``. ValueError for ``oracle-mppi`` (it needs the simulator)."""
     if not isinstance(planner, str):
         check_type(planner, Planner, "planner", what="pipeline name or a vertiplan.Planner")
         planner.set_map(m)

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from vertiplan.bags import MapStream, RecordedRun, TwistMapping, read_run
+from vertiplan.replan import build_planner
 from vertiplan.types import ElevationMap, Goal, Plan, RobotSpec
 
 __all__ = [
@@ -159,46 +160,13 @@ def replay_run(
         goal = Goal(float(run.poses[-1, 0]), float(run.poses[-1, 1]))
     ks, skipped = _replay_steps(run, maps, every, max_steps)
     first = maps.at(run.stamp_ns(ks[0]))
-    from vertiplan.replan import _build_planner
-
-    pl = _build_planner(
+    pl = build_planner(
         planner, maps.maps[first], seed, out is not None, K, H, top_n, device, dynamics, cost_set
     )
     pl.reset(seed=seed)
     viz = None if out is None else _ReplayRecording(out, run, goal, top_n, follow, pl.name)
-    steps: list[ReplayStep] = []
-    current = -1
     try:
-        for k in ks:
-            stamp = run.stamp_ns(k)
-            idx = maps.at(stamp)
-            if idx != current:
-                if current >= 0:  # the first map went in when the planner was built
-                    pl.set_map(maps.maps[idx])
-                current = idx
-                if viz is not None:
-                    viz.log_map(stamp, maps.maps[idx], float(run.t[k]))
-            state = run.state(k)
-            t0 = time.perf_counter()
-            plan = pl.plan(state, goal)
-            secs = time.perf_counter() - t0
-            if viz is not None:
-                viz.log_step(stamp, state, plan, goal, run.actions[k])
-            step = ReplayStep(
-                k=k,
-                t=float(run.t[k]),
-                stamp_ns=stamp,
-                map_index=idx,
-                recorded=run.actions[k].copy(),
-                planned=np.asarray(plan.actions[0], dtype=np.float64).copy(),
-                cost=float(plan.cost),
-                predicts=predictions(plan),
-                reason=plan.info.reason,
-                plan_seconds=secs,
-            )
-            steps.append(step)
-            if on_step is not None:
-                on_step(step, state, plan)
+        steps = _replay_loop(pl, run, maps, ks, goal, viz, on_step)
     except BaseException:
         if viz is not None:
             viz.abort()  # an earlier recording at ``out`` stays as it was
@@ -214,6 +182,46 @@ def replay_run(
         skipped=skipped,
         info={"rrd": None if out is None else str(out), "every": every, "seed": seed, "maps": len(maps)},
     )
+
+
+def _replay_loop(
+    pl: Any, run: RecordedRun, maps: MapStream, ks: list[int], goal: Goal, viz: Any, on_step: Any
+) -> list[ReplayStep]:
+    """Plan at each recorded step ``k`` of ``ks`` in order, giving ``pl`` each new map as it arrives
+    (the first one it already has), logged to ``viz`` (a _ReplayRecording or None)."""
+    steps: list[ReplayStep] = []
+    current = -1
+    for k in ks:
+        stamp = run.stamp_ns(k)
+        idx = maps.at(stamp)
+        if idx != current:
+            if current >= 0:  # the first map went in when the planner was built
+                pl.set_map(maps.maps[idx])
+            current = idx
+            if viz is not None:
+                viz.log_map(stamp, maps.maps[idx], float(run.t[k]))
+        state = run.state(k)
+        t0 = time.perf_counter()
+        plan = pl.plan(state, goal)
+        secs = time.perf_counter() - t0
+        if viz is not None:
+            viz.log_step(stamp, state, plan, goal, run.actions[k])
+        step = ReplayStep(
+            k=k,
+            t=float(run.t[k]),
+            stamp_ns=stamp,
+            map_index=idx,
+            recorded=run.actions[k].copy(),
+            planned=np.asarray(plan.actions[0], dtype=np.float64).copy(),
+            cost=float(plan.cost),
+            predicts=predictions(plan),
+            reason=plan.info.reason,
+            plan_seconds=secs,
+        )
+        steps.append(step)
+        if on_step is not None:
+            on_step(step, state, plan)
+    return steps
 
 
 def _replay_steps(
