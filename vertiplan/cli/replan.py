@@ -33,6 +33,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="offline planning on a recorded map (.npz, .npy, grid_map bag), open loop, writes an .rrd",
         description=__doc__.splitlines()[0],
     )
+    _add_plan_options(p)
+    _add_bag_options(p.add_argument_group("replay a recorded run (--bag)"))
+    return p
+
+
+def _add_plan_options(p: argparse.ArgumentParser) -> None:
+    """The map, start and goal, the planner and its budget, the recording and the run's options."""
     p.add_argument(
         "map",
         nargs="?",
@@ -73,7 +80,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     add_threads_option(p)
     add_force_option(p)
     p.add_argument("--quiet", action="store_true", help="print only the summary, not every step")
-    b = p.add_argument_group("replay a recorded run (--bag)")
+
+
+def _add_bag_options(b: Any) -> None:
+    """``--bag``: the recorded run's topics, the Twist mapping, clock, replay step and outputs."""
     b.add_argument(
         "--bag", default=None, metavar="PATH", help="recorded run: .bag, .db3, .mcap or ROS 2 bag dir"
     )
@@ -122,7 +132,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     b.add_argument(
         "--csv", default=None, metavar="PATH", help="write every replayed step (recorded vs planned) as CSV"
     )
-    return p
 
 
 def run(args: argparse.Namespace) -> int:
