@@ -20,7 +20,6 @@ DEFAULT_PATHS = ("vertiplan", "planners", "models")
 
 # Known offenders, each with the reason it is not split yet ("path::qualified name").
 ALLOWED: dict[str, str] = {
-    "vertiplan/bench/suite.py::make_suite_v1": "suite v1 is frozen data: one add() call per task",
     "vertiplan/traversability.py::traversability_map": "being rewritten on another branch",
     "vertiplan/traversability.py::_build": "being rewritten on another branch",
     "planners/global_planner.py::GlobalPlanner._solve_roadmap": "goes with the global_planner.py split",

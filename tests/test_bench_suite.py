@@ -42,6 +42,18 @@ def test_shipped_suites_are_graded_versioned_and_reproducible(path, make):
     assert not np.isnan(world.heights).any() and np.isnan(seen.heights).mean() > 0.03
 
 
+@pytest.mark.parametrize("path, make", [(SUITE_V1, bs.make_suite_v1), (SUITE, bs.make_suite_v2)])
+def test_the_suite_functions_write_the_shipped_files_byte_for_byte(path, make, tmp_path):
+    # suite v1 is a table of levels now (it was one add() call per task): every task the same, field by field
+    suite = make(30)
+    bs.save_suite(suite, tmp_path / "suite.json")
+    assert (tmp_path / "suite.json").read_bytes() == path.read_bytes()
+    shipped = bs.load_suite(path)
+    assert suite.levels == shipped.levels and suite.description == shipped.description
+    for made, kept in zip(suite.tasks, shipped.tasks, strict=True):
+        assert dataclasses.asdict(made) == dataclasses.asdict(kept)
+
+
 def test_v2_keeps_v1_rock_tasks_and_regrades_the_rest():
     v1, v2 = bs.load_suite(SUITE_V1).by_id(), bs.load_suite(SUITE)
     rock = [t for t in v2.tasks if t.level.startswith("rock_")]

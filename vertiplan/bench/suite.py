@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
 from pathlib import Path
@@ -188,80 +188,77 @@ def _add_task(
     )
 
 
+ROCK_START, ROCK_GOAL = (0.3, 0.65, 0.0), (2.8, 0.65)
+"""Start (x, y, yaw) and goal (x, y) of every rock-testbed task (m, rad)."""
+
+# Suite v1's levels of fixed tasks, one row a level: (level, generator, params, seed of task 0, start,
+# goal, max_time s, sensor artifacts or None). Task i of a level has seed (seed of task 0) + i; its
+# artifacts (vertiplan.terrain.add_sensor_artifacts) are seeded with the same number.
+V1_ROCK_LEVELS = (
+    ("rock_h0.08", "rock_testbed", {"corridor_max_height": 0.08}, 1000, ROCK_START, ROCK_GOAL, 30.0, None),
+    ("rock_h0.15", "rock_testbed", {"corridor_max_height": 0.15}, 1000, ROCK_START, ROCK_GOAL, 30.0, None),
+    ("rock_h0.20", "rock_testbed", {"corridor_max_height": 0.20}, 1000, ROCK_START, ROCK_GOAL, 30.0, None),
+    ("rock_h0.30", "rock_testbed", {"corridor_max_height": 0.30}, 1000, ROCK_START, ROCK_GOAL, 30.0, None),
+    ("rock_nocorridor", "rock_testbed", {"corridor_width": 0.0}, 1000, ROCK_START, ROCK_GOAL, 30.0, None),
+    (
+        "rock_h0.15_noisy",
+        "rock_testbed",
+        {"corridor_max_height": 0.15},
+        2000,
+        ROCK_START,
+        ROCK_GOAL,
+        30.0,
+        {"hole_fraction": 0.08, "noise_std": 0.01},
+    ),
+)
+V1_CUL_DE_SAC = (("cul_de_sac", "cul_de_sac", {}, 4000, (0.5, 1.5, 0.0), (3.4, 1.5), 40.0, None),)
+V1_BOULDERS = {"density": 0.12, "max_height": 0.5, "clear_radius": 0.0}
+"""v1 boulder fields (10 x 10 m; start and goal drawn per task, 8-12 m apart)."""
+
+
+def _fixed_tasks(table: tuple, n: int) -> Iterator[tuple]:
+    """``n`` tasks of each level of ``table`` (rows as in :data:`V1_ROCK_LEVELS`), as _add_task arguments."""
+    for level, gen, params, seed, start, goal, max_time, artifacts in table:
+        for i in range(n):
+            seen = None if artifacts is None else {"seed": seed + i, **artifacts}
+            yield level, gen, dict(params), seed + i, start, goal, max_time, seen
+
+
+def _v1_boulders(n: int) -> Iterator[tuple]:
+    """v1's boulder tasks: start and goal drawn in order from one generator (seed 12)."""
+    rng = np.random.default_rng(12)
+    params = dict(V1_BOULDERS)
+    for i in range(n):
+        m = _world("boulder_field", json.dumps(params, sort_keys=True), 3000 + i)
+        start, goal = _boulder_start_goal(m, rng, 17, [0.8, 1.0, 1.2], [9.2, 9.0, 8.8], i)
+        yield "boulders", "boulder_field", params, 3000 + i, start, goal, 60.0, None
+
+
+def _v1_slopes(n: int) -> Iterator[tuple]:
+    """v1's slopes, steepening with the task index: even tasks climb a ramp near the robot's limit
+    (traction ~30-35 deg at friction 1), odd ones traverse a side slope (tips at ~46 deg) along +x."""
+    for i in range(n):
+        frac = i / max(1, n - 1)
+        if i % 2 == 0:
+            params = {"slope_deg": round(float(22.0 + 12.0 * frac), 2), "ramp_length": 1.2, "length": 4.0}
+            yield "slopes", "ramp", params, i, (0.5, 1.0, 0.0), (3.6, 1.0), 30.0, None
+        else:
+            params = {"max_deg": round(float(30.0 + 20.0 * frac), 2), "length": 5.0, "width": 3.0}
+            yield "slopes", "side_slope", params, i, (0.5, 1.5, 0.0), (4.5, 1.5), 30.0, None
+
+
 def make_suite_v1(tasks_per_level: int = 30) -> Suite:
     """The graded suite ``closed-loop-v1`` (deterministic: the same file every time)."""
-    tasks: list[Task] = []
-    levels: list[str] = []
-
-    def add(level: str, gen: str, params: dict, seed: int, start, goal, max_time: float, artifacts=None):
-        if level not in levels:
-            levels.append(level)
-        _add_task(tasks, level, gen, params, seed, start, goal, max_time, artifacts)
-
     n = tasks_per_level
-    for tag, cmh in (("0.08", 0.08), ("0.15", 0.15), ("0.20", 0.20), ("0.30", 0.30)):
-        for i in range(n):
-            add(
-                f"rock_h{tag}",
-                "rock_testbed",
-                {"corridor_max_height": cmh},
-                1000 + i,
-                (0.3, 0.65, 0.0),
-                (2.8, 0.65),
-                30.0,
-            )
-    for i in range(n):
-        add(
-            "rock_nocorridor",
-            "rock_testbed",
-            {"corridor_width": 0.0},
-            1000 + i,
-            (0.3, 0.65, 0.0),
-            (2.8, 0.65),
-            30.0,
-        )
-    for i in range(n):
-        add(
-            "rock_h0.15_noisy",
-            "rock_testbed",
-            {"corridor_max_height": 0.15},
-            2000 + i,
-            (0.3, 0.65, 0.0),
-            (2.8, 0.65),
-            30.0,
-            artifacts={"seed": 2000 + i, "hole_fraction": 0.08, "noise_std": 0.01},
-        )
-    rng = np.random.default_rng(12)
-    bparams = {"density": 0.12, "max_height": 0.5, "clear_radius": 0.0}
-    for i in range(n):
-        m = _world("boulder_field", json.dumps(bparams, sort_keys=True), 3000 + i)
-        start, goal = _boulder_start_goal(m, rng, 17, [0.8, 1.0, 1.2], [9.2, 9.0, 8.8], i)
-        add("boulders", "boulder_field", bparams, 3000 + i, start, goal, 60.0)
-    for i in range(n):
-        if i % 2 == 0:  # climb a ramp near the robot's limit (traction ~30-35 deg at friction 1)
-            deg = 22.0 + 12.0 * (i / max(1, n - 1))
-            add(
-                "slopes",
-                "ramp",
-                {"slope_deg": round(float(deg), 2), "ramp_length": 1.2, "length": 4.0},
-                i,
-                (0.5, 1.0, 0.0),
-                (3.6, 1.0),
-                30.0,
-            )
-        else:  # traverse a steepening side slope (tips at ~46 deg); the goal lies along +x
-            deg = 30.0 + 20.0 * (i / max(1, n - 1))
-            add(
-                "slopes",
-                "side_slope",
-                {"max_deg": round(float(deg), 2), "length": 5.0, "width": 3.0},
-                i,
-                (0.5, 1.5, 0.0),
-                (4.5, 1.5),
-                30.0,
-            )
-    for i in range(n):
-        add("cul_de_sac", "cul_de_sac", {}, 4000 + i, (0.5, 1.5, 0.0), (3.4, 1.5), 40.0)
+    tasks: list[Task] = []
+    for args in (
+        *_fixed_tasks(V1_ROCK_LEVELS, n),
+        *_v1_boulders(n),
+        *_v1_slopes(n),
+        *_fixed_tasks(V1_CUL_DE_SAC, n),
+    ):
+        _add_task(tasks, *args)
+    levels = list(dict.fromkeys(t.level for t in tasks))
     return Suite(
         version="closed-loop-v1",
         levels=levels,
