@@ -23,8 +23,6 @@ ALLOWED: dict[str, str] = {
     "vertiplan/bench/suite.py::make_suite_v1": "suite v1 is frozen data: one add() call per task",
     "vertiplan/cli/replan.py::add_parser": "being rewritten on another branch",
     "vertiplan/replay.py::replay_run": "being rewritten on another branch",
-    "vertiplan/traversability.py::traversability_map": "being rewritten on another branch",
-    "vertiplan/traversability.py::_build": "being rewritten on another branch",
     "models/verticoder_latent_train.py::train_latent_ft": "goes with the latent-training split",
 }
 

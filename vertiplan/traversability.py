@@ -45,9 +45,8 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from vertiplan.checks import check_map, resolve_robot
-from vertiplan.costs import CostContext, HighCentreCost, RolloverCost, SteepFaceCost, TrajectoryBatch
-from vertiplan.terrain import MapGrid, attitude_from_heights, rest_height_of
-from vertiplan.types import ElevationMap, Goal, RobotSpec, State
+from vertiplan.pose_lattice import TERMS, score_lattice
+from vertiplan.types import ElevationMap, RobotSpec
 
 __all__ = [
     "DEFAULT_HARD_COST",
@@ -58,6 +57,7 @@ __all__ = [
     "segment_cost",
     "cost_to_go",
     "route_distances",
+    "TERMS",
 ]
 
 DEFAULT_HARD_COST = 1.0
@@ -76,8 +76,6 @@ DEFAULT_INFLATE = 0.06
 """m; hard poses grow by this radius within each heading slice (side clearance the probes lack: a
 rock corner touching a tyre's side). 4 cm gave soft paths on 10 of the 11 certified hard testbeds
 (6 cm: 7), but the IKD tracker then stalled on a wall corner it passed with 6 cm (tests/test_trackers.py)."""
-
-TERMS = ("rollover", "high_centre", "steep_face", "map")
 
 
 @dataclass(frozen=True, eq=False)
@@ -300,28 +298,9 @@ def traversability_map(
     """
     check_map(m)
     robot = resolve_robot(robot)
-    n_yaw = int(n_yaw)
-    if n_yaw < 1:
-        raise ValueError(f"n_yaw must be >= 1, got {n_yaw}")
-    res = max(float(m.resolution), 0.04) if resolution is None else float(resolution)
-    if not (math.isfinite(res) and res > 0):
-        raise ValueError(f"resolution must be a positive number of metres, got {resolution!r}")
-    for name, v in (
-        ("hard_cost", hard_cost),
-        ("unknown_cost", unknown_cost),
-        ("margin", margin),
-        ("inflate", inflate),
-    ):
-        if not (math.isfinite(float(v)) and float(v) >= 0):
-            raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
-    if float(hard_cost) <= 0:
-        raise ValueError(f"hard_cost must be > 0, got {hard_cost!r}")
-    hw = tuple(float(w) for w in hard_weights)
-    if len(hw) != 3 or not all(math.isfinite(w) and w >= 0 for w in hw):
-        raise ValueError(
-            "hard_weights must be 3 finite weights >= 0 (rollover, high_centre, steep_face), "
-            f"got {hard_weights!r}"
-        )
+    n_yaw, res, hw = _checked_settings(
+        m, n_yaw, resolution, hard_cost, unknown_cost, margin, inflate, hard_weights
+    )
     dev = torch.device(device)
     key = (
         robot,
@@ -353,6 +332,43 @@ def traversability_map(
     return tm
 
 
+def _checked_settings(
+    m: ElevationMap,
+    n_yaw: int,
+    resolution: float | None,
+    hard_cost: float,
+    unknown_cost: float,
+    margin: float,
+    inflate: float,
+    hard_weights: tuple[float, float, float],
+) -> tuple[int, float, tuple[float, ...]]:
+    """:func:`traversability_map`'s settings checked (ValueError naming a bad one) -> (n_yaw, grid
+    resolution m, hard_weights as floats)."""
+    n_yaw = int(n_yaw)
+    if n_yaw < 1:
+        raise ValueError(f"n_yaw must be >= 1, got {n_yaw}")
+    res = max(float(m.resolution), 0.04) if resolution is None else float(resolution)
+    if not (math.isfinite(res) and res > 0):
+        raise ValueError(f"resolution must be a positive number of metres, got {resolution!r}")
+    for name, v in (
+        ("hard_cost", hard_cost),
+        ("unknown_cost", unknown_cost),
+        ("margin", margin),
+        ("inflate", inflate),
+    ):
+        if not (math.isfinite(float(v)) and float(v) >= 0):
+            raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+    if float(hard_cost) <= 0:
+        raise ValueError(f"hard_cost must be > 0, got {hard_cost!r}")
+    hw = tuple(float(w) for w in hard_weights)
+    if len(hw) != 3 or not all(math.isfinite(w) and w >= 0 for w in hw):
+        raise ValueError(
+            "hard_weights must be 3 finite weights >= 0 (rollover, high_centre, steep_face), "
+            f"got {hard_weights!r}"
+        )
+    return n_yaw, res, hw
+
+
 def _build(
     m: ElevationMap,
     robot: RobotSpec,
@@ -365,91 +381,47 @@ def _build(
     hard_weights: tuple[float, float, float],
     dev: torch.device,
 ) -> TraversabilityMap:
-    x0, x1, y0, y1 = m.bounds
-    nx = max(1, int(math.ceil((x1 - x0) / res - 1e-9)))
-    ny = max(1, int(math.ceil((y1 - y0) / res - 1e-9)))
-    xs = x0 + (torch.arange(nx, dtype=torch.float32, device=dev) + 0.5) * res
-    ys = y0 + (torch.arange(ny, dtype=torch.float32, device=dev) + 0.5) * res
-    yaws = torch.arange(n_yaw, dtype=torch.float32, device=dev) * (2 * math.pi / n_yaw)
-    grid = MapGrid.from_map(m, device=dev)
-    # the same terms (and default parameters) as the MPPI pipelines; MapCost's unknown share is
-    # rescaled below into the separate, finite unknown penalty
-    rollover, high, steep = RolloverCost(), HighCentreCost(), SteepFaceCost()
-    ctx = CostContext(
-        goal=Goal(0.5 * (x0 + x1), 0.5 * (y0 + y1)),
-        map=grid,
-        state=State.at_rest(np.zeros(6)),
-        robot=robot,
-        device=dev,
-        bounds=m.bounds,
-    )
-    # The poses form a lattice (cell centres x headings), so every probe of every term -- a fixed
-    # body-frame point -- lands, for one heading, on a shifted copy of that lattice: its bilinear
-    # heights over all cells are one separable interpolation (gather + lerp along y, then along x),
-    # identical to height_at's, instead of one gather per pose and probe. Headings that share a
-    # probe's world offset (k and k + n_yaw / 2 for the symmetric wheel set) share its lattice.
-    # Each term's own probe spec (body-frame points) and its own score(): the lattice heights are
-    # handed to the terms through TrajectoryBatch.set_probes instead of the per-pose shared query.
-    hc_spec, sf_spec = high.spec_for(robot), steep.spec_for(robot)
-    if hc_spec.offsets[:4] != sf_spec.offsets[:4]:
-        raise AssertionError("high-centre and steep-face probe specs no longer share the wheel contacts")
-    # rows: the 9 high-centre points (4 wheels, chassis centre, 4 chassis probes), then steep face's
-    # 4 points ahead (its lead points as given: driving forward)
-    body = list(hc_spec.offsets) + list(sf_spec.offsets[4:])
-    n_hc = len(hc_spec.offsets)
-    sf_rows = list(range(4)) + list(range(n_hc, len(body)))
-    unknown_idx = [4, 0, 1, 2, 3]  # MapCost's probes: the chassis centre and the 4 wheel contacts
-    if body[4] != (0.0, 0.0):
-        raise AssertionError("the high-centre spec no longer starts its chassis probes at the centre")
-    ox, oy = grid.origin
-    lx = (x0 - ox) + (torch.arange(nx, dtype=torch.float64, device=dev) + 0.5) * res  # local, m
-    ly = (y0 - oy) + (torch.arange(ny, dtype=torch.float64, device=dev) + 0.5) * res
-    lattice: dict[tuple[float, float], tuple[torch.Tensor, torch.Tensor | None]] = {}
-    out = {t: torch.empty((n_yaw, nx, ny), dtype=torch.float32, device=dev) for t in TERMS}
-    bad = torch.empty((n_yaw, nx, ny), dtype=torch.bool, device=dev)
-    rest = rest_height_of(robot)
-    ones = torch.ones(nx * ny, 1, 2, device=dev)
-    actions = ones * torch.tensor([0.5, 0.0], device=dev)  # driving forward: the face probes look ahead
-    px, py = torch.meshgrid(xs, ys, indexing="ij")
-    still = torch.zeros(nx * ny, 1, 6, device=dev)  # poses for a slice scored on its face probes only
-    with torch.inference_mode():
-        for k in range(n_yaw):
-            yaw = 2 * math.pi * k / n_yaw
-            c, sn = math.cos(yaw), math.sin(yaw)
-            hs, ks = [], []
-            for bx, by in body:
-                key = (round(c * bx - sn * by, 9), round(sn * bx + c * by, 9))
-                if key not in lattice:
-                    lattice[key] = _lattice_sample(grid, lx + key[0], ly + key[1])
-                h, known = lattice[key]
-                hs.append(h)
-                ks.append(known)
-            hh = torch.stack(hs, 0).reshape(len(body), nx * ny, 1)  # (P, cells, 1 step)
-            out["map"][k] = sum((~ks[q]).to(torch.float32) for q in unknown_idx) / len(unknown_idx)
-            mirrored = n_yaw % 2 == 0 and k >= n_yaw // 2
-            if mirrored:
-                poses = still
-            else:
-                z, roll, pitch = attitude_from_heights(hh[:4, :, 0], robot, rest)
-                yawt = torch.full_like(z, yaw)
-                poses = torch.stack([px.reshape(-1), py.reshape(-1), z, roll, pitch, yawt], -1)[:, None]
-            batch = TrajectoryBatch(poses, actions, ctx)
-            batch.set_probes(steep, hh[sf_rows])
-            out["steep_face"][k] = steep._combine(steep.score(batch, ctx)[0], None).reshape(nx, ny)
-            if mirrored:
-                # turned by 180 deg the wheel and chassis probes map onto themselves: roll and pitch
-                # change sign only, so the rollover (|angles|) and high-centre terms are the same
-                for t in ("rollover", "high_centre"):
-                    out[t][k] = out[t][k - n_yaw // 2]
-                bad[k] = bad[k - n_yaw // 2]
-                continue
-            batch.set_probes(high, hh[:n_hc])
-            r_raw, r_bad = rollover.score(batch, ctx)
-            out["rollover"][k] = rollover._combine(r_raw, None).reshape(nx, ny)
-            out["high_centre"][k] = high._combine(high.score(batch, ctx)[0], None).reshape(nx, ny)
-            bad[k] = r_bad.reshape(nx, ny)
-    terms = {t: v.cpu().numpy() for t, v in out.items()}
+    """The grid of ``m`` with checked settings: the cost terms on the pose lattice
+    (:func:`vertiplan.pose_lattice.score_lattice`), the hard poses (:func:`_hard`) and the cost
+    (terrain terms capped at ``hard_cost``, plus the unknown penalty)."""
+    lat = score_lattice(m, robot, n_yaw, res, dev)
+    terms = lat.terms
     terrain = terms["rollover"] + terms["high_centre"] + terms["steep_face"]
+    hard = _hard(m, robot, res, terms, lat.infeasible, hard_cost, margin, inflate, hard_weights)
+    terms["map"] = unknown_cost * terms["map"]
+    cost = np.minimum(terrain, hard_cost) + terms["map"]
+    return TraversabilityMap(
+        cost=cost.astype(np.float32),
+        hard=hard,
+        terms=terms,
+        resolution=res,
+        origin=(m.bounds[0], m.bounds[2]),
+        yaws=lat.yaws,
+        hard_cost=hard_cost,
+        unknown_cost=unknown_cost,
+        margin=margin,
+        bounds=m.bounds,
+        hard_weights=hard_weights,
+        inflate=inflate,
+    )
+
+
+def _hard(
+    m: ElevationMap,
+    robot: RobotSpec,
+    res: float,
+    terms: dict[str, np.ndarray],
+    infeasible: np.ndarray,
+    hard_cost: float,
+    margin: float,
+    inflate: float,
+    hard_weights: tuple[float, float, float],
+) -> np.ndarray:
+    """(n_yaw, nx, ny) hard poses (module docstring): the rollover term's infeasible ones and those
+    whose hardness score reaches ``hard_cost``, inflated by ``inflate``, then those with the centre
+    or a wheel contact within ``margin`` of the map edge."""
+    x0, x1, y0, y1 = m.bounds
+    n_yaw, nx, ny = infeasible.shape
     cx = (np.arange(nx) + 0.5) * res + x0
     cy = (np.arange(ny) + 0.5) * res + y0
     off = (
@@ -460,29 +432,13 @@ def _build(
     )
     wr, wh, ws = hard_weights
     score = wr * terms["rollover"] + wh * terms["high_centre"] + ws * terms["steep_face"]
-    hard = (score >= hard_cost) | bad.cpu().numpy()
+    hard = (score >= hard_cost) | infeasible
     r = int(round(inflate / res))
     if r > 0:
         ii, jj = np.mgrid[-r : r + 1, -r : r + 1]
         disk = (ii * ii + jj * jj) <= (inflate / res) ** 2 + 1e-9
         hard = ndimage.binary_dilation(hard, structure=disk[None])
-    hard = hard | off[None] | _wheels_off(robot, n_yaw, cx, cy, m.bounds, margin)
-    terms["map"] = unknown_cost * terms["map"]
-    cost = np.minimum(terrain, hard_cost) + terms["map"]
-    return TraversabilityMap(
-        cost=cost.astype(np.float32),
-        hard=hard,
-        terms=terms,
-        resolution=res,
-        origin=(x0, y0),
-        yaws=yaws.cpu().numpy().astype(np.float64),
-        hard_cost=hard_cost,
-        unknown_cost=unknown_cost,
-        margin=margin,
-        bounds=m.bounds,
-        hard_weights=hard_weights,
-        inflate=inflate,
-    )
+    return hard | off[None] | _wheels_off(robot, n_yaw, cx, cy, m.bounds, margin)
 
 
 def _wheels_off(
@@ -506,30 +462,6 @@ def _wheels_off(
             out[k] |= ((wx < x0 + margin) | (wx > x1 - margin))[:, None]
             out[k] |= ((wy < y0 + margin) | (wy > y1 - margin))[None, :]
     return out
-
-
-def _lattice_sample(grid: MapGrid, lx: torch.Tensor, ly: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Heights (nx, ny) float32 (m) at the lattice ``lx`` (nx,) x ``ly`` (ny,) (offsets from the map
-    origin, m), exactly :func:`vertiplan.terrain.height_at`'s bilinear surface (edge-clamped, unknown
-    cells at their filled value), and (nx, ny) bool: the point is
-    known (:func:`vertiplan.terrain.known_at`: on the map and its 2 x 2 stencil measured)."""
-    gx, gy = grid.shape
-    res = grid.resolution
-    u = (lx / res - 0.5).clamp(0.0, gx - 1)
-    v = (ly / res - 0.5).clamp(0.0, gy - 1)
-    i0 = u.floor().clamp(max=gx - 2)
-    j0 = v.floor().clamp(max=gy - 2)
-    fu = (u - i0).to(torch.float32)[:, None]
-    fv = (v - j0).to(torch.float32)
-    i0, j0 = i0.long(), j0.long()
-    hh = grid.heights
-    # along x first (contiguous row gathers; height_at lerps along y first: same surface, ~1e-7 m)
-    b = torch.lerp(hh.index_select(0, i0), hh.index_select(0, i0 + 1), fu)  # (nx, gy)
-    h = torch.lerp(b.index_select(1, j0), b.index_select(1, j0 + 1), fv)  # MapGrid heights: NaN-free
-    inside = ((lx >= 0) & (lx <= gx * res))[:, None] & ((ly >= 0) & (ly <= gy * res))[None]
-    if not grid.all_known:
-        inside = inside & (grid.quad_known[i0][:, j0] > 0.5)
-    return h, inside
 
 
 def describe(tm: TraversabilityMap) -> dict[str, Any]:
