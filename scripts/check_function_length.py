@@ -20,9 +20,6 @@ DEFAULT_PATHS = ("vertiplan", "planners", "models")
 
 # Known offenders, each with the reason it is not split yet ("path::qualified name").
 ALLOWED: dict[str, str] = {
-    "vertiplan/traversability.py::traversability_map": "being rewritten on another branch",
-    "vertiplan/traversability.py::_build": "being rewritten on another branch",
-    "planners/global_planner.py::GlobalPlanner._solve_roadmap": "goes with the global_planner.py split",
     "models/verticoder_latent_train.py::train_latent_ft": "goes with the latent-training split",
 }
 
