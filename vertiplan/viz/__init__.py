@@ -39,10 +39,13 @@ Default view (:func:`default_blueprint`): the 3D eye sits high and oblique, look
 that holds the map and the robot's route (start to goal), so the robot, the rollouts and the plan are
 in sight on opening (``follow=True``: the eye tracks the robot instead); on the right the legend, the
 total plan cost, one small plot per cost term (each on its own scale), ESS, plan time, |roll|/|pitch|
-and the text log. :class:`RerunLogger` sends this layout once it knows the route and the cost terms
-(its first step). Each :class:`RerunLogger` owns an explicit ``rr.RecordingStream`` (never the global one), so
-loggers in tests or parallel runs do not interfere. Wall-clock ``log_time`` is switched off, so two
-runs with the same seed write the same data (up to rerun's row ids).
+and the text log. A file opens on the planner at work: the viewer plays from step 0 into
+:data:`OPENING_STEPS` steps mid-run that logged rollouts and loops over them (the time panel's
+selection; rerun's blueprint holds no time cursor). :class:`RerunLogger` writes this layout into the
+file on close (framed on its first step's route, with its cost terms), and sends it to a live viewer
+at the first step. Each :class:`RerunLogger` owns an explicit ``rr.RecordingStream`` (never the
+global one), so loggers in tests or parallel runs do not interfere. Wall-clock ``log_time`` is
+switched off, so two runs with the same seed write the same data (up to rerun's row ids).
 
 Size: the map mesh is downsampled (block mean over NaN-aware blocks) to at most ``max_map_vertices``
 vertices and only the ``top_n`` lowest-cost rollouts are logged per step (``top_n=None``: all that the
@@ -55,7 +58,7 @@ metrics), :mod:`.layout` (the blueprint), :mod:`.recording` (streams and .rrd pa
 """
 
 from vertiplan.viz.colors import PLAN_RGBA, RECORDED_RGBA, TRAIL_RGBA, cost_colors, height_colors
-from vertiplan.viz.layout import LEGEND_MD, camera_eye, default_blueprint
+from vertiplan.viz.layout import LEGEND_MD, OPENING_STEPS, camera_eye, default_blueprint, opening_steps
 from vertiplan.viz.logger import RerunLogger
 from vertiplan.viz.plans import log_metrics, log_plan, log_rollouts
 from vertiplan.viz.recording import check_rrd_path, new_recording
@@ -94,6 +97,8 @@ __all__ = [
     "check_rrd_path",
     "camera_eye",
     "LEGEND_MD",
+    "OPENING_STEPS",
+    "opening_steps",
     "PLAN_RGBA",
     "TRAIL_RGBA",
     "RECORDED_RGBA",

@@ -1,5 +1,13 @@
 """The viewer layout (blueprint) a recording opens with: the 3D world framed on the route, the
-legend, one plot per cost term, ESS, plan time, |roll|/|pitch| and the text log."""
+legend, one plot per cost term, ESS, plan time, |roll|/|pitch| and the text log; and the stretch of
+the run it settles on (``opening``).
+
+rerun's blueprint holds no time cursor (rerun-sdk 0.46: "The time panel blueprint has no field for the
+position of the time cursor"): a file plays from step 0 and stops at its end. What it holds is a time
+selection and a loop mode: with ``opening=(first, last)`` the viewer plays from step 0 into those
+steps and loops over them (:func:`opening_steps`: a few seconds of plans mid-run), so it settles on the
+planner at work instead of the end of the run; the loop button in the time panel turns it off.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +17,19 @@ from typing import Any
 import numpy as np
 import rerun.blueprint as rrb
 
-__all__ = ["LEGEND_MD", "camera_eye", "default_blueprint"]
+__all__ = [
+    "LEGEND_MD",
+    "OPENING_STEPS",
+    "camera_eye",
+    "opening_steps",
+    "eye_controls",
+    "side_panels",
+    "time_panel",
+    "default_blueprint",
+]
+
+OPENING_STEPS = 30
+"""Steps the opening loop spans: 3 s of the run at the 10 Hz control rate, 1 s at the viewer's 30 fps."""
 
 LEGEND_MD = """\
 **plan** thick magenta · **rollouts** by cost (log scale): green cheap → yellow → red costly,
@@ -32,30 +52,39 @@ def camera_eye(
     return eye, target
 
 
-def default_blueprint(
-    box: tuple[float, float, float, float] | None = None,
-    z: tuple[float, float] = (0.0, 0.0),
-    terms: list[str] | tuple[str, ...] = (),
-    follow: bool = False,
-    timeline: str | None = None,
-    extra_plots: dict[str, list[str]] | None = None,
-) -> rrb.Blueprint:
-    """Viewer layout: the 3D world on the left, eye framed on ``box`` (x0, x1, y0, y1; see
-    :func:`camera_eye`; None: the viewer's own default); ``follow`` tracks ``world/robot``. On the right:
-    the legend, the total plan cost, one panel per cost term in ``terms`` (each readable on its own
-    scale), ESS, plan time, |roll|/|pitch| and the text log. ``extra_plots`` {panel name: entity paths}
-    adds panels (e.g. a replay's planned vs recorded commands) beside the total; ``timeline`` is the
-    one the viewer opens on (default: the viewer's choice)."""
-    eye = None
-    if box is not None:
-        position, target = camera_eye(box, z)
-        eye = rrb.EyeControls3D(
-            kind=rrb.Eye3DKind.Orbital,
-            position=position,
-            look_target=target,
-            eye_up=(0.0, 0.0, 1.0),
-            tracking_entity="/world/robot" if follow else None,
-        )
+def opening_steps(steps: list[int] | tuple[int, ...], n: int = OPENING_STEPS) -> tuple[int, int] | None:
+    """(first, last) step of the ``n`` consecutive ``steps`` (those that logged rollouts, in any order)
+    around the middle of the run: the stretch a recording opens on. None when ``steps`` is empty."""
+    s = sorted(int(k) for k in steps)
+    if not s:
+        return None
+    lo = max(0, len(s) // 2 - n // 2)
+    hi = min(len(s), lo + n)
+    lo = max(0, hi - n)
+    return s[lo], s[hi - 1]
+
+
+def eye_controls(
+    box: tuple[float, float, float, float], z: tuple[float, float] = (0.0, 0.0), follow: bool = False
+) -> rrb.EyeControls3D:
+    """The 3D eye of :func:`camera_eye` on ``box`` (x0, x1, y0, y1), orbiting; ``follow`` tracks
+    ``world/robot``."""
+    position, target = camera_eye(box, z)
+    return rrb.EyeControls3D(
+        kind=rrb.Eye3DKind.Orbital,
+        position=position,
+        look_target=target,
+        eye_up=(0.0, 0.0, 1.0),
+        tracking_entity="/world/robot" if follow else None,
+    )
+
+
+def side_panels(
+    terms: list[str] | tuple[str, ...] = (), extra_plots: dict[str, list[str]] | None = None
+) -> rrb.Vertical:
+    """The right-hand column: the legend, the total plan cost, ``extra_plots`` {panel name: entity
+    paths}, one panel per cost term in ``terms`` (each on its own scale), ESS / plan time /
+    |roll|, |pitch| tabs and the text log."""
     hidden = rrb.PlotLegend(visible=False)  # each panel's title names its one series
     term_views = [
         rrb.TimeSeriesView(contents=[f"/metrics/cost/{t}"], name=f"cost: {t}", plot_legend=hidden)
@@ -86,13 +115,51 @@ def default_blueprint(
         rrb.TextLogView(origin="/log", name="log"),
     ]
     shares += [1.3, 0.8]
+    return rrb.Vertical(*right, row_shares=shares)
+
+
+def time_panel(timeline: str | None = None, opening: tuple[int, int] | None = None) -> rrb.TimePanel | None:
+    """The collapsed time panel on ``timeline``; with ``opening`` (first, last) steps, on the ``step``
+    timeline, looping over that selection. None when neither is given (the viewer's own panel)."""
+    if opening is None:
+        return None if timeline is None else rrb.TimePanel(state="collapsed", timeline=timeline)
+    return rrb.TimePanel(
+        state="collapsed",
+        timeline="step",
+        loop_mode="selection",
+        time_selection=rrb.components.AbsoluteTimeRange(int(opening[0]), int(opening[1])),
+    )
+
+
+def default_blueprint(
+    box: tuple[float, float, float, float] | None = None,
+    z: tuple[float, float] = (0.0, 0.0),
+    terms: list[str] | tuple[str, ...] = (),
+    follow: bool = False,
+    timeline: str | None = None,
+    extra_plots: dict[str, list[str]] | None = None,
+    opening: tuple[int, int] | None = None,
+) -> rrb.Blueprint:
+    """Viewer layout: the 3D world on the left, eye framed on ``box`` (x0, x1, y0, y1; see
+    :func:`camera_eye`; None: the viewer's own default); ``follow`` tracks ``world/robot``. On the right
+    (:func:`side_panels`): the legend, the total plan cost, one panel per cost term in ``terms`` (each
+    readable on its own scale), ESS, plan time, |roll|/|pitch| and the text log. ``extra_plots``
+    {panel name: entity paths} adds panels (e.g. a replay's planned vs recorded commands) beside the
+    total; ``timeline`` is the one the viewer opens on (default: the viewer's choice); ``opening``
+    (first, last) ``step`` s the viewer plays into and loops over (:func:`time_panel`; it replaces
+    ``timeline``)."""
     parts: list[Any] = [
         rrb.Horizontal(
-            rrb.Spatial3DView(origin="/world", name="world", eye_controls=eye),
-            rrb.Vertical(*right, row_shares=shares),
+            rrb.Spatial3DView(
+                origin="/world",
+                name="world",
+                eye_controls=None if box is None else eye_controls(box, z, follow),
+            ),
+            side_panels(terms, extra_plots),
             column_shares=[2, 1],
         )
     ]
-    if timeline is not None:
-        parts.append(rrb.TimePanel(state="collapsed", timeline=timeline))
+    panel = time_panel(timeline, opening)
+    if panel is not None:
+        parts.append(panel)
     return rrb.Blueprint(*parts, collapse_panels=True)

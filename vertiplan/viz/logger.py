@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 from pathlib import Path
@@ -14,7 +15,7 @@ import rerun as rr
 
 from vertiplan.terrain import height_at
 from vertiplan.types import ElevationMap, Goal, Plan, RobotSpec, State
-from vertiplan.viz.layout import LEGEND_MD, default_blueprint
+from vertiplan.viz.layout import LEGEND_MD, default_blueprint, opening_steps
 from vertiplan.viz.plans import log_metrics, log_plan, log_rollouts
 from vertiplan.viz.recording import check_rrd_path, new_recording
 from vertiplan.viz.scene import (
@@ -60,6 +61,11 @@ class RerunLogger:
         timeline, extra_plots: see :func:`default_blueprint`.
         traversability: a :class:`vertiplan.traversability.TraversabilityMap` to show as a layer
             (e.g. ``planner.global_planner.trav`` of an ``ompl-*`` pipeline).
+        open_on_plans: a file opens on the planner at work: the viewer plays into
+            :data:`~vertiplan.viz.layout.OPENING_STEPS` steps mid-run that logged rollouts and loops
+            over them (:meth:`opening`); False, or a ``timeline`` other than ``step``: it plays from
+            step 0 to the end. The file's layout is written on :meth:`close` (a live viewer gets it at
+            the first step, without the loop).
     """
 
     def __init__(
@@ -77,6 +83,7 @@ class RerunLogger:
         timeline: str | None = None,
         extra_plots: dict[str, list[str]] | None = None,
         traversability: Any = None,
+        open_on_plans: bool = True,
     ) -> None:
         self.path = None if path is None else check_rrd_path(path)
         # rerun writes the file as it goes: write a temporary .rrd beside it and move it into place on
@@ -95,6 +102,10 @@ class RerunLogger:
         self._goal: Goal | None = None
         self._closed = False
         self.follow = bool(follow)
+        self.spawn = bool(spawn)
+        self.open_on_plans = bool(open_on_plans)
+        self._layout: tuple[State, Goal, list[str]] | None = None  # the first step's route and terms
+        self._rollout_steps: list[int] = []
         self.route = route
         self.timeline = timeline
         self.extra_plots = extra_plots
@@ -127,9 +138,11 @@ class RerunLogger:
         self.map = m
         self._map_logged = True
 
-    def send_blueprint(self, state: State, goal: Goal, terms: list[str]) -> None:
-        """Send the default layout framed on the route (``route``, else the start and the goal) and
-        with one panel per cost term (done by the first logged step)."""
+    def send_blueprint(
+        self, state: State, goal: Goal, terms: list[str], opening: tuple[int, int] | None = None
+    ) -> None:
+        """Send the default layout framed on the route (``route``, else the start and the goal), with
+        one panel per cost term and the ``opening`` steps (see :func:`default_blueprint`)."""
         if self.route is not None:
             box = tuple(float(v) for v in self.route)
         else:
@@ -143,10 +156,32 @@ class RerunLogger:
                     box = clipped
         z = self.map.height_range() if self.map is not None else (float(state.pose[2]),) * 2
         bp = default_blueprint(
-            box, z, terms, follow=self.follow, timeline=self.timeline, extra_plots=self.extra_plots
+            box,
+            z,
+            terms,
+            follow=self.follow,
+            timeline=self.timeline,
+            extra_plots=self.extra_plots,
+            opening=opening,
         )
         self.rec.send_blueprint(bp)
         self._blueprint_sent = True
+
+    def opening(self) -> tuple[int, int] | None:
+        """(first, last) step a file opens on: :func:`~vertiplan.viz.layout.opening_steps` of the steps
+        that logged rollouts so far (None: ``open_on_plans=False``, a ``timeline`` given, no rollouts)."""
+        if not self.open_on_plans or self.timeline is not None:
+            return None
+        return opening_steps(self._rollout_steps)
+
+    def _first_layout(self, state: State, goal: Goal, plan: Plan) -> None:
+        """At the first step: keep the route and the cost terms for the layout; a live viewer gets it
+        now, a file on close() (when the steps it opens on are known)."""
+        if self._layout is None and not self._blueprint_sent:
+            # a copy of the start pose: a caller may reuse the state's arrays
+            self._layout = (dataclasses.replace(state, pose=state.pose.copy()), goal, _cost_terms(plan))
+            if self.spawn:
+                self.send_blueprint(*self._layout)
 
     def _log_trail(self, pose: np.ndarray) -> None:
         """Grow the driven-path trail by ``pose`` (6,) and log it (visible during playback)."""
@@ -173,8 +208,7 @@ class RerunLogger:
             log_robot(self.rec, robot or self.robot)
             self._robot_logged = True
         self.set_time(state.time)
-        if not self._blueprint_sent:
-            self.send_blueprint(state, goal, _cost_terms(plan))
+        self._first_layout(state, goal, plan)
         log_pose(self.rec, state.pose)
         self._log_trail(state.pose)
         if goal != self._goal:
@@ -183,6 +217,7 @@ class RerunLogger:
         info = plan.info
         if info.rollouts is not None and info.rollout_costs is not None:
             log_rollouts(self.rec, info.rollouts, info.rollout_costs, state.pose, self.top_n)
+            self._rollout_steps.append(self.steps)
         if info.global_path is not None:
             log_global_path(self.rec, info.global_path, self.map)
         if info.target is not None:
@@ -211,12 +246,20 @@ class RerunLogger:
         level = rr.TextLogLevel.INFO if result.success else rr.TextLogLevel.WARN
         self.rec.log("log", rr.TextLog(f"episode end: {result.summary()}", level=level))
 
+    def _send_file_layout(self) -> None:
+        """The file's layout, on close: framed on the first step's route and opening on
+        :meth:`opening`; nothing planned: the generic layout, framed on the map."""
+        if self._layout is not None:
+            self.send_blueprint(*self._layout, opening=self.opening())
+        else:
+            self.rec.send_blueprint(default_blueprint(self.map.bounds if self.map is not None else None))
+            self._blueprint_sent = True
+
     def close(self) -> None:
         """Flush everything to the file/viewer (the .rrd is complete after this)."""
         if not self._closed:
-            if not self._blueprint_sent:  # nothing was planned: the generic layout, framed on the map
-                self.rec.send_blueprint(default_blueprint(self.map.bounds if self.map is not None else None))
-                self._blueprint_sent = True
+            if not self._blueprint_sent:
+                self._send_file_layout()
             self.rec.flush()
             self.rec.disconnect()
             self._closed = True
