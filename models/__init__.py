@@ -12,12 +12,16 @@ import importlib
 from pathlib import Path
 from typing import Any
 
+from vertiplan.models.baselines_common import load_baseline
+from vertiplan.models.checkpoint import read_config
+from vertiplan.models.export import load_head
+
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 # name -> "module:function". The function is called as fn(stem: Path, device=..., **kwargs) with
 # stem = the checkpoint stem and returns a Dynamics. A new model adds one line here.
 DEFAULTS: dict[str, str] = {
-    "verticoder": "vertiplan.models.verticoder_dynamics:load_default",
+    "verticoder": "vertiplan.models.registry:load_fkd_dynamics",
     "e2e": "vertiplan.models.baselines_common:load_default_dynamics",
     "tal": "vertiplan.models.baselines_common:load_default_dynamics",
     "wmvct": "vertiplan.models.baselines_common:load_default_dynamics",
@@ -85,8 +89,6 @@ def _check_kind(name: str, stem: Path) -> None:
     """ValueError unless the checkpoint at ``stem`` is a ``name`` model by its own ``arch.kind``: the
     checkpoint decides what it is, whatever its file is called, and a wrong one is never run as
     another (TAL weights under ``tal-mppi``, not WM-VCT labelled as TAL)."""
-    from vertiplan.models.checkpoint import read_config
-
     arch = read_config(stem).get("arch")
     kind = arch.get("kind") if isinstance(arch, dict) else None
     want = KINDS.get(name)
@@ -117,8 +119,6 @@ def load_default_head(kind: str, device: Any = "cpu"):
     from "swae"), the frozen-backbone IKD as "verticoder_ikd_frozen" and BC / PR as
     "verticoder_<kind>" (head only, on the backbone checkpoint named in its config). Every head runs on
     the backbone it was trained with; a changed one is refused (hash check)."""
-    from vertiplan.models.export import load_head
-
     if kind not in HEAD_KINDS:
         raise ValueError(f"kind must be one of {HEAD_KINDS}, got {kind!r}")
     name = "verticoder" if kind == "fkd" else "verticoder_" + kind.replace("-", "_")
@@ -133,9 +133,6 @@ def load_default_policy(name: str, device: Any = "cpu"):
     """A shipped policy model by name ("e2e-bc": the E2E ResNet BC model, robot-frame goal -> action)
     as a trained module in eval mode. ValueError for an unknown name, missing weights or weights of
     another model."""
-    from vertiplan.models.baselines_common import load_baseline
-    from vertiplan.models.checkpoint import read_config
-
     if name not in POLICIES:
         raise ValueError(f"unknown policy {name!r}; available: {sorted(POLICIES)}")
     stem = weights_stem(POLICIES[name])

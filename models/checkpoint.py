@@ -31,6 +31,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from vertiplan.files import atomic_path
+from vertiplan.types import RobotSpec
 
 FORMAT_VERSION = 1
 STORAGE_DTYPES = {"fp32": torch.float32, "fp16": torch.float16}
@@ -142,8 +143,6 @@ def read_config(path_stem: str | os.PathLike) -> dict[str, Any]:
             f"checkpoint config {cpath}: {bad[0]} is {bad[1]!r}; config values must be finite"
         )
     if cfg.get("robot") is not None:  # null: a model that carries no robot (e.g. the SWAE)
-        from vertiplan.types import RobotSpec
-
         if not isinstance(cfg["robot"], dict):
             raise CheckpointError(f"checkpoint config {cpath}: robot must be an object, got {cfg['robot']!r}")
         try:

@@ -1,12 +1,13 @@
 """Small pieces every model family (VertiCoder and its heads, E2E, TAL, WM-VCT) shares: the MLP
-builder, the floor of the pose-delta normalisation and the PSNR of reconstructed patches."""
+builder and the VertiCoder heads' MLP, the floor of the pose-delta normalisation and the PSNR of
+reconstructed patches."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
 
-from torch import nn
+from torch import Tensor, nn
 
 DELTA_SCALE_MIN = 1e-4
 """Pose-delta scale entries below this (a dimension that never moved in the data, e.g. dz on flat
@@ -38,3 +39,20 @@ def mlp(
 def psnr(mse: float, value_range: float = 2.0) -> float:
     """Peak signal-to-noise ratio (dB), 10 log10(range^2 / MSE), of patches in [-1, 1] (range 2)."""
     return 10.0 * math.log10(value_range**2 / max(float(mse), 1e-12))
+
+
+HEAD_HIDDEN = (64, 32, 16)
+
+
+class MLPHead(nn.Module):
+    """MLP ``in_dim -> hidden... -> out_dim`` with LayerNorm, LeakyReLU and dropout between layers."""
+
+    def __init__(
+        self, in_dim: int, out_dim: int, hidden: tuple[int, ...] = HEAD_HIDDEN, dropout: float = 0.1
+    ) -> None:
+        super().__init__()
+        self.net = mlp([in_dim, *hidden, out_dim], dropout=dropout, always_dropout=True)
+        self.in_dim, self.out_dim, self.hidden, self.dropout = in_dim, out_dim, tuple(hidden), dropout
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from vertiplan.geometry import compose_delta
-from vertiplan.models.baselines_common import (
+from vertiplan.models.baseline_base import (
     BaselineModule,
     Crop,
     ModelDynamics,

@@ -15,8 +15,8 @@ import torch
 from torch import nn
 
 from vertiplan.models.checkpoint import CheckpointError, load_checkpoint, read_config, save_checkpoint
-from vertiplan.models.heads import BC, HEADS, HeadModel
-from vertiplan.models.registry import load_trained
+from vertiplan.models.heads import BC, HEADS, HeadModel, build_from_config
+from vertiplan.models.registry import check_finished, load_trained
 
 _WRITTEN_BY_SAVE = ("tensors", "weights_sha256", "format_version", "storage_dtype")
 """Config entries :func:`save_checkpoint` writes itself (dropped when a config is copied)."""
@@ -119,8 +119,6 @@ def _load_part(
 
 
 def _load_without_swae(stem: Path, cfg: dict[str, Any], device: str | torch.device) -> HeadModel:
-    from vertiplan.models.heads import build_from_config
-
     sstem, swae = _referenced(stem, cfg, "swae", "SWAE")
 
     def make(c: dict[str, Any]) -> HeadModel:
@@ -234,8 +232,6 @@ def export_finetuned_head(run_stem: str | Path, dest_stem: str | Path, swae_name
     """Copy the fine-tuned head run ``run_stem`` (e.g. ``RUNS/ikd_finetune/model``) to ``dest_stem``
     (e.g. ``models/weights/verticoder_ikd``) in fp16 without its SWAE (:func:`save_finetuned_head`;
     the SWAE is ``swae_name`` beside ``dest_stem``). Returns the weights file's size in bytes."""
-    from vertiplan.models.registry import check_finished
-
     check_finished(run_stem)
     dest = Path(dest_stem)
     model = load_trained(run_stem)
@@ -250,8 +246,6 @@ def export_checkpoint(run_stem: str | Path, dest_stem: str | Path) -> int:
     """Copy a finished run's checkpoint (any stage's ``RUN/model``) to ``dest_stem`` in fp16, its config
     kept and ``exported_from`` added (e.g. a multi-step-trained TAL as ``models/weights/tal-ms``).
     Returns the weights file's size in bytes."""
-    from vertiplan.models.registry import check_finished
-
     check_finished(run_stem)
     cfg = {**_copied_config(run_stem), "exported_from": str(run_stem)}
     save_checkpoint(dest_stem, load_trained(run_stem), cfg, dtype="fp16")

@@ -23,25 +23,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from vertiplan.geometry import compose_delta
-from vertiplan.models.common import DELTA_SCALE_MIN, mlp, psnr
+from vertiplan.models.common import DELTA_SCALE_MIN, HEAD_HIDDEN, MLPHead, psnr
 from vertiplan.models.config import check_field
+from vertiplan.models.swae import SWAE, SWAEConfig
 from vertiplan.models.verticoder import VertiCoder, VertiCoderConfig, stats_tensor
-
-HEAD_HIDDEN = (64, 32, 16)
-
-
-class MLPHead(nn.Module):
-    """MLP ``in_dim -> hidden... -> out_dim`` with LayerNorm, LeakyReLU and dropout between layers."""
-
-    def __init__(
-        self, in_dim: int, out_dim: int, hidden: tuple[int, ...] = HEAD_HIDDEN, dropout: float = 0.1
-    ) -> None:
-        super().__init__()
-        self.net = mlp([in_dim, *hidden, out_dim], dropout=dropout, always_dropout=True)
-        self.in_dim, self.out_dim, self.hidden, self.dropout = in_dim, out_dim, tuple(hidden), dropout
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.net(x)
+from vertiplan.models.verticoder_dynamics import VerticoderDynamics
 
 
 def _need(batch: dict[str, Tensor], keys: tuple[str, ...], who: str) -> None:
@@ -174,8 +160,6 @@ class FKD(HeadModel):
 
     def dynamics(self, device: str | torch.device = "cpu", dtype: str = "auto"):
         """This model as a planner :class:`~vertiplan.dynamics.Dynamics`."""
-        from vertiplan.models.verticoder_dynamics import VerticoderDynamics
-
         return VerticoderDynamics(self.backbone, self.head, device=device, dtype=dtype)
 
 
@@ -280,8 +264,6 @@ HEADS: dict[str, type[HeadModel]] = {"fkd": FKD, "ikd": IKD, "bc": BC, "pr": PR}
 def build_model(arch: dict[str, Any], stats: dict[str, Any] | None = None) -> nn.Module:
     """Rebuild a VertiCoder-family module from its ``arch()`` dict (the checkpoint's
     ``config["arch"]``): kinds "swae", "verticoder", "fkd", "ikd", "bc", "pr"."""
-    from vertiplan.models.swae import SWAE, SWAEConfig
-
     if not isinstance(arch, dict) or "kind" not in arch:
         raise ValueError(f"arch must be a dict with a 'kind', got {arch!r}")
     kind = arch["kind"]

@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from vertiplan.geometry import compose_delta, wrap_angle
-from vertiplan.models.baselines_common import (
+from vertiplan.models.baseline_base import (
     BaselineModule,
     Crop,
     check_delta_scale,
@@ -87,7 +87,7 @@ def tal_inputs(
 
 
 def tal_inputs_from(crop: Crop, poses: Tensor, config: TALConfig | None = None) -> tuple[Tensor, Tensor]:
-    """:func:`tal_inputs` with the window cut by ``crop`` (:data:`~vertiplan.models.baselines_common.Crop`;
+    """:func:`tal_inputs` with the window cut by ``crop`` (:data:`~vertiplan.models.baseline_base.Crop`;
     e.g. one map per sample in multi-step training)."""
     cfg = config or TALConfig()
     xy = poses[..., :2]

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
@@ -138,8 +139,6 @@ def load_train_state(out: Path) -> tuple[dict[str, Tensor], dict[str, Any]] | No
     meta = json.loads(jpath.read_text())
     if meta.get("format") != STATE_FORMAT:
         raise ValueError(f"{jpath}: unknown training-state format {meta.get('format')!r}")
-    from safetensors import safe_open
-
     with safe_open(str(spath), framework="pt") as f:
         step = (f.metadata() or {}).get("global_step")
     if step != str(meta["global_step"]):

@@ -47,8 +47,19 @@ from torch import Tensor, nn
 
 from vertiplan.dynamics import check_actions, per_sample_states, rollout_each
 from vertiplan.geometry import compose_delta, pose_delta
+from vertiplan.models.checkpoint import (
+    checkpoint_paths,
+    file_sha256,
+    load_checkpoint,
+    read_config,
+    save_checkpoint,
+)
 from vertiplan.models.config import ConfigDict
-from vertiplan.models.verticoder import DELTA_SCALE_MIN, VertiCoder, stats_tensor
+from vertiplan.models.export import same_up_to_fp16
+from vertiplan.models.heads import build_from_config
+from vertiplan.models.registry import load_trained
+from vertiplan.models.verticoder import DELTA_SCALE_MIN, VertiCoder, VertiCoderConfig, stats_tensor
+from vertiplan.models.verticoder_kernels import FastEncoder, mkldnn_fused_ops_available
 from vertiplan.terrain import MapGrid, extract_patches
 from vertiplan.terrain.patches import PATCH_LENGTH, PATCH_WIDTH
 from vertiplan.types import ElevationMap, State
@@ -211,7 +222,6 @@ class LatentDynamics:
         self._scale64 = self.cell.scale().double()
         # the SWAE encoder of the exact rollout's fast path (BN folded, oneDNN-fused on CPU): the 20
         # history patches are ~460 MFLOP, most of a plan's backbone cost (~5x faster than eager)
-        from vertiplan.models.verticoder_dynamics import FastEncoder, mkldnn_fused_ops_available
 
         with torch.no_grad():
             self._enc = FastEncoder(
@@ -308,8 +318,6 @@ def coarse_cropper(grid: MapGrid, shape: tuple[int, int]) -> Cropper:
 def backbone_of(stem: str | Path) -> VertiCoder:
     """The VertiCoder backbone of a checkpoint: a pretext ("verticoder") or a head ("fkd", ...)
     checkpoint (its backbone, with the head's fine-tuned weights)."""
-    from vertiplan.models.checkpoint import load_checkpoint
-    from vertiplan.models.heads import build_from_config
 
     m = load_checkpoint(stem, build_from_config)
     bb = m if isinstance(m, VertiCoder) else getattr(m, "backbone", None)
@@ -333,7 +341,6 @@ def _named_checkpoint(
     "sha256": of its weights file} names. ValueError when its weights file is missing or its sha256
     is not the recorded one ("{label} ... is not the one {trained}"); without a recorded sha256 that
     is an error only when ``sha_required``."""
-    from vertiplan.models.checkpoint import checkpoint_paths, file_sha256
 
     target = Path(ref["stem"])
     if not target.is_absolute():
@@ -356,7 +363,6 @@ def save_latent(
 ) -> None:
     """Write the cell's checkpoint; the JSON names ``backbone_stem`` (stored relative to the
     checkpoint's folder when it lies inside it) and its weights' sha256."""
-    from vertiplan.models.checkpoint import checkpoint_paths, file_sha256, save_checkpoint
 
     stem, bstem = Path(stem), Path(backbone_stem)
     cfg = {
@@ -369,7 +375,6 @@ def save_latent(
 def load_latent(stem: str | Path, device: str | torch.device = "cpu") -> tuple[VertiCoder, LatentCell]:
     """(backbone, cell) of a latent checkpoint; ValueError when the backbone it names is missing or
     is not the one it was trained on (sha256)."""
-    from vertiplan.models.checkpoint import load_checkpoint, read_config
 
     stem = Path(stem)
     cfg = read_config(stem)
@@ -452,15 +457,12 @@ def save_latent_ft(
     """Write a :class:`LatentFT` checkpoint. With ``swae_stem`` (a SWAE checkpoint equal to the
     model's frozen SWAE up to fp16, checked now) the SWAE is left out and referenced by path and
     sha256, as the shipped fine-tuned IKD does; without it the checkpoint holds everything."""
-    from vertiplan.models.checkpoint import checkpoint_paths, file_sha256, save_checkpoint
 
     stem = Path(stem)
     cfg = {**(extra or {}), "arch": model.arch(), "stats": model.stats()}
     if swae_stem is None:
         save_checkpoint(stem, model, cfg, dtype=dtype)
         return
-    from vertiplan.models.export import same_up_to_fp16
-    from vertiplan.models.registry import load_trained
 
     sstem = Path(swae_stem)
     swae = load_trained(sstem)
@@ -475,8 +477,6 @@ def load_latent_ft(stem: str | Path, device: str | torch.device = "cpu") -> Late
     when it is not a ``verticoder-latent-ft`` checkpoint, or when the SWAE checkpoint it names is
     missing or not the one it was trained with (sha256): the fine-tuned backbone's ctx, and so the
     cell, are only valid on that SWAE's latents."""
-    from vertiplan.models.checkpoint import load_checkpoint, read_config
-    from vertiplan.models.verticoder import VertiCoderConfig
 
     stem = Path(stem)
     cfg = read_config(stem)
@@ -489,8 +489,6 @@ def load_latent_ft(stem: str | Path, device: str | torch.device = "cpu") -> Late
     if ref is None:
         load_checkpoint(stem, lambda c: model, expect={"arch": {"kind": KIND_FT}})
     else:
-        from vertiplan.models.registry import load_trained
-
         sstem = _named_checkpoint(
             stem, ref, "SWAE", "this fine-tuned latent model was trained with (sha256 differs)"
         )

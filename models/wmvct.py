@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from vertiplan.models.baselines_common import (
+from vertiplan.models.baseline_base import (
     BaselineModule,
     Crop,
     check_delta_scale,

@@ -244,14 +244,14 @@ def test_conv_as_dense_equals_the_conv_it_replaces() -> None:
     input sizes."""
     import torch.nn.functional as F
 
-    from vertiplan.models.verticoder_dynamics import _conv_as_dense
+    from vertiplan.models.verticoder_kernels import conv_as_dense
 
     g = torch.Generator().manual_seed(0)
     for h, w in ((3, 3), (4, 5)):
         wt = torch.randn(6, 4, 3, 3, generator=g, dtype=torch.float64)
         x = torch.randn(2, 4, h, w, generator=g, dtype=torch.float64)
         ref = F.conv2d(x, wt, None, 2, 1)  # (2, 6, Ho, Wo)
-        m = _conv_as_dense(wt, (h, w), 2, 1)
+        m = conv_as_dense(wt, (h, w), 2, 1)
         got = x.permute(0, 2, 3, 1).reshape(2, -1) @ m.t()  # rows (h, w, c) in, (ho, wo, c) out
         want = ref.permute(0, 2, 3, 1).reshape(2, -1)
         assert m.shape == (want.shape[1], 4 * h * w)
