@@ -1,6 +1,6 @@
 """Multi-step training of the E2E, TAL and WM-VCT forward models (``vertiplan train e2e|tal|wmvct
 --horizon N``): the same unrolled loss as the VertiCoder latent rollout
-(:func:`vertiplan.models.verticoder_latent_train.unrolled_pose_loss`), so the models compare on
+(:func:`vertiplan.models.unrolled.unrolled_pose_loss`), so the models compare on
 equal terms in the multi-step FKD table.
 
 For every training window at step t of an episode:
@@ -9,7 +9,7 @@ For every training window at step t of an episode:
   last delta p_{t-1} -> p_t and a_{t-1}) through its own :meth:`unroll`, exactly its Dynamics rollout
   but differentiable, cropping each step's patch / map window under its OWN predicted pose from the
   episode's terrain (the latent model's batched multi-map crop,
-  :class:`~vertiplan.models.verticoder_latent_train.MultiMapCropper`; no teacher forcing);
+  :class:`~vertiplan.models.multimap_crop.MultiMapCropper`; no teacher forcing);
 - loss = the mean over the steps before the episode's end of Huber(position error / 5 cm) +
   Huber(wrapped angle error / 0.05 rad) + Huber(normalised per-step delta error), back-propagated
   through the whole unroll.
@@ -32,19 +32,24 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from vertiplan.data import WindowDataset
 from vertiplan.geometry import pose_delta
-from vertiplan.models.verticoder_latent_train import (
-    MAX_HORIZON,
-    MultiMapCropper,
-    TensorRows,
-    future_arrays,
-    map_ids,
-    unrolled_pose_loss,
-)
+from vertiplan.models.checkpoint import save_checkpoint
+from vertiplan.models.multimap_crop import MultiMapCropper
+from vertiplan.models.recipes import MAX_HORIZON, MULTISTEP_KINDS, TrainOptions, stage_id
+from vertiplan.models.registry import build_stage_module
+from vertiplan.models.stage_setup import begin_run, init_from
+from vertiplan.models.train import TrainResult, count_parameters, data_fingerprint, fit, seed_everything
+from vertiplan.models.unrolled import TensorRows, future_arrays, map_ids, unrolled_pose_loss
 from vertiplan.terrain.patches import PATCH_SHAPE
 
-MULTISTEP_KINDS = ("e2e", "tal", "wmvct")
-"""Stages with a multi-step (``--horizon``) option besides ``verticoder-latent``."""
+__all__ = [
+    "MULTISTEP_KINDS",
+    "BaselineMultiStep",
+    "multistep_tensors",
+    "start_arrays",
+    "train_multistep",
+]
 
 
 class BaselineMultiStep(nn.Module):
@@ -111,17 +116,11 @@ def multistep_tensors(dataset: Any, horizon: int) -> dict[str, Tensor]:
     return {**t, **start_arrays(dataset), "map_id": ep_map[fut["episode"]]}
 
 
-def train_multistep(stage: str, data: str | Path, out: str | Path, options: Any) -> Any:
+def train_multistep(stage: str, data: str | Path, out: str | Path, options: TrainOptions) -> TrainResult:
     """``vertiplan train e2e|tal|wmvct --horizon N``: build the stage's model (``--init`` loads the
     1-step-trained weights to fine-tune), train it on the N-step unrolled loss over the train split of
     ``data`` into ``out`` (resumable). Returns the :class:`~vertiplan.models.train.TrainResult` with
     ``module`` = the trained model."""
-    from vertiplan.data import WindowDataset
-    from vertiplan.models.checkpoint import save_checkpoint
-    from vertiplan.models.registry import build_stage_module
-    from vertiplan.models.stages import begin_run, init_from, stage_id
-    from vertiplan.models.train import count_parameters, data_fingerprint, fit, seed_everything
-
     if stage not in MULTISTEP_KINDS:
         raise ValueError(f"--horizon trains {MULTISTEP_KINDS} or verticoder-latent, not {stage!r}")
     horizon = int(options.horizon)

@@ -79,7 +79,6 @@ def load_finished(path: str | Path, kind: str) -> nn.Module:
 
 def load_trained(path: str | Path, device: str = "cpu") -> nn.Module:
     """Load any checkpoint written by a training stage (its kind is read from the config)."""
-
     cfg = read_config(path)
     arch = cfg.get("arch")
     kind = arch.get("kind") if isinstance(arch, dict) else None

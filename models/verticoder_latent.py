@@ -318,7 +318,6 @@ def coarse_cropper(grid: MapGrid, shape: tuple[int, int]) -> Cropper:
 def backbone_of(stem: str | Path) -> VertiCoder:
     """The VertiCoder backbone of a checkpoint: a pretext ("verticoder") or a head ("fkd", ...)
     checkpoint (its backbone, with the head's fine-tuned weights)."""
-
     m = load_checkpoint(stem, build_from_config)
     bb = m if isinstance(m, VertiCoder) else getattr(m, "backbone", None)
     if not isinstance(bb, VertiCoder):
@@ -341,7 +340,6 @@ def _named_checkpoint(
     "sha256": of its weights file} names. ValueError when its weights file is missing or its sha256
     is not the recorded one ("{label} ... is not the one {trained}"); without a recorded sha256 that
     is an error only when ``sha_required``."""
-
     target = Path(ref["stem"])
     if not target.is_absolute():
         target = stem.parent / target
@@ -363,7 +361,6 @@ def save_latent(
 ) -> None:
     """Write the cell's checkpoint; the JSON names ``backbone_stem`` (stored relative to the
     checkpoint's folder when it lies inside it) and its weights' sha256."""
-
     stem, bstem = Path(stem), Path(backbone_stem)
     cfg = {
         **(extra or {}),
@@ -375,7 +372,6 @@ def save_latent(
 def load_latent(stem: str | Path, device: str | torch.device = "cpu") -> tuple[VertiCoder, LatentCell]:
     """(backbone, cell) of a latent checkpoint; ValueError when the backbone it names is missing or
     is not the one it was trained on (sha256)."""
-
     stem = Path(stem)
     cfg = read_config(stem)
     ref = cfg.get("backbone") or {}
@@ -457,7 +453,6 @@ def save_latent_ft(
     """Write a :class:`LatentFT` checkpoint. With ``swae_stem`` (a SWAE checkpoint equal to the
     model's frozen SWAE up to fp16, checked now) the SWAE is left out and referenced by path and
     sha256, as the shipped fine-tuned IKD does; without it the checkpoint holds everything."""
-
     stem = Path(stem)
     cfg = {**(extra or {}), "arch": model.arch(), "stats": model.stats()}
     if swae_stem is None:
@@ -477,7 +472,6 @@ def load_latent_ft(stem: str | Path, device: str | torch.device = "cpu") -> Late
     when it is not a ``verticoder-latent-ft`` checkpoint, or when the SWAE checkpoint it names is
     missing or not the one it was trained with (sha256): the fine-tuned backbone's ctx, and so the
     cell, are only valid on that SWAE's latents."""
-
     stem = Path(stem)
     cfg = read_config(stem)
     arch = cfg.get("arch") or {}

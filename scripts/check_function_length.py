@@ -26,7 +26,6 @@ ALLOWED: dict[str, str] = {
     "vertiplan/traversability.py::traversability_map": "being rewritten on another branch",
     "vertiplan/traversability.py::_build": "being rewritten on another branch",
     "planners/global_planner.py::GlobalPlanner._solve_roadmap": "goes with the global_planner.py split",
-    "models/verticoder_latent_train.py::train_latent_ft": "goes with the latent-training split",
 }
 
 
