@@ -15,6 +15,7 @@
 #    extra weights loadable by their own names (tal-ms, ...), next to the 1-step defaults.
 # 7. fine-tunes the shipped VertiCoder backbone together with the shipped latent cell on the same
 #    20-step loss into the extra weight verticoder-latent-ft (its own backbone + cell, no SWAE).
+# Options not given here take the stage's recipe defaults (vertiplan.models.recipes.STAGES).
 # Every run is resumable: rerun the script after a kill and it continues where it stopped.
 # --amp is pinned to what `--amp auto` chose (by timing) for the shipped runs, so that a rerun does
 # the same arithmetic whatever the machine's load (auto may pick differently elsewhere).

@@ -19,9 +19,11 @@ EXPORT = "export"
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``vertiplan train``."""
+    from vertiplan.models.recipes import STAGES
+
     p = subparsers.add_parser(
         "train",
-        help="train one model stage (swae, verticoder, fkd, ikd, bc, pr, e2e, tal, wmvct)",
+        help=f"train one model stage ({', '.join(STAGES)})",
         description="Train one model stage on a dataset folder; resumes when --out holds a checkpoint. "
         "Multi-process: torchrun --nproc_per_node N -m vertiplan.cli.train STAGE ... "
         f"'vertiplan train {EXPORT} --runs RUNS --weights models/weights' exports trained runs as the "
@@ -33,13 +35,22 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The ``vertiplan train`` options (their dests are :class:`TrainOptions` field names)."""
-    from vertiplan.models.registry import E2E_TASKS, ORDERINGS, STAGES
+    """The ``vertiplan train`` options (their dests are :class:`TrainOptions` field names); the stage
+    choices and which stages load an earlier checkpoint come from the recipe table
+    (:data:`vertiplan.models.recipes.STAGES`)."""
+    from vertiplan.models.recipes import (
+        E2E_TASKS,
+        MAX_HORIZON,
+        MULTISTEP_KINDS,
+        ORDERINGS,
+        STAGES,
+        stages_needing,
+    )
 
     p.add_argument("stage", choices=[*sorted(STAGES), EXPORT], help=f"which model to train (or '{EXPORT}')")
     p.add_argument("--data", help="dataset folder (vertiplan collect); required to train")
     p.add_argument("--out", help="output folder: model.safetensors/json + training state; required to train")
-    p.add_argument("--epochs", type=int, help="epochs (default: per stage, see vertiplan.models.registry)")
+    p.add_argument("--epochs", type=int, help="epochs (default: per stage, see vertiplan.models.recipes)")
     p.add_argument("--batch-size", type=int, help="global batch size (split across DDP processes)")
     p.add_argument("--lr", type=float, help="peak AdamW learning rate")
     p.add_argument("--weight-decay", type=float, help="AdamW weight decay (matrices only)")
@@ -57,8 +68,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="heads, verticoder-latent: fine-tune VertiCoder too",
     )
     p.set_defaults(finetune=False)
-    p.add_argument("--swae", help="verticoder: trained SWAE checkpoint (stem or .safetensors path)")
-    p.add_argument("--backbone", help="heads: trained VertiCoder checkpoint")
+    p.add_argument(
+        "--swae",
+        help=f"{', '.join(stages_needing('swae'))}: trained SWAE checkpoint (stem or .safetensors path)",
+    )
+    p.add_argument(
+        "--backbone", help=f"{', '.join(stages_needing('backbone'))}: trained VertiCoder checkpoint"
+    )
     p.add_argument("--init", help="start from this checkpoint's weights (same architecture)")
     p.add_argument("--task", choices=E2E_TASKS, default="fkd", help="e2e: which task (default fkd)")
     p.add_argument("--depth", type=int, help="e2e: ResNet depth 18|34|50")
@@ -75,8 +91,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--horizon",
         type=int,
-        help="verticoder-latent (default 20), e2e / tal / wmvct (default: the 1-step loss): "
-        "train on the N-step unrolled pose error (1-20), e.g. a fine-tune with --init",
+        help=f"verticoder-latent (default {STAGES['verticoder-latent'].horizon}), "
+        f"{' / '.join(MULTISTEP_KINDS)} (default: the 1-step loss): "
+        f"train on the N-step unrolled pose error (1-{MAX_HORIZON}), e.g. a fine-tune with --init",
     )
     p.add_argument("--cache-dir", help="frozen heads: cache the backbone's ctx here (shared by stages)")
     p.add_argument("--save-every", type=int, default=0, help="also checkpoint every N steps")
@@ -93,8 +110,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def options_from_args(args: argparse.Namespace):
-    """The :class:`~vertiplan.models.registry.TrainOptions` of parsed ``vertiplan train`` arguments."""
-    from vertiplan.models.registry import TrainOptions
+    """The :class:`~vertiplan.models.recipes.TrainOptions` of parsed ``vertiplan train`` arguments."""
+    from vertiplan.models.recipes import TrainOptions
 
     names = {f.name for f in dataclasses.fields(TrainOptions)} - {"progress"}
     return TrainOptions(**{k: getattr(args, k) for k in names}, progress=not args.no_progress)
