@@ -20,7 +20,6 @@ DEFAULT_PATHS = ("vertiplan", "planners", "models")
 
 # Known offenders, each with the reason it is not split yet ("path::qualified name").
 ALLOWED: dict[str, str] = {
-    "models/verticoder_latent_train.py::train_latent_ft": "goes with the latent-training split",
 }
 
 
