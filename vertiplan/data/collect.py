@@ -427,21 +427,26 @@ def collect(
     simulated_now = _simulate(
         out, cfg, plan, int(workers), start_method, progress, executor=executor, ray_address=ray_address
     )
-    records = _cut_to_budget(ep_dir, cfg, plan)
-    records.sort(key=lambda r: r["name"])
-    splits = {s: [r["name"] for r in records if r["split"] == s] for s in ("train", "test")}
-
-    train_eps = (load_episode(ep_dir / f"{n}.npz") for n in splits["train"])
-    stats = compute_stats(train_eps) if splits["train"] else {}
-    meta["episodes"] = records
-    meta["splits"] = splits
-    meta["stats"] = stats
-    meta["complete"] = True
-    write_meta(out, meta)
-
+    records, splits = _finish(out, cfg, plan, meta)
     summary = _summary(out, records, splits, reused, simulated_now, workers)
     summary["wall_s"] = time.perf_counter() - t_start
     return summary
+
+
+def _finish(out: Path, cfg: CollectConfig, plan: _Plan, meta: dict[str, Any]) -> tuple[list, dict]:
+    """Cut the streams to their budgets and write the complete ``meta.json`` (episodes, splits,
+    train-only stats); returns (episode records, splits)."""
+    ep_dir = out / "episodes"
+    records = _cut_to_budget(ep_dir, cfg, plan)
+    records.sort(key=lambda r: r["name"])
+    splits = {s: [r["name"] for r in records if r["split"] == s] for s in ("train", "test")}
+    train_eps = (load_episode(ep_dir / f"{n}.npz") for n in splits["train"])
+    meta["episodes"] = records
+    meta["splits"] = splits
+    meta["stats"] = compute_stats(train_eps) if splits["train"] else {}
+    meta["complete"] = True
+    write_meta(out, meta)
+    return records, splits
 
 
 def _scan_existing(ep_dir: Path, cfg: CollectConfig, plan: _Plan) -> None:
