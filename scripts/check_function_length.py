@@ -19,8 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_PATHS = ("vertiplan", "planners", "models")
 
 # Known offenders, each with the reason it is not split yet ("path::qualified name").
-ALLOWED: dict[str, str] = {
-}
+ALLOWED: dict[str, str] = {}
 
 
 def long_functions(path: Path, max_lines: int = MAX_LINES) -> list[tuple[str, int, int]]:
