@@ -201,3 +201,34 @@ def test_an_attempt_set_down_past_its_tipping_angle_is_a_failure_not_an_error():
     cfg = DemoConfig(generator="slope_course", seed=4, successes_only=False)
     rec, ep = run_attempt(cfg, 3)
     assert ep is None and rec["reason"] == "rollover" and rec["steps"] == 0 and not rec["kept"]
+
+
+def test_a_policy_that_cannot_load_is_refused_before_anything_is_written(tmp_path):
+    out = tmp_path / "dagger"
+    cfg = DemoConfig(mode="dagger", bc=f"verticoder-bc={tmp_path / 'nope'}", minutes=0.02)
+    with pytest.raises(ValueError, match=r"cannot load the BC policy .*nope"):
+        collect_demos(out, cfg, progress=False)
+    assert not out.exists()
+
+
+def test_merging_datasets_of_other_physics_or_another_robot_is_refused(tmp_path):
+    from vertiplan.data.format import read_meta, write_meta
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        collect_demos(d, minutes=0.02, max_time=0.5, max_attempts=1, successes_only=False, progress=False)
+    meta = read_meta(b)
+    meta["versions"]["mujoco"] = "3.1.0"
+    write_meta(b, meta)
+    with pytest.raises(ValueError, match=r"different mujoco versions.*3\.1\.0"):
+        merge_datasets(tmp_path / "m1", [a, b])
+    meta["versions"]["mujoco"] = read_meta(a)["versions"]["mujoco"]
+    meta["robot"] = {**meta["robot"], "mass": 9.9}
+    write_meta(b, meta)
+    with pytest.raises(ValueError, match="different robots"):
+        merge_datasets(tmp_path / "m2", [a, b])
+    assert not (tmp_path / "m1").exists() and not (tmp_path / "m2").exists()
+    del meta["versions"]["mujoco"]  # a dataset that was not simulated mixes with any
+    meta["robot"] = read_meta(a)["robot"]
+    write_meta(b, meta)
+    assert len(merge_datasets(tmp_path / "m3", [a, b])["splits"]["train"]) >= 1

@@ -54,6 +54,8 @@ __all__ = [
     "pulled_goals",
     "collect_demos",
     "collect_dagger",
+    "check_policies",
+    "check_compatible",
     "merge_datasets",
 ]
 
@@ -184,6 +186,27 @@ class _Dagger:
         if self.beta > 0 and self.rng.random() < self.beta:
             return e
         return self.bc.plan(state, goal)
+
+
+def check_policies(cfg: DemoConfig) -> None:
+    """Build the demonstrator (and, for DAgger, the BC policy) once on attempt 0's terrain, so that a
+    policy that cannot load is refused before anything is written. ValueError naming the policy."""
+    from vertiplan.data.format import Episode, terrain_map
+    from vertiplan.planners import make_planner
+    from vertiplan.sim import Simulator
+
+    ref, _, _, sim_seed = attempt_task(cfg, 0)
+    m = terrain_map(Episode(poses=np.zeros((2, 6)), actions=np.zeros((1, 2)), terrain=ref))
+    sim = Simulator(m, seed=sim_seed, n_threads=1)
+    for what, build in (("policy", lambda: make_planner(cfg.pipeline, map=m, sim=sim, **cfg.settings)),
+                        ("BC policy", lambda: _bc_planner(cfg.bc, m, cfg.seed))):  # fmt: skip
+        if what == "BC policy" and cfg.mode != "dagger":
+            continue
+        try:
+            build()
+        except (OSError, ValueError) as e:  # missing / corrupt weights, bad settings
+            name = cfg.pipeline if what == "policy" else cfg.bc
+            raise ValueError(f"cannot load the {what} {name!r}: {e}") from e
 
 
 def run_attempt(cfg: DemoConfig, k: int) -> tuple[dict[str, Any], Any]:
@@ -324,6 +347,7 @@ def collect_demos(
     cfg = cfg or DemoConfig(**kw)
     out = Path(out)
     _check_out(out, cfg)
+    check_policies(cfg)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     from vertiplan.files import atomic_write_text
 
@@ -377,16 +401,29 @@ def collect_dagger(out: str | Path, bc: str, **kw: Any) -> dict[str, Any]:
     return collect_demos(out, DemoConfig(mode="dagger", bc=bc, **kw))
 
 
+def check_compatible(metas: dict[Path, dict[str, Any]]) -> None:
+    """ValueError unless the datasets (folder -> meta.json) share the robot and the control step and
+    were simulated by one MuJoCo version (a dataset that was not simulated, e.g. imported robot logs,
+    has no MuJoCo version and mixes with any)."""
+    for key, what in (("robot", "robot"), ("dt", "control step")):
+        seen = {str(p): m.get(key) for p, m in metas.items()}
+        if len({json.dumps(v, sort_keys=True) for v in seen.values()}) > 1:
+            raise ValueError(f"cannot merge datasets of different {what}s: {seen}")
+    mj = {str(p): m.get("versions", {}).get("mujoco") for p, m in metas.items()}
+    if len({v for v in mj.values() if v is not None}) > 1:
+        raise ValueError(f"cannot merge datasets simulated by different mujoco versions: {mj}")
+
+
 def merge_datasets(out: str | Path, sources: list[str | Path], reach: float = DEMO_REACH) -> dict[str, Any]:
     """One dataset of the episodes of ``sources`` (demonstrations, DAgger rounds), their splits kept,
     train-only stats and the demonstrations' ``goal_scale``. Returns its meta."""
     from vertiplan.data.dataset import write_dataset
     from vertiplan.data.format import load_episode, read_meta
 
+    metas = {Path(src): read_meta(src) for src in sources}
+    check_compatible(metas)
     eps, splits, recs = [], [], []
-    for src in sources:
-        src = Path(src)
-        meta = read_meta(src)
+    for src, meta in metas.items():
         for split in ("train", "test"):
             for name in meta["splits"][split]:
                 eps.append(load_episode(src / "episodes" / f"{name}.npz"))
