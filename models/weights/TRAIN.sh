@@ -186,3 +186,36 @@ m('${BCDATA}_r$K', [$SRCS])"
     --verticoder-bc-weights "$RUNS/bc_dagger$K/model" --e2e-bc-weights "$RUNS/e2e_bc_dagger$K/model"; done
   $PY benchmarks/bc.py --pipelines verticoder-bc --name bc_deploy_cand_ft3 --verticoder-bc-weights "$RUNS/bc_ft3/model"
 fi
+
+# 9. round 1 of data where the planners drive (issues 21 and 19): the teleop data above avoids slopes (its
+# targets prefer low ground and a careful driver steers around tilted terrain), so every learned model
+# predicted that a 40 deg ramp stops the robot (latent VertiCoder 1.2 m where MuJoCo drives 2.7 m, TAL
+# pitch 67 deg where it is 41) and the learned MPPI rows passed no slope task. Round 1 adds, on TRAINING
+# terrains only: 10 min of teleop on seeded slope courses (ramps up and down, side slopes; generator
+# slope_course, collect seed 7), 10 min of kinematic-mppi driving slope courses end to end (failures kept;
+# demonstration seeds 540000+) and 6 min of kinematic-mppi crossing rock testbeds (seeds 550000+), merged
+# with the teleop data ($DATA). The latent cell (on the shipped backbone, frozen), TAL and WM-VCT retrain on
+# the merged data with the same recipe options as above but for the latent cell's 10 epochs (15 before);
+# the VertiCoder backbone, its heads, E2E and the *-ms / -ft extras keep their round-0 weights.
+# Shipped run (2026-12-25, 2 shared cores, one torch thread per run, load 6-16): collection 1,474 s
+# (teleop, wall) + 341 s (slopes teleop) + 1,347 s (slope courses, 119 CPU s) + 59 CPU s (rocks);
+# latent 30,509 windows (ctx 224 s) x 10 epochs; TAL 278 s; WM-VCT 156 s.
+R1=${R1:-data/mix_r1}
+if [ -n "${ROUND1:-1}" ]; then
+  $VP collect --out data/slopes_v1 --minutes-rock 10 --minutes-flat 0 --rock-generator slope_course \
+    --seed 7 --workers 2 --no-progress
+  $VP collect --policy kinematic-mppi --rock-generator slope_course --minutes-rock 10 --episode-seconds 20 \
+    --seed 4 --out data/onpolicy_slopes_r1 --no-progress
+  $VP collect --policy kinematic-mppi --minutes-rock 6 --episode-seconds 20 --seed 5 \
+    --out data/onpolicy_rocks_r1 --no-progress
+  [ -f "$R1/meta.json" ] || $PY -c "from vertiplan.demonstrations import merge_datasets as m; \
+m('$R1', ['$DATA', 'data/slopes_v1', 'data/onpolicy_slopes_r1', 'data/onpolicy_rocks_r1'])"
+  COMMON="--data $R1 --seed $SEED --threads 1 --no-progress"
+  train latent_r1 verticoder-latent --epochs 10 --horizon 20 --backbone models/weights/verticoder
+  train tal_r1 tal --epochs 10 --amp off
+  train wmvct_r1 wmvct --epochs 10 --amp off
+  $PY -c "from vertiplan.models.verticoder_latent_train import export_latent as e; \
+e('$RUNS/latent_r1/model', 'models/weights/verticoder-latent', 'models/weights/verticoder')"
+  $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/tal_r1/model', 'models/weights/tal')"
+  $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/wmvct_r1/model', 'models/weights/wmvct')"
+fi
