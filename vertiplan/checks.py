@@ -6,19 +6,17 @@ reading ``<name> must be a <public class name>, got <type received>``, e.g.
 number, got <value>``). Each check returns its argument, so a caller writes ``m = check_map(m)`` or
 ``self.robot = resolve_robot(robot)``.
 
-This module imports no other part of vertiplan at import time (the class checks import
-:mod:`vertiplan.types` when called), so the core types themselves can use it.
+The checks that know no vertiplan class (:func:`check_type`, the numbers, :func:`public_name`) live in
+:mod:`vertiplan.basic_checks`, below :mod:`vertiplan.types` (which uses them); this module re-exports
+them and adds the checks of the core types.
 """
 
 from __future__ import annotations
 
-import math
-import sys
-from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, TypeVar, overload
+from typing import Any
 
-if TYPE_CHECKING:
-    from vertiplan.types import ElevationMap, Goal, RobotSpec, State
+from vertiplan.basic_checks import check_nonneg, check_positive, check_type, public_name
+from vertiplan.types import ElevationMap, Goal, RobotSpec, State
 
 __all__ = [
     "check_type",
@@ -31,85 +29,22 @@ __all__ = [
     "check_nonneg",
 ]
 
-T = TypeVar("T")
-
-
-def public_name(cls: type) -> str:
-    """``cls``'s name as users import it: the shortest already-loaded package path that exports it
-    (``vertiplan.ElevationMap``, ``vertiplan.sim.Simulator``, ``vertiplan.terrain.MapGrid``), else
-    ``module.QualName``."""
-    parts = cls.__module__.split(".")
-    for i in range(1, len(parts) + 1):
-        mod = sys.modules.get(".".join(parts[:i]))
-        # getattr, not __dict__: a package may export lazily; a miss must not import anything new
-        if mod is not None and getattr(mod, cls.__qualname__, None) is cls:
-            return f"{mod.__name__}.{cls.__qualname__}"
-    return f"{cls.__module__}.{cls.__qualname__}"
-
-
-@overload
-def check_type(value: Any, cls: type[T], name: str, *, what: str | None = None) -> T: ...
-
-
-@overload
-def check_type(value: Any, cls: tuple[type, ...], name: str, *, what: str | None = None) -> Any: ...
-
-
-def check_type(value: Any, cls: type | tuple[type, ...], name: str, *, what: str | None = None) -> Any:
-    """``value`` if it is an instance of ``cls`` (a class or a tuple of classes), else a ValueError
-    ``"{name} must be a {what}, got {type(value).__name__}"``; ``what`` defaults to the public class
-    name(s) joined by "or". Runtime-checkable protocols work as ``cls`` (pass ``what`` to spell
-    out the methods they need)."""
-    if isinstance(value, cls):
-        return value
-    if what is None:
-        what = " or ".join(public_name(c) for c in (cls if isinstance(cls, tuple) else (cls,)))
-    raise ValueError(f"{name} must be a {what}, got {type(value).__name__}")
-
-
-def check_positive(name: str, value: Any) -> float:
-    """``value`` as a float if it is a finite number > 0, else a ValueError naming ``name`` and ``value``."""
-    return _finite(name, value, lambda v: v > 0.0, "a finite positive number")
-
-
-def check_nonneg(name: str, value: Any) -> float:
-    """``value`` as a float if it is a finite number >= 0, else a ValueError naming ``name`` and ``value``."""
-    return _finite(name, value, lambda v: v >= 0.0, "a finite number >= 0")
-
-
-def _finite(name: str, value: Any, ok: Callable[[float], bool], what: str) -> float:
-    """``float(value)`` when it converts, is finite and passes ``ok``; else the ValueError
-    ``"{name} must be {what}, got {value!r}"``."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        v = math.nan
-    if not math.isfinite(v) or not ok(v):
-        raise ValueError(f"{name} must be {what}, got {value!r}")
-    return v
-
 
 def check_map(m: Any, name: str = "map") -> ElevationMap:
     """``m`` if it is a :class:`vertiplan.ElevationMap`, else a ValueError naming ``name`` and the type
     received."""
-    from vertiplan.types import ElevationMap
-
     return check_type(m, ElevationMap, name)
 
 
 def check_goal(goal: Any, name: str = "goal") -> Goal:
     """``goal`` if it is a :class:`vertiplan.Goal`, else a ValueError naming ``name`` and the type
     received."""
-    from vertiplan.types import Goal
-
     return check_type(goal, Goal, name)
 
 
 def check_state(state: Any, name: str = "state") -> State:
     """``state`` if it is a :class:`vertiplan.State`, else a ValueError naming ``name`` and the type
     received."""
-    from vertiplan.types import State
-
     return check_type(state, State, name)
 
 
@@ -117,6 +52,4 @@ def resolve_robot(robot: Any, name: str = "robot") -> RobotSpec:
     """The robot an entry point runs with: ``RobotSpec.v4w()`` (the default robot) when ``robot`` is
     None, ``robot`` if it is a :class:`vertiplan.RobotSpec`, else a ValueError naming ``name`` and the
     type received."""
-    from vertiplan.types import RobotSpec
-
     return RobotSpec.v4w() if robot is None else check_type(robot, RobotSpec, name)

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from vertiplan.checks import check_positive, check_type
+from vertiplan.basic_checks import check_positive, check_type
 
 if TYPE_CHECKING:
     from vertiplan.planning import MPPISettings
