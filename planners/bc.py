@@ -19,8 +19,14 @@ import numpy as np
 import torch
 
 from vertiplan.checks import check_goal, check_map, check_state
+from vertiplan.models import load_default_head, load_default_policy
+from vertiplan.models.baselines_common import state_history
+from vertiplan.models.e2e import E2E
+from vertiplan.models.export import load_head
+from vertiplan.models.registry import load_trained
 from vertiplan.planners.trackers import head_window
 from vertiplan.safety import safe_stop, unactionable
+from vertiplan.terrain import MapGrid, extract_patches
 from vertiplan.types import ElevationMap, Goal, Plan, PlanInfo, PlanTimings, State
 
 __all__ = ["BCPlanner"]
@@ -48,24 +54,17 @@ class BCPlanner:
         model: str = "verticoder",
         checkpoint: str | None = None,
     ) -> None:
-        from vertiplan.models.e2e import E2E
-
         if model not in ("verticoder", "e2e"):
             raise ValueError(f"model must be 'verticoder' or 'e2e', got {model!r}")
         if checkpoint is not None:  # a checkpoint stem instead of the shipped weights (e.g. a trained run)
             if head is not None:
                 raise ValueError("pass head= or checkpoint=, not both")
-            from vertiplan.models.export import load_head
-            from vertiplan.models.registry import load_trained
-
             head = (
                 load_head(checkpoint, device=device)
                 if model == "verticoder"
                 else load_trained(checkpoint, device)
             )
         if head is None:
-            from vertiplan.models import load_default_head, load_default_policy
-
             head = (
                 load_default_head("bc", device=device)
                 if model == "verticoder"
@@ -90,8 +89,6 @@ class BCPlanner:
 
     def set_map(self, m: ElevationMap) -> None:
         check_map(m)
-        from vertiplan.terrain import MapGrid
-
         self.map = m
         self._grid = MapGrid.from_map(m, device=self.device)
 
@@ -130,8 +127,6 @@ class BCPlanner:
         if not self.is_e2e:
             patches, deltas, acts = head_window(self._grid, state, self.device)
             return self.head(patches, deltas, acts, goal)
-        from vertiplan.models.baselines_common import state_history
-        from vertiplan.terrain import extract_patches
 
         # what E2E's BC loss saw: the patch under p_t, the last delta, roll / pitch, a_{t-1}, a_t zeroed
         pose, delta, a_prev = state_history(state, 1, self.device)

@@ -23,6 +23,7 @@ import math
 import time
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
 from vertiplan.planners.global_planner import GlobalPlanner
@@ -110,8 +111,6 @@ class NMPCTracker(GlobalTracker):
         self._warm = None
 
     def _build(self) -> None:
-        import casadi as ca
-
         tm = self.global_planner.trav
         field = tm.smooth_cost(self.terrain_sigma)
         xs, ys = tm.centres()

@@ -30,9 +30,13 @@ import torch
 
 from vertiplan.checks import check_goal, check_map, check_state, resolve_robot
 from vertiplan.costs import CostFunction, CostToGoCost, GoalCost, PathCost, default_costs
+from vertiplan.geometry import pose_delta, wrap_angle
+from vertiplan.models import load_default_head
 from vertiplan.planners.global_planner import GlobalPath, GlobalPlanner, NoPathError
+from vertiplan.planners.mppi import MPPIPlanner
 from vertiplan.planning import MPPISettings
 from vertiplan.safety import safe_stop, unactionable
+from vertiplan.terrain import MapGrid, extract_patches, rest_height_of, terrain_attitude
 from vertiplan.traversability import cost_to_go
 from vertiplan.types import DT, ElevationMap, Goal, Plan, PlanInfo, PlanTimings, RobotSpec, State
 
@@ -45,9 +49,6 @@ def head_window(
     """The VertiCoder heads' input window from a State: patches (1, T, 40, 40) under the last T poses,
     body-frame pose deltas (1, T, 6) (the first zero) and actions (1, T, 2) aligned with the poses
     (a_i applied at p_i: ``state.actions[1:]`` then a zero slot for a_t, which IKD / BC mask)."""
-    from vertiplan.geometry import pose_delta
-    from vertiplan.terrain import extract_patches
-
     f32 = dict(dtype=torch.float32, device=device)
     poses = torch.as_tensor(state.poses, **f32)
     acts = torch.as_tensor(state.actions, **f32)
@@ -276,8 +277,6 @@ class MPPITracker(GlobalTracker):
         lookahead: float = 0.6,
         **mppi: Any,
     ) -> None:
-        from vertiplan.planners.mppi import MPPIPlanner
-
         self.path_term = PathCost(path_weight)
         self.ctg_term = CostToGoCost(cost_to_go_weight)
         weights = dict(weights or {})
@@ -368,8 +367,6 @@ class IKDTracker(GlobalTracker):
         lookahead: float = 0.45,
     ) -> None:
         if head is None or isinstance(head, str):
-            from vertiplan.models import load_default_head
-
             kind = "ikd" if head is None else head
             if kind not in ("ikd", "ikd-frozen"):
                 raise ValueError(f"head must be an IKD head module, 'ikd' or 'ikd-frozen', got {head!r}")
@@ -393,15 +390,10 @@ class IKDTracker(GlobalTracker):
         )
 
     def _set_local_map(self, m: ElevationMap) -> None:
-        from vertiplan.terrain import MapGrid
-
         self._grid = MapGrid.from_map(m, device=self.device)
 
     def desired_pose(self, state: State, carrot: np.ndarray, speed: float) -> np.ndarray:
         """(6,) the pose one control step ahead along the pure-pursuit arc to ``carrot``, on the terrain."""
-        from vertiplan.geometry import wrap_angle
-        from vertiplan.terrain import rest_height_of, terrain_attitude
-
         x, y, yaw = state.pose[0], state.pose[1], state.pose[5]
         dx, dy = carrot[0] - x, carrot[1] - y
         ld = max(math.hypot(dx, dy), 1e-3)
@@ -423,8 +415,6 @@ class IKDTracker(GlobalTracker):
         return np.array([nx_, ny_, float(z[0]), float(roll[0]), float(pitch[0]), nyaw])
 
     def _track(self, state: State, goal: Goal, carrot: np.ndarray, s0: float) -> Plan:
-        from vertiplan.geometry import pose_delta
-
         t0 = time.perf_counter()
         remaining = math.hypot(goal.x - state.pose[0], goal.y - state.pose[1])
         target = carrot if self.path.length - s0 > self.lookahead else np.array([goal.x, goal.y, 0.0])

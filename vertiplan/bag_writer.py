@@ -36,6 +36,9 @@ from typing import Any
 
 import numpy as np
 import torch
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Writer2
 
 from vertiplan.bags import ACKERMANN, ODOMETRY, TWIST, bag_typestore
 from vertiplan.checks import resolve_robot
@@ -136,14 +139,9 @@ class BagRecorder:
         self._closed = False
         self._tmp = tempfile.mkdtemp(prefix=".vp_bag_", dir=p.parent)
         if self.ros_version == 1:
-            from rosbags.rosbag1 import Writer as Writer1
-
             self._file = Path(self._tmp) / ("run" + suffix)
             self._writer: Any = Writer1(self._file)
         else:
-            from rosbags.rosbag2 import StoragePlugin
-            from rosbags.rosbag2 import Writer as Writer2
-
             plugin = StoragePlugin.SQLITE3 if suffix == ".db3" else StoragePlugin.MCAP
             self._file = Path(self._tmp) / "bag"
             self._writer = Writer2(self._file, version=9, storage_plugin=plugin)

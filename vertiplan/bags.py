@@ -46,6 +46,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from vertiplan.checks import resolve_robot
 from vertiplan.geometry import quat_to_euler
@@ -99,8 +101,6 @@ def bag_typestore(ros_version: int) -> Any:
     if ros_version not in (1, 2):
         raise ValueError(f"ros_version must be 1 or 2, got {ros_version!r}")
     if ros_version not in _STORES:
-        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
         store = get_typestore(Stores.ROS1_NOETIC if ros_version == 1 else Stores.ROS2_HUMBLE)
         info, msg = (
             (_gm.GRIDMAP_INFO_MSG_ROS1, _gm.GRIDMAP_MSG_ROS1)
@@ -132,8 +132,6 @@ class _Bag:
     """An open bag (AnyReader) with the fallback typestore and clear errors; use as a context manager."""
 
     def __init__(self, path: str | os.PathLike) -> None:
-        from rosbags.highlevel import AnyReader
-
         p = Path(path)
         if not p.exists():
             raise FileNotFoundError(f"bag {str(p)!r} does not exist")

@@ -72,5 +72,3 @@ def _finite(name: str, value: Any, ok: Callable[[float], bool], what: str) -> fl
     if not math.isfinite(v) or not ok(v):
         raise ValueError(f"{name} must be {what}, got {value!r}")
     return v
-
-

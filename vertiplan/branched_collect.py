@@ -10,8 +10,11 @@ the format); collecting drives an MPPI pipeline, so it sits above the planners, 
 
 from __future__ import annotations
 
+import ctypes
 import json
 import math
+import multiprocessing
+import signal
 import sys
 import time
 from dataclasses import asdict
@@ -19,6 +22,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
 from vertiplan.data.branched import (
     CATEGORIES,
@@ -40,8 +45,11 @@ from vertiplan.data.branched import (
     terrain_map,
     terrain_seed,
 )
+from vertiplan.executors import make_executor
 from vertiplan.files import atomic_path, atomic_write_text
 from vertiplan.machine import installed_version
+from vertiplan.planners.pipelines import MPPI_PIPELINES, check_planner_name, make_planner
+from vertiplan.sim import Simulator
 from vertiplan.types import DT, Goal, RobotSpec, State
 
 __all__ = ["branch_actions", "collect_branched", "collect_branched_episode"]
@@ -55,8 +63,6 @@ def branch_actions(planner: Any, seed: int, C: int, continuation: str) -> tuple[
     episode it drives -- is untouched. Returns (U (H, 2) the nominal, actions (K, H + C, 2)): sample 0
     is the nominal (``include_nominal``), all clamped to [-1, 1], then ``C`` continuation steps.
     """
-    import torch
-
     opt = planner.optimizer
     U = opt.U.detach().clone().float().cpu()
     own = opt.generator
@@ -133,11 +139,6 @@ def collect_branched_episode(cfg: BranchedConfig, i: int) -> dict[str, np.ndarra
 
     A pure function of (cfg, i) (module docstring). ValueError if the policy cannot be built here
     (e.g. missing weights) or is not an MPPI pipeline."""
-    import torch
-
-    from vertiplan.planners import make_planner
-    from vertiplan.sim import Simulator
-
     ref = episode_terrain(cfg, i)
     m = terrain_map(ref)
     robot = RobotSpec.from_dict(cfg.robot)
@@ -194,14 +195,9 @@ def collect_branched_episode(cfg: BranchedConfig, i: int) -> dict[str, np.ndarra
 
 
 def _init_worker() -> None:
-    import torch
-
     torch.set_num_threads(1)
     if sys.platform.startswith("linux"):  # die with the parent (see vertiplan.data.collect)
         try:
-            import ctypes
-            import signal
-
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))
         except (OSError, AttributeError):
             pass
@@ -330,8 +326,6 @@ def _run_jobs(
 def _check_policy(cfg: BranchedConfig) -> None:
     """ValueError unless ``cfg.policy`` is a local MPPI pipeline that can be built here (its weights
     load): one clear error now, not one per worker later."""
-    from vertiplan.planners.pipelines import MPPI_PIPELINES, check_planner_name, make_planner
-
     check_planner_name(cfg.policy)
     if cfg.policy not in MPPI_PIPELINES or cfg.policy.startswith("ompl-") or cfg.policy == "oracle-mppi":
         raise ValueError(f"policy must be a local MPPI pipeline (e.g. kinematic-mppi), got {cfg.policy!r}")
@@ -353,12 +347,6 @@ def collect_branched(
     Runs episodes on ``executor`` (:mod:`vertiplan.executors`) with ``workers`` processes, a progress
     bar over states on stderr. Returns a summary: states, episodes, categories, failures, CPU seconds.
     """
-    import multiprocessing
-
-    from tqdm import tqdm
-
-    from vertiplan.executors import make_executor
-
     _check_policy(cfg)
     out = Path(out)
     _check_meta(out, cfg)

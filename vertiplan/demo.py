@@ -26,7 +26,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
+from vertiplan.bag_writer import BagRecorder
 from vertiplan.planners.pipelines import MPPI_PIPELINES, make_planner, mppi_budget
 from vertiplan.planners.trackers import GlobalTracker
 from vertiplan.sim import Simulator, run_episode
@@ -67,8 +69,6 @@ class _Progress:
     :class:`vertiplan.bag_writer.BagRecorder`) and advances a tqdm bar over sim time."""
 
     def __init__(self, rerun_logger: Any, max_time: float, enabled: bool = True, also: tuple = ()) -> None:
-        from tqdm import tqdm  # the progress bar only: tqdm loads late, the demo imports light
-
         self.viz = rerun_logger
         self.also = tuple(also)
         self.bar = tqdm(
@@ -159,8 +159,7 @@ def run_demo(
     recorder = _bag_recorder(bag, sim)
     viz = None
     if out is not None or spawn:
-        # rerun is heavy to import: only when recording
-        from vertiplan.viz import RerunLogger
+        from vertiplan.viz import RerunLogger  # lazy: imports rerun (~0.5 s); only when recording
 
         try:
             viz = RerunLogger(
@@ -194,9 +193,6 @@ def _bag_recorder(bag: str | Path | None, sim: Simulator) -> Any:
     refused before anything is written."""
     if bag is None:
         return None
-    # rosbags' writers: only when recording a bag
-    from vertiplan.bag_writer import BagRecorder
-
     return BagRecorder(bag, robot=sim.robot)
 
 

@@ -41,7 +41,24 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from vertiplan.bench_suite import append_record, read_records
+from vertiplan.data.dataset import compute_stats, write_dataset
+from vertiplan.data.format import (
+    Episode,
+    episode_name,
+    load_episode,
+    new_meta,
+    read_meta,
+    save_episode,
+    terrain_map,
+    write_meta,
+)
+from vertiplan.files import atomic_write_text
+from vertiplan.planners import make_planner
+from vertiplan.planners.pipelines import check_planner_name
+from vertiplan.sim import Simulator, run_episode
 from vertiplan.terrain import GENERATORS, generate
 from vertiplan.types import DT, Goal, Plan, RobotSpec, State
 
@@ -90,8 +107,6 @@ class DemoConfig:
     beta: float = 0.0
 
     def __post_init__(self) -> None:
-        from vertiplan.planners.pipelines import check_planner_name
-
         check_planner_name(self.pipeline)
         if isinstance(self.seed, bool) or int(self.seed) != self.seed or not 0 <= self.seed < 40_000:
             raise ValueError(f"seed must be an integer in [0, 40000), got {self.seed!r}")
@@ -157,8 +172,6 @@ def pulled_goals(poses: np.ndarray, goal: Goal, reach: float) -> np.ndarray:
 
 
 def _bc_planner(spec: str, m: Any, seed: int) -> Any:
-    from vertiplan.planners import make_planner
-
     name, _, stem = spec.partition("=")
     return make_planner(name, map=m, seed=seed, **({"checkpoint": stem} if stem else {}))
 
@@ -191,10 +204,6 @@ class _Dagger:
 def check_policies(cfg: DemoConfig) -> None:
     """Build the demonstrator (and, for DAgger, the BC policy) once on attempt 0's terrain, so that a
     policy that cannot load is refused before anything is written. ValueError naming the policy."""
-    from vertiplan.data.format import Episode, terrain_map
-    from vertiplan.planners import make_planner
-    from vertiplan.sim import Simulator
-
     ref, _, _, sim_seed = attempt_task(cfg, 0)
     m = terrain_map(Episode(poses=np.zeros((2, 6)), actions=np.zeros((1, 2)), terrain=ref))
     sim = Simulator(m, seed=sim_seed, n_threads=1)
@@ -211,10 +220,6 @@ def check_policies(cfg: DemoConfig) -> None:
 
 def run_attempt(cfg: DemoConfig, k: int) -> tuple[dict[str, Any], Any]:
     """Drive attempt ``k``; returns (its record, its Episode or None when not kept)."""
-    from vertiplan.data.format import Episode, terrain_map
-    from vertiplan.planners import make_planner
-    from vertiplan.sim import Simulator, run_episode
-
     ref, start, goal, sim_seed = attempt_task(cfg, k)
     m = terrain_map(Episode(poses=np.zeros((2, 6)), actions=np.zeros((1, 2)), terrain=ref))
     sim = Simulator(m, seed=sim_seed, n_threads=1)
@@ -275,9 +280,6 @@ def _finish(
     out: Path, cfg: DemoConfig, records: list[dict[str, Any]], source: dict[str, Any]
 ) -> dict[str, Any]:
     """Write meta.json over the kept episodes: splits by terrain, train-only stats, goal_scale."""
-    from vertiplan.data.dataset import compute_stats
-    from vertiplan.data.format import episode_name, load_episode, new_meta, write_meta
-
     kept = [r for r in records if r["kept"]]
     terrains = sorted({r["terrain"]["seed"] for r in kept})
     n_test = (
@@ -338,18 +340,12 @@ def collect_demos(
     ``max_attempts``), resuming the attempts already made in ``out``; write the dataset.
 
     ``cfg`` or its fields as keywords. Returns a summary (attempts, kept, successes, minutes, CPU s)."""
-    import torch
-
-    from vertiplan.bench_suite import append_record, read_records
-    from vertiplan.data.format import episode_name, save_episode
-
     torch.set_num_threads(1)  # small models: more threads only contend (the suite's runner does the same)
     cfg = cfg or DemoConfig(**kw)
     out = Path(out)
     _check_out(out, cfg)
     check_policies(cfg)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
-    from vertiplan.files import atomic_write_text
 
     atomic_write_text(out / "demo_config.json", json.dumps(asdict(cfg), sort_keys=True, indent=1) + "\n")
     log_path = out / "attempts.jsonl"
@@ -417,9 +413,6 @@ def check_compatible(metas: dict[Path, dict[str, Any]]) -> None:
 def merge_datasets(out: str | Path, sources: list[str | Path], reach: float = DEMO_REACH) -> dict[str, Any]:
     """One dataset of the episodes of ``sources`` (demonstrations, DAgger rounds), their splits kept,
     train-only stats and the demonstrations' ``goal_scale``. Returns its meta."""
-    from vertiplan.data.dataset import write_dataset
-    from vertiplan.data.format import load_episode, read_meta
-
     metas = {Path(src): read_meta(src) for src in sources}
     check_compatible(metas)
     eps, splits, recs = [], [], []
@@ -438,8 +431,6 @@ def merge_datasets(out: str | Path, sources: list[str | Path], reach: float = DE
         out, eps, splits, source={"type": "merged", "sources": [str(s) for s in sources]}, records=recs
     )
     if meta["stats"]:
-        from vertiplan.data.format import write_meta
-
         meta["stats"]["goal_scale"] = np.full(2, reach / math.sqrt(2.0))
         write_meta(out, meta)
     return meta

@@ -24,7 +24,11 @@ a Ray worker on another machine never needs the caller's file system.
 
 from __future__ import annotations
 
+import multiprocessing
+import signal
+import threading
 from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any
 
 __all__ = ["EXECUTORS", "Executor", "make_executor"]
@@ -94,9 +98,6 @@ class _Pool(Executor):
     def __init__(
         self, workers: int, start_method: str | None, initializer: Callable[[], None] | None
     ) -> None:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
         super().__init__("process", workers)
         method = start_method or "spawn"
         self._pool = ProcessPoolExecutor(
@@ -109,9 +110,6 @@ class _Pool(Executor):
         # signal stays ignored across exec, and Python then installs no KeyboardInterrupt handler), so
         # a terminal's Ctrl-C, sent to the whole process group, reaches only this process, which then
         # shuts the workers down (close(abort=True)) instead of each worker dying with a traceback.
-        import signal
-        import threading
-
         if self._started or threading.current_thread() is not threading.main_thread():
             return self._pool.submit(fn, *args)
         old = signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -122,8 +120,6 @@ class _Pool(Executor):
             self._started = True
 
     def wait(self, handles: Sequence[Any]) -> tuple[list[Any], list[Any]]:
-        from concurrent.futures import FIRST_COMPLETED, wait
-
         done, _ = wait(handles, return_when=FIRST_COMPLETED)
         return [h for h in handles if h in done], [h for h in handles if h not in done]
 
@@ -147,7 +143,7 @@ class _Pool(Executor):
 class _Ray(Executor):
     def __init__(self, workers: int, ray_address: str | None) -> None:
         try:
-            import ray
+            import ray  # optional dependency (the ray extra), heavy: only for --executor ray
         except ImportError as e:  # the optional extra
             raise ValueError("--executor ray needs Ray: pip install 'vertiplan[ray]'") from e
         super().__init__("ray", workers)

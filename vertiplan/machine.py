@@ -14,10 +14,8 @@ import os
 import platform
 from importlib import metadata
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:
-    import torch
+import torch
 
 # The packages whose version changes results: physics (mujoco), ABI / bindings (ompl, torch,
 # numpy) and the .rrd format (rerun-sdk). The drift check compares these with requirements.lock.
@@ -94,8 +92,6 @@ def _normalise(name: str) -> str:
 def check_device(device: object) -> torch.device:
     """``device`` as a ``torch.device`` that exists on this machine, else ValueError saying why
     (an unknown device name, CUDA / MPS not available, a CUDA index beyond the devices present)."""
-    import torch
-
     try:
         dev = torch.device(device)  # type: ignore[arg-type]
     except (RuntimeError, TypeError, ValueError):

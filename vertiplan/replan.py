@@ -22,11 +22,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from vertiplan.checks import check_goal, check_map, check_type, resolve_robot
 from vertiplan.dynamics import Dynamics
 from vertiplan.planners.pipelines import GLOBAL_PIPELINES, MPPI_PIPELINES, make_planner, mppi_budget
 from vertiplan.planning import Planner
+from vertiplan.terrain import MapGrid, inside, known_at, rest_height_of, terrain_attitude
 from vertiplan.types import DT, ElevationMap, Goal, Plan, RobotSpec, State
 
 
@@ -59,10 +61,6 @@ def start_state(m: ElevationMap, x: float, y: float, yaw: float, robot: RobotSpe
     """A State at rest at (x, y, yaw) on map ``m``, with z, roll, pitch from the terrain surface
     (:func:`vertiplan.terrain.terrain_attitude`, rest height of the chassis frame
     :func:`~vertiplan.terrain.rest_height_of`). Raises ValueError off the map or on unknown cells."""
-    import torch
-
-    from vertiplan.terrain import MapGrid, inside, known_at, rest_height_of, terrain_attitude
-
     robot = resolve_robot(robot)
     vals = [float(v) for v in (x, y, yaw)]
     if not all(math.isfinite(v) for v in vals):
@@ -137,7 +135,7 @@ def replan(
     pl.reset(seed=seed)
     viz = None
     if out is not None:
-        from vertiplan.viz import RerunLogger
+        from vertiplan.viz import RerunLogger  # lazy: imports rerun (~0.5 s); only when recording
 
         viz = RerunLogger(out, map=m, top_n=top_n, recording_id=f"vertiplan-replan-{pl.name}-seed{seed}")
     try:
@@ -154,8 +152,6 @@ def replan(
 
 
 def _check_inputs(m: ElevationMap, goal: Goal, steps: int, out: str | Path | None) -> None:
-    from vertiplan.terrain import inside
-
     check_map(m)
     check_goal(goal)
     if int(steps) < 1:
@@ -194,7 +190,7 @@ def _open_loop(pl: Planner, state: State, goal: Goal, steps: int, viz: Any, on_s
         if goal.reached(state.pose):
             reason = "goal"
     if viz is not None:
-        from vertiplan.viz import log_path, log_pose
+        from vertiplan.viz import log_path, log_pose  # lazy: imports rerun; only when recording
 
         viz.set_time(state.time)
         log_pose(viz.rec, state.pose)

@@ -251,7 +251,7 @@ class _ReplayRecording:
     path, one map mesh per received map, and planned vs recorded commands."""
 
     def __init__(self, out: Any, run: RecordedRun, goal: Goal, top_n: Any, follow: bool, name: str) -> None:
-        from vertiplan.viz import RECORDED_RGBA, RerunLogger, log_path
+        from vertiplan.viz import RECORDED_RGBA, RerunLogger, log_path  # lazy: imports rerun (~0.5 s)
 
         lo, hi = run.poses[:, :2].min(0), run.poses[:, :2].max(0)
         route = (
@@ -297,7 +297,7 @@ class _ReplayRecording:
 
 
 def _scalar(v: float) -> Any:
-    import rerun as rr
+    import rerun as rr  # optional heavy dependency (~0.5 s to import): only when logging
 
     return rr.Scalars([float(v)])
 

@@ -25,6 +25,17 @@ DT = 0.1
 HISTORY = 20
 """Number of past control steps the models see (2 s)."""
 
+# The failure rules of the robot (DESIGN.md), applied by the simulator (vertiplan.sim) and to
+# rolled-out poses (vertiplan.data.branched.failure_labels).
+ROLLOVER_ANGLE = math.radians(60.0)
+"""|roll| or |pitch| (rad) beyond which the robot has rolled over."""
+STUCK_WINDOW = 3.0
+"""Seconds of commanded motion without progress before ``failure = "stuck"``."""
+STUCK_THROTTLE = 0.2
+"""|throttle| at or above which a command counts as commanded motion (stuck rule)."""
+STUCK_DISTANCE = 0.05
+"""Metres (xy) the chassis must get within ``STUCK_WINDOW`` of commanded motion (stuck rule)."""
+
 
 def _as_array(name: str, value: Any, shape: tuple[int | None, ...], dtype=np.float64) -> np.ndarray:
     arr = _real_array(name, value, dtype)

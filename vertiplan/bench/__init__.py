@@ -20,6 +20,8 @@ import sys
 import time
 from pathlib import Path
 
+import vertiplan
+
 
 class BenchmarkNotFound(ValueError):
     """A requested benchmark does not exist (the message lists the available ones)."""
@@ -27,8 +29,6 @@ class BenchmarkNotFound(ValueError):
 
 def benchmarks_dir() -> Path:
     """The repository's benchmarks/ folder (next to the vertiplan package). ValueError when absent."""
-    import vertiplan
-
     d = Path(vertiplan.__file__).resolve().parent.parent / "benchmarks"
     if not d.is_dir():
         raise ValueError(

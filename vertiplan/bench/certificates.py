@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import heapq
 import math
 import time
 from collections.abc import Iterable, Iterator
@@ -12,6 +13,7 @@ import numpy as np
 
 from vertiplan.bench.records import read_records
 from vertiplan.bench.suite import Task, build_task
+from vertiplan.sim import Simulator
 from vertiplan.types import DT
 
 
@@ -52,10 +54,6 @@ def certify(task: Task, budget: int = 300, seed: int = 0) -> dict[str, Any]:
     {"certified": bool, "actions": (T, 2) list or None, "expansions", "seconds"}; a certified
     result is always re-verified by replaying the actions from ``reset`` (:func:`verify_certificate`).
     """
-    import heapq
-
-    from vertiplan.sim import Simulator
-
     t0 = time.perf_counter()
     world, _, start, goal = build_task(task)
     sim = Simulator(world, seed=seed, n_threads=1)
@@ -128,8 +126,6 @@ def decode_actions(runs: list[list[float]]) -> np.ndarray:
 
 def verify_certificate(task: Task, actions: np.ndarray, seed: int = 0) -> bool:
     """Replay ``actions`` (T, 2) from ``reset(task.start)``: True iff the goal is reached, no failure."""
-    from vertiplan.sim import Simulator
-
     world, _, start, goal = build_task(task)
     sim = Simulator(world, seed=seed, n_threads=1)
     sim.reset(start)

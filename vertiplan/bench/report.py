@@ -7,6 +7,7 @@ from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
+from scipy.stats import binom
 
 from vertiplan.bench.suite import FAILURES
 
@@ -27,8 +28,6 @@ def mcnemar_exact(b: int, c: int) -> float:
     n = b + c
     if n == 0:
         return 1.0
-    from scipy.stats import binom
-
     return float(min(1.0, 2.0 * binom.cdf(min(b, c), n, 0.5)))
 
 

@@ -9,9 +9,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from vertiplan.bench.records import append_record, read_records, warn_records
 from vertiplan.bench.suite import Task, build_task
+from vertiplan.executors import make_executor
+from vertiplan.planners import make_planner
+from vertiplan.sim import Simulator, run_episode
 from vertiplan.types import ElevationMap
 
 
@@ -34,8 +38,6 @@ class EpisodeSpec:
 
 
 def _make(spec: EpisodeSpec, sim: Any, seen: ElevationMap) -> Any:
-    from vertiplan.planners import make_planner
-
     kw = dict(spec.settings) if spec.pipeline.endswith(("-mppi", "-bc")) else {}
     if spec.pipeline == "oracle-mppi":
         return make_planner(spec.pipeline, sim=sim, seed=spec.seed, **kw)  # plans on the true map
@@ -44,10 +46,6 @@ def _make(spec: EpisodeSpec, sim: Any, seen: ElevationMap) -> Any:
 
 def run_one(spec: EpisodeSpec, threads: int = 1) -> dict[str, Any]:
     """Run one episode in a fresh simulator; return its record (JSON-ready, no arrays)."""
-    import torch
-
-    from vertiplan.sim import Simulator, run_episode
-
     torch.set_num_threads(threads)
     cpu0 = time.process_time()
     world, seen, start, goal = build_task(spec.task)
@@ -162,7 +160,6 @@ def _execute(todo: list[EpisodeSpec], workers: int, executor: str, ray_address: 
     """Each record as its episode ends, on the shared executor (:mod:`vertiplan.executors`)."""
     if not todo:
         return
-    from vertiplan.executors import make_executor
 
     with make_executor(executor, workers, ray_address=ray_address) as ex:
         pending = [ex.submit(_run_spec_dict, _spec_to_dict(s)) for s in todo]

@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from vertiplan.files import atomic_write_text
+from vertiplan.terrain import add_sensor_artifacts, generate
 from vertiplan.types import ElevationMap, Goal
 
 SUITE_FORMAT = 1
@@ -97,8 +99,6 @@ def load_suite(path: str | Path) -> Suite:
 
 
 def save_suite(suite: Suite, path: str | Path) -> None:
-    from vertiplan.files import atomic_write_text
-
     d = {
         "format": SUITE_FORMAT,
         "version": suite.version,
@@ -114,7 +114,6 @@ def _world(generator: str, params_json: str, seed: int) -> ElevationMap:
     # one generator per name: vertiplan.terrain.GENERATORS serves the suite too (v1's cul-de-sac
     # tasks therefore now build from the same generator as v2's; their v1 certificates were dropped)
     params = json.loads(params_json)
-    from vertiplan.terrain import generate
 
     return generate(generator, seed=seed, **params)
 
@@ -124,8 +123,6 @@ def build_task(task: Task) -> tuple[ElevationMap, ElevationMap, tuple[float, flo
     world = _world(task.generator, json.dumps(task.params, sort_keys=True), task.seed)
     seen = world
     if task.artifacts:
-        from vertiplan.terrain import add_sensor_artifacts
-
         seen = add_sensor_artifacts(world, **task.artifacts)
     return world, seen, task.start, Goal(x=task.goal[0], y=task.goal[1], tolerance=task.tolerance)
 

@@ -10,6 +10,7 @@ from vertiplan.data.dataset import (
     write_dataset,
 )
 from vertiplan.data.format import Episode, EpisodeError, load_episode, read_meta, save_episode
+from vertiplan.data.importers import import_vertiencoder
 from vertiplan.data.policy import TeleopConfig, TeleopPolicy, sample_start_pose
 
 __all__ = [
@@ -30,12 +31,4 @@ __all__ = [
     "import_vertiencoder",
 ]
 
-
-def __getattr__(name: str):
-    # The importer loads on first use. (The collector is `vertiplan.data.collect.collect`: the
-    # submodule's name, so it is not re-exported here.)
-    if name == "import_vertiencoder":
-        from vertiplan.data.importers import import_vertiencoder
-
-        return import_vertiencoder
-    raise AttributeError(f"module 'vertiplan.data' has no attribute {name!r}")
+# (The collector is `vertiplan.data.collect.collect`: the submodule's name, so it is not re-exported here.)

@@ -40,10 +40,26 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from vertiplan.checks import resolve_robot
+from vertiplan.frames import LocalFrame
 from vertiplan.machine import installed_version
-from vertiplan.types import DT, ElevationMap, Goal, RobotSpec, State
+from vertiplan.navigation import cost_context
+from vertiplan.planning import MPPISettings
+from vertiplan.terrain import generate
+from vertiplan.terrain.grid import fill_unknown
+from vertiplan.types import (
+    DT,
+    ROLLOVER_ANGLE,
+    STUCK_DISTANCE,
+    STUCK_THROTTLE,
+    STUCK_WINDOW,
+    ElevationMap,
+    Goal,
+    RobotSpec,
+    State,
+)
 
 __all__ = [
     "FAILURES",
@@ -187,8 +203,6 @@ _MAPS: dict[str, ElevationMap] = {}
 
 def terrain_map(ref: dict[str, Any]) -> ElevationMap:
     """The map of a terrain reference (generated once per process, then cached)."""
-    from vertiplan.terrain import generate
-
     key = json.dumps({k: ref[k] for k in ("generator", "params", "seed")}, sort_keys=True)
     m = _MAPS.get(key)
     if m is None:
@@ -206,8 +220,6 @@ def map_digest(m: ElevationMap) -> str:
 
 
 def _filled(m: ElevationMap) -> np.ndarray:
-    from vertiplan.terrain.grid import fill_unknown
-
     return fill_unknown(np.asarray(m.heights, dtype=np.float64))[0]
 
 
@@ -270,8 +282,6 @@ def failure_labels(
         stuck, as in :class:`vertiplan.sim.Simulator` (which also calls a chassis 0.5 m below the
         terrain off_map; that fall-through check is left out here: it needs the collision terrain).
     """
-    from vertiplan.sim.simulator import ROLLOVER_ANGLE, STUCK_DISTANCE, STUCK_THROTTLE, STUCK_WINDOW
-
     r = resolve_robot(robot)
     poses = np.asarray(poses, dtype=np.float64)
     actions = np.asarray(actions, dtype=np.float64)
@@ -502,11 +512,6 @@ class Scoring:
 def scoring(b: BranchedState, robot: RobotSpec | None = None) -> Scoring:
     """The :class:`Scoring` of a dataset state (costs on the planner's local map, as in a solve, with
     :func:`vertiplan.navigation.cost_context`)."""
-    import torch
-
-    from vertiplan.frames import LocalFrame
-    from vertiplan.navigation import cost_context
-
     frame = LocalFrame.of_map(b.map)
     m, st, g = frame.map(b.map), frame.state(b.state), frame.goal(b.goal)
     # the route-aware navigation field the progress term measures along, as a planner's solve has it
@@ -520,8 +525,6 @@ def mppi_weights(cost: np.ndarray, eps_c: np.ndarray, U: np.ndarray, settings: A
     importance-sampling term gamma * lambda * sum_h U_h^T Sigma^-1 eps_c (planners/mppi.py step 4);
     ``eps_c`` (K, H, 2) the clamped perturbations, ``U`` (H, 2) the nominal; ``settings`` an
     MPPISettings (default ``MPPISettings()``)."""
-    from vertiplan.planning import MPPISettings
-
     s = settings or MPPISettings()
     lam = float(s.temperature)
     inv_var = 1.0 / np.asarray(s.sigma, dtype=np.float64) ** 2

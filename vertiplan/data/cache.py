@@ -24,9 +24,12 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors.torch import load_file, save_file
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
+from tqdm.auto import tqdm
 
+from vertiplan.data.format import terrain_map
 from vertiplan.files import atomic_path
 
 SMALL_KEYS = ("poses", "deltas", "actions", "target_delta", "next_pose", "goal", "target_action", "episode")
@@ -64,8 +67,6 @@ class ProgressBar:
     def __init__(self, total: int, desc: str, enabled: bool = True) -> None:
         self.bar = None
         if enabled:
-            from tqdm.auto import tqdm
-
             self.bar = tqdm(total=total, desc=desc, leave=False, dynamic_ncols=True)
 
     def update(self, n: int) -> None:
@@ -217,8 +218,6 @@ class CachedWindows(Dataset):
 def cached_rows(path: Path | None, n: int, compute: Callable[[], Tensor]) -> Tensor:
     """A per-window tensor (n, ...): read from ``path`` (safetensors, key "ctx") when it holds one of
     ``n`` rows, else ``compute()``, written to ``path`` (atomically) when a path is given."""
-    from safetensors.torch import load_file, save_file
-
     if path is not None and path.is_file():
         rows = load_file(str(path))["ctx"]
         if rows.shape[0] == n:
@@ -245,8 +244,6 @@ def ctx_cache_path(
 
 def episode_maps(dataset: Any) -> list[Any]:
     """The terrain map of every episode of a WindowDataset (each distinct terrain generated once)."""
-    from vertiplan.data.format import terrain_map
-
     cache: dict[str, Any] = {}
     maps = []
     for ep in dataset.episodes:

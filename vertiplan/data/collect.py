@@ -29,9 +29,12 @@ split therefore measures generalisation to unseen terrain. Statistics come from 
 
 from __future__ import annotations
 
+import ctypes
 import json
 import math
+import multiprocessing
 import re
+import signal
 import sys
 import time
 import warnings
@@ -40,6 +43,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
 from vertiplan.checks import resolve_robot
 from vertiplan.data.dataset import compute_stats
@@ -51,11 +56,13 @@ from vertiplan.data.format import (
     new_meta,
     read_meta,
     save_episode,
+    terrain_map,
     write_meta,
 )
 from vertiplan.data.policy import TeleopConfig, TeleopPolicy, sample_start_pose
 from vertiplan.executors import EXECUTORS, make_executor
 from vertiplan.machine import installed_version
+from vertiplan.sim import Simulator
 from vertiplan.terrain import generate
 from vertiplan.types import DT, RobotSpec
 
@@ -147,9 +154,6 @@ def terrain_reference(cfg: CollectConfig, kind: str, j: int) -> dict[str, Any]:
 
 def collect_episode(cfg: CollectConfig, kind: str, k: int) -> Episode:
     """Simulate episode ``k`` of stream ``kind`` ("rock" | "flat"): a pure function of (cfg, kind, k)."""
-    from vertiplan.data.format import terrain_map
-    from vertiplan.sim import Simulator
-
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
     kind_id = KINDS.index(kind)
@@ -205,16 +209,11 @@ def collect_episode(cfg: CollectConfig, kind: str, k: int) -> Episode:
 
 
 def _init_worker() -> None:
-    import torch
-
     torch.set_num_threads(1)
     if sys.platform.startswith("linux"):
         # Die with the parent: a killed `vertiplan collect` must not leave workers behind (an
         # episode they were writing is only a temporary file, removed on resume).
         try:
-            import ctypes
-            import signal
-
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
         except (OSError, AttributeError):
             pass
@@ -486,10 +485,6 @@ def _simulate(
 ) -> int:
     """Simulate what ``plan`` still needs (a progress bar over simulated minutes) on ``executor``
     (:mod:`vertiplan.executors`); returns the steps simulated."""
-    import multiprocessing
-
-    from tqdm import tqdm
-
     total_min = cfg.minutes_rock + cfg.minutes_flat
     bar = tqdm(
         total=round(total_min, 3), unit="sim-min", desc="collect", disable=not progress, file=sys.stderr

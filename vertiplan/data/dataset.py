@@ -50,13 +50,18 @@ from torch.utils.data import Dataset
 from vertiplan.data.format import (
     Episode,
     EpisodeError,
+    episode_name,
     load_episode,
+    new_meta,
     read_meta,
+    save_episode,
     terrain_map,
+    write_meta,
     write_npz,
 )
 from vertiplan.geometry import pose_delta
-from vertiplan.types import HISTORY
+from vertiplan.terrain import extract_patches
+from vertiplan.types import HISTORY, RobotSpec
 
 __all__ = [
     "WindowDataset",
@@ -99,7 +104,6 @@ def episode_patches(ep: Episode) -> tuple[np.ndarray, np.ndarray]:
     if ep.terrain.get("embedded") == "patches":
         assert ep.patches is not None
         return np.asarray(ep.patches, dtype=np.float32), np.ones(ep.poses.shape[0], dtype=bool)
-    from vertiplan.terrain import extract_patches
 
     m = terrain_map(ep)
     patches, valid = extract_patches(m, np.asarray(ep.poses, dtype=np.float64))
@@ -378,7 +382,6 @@ class WindowDataset(Dataset):
             return torch.from_numpy(np.asarray(ep.patches[idx], np.float32)), torch.ones(
                 idx.size, dtype=torch.bool
             )
-        from vertiplan.terrain import extract_patches
 
         pt, valid = extract_patches(terrain_map(ep), ep.poses[idx])
         return pt.float(), valid
@@ -406,9 +409,6 @@ def write_dataset(
 
     ``records`` optionally adds fields to each episode's meta.json record. Returns the meta dict.
     """
-    from vertiplan.data.format import episode_name, new_meta, save_episode, write_meta
-    from vertiplan.types import RobotSpec
-
     if len(episodes) != len(splits):
         raise ValueError(f"got {len(episodes)} episodes but {len(splits)} split names")
     bad = sorted(set(splits) - {"train", "test"})

@@ -72,6 +72,7 @@ import numpy as np
 
 from vertiplan.files import atomic_write_bytes, atomic_write_text
 from vertiplan.machine import library_versions
+from vertiplan.terrain import generate
 from vertiplan.types import DT, HISTORY, ElevationMap
 
 FORMAT_NAME = "vertiplan-dataset"
@@ -292,8 +293,6 @@ def terrain_map(ep: Episode) -> ElevationMap | None:
         key = json.dumps(t, sort_keys=True)
         m = _MAP_CACHE.get(key)
         if m is None:
-            from vertiplan.terrain import generate
-
             m = generate(t["generator"], seed=int(t["seed"]), **t.get("params", {}))
             if len(_MAP_CACHE) >= _MAP_CACHE_SIZE:
                 _MAP_CACHE.pop(next(iter(_MAP_CACHE)))

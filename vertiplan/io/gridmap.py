@@ -25,6 +25,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Writer2
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from vertiplan.io.errors import MapFormatError
 from vertiplan.types import ElevationMap
@@ -86,8 +91,6 @@ def gridmap_typestore(ros_version: int) -> Any:
     if ros_version not in (1, 2):
         raise ValueError(f"ros_version must be 1 or 2, got {ros_version!r}")
     if ros_version not in _TYPESTORES:
-        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
         store = get_typestore(Stores.ROS1_NOETIC if ros_version == 1 else Stores.ROS2_HUMBLE)
         info, msg = (
             (GRIDMAP_INFO_MSG_ROS1, GRIDMAP_MSG_ROS1)
@@ -294,8 +297,6 @@ def write_gridmap_bag(
     if suffix == ".bag":
         if ros_version != 1:
             raise ValueError(".bag files are ROS 1: build the messages with gridmap_typestore(1)")
-        from rosbags.rosbag1 import Writer as Writer1
-
         with Writer1(p) as w:
             conn = w.add_connection(topic, GRIDMAP_TYPE, typestore=store)
             for t, msg in messages:
@@ -305,9 +306,6 @@ def write_gridmap_bag(
         raise MapFormatError(f"unknown bag extension {p.suffix!r}; use .bag, .db3 or .mcap")
     if ros_version != 2:
         raise ValueError(f"{suffix} files are ROS 2: build the messages with gridmap_typestore(2)")
-    from rosbags.rosbag2 import StoragePlugin
-    from rosbags.rosbag2 import Writer as Writer2
-
     plugin = StoragePlugin.SQLITE3 if suffix == ".db3" else StoragePlugin.MCAP
     # rosbag2's writer makes a bag *directory*; the storage file inside it is a complete bag on its
     # own (rosbags reads bare .db3 / .mcap files), so keep only that file.
@@ -334,8 +332,6 @@ def save_gridmap_bag(
 
 def bag_topics(path: str | os.PathLike) -> dict[str, tuple[str, int]]:
     """Topics of a bag (.bag, .db3, .mcap or ROS 2 directory): ``{topic: (msgtype, message count)}``."""
-    from rosbags.highlevel import AnyReader
-
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"bag {str(p)!r} does not exist")
@@ -352,8 +348,6 @@ def is_gridmap_type(msgtype: str) -> bool:
 
 def load_gridmap_bag(path: Path, topic: str | None, layer: str, index: int) -> ElevationMap:
     """The ``layer`` of GridMap message ``index`` of ``topic`` in the bag at ``path`` (see ``load_map``)."""
-    from rosbags.highlevel import AnyReader
-
     where = str(path)
     is_ros1 = path.suffix.lower() == ".bag"
     fallback = gridmap_typestore(1 if is_ros1 else 2)

@@ -28,6 +28,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import map_coordinates
 
 from vertiplan.terrain.grid import fill_unknown
 from vertiplan.types import ElevationMap, RobotSpec
@@ -81,7 +82,6 @@ def collision_grid(filled: np.ndarray, resolution: float, collision_resolution: 
     the first and last cell centres (so the hfield covers exactly the same extent)."""
     if collision_resolution is None or resolution >= collision_resolution - 1e-12:
         return filled
-    from scipy.ndimage import map_coordinates
 
     nx, ny = filled.shape
     mx = max(2, int(math.ceil((nx - 1) * resolution / collision_resolution - 1e-9)) + 1)

@@ -31,17 +31,26 @@ from collections.abc import Sequence
 
 import mujoco
 import numpy as np
+import torch
+from mujoco import rollout as mj_rollout
 
 from vertiplan.checks import check_map, resolve_robot
+from vertiplan.dynamics import check_actions, per_sample_states, rollout_each
+from vertiplan.frames import world_map
 from vertiplan.geometry import quat_to_euler
 from vertiplan.sim.mjcf import ACTUATORS, ackermann_controls, build_mjcf, nominal_geometry
-from vertiplan.types import DT, HISTORY, ElevationMap, RobotSpec, State
+from vertiplan.types import (  # the failure rules: defined with the other robot conventions
+    DT,
+    HISTORY,
+    ROLLOVER_ANGLE,
+    STUCK_DISTANCE,
+    STUCK_THROTTLE,
+    STUCK_WINDOW,
+    ElevationMap,
+    RobotSpec,
+    State,
+)
 
-ROLLOVER_ANGLE = math.radians(60.0)
-STUCK_WINDOW = 3.0
-"""Seconds of commanded motion without progress before ``failure = "stuck"``."""
-STUCK_THROTTLE = 0.2
-STUCK_DISTANCE = 0.05
 FALL_DEPTH = 0.5
 """Chassis this far (m) below the terrain under it counts as off_map (it fell through or off)."""
 SETTLE_TIME = 0.8
@@ -458,7 +467,6 @@ class Simulator:
         if s.shape != (n,):
             raise ValueError(f"physics_state must have shape ({n},), got {s.shape}")
         _check_physics_state(s, "physics_state")
-        from mujoco import rollout as mj_rollout
 
         scratch = mujoco.MjData(self.model)
         mujoco.mj_setState(self.model, scratch, s, STATE_SPEC)
@@ -500,16 +508,11 @@ class OracleDynamics:
     name = "oracle"
 
     def __init__(self, sim: Simulator, device: str = "cpu") -> None:
-        import torch
-
         self.sim = sim
         self.device = torch.device(device)
 
     def rollout(self, state: State | Sequence[State], actions, map: ElevationMap):
         """(K, H, 6) float32 poses from ``state`` (or a list of K States, one per sample)."""
-        from vertiplan.dynamics import check_actions, per_sample_states, rollout_each
-        from vertiplan.frames import world_map
-
         check_actions(actions)
         # the simulator's map itself, or its copy in a planner's local frame (vertiplan.frames)
         if world_map(map) is not self.sim.map:
@@ -520,8 +523,6 @@ class OracleDynamics:
         return self._rollout_one(state, actions, map)
 
     def _rollout_one(self, state: State, actions, map: ElevationMap):
-        import torch
-
         if state.sim_state is None:
             raise ValueError("OracleDynamics needs State.sim_state (a State produced by the Simulator)")
         poses = self.sim.rollout(actions.detach().cpu().double().numpy(), state.sim_state)
