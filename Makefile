@@ -45,11 +45,13 @@ bench: $(STAMP)
 results: $(STAMP)
 	$(BIN)/python benchmarks/results_page.py
 
-# ruff (style, and C901: cyclomatic complexity <= 15), no function over 80 lines, the import layers
+# ruff (style, and C901: cyclomatic complexity <= 15), no function over 80 lines, no function-local
+# import (but optional heavy dependencies, the CLI and `# lazy:` ones), the import layers
 lint: $(STAMP)
 	$(BIN)/ruff check vertiplan planners models benchmarks tests scripts
 	$(BIN)/ruff format --check vertiplan planners models benchmarks tests scripts
 	$(BIN)/python scripts/check_function_length.py
+	$(BIN)/python scripts/check_local_imports.py
 	scripts/lint_imports.sh $(BIN)
 
 # Regenerate requirements.lock from pyproject.toml's ranges (pip-tools, resolving like pip does, so

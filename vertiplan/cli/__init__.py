@@ -12,6 +12,9 @@ import sys
 
 from vertiplan import __version__
 
+# Lazy imports on purpose (the CLI only): library modules are imported inside the functions that
+# use them, so `vertiplan --help` and argument errors answer without loading torch, MuJoCo or OMPL.
+
 # subcommand -> module that provides add_parser(subparsers) and run(args) -> int
 COMMANDS = {
     "map": "vertiplan.cli.map",

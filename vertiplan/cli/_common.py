@@ -7,6 +7,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+# Lazy imports on purpose (the CLI only): library modules are imported inside the functions that
+# use them, so `vertiplan --help` and argument errors answer without loading torch, MuJoCo or OMPL.
+
 
 def add_threads_option(p: argparse.ArgumentParser) -> None:
     """``--threads N`` (torch CPU threads, default 1) of the planning commands (demo, replan)."""

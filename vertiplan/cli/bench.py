@@ -10,6 +10,9 @@ import shlex
 import sys
 from typing import Any
 
+# Lazy imports on purpose (the CLI only): library modules are imported inside the functions that
+# use them, so `vertiplan --help` and argument errors answer without loading torch, MuJoCo or OMPL.
+
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``vertiplan bench``."""

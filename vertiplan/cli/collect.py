@@ -7,6 +7,9 @@ import json
 import sys
 from typing import Any
 
+# Lazy imports on purpose (the CLI only): library modules are imported inside the functions that
+# use them, so `vertiplan --help` and argument errors answer without loading torch, MuJoCo or OMPL.
+
 
 def _json_dict(text: str) -> dict[str, Any]:
     try:

@@ -18,7 +18,8 @@ from vertiplan.cli._common import (
     set_threads,
     weights_dynamics,
 )
-from vertiplan.demo import DEFAULT_LATENCY, DEFAULT_PLANNER
+from vertiplan.demo import DEFAULT_LATENCY, DEFAULT_PLANNER, format_summary, run_demo
+from vertiplan.planners.pipelines import PipelineUnavailable, list_planners
 
 WEIGHTS_HINT = (
     "The shipped weights for this pipeline are not installed (models/weights/). "
@@ -33,7 +34,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="plan across a generated rock testbed in the simulator, print a summary, write an .rrd",
         description=__doc__.splitlines()[0],
     )
-    from vertiplan.planners.pipelines import list_planners
 
     names = ", ".join(n for n, _ in list_planners())
     p.add_argument("--planner", default=DEFAULT_PLANNER, help=f"one of {names} (default {DEFAULT_PLANNER})")
@@ -78,9 +78,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``vertiplan demo``; 0 when the episode ran (whatever its outcome), 2 on bad input."""
-    from vertiplan.demo import format_summary, run_demo
-    from vertiplan.planners.pipelines import PipelineUnavailable
-
     if not set_threads(args.threads):
         return 2
     out = None if args.no_rrd else args.out

@@ -19,6 +19,9 @@ from vertiplan.io import (
 )
 from vertiplan.types import ElevationMap
 
+# Lazy imports on purpose (the CLI only): library modules are imported inside the functions that
+# use them, so `vertiplan --help` and argument errors answer without loading torch, MuJoCo or OMPL.
+
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``vertiplan map {info,convert,generate,list}``."""

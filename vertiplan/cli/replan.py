@@ -12,6 +12,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from vertiplan.cli._common import (
     add_force_option,
     add_threads_option,
@@ -20,6 +22,9 @@ from vertiplan.cli._common import (
     weights_dynamics,
 )
 from vertiplan.types import DT, Goal, Plan, State
+
+# Lazy imports on purpose (the CLI only): library modules are imported inside the functions that
+# use them, so `vertiplan --help` and argument errors answer without loading torch, MuJoCo or OMPL.
 
 
 def _fmt_costs(c: dict[str, float]) -> str:
@@ -136,8 +141,6 @@ def _add_bag_options(b: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``vertiplan replan``; 0 when planning ran, 2 on bad input."""
-    import numpy as np
-
     from vertiplan.io import load_map
     from vertiplan.replan import replan
 

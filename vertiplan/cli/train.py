@@ -14,6 +14,9 @@ import sys
 import time
 from pathlib import Path
 
+# Lazy imports on purpose (the CLI only): library modules are imported inside the functions that
+# use them, so `vertiplan --help` and argument errors answer without loading torch, MuJoCo or OMPL.
+
 EXPORT = "export"
 
 
