@@ -7,7 +7,6 @@ from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
-from scipy.stats import binom
 
 from vertiplan.bench.suite import FAILURES
 
@@ -28,6 +27,9 @@ def mcnemar_exact(b: int, c: int) -> float:
     n = b + c
     if n == 0:
         return 1.0
+    # import time: scipy.stats adds 0.6 s to `import vertiplan.bench_suite` (every benchmark's import)
+    from scipy.stats import binom  # lazy: import time, only this test needs it
+
     return float(min(1.0, 2.0 * binom.cdf(min(b, c), n, 0.5)))
 
 
