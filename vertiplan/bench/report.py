@@ -27,7 +27,8 @@ def mcnemar_exact(b: int, c: int) -> float:
     n = b + c
     if n == 0:
         return 1.0
-    from scipy.stats import binom
+    # import time: scipy.stats adds 0.6 s to `import vertiplan.bench_suite` (every benchmark's import)
+    from scipy.stats import binom  # lazy: import time, only this test needs it
 
     return float(min(1.0, 2.0 * binom.cdf(min(b, c), n, 0.5)))
 
