@@ -130,19 +130,23 @@ e('$RUNS/latent_ft_h20/model', 'models/weights/verticoder-latent-ft', 'models/we
 # disjoint from the suite, the deployment testbeds and the teleop data), successes only; then one
 # DAgger round: the demo-trained VertiCoder BC head drives (the demonstrator's action executed with
 # probability 0.3) and kinematic-mppi labels every state it visits. Both heads train on the union.
-# Shipped run (2026-12-25, 2 shared cores, one torch thread, load 6-9): demos 20.0 simulated min (336
-# of 344 crossings kept) in 146 CPU s; DAgger 5 min; the frozen BC head (on the shipped pretext
-# backbone, ctx cached once) and E2E BC (4 epochs) ~1-2 min each; see docs/deployment.md.
-DEMOS=${DEMOS:-data/demos_v1}
-DAGGER=${DAGGER:-data/dagger_v1}
-BCDATA=${BCDATA:-data/bc_v1}
-$VP collect --policy kinematic-mppi --successes-only --minutes-rock 20 --episode-seconds 20 --seed 0 \
+# The demonstrator plans with the default (v2) costs; demonstration seed 6 (terrains 560000+).
+# Shipped run (2026-12-25 later, 2 shared cores, one torch thread, load 1-8): demos 20.0 simulated min
+# (335 of 343 crossings kept) in 172 CPU s; DAgger 5 min (92 episodes, 74 goal) in 66 CPU s; frozen BC
+# head 10 epochs 201 s wall, then 20 epochs on the union; E2E BC 4 epochs; see docs/deployment.md.
+# (The weights shipped before them: the same recipe with seed 0 and the demonstrator on the v1 costs:
+# verticoder-bc 7/10, e2e-bc 9/10; benchmarks/results/bc_pipelines_demos_v1.*.)
+DEMOS=${DEMOS:-data/demos_v2}
+DAGGER=${DAGGER:-data/dagger_v2}
+BCDATA=${BCDATA:-data/bc_v2}
+BC_SEED=${BC_SEED:-6}
+$VP collect --policy kinematic-mppi --successes-only --minutes-rock 20 --episode-seconds 20 --seed $BC_SEED \
   --out "$DEMOS" --no-progress
 COMMON="--data $DEMOS --seed $SEED --threads 1 --no-progress"
 train bc_demo bc --epochs 10 --backbone models/weights/verticoder_pretext \
   --cache-dir "$RUNS/ctx_cache" --amp off
 $VP collect --policy kinematic-mppi --dagger-bc "verticoder-bc=$RUNS/bc_demo/model" --beta 0.3 \
-  --minutes-rock 5 --episode-seconds 20 --seed 0 --out "$DAGGER" --no-progress
+  --minutes-rock 5 --episode-seconds 20 --seed $BC_SEED --out "$DAGGER" --no-progress
 [ -f "$BCDATA/meta.json" ] || $PY -c "from vertiplan.demonstrations import merge_datasets as m; \
 m('$BCDATA', ['$DEMOS', '$DAGGER'])"
 COMMON="--data $BCDATA --seed $SEED --threads 1 --no-progress"
@@ -165,7 +169,8 @@ $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/e2e
 #   frozen BC head, 20 epochs: 101 CPU s (round 2, 16,268 samples), 133 CPU s (round 3, 18,964)
 #   E2E BC, 4 epochs: 72 CPU s (round 2), 91 CPU s (round 3)
 #   fine-tuned BC head (backbone + head from the round-3 frozen head, lr 3e-4, 3 epochs): 486 CPU s
-if [ -n "${BC_MORE_ROUNDS:-}" ]; then
+if [ -n "${BC_MORE_ROUNDS:-}" ]; then  # on the seed-0 (v1-era) folders of the earlier step 8
+  DEMOS=data/demos_v1; DAGGER=data/dagger_v1; BCDATA=data/bc_v1
   PREV=bc_dagger1
   for K in 2 3; do
     BETA=$([ $K = 2 ] && echo 0.2 || echo 0.1)
