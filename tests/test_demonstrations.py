@@ -208,6 +208,8 @@ def test_a_policy_that_cannot_load_is_refused_before_anything_is_written(tmp_pat
     cfg = DemoConfig(mode="dagger", bc=f"verticoder-bc={tmp_path / 'nope'}", minutes=0.02)
     with pytest.raises(ValueError, match=r"cannot load the BC policy .*nope"):
         collect_demos(out, cfg, progress=False)
+    with pytest.raises(ValueError, match=r"cannot load the policy 'kinematic-mppi'.*K"):
+        collect_demos(out, DemoConfig(settings={"K": 1}, minutes=0.02), progress=False)
     assert not out.exists()
 
 

@@ -206,16 +206,15 @@ def check_policies(cfg: DemoConfig) -> None:
     policy that cannot load is refused before anything is written. ValueError naming the policy."""
     ref, _, _, sim_seed = attempt_task(cfg, 0)
     m = terrain_map(Episode(poses=np.zeros((2, 6)), actions=np.zeros((1, 2)), terrain=ref))
-    sim = Simulator(m, seed=sim_seed, n_threads=1)
-    for what, build in (("policy", lambda: make_planner(cfg.pipeline, map=m, sim=sim, **cfg.settings)),
-                        ("BC policy", lambda: _bc_planner(cfg.bc, m, cfg.seed))):  # fmt: skip
-        if what == "BC policy" and cfg.mode != "dagger":
-            continue
+    try:
+        make_planner(cfg.pipeline, map=m, sim=Simulator(m, seed=sim_seed, n_threads=1), **cfg.settings)
+    except (OSError, ValueError) as e:  # missing / corrupt weights, bad settings
+        raise ValueError(f"cannot load the policy {cfg.pipeline!r}: {e}") from e
+    if cfg.mode == "dagger":
         try:
-            build()
-        except (OSError, ValueError) as e:  # missing / corrupt weights, bad settings
-            name = cfg.pipeline if what == "policy" else cfg.bc
-            raise ValueError(f"cannot load the {what} {name!r}: {e}") from e
+            _bc_planner(cfg.bc, m, cfg.seed)
+        except (OSError, ValueError) as e:
+            raise ValueError(f"cannot load the BC policy {cfg.bc!r}: {e}") from e
 
 
 def run_attempt(cfg: DemoConfig, k: int) -> tuple[dict[str, Any], Any]:
