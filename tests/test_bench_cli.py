@@ -119,9 +119,7 @@ def _session_pids(sid: int) -> list[int]:
 
 
 def _slow_suite(tmp_path: Path) -> Path:
-    """A 1 s task, then two that keep a worker busy: 40 m of flat ground, ~40 s simulated, ~8 s of
-    wall time at K256-H30 on an idle core (at 12 m a fast, idle machine finished both before the
-    Ctrl-C arrived, and the run exited 0)."""
+    """A 1 s task, then two that keep a worker busy (12 m of flat ground: 18 s at K4096-H40)."""
     tasks = [
         bs.Task(
             "flat/00", "flat", "flat", {"length": 2.4, "width": 1.2}, 0, (0.4, 0.6, 0.0), (2.0, 0.6), 1.0
@@ -131,10 +129,10 @@ def _slow_suite(tmp_path: Path) -> Path:
                 f"flat/{i:02d}",
                 "flat",
                 "flat",
-                {"length": 40.0, "width": 1.2},
+                {"length": 12.0, "width": 1.2},
                 i,
                 (0.4, 0.6, 0.0),
-                (39.5, 0.6),
+                (11.5, 0.6),
                 120.0,
             )
             for i in (1, 2)
