@@ -157,7 +157,16 @@ def test_ctrl_c_with_a_pool_shuts_every_worker_down(tmp_path, group):
         "--workers",
         "2",
     ]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    # SIGINT back to its default in the child: a test run started in the background of a shell without
+    # job control (`cmd &`, nohup) inherits SIGINT ignored, and an ignored signal stays ignored across
+    # exec, so the run would never see the Ctrl-C (it then finishes and exits 0)
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     deadline = time.time() + 120
     while time.time() < deadline and not bs.read_records(out) and proc.poll() is None:
         time.sleep(0.05)
