@@ -37,7 +37,15 @@ import numpy as np
 
 from vertiplan.bags import MapStream, RecordedRun, TwistMapping, read_run
 from vertiplan.replan import build_planner
-from vertiplan.types import ElevationMap, Goal, Plan, RobotSpec
+from vertiplan.types import (
+    ROLLOVER_ANGLE,
+    STUCK_DISTANCE,
+    STUCK_THROTTLE,
+    ElevationMap,
+    Goal,
+    Plan,
+    RobotSpec,
+)
 
 __all__ = [
     "ReplayStep",
@@ -48,11 +56,6 @@ __all__ = [
     "steps_csv",
     "predictions",
 ]
-
-ROLLOVER_ANGLE = math.radians(60.0)
-"""|roll| or |pitch| beyond which a predicted pose counts as a rollover (the simulator's threshold)."""
-STUCK_THROTTLE = 0.2
-STUCK_DISTANCE = 0.05
 
 
 @dataclass
