@@ -51,15 +51,15 @@ from vertiplan.data.format import (
     load_episode,
     new_meta,
     read_meta,
+    reference_map,
     save_episode,
-    terrain_map,
     write_meta,
 )
 from vertiplan.files import atomic_write_text
 from vertiplan.planners import make_planner
 from vertiplan.planners.pipelines import check_planner_name
 from vertiplan.sim import Simulator, run_episode
-from vertiplan.terrain import GENERATORS, generate
+from vertiplan.terrain import GENERATORS
 from vertiplan.types import DT, Goal, Plan, RobotSpec, State
 
 __all__ = [
@@ -147,7 +147,7 @@ def attempt_task(cfg: DemoConfig, k: int) -> tuple[dict[str, Any], tuple[float, 
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, _STREAM[cfg.mode], k]))
     (x0, x1), yc = (0.3, 2.8), 0.65  # the rock testbed's ends (3.1 x 1.3 m)
     if cfg.generator != "rock_testbed":
-        bx0, bx1, by0, by1 = generate(ref["generator"], seed=ref["seed"], **ref["params"]).bounds
+        bx0, bx1, by0, by1 = reference_map(ref).bounds  # cached: run_attempt drives on this map
         (x0, x1), yc = (bx0 + 0.3, bx1 - 0.3), 0.5 * (by0 + by1)
     y0, y1 = yc + rng.uniform(-0.25, 0.25), yc + rng.uniform(-0.3, 0.3)
     yaw = rng.uniform(-0.3, 0.3)
@@ -205,7 +205,7 @@ def check_policies(cfg: DemoConfig) -> None:
     """Build the demonstrator (and, for DAgger, the BC policy) once on attempt 0's terrain, so that a
     policy that cannot load is refused before anything is written. ValueError naming the policy."""
     ref, _, _, sim_seed = attempt_task(cfg, 0)
-    m = terrain_map(Episode(poses=np.zeros((2, 6)), actions=np.zeros((1, 2)), terrain=ref))
+    m = reference_map(ref)
     try:
         make_planner(cfg.pipeline, map=m, sim=Simulator(m, seed=sim_seed, n_threads=1), **cfg.settings)
     except (OSError, ValueError) as e:  # missing / corrupt weights, bad settings
@@ -220,7 +220,7 @@ def check_policies(cfg: DemoConfig) -> None:
 def run_attempt(cfg: DemoConfig, k: int) -> tuple[dict[str, Any], Any]:
     """Drive attempt ``k``; returns (its record, its Episode or None when not kept)."""
     ref, start, goal, sim_seed = attempt_task(cfg, k)
-    m = terrain_map(Episode(poses=np.zeros((2, 6)), actions=np.zeros((1, 2)), terrain=ref))
+    m = reference_map(ref)
     sim = Simulator(m, seed=sim_seed, n_threads=1)
     expert = make_planner(cfg.pipeline, map=m, seed=cfg.seed, sim=sim, **cfg.settings)
     planner: Any = expert

@@ -55,8 +55,8 @@ from vertiplan.data.format import (
     load_episode,
     new_meta,
     read_meta,
+    reference_map,
     save_episode,
-    terrain_map,
     write_meta,
 )
 from vertiplan.data.policy import TeleopConfig, TeleopPolicy, sample_start_pose
@@ -159,9 +159,7 @@ def collect_episode(cfg: CollectConfig, kind: str, k: int) -> Episode:
     kind_id = KINDS.index(kind)
     j = k // cfg.episodes_per_terrain
     ref = terrain_reference(cfg, kind, j)
-    probe = Episode(poses=np.zeros((2, 6)), actions=np.zeros((1, 2)), terrain=ref)
-    m = terrain_map(probe)
-    assert m is not None
+    m = reference_map(ref)
     robot = RobotSpec.from_dict(cfg.robot)
     ss = np.random.SeedSequence([cfg.seed, kind_id, k])
     rng_start, rng_policy, rng_sim = (np.random.default_rng(s) for s in ss.spawn(3))

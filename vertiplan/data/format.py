@@ -93,6 +93,7 @@ __all__ = [
     "read_meta",
     "write_meta",
     "write_npz",
+    "reference_map",
     "terrain_map",
     "new_meta",
 ]
@@ -285,19 +286,25 @@ _MAP_CACHE: dict[str, ElevationMap] = {}
 _MAP_CACHE_SIZE = 16
 
 
+def reference_map(ref: dict[str, Any]) -> ElevationMap:
+    """The map of a terrain reference ``{"generator", "seed", "params"}``, generated once per process
+    (cached by the reference; callers must not modify it)."""
+    key = json.dumps(ref, sort_keys=True)
+    m = _MAP_CACHE.get(key)
+    if m is None:
+        m = generate(ref["generator"], seed=int(ref["seed"]), **ref.get("params", {}))
+        if len(_MAP_CACHE) >= _MAP_CACHE_SIZE:
+            _MAP_CACHE.pop(next(iter(_MAP_CACHE)))
+        _MAP_CACHE[key] = m
+    return m
+
+
 def terrain_map(ep: Episode) -> ElevationMap | None:
     """The ElevationMap an episode drove on: regenerated from its reference (cached per process),
     the embedded map, or None for episodes that embed only patches."""
     t = ep.terrain
     if "generator" in t:
-        key = json.dumps(t, sort_keys=True)
-        m = _MAP_CACHE.get(key)
-        if m is None:
-            m = generate(t["generator"], seed=int(t["seed"]), **t.get("params", {}))
-            if len(_MAP_CACHE) >= _MAP_CACHE_SIZE:
-                _MAP_CACHE.pop(next(iter(_MAP_CACHE)))
-            _MAP_CACHE[key] = m
-        return m
+        return reference_map(t)
     if t.get("embedded") == "map":
         return ep.map
     return None
