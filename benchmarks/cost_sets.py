@@ -33,6 +33,11 @@ def specs_for(args: argparse.Namespace) -> list[bs.EpisodeSpec]:
     for t in tasks:
         per_level[t.level].append(t)
     chosen = [lv[args.skip : args.skip + args.tasks_per_level] for lv in per_level.values()]
+    if args.tasks:  # only these task ids of the selection (e.g. the episodes a planner change touches)
+        unknown = set(args.tasks) - {t.id for ts in chosen for t in ts}
+        if unknown:
+            raise SystemExit(f"error: --tasks not among the selected certified tasks: {sorted(unknown)}")
+        chosen = [[t for t in ts if t.id in args.tasks] for ts in chosen]
     # interleaved (task i of every level before task i + 1 of any): a stopped run covers every level
     tasks = [ts[i] for i in range(args.tasks_per_level) for ts in chosen if i < len(ts)]
     ((name, budget),) = parse_budgets(args.budget).items()
@@ -114,6 +119,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--levels", nargs="+", default=None)
     ap.add_argument("--tasks-per-level", type=int, default=2)
     ap.add_argument("--skip", type=int, default=0, help="skip the first N certified tasks of each level")
+    ap.add_argument("--tasks", nargs="+", default=None, help="only these task ids (of the selection)")
     ap.add_argument("--budget", default="K32-H10")
     ap.add_argument("--suite", default=str(SUITE))
     ap.add_argument("--out", default="runs/cost_sets.jsonl")

@@ -59,9 +59,11 @@ from vertiplan.navigation import NavigationField, navigation_field, no_route
 from vertiplan.planners.mppi_sampling import (
     PRIMITIVES,
     STALL_PROGRESS,
+    STALL_REROUTE,
     STALL_SECONDS,
     STALL_WIDEN,
     StallMonitor,
+    blocked_disc,
     primitive_actions,
     route_to_go,
     sample_noise,
@@ -89,6 +91,7 @@ __all__ = [
     "STALL_SECONDS",
     "STALL_PROGRESS",
     "STALL_WIDEN",
+    "STALL_REROUTE",
     "PRIMITIVES",
 ]
 
@@ -289,9 +292,16 @@ class MPPIPlanner:
         self.device = self.optimizer.device
         self.name = name or f"{dynamics.name}-mppi"
         self._stall = StallMonitor()
+        self._blocked: list[tuple[float, float, float]] = []  # world (x, y, r) m, this episode's
         self.map: ElevationMap | None = None
         if map is not None:
             self.set_map(map)
+
+    @property
+    def blocked(self) -> tuple[tuple[float, float, float], ...]:
+        """World discs (x, y, radius) m this episode's stalls blocked in the navigation field (the
+        robot could not pass them); cleared by :meth:`reset`."""
+        return tuple(self._blocked)
 
     @property
     def mppi(self) -> MPPISettings:
@@ -321,6 +331,7 @@ class MPPIPlanner:
             self.optimizer.seed = int(seed)
         self.optimizer.reset()
         self._stall.reset()
+        self._blocked.clear()
 
     def plan(self, state: State, goal: Goal) -> Plan:
         """One MPPI solve from ``state`` towards ``goal`` -> Plan (actions (H, 2), poses (H, 6))."""
@@ -336,11 +347,14 @@ class MPPIPlanner:
         t0 = time.perf_counter()
         frame = self._frame
         state, goal = frame.state(state), frame.goal(goal)  # everything below is in the local frame
-        nav = navigation_field(self._local_map, goal, self.robot) if self.costs.needs_nav else None
-        evaluate = self._evaluator(state, goal, nav)
+        nav = self._navigation(goal) if self.costs.needs_nav else None
         stalled = self._stall.update(state.time, route_to_go(state, goal, nav), 0.5 * goal.tolerance)
         if not opt.settings.widen_on_stall:
             stalled = None
+        rerouted = self._reroute(state, goal, nav) if stalled is not None else None
+        if rerouted is not None:
+            nav = self._navigation(goal)
+        evaluate = self._evaluator(state, goal, nav)
         with torch.inference_mode():
             if opt.solves > 0:
                 opt.shift()
@@ -374,6 +388,8 @@ class MPPIPlanner:
         if stalled is not None:
             info.search = "widened"
             info.extra["stall"] = {"seconds": round(stalled, 3), "widen": STALL_WIDEN}
+        if rerouted is not None:
+            info.extra["stall"]["blocked"] = rerouted
         self._flag_navigation(info, nav, state)
         info.ess, info.iterations, info.settings = r.ess, r.iterations, opt.settings.replace()
         if opt.settings.return_rollouts:
@@ -396,6 +412,27 @@ class MPPIPlanner:
         return deferred_plan(a, p, info, chosen.score)
 
     # --- helpers ---------------------------------------------------------------------------------
+    def _navigation(self, goal: Goal) -> NavigationField:
+        """The local map's navigation field towards (local) ``goal``, with this episode's blocked discs."""
+        ox, oy = self._frame.offset
+        blocked = tuple((x - ox, y - oy, r) for x, y, r in self._blocked)
+        return navigation_field(self._local_map, goal, self.robot, blocked=blocked)
+
+    def _reroute(
+        self, state: State, goal: Goal, nav: NavigationField | None
+    ) -> tuple[float, float, float] | None:
+        """A robot stalled :data:`STALL_REROUTE` past the widened search: block the route ahead
+        (-> the world disc (x, y, r) m, else None) and restart the stall clock, since progress is
+        measured along the new route from here."""
+        if nav is None or self._stall.stalled_for(state.time) < STALL_REROUTE - 1e-6:
+            return None
+        x, y, r = blocked_disc(state, nav)
+        ox, oy = self._frame.offset
+        disc = (round(x + ox, 4), round(y + oy, 4), r)
+        self._blocked.append(disc)
+        self._stall.reset()
+        return disc
+
     def _evaluator(self, state: State, goal: Goal, nav: NavigationField | None) -> Evaluator:
         """The solve's ``evaluate``: rollouts on the local map, scored in this solve's CostContext."""
         ctx = CostContext(

@@ -8,6 +8,9 @@ per-step variance is exactly sigma^2 (so ``sigma`` means the same in both modes)
 Stall: a planner that gained less than :data:`STALL_PROGRESS` along the route over
 :data:`STALL_SECONDS` (and is not at the goal) widens its noise by :data:`STALL_WIDEN` and adds the
 fixed :data:`PRIMITIVES` to its samples until it moves again (:class:`StallMonitor` keeps the record).
+A stall that outlasts the widened search by :data:`STALL_REROUTE` means the way the route takes is not
+passable for this robot (a rock the map calls climbable, a gap too narrow): the planner then blocks a
+disc of the route ahead (:func:`blocked_disc`, priced in the navigation function) so the route goes round.
 """
 
 from __future__ import annotations
@@ -28,6 +31,14 @@ STALL_PROGRESS = 0.05
 """m of route progress (navigation function, or straight-line distance without one)."""
 STALL_WIDEN = 2.0
 """Noise scale of a stalled solve (sigma x 2, the control term with it)."""
+STALL_REROUTE = 3.0
+"""s of widened search without progress (after the :data:`STALL_SECONDS` that call it a stall) before
+the route ahead is blocked: long enough for the primitives to try backing off and both full locks."""
+BLOCK_AHEAD = 0.3
+"""m; the blocked disc's centre: where the route is this far from the robot (about the robot's
+length: the rock it is pressed against, not the cells under it)."""
+BLOCK_RADIUS = 0.2
+"""m; radius of a blocked disc (a tall rock of the test beds, inflated by a wheel's width)."""
 PRIMITIVES = ((-0.6, 0.0), (-0.6, 1.0), (-0.6, -1.0), (0.8, 1.0), (0.8, -1.0), (1.0, 0.0))
 """(throttle, steering) held over the horizon, added to a stalled solve's samples: back off
 straight or turning, full lock either way, straight at full throttle (Ackermann: no turn in place)."""
@@ -71,19 +82,39 @@ class StallMonitor:
 
     def __init__(self) -> None:
         self.log: list[tuple[float, float]] = []
+        self.since: float | None = None
 
     def reset(self) -> None:
         self.log.clear()
+        self.since = None
 
     def update(self, t: float, to_go: float, done: float) -> float | None:
         """Record ``to_go`` (m) at time ``t`` (s); -> seconds stalled, or None when not stalled
         (moving, at the goal: ``to_go <= done``, or less than STALL_SECONDS of history)."""
         if self.log and t < self.log[-1][0]:  # time went back: a new episode without reset()
-            self.log.clear()
+            self.reset()
         self.log.append((t, to_go))
         while len(self.log) > 2 and self.log[1][0] <= t - STALL_SECONDS:
             self.log.pop(0)
         t0, d0 = self.log[0]
-        if to_go <= done or t - t0 < STALL_SECONDS - 1e-6:
+        stalled = not (to_go <= done or t - t0 < STALL_SECONDS - 1e-6 or d0 - to_go >= STALL_PROGRESS)
+        if not stalled:
+            self.since = None
             return None
-        return None if d0 - to_go >= STALL_PROGRESS else t - t0
+        if self.since is None:
+            self.since = t
+        return t - t0
+
+    def stalled_for(self, t: float) -> float:
+        """s since the current stall was first reported at time ``t`` (0 when not stalled)."""
+        return 0.0 if self.since is None else t - self.since
+
+
+def blocked_disc(state: State, nav: NavigationField) -> tuple[float, float, float]:
+    """(x, y, radius) m: the disc to block ahead of a stalled robot, centred where the route leaves a
+    circle of :data:`BLOCK_AHEAD` around it (the lowest cost-to-go on that circle, 32 directions)."""
+    a = torch.arange(32, dtype=torch.float64) * (2 * math.pi / 32)
+    xy = torch.as_tensor(state.pose[:2], dtype=torch.float64)
+    ring = xy + BLOCK_AHEAD * torch.stack([a.cos(), a.sin()], -1)
+    x, y = ring[int(torch.argmin(nav.query(ring)))].tolist()
+    return (x, y, BLOCK_RADIUS)

@@ -25,7 +25,7 @@ from vertiplan.costs import (
 )
 from vertiplan.models.kinematic import KinematicDynamics
 from vertiplan.navigation import DETOUR, cost_context, navigation_field
-from vertiplan.planners.mppi import STALL_SECONDS, MPPIPlanner
+from vertiplan.planners.mppi import STALL_REROUTE, STALL_SECONDS, MPPIPlanner
 from vertiplan.terrain.generators import flat
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -185,6 +185,57 @@ def test_a_stalled_planner_widens_its_search_and_says_so():
     pl.reset()
     st.time = 0.0
     assert pl.plan(st, goal).info.search == "normal"  # reset forgets the history
+
+
+def _two_gaps() -> vp.ElevationMap:
+    """The walled map with two 0.6 m gaps, centred at y = 0.6 m and y = 1.4 m."""
+    m = _walled(gap_y=0.6)
+    h = m.heights.copy()
+    h[98:103, 55:85] = 0.0
+    return vp.ElevationMap(h, 0.02)
+
+
+def test_a_blocked_disc_sends_the_route_through_the_other_gap():
+    m, goal = _two_gaps(), vp.Goal(3.5, 0.6)
+    robot = torch.tensor([[1.0, 0.6]])
+    free = float(navigation_field(m, goal).query(robot)[0])
+    blocked = navigation_field(m, goal, blocked=((2.0, 0.6, 0.35),))
+    assert navigation_field(m, goal, blocked=((2.0, 0.6, 0.35),)) is blocked  # cached per disc set
+    via_other = float(blocked.query(robot)[0])
+    # the route now runs up to the y = 1.4 m gap and back: longer than the straight one by about
+    # 2 x 0.8 m of sideways travel, far cheaper than 0.7 m through the disc (~15 m-equivalent)
+    assert free + 0.5 < via_other < free + 3.0
+    assert (
+        float(blocked.query(torch.tensor([[2.5, 1.4]]))[0])
+        < float(blocked.query(torch.tensor([[2.5, 0.6]]))[0]) + 1.5
+    )
+    for bad in (((2.0, 0.6, 0.0),), ((float("nan"), 0.6, 0.2),)):
+        with pytest.raises(ValueError, match="blocked discs"):
+            navigation_field(m, goal, blocked=bad)
+
+
+def test_a_stall_that_outlasts_the_widened_search_blocks_the_route_ahead():
+    # the robot is held in front of the y = 0.6 m gap (as if a rock the map calls passable stopped it)
+    m, goal = _two_gaps(), vp.Goal(3.5, 0.6)
+    pl = MPPIPlanner(KinematicDynamics(), CostFunction(), map=m, K=16, H=6, seed=0)
+    blocked_at = None
+    for k in range(int((STALL_SECONDS + STALL_REROUTE) / vp.DT) + 3):
+        st = _state(1.6, 0.6)
+        st.time = k * vp.DT
+        info = pl.plan(st, goal).info
+        if "blocked" in info.extra.get("stall", {}):
+            blocked_at, disc = k * vp.DT, info.extra["stall"]["blocked"]
+            break
+    assert blocked_at is not None and blocked_at >= STALL_SECONDS + STALL_REROUTE - 1e-6
+    x, y, r = disc
+    assert math.hypot(x - 1.6, y - 0.6) == pytest.approx(0.3, abs=1e-3) and x > 1.8 and r > 0
+    # the stall clock restarts on the new route: the next plan is not stalled yet
+    st = _state(1.6, 0.6)
+    st.time = blocked_at + vp.DT
+    assert pl.plan(st, goal).info.search == "normal"
+    assert pl.blocked == (disc,)
+    pl.reset()
+    assert pl.blocked == ()
 
 
 def test_v1_is_kept_as_a_named_cost_set():

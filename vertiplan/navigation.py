@@ -23,11 +23,15 @@ Fallbacks (flagged, never silent; the planner copies them into ``PlanInfo.fallba
 - ``no_route`` (decided per plan): the robot is more than :data:`NO_ROUTE_RADIUS` from every cell that
   reaches the goal (a walled-off goal); progress is then priced through the hard cells.
 
+Blocked discs (``blocked=((x, y, r), ...)``, m): cells the robot found it cannot pass although the
+map calls them traversable (a planner that stalled there, :mod:`vertiplan.planners.mppi`) cost
+:data:`BLOCKED_COST` more, so the route goes round them where there is a way round.
+
 A map with no measured cell cannot be built (:class:`vertiplan.ElevationMap` refuses it); unknown
 cells are traversable at the traversability map's ``unknown_cost``, so a map with holes gives a route
 through them at a price.
 
-    nav = navigation_field(m, goal)               # cached per (map object, goal, robot)
+    nav = navigation_field(m, goal)               # cached per (map object, goal, robot, blocked)
     ctx = cost_context(m, goal, state)            # a CostContext carrying it
 """
 
@@ -47,7 +51,14 @@ from vertiplan.costs import CostContext
 from vertiplan.traversability import route_distances, traversability_map
 from vertiplan.types import DT, ElevationMap, Goal, RobotSpec, State
 
-__all__ = ["DETOUR", "NO_ROUTE_RADIUS", "NavigationField", "navigation_field", "cost_context"]
+__all__ = [
+    "BLOCKED_COST",
+    "DETOUR",
+    "NO_ROUTE_RADIUS",
+    "NavigationField",
+    "navigation_field",
+    "cost_context",
+]
 
 NAV_COST_WEIGHT = 2.0
 """Weight of the traversability cost in the route cost (the global planner's ``cost_weight``)."""
@@ -64,6 +75,9 @@ EDGE_COST = 2.0
 NO_ROUTE_RADIUS = 0.25
 """m; a robot farther than this from every cell that reaches the goal has no route (``no_route``).
 Closer is the normal case of a robot inside the inflated margin of a rock it is passing."""
+BLOCKED_COST = 10.0
+"""Traversability-cost units added inside a blocked disc: with ``cost_weight`` 2 a metre through one
+costs 21 m of open ground, so any real way round is cheaper, and a route with none still exists."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -131,22 +145,37 @@ _CACHE: weakref.WeakKeyDictionary[ElevationMap, dict[tuple, NavigationField]] = 
 
 
 def navigation_field(
-    m: ElevationMap, goal: Goal, robot: RobotSpec | None = None, *, cost_weight: float = NAV_COST_WEIGHT
+    m: ElevationMap,
+    goal: Goal,
+    robot: RobotSpec | None = None,
+    *,
+    cost_weight: float = NAV_COST_WEIGHT,
+    blocked: tuple[tuple[float, float, float], ...] = (),
 ) -> NavigationField:
-    """The navigation function of ``m`` towards ``goal`` (cached per map object, goal and robot; a
-    new map object, e.g. from ``planner.set_map``, builds a new one)."""
+    """The navigation function of ``m`` towards ``goal`` (cached per map object, goal, robot and
+    ``blocked`` discs (x, y, radius) m, each priced :data:`BLOCKED_COST` more; a new map object, e.g.
+    from ``planner.set_map``, builds a new one)."""
     check_map(m)
     check_goal(goal)
     robot = resolve_robot(robot)
-    key = (round(goal.x, 6), round(goal.y, 6), round(goal.tolerance, 6), robot, float(cost_weight))
+    blocked = tuple((float(x), float(y), float(r)) for x, y, r in blocked)
+    if not all(math.isfinite(v) for disc in blocked for v in disc) or any(r <= 0 for _, _, r in blocked):
+        raise ValueError(f"blocked discs must be finite (x, y, radius > 0) in m, got {blocked}")
+    key = (round(goal.x, 6), round(goal.y, 6), round(goal.tolerance, 6), robot, float(cost_weight), blocked)
     per_map = _CACHE.setdefault(m, {})
     nav = per_map.get(key)
     if nav is None:
-        nav = per_map[key] = _build(m, goal, robot, float(cost_weight))
+        nav = per_map[key] = _build(m, goal, robot, float(cost_weight), blocked)
     return nav
 
 
-def _build(m: ElevationMap, goal: Goal, robot: RobotSpec, cost_weight: float) -> NavigationField:
+def _build(
+    m: ElevationMap,
+    goal: Goal,
+    robot: RobotSpec,
+    cost_weight: float,
+    blocked: tuple[tuple[float, float, float], ...] = (),
+) -> NavigationField:
     tm = traversability_map(m, robot)
     xs, ys = tm.centres()
     cx, cy = np.meshgrid(xs, ys, indexing="ij")
@@ -177,9 +206,11 @@ def _build(m: ElevationMap, goal: Goal, robot: RobotSpec, cost_weight: float) ->
     src = np.argwhere(region)
     x0, x1, y0, y1 = m.bounds
     edge = np.minimum(np.minimum(cx - x0, x1 - cx), np.minimum(cy - y0, y1 - cy))
-    near_edge = EDGE_COST * np.clip(1.0 - edge / EDGE_MARGIN, 0.0, 1.0) ** 2
+    extra = EDGE_COST * np.clip(1.0 - edge / EDGE_MARGIN, 0.0, 1.0) ** 2
+    for bx, by, br in blocked:
+        extra = extra + BLOCKED_COST * (np.hypot(cx - bx, cy - by) <= br)
     d = route_distances(
-        tm, [tuple(ij) for ij in src], offsets=dist[region], cost_weight=cost_weight, extra_cost=near_edge
+        tm, [tuple(ij) for ij in src], offsets=dist[region], cost_weight=cost_weight, extra_cost=extra
     )
     reachable = np.isfinite(d)
     if not reachable.all():
