@@ -351,7 +351,7 @@ class MPPIPlanner:
         stalled = self._stall.update(state.time, route_to_go(state, goal, nav), 0.5 * goal.tolerance)
         if not opt.settings.widen_on_stall:
             stalled = None
-        rerouted = self._reroute(state, goal, nav) if stalled is not None else None
+        rerouted = self._reroute(state, goal, nav) if opt.settings.widen_on_stall else None
         if rerouted is not None:
             nav = self._navigation(goal)
         evaluate = self._evaluator(state, goal, nav)
@@ -389,7 +389,7 @@ class MPPIPlanner:
             info.search = "widened"
             info.extra["stall"] = {"seconds": round(stalled, 3), "widen": STALL_WIDEN}
         if rerouted is not None:
-            info.extra["stall"]["blocked"] = rerouted
+            info.extra.setdefault("stall", {})["blocked"] = rerouted
         self._flag_navigation(info, nav, state)
         info.ess, info.iterations, info.settings = r.ess, r.iterations, opt.settings.replace()
         if opt.settings.return_rollouts:
@@ -421,10 +421,10 @@ class MPPIPlanner:
     def _reroute(
         self, state: State, goal: Goal, nav: NavigationField | None
     ) -> tuple[float, float, float] | None:
-        """A robot stalled :data:`STALL_REROUTE` past the widened search: block the route ahead
-        (-> the world disc (x, y, r) m, else None) and restart the stall clock, since progress is
-        measured along the new route from here."""
-        if nav is None or self._stall.stalled_for(state.time) < STALL_REROUTE - 1e-6:
+        """A robot without a new best route distance for :data:`STALL_REROUTE`: block the route
+        ahead (-> the world disc (x, y, r) m, else None) and restart the stall clock, since progress
+        is measured along the new route from here."""
+        if nav is None or self._stall.no_progress_for(state.time) < STALL_REROUTE - 1e-6:
             return None
         x, y, r = blocked_disc(state, nav)
         ox, oy = self._frame.offset

@@ -8,9 +8,11 @@ per-step variance is exactly sigma^2 (so ``sigma`` means the same in both modes)
 Stall: a planner that gained less than :data:`STALL_PROGRESS` along the route over
 :data:`STALL_SECONDS` (and is not at the goal) widens its noise by :data:`STALL_WIDEN` and adds the
 fixed :data:`PRIMITIVES` to its samples until it moves again (:class:`StallMonitor` keeps the record).
-A stall that outlasts the widened search by :data:`STALL_REROUTE` means the way the route takes is not
-passable for this robot (a rock the map calls climbable, a gap too narrow): the planner then blocks a
-disc of the route ahead (:func:`blocked_disc`, priced in the navigation function) so the route goes round.
+A robot whose best route distance to go has not improved by :data:`STALL_PROGRESS` in
+:data:`STALL_REROUTE` seconds (parked, or dithering back and forth in front of a rock) finds the way
+the route takes not passable for it (a rock the map calls climbable, a gap too narrow): the planner then
+blocks a disc of the route ahead (:func:`blocked_disc`, priced in the navigation function) so the route
+goes round.
 """
 
 from __future__ import annotations
@@ -31,9 +33,10 @@ STALL_PROGRESS = 0.05
 """m of route progress (navigation function, or straight-line distance without one)."""
 STALL_WIDEN = 2.0
 """Noise scale of a stalled solve (sigma x 2, the control term with it)."""
-STALL_REROUTE = 3.0
-"""s of widened search without progress (after the :data:`STALL_SECONDS` that call it a stall) before
-the route ahead is blocked: long enough for the primitives to try backing off and both full locks."""
+STALL_REROUTE = 5.0
+"""s without a new best route distance to go (by :data:`STALL_PROGRESS`) before the route ahead is
+blocked: a stall (:data:`STALL_SECONDS`) plus 3 s of widened search, long enough for the primitives
+to try backing off and both full locks."""
 BLOCK_AHEAD = 0.3
 """m; the blocked disc's centre: where the route is this far from the robot (about the robot's
 length: the rock it is pressed against, not the cells under it)."""
@@ -82,11 +85,11 @@ class StallMonitor:
 
     def __init__(self) -> None:
         self.log: list[tuple[float, float]] = []
-        self.since: float | None = None
+        self.best: tuple[float, float] | None = None  # (time, to_go) of the last new best to_go
 
     def reset(self) -> None:
         self.log.clear()
-        self.since = None
+        self.best = None
 
     def update(self, t: float, to_go: float, done: float) -> float | None:
         """Record ``to_go`` (m) at time ``t`` (s); -> seconds stalled, or None when not stalled
@@ -96,18 +99,16 @@ class StallMonitor:
         self.log.append((t, to_go))
         while len(self.log) > 2 and self.log[1][0] <= t - STALL_SECONDS:
             self.log.pop(0)
+        if self.best is None or to_go <= done or to_go <= self.best[1] - STALL_PROGRESS:
+            self.best = (t, to_go)
         t0, d0 = self.log[0]
-        stalled = not (to_go <= done or t - t0 < STALL_SECONDS - 1e-6 or d0 - to_go >= STALL_PROGRESS)
-        if not stalled:
-            self.since = None
+        if to_go <= done or t - t0 < STALL_SECONDS - 1e-6:
             return None
-        if self.since is None:
-            self.since = t
-        return t - t0
+        return None if d0 - to_go >= STALL_PROGRESS else t - t0
 
-    def stalled_for(self, t: float) -> float:
-        """s since the current stall was first reported at time ``t`` (0 when not stalled)."""
-        return 0.0 if self.since is None else t - self.since
+    def no_progress_for(self, t: float) -> float:
+        """s at time ``t`` since the route distance to go last beat its best by STALL_PROGRESS."""
+        return 0.0 if self.best is None else t - self.best[0]
 
 
 def blocked_disc(state: State, nav: NavigationField) -> tuple[float, float, float]:

@@ -26,6 +26,7 @@ from vertiplan.costs import (
 from vertiplan.models.kinematic import KinematicDynamics
 from vertiplan.navigation import DETOUR, cost_context, navigation_field
 from vertiplan.planners.mppi import STALL_REROUTE, STALL_SECONDS, MPPIPlanner
+from vertiplan.planners.mppi_sampling import StallMonitor
 from vertiplan.terrain.generators import flat
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -214,19 +215,20 @@ def test_a_blocked_disc_sends_the_route_through_the_other_gap():
             navigation_field(m, goal, blocked=bad)
 
 
-def test_a_stall_that_outlasts_the_widened_search_blocks_the_route_ahead():
+def test_a_robot_without_progress_for_long_blocks_the_route_ahead():
     # the robot is held in front of the y = 0.6 m gap (as if a rock the map calls passable stopped it)
     m, goal = _two_gaps(), vp.Goal(3.5, 0.6)
     pl = MPPIPlanner(KinematicDynamics(), CostFunction(), map=m, K=16, H=6, seed=0)
     blocked_at = None
-    for k in range(int((STALL_SECONDS + STALL_REROUTE) / vp.DT) + 3):
+    for k in range(int(STALL_REROUTE / vp.DT) + 3):
         st = _state(1.6, 0.6)
         st.time = k * vp.DT
         info = pl.plan(st, goal).info
         if "blocked" in info.extra.get("stall", {}):
             blocked_at, disc = k * vp.DT, info.extra["stall"]["blocked"]
             break
-    assert blocked_at is not None and blocked_at >= STALL_SECONDS + STALL_REROUTE - 1e-6
+    assert blocked_at == pytest.approx(STALL_REROUTE)
+    assert info.search == "widened"  # it was stalled (and widening) first
     x, y, r = disc
     assert math.hypot(x - 1.6, y - 0.6) == pytest.approx(0.3, abs=1e-3) and x > 1.8 and r > 0
     # the stall clock restarts on the new route: the next plan is not stalled yet
@@ -236,6 +238,20 @@ def test_a_stall_that_outlasts_the_widened_search_blocks_the_route_ahead():
     assert pl.blocked == (disc,)
     pl.reset()
     assert pl.blocked == ()
+
+
+def test_a_dithering_robot_counts_as_making_no_progress():
+    # back and forth in front of a rock: each 2 s window can show progress, the best never improves
+    mon = StallMonitor()
+    for k in range(80):
+        t = k * vp.DT
+        mon.update(t, 3.0 - 0.2 * abs(math.sin(math.pi * t / 2.0)), 0.1)
+    assert mon.no_progress_for(7.9) >= STALL_REROUTE
+    # steady progress keeps the clock at zero
+    mon.reset()
+    for k in range(80):
+        mon.update(k * vp.DT, 3.0 - 0.01 * k, 0.1)
+    assert mon.no_progress_for(7.9) < 1.0
 
 
 def test_v1_is_kept_as_a_named_cost_set():
