@@ -117,6 +117,23 @@ def test_demo_config_refuses_bad_input():
         DemoConfig(minutes=float("nan"))
     with pytest.raises(ValueError, match="unknown terrain generator"):
         DemoConfig(generator="nope")
+    for bad in (-0.1, float("nan"), 2.0):
+        with pytest.raises(ValueError, match="action_noise"):
+            DemoConfig(action_noise=bad)
+
+
+def test_exploration_noise_perturbs_the_executed_actions_reproducibly():
+    cfg = DemoConfig(minutes=0.02, max_time=1.0, successes_only=False)
+    noisy = DemoConfig(minutes=0.02, max_time=1.0, successes_only=False, action_noise=0.3)
+    _, plain = run_attempt(cfg, 0)
+    _, ep = run_attempt(noisy, 0)
+    _, again = run_attempt(noisy, 0)
+    np.testing.assert_array_equal(ep.actions, again.actions)  # seeded per (seed, attempt)
+    assert np.abs(ep.actions).max() <= 1.0
+    # the first action is the policy's own plus noise of about the std asked for
+    gap = np.abs(ep.actions[0] - plain.actions[0])
+    assert 0.0 < gap.max() < 1.5
+    assert not np.allclose(ep.actions, plain.actions[: len(ep.actions)], atol=0.05)
 
 
 def test_demonstrations_on_another_terrain_cross_it_end_to_end(tmp_path):

@@ -25,6 +25,11 @@ plans too, and its first action is the label (``bc_actions``); ``actions`` stay 
 history the model sees). With ``beta`` > 0 the demonstrator's action is executed instead with that
 probability. All DAgger episodes are kept (the states before a failure are the point).
 
+Exploration (``action_noise`` sigma > 0; ``vertiplan collect --action-noise``): the executed action is
+the policy's first action plus N(0, sigma^2) per channel, clipped to [-1, 1] (the episode records what
+was executed). On-policy data for system identification (issue 21) then covers the neighbourhood of
+the planner's own actions, not only the actions themselves (Ross & Bagnell 2012).
+
 Determinism and resuming: attempt ``k`` is a pure function of (config, k); every attempt's outcome is
 appended to ``attempts.jsonl`` and its episode written atomically (``episodes/ep_{k:05d}.npz``);
 rerunning the same command skips the attempts already made. ``meta.json`` is written at the end.
@@ -105,6 +110,8 @@ class DemoConfig:
     """DAgger only: the BC policy -- a pipeline name ("verticoder-bc", "e2e-bc") or "PIPELINE=STEM"
     with a checkpoint stem of its model (a trained run's OUT/model)."""
     beta: float = 0.0
+    action_noise: float = 0.0
+    """Std of the Gaussian noise added to every executed action (throttle, steering), then clipped."""
 
     def __post_init__(self) -> None:
         check_planner_name(self.pipeline)
@@ -129,6 +136,8 @@ class DemoConfig:
                 raise ValueError(f"bc must name verticoder-bc or e2e-bc, got {self.bc!r}")
         if not 0.0 <= float(self.beta) <= 1.0:
             raise ValueError(f"beta must be in [0, 1], got {self.beta}")
+        if not (math.isfinite(float(self.action_noise)) and 0.0 <= float(self.action_noise) <= 1.0):
+            raise ValueError(f"action_noise must be a std in [0, 1], got {self.action_noise}")
         if self.generator not in GENERATORS:
             raise ValueError(f"unknown terrain generator {self.generator!r}; valid: {sorted(GENERATORS)}")
 
@@ -201,6 +210,31 @@ class _Dagger:
         return self.bc.plan(state, goal)
 
 
+class _Explore:
+    """Planner protocol: ``planner``'s plan with N(0, sigma^2) added to its first (executed) action."""
+
+    def __init__(self, planner: Any, sigma: float, rng: np.random.Generator) -> None:
+        self.planner, self.sigma, self.rng = planner, sigma, rng
+        self.name = f"explore({planner.name}, {sigma:g})"
+
+    @property
+    def labels(self) -> list[np.ndarray]:  # DAgger's labels, when the wrapped planner has them
+        return self.planner.labels
+
+    def set_map(self, m: Any) -> None:
+        self.planner.set_map(m)
+
+    def reset(self, seed: int | None = None) -> None:
+        self.planner.reset(seed=seed)
+
+    def plan(self, state: State, goal: Goal) -> Plan:
+        p = self.planner.plan(state, goal)
+        a = np.array(p.actions, dtype=np.float64)
+        a[0] = np.clip(a[0] + self.rng.normal(0.0, self.sigma, size=2), -1.0, 1.0)
+        p.actions = a  # in place: a plan's cost may be scored only when first read
+        return p
+
+
 def check_policies(cfg: DemoConfig) -> None:
     """Build the demonstrator (and, for DAgger, the BC policy) once on attempt 0's terrain, so that a
     policy that cannot load is refused before anything is written. ValueError naming the policy."""
@@ -227,6 +261,9 @@ def run_attempt(cfg: DemoConfig, k: int) -> tuple[dict[str, Any], Any]:
     if cfg.mode == "dagger":
         rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 99, k]))
         planner = _Dagger(_bc_planner(cfg.bc, m, cfg.seed), expert, float(cfg.beta), rng)
+    if cfg.action_noise > 0:
+        rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 98, k]))
+        planner = _Explore(planner, float(cfg.action_noise), rng)
     t0 = time.process_time()
     sim.reset(start)
     if sim.failure is not None:  # e.g. set down on a side slope past its tipping angle: nothing to drive
@@ -317,6 +354,7 @@ def _check_out(out: Path, cfg: DemoConfig) -> None:
         old = json.loads(cfg_path.read_text())
         old.pop("minutes", None)
         old.setdefault("generator", "rock_testbed")  # made before the option existed
+        old.setdefault("action_noise", 0.0)  # likewise
         now = {k: v for k, v in json.loads(json.dumps(asdict(cfg))).items() if k != "minutes"}
         if old != now:
             diff = sorted(k for k in now if old.get(k) != now[k])

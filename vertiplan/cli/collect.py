@@ -95,6 +95,12 @@ def add_parser(subparsers: Any) -> None:
     d.add_argument(
         "--beta", type=float, default=0.0, help="DAgger: probability of executing the demonstrator's action"
     )
+    d.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        help="with --policy: std of the Gaussian exploration noise added to every executed action",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -173,6 +179,7 @@ def _run_demos(args: argparse.Namespace) -> int:
         mode="dagger" if args.dagger_bc else "demo",
         bc=args.dagger_bc or "",
         beta=args.beta,
+        action_noise=args.action_noise,
     )
     s = collect_demos(args.out, cfg, progress=not args.no_progress)
     print(
