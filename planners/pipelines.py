@@ -2,13 +2,19 @@
 
 Every ``*-mppi`` pipeline is the same :class:`~vertiplan.planners.mppi.MPPIPlanner` with the same cost
 terms (:func:`vertiplan.costs.default_costs`) and the same MPPI settings (``MPPISettings()``, also
-readable as :data:`MPPI_DEFAULTS`); only the dynamics differ, so their results compare the models and
-nothing else.
+readable as :data:`MPPI_DEFAULTS`) but two: its sample count K and its horizon, stated in seconds, come
+from its :attr:`PipelineSpec.defaults` (:func:`pipeline_settings`), sized so that a plan's p95 fits
+the 100 ms control step on a 2-core CPU where the model allows it (``benchmarks/plan_budgets.py``).
+Compare models at one K and H by passing them (``K=32, H=10``), as the closed-loop benchmarks do.
 
     import vertiplan as vp
     m = vp.terrain.generate("rock_testbed", seed=3)
-    planner = vp.planners.make_planner("kinematic-mppi", map=m, seed=0, K=128)
+    planner = vp.planners.make_planner("kinematic-mppi", map=m, seed=0, K=128, horizon=1.5)
     plan = planner.plan(state, vp.Goal(2.8, 0.65))
+
+Settings are layered, the first that names a setting wins: keyword overrides (``K=``, ``H=`` or
+``horizon=`` in seconds, ``temperature=``, ...) > ``settings=`` (an :class:`MPPISettings`, taken whole:
+the pipeline's defaults do not apply to it) > the pipeline's defaults > ``MPPISettings()``.
 """
 
 from __future__ import annotations
@@ -31,12 +37,13 @@ from vertiplan.planners.mppi import MPPIPlanner
 from vertiplan.planners.nmpc import NMPCTracker
 from vertiplan.planners.pure_pursuit import PURE_PURSUIT_SETTINGS, PurePursuit
 from vertiplan.planners.trackers import IKDTracker, MPPITracker
-from vertiplan.planning import MPPISettings, Planner
+from vertiplan.planning import MPPISettings, Planner, horizon_steps
 from vertiplan.sim import OracleDynamics
-from vertiplan.types import ElevationMap, RobotSpec
+from vertiplan.types import DT, ElevationMap, RobotSpec
 
 MPPI_DEFAULTS: Mapping[str, Any] = MappingProxyType(MPPISettings().to_dict())
-"""The MPPI settings every ``*-mppi`` pipeline starts from (read-only; override any per call)."""
+"""``MPPISettings()`` as a read-only mapping: the settings every ``*-mppi`` pipeline shares; its K and H
+are overridden per pipeline by :attr:`PipelineSpec.defaults` (see :func:`pipeline_settings`)."""
 
 
 @dataclass(frozen=True)
@@ -55,7 +62,8 @@ class PipelineSpec:
         global_layer: None (local only), ``"map"`` (the map-geometry traversability grid) or
             ``"model"`` (edges scored with ``dynamics``' rollouts); the default of ``global_scoring``.
         local: for ``ompl-<model>-mppi``, the local pipeline whose dynamics it uses.
-        defaults: keyword defaults the pipeline starts from (overridable per call).
+        defaults: keyword defaults the pipeline starts from (overridable per call); for the MPPI
+            pipelines its K and ``horizon`` (seconds), which apply only when no ``settings=`` is given.
     """
 
     name: str
@@ -77,16 +85,38 @@ class PipelineSpec:
         """True for the pipelines that take MPPI settings (K, H, ...): MPPI itself or an MPPI tracker."""
         return self.kind == "mppi" or self.tracker == "mppi"
 
+    @property
+    def takes_horizon(self) -> bool:
+        """True for the pipelines with a horizon (``H`` steps or ``horizon`` seconds): MPPI, an MPPI or
+        NMPC tracker, pure pursuit (its predicted arc)."""
+        return self.takes_mppi_settings or self.kind == "pure-pursuit" or self.tracker == "nmpc"
 
-def _mppi(name: str, dynamics: str, description: str) -> PipelineSpec:
-    return PipelineSpec(name, description, "mppi", dynamics=dynamics)
+
+def _mppi(name: str, dynamics: str, description: str, K: int, horizon: float = 2.0) -> PipelineSpec:
+    """A local MPPI pipeline whose default budget is K samples over ``horizon`` seconds."""
+    defaults = MappingProxyType({"K": K, "horizon": horizon})
+    return PipelineSpec(name, description, "mppi", dynamics=dynamics, defaults=defaults)
 
 
 def _global(name: str, tracker: str, layer: str, description: str, local: str | None = None) -> PipelineSpec:
-    dyn = None if local is None else _SPECS_LOCAL[local].dynamics
+    """A global pipeline; an ``ompl-<model>-mppi`` tracker plans with its local pipeline's model and
+    budget (K, horizon): the same model costs the same per plan whether or not a global path leads it."""
+    spec = None if local is None else _SPECS_LOCAL[local]
     return PipelineSpec(
-        name, description, "global", dynamics=dyn, tracker=tracker, global_layer=layer, local=local
+        name,
+        description,
+        "global",
+        dynamics=None if spec is None else spec.dynamics,
+        tracker=tracker,
+        global_layer=layer,
+        local=local,
+        defaults=MappingProxyType({}) if spec is None else spec.defaults,
     )
+
+
+# Default K per local MPPI pipeline at a 2.0 s horizon (H = 20): the largest K of 32-512 whose plan p95
+# is <= 100 ms (the control step), one torch thread, 2-core AMD EPYC at load ~1, one moving state in the
+# rocks: benchmarks/plan_budgets.py -> benchmarks/results/plan_budgets.md (the p95s quoted below).
 
 
 _SPECS_LOCAL = {
@@ -96,28 +126,40 @@ _SPECS_LOCAL = {
             "verticoder-mppi",
             "verticoder",
             "MPPI with the VertiCoder FKD head (ctx of 2 s of patches/actions/poses) as dynamics",
+            # cannot fit 100 ms: the exact rollout runs the transformer once per horizon step, p95 946 ms
+            # at K = 64 (benchmarks/results/demo_rate.md); it is the judge of the latent rollout
+            K=64,
         ),
         _mppi(
             "verticoder-latent-mppi",
             "verticoder-latent",
             "MPPI with the VertiCoder latent rollout (ctx once per plan, a GRU unrolls)",
+            K=256,  # p95 85 ms (K = 512: 132 ms)
         ),
-        _mppi("tal-mppi", "tal", "MPPI with TAL (terrain-attentive 6-DoF forward model) as dynamics"),
+        # K = 64: p95 82 ms (K = 128: 105 ms)
+        _mppi("tal-mppi", "tal", "MPPI with TAL (terrain-attentive 6-DoF forward model) as dynamics", K=64),
         _mppi(
             "wmvct-mppi",
             "wmvct",
             "MPPI with WM-VCT (learned roll/pitch on the footprint + planar kinematics) as dynamics",
+            K=128,  # p95 69 ms (K = 256: 126 ms)
         ),
-        _mppi("e2e-mppi", "e2e", "MPPI with the end-to-end ResNet-18 FKD as dynamics"),
+        # cannot fit 100 ms on 2 cores: p95 243 ms already at K = 32, the fewest samples we call sensible
+        # (a ResNet-18 per horizon step); on a GPU, pass a larger K
+        _mppi("e2e-mppi", "e2e", "MPPI with the end-to-end ResNet-18 FKD as dynamics", K=32),
         _mppi(
             "kinematic-mppi",
             "kinematic",
             "MPPI with planar Ackermann kinematics, z/roll/pitch read off the map (non-learned)",
+            K=512,  # p95 8.5 ms at K = 512, the largest K plan_budgets.py tries
         ),
         _mppi(
             "oracle-mppi",
             "oracle",
             "MPPI with the MuJoCo simulator itself as dynamics (needs sim=; upper bound)",
+            # cannot fit 100 ms: K x H MuJoCo rollouts, ~2.3 s a plan at K = 32, H = 20 (one thread, the
+            # same state as plan_budgets.py); the reference / judge, run in lockstep
+            K=32,
         ),
         PipelineSpec(
             "pure-pursuit", "terrain-blind pure pursuit towards the goal (simulator baseline)", "pure-pursuit"
@@ -237,6 +279,43 @@ def check_planner_name(name: str) -> None:
         raise ValueError(f"unknown planner {name!r}; choose one of {', '.join(PIPELINES)}")
 
 
+def _with_steps(name: str, kw: Mapping[str, Any]) -> dict[str, Any]:
+    """``kw`` with ``horizon`` (seconds) turned into ``H`` (control steps of ``DT``); ValueError when
+    both are given (two horizons, and no way to tell which one was meant)."""
+    out = dict(kw)
+    if "horizon" in out:
+        if "H" in out:
+            raise ValueError(
+                f"{name}: pass horizon= (seconds) or H= (control steps of {DT} s), not both "
+                f"(got horizon={out['horizon']!r}, H={out['H']!r})"
+            )
+        out["H"] = horizon_steps(out.pop("horizon"))
+    return out
+
+
+def _mppi_layers(
+    spec: PipelineSpec, settings: MPPISettings | None, overrides: Mapping[str, Any]
+) -> MPPISettings:
+    """The MPPI settings of ``spec``: ``overrides`` (MPPI keywords only, ``horizon`` already turned
+    into ``H``) > ``settings`` (taken whole) > the spec's defaults > ``MPPISettings()``."""
+    if settings is None:
+        base = MPPISettings().replace(**_with_steps(spec.name, spec.defaults))
+    elif isinstance(settings, MPPISettings):
+        base = settings  # its K and H were chosen (or accepted) by the caller: no pipeline default over them
+    else:
+        raise ValueError(f"settings must be a vertiplan.MPPISettings, got {type(settings).__name__}")
+    return base.replace(**overrides)
+
+
+def pipeline_settings(name: str) -> MPPISettings:
+    """The MPPI settings ``make_planner(name)`` plans with when given none (its spec's K and horizon
+    over ``MPPISettings()``); ValueError for a pipeline that takes no MPPI settings."""
+    spec = pipeline_spec(name)
+    if not spec.takes_mppi_settings:
+        raise ValueError(f"{name} is not an MPPI pipeline: it has no MPPI settings")
+    return _mppi_layers(spec, None, {})
+
+
 def mppi_budget(name: str, K: int | None = None, H: int | None = None) -> dict[str, int]:
     """``{"K": K, "H": H}`` (the ones given) for the pipeline ``name``; ValueError when ``name`` is not
     an MPPI pipeline and K or H is given (the demo's and replan's ``--K`` / ``--H``)."""
@@ -307,11 +386,14 @@ def make_planner(
         weights: cost-term weight overrides by term name, e.g. ``{"rollover": 5.0}``.
             ``cost_set`` (an override, ``*-mppi`` only): the named cost set, "v2" (default) or "v1"
             (:data:`vertiplan.costs.COST_SETS`).
-        settings: the :class:`vertiplan.MPPISettings` to start from (default ``MPPISettings()``).
+        settings: the :class:`vertiplan.MPPISettings` to start from, taken whole (default: the
+            pipeline's own, :func:`pipeline_settings`); keyword overrides still apply over it.
         **overrides: single MPPI settings (K, H, temperature, sigma, iterations, noise, smoothing,
             control_cost, time_budget, include_nominal, return_rollouts, n_rollouts), ``costs`` (a
             list of cost terms replacing the default set), ``robot``; for ``pure-pursuit`` its
-            settings (robot, lookahead, speed, H).
+            settings (robot, lookahead, speed, H). ``horizon``: the horizon in seconds instead of
+            ``H`` (control steps of 0.1 s): ``horizon=2.0`` is ``H=20``; ValueError for both, for a
+            non-positive one or one that is not a whole number of steps.
     Returns:
         a :class:`vertiplan.Planner` named ``name``.
     """
@@ -319,6 +401,9 @@ def make_planner(
     check_device(device)  # an unknown device or no CUDA here: a ValueError now, not torch's error later
     if map is not None:
         check_map(map)
+    if "horizon" in overrides and not spec.takes_horizon:
+        raise ValueError(f"{name} takes no horizon: it plans no trajectory ahead")
+    overrides = _with_steps(name, overrides)
     if spec.kind == "global":
         return _make_global(spec, map, seed, device, dynamics, weights, settings, overrides)
     if spec.kind == "bc":
@@ -361,7 +446,7 @@ def _make_mppi(
         costs = default_costs(cost_set, **(weights or {}))
     elif weights or cost_set != "v2":
         raise ValueError("pass either costs= or weights= / cost_set=, not both")
-    mppi = (settings or MPPISettings()).replace(**{**spec.defaults, **overrides})
+    mppi = _mppi_layers(spec, settings, overrides)
     if dynamics is None:
         dynamics = _dynamics(name, device, robot, sim)
     return MPPIPlanner(
@@ -392,7 +477,7 @@ def _make_global(
     :class:`~vertiplan.planners.global_planner.GlobalPlanner`; ``replan_distance`` / ``lookahead`` to
     the tracker; the rest to the tracker (MPPI settings for ``ompl-*-mppi``)."""
     name = spec.name
-    overrides = {**spec.defaults, **overrides}
+    overrides = dict(overrides)  # the spec's defaults are the MPPI tracker's budget: _mppi_layers
     scoring = overrides.pop("global_scoring", spec.global_layer)
     if scoring not in ("map", "model"):
         raise ValueError(f"global_scoring must be 'map' or 'model', got {scoring!r}")
@@ -419,7 +504,7 @@ def _make_global(
         if "costs" in overrides:
             raise ValueError(f"{name} builds its own cost set; pass weights= to re-weight terms")
         cost_set = overrides.pop("cost_set", "v2")
-        mppi = (settings or MPPISettings()).replace(**overrides)
+        mppi = _mppi_layers(spec, settings, overrides)
         planner = MPPITracker(
             dynamics, m, weights=weights, cost_set=cost_set, settings=mppi, device=device, **common
         )

@@ -77,11 +77,13 @@ def test_list_planners_and_unknown_name():
 def test_mppi_pipelines_share_costs_and_settings():
     m = flat()
     dyn = KinematicDynamics()
-    a = make_planner("kinematic-mppi", map=m)
-    b = make_planner("verticoder-mppi", map=m, dynamics=dyn)  # same model: a fair-comparison check
+    a = make_planner("kinematic-mppi", map=m, K=64)
+    # same model, same K: a fair-comparison check (their default K differ: tests below)
+    b = make_planner("verticoder-mppi", map=m, dynamics=dyn, K=64)
+    shared = {k: v for k, v in MPPI_DEFAULTS.items() if k not in ("K", "H")}
     for p in (a, b):
-        assert p.mppi.K == MPPI_DEFAULTS["K"] and p.mppi.H == MPPI_DEFAULTS["H"]
-        assert p.mppi.temperature == MPPI_DEFAULTS["temperature"]
+        assert {k: v for k, v in p.mppi.to_dict().items() if k in shared} == shared
+        assert p.mppi.K == 64 and p.mppi.H == 20
     assert [repr(t) for t in a.costs.terms] == [repr(t) for t in b.costs.terms]
     st = vp.State.at_rest(np.array([0.5, 1.0, REST_Z, 0, 0, 0]))
     np.testing.assert_array_equal(a.plan(st, vp.Goal(3, 1)).actions, b.plan(st, vp.Goal(3, 1)).actions)
@@ -92,6 +94,77 @@ def test_mppi_pipelines_share_costs_and_settings():
     assert {t.name: t.weight for t in v1.costs.terms}["goal"] == 2.0
     with pytest.raises(ValueError, match="not both"):
         make_planner("kinematic-mppi", map=m, costs=default_costs(), cost_set="v1")
+
+
+# benchmarks/results/plan_budgets.md: the largest K whose plan p95 fits 100 ms at 2.0 s (2-core CPU);
+# e2e fits none (32: the fewest sensible), the exact VertiCoder and the oracle take seconds (judges)
+DEFAULT_K = {
+    "verticoder-mppi": 64,
+    "verticoder-latent-mppi": 256,
+    "tal-mppi": 64,
+    "wmvct-mppi": 128,
+    "e2e-mppi": 32,
+    "kinematic-mppi": 512,
+    "oracle-mppi": 32,
+}
+
+
+def test_each_mppi_pipeline_has_its_own_budget_at_a_2_s_horizon():
+    from vertiplan.planners.pipelines import MPPI_PIPELINES, PIPELINES, pipeline_settings
+
+    expect = {**DEFAULT_K, **{f"ompl-{n}": k for n, k in DEFAULT_K.items() if f"ompl-{n}" in PIPELINES}}
+    assert set(expect) == MPPI_PIPELINES  # every MPPI pipeline (local, or an ompl-*-mppi tracker)
+    for name, k in expect.items():
+        s = pipeline_settings(name)
+        assert (s.K, s.H, s.horizon_s) == (k, 20, 2.0), name
+        assert PIPELINES[name].defaults == {"K": k, "horizon": 2.0}, name
+        others = {f: v for f, v in s.to_dict().items() if f not in ("K", "H")}
+        assert others == {f: v for f, v in MPPI_DEFAULTS.items() if f not in ("K", "H")}, name
+    m = flat()
+    assert make_planner("kinematic-mppi", map=m).mppi == pipeline_settings("kinematic-mppi")
+    assert make_planner("ompl-kinematic-mppi", map=m).mppi == pipeline_settings("ompl-kinematic-mppi")
+    with pytest.raises(ValueError, match="not an MPPI pipeline"):
+        pipeline_settings("pure-pursuit")
+
+
+def test_settings_precedence_keywords_then_settings_then_pipeline_defaults():
+    m = flat()
+    given = vp.MPPISettings(K=32, H=10, temperature=0.2)
+    for name in ("kinematic-mppi", "ompl-kinematic-mppi"):
+        # an explicit settings= is taken whole: the pipeline's K = 512 / 2 s must not clobber it
+        p = make_planner(name, map=m, settings=given)
+        assert p.mppi == given and p.mppi is not given, name
+        # keywords win over settings=, field by field
+        q = make_planner(name, map=m, settings=given, K=64, horizon=1.5)
+        assert (q.mppi.K, q.mppi.H, q.mppi.temperature) == (64, 15, 0.2), name
+        # keywords over the pipeline's defaults: the other default stays
+        r = make_planner(name, map=m, H=10)
+        assert (r.mppi.K, r.mppi.H) == (512, 10), name
+    assert given == vp.MPPISettings(K=32, H=10, temperature=0.2)  # not changed in place
+    with pytest.raises(ValueError, match="settings must be a vertiplan.MPPISettings"):
+        make_planner("kinematic-mppi", map=m, settings={"K": 32})
+
+
+def test_horizon_in_seconds():
+    from vertiplan.planning import horizon_steps
+
+    m = flat()
+    assert make_planner("kinematic-mppi", map=m, horizon=1.5).mppi.H == 15
+    assert make_planner("kinematic-mppi", map=m, horizon=0.3).mppi.horizon_s == 0.3  # 2.9999... steps
+    assert make_planner("pure-pursuit", map=m, horizon=1.0).H == 10
+    assert horizon_steps(2.0) == 20 and horizon_steps(0.1) == 1 and horizon_steps(3) == 30
+    for bad in (0, -1.0, float("nan"), float("inf"), True, "2"):
+        with pytest.raises(ValueError, match="horizon .seconds. must be a finite number > 0"):
+            make_planner("kinematic-mppi", map=m, horizon=bad)
+    for bad in (2.05, 0.05, 1e-7):
+        with pytest.raises(ValueError, match="whole number of 0.1 s control steps"):
+            make_planner("kinematic-mppi", map=m, horizon=bad)
+    with pytest.raises(ValueError, match="horizon= .seconds. or H= .*not both"):
+        make_planner("kinematic-mppi", map=m, horizon=2.0, H=20)
+    with pytest.raises(ValueError, match="verticoder-bc takes no horizon"):
+        make_planner("verticoder-bc", map=m, horizon=2.0)
+    with pytest.raises(ValueError, match="unknown MPPI setting 'horizon_s'"):
+        vp.MPPISettings().horizon_s = 3.0  # read-only: set H (or make_planner's horizon=)
 
 
 def test_kinematic_mppi_drives_to_a_goal_on_flat_ground():

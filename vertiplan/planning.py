@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
-from vertiplan.types import ElevationMap, Goal, Plan, State
+from vertiplan.types import DT, ElevationMap, Goal, Plan, State
 
 NOISE_KINDS = ("gaussian", "smooth")
 """Values of :attr:`MPPISettings.noise`."""
@@ -149,6 +149,28 @@ _CHECKS = {
 }
 
 
+HORIZON_TOLERANCE = 1e-6
+"""How far (in control steps) a horizon in seconds may sit from a whole number of ``DT`` steps: float
+noise (0.3 / 0.1 = 2.9999999999999996), not a horizon of 2.05 s."""
+
+
+def horizon_steps(seconds: Any) -> int:
+    """The MPPI horizon ``H`` (control steps of ``DT`` = 0.1 s) of a horizon of ``seconds`` (s).
+
+    ``horizon_steps(2.0) == 20``. ValueError for a non-positive or non-finite value, or one that is not
+    a whole number of control steps (within :data:`HORIZON_TOLERANCE` steps): a planner cannot plan
+    2.05 s ahead, and rounding it silently would change the horizon asked for.
+    """
+    v = _check_positive("horizon (seconds)", seconds)
+    steps = v / DT
+    if abs(steps - round(steps)) > HORIZON_TOLERANCE or round(steps) < 1:
+        raise ValueError(
+            f"horizon must be a whole number of {DT} s control steps (e.g. 2.0 s = 20 steps), "
+            f"got {seconds!r} s"
+        )
+    return int(round(steps))
+
+
 MAX_SAMPLE_STEPS = 1 << 20
 """Upper bound on K x H (samples x horizon steps) of one MPPI solve: 1,048,576, e.g. K = 52,428 at
 H = 20 or K = 4,096 at H = 256. Every rollout buffer is (K, H, ...), a learned model's (K, 20 + H, d);
@@ -164,8 +186,9 @@ class MPPISettings:
     ``settings.sigma = [0.3, 0.3]`` stores ``(0.3, 0.3)``; integral floats (``K = 64.0``) are accepted.
 
     Attributes:
-        K: samples per iteration (>= 2). H: horizon, control steps of 0.1 s (>= 1).
-            K x H is at most :data:`MAX_SAMPLE_STEPS`.
+        K: samples per iteration (>= 2). H: horizon, control steps of 0.1 s (>= 1); the same in
+            seconds is :attr:`horizon_s` (``make_planner(..., horizon=2.0)`` sets it in seconds,
+            :func:`horizon_steps`). K x H is at most :data:`MAX_SAMPLE_STEPS`.
         temperature: lambda > 0, in cost units; smaller = greedier (the effective sample size falls).
         sigma: noise std per action dimension (throttle, steering), action units.
         iterations: optimisation iterations per solve (>= 1).
@@ -207,6 +230,11 @@ class MPPISettings:
                     "(vertiplan.planning.MAX_SAMPLE_STEPS); use fewer samples or a shorter horizon"
                 )
         object.__setattr__(self, name, value)
+
+    @property
+    def horizon_s(self) -> float:
+        """The horizon in seconds: ``H`` control steps of ``DT`` (read-only; set ``H``)."""
+        return round(self.H * DT, 9)  # 15 x 0.1 is 1.5000000000000002 in floats; reports want 1.5
 
     def replace(self, **changes: Any) -> MPPISettings:
         """A copy with ``changes`` applied (ValueError naming any unknown or bad setting)."""
