@@ -11,6 +11,10 @@ may be shared: compare ratios, and the load is recorded).
     .venv/bin/python benchmarks/plan_budgets.py --quick             # two pipelines, two K
 
 Writes benchmarks/results/plan_budgets.{json,md}.
+
+The pipelines' default K at their 2.0 s default horizon come from this table (``PipelineSpec.defaults``
+in planners/pipelines.py, :func:`vertiplan.planners.pipelines.pipeline_settings`): the largest K that
+fits, or for e2e-mppi, which fits none, K = 32. Rerun it on new hardware or models before changing them.
 """
 
 from __future__ import annotations

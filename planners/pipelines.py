@@ -263,8 +263,16 @@ class PipelineUnavailable(ValueError):
 
 
 def list_planners() -> list[tuple[str, str]]:
-    """All pipeline names with a one-line description each (from :data:`PIPELINES`)."""
-    return [(n, s.description) for n, s in PIPELINES.items()]
+    """All pipeline names with a one-line description each (from :data:`PIPELINES`); an MPPI
+    pipeline's ends with its default budget, e.g. ``"... (default K 512 over 2 s)"``."""
+    return [(n, s.description + _budget_note(n)) for n, s in PIPELINES.items()]
+
+
+def _budget_note(name: str) -> str:
+    if not PIPELINES[name].takes_mppi_settings:
+        return ""
+    s = pipeline_settings(name)
+    return f" (default K {s.K} over {s.horizon_s:g} s)"
 
 
 def pipeline_spec(name: str) -> PipelineSpec:

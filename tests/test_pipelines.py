@@ -64,6 +64,9 @@ def test_list_planners_and_unknown_name():
     listed = list_planners()
     assert [n for n, _ in listed] == NAMES
     assert all(isinstance(d, str) and len(d) > 10 for _, d in listed)
+    assert dict(listed)["kinematic-mppi"].endswith("(default K 512 over 2 s)")
+    assert dict(listed)["ompl-tal-mppi"].endswith("(default K 64 over 2 s)")
+    assert "default K" not in dict(listed)["pure-pursuit"] + dict(listed)["ompl-nmpc"]
     with pytest.raises(ValueError, match="unknown planner 'nope'.*kinematic-mppi"):
         make_planner("nope")
     with pytest.raises(ValueError, match="map must be"):
