@@ -17,11 +17,13 @@ from vertiplan.data import WindowDataset
 from vertiplan.data.collect import CollectConfig, terrain_reference
 from vertiplan.demonstrations import (
     DEMO_REACH,
+    DEMO_SETTINGS,
     DemoConfig,
     attempt_task,
     collect_demos,
     demo_terrain_seed,
     merge_datasets,
+    planner_settings,
     pulled_goals,
     run_attempt,
 )
@@ -120,6 +122,13 @@ def test_demo_config_refuses_bad_input():
     for bad in (-0.1, float("nan"), 2.0):
         with pytest.raises(ValueError, match="action_noise"):
             DemoConfig(action_noise=bad)
+
+
+def test_the_demonstrator_plans_with_the_pinned_budget_unless_told():
+    # the shipped demonstrations were made at K = 256, H = 20; the pipelines' defaults moved since
+    assert planner_settings(DemoConfig()) == DEMO_SETTINGS == {"K": 256, "H": 20}
+    assert planner_settings(DemoConfig(settings={"K": 64})) == {"K": 64}
+    assert planner_settings(DemoConfig(pipeline="pure-pursuit")) == {}
 
 
 def test_exploration_noise_perturbs_the_executed_actions_reproducibly():

@@ -62,7 +62,7 @@ from vertiplan.data.format import (
 )
 from vertiplan.files import atomic_write_text
 from vertiplan.planners import make_planner
-from vertiplan.planners.pipelines import check_planner_name
+from vertiplan.planners.pipelines import check_planner_name, pipeline_spec
 from vertiplan.sim import Simulator, run_episode
 from vertiplan.terrain import GENERATORS
 from vertiplan.types import DT, Goal, Plan, RobotSpec, State
@@ -70,6 +70,8 @@ from vertiplan.types import DT, Goal, Plan, RobotSpec, State
 __all__ = [
     "DEMO_SEED_BASE",
     "DEMO_REACH",
+    "DEMO_SETTINGS",
+    "planner_settings",
     "DemoConfig",
     "demo_terrain_seed",
     "attempt_task",
@@ -86,6 +88,10 @@ DEMO_SEED_BASE = 500_000
 DEMO_REACH = 1.0
 """Goal distance cap of demonstration BC goals, m (what BCPlanner deploys with on these heads)."""
 _STREAM = {"demo": 11, "dagger": 12}
+DEMO_SETTINGS: dict[str, Any] = {"K": 256, "H": 20}
+"""The demonstrator's MPPI budget unless ``settings`` says otherwise: what every MPPI pipeline
+defaulted to when the shipped demonstrations and on-policy rounds were collected (models/weights/
+TRAIN.sh), pinned so that they reproduce; lockstep collection need not fit a real-time budget."""
 
 
 @dataclass
@@ -102,6 +108,8 @@ class DemoConfig:
     successes_only: bool = True
     terrain_params: dict[str, Any] = field(default_factory=dict)
     settings: dict[str, Any] = field(default_factory=dict)
+    """The demonstrator's planner keywords (MPPI K, H, ...); empty: :data:`DEMO_SETTINGS` for an MPPI
+    demonstrator (:meth:`planner_settings`)."""
     mode: str = "demo"
     generator: str = "rock_testbed"
     """Terrain generator (:data:`vertiplan.terrain.GENERATORS`); off the rock testbed the task runs
@@ -140,6 +148,14 @@ class DemoConfig:
             raise ValueError(f"action_noise must be a std in [0, 1], got {self.action_noise}")
         if self.generator not in GENERATORS:
             raise ValueError(f"unknown terrain generator {self.generator!r}; valid: {sorted(GENERATORS)}")
+
+
+def planner_settings(cfg: DemoConfig) -> dict[str, Any]:
+    """The demonstrator's ``make_planner`` keywords: ``cfg.settings``, else :data:`DEMO_SETTINGS` for
+    an MPPI pipeline (none for the others)."""
+    if cfg.settings:
+        return dict(cfg.settings)
+    return dict(DEMO_SETTINGS) if pipeline_spec(cfg.pipeline).takes_mppi_settings else {}
 
 
 def demo_terrain_seed(cfg: DemoConfig, j: int) -> int:
@@ -240,8 +256,9 @@ def check_policies(cfg: DemoConfig) -> None:
     policy that cannot load is refused before anything is written. ValueError naming the policy."""
     ref, _, _, sim_seed = attempt_task(cfg, 0)
     m = reference_map(ref)
+    sim = Simulator(m, seed=sim_seed, n_threads=1)
     try:
-        make_planner(cfg.pipeline, map=m, sim=Simulator(m, seed=sim_seed, n_threads=1), **cfg.settings)
+        make_planner(cfg.pipeline, map=m, sim=sim, **planner_settings(cfg))
     except (OSError, ValueError) as e:  # missing / corrupt weights, bad settings
         raise ValueError(f"cannot load the policy {cfg.pipeline!r}: {e}") from e
     if cfg.mode == "dagger":
@@ -256,7 +273,7 @@ def run_attempt(cfg: DemoConfig, k: int) -> tuple[dict[str, Any], Any]:
     ref, start, goal, sim_seed = attempt_task(cfg, k)
     m = reference_map(ref)
     sim = Simulator(m, seed=sim_seed, n_threads=1)
-    expert = make_planner(cfg.pipeline, map=m, seed=cfg.seed, sim=sim, **cfg.settings)
+    expert = make_planner(cfg.pipeline, map=m, seed=cfg.seed, sim=sim, **planner_settings(cfg))
     planner: Any = expert
     if cfg.mode == "dagger":
         rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 99, k]))
