@@ -249,6 +249,25 @@ class LatentDynamics:
         states = per_sample_states(state, actions.shape[0])
         if states is not None:
             return rollout_each(self.rollout, states, actions, map)
+        return self._unroll(state, actions, map, keep_hidden=False)[0].float()
+
+    def rollout_latent(
+        self, state: State, actions: Tensor, map: ElevationMap | MapGrid
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`rollout` from one state, keeping what the cell computed on the way: poses (K, H, 6)
+        float32 (the same values as :meth:`rollout`), ctx (d_ctx,) and the hidden states h_1..h_H
+        (K, H, hidden), both float32 -- the features a failure head reads."""
+        check_actions(actions)
+        if not isinstance(state, State):
+            raise ValueError(f"rollout_latent takes one State, got {type(state).__name__}")
+        poses, ctx, hidden = self._unroll(state, actions, map, keep_hidden=True)
+        return poses.float(), ctx.float(), hidden
+
+    def _unroll(
+        self, state: State, actions: Tensor, map: ElevationMap | MapGrid, keep_hidden: bool
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """The rollout from one state: poses (K, H, 6) float64, ctx (d,), hidden (K, H, hidden)
+        float32 when ``keep_hidden`` (else None)."""
         grid = MapGrid.from_map(map, self.device)
         acts = actions.to(device=self.device, dtype=self._cd)
         k, horizon = acts.shape[:2]
@@ -263,6 +282,7 @@ class LatentDynamics:
             nd = (d_last / self._scale64).to(self._cd)[None].expand(k, 6)
             pose = pose0[None].expand(k, 6)
             out = torch.empty(k, horizon, 6, dtype=torch.float64, device=self.device)
+            hidden = torch.empty(k, horizon, h.shape[-1], device=self.device) if keep_hidden else None
             buf = (
                 torch.empty(k, *self.patch_shape, dtype=torch.float32, device=self.device),
                 torch.empty(k, dtype=torch.bool, device=self.device),
@@ -279,6 +299,8 @@ class LatentDynamics:
                 h, nd = cell.step(h, pose, acts[:, s], nd, patch)
                 pose = compose_delta(pose, nd.double() * self._scale64)
                 out[:, s] = pose
+                if hidden is not None:
+                    hidden[:, s] = h.float()
         total = time.perf_counter() - t0
         self.last_timing = {
             "total_s": total,
@@ -286,7 +308,7 @@ class LatentDynamics:
             "patches_s": t_patch,
             "cell_s": total - t_ctx - t_patch,
         }
-        return out.float()
+        return out, ctx[0], hidden
 
     def flops_per_step(self, k: int) -> float:
         """Matmul FLOPs (2 per multiply-add) of one horizon step for ``k`` samples: patch encoder,

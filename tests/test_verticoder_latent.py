@@ -73,6 +73,20 @@ def test_rollout_shapes_finite_deterministic(world):
     assert not torch.allclose(a[0], a[1])
 
 
+def test_rollout_latent_keeps_ctx_and_hidden_states(world):
+    """rollout_latent gives rollout's poses bit for bit, the plan's ctx and h_1..h_H (what the
+    failure head reads): h_1 is the cell's first step from h_0 = tanh(W ctx)."""
+    m, state, actions = world
+    dyn = LatentDynamics(_tiny_backbone(), _tiny_cell())
+    poses, ctx, hidden = dyn.rollout_latent(state, actions, m)
+    assert torch.equal(poses, dyn.rollout(state, actions, m))
+    torch.testing.assert_close(ctx, dyn.context(state, m), atol=1e-6, rtol=0)
+    assert hidden.shape == (6, 7, 48) and hidden.dtype == torch.float32 and torch.isfinite(hidden).all()
+    assert not torch.allclose(hidden[0, -1], hidden[1, -1])  # per-sample states
+    with pytest.raises(ValueError, match="one State"):
+        dyn.rollout_latent([state] * 6, actions, m)
+
+
 def test_rollout_is_the_trained_function(world):
     """The planner's rollout == the training path (window_ctx + LatentCell.unroll on extract_patches
     crops), so what the multi-step loss optimises is what the planner gets."""
