@@ -49,6 +49,7 @@ difference not wholly below 0). Writes ``benchmarks/results/failure_head.{json,m
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -452,8 +453,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
 def _check_splits(paths: list[str], split: str) -> None:
     """ValueError when a dataset is not of ``split`` (never train on held-out terrains)."""
-    import json  # lazy: only the split check reads the meta files
-
     for p in paths:
         got = json.loads((Path(p) / "meta.json").read_text())["config"]["split"]
         if got != split:
