@@ -386,6 +386,28 @@ def summarise(
     return out
 
 
+def calibration(
+    recs: list[dict[str, Any]], risks: list[dict[str, np.ndarray]]
+) -> dict[str, dict[str, float]]:
+    """Per probability score (descriptive, no CI): mean risk vs the observed rollover rate, log-loss
+    (risk clipped to [1e-4, 1 - 1e-4]) and the mean within-state standard deviation of the price it
+    puts in the cost (rollover weight x risk, s): how much the term moves a state's ranking."""
+    y = np.concatenate([r["y"] for r in recs])
+    out = {}
+    for name in risks[0]:
+        if name == "tilt_model":
+            continue
+        s = np.clip(np.concatenate([r[name] for r in risks]), 1e-4, 1 - 1e-4)
+        spread = np.mean([rec["weight"] * np.std(np.clip(r[name], 0, 1)) for rec, r in zip(recs, risks)])
+        out[name] = {
+            "mean_risk": float(s.mean()),
+            "rollover_rate": float(y.mean()),
+            "log_loss": float(-(y * np.log(s) + (~y) * np.log(1 - s)).mean()),
+            "price_std_within_state_s": float(spread),
+        }
+    return out
+
+
 # ------------------------------------------------------------------------------------ report
 def rows_of(summary: dict[str, dict[str, tuple[float, float, float]]]) -> list[dict[str, Any]]:
     """One row per (category, score): every metric as 'value [lo, hi]'."""
@@ -448,7 +470,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         idx = np.array([i for i, r in enumerate(held) if cat == "all" or r["category"] == cat])
         summary[cat] = summarise(held, risks, idx, args.seed)
     ok, why = decide(summary["all"])
-    return _write(args, train, held, cv, cfg, summary, ok, why, time.perf_counter() - t0)
+    calib = calibration(held, risks)
+    return _write(args, train, held, cv, cfg, summary, ok, why, calib, time.perf_counter() - t0)
 
 
 def _check_splits(paths: list[str], split: str) -> None:
@@ -469,7 +492,7 @@ def _counts(recs: list[dict[str, Any]]) -> dict[str, int]:
     }
 
 
-def _write(args, train, held, cv, cfg, summary, ok, why, wall) -> dict[str, Any]:
+def _write(args, train, held, cv, cfg, summary, ok, why, calib, wall) -> dict[str, Any]:
     """Write the results (JSON + markdown) and print the decision."""
     meta = {
         "train": args.train, "heldout": args.heldout, "model": args.model, "seed": args.seed,
@@ -477,7 +500,7 @@ def _write(args, train, held, cv, cfg, summary, ok, why, wall) -> dict[str, Any]
         "heldout_categories": {c: sum(r["category"] == c for r in held) for c in CATEGORIES},
         "cv": cv, "chosen": cfg, "ensemble": ENSEMBLE, "folds": FOLDS, "bootstrap": BOOT,
         "summary": {c: {k: list(v) for k, v in s.items()} for c, s in summary.items()},
-        "decision": {"head_ranks_better": ok, "why": why}, "wall_s": round(wall, 1),
+        "decision": {"head_ranks_better": ok, "why": why}, "calibration": calib, "wall_s": round(wall, 1),
     }  # fmt: skip
     tc, hc = meta["train_counts"], meta["heldout_counts"]
     verdict = "the head ranks better" if ok else "the head does NOT clearly rank better"
@@ -492,7 +515,14 @@ def _write(args, train, held, cv, cfg, summary, ok, why, wall) -> dict[str, Any]
         "tip_risk_model (paired). auc / ap pooled over samples; risk_spearman per state vs the H + C "
         "outcome; cost_spearman / top8: the v2 cost with that risk as the rollover price vs MuJoCo's v2 "
         "cost (`_v2`) or its realised cost (rollover priced by the outcome, `_realised`). Value [95 % CI, "
-        f"bootstrap over states]. Decision: {verdict} ({why})."
+        f"bootstrap over states]. Decision: {verdict} ({why}). Calibration on held-out (mean risk / "
+        "observed rate / log-loss / within-state std of the price, s): "
+        + "; ".join(
+            f"{k} {v['mean_risk']:.3f} / {v['rollover_rate']:.3f} / {v['log_loss']:.3f} / "
+            f"{v['price_std_within_state_s']:.2f}"
+            for k, v in calib.items()
+        )
+        + "."
     )
     paths = write_results("failure_head", rows_of(summary), "Failure-probability head vs predicted-angle "
                           "thresholds (held-out)", meta=meta, notes=notes, out_dir=args.out_dir)  # fmt: skip
