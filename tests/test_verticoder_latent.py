@@ -186,20 +186,28 @@ def test_multimap_cropper_matches_extract_patches():
 @pytest.mark.parametrize("name", ["verticoder-latent", "verticoder-latent-ft"])
 def test_shipped_latent_model_drives_forward(name):
     """The shipped weights (frozen backbone; fine-tuned backbone, its SWAE from models/weights/swae):
-    full throttle straight on flat ground moves forward (x grows by a plausible distance), steering
-    left turns left, the rollout stays finite."""
+    full throttle straight on flat ground from rest drives within 25 % of MuJoCo's distance, steering
+    left turns left, the rollout stays finite. The start is the simulator's own rest pose (chassis
+    0.11 m up): a pose sunk into the ground is not a state the robot can be in."""
     dyn = vp.models.load_default(name)
     assert dyn.name == name
     m = vp.terrain.generate("flat", seed=0)
-    state = vp.State.at_rest([1.0, 1.0, 0.0, 0.0, 0.0, 0.0])
+    sim = vp.sim.Simulator(m, seed=0)
+    state = sim.reset((1.0, 1.0, 0.0))
+    truth = state
+    for _ in range(20):
+        truth = sim.step(np.array([1.0, 0.0]))
+    driven = float(truth.pose[0] - 1.0)  # ~1.95 m
     acts = torch.zeros(3, 20, 2)
     acts[0, :, 0] = 1.0
     acts[1, :, 0], acts[1, :, 1] = 1.0, 1.0
     poses = dyn.rollout(state, acts, m)
     assert torch.isfinite(poses).all()
-    assert 0.3 < float(poses[0, -1, 0] - 1.0) < 3.0
+    assert 0.75 * driven < float(poses[0, -1, 0] - 1.0) < 1.25 * driven
     assert abs(float(poses[2, -1, 0] - 1.0)) < 0.1  # zero throttle: stays near the start
-    assert float(poses[1, -1, 5]) > float(poses[0, -1, 5]) + 0.2  # steering > 0 turns left
+    # steering > 0 turns left: the heading change, unwrapped (a 2 s full-lock turn passes pi)
+    turn = torch.atan2(torch.sin(poses[:2, :, 5].diff(dim=1)), torch.cos(poses[:2, :, 5].diff(dim=1))).sum(1)
+    assert float(turn[1]) > float(turn[0]) + 0.2
 
 
 @pytest.fixture(scope="module")

@@ -224,3 +224,32 @@ e('$RUNS/latent_r1/model', 'models/weights/verticoder-latent', 'models/weights/v
   $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/tal_r1/model', 'models/weights/tal')"
   $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/wmvct_r1/model', 'models/weights/wmvct')"
 fi
+
+# 10. round 2 (issue 21): the round-1 latent VertiCoder planner itself drives (verticoder-latent-mppi at
+# the demonstrator budget K 256, H 20: vertiplan.demonstrations.DEMO_SETTINGS), on TRAINING terrains only:
+# 8 min of slope courses (demonstration seed 8: terrains 580000+; 92 attempts, 81 reaching the goal,
+# failures kept) and 6 min of rock testbeds (seed 9: 590000+; 103 attempts, all reaching the goal), merged
+# with round 1's sources (38,141 windows). Same recipes and epochs as round 1; every learned model of
+# round 1 retrains on the same data. Shipped run (2026-12-25, 2 shared cores, one torch thread per run,
+# load ~4): collection 1,589 s + 1,244 s wall (591 + 458 CPU s); latent 483 s (ctx 94 s), TAL 113 s,
+# WM-VCT 72 s. No exploration noise (--action-noise came later in the same session).
+# Closed loop (45 certified tasks, v2, K32-H10; benchmarks/results/model_rounds_r2.*): latent 34 -> 32,
+# TAL 28 -> 32, WM-VCT 32 -> 28 (none significant); the final round ships (the issue's rule).
+R2=${R2:-data/mix_r2}
+if [ -n "${ROUND2:-1}" ]; then
+  $VP collect --policy verticoder-latent-mppi --rock-generator slope_course --minutes-rock 8 \
+    --episode-seconds 20 --seed 8 --out data/onpolicy_slopes_r2 --no-progress
+  $VP collect --policy verticoder-latent-mppi --minutes-rock 6 --episode-seconds 20 --seed 9 \
+    --out data/onpolicy_rocks_r2 --no-progress
+  [ -f "$R2/meta.json" ] || $PY -c "from vertiplan.demonstrations import merge_datasets as m; \
+m('$R2', ['$DATA', 'data/slopes_v1', 'data/onpolicy_slopes_r1', 'data/onpolicy_rocks_r1', \
+'data/onpolicy_slopes_r2', 'data/onpolicy_rocks_r2'])"
+  COMMON="--data $R2 --seed $SEED --threads 1 --no-progress"
+  train latent_r2 verticoder-latent --epochs 10 --horizon 20 --backbone models/weights/verticoder
+  train tal_r2 tal --epochs 10 --amp off
+  train wmvct_r2 wmvct --epochs 10 --amp off
+  $PY -c "from vertiplan.models.verticoder_latent_train import export_latent as e; \
+e('$RUNS/latent_r2/model', 'models/weights/verticoder-latent', 'models/weights/verticoder')"
+  $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/tal_r2/model', 'models/weights/tal')"
+  $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/wmvct_r2/model', 'models/weights/wmvct')"
+fi
