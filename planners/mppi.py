@@ -333,8 +333,12 @@ class MPPIPlanner:
         self._stall.reset()
         self._blocked.clear()
 
-    def plan(self, state: State, goal: Goal) -> Plan:
-        """One MPPI solve from ``state`` towards ``goal`` -> Plan (actions (H, 2), poses (H, 6))."""
+    def plan(self, state: State, goal: Goal, *, to_go: float | None = None) -> Plan:
+        """One MPPI solve from ``state`` towards ``goal`` -> Plan (actions (H, 2), poses (H, 6)).
+
+        ``to_go`` (m): the distance still to go that the stall monitor watches; default the route
+        (or straight-line) distance to ``goal``. A tracker whose ``goal`` is a carrot moving ahead
+        of the robot passes its remaining path length (the carrot's distance never shrinks)."""
         if self.map is None:
             raise ValueError("MPPIPlanner has no map: pass map= or call set_map(m) first")
         check_state(state)
@@ -348,9 +352,7 @@ class MPPIPlanner:
         frame = self._frame
         state, goal = frame.state(state), frame.goal(goal)  # everything below is in the local frame
         nav = self._navigation(goal) if self.costs.needs_nav else None
-        stalled = self._stall.update(state.time, route_to_go(state, goal, nav), 0.5 * goal.tolerance)
-        if not opt.settings.widen_on_stall:
-            stalled = None
+        stalled = self._watch(state, goal, nav, to_go)
         rerouted = self._reroute(state, goal, nav) if opt.settings.widen_on_stall else None
         if rerouted is not None:
             nav = self._navigation(goal)
@@ -412,6 +414,17 @@ class MPPIPlanner:
         return deferred_plan(a, p, info, chosen.score)
 
     # --- helpers ---------------------------------------------------------------------------------
+    def _watch(
+        self, state: State, goal: Goal, nav: NavigationField | None, to_go: float | None
+    ) -> float | None:
+        """Feed the stall monitor (``to_go`` m, else the route distance to ``goal``) -> seconds
+        stalled, or None (moving, or widening off)."""
+        if to_go is not None and not (math.isfinite(to_go) and to_go >= 0):
+            raise ValueError(f"to_go must be a finite distance >= 0 m, got {to_go!r}")
+        progress = route_to_go(state, goal, nav) if to_go is None else float(to_go)
+        stalled = self._stall.update(state.time, progress, 0.5 * goal.tolerance)
+        return stalled if self.optimizer.settings.widen_on_stall else None
+
     def _navigation(self, goal: Goal) -> NavigationField:
         """The local map's navigation field towards (local) ``goal``, with this episode's blocked discs."""
         ox, oy = self._frame.offset

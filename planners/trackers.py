@@ -331,7 +331,9 @@ class MPPITracker(GlobalTracker):
         local_goal = (
             goal if remaining <= self.lookahead else Goal(float(carrot[0]), float(carrot[1]), goal.tolerance)
         )
-        return self.local.plan(state, local_goal)
+        # the stall monitor watches the path still to go: the carrot stays ~lookahead ahead of a
+        # moving robot, so its distance would call every run longer than 2 s a stall
+        return self.local.plan(state, local_goal, to_go=max(0.0, remaining))
 
 
 class IKDTracker(GlobalTracker):

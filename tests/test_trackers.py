@@ -83,3 +83,25 @@ def test_nmpc_respects_action_bounds():
     assert not plan.info.infeasible
     with pytest.raises(ValueError, match="throttle_bounds"):
         NMPCTracker(m, throttle_bounds=(0.5, 1.5))
+
+
+def test_a_moving_mppi_tracker_is_not_called_stalled():
+    # the carrot stays ~lookahead ahead of a robot that drives along the path: the stall monitor must
+    # watch the path still to go, not the carrot's distance (which never shrinks)
+    m = _map(False)
+    tracker = _tracker("mppi", m)
+    goal = vp.Goal(2.8, 1.0)
+    searches = []
+    for k in range(40):  # 4 s at 0.5 m/s along the path
+        st = vp.State.at_rest(np.array([0.4 + 0.05 * k, 1.0, 0.11, 0.0, 0.0, 0.0]))
+        st.time = k * vp.DT
+        searches.append(tracker.plan(st, goal).info.search)
+    assert searches[-1] == "normal" and "widened" not in searches
+    # held in place, it is stalled after 2 s and widens its search
+    for k in range(40, 70):
+        st = vp.State.at_rest(np.array([2.35, 1.0, 0.11, 0.0, 0.0, 0.0]))
+        st.time = k * vp.DT
+        searches.append(tracker.plan(st, goal).info.search)
+    assert searches[-1] == "widened"
+    with pytest.raises(ValueError, match="to_go"):
+        tracker.local.plan(st, goal, to_go=float("nan"))
