@@ -205,6 +205,17 @@ fi
 # Shipped run (2026-12-25, 2 shared cores, one torch thread per run, load 6-16): collection 1,474 s
 # (teleop, wall) + 341 s (slopes teleop) + 1,347 s (slope courses, 119 CPU s) + 59 CPU s (rocks);
 # latent 30,509 windows (ctx 224 s) x 10 epochs; TAL 278 s; WM-VCT 156 s.
+planner_round() {  # planner_round TAG DATA: retrain and export the latent cell, TAL and WM-VCT on DATA
+  local tag=$1
+  COMMON="--data $2 --seed $SEED --threads 1 --no-progress"
+  train "latent_$tag" verticoder-latent --epochs 10 --horizon 20 --backbone models/weights/verticoder
+  train "tal_$tag" tal --epochs 10 --amp off
+  train "wmvct_$tag" wmvct --epochs 10 --amp off
+  $PY -c "from vertiplan.models.verticoder_latent_train import export_latent as e; \
+e('$RUNS/latent_$tag/model', 'models/weights/verticoder-latent', 'models/weights/verticoder')"
+  $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/tal_$tag/model', 'models/weights/tal')"
+  $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/wmvct_$tag/model', 'models/weights/wmvct')"
+}
 R1=${R1:-data/mix_r1}
 if [ -n "${ROUND1:-1}" ]; then
   $VP collect --out data/slopes_v1 --minutes-rock 10 --minutes-flat 0 --rock-generator slope_course \
@@ -215,14 +226,7 @@ if [ -n "${ROUND1:-1}" ]; then
     --out data/onpolicy_rocks_r1 --no-progress
   [ -f "$R1/meta.json" ] || $PY -c "from vertiplan.demonstrations import merge_datasets as m; \
 m('$R1', ['$DATA', 'data/slopes_v1', 'data/onpolicy_slopes_r1', 'data/onpolicy_rocks_r1'])"
-  COMMON="--data $R1 --seed $SEED --threads 1 --no-progress"
-  train latent_r1 verticoder-latent --epochs 10 --horizon 20 --backbone models/weights/verticoder
-  train tal_r1 tal --epochs 10 --amp off
-  train wmvct_r1 wmvct --epochs 10 --amp off
-  $PY -c "from vertiplan.models.verticoder_latent_train import export_latent as e; \
-e('$RUNS/latent_r1/model', 'models/weights/verticoder-latent', 'models/weights/verticoder')"
-  $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/tal_r1/model', 'models/weights/tal')"
-  $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/wmvct_r1/model', 'models/weights/wmvct')"
+  planner_round r1 "$R1"
 fi
 
 # 10. round 2 (issue 21): the round-1 latent VertiCoder planner itself drives (verticoder-latent-mppi at
@@ -244,12 +248,5 @@ if [ -n "${ROUND2:-1}" ]; then
   [ -f "$R2/meta.json" ] || $PY -c "from vertiplan.demonstrations import merge_datasets as m; \
 m('$R2', ['$DATA', 'data/slopes_v1', 'data/onpolicy_slopes_r1', 'data/onpolicy_rocks_r1', \
 'data/onpolicy_slopes_r2', 'data/onpolicy_rocks_r2'])"
-  COMMON="--data $R2 --seed $SEED --threads 1 --no-progress"
-  train latent_r2 verticoder-latent --epochs 10 --horizon 20 --backbone models/weights/verticoder
-  train tal_r2 tal --epochs 10 --amp off
-  train wmvct_r2 wmvct --epochs 10 --amp off
-  $PY -c "from vertiplan.models.verticoder_latent_train import export_latent as e; \
-e('$RUNS/latent_r2/model', 'models/weights/verticoder-latent', 'models/weights/verticoder')"
-  $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/tal_r2/model', 'models/weights/tal')"
-  $PY -c "from vertiplan.models.export import export_checkpoint as e; e('$RUNS/wmvct_r2/model', 'models/weights/wmvct')"
+  planner_round r2 "$R2"
 fi
