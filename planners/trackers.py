@@ -12,9 +12,10 @@ in ``extra["global"]["error"]``.
 
 Trackers (subclasses implement :meth:`GlobalTracker._track`):
 
-- :class:`MPPITracker`: MPPI over any Dynamics aiming at the carrot, plus a path-following term
-  (:class:`vertiplan.costs.PathCost`) and the global cost-to-go as terminal cost
-  (:class:`vertiplan.costs.CostToGoCost`, :func:`vertiplan.traversability.cost_to_go`).
+- :class:`MPPITracker`: MPPI over any Dynamics with the shared cost set (v2: progress along the
+  navigation function to the goal), plus a path-following term (:class:`vertiplan.costs.PathCost`)
+  and the global cost-to-go as terminal cost (:class:`vertiplan.costs.CostToGoCost`,
+  :func:`vertiplan.traversability.cost_to_go`); under ``cost_set="v1"`` it aims at the carrot.
 - :class:`NMPCTracker` (planners/nmpc.py): CasADi / IPOPT bicycle-model NMPC.
 - :class:`IKDTracker`: the VertiCoder IKD head fed a one-step desired delta.
 """
@@ -161,7 +162,9 @@ class GlobalTracker:
         fallback = self.path.info.get("fallback")
         if fallback is not None:
             # no traversable global path: the plan follows a fallback; say so where every caller looks
-            info.fallback = info.fallback or fallback
+            # (the global one first: the local navigation field's own flag, e.g. no_route, stays in
+            # info.reason)
+            info.fallback = fallback
             what = "the straight line to the goal" if fallback == "straight-line" else "the least-bad path"
             msg = f"no traversable global path ({self.path.info.get('error')}); tracking {what}"
             info.reason = f"{info.reason}; {msg}" if info.reason else msg
@@ -251,8 +254,8 @@ class MPPITracker(GlobalTracker):
     Args:
         dynamics: any Dynamics. path_weight, cost_to_go_weight: weights of the two added terms.
         weights: overrides of the shared cost terms by name; cost_set: their set
-            (:data:`vertiplan.costs.COST_SETS`; its progress / goal term is the goal term towards
-            the carrot); settings: the
+            (:data:`vertiplan.costs.COST_SETS`; v2 as every local pipeline, progress to the real
+            goal; v1's goal term aims at the carrot, as the tracker was); settings: the
             :class:`vertiplan.MPPISettings` (default ``MPPISettings()``), **mppi: single overrides.
     """
 
@@ -280,17 +283,17 @@ class MPPITracker(GlobalTracker):
         self.path_term = PathCost(path_weight)
         self.ctg_term = CostToGoCost(cost_to_go_weight)
         weights = dict(weights or {})
-        if "progress" in weights:
-            raise ValueError(
-                "the ompl-*-mppi trackers have no progress term: weight goal= (the carrot) instead"
-            )
-        goal_term = GoalCost(weights.pop("goal", 1.0))
-        # The local goal is a carrot that moves every plan: progress towards it is the straight-line
-        # goal term (a navigation function per carrot would cost a Dijkstra a plan); the route itself
-        # is priced by the global cost-to-go term. The hazard terms are the shared set's.
-        shared = [
-            goal_term if t.name in ("progress", "goal") else t for t in default_costs(cost_set, **weights)
-        ]
+        self.carrot_goal = cost_set == "v1"
+        if self.carrot_goal:
+            # v1, the tracker as it was: progress is the straight-line goal term towards a carrot
+            # `lookahead` m ahead on the path. Its gain saturates at the carrot, inside what one
+            # horizon can drive, so a climb that the hazard terms price above ~1 s is never worth it.
+            goal_term = GoalCost(weights.pop("goal", 1.0))
+            shared = [goal_term if t.name == "goal" else t for t in default_costs(cost_set, **weights)]
+        else:
+            # v2: the shared set unchanged -- progress in seconds along the navigation function to the
+            # real goal, the stall re-route with it -- and the global path as two more terms.
+            shared = default_costs(cost_set, **weights)
         terms = [*shared, self.path_term, self.ctg_term]
         self.local = MPPIPlanner(
             dynamics, CostFunction(terms), settings=settings, robot=robot, seed=seed, device=device, **mppi
@@ -326,6 +329,8 @@ class MPPITracker(GlobalTracker):
         self.ctg_term.set_field(ctg, tm.origin, tm.resolution)
 
     def _track(self, state: State, goal: Goal, carrot: np.ndarray, s0: float) -> Plan:
+        if not self.carrot_goal:  # v2: the real goal; the path and cost-to-go terms keep to the path
+            return self.local.plan(state, goal)
         remaining = self.path.length - s0
         # the carrot is the local goal; the real goal once it is within the look-ahead
         local_goal = (

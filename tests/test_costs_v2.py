@@ -267,7 +267,11 @@ def test_the_ompl_trackers_take_the_shared_hazards_of_either_set():
     for cs, rollover in (("v1", "RolloverCost"), ("v2", "TipRiskCost")):
         p = vp.planners.make_planner("ompl-kinematic-mppi", map=m, cost_set=cs, K=16, H=6)
         terms = {t.name: type(t).__name__ for t in p.local.costs.terms}
-        # the carrot is aimed at with the straight-line goal term in both sets
-        assert terms["goal"] == "GoalCost" and terms["rollover"] == rollover and "progress" not in terms
-    with pytest.raises(ValueError, match="progress"):
-        vp.planners.make_planner("ompl-kinematic-mppi", map=m, weights={"progress": 2.0})
+        assert terms["rollover"] == rollover and {"path", "cost_to_go"} <= set(terms)
+        if cs == "v1":  # the tracker as it was: the straight-line goal term towards the carrot
+            assert terms["goal"] == "GoalCost" and "progress" not in terms and not p.local.costs.needs_nav
+        else:  # the shared set: progress along the navigation function to the real goal
+            assert terms["progress"] == "ProgressCost" and "goal" not in terms and p.local.costs.needs_nav
+    # a weight of the shared set reaches the tracker's term
+    p = vp.planners.make_planner("ompl-kinematic-mppi", map=m, weights={"progress": 2.0}, K=16, H=6)
+    assert next(t for t in p.local.costs.terms if t.name == "progress").weight == 2.0
