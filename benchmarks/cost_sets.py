@@ -23,6 +23,12 @@ from benchmarks.closed_loop import CERTS, SUITE, parse_budgets, select_tasks  # 
 from vertiplan import bench_suite as bs  # noqa: E402
 
 
+def task_key(r: dict) -> str:
+    """A record's task, with its seed when not 0 (``"rock_h0.20/00@1"``): episodes pair per seed."""
+    seed = int(r.get("seed", 0))
+    return r["task"] if seed == 0 else f"{r['task']}@{seed}"
+
+
 def specs_for(args: argparse.Namespace) -> list[bs.EpisodeSpec]:
     suite = bs.load_suite(args.suite)
     certified = set(bs.load_certificates(CERTS))
@@ -42,12 +48,14 @@ def specs_for(args: argparse.Namespace) -> list[bs.EpisodeSpec]:
     tasks = [ts[i] for i in range(args.tasks_per_level) for ts in chosen if i < len(ts)]
     ((name, budget),) = parse_budgets(args.budget).items()
     out = []
-    for t in tasks:
-        for p in args.pipelines:
-            for cs in args.cost_sets:
-                # v1 is the planner as it was: v1 costs, no widening when stalled
-                settings = {**budget, "cost_set": cs, **({"widen_on_stall": False} if cs == "v1" else {})}
-                out.append(bs.EpisodeSpec(task=t, pipeline=p, settings=settings, config=f"{name}-{cs}"))
+    for seed in args.seeds:
+        for t in tasks:
+            for p in args.pipelines:
+                for cs in args.cost_sets:
+                    # v1 is the planner as it was: v1 costs, no widening when stalled
+                    settings = {**budget, "cost_set": cs, **({"widen_on_stall": False} if cs == "v1" else {})}
+                    cfg = f"{name}-{cs}"
+                    out.append(bs.EpisodeSpec(task=t, pipeline=p, settings=settings, seed=seed, config=cfg))
     return out
 
 
@@ -55,7 +63,7 @@ def report(records: list[dict]) -> dict:
     """Per pipeline and cost set: successes, failure mix; v1 vs v2 paired (exact McNemar)."""
     by: dict[tuple[str, str], dict[str, dict]] = defaultdict(dict)
     for r in records:
-        by[(r["pipeline"], r["config"].rsplit("-", 1)[1])][r["task"]] = r
+        by[(r["pipeline"], r["config"].rsplit("-", 1)[1])][task_key(r)] = r
     rows, pairs = {}, {}
     for (p, cs), recs in sorted(by.items()):
         reasons: dict[str, int] = defaultdict(int)
@@ -120,6 +128,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--tasks-per-level", type=int, default=2)
     ap.add_argument("--skip", type=int, default=0, help="skip the first N certified tasks of each level")
     ap.add_argument("--tasks", nargs="+", default=None, help="only these task ids (of the selection)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="episode seeds (simulator and planner)")
     ap.add_argument("--budget", default="K32-H10")
     ap.add_argument("--suite", default=str(SUITE))
     ap.add_argument("--out", default="runs/cost_sets.jsonl")

@@ -28,6 +28,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks._common import write_results  # noqa: E402
+from benchmarks.cost_sets import task_key  # noqa: E402
 from vertiplan import bench_suite as bs  # noqa: E402
 
 REASONS = ("goal", "rollover", "stuck", "off_map", "timeout")
@@ -42,12 +43,13 @@ def parse_round(text: str) -> tuple[str, list[str]]:
 
 
 def by_task(paths: list[str], config: str) -> dict[str, dict[str, dict[str, Any]]]:
-    """pipeline -> task id -> record, for the records of ``paths`` run with ``config``."""
+    """pipeline -> task id (with its seed when not 0) -> record, for the records of ``paths`` run
+    with ``config``."""
     out: dict[str, dict[str, dict[str, Any]]] = defaultdict(dict)
     for path in paths:
         for r in bs.read_records(path):
             if r["config"] == config:
-                out[r["pipeline"]][r["task"]] = r
+                out[r["pipeline"]][task_key(r)] = r
     return out
 
 
