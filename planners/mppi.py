@@ -353,7 +353,7 @@ class MPPIPlanner:
         state, goal = frame.state(state), frame.goal(goal)  # everything below is in the local frame
         nav = self._navigation(goal) if self.costs.needs_nav else None
         stalled = self._watch(state, goal, nav, to_go)
-        rerouted = self._reroute(state, goal, nav) if opt.settings.widen_on_stall else None
+        rerouted = self._reroute(state, goal, nav)
         if rerouted is not None:
             nav = self._navigation(goal)
         evaluate = self._evaluator(state, goal, nav)
@@ -436,8 +436,10 @@ class MPPIPlanner:
     ) -> tuple[float, float, float] | None:
         """A robot without a new best route distance for :data:`STALL_REROUTE`: block the route
         ahead (-> the world disc (x, y, r) m, else None) and restart the stall clock, since progress
-        is measured along the new route from here."""
-        if nav is None or self._stall.no_progress_for(state.time) < STALL_REROUTE - 1e-6:
+        is measured along the new route from here. Off with ``widen_on_stall``, as the widening."""
+        if not self.optimizer.settings.widen_on_stall or nav is None:
+            return None
+        if self._stall.no_progress_for(state.time) < STALL_REROUTE - 1e-6:
             return None
         x, y, r = blocked_disc(state, nav)
         ox, oy = self._frame.offset

@@ -109,7 +109,7 @@ class DemoConfig:
     terrain_params: dict[str, Any] = field(default_factory=dict)
     settings: dict[str, Any] = field(default_factory=dict)
     """The demonstrator's planner keywords (MPPI K, H, ...); empty: :data:`DEMO_SETTINGS` for an MPPI
-    demonstrator (:meth:`planner_settings`)."""
+    demonstrator (:func:`planner_settings`)."""
     mode: str = "demo"
     generator: str = "rock_testbed"
     """Terrain generator (:data:`vertiplan.terrain.GENERATORS`); off the rock testbed the task runs
