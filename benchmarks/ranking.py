@@ -63,17 +63,25 @@ BASELINE = {
 
 def load_models(names: Sequence[str], device: str = "cpu") -> dict[str, Any]:
     """name -> Dynamics: shipped weights (``vp.models.load_default``), ``kinematic`` the non-learned
-    :class:`~vertiplan.models.kinematic.KinematicDynamics`. A model that cannot load is a ValueError."""
+    :class:`~vertiplan.models.kinematic.KinematicDynamics`; ``LABEL=STEM`` a checkpoint (e.g. a
+    training run's ``RUN/model``) of the model kind LABEL starts with (``verticoder-latent-b=...``).
+    A model that cannot load is a ValueError."""
     import vertiplan as vp
     from vertiplan.models.kinematic import KinematicDynamics
 
     out = {}
     for n in names:
-        if n == "kinematic":
-            out[n] = KinematicDynamics(device=device)
+        label, _, stem = n.partition("=")
+        if label == "kinematic":
+            out[label] = KinematicDynamics(device=device)
             continue
+        kinds = [k for k in vp.models.list_defaults() if label == k or (stem and label.startswith(k))]
+        if not kinds:
+            raise ValueError(
+                f"model {label!r} is none of {vp.models.list_defaults()} (nor LABEL=STEM of one)"
+            )
         try:
-            out[n] = vp.models.load_default(n, device=device)
+            out[label] = vp.models.load_dynamics(max(kinds, key=len), stem or None, device=device)
         except (FileNotFoundError, OSError, ValueError) as e:
             raise ValueError(f"model {n!r} cannot be loaded: {e}") from e
     return out
@@ -282,7 +290,7 @@ def run_ranking(
                 "index": r["index"],
                 "category": r["category"],
                 "kind": r["kind"],
-                **{n: {k: r["models"][n][k] for k in METRICS} for n in names},
+                **{n: {k: r["models"][n][k] for k in METRICS} for n in models},
             }
             for r in res["per_state"]
         ],

@@ -175,6 +175,8 @@ class TrainOptions:
     Multi-step loss: ``horizon`` (unrolled steps, 1-20): verticoder-latent (default 20); e2e (task
     fkd), tal, wmvct (the recipes with ``multistep``) train on the N-step unrolled pose error when it
     is given (:mod:`vertiplan.models.multistep_train`), else on their 1-step loss.
+    ``branched`` (verticoder-latent): branched-rollout folders (train split) whose samples join the
+    windows (:func:`vertiplan.models.verticoder_latent_data.branched_rows`).
     """
 
     epochs: int | None = None
@@ -205,6 +207,7 @@ class TrainOptions:
     resume: bool = False
     progress: bool = True
     horizon: int | None = None
+    branched: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.task not in E2E_TASKS:

@@ -23,6 +23,7 @@ multi-map crop :mod:`vertiplan.models.multimap_crop`.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +57,7 @@ from vertiplan.models.verticoder_latent import (
     save_latent_ft,
 )
 from vertiplan.models.verticoder_latent_data import (
+    branched_rows,
     cached_latents,
     prepare,
     run_config,
@@ -138,9 +140,12 @@ def train_latent(
     delta_weight: float = 1.0,
     progress: bool = False,
     stop_after: int | None = None,
+    branched: Sequence[str | Path] = (),
 ) -> TrainResult:
     """Train a latent rollout cell on the dataset folder ``data`` (train split) into ``out``
     (resumable); ``backbone``: a VertiCoder checkpoint stem (pretext or fine-tuned FKD), kept frozen.
+    ``branched``: branched-rollout folders whose samples join the windows as rows of their own
+    (:func:`~vertiplan.models.verticoder_latent_data.branched_rows`; train split only).
     Returns :class:`vertiplan.models.train.TrainResult`; the checkpoint is ``out/model``."""
     check_horizon(horizon)
     if threads:
@@ -154,9 +159,17 @@ def train_latent(
     cell = LatentCell(cfg_arch, stats={"delta_scale": bb.delta_scale.tolist()})
     scale = bb.delta_scale.clamp_min(DELTA_SCALE_MIN)
     grids, _ = map_ids(ds)
+    keys = ("ctx", "pose0", "last_delta", "actions", "poses", "mask", "map_id")
+    tensors = {k: t[k] for k in keys}
+    extra_train: dict[str, Any] = {}
+    if branched:
+        rows, bgrids, record = branched_rows(list(branched), backbone, int(horizon), progress=progress)
+        rows["map_id"] = rows["map_id"] + len(grids)
+        tensors = {k: torch.cat([tensors[k], rows[k].to(tensors[k].dtype)]) for k in keys}
+        grids = [*grids, *bgrids]
+        extra_train["branched"] = record
     trainee = MultiStepTrainee(cell, MultiMapCropper(grids, cfg_arch.patch_shape), delta_weight)
-    tensors = {k: t[k] for k in ("ctx", "pose0", "actions", "poses", "mask", "map_id")}
-    tensors["nd_prev"] = t["last_delta"] / scale
+    tensors["nd_prev"] = tensors.pop("last_delta") / scale
     dataset = TensorRows(tensors)
     cfg, extra, dhash = run_config(
         data,
@@ -171,7 +184,11 @@ def train_latent(
         horizon,
         delta_weight,
         frozen=True,
+        **extra_train,
     )
+    if branched:  # a resumed run must see the same rows: the branched files join the fingerprint
+        dhash = f"{dhash}+branched:{extra_train['branched']['digest']}"
+        extra["data_hash"] = dhash
 
     def export(m: nn.Module, stem: Path) -> None:
         inner = m.cell if hasattr(m, "cell") else m
@@ -210,6 +227,12 @@ def train_from_options(data: str | Path, out: str | Path, options: TrainOptions)
         arch=options.arch_kw() or None,
         progress=options.progress,
     )
+    if options.branched:
+        if options.finetune:
+            raise ValueError(
+                "verticoder-latent --branched trains the cell on a frozen backbone, not --finetune"
+            )
+        return train_latent(data, out, options.backbone, branched=tuple(options.branched), **kw)
     if options.finetune:  # backbone + cell together
         return train_latent_ft(data, out, options.backbone, options.init, **kw)
     if options.init:

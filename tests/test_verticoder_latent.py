@@ -371,3 +371,80 @@ def test_finetune_refuses_mismatched_pairs(tiny_data, tmp_path, world):
         vp.models.load_dynamics("verticoder-latent-ft", tmp_path / "w" / "ft")
     with pytest.raises(ValueError, match="not a verticoder-latent-ft"):
         vp.models.load_dynamics("verticoder-latent-ft", tmp_path / "lat")
+
+
+@pytest.fixture(scope="module")
+def branched_train(tmp_path_factory):
+    """A tiny real branched dataset (kinematic MPPI drives, MuJoCo rolls out its samples), train split."""
+    from vertiplan.branched_collect import collect_branched
+    from vertiplan.data.branched import BranchedConfig
+
+    out = tmp_path_factory.mktemp("lat_branched") / "train"
+    cfg = BranchedConfig(split="train", seed=0, states=2, K=6, H=4, C=2, per_episode=1, stride=3)
+    collect_branched(out, cfg, workers=1, progress=False)
+    return out
+
+
+def test_branched_rows_are_the_samples_from_the_deployed_context(branched_train, tmp_path):
+    """Every sample of every branched state is one row: ctx as a plan computes it from the state's
+    real history, the sample's actions and MuJoCo's poses; a held-out dataset or a horizon beyond
+    H + C is refused."""
+    from vertiplan.data.branched import load_branched
+    from vertiplan.models.verticoder_latent_data import branched_rows
+
+    bb = _tiny_backbone()
+    save_checkpoint(tmp_path / "bb", bb)
+    rows, grids, rec = branched_rows(branched_train, tmp_path / "bb", horizon=6)
+    ds = load_branched(branched_train)
+    assert rows["pose0"].shape[0] == len(ds) * ds.K == rec["rows"] and rec["digest"] == ds.digest
+    b = ds[1]
+    r = slice(ds.K, 2 * ds.K)
+    dyn = LatentDynamics(bb, _tiny_cell(), device="cpu")
+    torch.testing.assert_close(
+        rows["ctx"][r], dyn.context(b.state, b.map).expand(ds.K, -1), atol=1e-4, rtol=1e-4
+    )
+    torch.testing.assert_close(rows["poses"][r], torch.as_tensor(b.poses[:, :6], dtype=torch.float32))
+    torch.testing.assert_close(rows["actions"][r], torch.as_tensor(b.actions[:, :6], dtype=torch.float32))
+    torch.testing.assert_close(rows["pose0"][r][0], torch.as_tensor(b.state.pose, dtype=torch.float32))
+    g = grids[int(rows["map_id"][ds.K])]
+    assert torch.equal(g.heights, MapGrid.from_map(b.map).heights)
+    with pytest.raises(ValueError, match="exceeds"):
+        branched_rows(branched_train, tmp_path / "bb", horizon=7)
+
+
+def test_train_latent_takes_branched_rows_and_records_them(tiny_data, branched_train, tmp_path):
+    """`vertiplan train verticoder-latent --branched DIR`: the rows join the windows (more steps an
+    epoch), the run records the branched digest in its data hash (a resume on other rows is a new
+    run), and the option is refused where it has no meaning (--finetune, other stages)."""
+    import argparse
+
+    from vertiplan.cli.train import add_arguments, options_from_args
+    from vertiplan.data.branched import load_branched
+    from vertiplan.models.checkpoint import read_config
+    from vertiplan.models.stages import open_windows, train_from_folder
+    from vertiplan.models.verticoder_latent_train import train_latent
+
+    save_checkpoint(tmp_path / "bb", _tiny_backbone())
+    kw = dict(horizon=5, epochs=1, batch_size=8, arch={"hidden": 16}, seed=0)
+    plain = train_latent(tiny_data, tmp_path / "plain", tmp_path / "bb", **kw)
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    base = ["verticoder-latent", "--data", str(tiny_data), "--out", str(tmp_path / "b"), "--backbone",
+            str(tmp_path / "bb"), "--horizon", "5", "--epochs", "1", "--batch-size", "8", "--arch",
+            '{"hidden": 16}', "--no-progress", "--branched", str(branched_train)]  # fmt: skip
+    res = train_from_folder(
+        "verticoder-latent", tiny_data, tmp_path / "b", options_from_args(p.parse_args(base))
+    )
+    n_win, ds = len(open_windows(tiny_data)), load_branched(branched_train)
+    assert plain.steps == n_win // 8  # full batches
+    assert res.steps == (n_win + len(ds) * ds.K) // 8 > plain.steps
+    cfg = read_config(tmp_path / "b" / "model")
+    assert cfg["train"]["branched"]["digest"] == ds.digest
+    assert cfg["data_hash"].endswith(f"+branched:{ds.digest}")
+    with pytest.raises(ValueError, match="not --finetune"):
+        train_from_folder("verticoder-latent", tiny_data, tmp_path / "f",
+                          options_from_args(p.parse_args([*base, "--finetune"])))  # fmt: skip
+    with pytest.raises(ValueError, match="verticoder-latent option"):
+        train_from_folder(
+            "tal", tiny_data, tmp_path / "t", options_from_args(p.parse_args(["tal", *base[1:]]))
+        )

@@ -98,6 +98,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         f"{' / '.join(MULTISTEP_KINDS)} (default: the 1-step loss): "
         f"train on the N-step unrolled pose error (1-{MAX_HORIZON}), e.g. a fine-tune with --init",
     )
+    p.add_argument(
+        "--branched",
+        nargs="+",
+        help="verticoder-latent: branched-rollout folders (vertiplan collect --branched, train split) "
+        "whose MPPI samples join the training windows",
+    )
     p.add_argument("--cache-dir", help="frozen heads: cache the backbone's ctx here (shared by stages)")
     p.add_argument("--save-every", type=int, default=0, help="also checkpoint every N steps")
     p.add_argument(
