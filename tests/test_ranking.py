@@ -75,3 +75,31 @@ def test_ranking_section_writes_results(heldout: Path, tmp_path: Path) -> None:
     assert {r["model"] for r in d["rows"]} == {"kinematic"}
     assert "Spearman" in (tmp_path / "models_ranking.md").read_text()
     assert main(["--sections", "ranking", "--branched", str(tmp_path / "nothing")]) == 2
+
+
+def test_ceiling_exact_level_is_perfect_and_noise_only_moves_the_chassis(heldout: Path) -> None:
+    """benchmarks/ranking_ceiling.py: MuJoCo from the dataset's own state ranks perfectly (the harness
+    is right); the perturbation touches the chassis free joint's position and velocity only."""
+    import sys
+
+    import mujoco
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from benchmarks.ranking_ceiling import evaluate, perturbed
+    from vertiplan.sim.simulator import STATE_SPEC, Simulator
+
+    ds = load_branched(heldout)
+    per_state = evaluate(ds, {"exact": (0.0, 0.0, 0.0), "1cm": (0.01, 0.05, 0.1)}, None, 0)
+    for r in per_state:
+        for k in ("cost_spearman", "progress_spearman", "top8_overlap"):
+            v = r["models"]["exact"][k]
+            assert np.isnan(v) or v == pytest.approx(1.0, abs=1e-9), k
+    b = ds[0]
+    sim = Simulator(b.map, robot=ds.robot, seed=0, n_threads=1)
+    s0 = b.state.sim_state
+    s1 = perturbed(sim, s0, (0.01, 0.05, 0.1), np.random.default_rng(0))
+    d0, d1 = mujoco.MjData(sim.model), mujoco.MjData(sim.model)
+    mujoco.mj_setState(sim.model, d0, s0, STATE_SPEC)
+    mujoco.mj_setState(sim.model, d1, s1, STATE_SPEC)
+    assert not np.allclose(d0.qpos[:3], d1.qpos[:3]) and np.array_equal(d0.qpos[3:], d1.qpos[3:])
+    assert not np.allclose(d0.qvel[:6], d1.qvel[:6]) and np.array_equal(d0.qvel[6:], d1.qvel[6:])
