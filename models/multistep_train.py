@@ -40,7 +40,13 @@ from vertiplan.models.recipes import MAX_HORIZON, MULTISTEP_KINDS, TrainOptions,
 from vertiplan.models.registry import build_stage_module
 from vertiplan.models.stage_setup import begin_run, init_from
 from vertiplan.models.train import TrainResult, count_parameters, data_fingerprint, fit, seed_everything
-from vertiplan.models.unrolled import TensorRows, future_arrays, map_ids, unrolled_pose_loss
+from vertiplan.models.unrolled import (
+    TensorRows,
+    branched_futures,
+    future_arrays,
+    map_ids,
+    unrolled_pose_loss,
+)
 from vertiplan.terrain.patches import PATCH_SHAPE
 
 __all__ = [
@@ -134,18 +140,26 @@ def train_multistep(stage: str, data: str | Path, out: str | Path, options: Trai
     t0 = time.perf_counter()
     ds = WindowDataset(data, split="train", patches=False)
     tensors = multistep_tensors(ds, horizon)
+    grids, _ = map_ids(ds)
+    data_hash, branched = data_fingerprint(data), None
+    if options.branched:  # MPPI's samples at visited states join the windows as rows of their own
+        rows, bgrids, branched = branched_futures(list(options.branched), horizon)
+        rows["delta0"], rows["map_id"] = rows.pop("last_delta"), rows["map_id"] + len(grids)
+        tensors = {k: torch.cat([v, rows[k].to(v.dtype)]) for k, v in tensors.items()}
+        grids = [*grids, *bgrids]
+        data_hash = f"{data_hash}+branched:{branched['digest']}"
     seed_everything(cfg.seed)
     model = build_stage_module(stage, options, ds.stats)
     if options.init:
         init_from(model, stage, options.init)
-    grids, _ = map_ids(ds)
     trainee = BaselineMultiStep(model, MultiMapCropper(grids, PATCH_SHAPE))
     learn, total = count_parameters(model)
     ckpt_cfg = {
-        "data_hash": data_fingerprint(data),
+        "data_hash": data_hash,
         "robot": ds.meta.get("robot"),
         "stage": stage,
-        "train": {**cfg.to_dict(), "horizon": horizon, "loss": "unrolled", "init": options.init},
+        "train": {**cfg.to_dict(), "horizon": horizon, "loss": "unrolled", "init": options.init}
+        | ({"branched": branched} if branched else {}),
         "params": {"learnable": learn, "total": total},
     }
     res = fit(

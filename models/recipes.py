@@ -175,8 +175,8 @@ class TrainOptions:
     Multi-step loss: ``horizon`` (unrolled steps, 1-20): verticoder-latent (default 20); e2e (task
     fkd), tal, wmvct (the recipes with ``multistep``) train on the N-step unrolled pose error when it
     is given (:mod:`vertiplan.models.multistep_train`), else on their 1-step loss.
-    ``branched`` (verticoder-latent): branched-rollout folders (train split) whose samples join the
-    windows (:func:`vertiplan.models.verticoder_latent_data.branched_rows`).
+    ``branched`` (verticoder-latent, and the multi-step loss of e2e / tal / wmvct): branched-rollout
+    folders (train split) whose samples join the windows (:func:`vertiplan.models.unrolled.branched_futures`).
     """
 
     epochs: int | None = None

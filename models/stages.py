@@ -122,8 +122,8 @@ def train_from_folder(stage: str, data: str | Path, out: str | Path, options: Tr
     check_stage(stage)
     if STAGES[stage].loop == "latent":
         return train_from_options(data, out, options)
-    if options.branched:
-        raise ValueError(f"--branched is a verticoder-latent option; {stage} trains on windows only")
+    if options.branched and options.horizon is None:
+        raise ValueError(f"--branched trains on the unrolled loss: {stage} needs --horizon N")
     if options.horizon is not None:
         return train_multistep(stage, data, out, options)
     windows = open_windows(data)

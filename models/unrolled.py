@@ -11,6 +11,9 @@ Huber((pos_pred - pos_true) / 5 cm) + Huber(wrap(rpy_pred - rpy_true) / 0.05 rad
 
 from __future__ import annotations
 
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -18,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from vertiplan.data.branched import FAILURES, load_branched
 from vertiplan.data.cache import episode_maps
 from vertiplan.geometry import pose_delta, wrap_angle
 from vertiplan.models.recipes import MAX_HORIZON
@@ -130,6 +134,60 @@ def map_ids(dataset: Any) -> tuple[list[MapGrid], Tensor]:
             grids.append(MapGrid.from_map(m))
         ids.append(seen[id(m)])
     return grids, torch.as_tensor(ids, dtype=torch.int64)
+
+
+def branched_futures(
+    paths: str | Path | Sequence[str | Path],
+    horizon: int,
+    per_state: Callable[[Any, MapGrid], dict[str, Tensor]] | None = None,
+) -> tuple[dict[str, Tensor], list[MapGrid], dict[str, Any]]:
+    """Training rows from branched MuJoCo rollouts (:mod:`vertiplan.data.branched`, train split
+    only): every sample of every kept state is one row, as :func:`future_arrays` gives a window --
+    ``pose0`` (N, 6) p_t, ``last_delta`` (N, 6) p_{t-1} -> p_t, ``a_prev`` (N, 2) a_{t-1}, the
+    sample's first ``horizon`` ``actions`` and MuJoCo's ``poses`` (world frame), ``mask`` False from
+    the step an ``off_map`` sample leaves the map, ``map_id`` into the returned grids (the distinct
+    terrains). So a model learns from the K sequences MPPI weighs against each other at states a
+    planner visited: the within-state contrast teleop windows never show. ``per_state(b, grid)``
+    adds a model's own per-state tensors (1, ...) (the latent cell's ctx), repeated for the K rows.
+    Returns (tensors, grids, a record of what was read: paths, digest, states, rows)."""
+    plist = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    ds = load_branched(plist)
+    held = sorted({m["config"]["split"] for m in ds.meta} - {"train"})
+    if held:
+        raise ValueError(f"branched training data must be of the train split, got {held} (it is for judging)")
+    if not 1 <= horizon <= ds.H + ds.C:
+        raise ValueError(f"horizon {horizon} exceeds the branched data's H + C = {ds.H + ds.C} steps")
+    off_map = FAILURES.index("off_map")
+    grids: list[MapGrid] = []
+    seen: dict[str, int] = {}
+    cols: dict[str, list[Tensor]] = {}
+    for b in ds:
+        key = json.dumps({k: b.terrain[k] for k in ("generator", "params", "seed")}, sort_keys=True)
+        if key not in seen:
+            seen[key] = len(grids)
+            grids.append(MapGrid.from_map(b.map))
+        K = b.actions.shape[0]
+        hist = torch.as_tensor(b.state.poses[-2:], dtype=torch.float64)
+        mask = torch.ones(K, horizon, dtype=torch.bool)
+        for k in np.flatnonzero((b.failure == off_map) & (b.fail_step > 0)):
+            mask[k, int(b.fail_step[k]) - 1 :] = False
+        row = {
+            "pose0": hist[-1].float().expand(K, 6),
+            "last_delta": pose_delta(hist[0], hist[1]).float().expand(K, 6),
+            "a_prev": torch.as_tensor(b.state.actions[-1], dtype=torch.float32).expand(K, 2),
+            "actions": torch.as_tensor(b.actions[:, :horizon], dtype=torch.float32).clamp(-1.0, 1.0),
+            "poses": torch.as_tensor(b.poses[:, :horizon], dtype=torch.float32),
+            "mask": mask,
+            "map_id": torch.full((K,), seen[key], dtype=torch.int64),
+        }
+        if per_state is not None:
+            row.update({k: v.expand(K, *v.shape[1:]) for k, v in per_state(b, grids[seen[key]]).items()})
+        for k, v in row.items():
+            cols.setdefault(k, []).append(v)
+    out = {k: torch.cat(v) for k, v in cols.items()}
+    record = {"paths": [str(q) for q in plist], "digest": ds.digest, "states": len(ds)}
+    record["rows"] = len(out["mask"])
+    return out, grids, record
 
 
 def last_deltas(dataset: Any) -> Tensor:

@@ -4,24 +4,21 @@ each computed once and cached in the run's folder; the stage's TrainConfig and c
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from torch import Tensor
 
-from vertiplan.data.branched import FAILURES, load_branched
 from vertiplan.data.cache import build_window_cache
 from vertiplan.models.checkpoint import checkpoint_paths, file_sha256
 from vertiplan.models.stage_data import encode_patches
 from vertiplan.models.train import TrainConfig, data_fingerprint
-from vertiplan.models.unrolled import future_arrays, last_deltas, map_ids
+from vertiplan.models.unrolled import branched_futures, future_arrays, last_deltas, map_ids
 from vertiplan.models.verticoder import VertiCoder
 from vertiplan.models.verticoder_latent import backbone_of, state_window, window_ctx
 from vertiplan.terrain.grid import MapGrid
@@ -85,55 +82,24 @@ def prepare(
 def branched_rows(
     paths: Any, backbone_stem: str | Path, horizon: int, progress: bool = False
 ) -> tuple[dict[str, Tensor], list[MapGrid], dict[str, Any]]:
-    """Training rows from branched MuJoCo rollouts (:mod:`vertiplan.data.branched`): every sample of
-    every kept state is one row -- the state's ctx (its real 2 s history, a_t masked, as in a plan),
-    ``pose0`` p_t, ``last_delta``, the sample's first ``horizon`` actions and MuJoCo's poses (world
-    frame), ``mask`` False from the step an ``off_map`` sample leaves the map. So the cell learns from
-    the K sequences MPPI weighs against each other at states a planner visited: the within-state
-    contrast the teleop windows never show. Returns (tensors as :func:`prepare`'s, with ``map_id``
-    into the returned grids, the distinct terrains; a record of what was read)."""
-    ds = load_branched(paths)
-    held = [m["config"]["split"] for m in ds.meta if m["config"]["split"] != "train"]
-    if held:
-        raise ValueError(f"branched training data must be of the train split, got {held} (it is for judging)")
-    if not 1 <= horizon <= ds.H + ds.C:
-        raise ValueError(f"horizon {horizon} exceeds the branched data's H + C = {ds.H + ds.C} steps")
+    """:func:`~vertiplan.models.unrolled.branched_futures` rows with each state's ctx, as a plan
+    computes it: the backbone on the state's real 2 s history, a_t masked."""
     bb = backbone_of(backbone_stem).eval()
-    off_map = FAILURES.index("off_map")
-    grids: list[MapGrid] = []
-    seen: dict[str, int] = {}
-    cols: dict[str, list[Tensor]] = {
-        k: [] for k in ("ctx", "pose0", "last_delta", "actions", "poses", "mask", "map_id")
-    }
+    cpu = torch.device("cpu")
+
+    def ctx(b: Any, grid: MapGrid) -> dict[str, Tensor]:
+        p, d, a, _, _ = state_window(b.state, grid, bb.config.history, cpu)
+        return {"ctx": window_ctx(bb, p, d, a).float()}
+
     t0 = time.perf_counter()
-    for b in ds:
-        key = json.dumps({k: b.terrain[k] for k in ("generator", "params", "seed")}, sort_keys=True)
-        if key not in seen:
-            seen[key] = len(grids)
-            grids.append(MapGrid.from_map(b.map))
-        grid = grids[seen[key]]
-        p, d, a, pose0, d_last = state_window(b.state, grid, bb.config.history, torch.device("cpu"))
-        K = b.actions.shape[0]
-        mask = torch.ones(K, horizon, dtype=torch.bool)
-        for k in np.flatnonzero((b.failure == off_map) & (b.fail_step > 0)):
-            mask[k, int(b.fail_step[k]) - 1 :] = False
-        cols["ctx"].append(window_ctx(bb, p, d, a).float().expand(K, -1))
-        cols["pose0"].append(pose0.float().expand(K, 6))
-        cols["last_delta"].append(d_last.float().expand(K, 6))
-        cols["actions"].append(torch.as_tensor(b.actions[:, :horizon], dtype=torch.float32).clamp(-1.0, 1.0))
-        cols["poses"].append(torch.as_tensor(b.poses[:, :horizon], dtype=torch.float32))
-        cols["mask"].append(mask)
-        cols["map_id"].append(torch.full((K,), seen[key], dtype=torch.int64))
-    out = {k: torch.cat(v) for k, v in cols.items()}
+    rows, grids, record = branched_futures(paths, horizon, ctx)
     if progress:
-        n = out["pose0"].shape[0]
         print(
-            f"[latent] {n} branched rows of {len(ds)} states in {time.perf_counter() - t0:.1f} s",
+            f"[latent] {record['rows']} branched rows of {record['states']} states in "
+            f"{time.perf_counter() - t0:.1f} s",
             file=sys.stderr,
         )
-    record = {"paths": [str(q) for q in (paths if isinstance(paths, (list, tuple)) else [paths])],
-              "digest": ds.digest, "states": len(ds), "rows": int(out["pose0"].shape[0])}  # fmt: skip
-    return out, grids, record
+    return rows, grids, record
 
 
 @torch.no_grad()

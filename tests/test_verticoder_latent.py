@@ -444,7 +444,37 @@ def test_train_latent_takes_branched_rows_and_records_them(tiny_data, branched_t
     with pytest.raises(ValueError, match="not --finetune"):
         train_from_folder("verticoder-latent", tiny_data, tmp_path / "f",
                           options_from_args(p.parse_args([*base, "--finetune"])))  # fmt: skip
-    with pytest.raises(ValueError, match="verticoder-latent option"):
+    no_horizon = [a for a in base[1:] if a not in ("--horizon", "5")]
+    with pytest.raises(ValueError, match="needs --horizon"):
         train_from_folder(
-            "tal", tiny_data, tmp_path / "t", options_from_args(p.parse_args(["tal", *base[1:]]))
+            "tal", tiny_data, tmp_path / "t", options_from_args(p.parse_args(["tal", *no_horizon]))
         )
+
+
+def test_multistep_baselines_take_branched_rows_too(tiny_data, branched_train, tmp_path):
+    """`vertiplan train wmvct --horizon N --branched DIR`: TAL / WM-VCT / E2E train on the same rows
+    as the latent cell (the comparison stays fair), with a_{t-1} and the last delta from the state."""
+    import argparse
+
+    from vertiplan.cli.train import add_arguments, options_from_args
+    from vertiplan.data.branched import load_branched
+    from vertiplan.models.checkpoint import read_config
+    from vertiplan.models.stages import open_windows, train_from_folder
+    from vertiplan.models.unrolled import branched_futures
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    args = ["wmvct", "--data", str(tiny_data), "--horizon", "3", "--epochs", "1", "--batch-size", "8",
+            "--amp", "off", "--device", "cpu", "--no-progress"]  # fmt: skip
+    plain = train_from_folder(
+        "wmvct", tiny_data, tmp_path / "p", options_from_args(p.parse_args([*args, "--out", "p"]))
+    )
+    opts = options_from_args(p.parse_args([*args, "--out", "b", "--branched", str(branched_train)]))
+    res = train_from_folder("wmvct", tiny_data, tmp_path / "b", opts)
+    ds = load_branched(branched_train)
+    assert res.steps == (len(open_windows(tiny_data)) + len(ds) * ds.K) // 8 > plain.steps
+    assert read_config(tmp_path / "b" / "model")["train"]["branched"]["digest"] == ds.digest
+    rows, _, _ = branched_futures(branched_train, 3)
+    b = ds[0]
+    torch.testing.assert_close(rows["a_prev"][0], torch.as_tensor(b.state.actions[-1], dtype=torch.float32))
+    torch.testing.assert_close(rows["pose0"][0], torch.as_tensor(b.state.pose, dtype=torch.float32))

@@ -101,8 +101,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--branched",
         nargs="+",
-        help="verticoder-latent: branched-rollout folders (vertiplan collect --branched, train split) "
-        "whose MPPI samples join the training windows",
+        help="verticoder-latent, and e2e / tal / wmvct with --horizon: branched-rollout folders "
+        "(vertiplan collect --branched, train split) whose MPPI samples join the training windows",
     )
     p.add_argument("--cache-dir", help="frozen heads: cache the backbone's ctx here (shared by stages)")
     p.add_argument("--save-every", type=int, default=0, help="also checkpoint every N steps")
