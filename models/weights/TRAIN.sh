@@ -250,3 +250,29 @@ m('$R2', ['$DATA', 'data/slopes_v1', 'data/onpolicy_slopes_r1', 'data/onpolicy_r
 'data/onpolicy_slopes_r2', 'data/onpolicy_rocks_r2'])"
   planner_round r2 "$R2"
 fi
+
+# 11. round 3 (issue 21): branched rows. At 420 states that kinematic-mppi visited on TRAINING terrains
+# (branched split "train", seeds 0-2), the K = 32 sequences its MPPI drew there were rolled out by MuJoCo
+# over H 15 + C 10 steps (vertiplan.data.branched). Every such sample joins round 2's windows as a row of
+# its own (models/unrolled.branched_futures; 13,440 rows): the sequences MPPI weighs against each other,
+# with their exact outcome -- the within-state contrast that driving data never shows. The latent cell
+# retrains from scratch with round 2's recipe plus --branched; TAL and WM-VCT, whose 1-step loss has no
+# rows of this kind, fine-tune their round-2 weights on the 20-step unrolled loss (--horizon 20) over
+# the same windows and rows, 3 epochs. The branched folders were collected before costs v2 became the
+# default of kinematic-mppi (seeds 0 and 1) and after it (seed 2): a rerun today re-collects seeds 0-1
+# with the v2 demonstrator, so their samples (not their physics) may differ.
+# Shipped run (2026-12-25, 2 shared cores, one torch thread per run, load 3-5): latent 10 epochs ~800 s
+# wall (ctx reused from round 2's run folder, branched rows 17 s).
+BR="data/branched_train data/branched_train_s1 data/branched_train_s2"
+if [ -n "${ROUND3:-1}" ]; then
+  for S in 0 1 2; do
+    N=$([ $S = 0 ] && echo 80 || ([ $S = 1 ] && echo 120 || echo 220))
+    OUT=data/branched_train$([ $S = 0 ] || echo "_s$S")
+    $VP collect --branched --policy kinematic-mppi --states $N --K 32 --H 15 --C 10 --stride 5 \
+      --per-episode 8 --split train --seed $S --out "$OUT" --no-progress
+  done
+  COMMON="--data $R2 --seed $SEED --threads 1 --no-progress"
+  train latent_r3 verticoder-latent --epochs 10 --horizon 20 --backbone models/weights/verticoder --branched $BR
+  $PY -c "from vertiplan.models.verticoder_latent_train import export_latent as e; \
+e('$RUNS/latent_r3/model', 'models/weights/verticoder-latent', 'models/weights/verticoder')"
+fi
