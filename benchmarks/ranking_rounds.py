@@ -28,9 +28,11 @@ COLUMNS = ("n_states", "cost_spearman", "progress_spearman", "tilt_spearman", "t
            "update_cosine", "rollover_recall", "rollover_precision")  # fmt: skip
 NOTES = (
     "The ranking metric (benchmarks/ranking.py) of each training round's weights (models/weights/"
-    "TRAIN.sh steps 9 and 10), on the same 60 held-out branched states (K = 64 kinematic-MPPI samples, "
+    "TRAIN.sh steps 9-11; r3: the branched rows, TAL / WM-VCT as 20-step fine-tunes), on the same "
+    "60 held-out branched states (K = 64 kinematic-MPPI samples, "
     "H = 15, MuJoCo 4.0.1 the truth) with the same v2 costs. Kinematic is the same model in every round "
-    "(a check that the runs agree)."
+    "(a check that the runs agree). A perfect model whose chassis state is 1 cm / 5 cm/s / 0.1 rad/s "
+    "off scores, moving in rocks, cost 0.75, tilt 0.72, top-8 0.61 (ranking_ceiling.md)."
 )
 
 
