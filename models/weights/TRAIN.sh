@@ -256,13 +256,17 @@ fi
 # over H 15 + C 10 steps (vertiplan.data.branched). Every such sample joins round 2's windows as a row of
 # its own (models/unrolled.branched_futures; 13,440 rows): the sequences MPPI weighs against each other,
 # with their exact outcome -- the within-state contrast that driving data never shows. The latent cell
-# retrains from scratch with round 2's recipe plus --branched; TAL and WM-VCT, whose 1-step loss has no
-# rows of this kind, fine-tune their round-2 weights on the 20-step unrolled loss (--horizon 20) over
-# the same windows and rows, 3 epochs. The branched folders were collected before costs v2 became the
-# default of kinematic-mppi (seeds 0 and 1) and after it (seed 2): a rerun today re-collects seeds 0-1
-# with the v2 demonstrator, so their samples (not their physics) may differ.
-# Shipped run (2026-12-25, 2 shared cores, one torch thread per run, load 3-5): latent 10 epochs ~800 s
-# wall (ctx reused from round 2's run folder, branched rows 17 s).
+# retrains from scratch with round 2's recipe plus --branched. The branched folders of seeds 0 and 1 were
+# collected before costs v2 became kinematic-mppi's default, seed 2 after: a rerun today re-collects
+# seeds 0-1 with the v2 planner, so their samples (not their physics) may differ.
+# Shipped run (2026-12-25, 2 shared cores, one torch thread, load 3-5): latent 10 epochs, ~800 s wall
+# (ctx reused from round 2's run folder; branched rows 17 s).
+# Closed loop (45 certified tasks x episode seeds 0-2, v2, K32-H10; benchmarks/results/model_rounds_r3.*):
+# latent 94 -> 102 of 135 (16 gained, 8 lost, p = 0.15; kinematic-mppi 94); ompl-latent 30 -> 34 of 45.
+# TAL and WM-VCT got the same rows: their 1-step loss has no use for a row of this kind, so they fine-tuned
+# their round-2 weights on the 20-step unrolled loss over the same windows + rows, 3 epochs (TAL 670 s,
+# WM-VCT 432 s). NOT SHIPPED: closed loop TAL 32 -> 29, WM-VCT 28 -> 27 of 45, no ranking gain either
+# (models_ranking_rounds r3); their round-2 weights stay, the stronger competitors.
 BR="data/branched_train data/branched_train_s1 data/branched_train_s2"
 if [ -n "${ROUND3:-1}" ]; then
   for S in 0 1 2; do
@@ -275,4 +279,9 @@ if [ -n "${ROUND3:-1}" ]; then
   train latent_r3 verticoder-latent --epochs 10 --horizon 20 --backbone models/weights/verticoder --branched $BR
   $PY -c "from vertiplan.models.verticoder_latent_train import export_latent as e; \
 e('$RUNS/latent_r3/model', 'models/weights/verticoder-latent', 'models/weights/verticoder')"
+  if [ -n "${R3_CANDIDATES:-}" ]; then  # the unshipped TAL / WM-VCT candidates (run checkpoints only)
+    COMMON="--data $R2 --seed $SEED --threads 1 --no-progress --amp off --device cpu"
+    train tal_r3 tal --init models/weights/tal --horizon 20 --epochs 3 --branched $BR
+    train wmvct_r3 wmvct --init models/weights/wmvct --horizon 20 --epochs 3 --branched $BR
+  fi
 fi
