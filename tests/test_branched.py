@@ -217,3 +217,31 @@ def test_cli_branched_collects_and_resumes(tmp_path: Path, capsys) -> None:
     assert "1 reused" in capsys.readouterr().out
     ds = load_branched(tmp_path / "d")
     assert ds[0].terrain["seed"] == terrain_seed("heldout", 2, 0)
+
+
+def test_a_resume_driven_by_other_weights_is_refused(tiny: Path, tmp_path: Path) -> None:
+    """The meta records the sha256 of the weights the policy drives with; a resume under other
+    weights (same pipeline name) would mix two policies in one folder and is refused. A folder from
+    before the key existed resumes and stays without it (its weights are not known)."""
+    import hashlib
+    import shutil
+
+    from vertiplan.models import weights_stem
+
+    stem = weights_stem("verticoder-latent")
+    sha = hashlib.sha256(stem.with_name(stem.name + ".safetensors").read_bytes()).hexdigest()
+    assert bc.policy_weights("verticoder-latent-mppi") == sha
+    assert bc.policy_weights("kinematic-mppi") is None
+    cfg = BranchedConfig(split="train", seed=0, **TINY)
+    other = tmp_path / "other"
+    shutil.copytree(tiny, other)
+    meta = json.loads((other / "meta.json").read_text())
+    assert "policy_weights" in meta and meta["policy_weights"] is None
+    meta["policy_weights"] = "0" * 64
+    (other / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="other weights"):
+        collect_branched(other, cfg, workers=1, progress=False)
+    meta.pop("policy_weights")
+    (other / "meta.json").write_text(json.dumps(meta))
+    collect_branched(other, cfg, workers=1, progress=False)
+    assert "policy_weights" not in json.loads((other / "meta.json").read_text())

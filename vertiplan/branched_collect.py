@@ -48,7 +48,7 @@ from vertiplan.data.branched import (
 from vertiplan.executors import make_executor
 from vertiplan.files import atomic_path, atomic_write_text
 from vertiplan.machine import installed_version
-from vertiplan.planners.pipelines import MPPI_PIPELINES, check_planner_name, make_planner
+from vertiplan.planners.pipelines import MPPI_PIPELINES, check_planner_name, make_planner, pipeline_spec
 from vertiplan.sim import Simulator
 from vertiplan.types import DT, Goal, RobotSpec, State
 
@@ -216,6 +216,19 @@ def _save(path: Path, arrays: dict[str, np.ndarray]) -> None:
             np.savez(f, **arrays)
 
 
+def policy_weights(policy: str) -> str | None:
+    """sha256 of the shipped weights the MPPI pipeline ``policy`` drives with (None: a model without
+    weights, e.g. kinematic). The same pipeline name with other weights drives other episodes."""
+    from vertiplan.models import DEFAULTS, weights_stem
+    from vertiplan.models.checkpoint import file_sha256
+
+    model = pipeline_spec(policy).dynamics
+    if model not in DEFAULTS:
+        return None
+    stem = weights_stem(model)
+    return file_sha256(stem.with_name(stem.name + ".safetensors"))
+
+
 def _new_meta(cfg: BranchedConfig) -> dict[str, Any]:
     return {
         "format": FORMAT,
@@ -223,6 +236,7 @@ def _new_meta(cfg: BranchedConfig) -> dict[str, Any]:
         "simulator": {"mujoco": installed_version("mujoco"), "physics_dt": 0.002},
         "config": asdict(cfg),
         "content": cfg.content(),
+        "policy_weights": policy_weights(cfg.policy),
         "terrain_seed_range": [terrain_seed(cfg.split, cfg.seed, 0), terrain_seed(cfg.split, cfg.seed, 999)],
         "complete": False,
     }
@@ -242,6 +256,12 @@ def _check_meta(out: Path, cfg: BranchedConfig) -> None:
         raise ValueError(
             f"{out} was collected with other settings ({meta.get('content')}); use a new --out "
             "or the same settings to resume"
+        )
+    # folders from before the weights were recorded have no key: nothing to compare them with
+    if "policy_weights" in meta and meta["policy_weights"] != policy_weights(cfg.policy):
+        raise ValueError(
+            f"{out} was driven by {cfg.policy} with other weights (sha256 {meta['policy_weights']}); "
+            "a resume would mix two policies in one dataset: use a new --out"
         )
 
 
@@ -354,6 +374,8 @@ def collect_branched(
     meta = _new_meta(cfg)
     if not (out / "meta.json").exists():
         atomic_write_text(out / "meta.json", json.dumps(meta, indent=1) + "\n")
+    elif "policy_weights" not in json.loads((out / "meta.json").read_text()):
+        meta.pop("policy_weights")  # an older folder: which weights drove it is not known
     done, cpu = _scan_existing(out, cfg)
     reused = len(done)
 
