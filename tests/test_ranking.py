@@ -103,3 +103,29 @@ def test_ceiling_exact_level_is_perfect_and_noise_only_moves_the_chassis(heldout
     mujoco.mj_setState(sim.model, d1, s1, STATE_SPEC)
     assert not np.allclose(d0.qpos[:3], d1.qpos[:3]) and np.array_equal(d0.qpos[3:], d1.qpos[3:])
     assert not np.allclose(d0.qvel[:6], d1.qvel[:6]) and np.array_equal(d0.qvel[6:], d1.qvel[6:])
+
+
+def test_paired_differences_and_their_interval(tmp_path: Path) -> None:
+    """benchmarks/ranking_paired.py: a model better by 0.1 on every state is +0.1 with a CI that
+    excludes 0; a label missing from the files is a clear error."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from benchmarks.ranking_paired import METRICS, main
+
+    rng = np.random.default_rng(0)
+    per_state = []
+    for i in range(30):
+        b = {k: float(rng.uniform(0, 0.8)) for k in METRICS}
+        per_state.append(
+            {"index": i, "category": "moving_rocks", "b": b, "a": {k: v + 0.1 for k, v in b.items()}}
+        )
+    f = tmp_path / "models_ranking.json"
+    f.write_text(json.dumps({"meta": {"per_state": per_state, "dataset_digest": "x"}}))
+    assert main([str(f), "--pair", "a:b", "--out-dir", str(tmp_path)]) == 0
+    row = json.loads((tmp_path / "ranking_paired.json").read_text())["rows"][0]
+    assert (
+        row["cost_spearman"] == pytest.approx(0.1, abs=1e-9) and row["cost_spearman_ci"] == "[+0.100, +0.100]"
+    )
+    with pytest.raises(SystemExit):
+        main([str(f), "--pair", "a:nosuch", "--out-dir", str(tmp_path)])
