@@ -66,7 +66,8 @@ def _row(recs: list[dict[str, Any]]) -> dict[str, Any]:
 
 def report(rounds: dict[str, dict[str, dict[str, dict]]], refs: dict[str, dict[str, dict]]) -> dict[str, Any]:
     """Rows per (pipeline, round) on the tasks all rounds of that pipeline share; paired tests of every
-    round against the first; reference rows on the union of those tasks."""
+    round against the first, and of the last round against every reference row on those tasks
+    (``"r3 vs kinematic-mppi"``); reference rows on the union of those tasks."""
     names = list(rounds)
     pipelines = sorted({p for r in rounds.values() for p in r})
     rows: list[dict[str, Any]] = []
@@ -78,12 +79,14 @@ def report(rounds: dict[str, dict[str, dict[str, dict]]], refs: dict[str, dict[s
         all_tasks |= set(common)
         for n in have:
             rows.append({"row": f"{p} {n}", **_row([rounds[n][p][t] for t in common])})
-        first = rounds[have[0]][p]
-        for n in have[1:]:
-            cur = rounds[n][p]
+        last = rounds[have[-1]][p]
+        against = [(f"{n} vs {have[0]}", rounds[n][p], rounds[have[0]][p]) for n in have[1:]]
+        against += [(f"{have[-1]} vs {q}", last, recs) for q, recs in sorted(refs.items())
+                    if set(common) <= set(recs)]  # fmt: skip
+        for label, cur, first in against:
             gain = sum(1 for t in common if cur[t]["success"] and not first[t]["success"])
             loss = sum(1 for t in common if first[t]["success"] and not cur[t]["success"])
-            paired.append({"pipeline": p, "rounds": f"{n} vs {have[0]}", "tasks": len(common),
+            paired.append({"pipeline": p, "rounds": label, "tasks": len(common),
                            "before": sum(first[t]["success"] for t in common),
                            "after": sum(cur[t]["success"] for t in common),
                            "gained": gain, "lost": loss, "p": bs.mcnemar_exact(gain, loss)})  # fmt: skip
@@ -118,8 +121,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--name", default="model_rounds", help="results file stem")
     args = ap.parse_args(argv)
     rounds = dict(parse_round(t) for t in args.round)
-    if len(rounds) < 2:
-        raise SystemExit("error: give at least two --round")
+    if not rounds:
+        raise SystemExit("error: give at least one --round")
     data = {n: by_task(paths, args.config) for n, paths in rounds.items()}
     refs = by_task(args.reference, args.config)
     learned = {p for d in data.values() for p in d}

@@ -55,3 +55,20 @@ def test_round_argument_is_checked():
     assert rounds.parse_round("r1=a.jsonl,b.jsonl") == ("r1", ["a.jsonl", "b.jsonl"])
     with pytest.raises(SystemExit, match="NAME=FILE"):
         rounds.parse_round("r1")
+
+
+def test_last_round_is_paired_with_a_reference_that_ran_every_task(tmp_path):
+    """The last round of a pipeline against each reference row that covers all its tasks (McNemar);
+    a reference missing one of them is not paired (its row still shows the shared tasks)."""
+    p = "verticoder-latent-mppi"
+    tasks = [f"rock/{i:02d}" for i in range(6)]
+    r3 = _write(tmp_path / "r3.jsonl", [_rec(t, p, "goal") for t in tasks])
+    kin = _write(tmp_path / "kin.jsonl", [_rec(t, "kinematic-mppi", "goal" if i < 2 else "stuck")
+                                          for i, t in enumerate(tasks)])  # fmt: skip
+    part = _write(tmp_path / "o.jsonl", [_rec(tasks[0], "oracle-mppi", "goal")])
+    rep = rounds.report({"r3": rounds.by_task([r3], "K32-H10-v2")}, rounds.by_task([kin, part], "K32-H10-v2"))
+    (q,) = rep["paired"]
+    assert q["rounds"] == "r3 vs kinematic-mppi"
+    assert (q["tasks"], q["before"], q["after"], q["gained"], q["lost"]) == (6, 2, 6, 4, 0)
+    assert q["p"] == pytest.approx(0.125)
+    assert any(r["row"].startswith("oracle-mppi (reference, 1 of 6") for r in rep["rows"])
