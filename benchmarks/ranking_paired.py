@@ -62,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pair", nargs="+", required=True, help="A:B model labels (A - B is reported)")
     ap.add_argument("--category", default="moving_rocks")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--note", default="", help="what the labels are (appended to the notes)")
     ap.add_argument("--out-dir", default=None)
     a = ap.parse_args(argv)
     per_state = states(a.files, a.category)
@@ -77,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     digests = [json.loads(f.read_text())["meta"]["dataset_digest"] for f in a.files]
     notes = (
         f"Paired differences A - B over {len(per_state)} {a.category} states of the branched datasets "
-        f"{digests}: mean and 95 % percentile bootstrap CI over states ({BOOT} resamples, seed {a.seed})."
+        f"{digests}: mean and 95 % percentile bootstrap CI over states ({BOOT} resamples, seed {a.seed}). "
+        + a.note
     )
     meta = {"files": [str(f) for f in a.files], "digests": digests, "category": a.category, "boot": BOOT}
     write_results("ranking_paired", rows, "Ranking differences between models, paired by state",
