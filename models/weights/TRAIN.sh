@@ -263,6 +263,10 @@ fi
 # (ctx reused from round 2's run folder; branched rows 17 s).
 # Closed loop (45 certified tasks x episode seeds 0-2, v2, K32-H10; benchmarks/results/model_rounds_r3.*):
 # latent 94 -> 102 of 135 (16 gained, 8 lost, p = 0.15; kinematic-mppi 94); ompl-latent 30 -> 34 of 45.
+# Ranking (116 moving held-out states, benchmarks/results/ranking_paired.*): tilt rho +0.056 over round 2,
+# and +0.034 with training seed 1 for both recipes; the cost-rank gain (+0.040) is within seed noise
+# (-0.016 at seed 1). More rows did not help: + 240 kinematic-mppi states (branched train seed 4) and
+# 64 states driven by the round-2 latent planner (seed 3) ranked slightly worse (cost -0.029, ns).
 # TAL and WM-VCT got the same rows: their 1-step loss has no use for a row of this kind, so they fine-tuned
 # their round-2 weights on the 20-step unrolled loss over the same windows + rows, 3 epochs (TAL 670 s,
 # WM-VCT 432 s). NOT SHIPPED: closed loop TAL 32 -> 29, WM-VCT 28 -> 27 of 45, no ranking gain either
