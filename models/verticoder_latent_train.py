@@ -69,6 +69,7 @@ from vertiplan.models.verticoder_latent_finetune import (
     FineTuneTrainee,
     train_latent_ft,
 )
+from vertiplan.terrain import MapGrid
 
 __all__ = [
     "ANG_SCALE",
@@ -123,6 +124,25 @@ class MultiStepTrainee(nn.Module):
         )
 
 
+_ROW_KEYS = ("ctx", "pose0", "last_delta", "actions", "poses", "mask", "map_id")
+
+
+def _with_branched(
+    tensors: dict[str, Tensor],
+    grids: list[MapGrid],
+    branched: Sequence[str | Path],
+    backbone: str | Path,
+    horizon: int,
+    progress: bool,
+) -> tuple[dict[str, Tensor], list[MapGrid], dict[str, Any]]:
+    """The windows' rows plus every sample of the ``branched`` folders as a row of its own (their
+    maps appended after the windows' maps); returns (rows, grids, the branched record for the run)."""
+    rows, bgrids, record = branched_rows(list(branched), backbone, horizon, progress=progress)
+    rows["map_id"] = rows["map_id"] + len(grids)
+    merged = {k: torch.cat([tensors[k], rows[k].to(tensors[k].dtype)]) for k in _ROW_KEYS}
+    return merged, [*grids, *bgrids], record
+
+
 def train_latent(
     data: str | Path,
     out: str | Path,
@@ -159,15 +179,12 @@ def train_latent(
     cell = LatentCell(cfg_arch, stats={"delta_scale": bb.delta_scale.tolist()})
     scale = bb.delta_scale.clamp_min(DELTA_SCALE_MIN)
     grids, _ = map_ids(ds)
-    keys = ("ctx", "pose0", "last_delta", "actions", "poses", "mask", "map_id")
-    tensors = {k: t[k] for k in keys}
+    tensors = {k: t[k] for k in _ROW_KEYS}
     extra_train: dict[str, Any] = {}
     if branched:
-        rows, bgrids, record = branched_rows(list(branched), backbone, int(horizon), progress=progress)
-        rows["map_id"] = rows["map_id"] + len(grids)
-        tensors = {k: torch.cat([tensors[k], rows[k].to(tensors[k].dtype)]) for k in keys}
-        grids = [*grids, *bgrids]
-        extra_train["branched"] = record
+        tensors, grids, extra_train["branched"] = _with_branched(
+            tensors, grids, branched, backbone, int(horizon), progress
+        )
     trainee = MultiStepTrainee(cell, MultiMapCropper(grids, cfg_arch.patch_shape), delta_weight)
     tensors["nd_prev"] = tensors.pop("last_delta") / scale
     dataset = TensorRows(tensors)

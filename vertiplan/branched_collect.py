@@ -48,6 +48,8 @@ from vertiplan.data.branched import (
 from vertiplan.executors import make_executor
 from vertiplan.files import atomic_path, atomic_write_text
 from vertiplan.machine import installed_version
+from vertiplan.models import DEFAULTS, weights_stem
+from vertiplan.models.checkpoint import file_sha256
 from vertiplan.planners.pipelines import MPPI_PIPELINES, check_planner_name, make_planner, pipeline_spec
 from vertiplan.sim import Simulator
 from vertiplan.types import DT, Goal, RobotSpec, State
@@ -219,9 +221,6 @@ def _save(path: Path, arrays: dict[str, np.ndarray]) -> None:
 def policy_weights(policy: str) -> str | None:
     """sha256 of the shipped weights the MPPI pipeline ``policy`` drives with (None: a model without
     weights, e.g. kinematic). The same pipeline name with other weights drives other episodes."""
-    from vertiplan.models import DEFAULTS, weights_stem
-    from vertiplan.models.checkpoint import file_sha256
-
     model = pipeline_spec(policy).dynamics
     if model not in DEFAULTS:
         return None
