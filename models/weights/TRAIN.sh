@@ -263,6 +263,8 @@ fi
 # (ctx reused from round 2's run folder; branched rows 17 s).
 # Closed loop (45 certified tasks x episode seeds 0-2, v2, K32-H10; benchmarks/results/model_rounds_r3.*):
 # latent 94 -> 102 of 135 (16 gained, 8 lost, p = 0.15; kinematic-mppi 94); ompl-latent 30 -> 34 of 45.
+# ompl-latent over the same 3 seeds: 93 of 135 against ompl-kinematic-mppi's 101 (11 gained, 19 lost, p = 0.20;
+# benchmarks/results/ompl_rounds_r3_seeds.*): seed 0's 34 vs 35 did not hold up.
 # Ranking (116 moving held-out states, benchmarks/results/ranking_paired.*): tilt rho +0.056 over round 2,
 # and +0.034 with training seed 1 for both recipes; the cost-rank gain (+0.040) is within seed noise
 # (-0.016 at seed 1). More rows did not help: + 240 kinematic-mppi states (branched train seed 4) and
