@@ -16,6 +16,7 @@ import pytest
 from _tiny_suite import tiny_suite
 
 from vertiplan import bench_suite as bs
+from vertiplan.machine import isa_tag
 
 ROOT = Path(__file__).resolve().parent.parent
 SUITE_V1 = ROOT / "benchmarks" / "suites" / "closed_loop_v1.json"
@@ -278,6 +279,7 @@ def test_episode_records_the_trajectory_and_a_success_certifies_its_task(tmp_pat
     T = len(rec["actions"])
     assert len(rec["poses"]) == T + 1 and len(rec["plan_ms"]) == T and rec["time"] == pytest.approx(0.1 * T)
     assert rec["cpu_s"] > 0
+    assert rec["isa"] == isa_tag()  # which vector-math code paths produced it
     certs = list(bs.certificates_from_records([rec], {task.id: task}))
     assert len(certs) == 1 and certs[0]["source"] == rec["key"]
     assert bs.verify_certificate(task, bs.decode_actions(certs[0]["actions"]))

@@ -10,7 +10,15 @@ from pathlib import Path
 
 import pytest
 
-from vertiplan.machine import CRITICAL_PACKAGES, cpu_info, installed_version, read_lock, version_drift
+from vertiplan.machine import (
+    CPU_FLAGS,
+    CRITICAL_PACKAGES,
+    cpu_info,
+    installed_version,
+    isa_tag,
+    read_lock,
+    version_drift,
+)
 
 LOCK = Path(__file__).resolve().parents[1] / "requirements.lock"
 
@@ -42,3 +50,13 @@ def test_cpu_info_reports_model_cores_and_flags() -> None:
     assert isinstance(info["model"], str) and info["model"]
     assert info["cores"] >= 1
     assert set(info["flags"]) >= {"avx512f", "avx512_bf16", "amx_bf16"}
+
+
+def test_isa_tag_names_the_present_features_in_a_fixed_order() -> None:
+    def info(*present: str) -> dict[str, object]:
+        return {"flags": {f: f in present for f in CPU_FLAGS}}
+
+    assert isa_tag(info("avx512_bf16", "avx2", "avx512f")) == "avx2+avx512f+avx512_bf16"
+    assert isa_tag(info("avx2")) == "avx2"
+    assert isa_tag(info()) == "none"
+    assert isa_tag() == isa_tag(cpu_info())  # this machine's

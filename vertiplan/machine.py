@@ -41,6 +41,17 @@ def cpu_info() -> dict[str, object]:
     return {"model": model, "cores": os.cpu_count() or 1, "flags": {f: f in flags for f in CPU_FLAGS}}
 
 
+def isa_tag(info: dict[str, object] | None = None) -> str:
+    """The CPU features of :data:`CPU_FLAGS` this machine has, joined by ``+`` (e.g.
+    ``"avx2+avx512f+avx512_bf16"``; ``"none"`` without any). Numpy's and torch's vector math take
+    other code paths per feature set and differ in the last bits, and a closed-loop episode in rocks
+    amplifies that: the same seed gives the same episode on machines of one tag, not across tags
+    (episode records carry it)."""
+    flags = (info or cpu_info())["flags"]
+    assert isinstance(flags, dict)
+    return "+".join(f for f in CPU_FLAGS if flags.get(f)) or "none"
+
+
 def installed_version(package: str) -> str | None:
     """The installed distribution's version (``"4.0.1"``), or None when it is not installed."""
     try:

@@ -14,6 +14,7 @@ import torch
 from vertiplan.bench.records import append_record, read_records, warn_records
 from vertiplan.bench.suite import Task, build_task
 from vertiplan.executors import make_executor
+from vertiplan.machine import isa_tag
 from vertiplan.planners import make_planner
 from vertiplan.sim import Simulator, run_episode
 from vertiplan.types import ElevationMap
@@ -90,6 +91,7 @@ def run_one(spec: EpisodeSpec, threads: int = 1) -> dict[str, Any]:
         "plan_calls": len(ps),
         "wall_s": round(res.wall_time, 2),
         "cpu_s": round(time.process_time() - cpu0, 2),
+        "isa": isa_tag(),  # outcomes are bit-reproducible per seed on machines of one ISA tag
         "path_xy": np.round(res.poses[::step, :2], 3).tolist(),
         # the executed trajectory, every 0.1 s step: poses (T + 1, 6) x y z roll pitch yaw (m, rad),
         # actions (T, 2) throttle steering; actions[k] was applied at poses[k] (the dataset convention).
