@@ -478,3 +478,74 @@ def test_multistep_baselines_take_branched_rows_too(tiny_data, branched_train, t
     b = ds[0]
     torch.testing.assert_close(rows["a_prev"][0], torch.as_tensor(b.state.actions[-1], dtype=torch.float32))
     torch.testing.assert_close(rows["pose0"][0], torch.as_tensor(b.state.pose, dtype=torch.float32))
+
+
+# ------------------------------------------------------------------------ within-state fine-tune
+def test_within_state_loss_ignores_an_error_all_siblings_share():
+    """A shift common to every sample of a state reorders nothing: no within-state loss; an error
+    that differs between siblings is one. Masked steps count for nothing."""
+    from vertiplan.models.verticoder_latent_within import within_state_loss
+
+    g = torch.Generator().manual_seed(0)
+    true = torch.randn(2, 5, 4, 6, generator=g) * 0.1
+    mask = torch.ones(2, 5, 4, dtype=torch.bool)
+    shared = true + torch.tensor([0.03, -0.02, 0.01, 0.02, 0.0, 0.05])[None, None, None]
+    assert float(within_state_loss(shared, true, mask)) < 1e-10
+    odd = shared.clone()
+    odd[0, 1, :, 0] += 0.05
+    assert float(within_state_loss(odd, true, mask)) > 1e-3
+    mask[0, 1] = False  # the odd sample's steps masked: its error is no longer seen
+    assert float(within_state_loss(odd, true, mask)) < 1e-10
+
+
+def test_tilt_rank_loss_prefers_the_true_order_of_max_tilt():
+    from vertiplan.models.verticoder_latent_within import max_tilt, tilt_rank_loss
+
+    true = torch.zeros(1, 3, 4, 6)
+    true[0, :, 2, 3] = torch.tensor([0.05, 0.15, 0.30])  # max |roll| 0.05 < 0.15 < 0.30 rad
+    mask = torch.ones(1, 3, 4, dtype=torch.bool)
+    assert torch.allclose(max_tilt(true, mask), torch.tensor([[0.05, 0.15, 0.30]]))
+    rev = torch.zeros_like(true)
+    rev[0, :, 2, 4] = torch.tensor([0.30, 0.15, 0.05])  # pitch this time, the order reversed
+    good, bad = tilt_rank_loss(true, true, mask), tilt_rank_loss(rev, true, mask)
+    assert float(good) < 0.01 < float(bad)
+    flat = torch.zeros_like(true)  # no sibling pair differs by the margin: nothing to rank
+    assert float(tilt_rank_loss(true, flat, mask)) == 0.0
+
+
+def test_train_latent_within_fine_tunes_on_whole_states(branched_train, tmp_path):
+    """Fine-tuning groups the rows by state, starts from the given cell, exports a checkpoint the
+    planner loads, records its weights; another backbone than the init's is refused."""
+    from vertiplan.data.branched import load_branched
+    from vertiplan.models.checkpoint import read_config
+    from vertiplan.models.verticoder_latent import load_latent, save_latent
+    from vertiplan.models.verticoder_latent_within import grouped_rows, train_latent_within
+
+    save_checkpoint(tmp_path / "bb", _tiny_backbone())
+    save_latent(tmp_path / "init", _tiny_cell(), tmp_path / "bb")
+    ds = load_branched(branched_train)
+    res = train_latent_within([branched_train], tmp_path / "w", tmp_path / "init", tmp_path / "bb",
+                              within_weight=1.0, rank_weight=0.5, horizon=5, epochs=2,
+                              states_per_batch=1)  # fmt: skip
+    assert res.steps == 2 * len(ds)  # one state a step
+    cfg = read_config(tmp_path / "w" / "model")
+    assert cfg["train"]["within_weight"] == 1.0 and cfg["train"]["branched"]["digest"] == ds.digest
+    backbone, cell = load_latent(tmp_path / "w" / "model")
+    before = _tiny_cell()
+    assert any(
+        not torch.equal(a, b) for a, b in zip(cell.state_dict().values(), before.state_dict().values())
+    )
+    b = ds[0]
+    poses = LatentDynamics(backbone, cell, device="cpu").rollout(
+        b.state, torch.as_tensor(b.actions[:, :5]), b.map
+    )
+    assert poses.shape == (ds.K, 5, 6) and torch.isfinite(poses).all()
+    save_checkpoint(tmp_path / "bb2", _tiny_backbone(seed=7))
+    with pytest.raises(ValueError, match="not the backbone"):
+        train_latent_within([branched_train], tmp_path / "x", tmp_path / "init", tmp_path / "bb2")
+    rows = {"ctx": torch.zeros(6, 2), "pose0": torch.zeros(6, 6), "last_delta": torch.zeros(6, 6),
+            "map_id": torch.zeros(6, dtype=torch.int64), "actions": torch.zeros(6, 3, 2),
+            "poses": torch.zeros(6, 3, 6), "mask": torch.ones(6, 3, dtype=torch.bool)}  # fmt: skip
+    assert grouped_rows(rows, 2)["actions"].shape == (2, 3, 3, 2)
+    with pytest.raises(ValueError, match="equal K"):
+        grouped_rows(rows, 4)
