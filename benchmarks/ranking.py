@@ -4,6 +4,16 @@ The ``ranking`` section of ``benchmarks/models.py`` (issue 21 item 1)::
 
     .venv/bin/python benchmarks/models.py --sections ranking --branched data/branched_heldout
 
+The held-out sets (terrain seeds 950000+ / 951000+, disjoint from training and the suite)::
+
+    vertiplan collect --branched --policy kinematic-mppi --states 60 --K 64 --H 15 --C 10 --stride 5 \
+        --per-episode 8 --split heldout --seed 0 --out data/branched_heldout
+    vertiplan collect --branched --policy kinematic-mppi --states 120 --K 32 --H 15 --C 10 --stride 5 \
+        --per-episode 8 --split heldout --seed 1 --out data/branched_heldout_s1
+
+(their digests depend on the planner's costs and on the CPU's feature set: the kinematic planner picks
+the visited states; the results name the digest they were measured on).
+
 On a held-out branched dataset (:mod:`vertiplan.data.branched`: the K sequences kinematic MPPI drew
 at states it visited, rolled out by MuJoCo), every model rolls out the SAME samples from the same
 state over the horizon H MPPI sees, and per model and state category (``moving_rocks`` / ``rest_flat``
