@@ -9,7 +9,7 @@ measured on the same states (one or more ``models_ranking.json`` of the ranking 
 its per-state metrics, e.g. the two held-out branched datasets), so the per-state difference A - B is
 paired; its mean gets a 95 % percentile bootstrap CI over states (resampled with replacement, a
 state whose metric is undefined for either model left out). Category ``moving_rocks`` by default.
-Writes ``benchmarks/results/ranking_paired.{json,md}``.
+Writes ``benchmarks/results/ranking_paired.{json,md}`` (``--name`` another stem).
 """
 
 from __future__ import annotations
@@ -64,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--note", default="", help="what the labels are (appended to the notes)")
     ap.add_argument("--out-dir", default=None)
+    ap.add_argument("--name", default="ranking_paired", help="results file stem")
     a = ap.parse_args(argv)
     per_state = states(a.files, a.category)
     if not per_state:
@@ -82,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         + a.note
     )
     meta = {"files": [str(f) for f in a.files], "digests": digests, "category": a.category, "boot": BOOT}
-    write_results("ranking_paired", rows, "Ranking differences between models, paired by state",
+    write_results(a.name, rows, "Ranking differences between models, paired by state",
                   meta=meta, notes=notes, out_dir=a.out_dir)  # fmt: skip
     return 0
 

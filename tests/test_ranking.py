@@ -127,5 +127,8 @@ def test_paired_differences_and_their_interval(tmp_path: Path) -> None:
     assert (
         row["cost_spearman"] == pytest.approx(0.1, abs=1e-9) and row["cost_spearman_ci"] == "[+0.100, +0.100]"
     )
+    assert main([str(f), "--pair", "b:a", "--out-dir", str(tmp_path), "--name", "other"]) == 0
+    other = json.loads((tmp_path / "other.json").read_text())["rows"][0]
+    assert other["cost_spearman"] == pytest.approx(-0.1)
     with pytest.raises(SystemExit):
         main([str(f), "--pair", "a:nosuch", "--out-dir", str(tmp_path)])
