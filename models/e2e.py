@@ -121,7 +121,9 @@ class E2E(BaselineModule):
         """Raw (normalised) network output (B, n). patch (B, 40, 40); delta (B, 6) physical;
         attitude (B, 2) roll, pitch rad; a_prev, a_t (B, 2); extra: IKD target delta (B, 6) physical,
         BC goal (B, 2) m; None for FKD / PR."""
-        x = patch.unsqueeze(1)
+        # a dense input: a strided slice of the window (patches[:, -1]) sent torch 2.13's CPU convs down
+        # a channels-last path whose backward corrupted the heap on an AVX2-only EPYC (one thread)
+        x = patch.unsqueeze(1).contiguous()
         if self.encoder.features[0].weight.is_contiguous(memory_format=torch.channels_last):
             x = x.contiguous(memory_format=torch.channels_last)  # a Dynamics copy keeps convs channels-last
         feat = self.encoder(x)

@@ -20,6 +20,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
+from vertiplan.machine import native_bf16
 from vertiplan.models.train_config import TrainConfig
 from vertiplan.models.train_state import rng_state, set_rng_state
 
@@ -177,14 +178,19 @@ def choose_amp(
 ) -> tuple[str, dict[str, float]]:
     """Resolve ``mode`` ('auto' | 'bf16' | 'off') to 'bf16' or 'off'.
 
-    'auto' on CUDA: bf16 when supported. 'auto' on CPU: time ``n`` training steps of a deep copy of
-    the module on ``batch`` with and without bf16 autocast and keep bf16 only if it is >= 10% faster.
-    The module, and every RNG, are left exactly as they were. Returns (choice, {mode: s/step}).
+    'auto' on CUDA: bf16 when supported. 'auto' on a CPU without native bf16
+    (:func:`vertiplan.machine.native_bf16`): 'off', untimed (emulated bf16 measured 2-3x slower than
+    fp32 on an AVX2-only EPYC, stage after stage). 'auto' on a CPU with it: time ``n`` training steps
+    of a deep copy of the module on ``batch`` with and without bf16 autocast and keep bf16 only if it
+    is >= 10% faster. The module, and every RNG, are left exactly as they were. Returns (choice,
+    {mode: s/step}).
     """
     if mode != "auto":
         return mode, {}
     if device.type == "cuda":
         return ("bf16" if torch.cuda.is_bf16_supported() else "off"), {}
+    if not native_bf16():
+        return "off", {}
     rng_t, rng_s = rng_state()
     try:
         timing = {a: _time_steps(module, batch, device, a, n) for a in ("off", "bf16")}

@@ -140,9 +140,6 @@ class VerticoderDynamics:
         if fkd_head.in_dim != backbone.config.d_model:
             raise ValueError(f"fkd_head takes {fkd_head.in_dim} inputs, ctx has {backbone.config.d_model}")
         self.device = torch.device(device)
-        self.fused = mkldnn_fused_ops_available(self.device) if fused is None else bool(fused)
-        if self.fused and not mkldnn_fused_ops_available(self.device):
-            raise ValueError(f"fused=True needs a CPU device with oneDNN (mkldnn), got {self.device}")
         if dtype == "auto":
             if self.device.type == "cuda":
                 dtype = "bf16" if torch.cuda.is_bf16_supported() else "fp32"
@@ -151,6 +148,10 @@ class VerticoderDynamics:
         if dtype not in COMPUTE_DTYPES:
             raise ValueError(f"dtype must be 'fp32', 'bf16' or 'auto', got {dtype!r}")
         self.dtype = dtype
+        self.fused = mkldnn_fused_ops_available(self.device, dtype) if fused is None else bool(fused)
+        if self.fused and not mkldnn_fused_ops_available(self.device, dtype):
+            need = "oneDNN (mkldnn)" + (" with bf16 support (AVX512-BW/VL/DQ)" if dtype == "bf16" else "")
+            raise ValueError(f"fused=True needs a CPU device with {need}, got {self.device}")
         self.backbone = copy.deepcopy(backbone).to(self.device).eval()
         self.head = copy.deepcopy(fkd_head).to(self.device).eval()
         if stats is not None:

@@ -12,16 +12,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from vertiplan.machine import native_bf16
+
 
 def cpu_has_fast_bf16() -> bool:
-    """True when /proc/cpuinfo lists AMX-BF16 or AVX512-BF16 (elsewhere bf16 matmuls are emulated
-    and slower than fp32)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = f.read()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
+    """True when the CPU has native bf16 (:func:`vertiplan.machine.native_bf16`; elsewhere bf16
+    matmuls are emulated and slower than fp32)."""
+    return native_bf16()
 
 
 def padded_heads(ws: dict[tuple[int, ...], Tensor], x: Tensor, n_pad: int) -> Tensor:
@@ -49,14 +46,17 @@ def softmax_attention(q: Tensor, k: Tensor, v: Tensor, n: int) -> Tensor:
     return torch.bmm(torch.softmax(s, -1), v)
 
 
-def mkldnn_fused_ops_available(device: torch.device) -> bool:
+def mkldnn_fused_ops_available(device: torch.device, dtype: str = "fp32") -> bool:
     """True when the rollout can use oneDNN's fused, weight-prepacked ops (CPU builds with mkldnn):
-    GEMM + bias + activation in one call, no per-call weight reorder, no bias broadcast copy."""
+    GEMM + bias + activation in one call, no per-call weight reorder, no bias broadcast copy. In
+    ``dtype`` "bf16" oneDNN also needs AVX512-BW/VL/DQ or AVX-NE-CONVERT (an AVX2-only CPU refuses
+    to prepack a bf16 weight)."""
     return (
         device.type == "cpu"
         and torch.backends.mkldnn.is_available()
         and hasattr(torch.ops.mkldnn, "_linear_pointwise")
         and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+        and (dtype != "bf16" or bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()))
     )
 
 

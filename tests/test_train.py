@@ -16,6 +16,7 @@ import pytest
 import torch
 from _train_toy import SyntheticWindows, ToyModel
 
+from vertiplan.models import train_steps
 from vertiplan.models.train import (
     TrainConfig,
     choose_amp,
@@ -189,10 +190,13 @@ def test_optimizer_state_round_trip_without_pickle():
             assert torch.equal(v, s2["state"][pid][k])
 
 
-def test_amp_auto_leaves_module_and_rng_untouched():
+def test_amp_auto_leaves_module_and_rng_untouched(monkeypatch):
     m = _model()
     before = _weights(m)
     batch = collate([SyntheticWindows(64)[i] for i in range(64)])
+    monkeypatch.setattr(train_steps, "native_bf16", lambda: False)  # emulated bf16: not even timed
+    assert choose_amp(m, batch, torch.device("cpu"), "auto", n=2) == ("off", {})
+    monkeypatch.setattr(train_steps, "native_bf16", lambda: True)
     rng = torch.get_rng_state()
     choice, timing = choose_amp(m, batch, torch.device("cpu"), "auto", n=2)
     assert choice in ("bf16", "off")

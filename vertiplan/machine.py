@@ -41,6 +41,14 @@ def cpu_info() -> dict[str, object]:
     return {"model": model, "cores": os.cpu_count() or 1, "flags": {f: f in flags for f in CPU_FLAGS}}
 
 
+def native_bf16(info: dict[str, object] | None = None) -> bool:
+    """True when the CPU computes bf16 natively (AVX512-BF16 or AMX-BF16). Elsewhere torch emulates
+    bf16 on the CPU: slower than fp32, so neither the rollout nor training's ``amp=auto`` uses it."""
+    flags = (info or cpu_info())["flags"]
+    assert isinstance(flags, dict)
+    return bool(flags.get("avx512_bf16") or flags.get("amx_bf16"))
+
+
 def isa_tag(info: dict[str, object] | None = None) -> str:
     """The CPU features of :data:`CPU_FLAGS` this machine has, joined by ``+`` (e.g.
     ``"avx2+avx512f+avx512_bf16"``; ``"none"`` without any). Numpy's and torch's vector math take
