@@ -265,6 +265,16 @@ fi
 # latent 94 -> 102 of 135 (16 gained, 8 lost, p = 0.15; kinematic-mppi 94); ompl-latent 30 -> 34 of 45.
 # ompl-latent over the same 3 seeds: 93 of 135 against ompl-kinematic-mppi's 101 (11 gained, 19 lost, p = 0.20;
 # benchmarks/results/ompl_rounds_r3_seeds.*): seed 0's 34 vs 35 did not hold up.
+# Confirmatory, declared before running (fresh episode seeds 5-14, 450 pairs; model_rounds_r3_confirm.*):
+# latent r3 315, kinematic-mppi 321 (41:47, p = 0.59). On fresh held-out branched states (v2 planner, 110
+# moving in rocks; ranking_within_state.*) r3 - kinematic: cost rho +0.03, top-8 +0.03, both within noise.
+# Tried after round 3, NOT SHIPPED: the round-3 cell fine-tuned on the branched rows alone in batches of
+# whole states (vertiplan.models.verticoder_latent_within.train_latent_within; 5 epochs, lr 3e-4, ~65 s):
+# + the within-state relative error: +0.00 cost rho; + a pairwise max-tilt ranking loss: tilt rho -0.03;
+# 20 epochs on those rows alone: cost rho -0.05 (forgets). Re-run (data as in round 3):
+#   $PY -c "from vertiplan.models.verticoder_latent_within import train_latent_within as t; \
+# t(['data/branched_train', 'data/branched_train_s1', 'data/branched_train_s2'], '$RUNS/within', \
+# 'models/weights/verticoder-latent', 'models/weights/verticoder', within_weight=1.0, threads=1)"
 # Ranking (116 moving held-out states, benchmarks/results/ranking_paired.*): tilt rho +0.056 over round 2,
 # and +0.034 with training seed 1 for both recipes; the cost-rank gain (+0.040) is within seed noise
 # (-0.016 at seed 1). More rows did not help: + 240 kinematic-mppi states (branched train seed 4) and
