@@ -105,6 +105,34 @@ def test_ceiling_exact_level_is_perfect_and_noise_only_moves_the_chassis(heldout
     assert not np.allclose(d0.qvel[:6], d1.qvel[:6]) and np.array_equal(d0.qvel[6:], d1.qvel[6:])
 
 
+def test_decomposition_hybrids_take_each_part_from_its_source(heldout: Path) -> None:
+    """benchmarks/ranking_decomposition.py: MuJoCo's own poses rank perfectly; a hybrid takes its path
+    from one source and its attitude from the other; the map attitude on a flat map is level."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    import vertiplan as vp
+    from benchmarks.ranking_decomposition import evaluate, hybrid_poses
+    from vertiplan.terrain import MapGrid
+
+    ds = load_branched(heldout)
+    for r in evaluate(ds, None, 0):
+        for k in ("cost_spearman", "tilt_spearman", "top8_overlap"):
+            v = r["models"]["mujoco"][k]
+            assert np.isnan(v) or v == pytest.approx(1.0, abs=1e-9), k
+    rng = np.random.default_rng(0)
+    mj, kin = rng.uniform(0.5, 1.0, (2, 3, 4, 6))
+    flat = MapGrid.from_map(vp.terrain.generate("flat"))
+    h = hybrid_poses(mj, kin, flat, vp.RobotSpec.v4w(), 0.1)
+    assert np.array_equal(h["mujoco"], mj) and np.array_equal(h["kinematic"], kin)
+    mixed = h["map path + mujoco attitude"]
+    assert np.array_equal(mixed[..., [0, 1, 5]], kin[..., [0, 1, 5]])
+    assert np.array_equal(mixed[..., 2:5], mj[..., 2:5])
+    on_map = h["mujoco path + map attitude"]
+    assert np.allclose(on_map[..., [0, 1, 5]], mj[..., [0, 1, 5]], atol=1e-6)
+    assert np.abs(on_map[..., 3:5]).max() < 1e-6  # level on flat ground
+
+
 def test_paired_differences_and_their_interval(tmp_path: Path) -> None:
     """benchmarks/ranking_paired.py: a model better by 0.1 on every state is +0.1 with a CI that
     excludes 0; a label missing from the files is a clear error."""
