@@ -13,6 +13,7 @@ import numpy as np
 
 from vertiplan.bench.records import read_records
 from vertiplan.bench.suite import Task, build_task
+from vertiplan.machine import isa_tag
 from vertiplan.sim import Simulator
 from vertiplan.types import DT
 
@@ -100,6 +101,7 @@ def certify(task: Task, budget: int = 300, seed: int = 0) -> dict[str, Any]:
         "actions": None,
         "expansions": expansions,
         "seconds": round(time.perf_counter() - t0, 1),
+        "isa": isa_tag(),  # a replay is bit for bit on machines of this CPU feature set (verify_certificate)
     }
     if found is not None and verify_certificate(task, np.asarray(found), seed=seed):
         out["certified"] = True
@@ -125,7 +127,12 @@ def decode_actions(runs: list[list[float]]) -> np.ndarray:
 
 
 def verify_certificate(task: Task, actions: np.ndarray, seed: int = 0) -> bool:
-    """Replay ``actions`` (T, 2) from ``reset(task.start)``: True iff the goal is reached, no failure."""
+    """Replay ``actions`` (T, 2) from ``reset(task.start)``: True iff the goal is reached, no failure.
+
+    The replay is bit for bit on machines of the CPU feature set that found the run (a certificate's
+    ``isa``); on another, last-bit differences of the vector math grow in the rocks and an open-loop
+    replay may miss (measured: 31 of the first 40 stored certificates, found on AVX-512 machines,
+    replay on an AVX2-only EPYC). The task stays drivable: the certificate is evidence, not a path."""
     world, _, start, goal = build_task(task)
     sim = Simulator(world, seed=seed, n_threads=1)
     sim.reset(start)
@@ -166,6 +173,7 @@ def certificates_from_records(
                     "source": r["key"],
                     "expansions": 0,
                     "seconds": round(time.perf_counter() - t0, 1),
+                    "isa": isa_tag(),
                 }
                 break
 
