@@ -39,6 +39,7 @@ Writes ``benchmarks/results/models_ranking.{json,md}``.
 
 from __future__ import annotations
 
+import argparse
 import math
 import time
 from collections.abc import Sequence
@@ -69,6 +70,17 @@ BASELINE = {
     "tilt_spearman": {"tal": -0.09, "verticoder-latent": 0.31, "e2e": 0.40},
     "top8_overlap": (0.25, 0.46),
 }
+
+
+def held_out_parser(description: str) -> argparse.ArgumentParser:
+    """The command line of a script scored on held-out branched states (benchmarks/ranking_ceiling.py,
+    ranking_decomposition.py): ``--branched`` folders, ``--max-states``, ``--seed``, ``--out-dir``."""
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--branched", nargs="+", required=True, help="held-out branched dataset folder(s)")
+    ap.add_argument("--max-states", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out-dir", default=None)
+    return ap
 
 
 def load_models(names: Sequence[str], device: str = "cpu") -> dict[str, Any]:

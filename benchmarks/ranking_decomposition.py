@@ -21,7 +21,6 @@ Writes ``benchmarks/results/ranking_decomposition.{json,md}`` (rows as benchmark
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -33,7 +32,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._common import write_results  # noqa: E402
-from benchmarks.ranking import METRICS, _mujoco, aggregate, state_metrics  # noqa: E402
+from benchmarks.ranking import METRICS, _mujoco, aggregate, held_out_parser, state_metrics  # noqa: E402
 from vertiplan.costs import CostFunction, default_costs  # noqa: E402
 from vertiplan.data.branched import load_branched, scoring  # noqa: E402
 from vertiplan.models.kinematic import KinematicDynamics  # noqa: E402
@@ -78,12 +77,7 @@ def evaluate(ds: Any, max_states: int | None, seed: int) -> list[dict[str, Any]]
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--branched", nargs="+", required=True, help="held-out branched dataset folder(s)")
-    ap.add_argument("--max-states", type=int, default=None)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out-dir", default=None)
-    a = ap.parse_args(argv)
+    a = held_out_parser(__doc__.splitlines()[0]).parse_args(argv)
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     sets = [load_branched([p]) for p in a.branched]  # one at a time: their K may differ
