@@ -43,12 +43,13 @@ DEFAULT_LATENCY = "real"
 # Per-pipeline sample budget: a learned model's rollout costs one transformer/CNN call per horizon step
 # for all K samples, so learned pipelines get fewer samples to finish in minutes on a small CPU.
 # oracle-mppi rolls MuJoCo itself out (K x H physics steps x 50 substeps per plan): seconds per plan.
-# verticoder-latent-mppi: K = 128 costs the same as K = 64 (72 ms a plan, one thread, 2-core Xeon at
-# load ~4: a fixed per-step cost dominates), K = 256 costs 95 ms, too close to the 100 ms control step.
+# verticoder-latent-mppi takes the learned budget, K = 64: on a 2-core Xeon K = 128 cost about the same
+# (72 ms a plan: a fixed per-step cost dominates), but on a 2-core AVX2-only EPYC (fp32, no native
+# bf16) K = 128 took 110 ms, missed the 100 ms control step and the demo rolled over in the rocks at
+# 1.7 s; K = 64 plans in 84 ms there and reaches the goal in real time.
 DEMO_BUDGET = {
     "kinematic-mppi": dict(K=128, H=20),
     "oracle-mppi": dict(K=16, H=10),
-    "verticoder-latent-mppi": dict(K=128, H=20),
 }
 LEARNED_BUDGET = dict(K=64, H=20)
 CONTROL_RATE_HZ = 1.0 / DT
