@@ -37,9 +37,41 @@ from vertiplan.costs import CostFunction, default_costs  # noqa: E402
 from vertiplan.data.branched import load_branched, scoring  # noqa: E402
 from vertiplan.models.kinematic import KinematicDynamics  # noqa: E402
 from vertiplan.terrain import MapGrid  # noqa: E402
-from vertiplan.terrain.attitude import attitude_xy  # noqa: E402
+from vertiplan.terrain.attitude import attitude_from_heights, attitude_xy  # noqa: E402
+from vertiplan.terrain.grid import bilinear_local, local_xy  # noqa: E402
 
-HYBRIDS = ("mujoco", "mujoco path + map attitude", "map path + mujoco attitude", "kinematic")
+HYBRIDS = (
+    "mujoco",
+    "mujoco path + map attitude",
+    "mujoco path + wheel-envelope attitude",
+    "map path + mujoco attitude",
+    "kinematic",
+)
+
+
+def wheel_envelope_attitude(
+    grid: MapGrid, x: torch.Tensor, y: torch.Tensor, yaw: torch.Tensor, robot: Any, rest_height: float,
+    n_along: int = 9, n_across: int = 3,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
+    """:func:`attitude_xy` with each wheel resting on the terrain's highest point under its tyre
+    instead of the point below its axle: contact height = max over the tyre's footprint (along
+    +-r, across +-width/2) of h(p) + sqrt(r^2 - d^2) - r, d the offset along the heading (the
+    circle's lift over a bump ahead or behind)."""
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    r, hw = robot.wheel_radius, 0.5 * robot.wheel_width
+    along = torch.linspace(-r, r, n_along, dtype=x.dtype)
+    across = torch.linspace(-hw, hw, n_across, dtype=x.dtype)
+    lift = torch.sqrt((r * r - along * along).clamp_min(0.0)) - r  # (n_along,)
+    hl, ht = 0.5 * robot.wheelbase, 0.5 * robot.track
+    heights = []
+    for bx, by in ((hl, ht), (hl, -ht), (-hl, ht), (-hl, -ht)):
+        da = (bx + along)[:, None]  # (n_along, 1) body-frame offsets of the samples
+        dc = (by + across)[None, :]  # (1, n_across)
+        ex = (c[..., None, None] * da - s[..., None, None] * dc) + x[..., None, None]
+        ey = (s[..., None, None] * da + c[..., None, None] * dc) + y[..., None, None]
+        h, _ = bilinear_local(grid, *local_xy(grid, ex.contiguous(), ey.contiguous()))
+        heights.append((h + lift[:, None]).flatten(-2).amax(-1))
+    return attitude_from_heights(torch.stack(heights), robot, rest_height)
 
 
 def hybrid_poses(mj: np.ndarray, kin: np.ndarray, grid: MapGrid, robot: Any, rest_height: float) -> dict:
@@ -48,9 +80,11 @@ def hybrid_poses(mj: np.ndarray, kin: np.ndarray, grid: MapGrid, robot: Any, res
     x, y, yaw = (torch.as_tensor(mj[..., i], dtype=torch.float32) for i in (0, 1, 5))
     z, roll, pitch = attitude_xy(grid, x, y, yaw, robot, rest_height)
     on_map = torch.stack([x, y, z, roll, pitch, yaw], -1).double().numpy()
+    z, roll, pitch = wheel_envelope_attitude(grid, x, y, yaw, robot, rest_height)
+    on_env = torch.stack([x, y, z, roll, pitch, yaw], -1).double().numpy()
     kin_mj = kin.copy()
     kin_mj[..., 2:5] = mj[..., 2:5]
-    return dict(zip(HYBRIDS, (mj, on_map, kin_mj, kin)))
+    return dict(zip(HYBRIDS, (mj, on_map, on_env, kin_mj, kin)))
 
 
 def evaluate(ds: Any, max_states: int | None, seed: int) -> list[dict[str, Any]]:

@@ -133,6 +133,35 @@ def test_decomposition_hybrids_take_each_part_from_its_source(heldout: Path) -> 
     assert np.abs(on_map[..., 3:5]).max() < 1e-6  # level on flat ground
 
 
+def test_wheel_envelope_attitude_rests_each_tyre_on_its_highest_point() -> None:
+    """The wheel-envelope attitude: on a planar slope it tilts the chassis as the point-contact one
+    does; a bump under the front of a front tyre (ahead of the axle, within the radius) lifts that
+    wheel, which the point below the axle does not see."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    import vertiplan as vp
+    from benchmarks.ranking_decomposition import wheel_envelope_attitude
+    from vertiplan.terrain import MapGrid
+    from vertiplan.terrain.attitude import attitude_xy
+
+    robot, res = vp.RobotSpec.v4w(), 0.01
+    xs = (np.arange(200) + 0.5) * res
+    slope = vp.ElevationMap(np.repeat((0.2 * xs)[:, None], 200, 1), res)
+    pose = [torch.tensor([v], dtype=torch.float64) for v in (1.0, 1.0, 0.3)]
+    point = attitude_xy(MapGrid.from_map(slope), *pose, robot, 0.11)
+    env = wheel_envelope_attitude(MapGrid.from_map(slope), *pose, robot, 0.11)
+    assert torch.allclose(env[1], point[1], atol=1e-9) and torch.allclose(env[2], point[2], atol=1e-9)
+    h = np.zeros((200, 200))
+    front = 1.0 + 0.5 * robot.wheelbase  # front axle at heading 0, x = 1.16 m
+    h[int((front + 0.03) / res) - 1 : int((front + 0.03) / res) + 2, :] = 0.03  # a ridge 3 cm ahead
+    grid = MapGrid.from_map(vp.ElevationMap(h, res))
+    level = [torch.tensor([v], dtype=torch.float64) for v in (1.0, 1.0, 0.0)]
+    _, _, pitch_point = attitude_xy(grid, *level, robot, 0.11)
+    _, _, pitch_env = wheel_envelope_attitude(grid, *level, robot, 0.11)
+    assert abs(float(pitch_point)) < 1e-9 and float(pitch_env) < -0.02  # nose up
+
+
 def test_paired_differences_and_their_interval(tmp_path: Path) -> None:
     """benchmarks/ranking_paired.py: a model better by 0.1 on every state is +0.1 with a CI that
     excludes 0; a label missing from the files is a clear error."""
