@@ -12,11 +12,18 @@ exact. Level ``exact`` (no noise) must score 1.0 everywhere: it checks the harne
 levels are what a perfect model gets with a state estimate that good: a ceiling for the metric's
 targets, not a model to ship.
 
-Writes ``benchmarks/results/ranking_ceiling.{json,md}`` (rows as benchmarks/ranking.py's).
+``--terrain``: the other half of what a model does not know exactly, the ground. MuJoCo from the
+exact state on the map Gaussian-blurred by ``sigma`` m (:data:`TERRAIN_LEVELS`; the latent cell's
+coarse patch samples every ~4 cm): how much terrain detail the ranking needs. The chassis is lifted
+by the largest rise of the blurred map under its 0.6 m x 0.4 m neighbourhood, so no tyre starts
+inside the ground (it drops a few mm instead).
+
+Writes ``benchmarks/results/ranking_ceiling{,_terrain}.{json,md}`` (rows as benchmarks/ranking.py's).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -32,6 +39,7 @@ from benchmarks.ranking import METRICS, _mujoco, aggregate, held_out_parser, sta
 from vertiplan.costs import CostFunction, default_costs  # noqa: E402
 from vertiplan.data.branched import load_branched, scoring  # noqa: E402
 from vertiplan.sim.simulator import STATE_SPEC, Simulator  # noqa: E402
+from vertiplan.types import ElevationMap  # noqa: E402
 
 LEVELS = {
     "exact": (0.0, 0.0, 0.0),
@@ -40,6 +48,38 @@ LEVELS = {
     "1cm": (0.01, 0.05, 0.1),
 }
 """name -> (sigma_p m, sigma_v m/s, sigma_w rad/s) of the chassis free joint's noise."""
+
+TERRAIN_LEVELS = {"exact": 0.0, "blur 1cm": 0.01, "blur 2cm": 0.02, "blur 4cm": 0.04}
+"""name -> sigma (m) of the Gaussian blur of the map MuJoCo rolls out on."""
+
+
+def blurred(m: ElevationMap, sigma: float) -> ElevationMap:
+    """``m`` with its heights Gaussian-blurred by ``sigma`` m (edges extended); ``m`` when 0."""
+    from scipy.ndimage import gaussian_filter
+
+    if sigma == 0.0:
+        return m
+    if not np.isfinite(m.heights).all():
+        raise ValueError("blurred: the map has unknown (NaN) cells")
+    return dataclasses.replace(m, heights=gaussian_filter(m.heights, sigma / m.resolution, mode="nearest"))
+
+
+def lifted(sim: Simulator, s: np.ndarray, exact: ElevationMap, blur: ElevationMap) -> np.ndarray:
+    """``s`` with the chassis raised by the largest rise of ``blur`` over ``exact`` within 0.3 m x
+    0.2 m of it (so no tyre starts inside the blurred ground)."""
+    if blur is exact:
+        return s
+    d = mujoco.MjData(sim.model)
+    mujoco.mj_setState(sim.model, d, s, STATE_SPEC)
+    x, y = d.qpos[0:2]
+    res, (ox, oy) = exact.resolution, exact.origin
+    i0, i1 = (int(np.clip((v - ox) / res, 0, exact.heights.shape[0])) for v in (x - 0.3, x + 0.3))
+    j0, j1 = (int(np.clip((v - oy) / res, 0, exact.heights.shape[1])) for v in (y - 0.2, y + 0.2))
+    rise = blur.heights[i0 : i1 + 1, j0 : j1 + 1] - exact.heights[i0 : i1 + 1, j0 : j1 + 1]
+    d.qpos[2] += max(0.0, float(rise.max())) if rise.size else 0.0
+    out = np.empty_like(s)
+    mujoco.mj_getState(sim.model, d, out, STATE_SPEC)
+    return out
 
 
 def perturbed(sim: Simulator, s: np.ndarray, sig: tuple[float, float, float], rng) -> np.ndarray:
@@ -85,13 +125,49 @@ def evaluate(ds, levels: dict[str, tuple[float, float, float]], max_states: int 
     return per_state
 
 
+def evaluate_terrain(ds, levels: dict[str, float], max_states: int | None, seed: int):
+    """Per-state metrics of MuJoCo from the exact state on every blurred map of ``levels``."""
+    from tqdm import tqdm
+
+    costs = CostFunction(default_costs())
+    H = ds.H
+    order = np.random.default_rng(seed).permutation(len(ds))
+    idx = sorted(order[: max_states or len(ds)].tolist())
+    sims: dict[str, tuple[Simulator, ElevationMap]] = {}
+    terrain = None
+    per_state = []
+    for i in tqdm(idx, desc="terrain ceiling", unit="state", file=sys.stderr):
+        b = ds[i]
+        sc = scoring(b, ds.robot)
+        mj = _mujoco(costs, sc, b, H)
+        if repr(b.terrain) != terrain:  # one terrain at a time: states come grouped by episode
+            terrain = repr(b.terrain)
+            sims = {}
+            for name, sigma in levels.items():
+                m = blurred(b.map, sigma)
+                sims[name] = (Simulator(m, robot=ds.robot, seed=0, n_threads=1), m)
+        rec: dict[str, Any] = {"index": i, "category": b.category, "kind": b.terrain["kind"], "mj": mj}
+        rec["models"] = {}
+        for name in levels:
+            sim, m = sims[name]
+            s = lifted(sim, b.state.sim_state, b.map, m)
+            P = sim.rollout(b.actions[:, :H], s)
+            rec["models"][name] = state_metrics(costs, sc, b, sc.local(P), mj, H)
+        per_state.append(rec)
+    return per_state
+
+
 def main(argv: list[str] | None = None) -> None:
     from benchmarks._common import write_results
 
-    a = held_out_parser(__doc__.splitlines()[0]).parse_args(argv)
+    ap = held_out_parser(__doc__.splitlines()[0])
+    ap.add_argument("--terrain", action="store_true", help="blur the map instead of perturbing the state")
+    a = ap.parse_args(argv)
     torch.set_num_threads(1)
     ds = load_branched(a.branched)
     t0 = time.perf_counter()
+    if a.terrain:
+        return _main_terrain(a, ds, t0)
     per_state = evaluate(ds, LEVELS, a.max_states, a.seed)
     rows = aggregate(per_state, list(LEVELS))
     for r in rows:
@@ -122,6 +198,42 @@ def main(argv: list[str] | None = None) -> None:
         "models_ranking. A perfect model with a state estimate that good scores these numbers."
     )
     write_results("ranking_ceiling", rows, "Ranking ceiling: MuJoCo from a perturbed state", meta=meta,
+                  notes=notes, out_dir=a.out_dir)  # fmt: skip
+
+
+def _main_terrain(a: Any, ds: Any, t0: float) -> None:
+    from benchmarks._common import write_results
+
+    per_state = evaluate_terrain(ds, TERRAIN_LEVELS, a.max_states, a.seed)
+    rows = aggregate(per_state, list(TERRAIN_LEVELS))
+    for r in rows:
+        r["level"] = r.pop("model")
+        r["blur_sigma_m"] = TERRAIN_LEVELS[r["level"]]
+    meta = {
+        "datasets": a.branched,
+        "dataset_digest": ds.digest,
+        "K": ds.K,
+        "H": ds.H,
+        "states": len(per_state),
+        "seed": a.seed,
+        "levels": TERRAIN_LEVELS,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "per_state": [
+            {
+                "index": r["index"],
+                "category": r["category"],
+                **{n: {k: r["models"][n][k] for k in METRICS} for n in TERRAIN_LEVELS},
+            }
+            for r in per_state
+        ],  # fmt: skip
+    }
+    notes = (
+        "MuJoCo as the model from the exact state, on the map Gaussian-blurred by sigma (the chassis "
+        "lifted by the blurred map's largest rise around it); `exact` must be 1.0. "
+        f"{len(per_state)} states of {ds.digest}, K={ds.K}, H={ds.H}, the shared v2 costs. What a "
+        "perfect dynamics model gets when it knows the ground only that well."
+    )
+    write_results("ranking_ceiling_terrain", rows, "Ranking ceiling: MuJoCo on a blurred map", meta=meta,
                   notes=notes, out_dir=a.out_dir)  # fmt: skip
 
 

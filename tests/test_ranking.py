@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -103,6 +104,42 @@ def test_ceiling_exact_level_is_perfect_and_noise_only_moves_the_chassis(heldout
     mujoco.mj_setState(sim.model, d1, s1, STATE_SPEC)
     assert not np.allclose(d0.qpos[:3], d1.qpos[:3]) and np.array_equal(d0.qpos[3:], d1.qpos[3:])
     assert not np.allclose(d0.qvel[:6], d1.qvel[:6]) and np.array_equal(d0.qvel[6:], d1.qvel[6:])
+
+
+def test_terrain_ceiling_exact_map_is_perfect_and_blur_only_smooths_and_lifts(heldout: Path) -> None:
+    """ranking_ceiling --terrain: MuJoCo on the exact map ranks perfectly; the blur keeps the map's
+    shape and resolution but smooths it, and the chassis is lifted, never lowered, over the blurred map."""
+    import sys
+
+    import mujoco
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from benchmarks.ranking_ceiling import blurred, evaluate_terrain, lifted
+    from vertiplan.sim.simulator import STATE_SPEC, Simulator
+
+    ds = load_branched(heldout)
+    per_state = evaluate_terrain(ds, {"exact": 0.0, "blur 2cm": 0.02}, 2, 0)
+    assert len(per_state) == 2
+    for r in per_state:
+        for k in ("cost_spearman", "progress_spearman", "top8_overlap"):
+            v = r["models"]["exact"][k]
+            assert np.isnan(v) or v == pytest.approx(1.0, abs=1e-9), k
+    b = ds[0]
+    assert blurred(b.map, 0.0) is b.map
+    m = blurred(b.map, 0.02)
+    assert m.heights.shape == b.map.heights.shape and m.resolution == b.map.resolution
+    assert np.abs(np.diff(m.heights, axis=0)).max() < np.abs(np.diff(b.map.heights, axis=0)).max()
+    sim = Simulator(m, robot=ds.robot, seed=0, n_threads=1)
+    s = lifted(sim, b.state.sim_state, b.map, m)
+    d0, d1 = mujoco.MjData(sim.model), mujoco.MjData(sim.model)
+    mujoco.mj_setState(sim.model, d0, b.state.sim_state, STATE_SPEC)
+    mujoco.mj_setState(sim.model, d1, s, STATE_SPEC)
+    assert d1.qpos[2] >= d0.qpos[2] and np.array_equal(np.delete(d0.qpos, 2), np.delete(d1.qpos, 2))
+    nan_map = dataclasses.replace(
+        b.map, heights=np.where(np.eye(*b.map.heights.shape) > 0, np.nan, b.map.heights)
+    )
+    with pytest.raises(ValueError, match="NaN"):
+        blurred(nan_map, 0.02)
 
 
 def test_decomposition_hybrids_take_each_part_from_its_source(heldout: Path) -> None:
