@@ -283,6 +283,16 @@ fi
 # their round-2 weights on the 20-step unrolled loss over the same windows + rows, 3 epochs (TAL 670 s,
 # WM-VCT 432 s). NOT SHIPPED: closed loop TAL 32 -> 29, WM-VCT 28 -> 27 of 45, no ranking gain either
 # (models_ranking_rounds r3); their round-2 weights stay, the stronger competitors.
+# Tried after round 3, NOT SHIPPED: the patch the cell reads (2026-12-25, Zen 5 EPYC; ranking_patch.*,
+# models_ranking_patch_s{0,1}.*). MuJoCo itself on a map blurred by 4 cm ranks moving-rock samples only at
+# cost rho 0.50-0.61 (ranking_ceiling_terrain*), so the cell's 4 cm patch might be what limits it. A/B from
+# scratch on the same data ($DATA + 200 branched training states), patch 20 x 8 (4 cm, shipped) vs
+# 40 x 16 (2 cm) vs 80 x 32 (1 cm), seeds 0 and 1, ~310 / 420 / 900 s each on one thread: 2 cm - 4 cm
+# cost rho +0.028 (ns) / +0.058 on 112 fresh moving states (seed-to-seed -0.031); 1 cm adds nothing;
+# the rollout costs 1.12x / 1.53x. A small lever, not the gap (the 2 cm ceiling is 0.68-0.75). Re-run:
+#   $VP train verticoder-latent --data $DATA --backbone models/weights/verticoder --epochs 10 --horizon 20 \
+#     --branched data/branched_train data/branched_train_s1 --arch '{"patch_shape": [40, 16]}' --seed 0 \
+#     --threads 1 --out $RUNS/lat_p40
 BR="data/branched_train data/branched_train_s1 data/branched_train_s2"
 if [ -n "${ROUND3:-1}" ]; then
   for S in 0 1 2; do
