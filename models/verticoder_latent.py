@@ -77,11 +77,17 @@ class LatentConfig(ConfigDict):
     patch_hidden: int = 64
     patch_feat: int = 32
     decoder_hidden: int = 64
+    patch_encoder: str = "mlp"
+    """"mlp" (2 layers on the flattened patch, shipped) or "conv" (:class:`ConvPatchEncoder`)."""
 
     def __post_init__(self) -> None:
         self.patch_shape = tuple(int(s) for s in self.patch_shape)  # type: ignore[assignment]
         if len(self.patch_shape) != 2 or min(self.patch_shape) < 1:
             raise ValueError(f"patch_shape must be two positive ints, got {self.patch_shape!r}")
+        if self.patch_encoder not in ("mlp", "conv"):
+            raise ValueError(f"patch_encoder must be 'mlp' or 'conv', got {self.patch_encoder!r}")
+        if self.patch_encoder == "conv" and min(self.patch_shape) < 4:
+            raise ValueError(f"a conv patch encoder needs a patch of at least 4 x 4, got {self.patch_shape}")
         for name in ("d_ctx", "hidden", "patch_hidden", "patch_feat", "decoder_hidden"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -90,6 +96,30 @@ class LatentConfig(ConfigDict):
 
 Cropper = Callable[[Tensor], Tensor]
 """poses (B, 6) -> coarse patches (B, ni, nj) under them (model units)."""
+
+
+class ConvPatchEncoder(nn.Module):
+    """Two strided 3 x 3 convolutions (8, 16 channels; each halves both sides) and a linear layer:
+    flattened patches (B, ni * nj) -> features (B, feat). Local, translation-equivariant filters for
+    rock edges and steps under the tyres, where the MLP must learn each position on its own."""
+
+    def __init__(self, shape: tuple[int, int], feat: int) -> None:
+        super().__init__()
+        self.shape = shape
+        self.convs = nn.Sequential(
+            nn.Conv2d(1, 8, 3, stride=2, padding=1),
+            nn.LeakyReLU(0.01),
+            nn.Conv2d(8, 16, 3, stride=2, padding=1),
+            nn.LeakyReLU(0.01),
+        )
+        a, b = ((n + 1) // 2 for n in shape)
+        c, d = ((n + 1) // 2 for n in (a, b))
+        self.macs = 8 * 9 * a * b + 16 * 8 * 9 * c * d  # the convolutions' multiply-adds per patch
+        self.head = nn.Sequential(nn.Linear(16 * c * d, feat), nn.LeakyReLU(0.01))
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = self.convs(x.reshape(x.shape[0], 1, *self.shape).contiguous())  # dense: see E2E's convs
+        return self.head(y.flatten(1))
 
 
 class LatentCell(nn.Module):
@@ -103,12 +133,15 @@ class LatentCell(nn.Module):
         self.config = cfg = config or LatentConfig()
         n_patch = cfg.patch_shape[0] * cfg.patch_shape[1]
         self.init = nn.Linear(cfg.d_ctx, cfg.hidden)
-        self.patch_enc = nn.Sequential(
-            nn.Linear(n_patch, cfg.patch_hidden),
-            nn.LeakyReLU(0.01),
-            nn.Linear(cfg.patch_hidden, cfg.patch_feat),
-            nn.LeakyReLU(0.01),
-        )
+        if cfg.patch_encoder == "conv":
+            self.patch_enc: nn.Module = ConvPatchEncoder(cfg.patch_shape, cfg.patch_feat)
+        else:
+            self.patch_enc = nn.Sequential(
+                nn.Linear(n_patch, cfg.patch_hidden),
+                nn.LeakyReLU(0.01),
+                nn.Linear(cfg.patch_hidden, cfg.patch_feat),
+                nn.LeakyReLU(0.01),
+            )
         self.in_dim = 2 + cfg.patch_feat + 4 + 6
         self.cell = nn.GRUCell(self.in_dim, cfg.hidden)
         self.decoder = nn.Sequential(
@@ -321,6 +354,7 @@ class LatentDynamics:
             if isinstance(m, nn.Linear)
         )
         macs += c.cell.weight_ih.numel() + c.cell.weight_hh.numel()
+        macs += getattr(c.patch_enc, "macs", 0)
         return float(2 * k * macs)
 
 

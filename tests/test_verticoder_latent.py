@@ -166,6 +166,31 @@ def test_checkpoint_round_trip_and_backbone_check(world, tmp_path):
         load_default(tmp_path / "lat")
 
 
+def test_conv_patch_encoder_rolls_out_round_trips_and_is_checked(world, tmp_path):
+    """patch_encoder="conv": the cell reads its patch through strided convolutions; it rolls out,
+    survives a checkpoint round trip (the choice is in its config) and sees the terrain (a different
+    map changes the poses); a bad choice or a patch too small for it is refused."""
+    m, state, actions = world
+    bb = _tiny_backbone()
+    torch.manual_seed(1)
+    cfg = LatentConfig(d_ctx=32, hidden=48, patch_shape=(40, 16), patch_encoder="conv")
+    cell = LatentCell(cfg, stats=STATS).eval()
+    dyn = LatentDynamics(bb, cell)
+    poses = dyn.rollout(state, actions, m)
+    assert poses.shape == (6, 7, 6) and torch.isfinite(poses).all()
+    flat = vp.terrain.generate("flat")
+    assert not torch.allclose(poses, dyn.rollout(state, actions, flat))
+    assert dyn.flops_per_step(6) > LatentDynamics(bb, _tiny_cell()).flops_per_step(6)
+    save_checkpoint(tmp_path / "bb", bb)
+    save_latent(tmp_path / "lat", cell, tmp_path / "bb")
+    assert json.loads((tmp_path / "lat.json").read_text())["arch"]["cell"]["patch_encoder"] == "conv"
+    assert torch.equal(load_default(tmp_path / "lat").rollout(state, actions, m), poses)
+    with pytest.raises(ValueError, match="patch_encoder"):
+        LatentConfig(patch_encoder="resnet")
+    with pytest.raises(ValueError, match="at least 4 x 4"):
+        LatentConfig(patch_shape=(20, 2), patch_encoder="conv")
+
+
 def test_multimap_cropper_matches_extract_patches():
     from vertiplan.models.verticoder_latent_train import MultiMapCropper
 
