@@ -289,10 +289,15 @@ fi
 # scratch on the same data ($DATA + 200 branched training states), patch 20 x 8 (4 cm, shipped) vs
 # 40 x 16 (2 cm) vs 80 x 32 (1 cm), seeds 0 and 1, ~310 / 420 / 900 s each on one thread: 2 cm - 4 cm
 # cost rho +0.028 (ns) / +0.058 on 112 fresh moving states (seed-to-seed -0.031); 1 cm adds nothing;
-# the rollout costs 1.12x / 1.53x. A small lever, not the gap (the 2 cm ceiling is 0.68-0.75). Re-run:
+# the rollout costs 1.12x / 1.53x. Read through two strided 3 x 3 convolutions (--arch '{"patch_shape":
+# [40, 16], "patch_encoder": "conv"}', ~710 s): +0.054 / +0.081 over the 4 cm MLP, top-8 +0.027 / +0.046.
+# Closed loop (45 certified tasks x seeds 0-2, v2, K32-H10, this machine; model_rounds_patch.*): conv 2 cm
+# 98, 4 cm MLP 91 (20:13, p = 0.30), the shipped round-3 cell 102, kinematic-mppi 94; neither small-data
+# cell saw a slope course (slopes 4 and 0 of 15 vs round 3's 8). Next: round 3's recipe with the conv
+# 2 cm patch, then a confirmatory closed-loop test on fresh seeds. Re-run (p40 / conv40):
 #   $VP train verticoder-latent --data $DATA --backbone models/weights/verticoder --epochs 10 --horizon 20 \
-#     --branched data/branched_train data/branched_train_s1 --arch '{"patch_shape": [40, 16]}' --seed 0 \
-#     --threads 1 --out $RUNS/lat_p40
+#     --branched data/branched_train data/branched_train_s1 --seed 0 --threads 1 \
+#     --arch '{"patch_shape": [40, 16], "patch_encoder": "conv"}' --out $RUNS/lat_conv40
 BR="data/branched_train data/branched_train_s1 data/branched_train_s2"
 if [ -n "${ROUND3:-1}" ]; then
   for S in 0 1 2; do
