@@ -126,6 +126,20 @@ def _quantities(poses: np.ndarray, goal_xy: np.ndarray, pose0: np.ndarray) -> di
     return {"progress": np.nan_to_num(d0 - dH, nan=-1e3), "tilt": np.nan_to_num(tilt, nan=10.0)}
 
 
+def per_state_rows(per_state: list[dict[str, Any]], names: Sequence[str]) -> list[dict[str, Any]]:
+    """What a results file keeps of each state: index, category, terrain kind and every model's
+    :data:`METRICS` (what benchmarks/ranking_paired.py pairs)."""
+    return [
+        {
+            "index": r["index"],
+            "category": r["category"],
+            "kind": r["kind"],
+            **{n: {k: r["models"][n][k] for k in METRICS} for n in names},
+        }
+        for r in per_state
+    ]
+
+
 def state_metrics(
     costs: CostFunction, sc: Any, b: Any, model_poses: np.ndarray, mj: dict[str, Any], H: int
 ) -> dict[str, Any]:
@@ -307,15 +321,7 @@ def run_ranking(
         "rollout_seconds": {k: round(v, 2) for k, v in res["seconds"].items()},
         "wall_s": round(time.perf_counter() - t0, 1),
         "baseline": BASELINE,
-        "per_state": [
-            {
-                "index": r["index"],
-                "category": r["category"],
-                "kind": r["kind"],
-                **{n: {k: r["models"][n][k] for k in METRICS} for n in models},
-            }
-            for r in res["per_state"]
-        ],
+        "per_state": per_state_rows(res["per_state"], models),
     }
     warn = "" if splits == {"heldout"} else f" WARNING: dataset split(s) {sorted(splits)}, not held-out."
     notes = (

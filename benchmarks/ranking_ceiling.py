@@ -35,7 +35,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.ranking import METRICS, _mujoco, aggregate, held_out_parser, state_metrics  # noqa: E402
+from benchmarks.ranking import _mujoco, aggregate, held_out_parser, per_state_rows, state_metrics  # noqa: E402
 from vertiplan.costs import CostFunction, default_costs  # noqa: E402
 from vertiplan.data.branched import load_branched, scoring  # noqa: E402
 from vertiplan.sim.simulator import STATE_SPEC, Simulator  # noqa: E402
@@ -98,63 +98,80 @@ def perturbed(sim: Simulator, s: np.ndarray, sig: tuple[float, float, float], rn
     return out
 
 
-def evaluate(ds, levels: dict[str, tuple[float, float, float]], max_states: int | None, seed: int):
-    """Per-state metrics of every noise level (the same states as benchmarks/ranking.py picks)."""
+def _per_state(ds, max_states: int | None, seed: int, desc: str, rollouts) -> list[dict[str, Any]]:
+    """Per-state metrics of the poses ``rollouts(b, H)`` gives (name -> (K, H, 6) world poses) at each
+    state ``b`` (the same states as benchmarks/ranking.py picks)."""
     from tqdm import tqdm
 
     costs = CostFunction(default_costs())
     H = ds.H
     order = np.random.default_rng(seed).permutation(len(ds))
-    idx = sorted(order[: max_states or len(ds)].tolist())
-    rng = np.random.default_rng(seed)
-    sims: dict[int, Simulator] = {}
     per_state = []
-    for i in tqdm(idx, desc="ceiling", unit="state", file=sys.stderr):
+    for i in tqdm(sorted(order[: max_states or len(ds)].tolist()), desc=desc, unit="state", file=sys.stderr):
         b = ds[i]
         sc = scoring(b, ds.robot)
         mj = _mujoco(costs, sc, b, H)
-        sim = sims.get(id(b.map)) or Simulator(b.map, robot=ds.robot, seed=0, n_threads=1)
-        sims = {id(b.map): sim}  # one terrain at a time: states come grouped by episode
-        rec: dict[str, Any] = {"index": i, "category": b.category, "kind": b.terrain["kind"], "mj": mj}
-        rec["models"] = {}
-        for name, sig in levels.items():
-            s = perturbed(sim, b.state.sim_state, sig, rng)
-            P = sim.rollout(b.actions[:, :H], s)
-            rec["models"][name] = state_metrics(costs, sc, b, sc.local(P), mj, H)
-        per_state.append(rec)
+        models = {n: state_metrics(costs, sc, b, sc.local(P), mj, H) for n, P in rollouts(b, H).items()}
+        per_state.append(
+            {"index": i, "category": b.category, "kind": b.terrain["kind"], "mj": mj, "models": models}
+        )
     return per_state
+
+
+def _per_terrain(make):
+    """``sims(b)``: ``make(b)`` for ``b``'s terrain, built once per terrain (states come grouped by
+    episode, so one terrain's simulators are kept at a time)."""
+    cache: dict[str, Any] = {}
+
+    def sims(b) -> Any:
+        key = repr(b.terrain)
+        if key not in cache:
+            cache.clear()
+            cache[key] = make(b)
+        return cache[key]
+
+    return sims
+
+
+def evaluate(ds, levels: dict[str, tuple[float, float, float]], max_states: int | None, seed: int):
+    """Per-state metrics of every noise level of the state."""
+    rng = np.random.default_rng(seed)
+    sims = _per_terrain(lambda b: Simulator(b.map, robot=ds.robot, seed=0, n_threads=1))
+
+    def rollouts(b, H: int) -> dict[str, np.ndarray]:
+        sim = sims(b)
+        return {n: sim.rollout(b.actions[:, :H], perturbed(sim, b.state.sim_state, sig, rng))
+                for n, sig in levels.items()}  # fmt: skip
+
+    return _per_state(ds, max_states, seed, "ceiling", rollouts)
 
 
 def evaluate_terrain(ds, levels: dict[str, float], max_states: int | None, seed: int):
     """Per-state metrics of MuJoCo from the exact state on every blurred map of ``levels``."""
-    from tqdm import tqdm
 
-    costs = CostFunction(default_costs())
-    H = ds.H
-    order = np.random.default_rng(seed).permutation(len(ds))
-    idx = sorted(order[: max_states or len(ds)].tolist())
-    sims: dict[str, tuple[Simulator, ElevationMap]] = {}
-    terrain = None
-    per_state = []
-    for i in tqdm(idx, desc="terrain ceiling", unit="state", file=sys.stderr):
-        b = ds[i]
-        sc = scoring(b, ds.robot)
-        mj = _mujoco(costs, sc, b, H)
-        if repr(b.terrain) != terrain:  # one terrain at a time: states come grouped by episode
-            terrain = repr(b.terrain)
-            sims = {}
-            for name, sigma in levels.items():
-                m = blurred(b.map, sigma)
-                sims[name] = (Simulator(m, robot=ds.robot, seed=0, n_threads=1), m)
-        rec: dict[str, Any] = {"index": i, "category": b.category, "kind": b.terrain["kind"], "mj": mj}
-        rec["models"] = {}
-        for name in levels:
-            sim, m = sims[name]
-            s = lifted(sim, b.state.sim_state, b.map, m)
-            P = sim.rollout(b.actions[:, :H], s)
-            rec["models"][name] = state_metrics(costs, sc, b, sc.local(P), mj, H)
-        per_state.append(rec)
-    return per_state
+    def make(b) -> dict[str, tuple[Simulator, ElevationMap]]:
+        maps = {n: blurred(b.map, sigma) for n, sigma in levels.items()}
+        return {n: (Simulator(m, robot=ds.robot, seed=0, n_threads=1), m) for n, m in maps.items()}
+
+    sims = _per_terrain(make)
+
+    def rollouts(b, H: int) -> dict[str, np.ndarray]:
+        return {n: sim.rollout(b.actions[:, :H], lifted(sim, b.state.sim_state, b.map, m))
+                for n, (sim, m) in sims(b).items()}  # fmt: skip
+
+    return _per_state(ds, max_states, seed, "terrain ceiling", rollouts)
+
+
+NOTES = {
+    False: "MuJoCo as the model, rolled out from the dataset state with the chassis free joint perturbed "
+    "(sigma_p on position, sigma_v / sigma_w on linear / angular velocity); `exact` must be 1.0. "
+    "{n} states of {digest}, K={K}, H={H}; the same states and costs as models_ranking. A perfect "
+    "model with a state estimate that good scores these numbers.",
+    True: "MuJoCo as the model from the exact state, on the map Gaussian-blurred by sigma (the chassis "
+    "lifted by the blurred map's largest rise around it); `exact` must be 1.0. {n} states of {digest}, "
+    "K={K}, H={H}, the shared v2 costs. What a perfect dynamics model gets when it knows the ground "
+    "only that well.",
+}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -166,13 +183,15 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(1)
     ds = load_branched(a.branched)
     t0 = time.perf_counter()
-    if a.terrain:
-        return _main_terrain(a, ds, t0)
-    per_state = evaluate(ds, LEVELS, a.max_states, a.seed)
-    rows = aggregate(per_state, list(LEVELS))
+    levels: dict[str, Any] = TERRAIN_LEVELS if a.terrain else LEVELS
+    per_state = (evaluate_terrain if a.terrain else evaluate)(ds, levels, a.max_states, a.seed)
+    rows = aggregate(per_state, list(levels))
     for r in rows:
         r["level"] = r.pop("model")
-        r["sigma_p_m"], r["sigma_v_mps"], r["sigma_w_radps"] = LEVELS[r["level"]]
+        if a.terrain:
+            r["blur_sigma_m"] = levels[r["level"]]
+        else:
+            r["sigma_p_m"], r["sigma_v_mps"], r["sigma_w_radps"] = levels[r["level"]]
     meta = {
         "datasets": a.branched,
         "dataset_digest": ds.digest,
@@ -180,61 +199,17 @@ def main(argv: list[str] | None = None) -> None:
         "H": ds.H,
         "states": len(per_state),
         "seed": a.seed,
-        "levels": LEVELS,
+        "levels": levels,
         "wall_s": round(time.perf_counter() - t0, 1),
-        "per_state": [
-            {
-                "index": r["index"],
-                "category": r["category"],
-                **{n: {k: r["models"][n][k] for k in METRICS} for n in LEVELS},
-            }
-            for r in per_state
-        ],
+        "per_state": per_state_rows(per_state, levels),
     }
-    notes = (
-        "MuJoCo as the model, rolled out from the dataset state with the chassis free joint perturbed "
-        "(sigma_p on position, sigma_v / sigma_w on linear / angular velocity); `exact` must be 1.0. "
-        f"{len(per_state)} states of {ds.digest}, K={ds.K}, H={ds.H}; the same states and costs as "
-        "models_ranking. A perfect model with a state estimate that good scores these numbers."
+    notes = NOTES[a.terrain].format(n=len(per_state), digest=ds.digest, K=ds.K, H=ds.H)
+    stem, title = (
+        ("ranking_ceiling_terrain", "Ranking ceiling: MuJoCo on a blurred map")
+        if a.terrain
+        else ("ranking_ceiling", "Ranking ceiling: MuJoCo from a perturbed state")
     )
-    write_results("ranking_ceiling", rows, "Ranking ceiling: MuJoCo from a perturbed state", meta=meta,
-                  notes=notes, out_dir=a.out_dir)  # fmt: skip
-
-
-def _main_terrain(a: Any, ds: Any, t0: float) -> None:
-    from benchmarks._common import write_results
-
-    per_state = evaluate_terrain(ds, TERRAIN_LEVELS, a.max_states, a.seed)
-    rows = aggregate(per_state, list(TERRAIN_LEVELS))
-    for r in rows:
-        r["level"] = r.pop("model")
-        r["blur_sigma_m"] = TERRAIN_LEVELS[r["level"]]
-    meta = {
-        "datasets": a.branched,
-        "dataset_digest": ds.digest,
-        "K": ds.K,
-        "H": ds.H,
-        "states": len(per_state),
-        "seed": a.seed,
-        "levels": TERRAIN_LEVELS,
-        "wall_s": round(time.perf_counter() - t0, 1),
-        "per_state": [
-            {
-                "index": r["index"],
-                "category": r["category"],
-                **{n: {k: r["models"][n][k] for k in METRICS} for n in TERRAIN_LEVELS},
-            }
-            for r in per_state
-        ],  # fmt: skip
-    }
-    notes = (
-        "MuJoCo as the model from the exact state, on the map Gaussian-blurred by sigma (the chassis "
-        "lifted by the blurred map's largest rise around it); `exact` must be 1.0. "
-        f"{len(per_state)} states of {ds.digest}, K={ds.K}, H={ds.H}, the shared v2 costs. What a "
-        "perfect dynamics model gets when it knows the ground only that well."
-    )
-    write_results("ranking_ceiling_terrain", rows, "Ranking ceiling: MuJoCo on a blurred map", meta=meta,
-                  notes=notes, out_dir=a.out_dir)  # fmt: skip
+    write_results(stem, rows, title, meta=meta, notes=notes, out_dir=a.out_dir)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._common import write_results  # noqa: E402
-from benchmarks.ranking import METRICS, _mujoco, aggregate, held_out_parser, state_metrics  # noqa: E402
+from benchmarks.ranking import _mujoco, aggregate, held_out_parser, per_state_rows, state_metrics  # noqa: E402
 from vertiplan.costs import CostFunction, default_costs  # noqa: E402
 from vertiplan.data.branched import load_branched, scoring  # noqa: E402
 from vertiplan.models.kinematic import KinematicDynamics  # noqa: E402
@@ -125,14 +125,7 @@ def main(argv: list[str] | None = None) -> None:
         "states": len(per_state),
         "seed": a.seed,
         "wall_s": round(time.perf_counter() - t0, 1),
-        "per_state": [
-            {
-                "index": r["index"],
-                "category": r["category"],
-                **{n: {k: r["models"][n][k] for k in METRICS} for n in HYBRIDS},
-            }
-            for r in per_state
-        ],  # fmt: skip
+        "per_state": per_state_rows(per_state, HYBRIDS),
     }
     notes = (
         f"Hybrid poses scored as models: MuJoCo's path with the map's attitude, the kinematic path with "
