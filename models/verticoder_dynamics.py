@@ -46,12 +46,12 @@ from torch import Tensor, nn
 
 from vertiplan.dynamics import check_actions, per_sample_states
 from vertiplan.geometry import compose_delta, pose_delta
+from vertiplan.machine import native_bf16
 from vertiplan.models.common import DELTA_SCALE_MIN, MLPHead
 from vertiplan.models.verticoder import VertiCoder, stats_tensor
 from vertiplan.models.verticoder_kernels import (
     FastEncoder,
     FastLayer,
-    cpu_has_fast_bf16,
     mkldnn_fused_ops_available,
 )
 from vertiplan.terrain import MapGrid, extract_patches
@@ -144,7 +144,7 @@ class VerticoderDynamics:
             if self.device.type == "cuda":
                 dtype = "bf16" if torch.cuda.is_bf16_supported() else "fp32"
             else:
-                dtype = DEFAULT_DTYPE if cpu_has_fast_bf16() else "fp32"
+                dtype = DEFAULT_DTYPE if native_bf16() else "fp32"
         if dtype not in COMPUTE_DTYPES:
             raise ValueError(f"dtype must be 'fp32', 'bf16' or 'auto', got {dtype!r}")
         self.dtype = dtype

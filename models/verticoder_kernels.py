@@ -12,14 +12,6 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vertiplan.machine import native_bf16
-
-
-def cpu_has_fast_bf16() -> bool:
-    """True when the CPU has native bf16 (:func:`vertiplan.machine.native_bf16`; elsewhere bf16
-    matmuls are emulated and slower than fp32)."""
-    return native_bf16()
-
 
 def padded_heads(ws: dict[tuple[int, ...], Tensor], x: Tensor, n_pad: int) -> Tensor:
     """(m, K, nh, N, hd) (a permuted view of a projection) copied into a cached zero-padded

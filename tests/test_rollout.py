@@ -8,13 +8,13 @@ import torch
 
 import vertiplan as vp
 from vertiplan.dynamics import Dynamics
+from vertiplan.machine import native_bf16
 from vertiplan.models.heads import FKD
 from vertiplan.models.swae import SWAEConfig
 from vertiplan.models.verticoder import VertiCoder, VertiCoderConfig
 from vertiplan.models.verticoder_dynamics import (
     BF16_TOLERANCE_M,
     VerticoderDynamics,
-    cpu_has_fast_bf16,
     flops_per_step,
     mkldnn_fused_ops_available,
 )
@@ -184,5 +184,5 @@ def test_flops_estimate():
 
 def test_auto_dtype_follows_the_cpu():
     dyn = make_fkd().dynamics()
-    assert dyn.dtype == ("bf16" if cpu_has_fast_bf16() else "fp32")
+    assert dyn.dtype == ("bf16" if native_bf16() else "fp32")
     assert make_fkd().dynamics(dtype="fp32").dtype == "fp32"
