@@ -293,9 +293,9 @@ fi
 # [40, 16], "patch_encoder": "conv"}', ~710 s): +0.054 / +0.081 over the 4 cm MLP, top-8 +0.027 / +0.046.
 # Closed loop (45 certified tasks x seeds 0-2, v2, K32-H10, this machine; model_rounds_patch.*): conv 2 cm
 # 98, 4 cm MLP 91 (20:13, p = 0.30; training seed 1: 91 vs 89, 14:12; pooled 189 vs 180 of 270, 34:25,
-# p = 0.30), the shipped round-3 cell 102, kinematic-mppi 94; neither small-data
-# cell saw a slope course (slopes 4 and 0 of 15 vs round 3's 8). Next: round 3's recipe with the conv
-# 2 cm patch, then a confirmatory closed-loop test on fresh seeds. Re-run (p40 / conv40):
+# p = 0.30), the shipped round-3 cell 102, kinematic-mppi 94; neither small-data cell saw a slope
+# course (slopes 4 and 0 of 15 vs round 3's 8). Next: round 3's recipe with the conv 2 cm patch, then a
+# confirmatory closed-loop test on fresh seeds. Re-run (conv40; drop patch_encoder for p40):
 #   $VP train verticoder-latent --data $DATA --backbone models/weights/verticoder --epochs 10 --horizon 20 \
 #     --branched data/branched_train data/branched_train_s1 --seed 0 --threads 1 \
 #     --arch '{"patch_shape": [40, 16], "patch_encoder": "conv"}' --out $RUNS/lat_conv40
