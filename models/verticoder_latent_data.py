@@ -52,10 +52,11 @@ def prepare(
     dataset: Any, backbone_stem: str | Path, out: Path, horizon: int, progress: bool = False
 ) -> dict[str, Tensor]:
     """All per-window training tensors (ctx cached in ``out/ctx_cache.safetensors``, keyed by the
-    backbone's sha256 and the window count)."""
+    backbone's sha256, the window count and the data's fingerprint: an out folder reused on other data
+    of the same size recomputes, it never trains on another dataset's ctx)."""
     fut = future_arrays(dataset, horizon)
     n = fut["pose0"].shape[0]
-    key = f"{weights_sha(backbone_stem)}:{n}"
+    key = f"{weights_sha(backbone_stem)}:{n}:{data_fingerprint(dataset.root)}"
     path = out / "ctx_cache.safetensors"
     ctx = None
     if path.is_file():

@@ -267,6 +267,35 @@ def test_train_latent_resumes_and_learns(tiny_data, tmp_path):
     assert isinstance(dyn, LatentDynamics)
 
 
+def test_latent_ctx_cache_is_keyed_by_the_data(tiny_data, tmp_path):
+    """A ctx cache left in an out folder by another dataset of the same size is recomputed, not read
+    (the window count and the backbone alone do not identify the data)."""
+    import shutil
+
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    from vertiplan.models.stage_data import open_windows
+    from vertiplan.models.verticoder_latent_data import prepare
+
+    save_checkpoint(tmp_path / "bb", _tiny_backbone())
+    other = tmp_path / "other"
+    shutil.copytree(tiny_data, other)
+    meta = json.loads((other / "meta.json").read_text())
+    (other / "meta.json").write_text(json.dumps({**meta, "note": "another dataset, same windows"}))
+    t = prepare(open_windows(tiny_data), tmp_path / "bb", tmp_path / "run", 5)
+    path = tmp_path / "run" / "ctx_cache.safetensors"
+    key_of = lambda: (safe_open(str(path), "pt").metadata() or {})["key"]  # noqa: E731
+    first = key_of()
+    poisoned = {"ctx": torch.full_like(t["ctx"], 7.0)}  # a cache this very data wrote is read back
+    save_file(poisoned, str(path), metadata={"key": first})
+    again = prepare(open_windows(tiny_data), tmp_path / "bb", tmp_path / "run", 5)
+    assert torch.equal(again["ctx"], poisoned["ctx"])
+    t2 = prepare(open_windows(other), tmp_path / "bb", tmp_path / "run", 5)
+    assert key_of() != first
+    assert torch.allclose(t2["ctx"], t["ctx"])  # the same windows' ctx, recomputed
+
+
 def test_train_stage_cli_checks_its_options(tmp_path):
     """`vertiplan train verticoder-latent` is a registered stage; it names a missing backbone (frozen
     and --finetune) and refuses --init without --finetune (a frozen run trains a fresh cell)."""
