@@ -295,7 +295,7 @@ fi
 # 98, 4 cm MLP 91 (20:13, p = 0.30; training seed 1: 91 vs 89, 14:12; pooled 189 vs 180 of 270, 34:25,
 # p = 0.30), the shipped round-3 cell 102, kinematic-mppi 94; neither small-data cell saw a slope
 # course (slopes 4 and 0 of 15 vs round 3's 8). Next: round 3's recipe with the conv 2 cm patch, then a
-# confirmatory closed-loop test on fresh seeds. Re-run (conv40; drop patch_encoder for p40):
+# confirmatory closed-loop test on fresh seeds (done: step 12). Re-run (conv40; drop patch_encoder for p40):
 #   $VP train verticoder-latent --data $DATA --backbone models/weights/verticoder --epochs 10 --horizon 20 \
 #     --branched data/branched_train data/branched_train_s1 --seed 0 --threads 1 \
 #     --arch '{"patch_shape": [40, 16], "patch_encoder": "conv"}' --out $RUNS/lat_conv40
@@ -316,4 +316,28 @@ e('$RUNS/latent_r3/model', 'models/weights/verticoder-latent', 'models/weights/v
     train tal_r3 tal --init models/weights/tal --horizon 20 --epochs 3 --branched $BR
     train wmvct_r3 wmvct --init models/weights/wmvct --horizon 20 --epochs 3 --branched $BR
   fi
+fi
+
+# 12. round 4 (issue 21; 2026-12-25, Zen 5 EPYC, AVX-512 + bf16): round 3's data, the cell reading a 40 x 16
+# patch (2 cm) through two strided 3 x 3 convolutions (LatentConfig.patch_encoder = "conv"). Declared before
+# training (commit 381bf23): training seeds 0 and 1; the seed with the higher cost rho on the fresh held-out
+# sets goes on (seed 1); it ships if it ranks above round 3 and wins at least kinematic-mppi's count of a
+# confirmatory closed-loop test on fresh episode seeds. The round-2 collections of step 10 were re-collected
+# for it with the round-3 planner driving (this machine had none; a rerun of the whole script collects them
+# with the round-1 planner, as the shipped round 2 did): 38,362 windows + 13,440 branched rows.
+# Shipped run (2 shared cores, one torch thread per seed, both seeds at once, load ~2): 1,600 s (seed 0),
+# 1,506 s (seed 1; ctx of the windows 110 s, copied from seed 0's folder). Collection that day, 3 jobs on
+# 2 cores: slope teleop 57 s, kinematic-mppi slopes / rocks 2 / 1.3 min, round-3 planner slopes / rocks
+# 17 / 8 min, branched train seed 2 (220 states) 14 min.
+# Ranking, 112 fresh moving-rock states (benchmarks/results/ranking_r4.*): seed 1 - round 3 cost rho +0.051
+# [+0.007, +0.095], top-8 +0.036; over kinematic cost +0.071, tilt +0.065, top-8 +0.041 (every CI above 0;
+# seed 0: +0.043 / +0.066 / +0.040). Confirmatory (45 certified tasks x fresh episode seeds 15-24, 450
+# pairs, K32-H10, v2; model_rounds_r4_confirm.*): r4 335, kinematic-mppi 322 (49:36, p = 0.19): ships.
+# Rollout cost: 1.36-1.39x the 4 cm MLP cell (the ranking runs' rollout_seconds, models_ranking_r4_s*.json).
+if [ -n "${ROUND4:-1}" ]; then
+  COMMON="--data $R2 --seed ${R4_SEED:-1} --threads 1 --no-progress"
+  train latent_r4 verticoder-latent --epochs 10 --horizon 20 --backbone models/weights/verticoder --branched $BR \
+    --arch '{"patch_shape": [40, 16], "patch_encoder": "conv"}'
+  $PY -c "from vertiplan.models.verticoder_latent_train import export_latent as e; \
+e('$RUNS/latent_r4/model', 'models/weights/verticoder-latent', 'models/weights/verticoder')"
 fi
