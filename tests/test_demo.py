@@ -155,7 +155,7 @@ def test_demo_defaults_to_the_latent_pipeline_in_real_time():
     from vertiplan.demo import DEFAULT_LATENCY, DEFAULT_PLANNER, demo_budget
 
     assert (DEFAULT_PLANNER, DEFAULT_LATENCY) == ("verticoder-latent-mppi", "real")
-    assert demo_budget(DEFAULT_PLANNER) == {"K": 64, "H": 20}
+    assert demo_budget(DEFAULT_PLANNER) == {"K": 48, "H": 20}
     r = run_demo("kinematic-mppi", seed=0, out=None, max_time=1.0, K=16, H=8, progress=False)
     assert r.info["latency"] == "real" and len(r.info["steps_per_plan"]) == len(r.plan_seconds)
     assert int(r.info["steps_per_plan"].sum()) >= len(r.actions)  # the last plan may be cut short
