@@ -1,12 +1,12 @@
 """`make demo`'s plan rate: the demo episode with its default pipeline against the exact VertiCoder one.
 
 Runs :func:`vertiplan.demo.run_demo` (rock testbed, seed 0, one torch thread, no recording) with
-``verticoder-latent-mppi`` (the demo's default, K = 128, H = 20) for the whole episode, and with
-``verticoder-mppi`` (the exact rollout, the demo's K = 64, H = 20) for the first ``--exact-seconds``
-simulated seconds (its plans take seconds each on a small CPU). Both in lockstep, so the plan times
-are the planner's alone and the episode does not depend on them; the real-time demo
-(``latency="real"``) drives the same planner on the same clock. The rate is 1 / mean plan wall time
-against the 10 Hz control rate.
+``verticoder-latent-mppi`` (the demo's default, at its demo budget ``vertiplan.demo.demo_budget``) for
+the whole episode, and with ``verticoder-mppi`` (the exact rollout, the demo's K = 64, H = 20) for the
+first ``--exact-seconds`` simulated seconds (its plans take seconds each on a small CPU). Both in
+lockstep, so the plan times are the planner's alone and the episode does not depend on them; the
+real-time demo (``latency="real"``) drives the same planner on the same clock. The rate is
+1 / mean plan wall time against the 10 Hz control rate.
 
     .venv/bin/python benchmarks/demo_rate.py            # ~1 min on a 2-core CPU
     .venv/bin/python benchmarks/demo_rate.py --quick    # the latent pipeline for 2 s simulated only
