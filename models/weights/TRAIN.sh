@@ -332,7 +332,8 @@ fi
 # Ranking, 112 fresh moving-rock states (benchmarks/results/ranking_r4.*): seed 1 - round 3 cost rho +0.051
 # [+0.007, +0.095], top-8 +0.036; over kinematic cost +0.071, tilt +0.065, top-8 +0.041 (every CI above 0;
 # seed 0: +0.043 / +0.066 / +0.040). Confirmatory (45 certified tasks x fresh episode seeds 15-24, 450
-# pairs, K32-H10, v2; model_rounds_r4_confirm.*): r4 335, kinematic-mppi 322 (49:36, p = 0.19): ships.
+# pairs, K32-H10, v2; model_rounds_r4_confirm.*): r4 335, kinematic-mppi 322 (49:36, p = 0.19): ships. A second
+# declared test on seeds 25-44 (900 pairs; model_rounds_r4_confirm2.*): r4 664, kinematic-mppi 635 (101:72, p = 0.033).
 # Rollout cost: 1.36-1.39x the 4 cm MLP cell (the ranking runs' rollout_seconds, models_ranking_r4_s*.json).
 if [ -n "${ROUND4:-1}" ]; then
   COMMON="--data $R2 --seed ${R4_SEED:-1} --threads 1 --no-progress"
