@@ -285,7 +285,11 @@ def test_latent_ctx_cache_is_keyed_by_the_data(tiny_data, tmp_path):
     (other / "meta.json").write_text(json.dumps({**meta, "note": "another dataset, same windows"}))
     t = prepare(open_windows(tiny_data), tmp_path / "bb", tmp_path / "run", 5)
     path = tmp_path / "run" / "ctx_cache.safetensors"
-    key_of = lambda: (safe_open(str(path), "pt").metadata() or {})["key"]  # noqa: E731
+
+    def key_of() -> str:
+        with safe_open(str(path), "pt") as f:
+            return (f.metadata() or {})["key"]
+
     first = key_of()
     poisoned = {"ctx": torch.full_like(t["ctx"], 7.0)}  # a cache this very data wrote is read back
     save_file(poisoned, str(path), metadata={"key": first})

@@ -43,12 +43,13 @@ DEFAULT_LATENCY = "real"
 # Per-pipeline sample budget: a learned model's rollout costs one transformer/CNN call per horizon step
 # for all K samples, so learned pipelines get fewer samples to finish in minutes on a small CPU.
 # oracle-mppi rolls MuJoCo itself out (K x H physics steps x 50 substeps per plan): seconds per plan.
-# verticoder-latent-mppi takes the learned budget, K = 64: on a 2-core Xeon K = 128 cost about the same
-# (72 ms a plan: a fixed per-step cost dominates), but on a 2-core AVX2-only EPYC (fp32, no native
-# bf16) K = 128 took 110 ms, missed the 100 ms control step and the demo rolled over in the rocks at
-# 1.7 s; K = 64 plans in 84 ms there and reaches the goal in real time. The round-4 cell reads a 2 cm
-# patch through convolutions: 1.28-1.34x the plan time of the round-3 cell at K 64 / 48 (interleaved, one
-# thread, Zen 5), ~110 ms at K 64 on that AVX2 CPU by the same ratio; K = 48 plans as round 3's K = 64 did.
+# verticoder-latent-mppi took the learned budget, K = 64, through round 3: on a 2-core Xeon K = 128
+# cost about the same (72 ms a plan: a fixed per-step cost dominates), but on a 2-core AVX2-only EPYC
+# (fp32, no native bf16) K = 128 took 110 ms, missed the 100 ms control step and the demo rolled over
+# in the rocks at 1.7 s; K = 64 planned in 84 ms there and reached the goal in real time. The round-4
+# cell reads a 2 cm patch through convolutions: 1.28-1.34x the plan time of the round-3 cell at
+# K 64 / 48 (interleaved, one thread, Zen 5), ~110 ms at K 64 on that AVX2 CPU by the same ratio;
+# K = 48 plans as round 3's K = 64 did.
 DEMO_BUDGET = {
     "kinematic-mppi": dict(K=128, H=20),
     "oracle-mppi": dict(K=16, H=10),
