@@ -29,16 +29,23 @@ def task_key(r: dict) -> str:
     return r["task"] if seed == 0 else f"{r['task']}@{seed}"
 
 
+def certified_per_level(
+    suite: bs.Suite, certs: dict[str, dict], levels: list[str] | None, n: int, skip: int = 0
+) -> list[list[bs.Task]]:
+    """Per level (suite order), certified tasks ``skip`` to ``skip + n`` of it. A certificates file also
+    holds the tasks the search failed on (``"certified": false``): those are never chosen."""
+    per_level: dict[str, list[bs.Task]] = defaultdict(list)
+    for t in select_tasks(suite, levels, len(suite.tasks)):
+        if certs.get(t.id, {}).get("certified"):
+            per_level[t.level].append(t)
+    return [lv[skip : skip + n] for lv in per_level.values()]
+
+
 def specs_for(args: argparse.Namespace) -> list[bs.EpisodeSpec]:
     suite = bs.load_suite(args.suite)
-    certified = set(bs.load_certificates(CERTS))
-    tasks = [
-        t for t in select_tasks(suite, args.levels, args.tasks_per_level + args.skip) if t.id in certified
-    ]
-    per_level: dict[str, list[bs.Task]] = defaultdict(list)
-    for t in tasks:
-        per_level[t.level].append(t)
-    chosen = [lv[args.skip : args.skip + args.tasks_per_level] for lv in per_level.values()]
+    chosen = certified_per_level(
+        suite, bs.load_certificates(args.certs), args.levels, args.tasks_per_level, args.skip
+    )
     if args.tasks:  # only these task ids of the selection (e.g. the episodes a planner change touches)
         unknown = set(args.tasks) - {t.id for ts in chosen for t in ts}
         if unknown:
@@ -131,6 +138,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="episode seeds (simulator and planner)")
     ap.add_argument("--budget", default="K32-H10")
     ap.add_argument("--suite", default=str(SUITE))
+    ap.add_argument("--certs", default=str(CERTS), help="certificates of the suite's tasks (JSON lines)")
     ap.add_argument("--out", default="runs/cost_sets.jsonl")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--report-only", action="store_true", help="report every record of --out (and --more)")
