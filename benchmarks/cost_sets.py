@@ -146,8 +146,14 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     if args.tasks_per_level < 1 or args.workers < 1:
         raise SystemExit("error: --tasks-per-level and --workers must be >= 1")
-    if args.report_only:  # every record of every file given (each a run of this script)
-        records = [r for path in [args.out, *args.more] for r in bs.read_records(path)]
+    if args.report_only:  # every record of a certified task in every file given (each a run of this script)
+        certs = bs.load_certificates(args.certs)
+        records = [
+            r
+            for path in [args.out, *args.more]
+            for r in bs.read_records(path)
+            if certs.get(r["task"], {}).get("certified")
+        ]
     else:
         specs = specs_for(args)
         keys = {s.key for s in specs}

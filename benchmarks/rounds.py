@@ -28,6 +28,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks._common import write_results  # noqa: E402
+from benchmarks.closed_loop import CERTS  # noqa: E402
 from benchmarks.cost_sets import task_key  # noqa: E402
 from vertiplan import bench_suite as bs  # noqa: E402
 
@@ -42,13 +43,15 @@ def parse_round(text: str) -> tuple[str, list[str]]:
     return name, paths.split(",")
 
 
-def by_task(paths: list[str], config: str) -> dict[str, dict[str, dict[str, Any]]]:
+def by_task(
+    paths: list[str], config: str, certified: set[str] | None = None
+) -> dict[str, dict[str, dict[str, Any]]]:
     """pipeline -> task id (with its seed when not 0) -> record, for the records of ``paths`` run
-    with ``config``."""
+    with ``config``; only tasks in ``certified`` when given (an uncertified task is never counted)."""
     out: dict[str, dict[str, dict[str, Any]]] = defaultdict(dict)
     for path in paths:
         for r in bs.read_records(path):
-            if r["config"] == config:
+            if r["config"] == config and (certified is None or r["task"] in certified):
                 out[r["pipeline"]][task_key(r)] = r
     return out
 
@@ -119,17 +122,22 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--reference", nargs="*", default=[], help="records of the reference rows")
     ap.add_argument("--config", default="K32-H10-v2", help="the records' config (budget and cost set)")
     ap.add_argument("--name", default="model_rounds", help="results file stem")
+    ap.add_argument("--certs", default=str(CERTS), help="certificates: only certified tasks are counted")
     args = ap.parse_args(argv)
     rounds = dict(parse_round(t) for t in args.round)
     if not rounds:
         raise SystemExit("error: give at least one --round")
-    data = {n: by_task(paths, args.config) for n, paths in rounds.items()}
-    refs = by_task(args.reference, args.config)
+    certified = {t for t, c in bs.load_certificates(args.certs).items() if c["certified"]}
+    if not certified:
+        raise SystemExit(f"error: no certified task in {args.certs}")
+    data = {n: by_task(paths, args.config, certified) for n, paths in rounds.items()}
+    refs = by_task(args.reference, args.config, certified)
     learned = {p for d in data.values() for p in d}
     rep = report(data, {p: r for p, r in refs.items() if p not in learned})
     md = markdown(rep)
     print(md)
-    meta = {"paired": rep["paired"], "rounds": rounds, "reference": args.reference, "config": args.config}
+    meta = {"paired": rep["paired"], "rounds": rounds, "reference": args.reference, "config": args.config,
+            "certs": args.certs}  # fmt: skip
     write_results(args.name, rep["rows"], "Training rounds in closed loop", meta=meta, notes=md)
 
 

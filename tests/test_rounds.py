@@ -72,3 +72,19 @@ def test_last_round_is_paired_with_a_reference_that_ran_every_task(tmp_path):
     assert (q["tasks"], q["before"], q["after"], q["gained"], q["lost"]) == (6, 2, 6, 4, 0)
     assert q["p"] == pytest.approx(0.125)
     assert any(r["row"].startswith("oracle-mppi (reference, 1 of 6") for r in rep["rows"])
+
+
+def test_only_certified_tasks_are_counted(tmp_path, monkeypatch):
+    """A task the certificate search failed on is dropped from every round and reference, from the
+    command line as from Python."""
+    p = "verticoder-latent-mppi"
+    lat = _write(tmp_path / "lat.jsonl", [_rec("rock/00", p, "goal"), _rec("rock/01", p, "timeout")])
+    kin = _write(tmp_path / "kin.jsonl", [_rec("rock/00", "kinematic-mppi", "stuck"),
+                                          _rec("rock/01", "kinematic-mppi", "goal")])  # fmt: skip
+    certs = _write(tmp_path / "c.jsonl", [{"task": "rock/00", "certified": True},
+                                          {"task": "rock/01", "certified": False}])  # fmt: skip
+    assert set(rounds.by_task([lat], "K32-H10-v2", {"rock/00"})[p]) == {"rock/00"}
+    written = {}
+    monkeypatch.setattr(rounds, "write_results", lambda name, rows, title, meta, notes: written.update(meta))
+    rounds.main(["--round", f"r4={lat}", "--reference", kin, "--certs", certs])
+    assert [(q["tasks"], q["gained"], q["lost"]) for q in written["paired"]] == [(1, 1, 0)]
