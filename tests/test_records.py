@@ -64,3 +64,23 @@ def test_duplicate_keys_count_once_with_a_warning(tmp_path):
     c = tmp_path / "c.jsonl"
     c.write_text('{"task": "t", "certified": false}\n{"task": "t", "certified": true}\n')
     assert bs.load_certificates(c)["t"]["certified"] is True
+
+
+def test_gzip_records_read_like_plain_ones_and_refuse_appends(tmp_path):
+    """Results keep their records gzip-compressed: read with the same format rules; a corrupt one is a
+    clear error, and appending (which would break the stream) is refused."""
+    import gzip
+
+    plain = tmp_path / "r.jsonl"
+    for k in "ab":
+        bs.append_record(plain, {"key": k})
+    gz = tmp_path / "r.jsonl.gz"
+    gz.write_bytes(gzip.compress(plain.read_bytes()))
+    assert _keys(gz) == ["a", "b"]
+    bad = tmp_path / "bad.jsonl.gz"
+    bad.write_bytes(plain.read_bytes())
+    with pytest.raises(ValueError, match="not a readable gzip"):
+        bs.read_records(bad)
+    with pytest.raises(ValueError, match="gzip-compressed"):
+        bs.append_record(gz, {"key": "c"})
+    assert _keys(gz) == ["a", "b"]

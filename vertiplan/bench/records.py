@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gzip
 import json
 import os
 import warnings
@@ -17,7 +18,8 @@ from typing import Any
 #   warning, and cut by the next append_record; a complete last record without its final newline
 #   (e.g. after an edit) is a record like any other, and the next append adds the newline first;
 # - the same key twice (runs concatenated for --report-only) counts once: the first record is kept,
-#   the others are dropped with a warning.
+#   the others are dropped with a warning;
+# - a ``.gz`` file (records kept with the results) is read the same way, never appended to.
 
 
 class RecordsWarning(UserWarning):
@@ -47,7 +49,13 @@ def read_records(
         return []
     if path.is_dir():
         raise ValueError(f"records file {str(path)!r} is a directory")
-    lines = path.read_bytes().split(b"\n")
+    data = path.read_bytes()
+    if path.suffix == ".gz":
+        try:
+            data = gzip.decompress(data)
+        except (OSError, EOFError) as e:
+            raise ValueError(f"{path}: not a readable gzip file ({e})") from None
+    lines = data.split(b"\n")
     last = max((i for i, line in enumerate(lines) if line.strip()), default=-1)
     out: list[dict[str, Any]] = []
     seen: set[str] = set()
@@ -105,6 +113,8 @@ def append_record(
     """Append one JSON line with a single write + fsync. The last line first: a torn one (it does
     not parse) is cut (reported through ``warn``); a complete one without its newline gets it."""
     path = Path(path)
+    if path.suffix == ".gz":  # appending would write plain lines after the compressed stream
+        raise ValueError(f"records file {str(path)!r} is gzip-compressed: append to a plain .jsonl")
     path.parent.mkdir(parents=True, exist_ok=True)
     line = (json.dumps(record, sort_keys=True) + "\n").encode()
     fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_APPEND, 0o644)
