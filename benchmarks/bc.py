@@ -38,6 +38,7 @@ if __package__ in (None, ""):
 
 import vertiplan as vp  # noqa: E402
 from benchmarks._common import write_results  # noqa: E402
+from benchmarks.closed_loop import certified_per_level  # noqa: E402
 from vertiplan.bench_suite import (  # noqa: E402
     EpisodeSpec,
     Task,
@@ -89,11 +90,7 @@ def suite_tasks(per_level: int, suite: Path = SUITE) -> list[Task]:
         return []
     s = load_suite(suite)
     certs = load_certificates(suite.with_suffix("").with_suffix(".certs.jsonl"))
-    out = []
-    for level in s.levels:
-        ok = [t for t in s.tasks if t.level == level and certs.get(t.id, {}).get("certified")]
-        out += ok[:per_level]
-    return out
+    return [t for ts in certified_per_level(s, certs, None, per_level) for t in ts]
 
 
 def summarize(records: list[dict[str, Any]], reference: str = REFERENCE) -> list[dict[str, Any]]:

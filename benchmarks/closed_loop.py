@@ -64,6 +64,18 @@ def select_tasks(suite: bs.Suite, levels: list[str] | None, per_level: int) -> l
     return [per[lv][i] for i in range(per_level) for lv in levels if i < len(per[lv])]
 
 
+def certified_per_level(
+    suite: bs.Suite, certs: dict[str, dict], levels: list[str] | None, n: int, skip: int = 0
+) -> list[list[bs.Task]]:
+    """Per level (suite order), certified tasks ``skip`` to ``skip + n`` of it. A certificates file also
+    holds the tasks the search failed on (``"certified": false``): those are never chosen."""
+    per_level: dict[str, list[bs.Task]] = {}
+    for t in select_tasks(suite, levels, len(suite.tasks)):
+        if certs.get(t.id, {}).get("certified"):
+            per_level.setdefault(t.level, []).append(t)
+    return [lv[skip : skip + n] for lv in per_level.values()]
+
+
 def plan_specs(plan: dict, suite: bs.Suite) -> list[bs.EpisodeSpec]:
     """The episodes of a run plan (JSON: {"rows": [...]}), ordered so that every row progresses in
     proportion: task i of a row of n tasks per level sorts at (i + 0.5) / n (times the row's

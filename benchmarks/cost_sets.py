@@ -19,7 +19,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks._common import write_results  # noqa: E402
-from benchmarks.closed_loop import CERTS, SUITE, parse_budgets, select_tasks  # noqa: E402
+from benchmarks.closed_loop import CERTS, SUITE, certified_per_level, parse_budgets  # noqa: E402
 from vertiplan import bench_suite as bs  # noqa: E402
 
 
@@ -27,18 +27,6 @@ def task_key(r: dict) -> str:
     """A record's task, with its seed when not 0 (``"rock_h0.20/00@1"``): episodes pair per seed."""
     seed = int(r.get("seed", 0))
     return r["task"] if seed == 0 else f"{r['task']}@{seed}"
-
-
-def certified_per_level(
-    suite: bs.Suite, certs: dict[str, dict], levels: list[str] | None, n: int, skip: int = 0
-) -> list[list[bs.Task]]:
-    """Per level (suite order), certified tasks ``skip`` to ``skip + n`` of it. A certificates file also
-    holds the tasks the search failed on (``"certified": false``): those are never chosen."""
-    per_level: dict[str, list[bs.Task]] = defaultdict(list)
-    for t in select_tasks(suite, levels, len(suite.tasks)):
-        if certs.get(t.id, {}).get("certified"):
-            per_level[t.level].append(t)
-    return [lv[skip : skip + n] for lv in per_level.values()]
 
 
 def specs_for(args: argparse.Namespace) -> list[bs.EpisodeSpec]:

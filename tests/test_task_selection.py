@@ -1,4 +1,5 @@
-"""benchmarks/cost_sets.py: which tasks a closed-loop comparison runs."""
+"""Which tasks a closed-loop comparison runs (benchmarks/closed_loop.py's certified_per_level, used by
+cost_sets.py, rounds' runs and bc.py)."""
 
 from __future__ import annotations
 
@@ -6,9 +7,10 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from benchmarks import cost_sets  # noqa: E402
-from benchmarks.closed_loop import CERTS, SUITE  # noqa: E402
+from benchmarks import bc, closed_loop  # noqa: E402
 from vertiplan import bench_suite as bs  # noqa: E402
+
+CERTS, SUITE = closed_loop.CERTS, closed_loop.SUITE
 
 
 def test_a_failed_certificate_is_not_a_certified_task():
@@ -19,16 +21,19 @@ def test_a_failed_certificate_is_not_a_certified_task():
     certs = {t.id: {"certified": True} for t in suite.tasks}
     for t in first.values():
         certs[t.id] = {"certified": False}
-    chosen = cost_sets.certified_per_level(suite, certs, None, 3)
+    chosen = closed_loop.certified_per_level(suite, certs, None, 3)
     assert [ts[0].level for ts in chosen] == list(suite.levels)
     for ts in chosen:
         level = [t.id for t in suite.tasks if t.level == ts[0].level]
         assert [t.id for t in ts] == level[1:4]
-    assert cost_sets.certified_per_level(suite, certs, None, 2, skip=1)[0] == chosen[0][1:3]
+    assert closed_loop.certified_per_level(suite, certs, None, 2, skip=1)[0] == chosen[0][1:3]
 
 
 def test_the_shipped_selection_holds_only_certified_tasks():
     suite, certs = bs.load_suite(SUITE), bs.load_certificates(CERTS)
-    chosen = [t for ts in cost_sets.certified_per_level(suite, certs, None, len(suite.tasks)) for t in ts]
+    chosen = [t for ts in closed_loop.certified_per_level(suite, certs, None, len(suite.tasks)) for t in ts]
     assert len(chosen) == sum(c["certified"] for c in certs.values() if c["task"] in suite.by_id())
     assert all(certs[t.id]["certified"] for t in chosen)
+    assert bc.suite_tasks(2, SUITE) == [
+        t for ts in closed_loop.certified_per_level(suite, certs, None, 2) for t in ts
+    ]
