@@ -335,6 +335,9 @@ fi
 # pairs, K32-H10, v2; model_rounds_r4_confirm.*): r4 335, kinematic-mppi 322 (49:36, p = 0.19): ships. A second
 # declared test on seeds 25-44 (900 pairs; model_rounds_r4_confirm2.*): r4 664, kinematic-mppi 635 (101:72, p = 0.033).
 # Rollout cost: 1.36-1.39x the 4 cm MLP cell (the ranking runs' rollout_seconds, models_ranking_r4_s*.json).
+# Correction: those "45 certified tasks" held 5 uncertified ones (a task-selection bug in cost_sets.py, fixed
+# later that day). On the 40 certified: seeds 15-24 r4 320, kinematic 308 (45:33, p = 0.21); seeds 25-44
+# r4 636, kinematic 611 (94:69, p = 0.060) -- neither test reaches p < 0.05 (the tables are recounted).
 if [ -n "${ROUND4:-1}" ]; then
   COMMON="--data $R2 --seed ${R4_SEED:-1} --threads 1 --no-progress"
   train latent_r4 verticoder-latent --epochs 10 --horizon 20 --backbone models/weights/verticoder --branched $BR \
