@@ -44,14 +44,17 @@ def parse_round(text: str) -> tuple[str, list[str]]:
 
 
 def by_task(
-    paths: list[str], config: str, certified: set[str] | None = None
+    paths: list[str], config: str, certified: set[str] | None = None, seeds: set[int] | None = None
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """pipeline -> task id (with its seed when not 0) -> record, for the records of ``paths`` run
-    with ``config``; only tasks in ``certified`` when given (an uncertified task is never counted)."""
+    with ``config``; only tasks in ``certified`` and episode seeds in ``seeds`` when given (an
+    uncertified task is never counted)."""
     out: dict[str, dict[str, dict[str, Any]]] = defaultdict(dict)
     for path in paths:
         for r in bs.read_records(path):
-            if r["config"] == config and (certified is None or r["task"] in certified):
+            if r["config"] != config or (certified is not None and r["task"] not in certified):
+                continue
+            if seeds is None or int(r.get("seed", 0)) in seeds:
                 out[r["pipeline"]][task_key(r)] = r
     return out
 
@@ -123,6 +126,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--config", default="K32-H10-v2", help="the records' config (budget and cost set)")
     ap.add_argument("--name", default="model_rounds", help="results file stem")
     ap.add_argument("--certs", default=str(CERTS), help="certificates: only certified tasks are counted")
+    ap.add_argument(
+        "--seeds", type=int, nargs="+", default=None, help="only these episode seeds (default: all)"
+    )
     args = ap.parse_args(argv)
     rounds = dict(parse_round(t) for t in args.round)
     if not rounds:
@@ -130,14 +136,15 @@ def main(argv: list[str] | None = None) -> None:
     certified = {t for t, c in bs.load_certificates(args.certs).items() if c["certified"]}
     if not certified:
         raise SystemExit(f"error: no certified task in {args.certs}")
-    data = {n: by_task(paths, args.config, certified) for n, paths in rounds.items()}
-    refs = by_task(args.reference, args.config, certified)
+    seeds = set(args.seeds) if args.seeds else None
+    data = {n: by_task(paths, args.config, certified, seeds) for n, paths in rounds.items()}
+    refs = by_task(args.reference, args.config, certified, seeds)
     learned = {p for d in data.values() for p in d}
     rep = report(data, {p: r for p, r in refs.items() if p not in learned})
     md = markdown(rep)
     print(md)
     meta = {"paired": rep["paired"], "rounds": rounds, "reference": args.reference, "config": args.config,
-            "certs": args.certs}  # fmt: skip
+            "certs": args.certs, "seeds": args.seeds}  # fmt: skip
     write_results(args.name, rep["rows"], "Training rounds in closed loop", meta=meta, notes=md)
 
 

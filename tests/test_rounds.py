@@ -84,6 +84,7 @@ def test_only_certified_tasks_are_counted(tmp_path, monkeypatch):
     certs = _write(tmp_path / "c.jsonl", [{"task": "rock/00", "certified": True},
                                           {"task": "rock/01", "certified": False}])  # fmt: skip
     assert set(rounds.by_task([lat], "K32-H10-v2", {"rock/00"})[p]) == {"rock/00"}
+    assert rounds.by_task([lat], "K32-H10-v2", seeds={1}) == {}  # the records are of seed 0
     written = {}
     monkeypatch.setattr(rounds, "write_results", lambda name, rows, title, meta, notes: written.update(meta))
     rounds.main(["--round", f"r4={lat}", "--reference", kin, "--certs", certs])
