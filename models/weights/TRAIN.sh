@@ -340,6 +340,7 @@ fi
 # r4 636, kinematic 611 (94:69, p = 0.060) -- neither test reaches p < 0.05 (the tables are recounted).
 # The declared whole-suite test (all 229 certified tasks x fresh seeds 45-47, 687 pairs; model_rounds_r4_suite.*):
 # r4 585, kinematic-mppi 534 (88:37, p = 5.8e-6).
+# ompl-latent r4 386, ompl-kinematic 374 (seeds 45-46, p = 0.21); seed 45: r4 190, TAL 180, WM-VCT 169 (round 2).
 if [ -n "${ROUND4:-1}" ]; then
   COMMON="--data $R2 --seed ${R4_SEED:-1} --threads 1 --no-progress"
   train latent_r4 verticoder-latent --epochs 10 --horizon 20 --backbone models/weights/verticoder --branched $BR \
