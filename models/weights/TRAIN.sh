@@ -341,6 +341,8 @@ fi
 # The declared whole-suite test (all 229 certified tasks x fresh seeds 45-47, 687 pairs; model_rounds_r4_suite.*):
 # r4 585, kinematic-mppi 534 (88:37, p = 5.8e-6).
 # ompl-latent r4 386, ompl-kinematic 374 (seeds 45-46, p = 0.21); seed 45: r4 190, TAL 180, WM-VCT 169 (round 2).
+# Exploratory, not shipped: the same recipe with --arch '{"patch_shape": [80, 32], "patch_encoder": "conv"}' (1 cm,
+# seed 1, 1,768 s on 2 threads) ranks as the 2 cm cell (ranking_c80.*, all ns) and drives 179 vs 190 (seed 45).
 if [ -n "${ROUND4:-1}" ]; then
   COMMON="--data $R2 --seed ${R4_SEED:-1} --threads 1 --no-progress"
   train latent_r4 verticoder-latent --epochs 10 --horizon 20 --backbone models/weights/verticoder --branched $BR \
