@@ -6,7 +6,8 @@
 Every episode is one record (JSON lines, resumable: recorded keys are skipped) with the suite runner's
 fields (:func:`vertiplan.bench_suite.run_one`); the config name says the cost set (``K32-H10-v1``).
 The report pairs v1 and v2 on the tasks both ran (exact McNemar) and writes
-benchmarks/results/cost_sets.{json,md}. Only certified tasks (MuJoCo has driven them) are counted.
+benchmarks/results/cost_sets.{json,md} (``--name`` another stem). Only certified tasks (MuJoCo has
+driven them) count.
 """
 
 from __future__ import annotations
@@ -131,6 +132,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--report-only", action="store_true", help="report every record of --out (and --more)")
     ap.add_argument("--more", nargs="*", default=[], help="more records files for --report-only")
+    ap.add_argument(
+        "--name", default="cost_sets", help="results file stem (benchmarks/results/NAME.{json,md})"
+    )
     args = ap.parse_args(argv)
     if args.tasks_per_level < 1 or args.workers < 1:
         raise SystemExit("error: --tasks-per-level and --workers must be >= 1")
@@ -151,7 +155,7 @@ def main(argv: list[str] | None = None) -> None:
     print(md)
     rows = [{"row": k, **v} for k, v in rep["rows"].items()]
     write_results(
-        "cost_sets",
+        args.name,
         rows,
         "Cost sets v1 vs v2 in closed loop",
         meta={"paired": rep["paired"], "args": vars(args)},

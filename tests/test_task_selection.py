@@ -37,3 +37,24 @@ def test_the_shipped_selection_holds_only_certified_tasks():
     assert bc.suite_tasks(2, SUITE) == [
         t for ts in closed_loop.certified_per_level(suite, certs, None, 2) for t in ts
     ]
+
+
+def test_a_report_names_its_results_file_and_counts_certified_tasks(tmp_path, monkeypatch):
+    """cost_sets.py --report-only writes NAME.{json,md} (a run for another table leaves the committed
+    cost_sets table alone) and counts only certified tasks."""
+    from benchmarks import cost_sets
+
+    recs = tmp_path / "r.jsonl"
+    for task, ok in (("rock/00", True), ("rock/01", False)):
+        rec = {"key": f"{task}|kin", "task": task, "level": "rock", "pipeline": "kinematic-mppi"}
+        bs.append_record(
+            recs, {**rec, "config": "K32-H10-v2", "success": ok, "reason": "goal" if ok else "stuck"}
+        )
+    certs = tmp_path / "c.jsonl"
+    certs.write_text('{"task": "rock/00", "certified": true}\n{"task": "rock/01", "certified": false}\n')
+    written = {}
+    monkeypatch.setattr(cost_sets, "write_results", lambda name, rows, *a, **k: written.update({name: rows}))
+    cost_sets.main(["--report-only", "--out", str(recs), "--certs", str(certs), "--name", "t_table"])
+    assert list(written) == ["t_table"]
+    (row,) = written["t_table"]
+    assert (row["row"], row["n"], row["success"]) == ("kinematic-mppi v2", 1, 1)
