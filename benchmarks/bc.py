@@ -43,7 +43,7 @@ from vertiplan.bench_suite import (  # noqa: E402
     EpisodeSpec,
     Task,
     append_record,
-    load_certificates,
+    certified_tasks,
     load_suite,
     mcnemar_exact,
     read_records,
@@ -89,8 +89,8 @@ def suite_tasks(per_level: int, suite: Path = SUITE) -> list[Task]:
     if per_level <= 0:
         return []
     s = load_suite(suite)
-    certs = load_certificates(suite.with_suffix("").with_suffix(".certs.jsonl"))
-    return [t for ts in certified_per_level(s, certs, None, per_level) for t in ts]
+    certified = certified_tasks(suite.with_suffix("").with_suffix(".certs.jsonl"))
+    return [t for ts in certified_per_level(s, certified, None, per_level) for t in ts]
 
 
 def summarize(records: list[dict[str, Any]], reference: str = REFERENCE) -> list[dict[str, Any]]:

@@ -65,13 +65,13 @@ def select_tasks(suite: bs.Suite, levels: list[str] | None, per_level: int) -> l
 
 
 def certified_per_level(
-    suite: bs.Suite, certs: dict[str, dict], levels: list[str] | None, n: int, skip: int = 0
+    suite: bs.Suite, certified: set[str], levels: list[str] | None, n: int, skip: int = 0
 ) -> list[list[bs.Task]]:
-    """Per level (suite order), certified tasks ``skip`` to ``skip + n`` of it. A certificates file also
-    holds the tasks the search failed on (``"certified": false``): those are never chosen."""
+    """Per level (suite order), the tasks ``skip`` to ``skip + n`` of it among ``certified`` (task ids,
+    :func:`vertiplan.bench_suite.certified_tasks`)."""
     per_level: dict[str, list[bs.Task]] = {}
     for t in select_tasks(suite, levels, len(suite.tasks)):
-        if certs.get(t.id, {}).get("certified"):
+        if t.id in certified:
             per_level.setdefault(t.level, []).append(t)
     return [lv[skip : skip + n] for lv in per_level.values()]
 
@@ -328,7 +328,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _certify_from_runs(a: argparse.Namespace, suite: bs.Suite) -> None:
-    have = {tid for tid, c in bs.load_certificates(a.certs).items() if c["certified"]}
+    have = bs.certified_tasks(a.certs)
     records = bs.read_records(a.out or HERE / "results" / "closed_loop.jsonl")
     for c in bs.certificates_from_records(records, suite.by_id(), have):
         bs.append_record(a.certs, {**c, "budget": 0, "suite": suite.version})

@@ -33,7 +33,7 @@ def task_key(r: dict) -> str:
 def specs_for(args: argparse.Namespace) -> list[bs.EpisodeSpec]:
     suite = bs.load_suite(args.suite)
     chosen = certified_per_level(
-        suite, bs.load_certificates(args.certs), args.levels, args.tasks_per_level, args.skip
+        suite, bs.certified_tasks(args.certs), args.levels, args.tasks_per_level, args.skip
     )
     if args.tasks:  # only these task ids of the selection (e.g. the episodes a planner change touches)
         unknown = set(args.tasks) - {t.id for ts in chosen for t in ts}
@@ -139,12 +139,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.tasks_per_level < 1 or args.workers < 1:
         raise SystemExit("error: --tasks-per-level and --workers must be >= 1")
     if args.report_only:  # every record of a certified task in every file given (each a run of this script)
-        certs = bs.load_certificates(args.certs)
+        certified = bs.certified_tasks(args.certs)
         records = [
-            r
-            for path in [args.out, *args.more]
-            for r in bs.read_records(path)
-            if certs.get(r["task"], {}).get("certified")
+            r for path in [args.out, *args.more] for r in bs.read_records(path) if r["task"] in certified
         ]
     else:
         specs = specs_for(args)

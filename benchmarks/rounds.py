@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> None:
     rounds = dict(parse_round(t) for t in args.round)
     if not rounds:
         raise SystemExit("error: give at least one --round")
-    certified = {t for t, c in bs.load_certificates(args.certs).items() if c["certified"]}
+    certified = bs.certified_tasks(args.certs)
     if not certified:
         raise SystemExit(f"error: no certified task in {args.certs}")
     seeds = set(args.seeds) if args.seeds else None

@@ -3,6 +3,7 @@ cost_sets.py, rounds' runs and bc.py)."""
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -13,29 +14,35 @@ from vertiplan import bench_suite as bs  # noqa: E402
 CERTS, SUITE = closed_loop.CERTS, closed_loop.SUITE
 
 
-def test_a_failed_certificate_is_not_a_certified_task():
+def test_a_failed_certificate_is_not_a_certified_task(tmp_path):
     """The certificates file also records the tasks the search could not drive ("certified": false);
     those are left out and the next certified task of the level takes their place."""
     suite = bs.load_suite(SUITE)
-    first = {lv: next(t for t in suite.tasks if t.level == lv) for lv in suite.levels}
-    certs = {t.id: {"certified": True} for t in suite.tasks}
-    for t in first.values():
-        certs[t.id] = {"certified": False}
-    chosen = closed_loop.certified_per_level(suite, certs, None, 3)
+    first = {t.id for t in (next(t for t in suite.tasks if t.level == lv) for lv in suite.levels)}
+    path = tmp_path / "c.certs.jsonl"
+    path.write_text(
+        "".join(json.dumps({"task": t.id, "certified": t.id not in first}) + "\n" for t in suite.tasks)
+    )
+    certified = bs.certified_tasks(path)
+    assert certified == {t.id for t in suite.tasks} - first
+    chosen = closed_loop.certified_per_level(suite, certified, None, 3)
     assert [ts[0].level for ts in chosen] == list(suite.levels)
     for ts in chosen:
         level = [t.id for t in suite.tasks if t.level == ts[0].level]
         assert [t.id for t in ts] == level[1:4]
-    assert closed_loop.certified_per_level(suite, certs, None, 2, skip=1)[0] == chosen[0][1:3]
+    assert closed_loop.certified_per_level(suite, certified, None, 2, skip=1)[0] == chosen[0][1:3]
 
 
 def test_the_shipped_selection_holds_only_certified_tasks():
     suite, certs = bs.load_suite(SUITE), bs.load_certificates(CERTS)
-    chosen = [t for ts in closed_loop.certified_per_level(suite, certs, None, len(suite.tasks)) for t in ts]
+    certified = bs.certified_tasks(CERTS)
+    chosen = [
+        t for ts in closed_loop.certified_per_level(suite, certified, None, len(suite.tasks)) for t in ts
+    ]
     assert len(chosen) == sum(c["certified"] for c in certs.values() if c["task"] in suite.by_id())
     assert all(certs[t.id]["certified"] for t in chosen)
     assert bc.suite_tasks(2, SUITE) == [
-        t for ts in closed_loop.certified_per_level(suite, certs, None, 2) for t in ts
+        t for ts in closed_loop.certified_per_level(suite, certified, None, 2) for t in ts
     ]
 
 

@@ -181,3 +181,9 @@ def certificates_from_records(
 def load_certificates(path: str | Path) -> dict[str, dict[str, Any]]:
     """task id -> latest certificate record of a certificates JSON-lines file (absent file: {})."""
     return {r["task"]: r for r in read_records(path, key="task", unique=False)}
+
+
+def certified_tasks(path: str | Path) -> set[str]:
+    """The ids of the tasks whose latest certificate says certified (the file also records the
+    tasks the search failed on: those are not in it)."""
+    return {tid for tid, c in load_certificates(path).items() if c["certified"]}
